@@ -1,0 +1,49 @@
+# decent-vla: every target CI runs is here. `make help` lists them.
+PY_VERSION := $(shell cat .python-version)
+PYENV_PY := $(shell command -v pyenv >/dev/null 2>&1 && pyenv root)/versions/$(PY_VERSION)/bin/python
+SYS_PY := $(if $(wildcard $(PYENV_PY)),$(PYENV_PY),python3.12)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export OMP_NUM_THREADS ?= 1
+export OPENBLAS_NUM_THREADS ?= 1
+export MKL_NUM_THREADS ?= 1
+export HF_HUB_OFFLINE ?= 1
+export TOKENIZERS_PARALLELISM ?= false
+
+.PHONY: help install demo test test-fast lint proto proto-check bench clean
+
+help: ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
+
+$(STAMP): pyproject.toml
+	$(SYS_PY) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --progress-bar off -e '.[lerobot,dev]'
+	touch $(STAMP)
+
+install: $(STAMP) ## create .venv and install decent-vla with lerobot (first use: a few minutes)
+
+demo: $(STAMP) ## run a real federation on loopback: tiny SmolVLA, server + 2 sites
+	$(VENV)/bin/decent-vla demo
+
+test: $(STAMP) ## run the whole test suite (unit, component, loopback)
+	$(PY) -m pytest -q -p no:cacheprovider
+
+test-fast: $(STAMP) ## unit and component tests only
+	$(PY) -m pytest -q -p no:cacheprovider -m "not loopback"
+
+lint: $(STAMP) ## ruff and mypy
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check common server client tests bench
+	$(VENV)/bin/mypy
+
+proto: $(STAMP) ## regenerate the Python code of proto/dvla/v1
+	$(PY) -m grpc_tools.protoc -Iproto --python_out=proto --pyi_out=proto \
+	    --grpc_python_out=proto proto/dvla/v1/federation.proto
+
+bench: $(STAMP) ## transport benchmark (prints figures; no assertions)
+	$(PY) bench/transport.py
+
+clean: ## remove build outputs (keeps .venv)
+	rm -rf build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,73 @@
+"""The PolicyBackend contract: what the site daemon needs from a local trainer.
+
+A backend owns the site's policy, its optimizer and its data shard. The daemon never sees
+torch: scope tensors cross this boundary as float32 numpy arrays keyed by the manifest's
+names. Implementations live in ``backends/`` (one file each) and are built from the
+experiment's ``backend`` section by ``backends.build_backend``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from dvla.common.tensors import Manifest
+
+
+@dataclass(frozen=True)
+class TrainPlan:
+    round: int
+    local_steps: int
+    # FedProx mu (0: no proximal term). Only sent to a backend with supports_proximal.
+    proximal_mu: float = 0.0
+
+
+@dataclass
+class TrainResult:
+    # delta = local - global over the scope, float32, keyed by manifest name. The daemon
+    # casts it to bfloat16 for the wire (the difference is taken in float32 first).
+    delta: dict[str, np.ndarray]
+    num_samples: int  # frames seen in this round's local steps (the aggregation weight)
+    num_episodes: int = 0
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+@runtime_checkable
+class PolicyBackend(Protocol):
+    """One site's local trainer over one federated scope."""
+
+    # e.g. "numpy", "lerobot/smolvla"
+    name: str
+    # The backend adds mu/2 ||theta - theta_global||^2 to its local loss when asked.
+    supports_proximal: bool
+
+    def manifest(self) -> Manifest:
+        """The federated scope: names, shapes and site dtypes, in stream order."""
+        ...
+
+    def get_scope(self) -> dict[str, np.ndarray]:
+        """Current scope values as float32 arrays (the initial global before round 1)."""
+        ...
+
+    def set_scope(self, values: dict[str, np.ndarray]) -> None:
+        """Load the global scope received from the server (float32 arrays)."""
+        ...
+
+    def train(self, plan: TrainPlan) -> TrainResult:
+        """Run plan.local_steps optimizer steps from the scope last set; return the delta."""
+        ...
+
+    def num_train_samples(self) -> int:
+        """Frames in the site's training shard."""
+        ...
+
+    def save_personal(self, directory: Path) -> None:
+        """Persist what stays at the site (parameters outside the scope, optimizer state)."""
+        ...
+
+    def load_personal(self, directory: Path) -> bool:
+        """Restore what save_personal wrote; False when there is nothing to restore."""
+        ...

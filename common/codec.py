@@ -1,0 +1,208 @@
+"""Chunked, compressed, checksummed byte streams: the bulk transfer codec.
+
+A stream is split into chunks of ``chunk_size`` raw bytes (the last may be shorter). Each
+chunk is sent as its own frame, so a receiver validates and commits it on its own: sequence
+number, raw offset and length, CRC32 of the raw bytes, and a zstd frame whose declared
+content size must equal the raw length (a frame that decompresses past it, a "zstd bomb",
+is refused before any memory is allocated for it). The stream ends with the SHA-256 of the
+whole. Nothing here knows about gRPC or protobuf.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import zlib
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import zstandard
+
+Compression = Literal["none", "zstd", "zstd_byte_shuffle"]
+COMPRESSIONS: tuple[Compression, ...] = ("none", "zstd", "zstd_byte_shuffle")
+# zstd's worst-case expansion for incompressible input is tiny; this bound also refuses a
+# frame that is absurdly larger than the raw bytes it claims to hold.
+_FRAME_SLACK_BYTES = 64 * 1024
+
+
+class StreamError(ValueError):
+    """A chunk or a stream that breaks the transfer contract. ``reason`` is a stable label."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+@dataclass(frozen=True, slots=True)
+class StreamFormat:
+    compression: Compression
+    chunk_size: int
+    itemsize: int  # element size of the wire dtype; byte shuffle splits into this many planes
+    total_raw_bytes: int
+
+    def __post_init__(self) -> None:
+        if self.compression not in COMPRESSIONS:
+            raise ValueError(f"compression {self.compression!r}; valid: {COMPRESSIONS}")
+        if self.chunk_size <= 0 or self.chunk_size % 4:
+            raise ValueError(f"chunk size must be a positive multiple of 4, "
+                             f"got {self.chunk_size}")
+        if self.total_raw_bytes % self.itemsize:
+            raise ValueError(f"stream of {self.total_raw_bytes} bytes is not a whole number "
+                             f"of {self.itemsize}-byte elements")
+
+    @property
+    def num_chunks(self) -> int:
+        return max(1, -(-self.total_raw_bytes // self.chunk_size))
+
+    def chunk_span(self, seq: int) -> tuple[int, int]:
+        """(raw offset, raw length) of chunk ``seq``."""
+        off = seq * self.chunk_size
+        return off, max(0, min(self.chunk_size, self.total_raw_bytes - off))
+
+
+@dataclass(frozen=True, slots=True)
+class EncodedChunk:
+    seq: int
+    raw_offset: int
+    raw_length: int
+    frame: bytes
+    raw_crc32: int
+
+
+def _shuffle(raw: memoryview, itemsize: int) -> bytes:
+    a = np.frombuffer(raw, dtype=np.uint8)
+    return a.reshape(-1, itemsize).T.tobytes()
+
+
+def _unshuffle(data: bytes, itemsize: int) -> bytes:
+    a = np.frombuffer(data, dtype=np.uint8)
+    return a.reshape(itemsize, -1).T.tobytes()
+
+
+class ChunkEncoder:
+    """Encodes chunks of a raw buffer; thread-safe (one zstd context per call)."""
+
+    def __init__(self, fmt: StreamFormat, level: int = 1) -> None:
+        self.fmt = fmt
+        self.level = level
+
+    def encode(self, seq: int, raw: memoryview) -> EncodedChunk:
+        off, length = self.fmt.chunk_span(seq)
+        if len(raw) != length:
+            raise ValueError(f"chunk {seq} holds {len(raw)} bytes, expected {length}")
+        crc = zlib.crc32(raw)
+        comp = self.fmt.compression
+        if comp == "none":
+            frame = bytes(raw)
+        else:
+            data = _shuffle(raw, self.fmt.itemsize) if comp == "zstd_byte_shuffle" else raw
+            frame = zstandard.ZstdCompressor(level=self.level, write_content_size=True
+                                             ).compress(data)
+        return EncodedChunk(seq, off, length, frame, crc)
+
+    def encode_buffer(self, buf: memoryview, start_seq: int = 0,
+                      threads: int = 1) -> Iterator[EncodedChunk]:
+        """Encode ``buf`` (the whole stream) from ``start_seq`` on, in order.
+
+        With threads > 1 chunks are compressed ahead in a small pool (zstd releases the
+        GIL); at most 2 x threads encoded chunks are held at once.
+        """
+        seqs = range(start_seq, self.fmt.num_chunks)
+
+        def one(seq: int) -> EncodedChunk:
+            off, length = self.fmt.chunk_span(seq)
+            return self.encode(seq, buf[off:off + length])
+
+        if threads <= 1:
+            yield from map(one, seqs)
+            return
+        with ThreadPoolExecutor(threads, thread_name_prefix="dvla-encode") as pool:
+            pending = []
+            it = iter(seqs)
+            for seq in it:
+                pending.append(pool.submit(one, seq))
+                if len(pending) >= 2 * threads:
+                    break
+            for seq in it:
+                yield pending.pop(0).result()
+                pending.append(pool.submit(one, seq))
+            for f in pending:
+                yield f.result()
+
+
+def decode_chunk(fmt: StreamFormat, expected_seq: int, seq: int, raw_offset: int,
+                 raw_length: int, frame: bytes, raw_crc32: int) -> bytes:
+    """Validate one received chunk against the stream format and return its raw bytes."""
+    if seq != expected_seq:
+        kind = "duplicate" if seq < expected_seq else "gap"
+        raise StreamError(f"chunk_{kind}", f"chunk seq {seq} out of order "
+                          f"(expected {expected_seq}: {kind})")
+    if seq >= fmt.num_chunks:
+        raise StreamError("chunk_extra", f"chunk seq {seq} past the stream's "
+                          f"{fmt.num_chunks} chunks")
+    off, length = fmt.chunk_span(seq)
+    if raw_offset != off or raw_length != length:
+        raise StreamError("chunk_span", f"chunk {seq} claims offset {raw_offset} length "
+                          f"{raw_length}; the stream format gives offset {off} length {length}")
+    if len(frame) > length + _FRAME_SLACK_BYTES:
+        raise StreamError("chunk_too_large", f"chunk {seq} frame is {len(frame)} bytes for "
+                          f"{length} raw bytes (limit {length + _FRAME_SLACK_BYTES})")
+    if fmt.compression == "none":
+        raw = frame
+    else:
+        try:
+            declared = zstandard.frame_content_size(frame)
+        except zstandard.ZstdError as err:
+            raise StreamError("bad_frame", f"chunk {seq}: not a zstd frame ({err})") from None
+        if declared != length:
+            raise StreamError("decompressed_size", f"chunk {seq}: zstd frame declares "
+                              f"{declared} bytes, the chunk holds {length}")
+        try:
+            raw = zstandard.ZstdDecompressor().decompress(frame, max_output_size=length)
+        except zstandard.ZstdError as err:
+            raise StreamError("bad_frame", f"chunk {seq}: zstd frame is corrupt "
+                              f"({err})") from None
+        if fmt.compression == "zstd_byte_shuffle":
+            if len(raw) != length:
+                raise StreamError("decompressed_size", f"chunk {seq}: decompressed to "
+                                  f"{len(raw)} bytes, expected {length}")
+            raw = _unshuffle(raw, fmt.itemsize)
+    if len(raw) != length:
+        raise StreamError("decompressed_size", f"chunk {seq}: {len(raw)} raw bytes, "
+                          f"expected {length}")
+    if zlib.crc32(raw) != raw_crc32:
+        raise StreamError("bad_checksum", f"chunk {seq}: CRC32 mismatch "
+                          f"(the bytes were corrupted in transit)")
+    return raw
+
+
+class StreamVerifier:
+    """Tracks the expected next chunk and the running SHA-256 of a received stream."""
+
+    def __init__(self, fmt: StreamFormat, start_seq: int = 0,
+                 hasher: hashlib._Hash | None = None) -> None:
+        self.fmt = fmt
+        self.next_seq = start_seq
+        self.hasher = hasher if hasher is not None else hashlib.sha256()
+
+    def accept(self, seq: int, raw_offset: int, raw_length: int, frame: bytes,
+               raw_crc32: int) -> bytes:
+        raw = decode_chunk(self.fmt, self.next_seq, seq, raw_offset, raw_length, frame,
+                           raw_crc32)
+        self.hasher.update(raw)
+        self.next_seq += 1
+        return raw
+
+    def finish(self, num_chunks: int, total_raw_bytes: int, sha256: bytes) -> None:
+        if self.next_seq != self.fmt.num_chunks:
+            raise StreamError("stream_incomplete", f"stream ended after {self.next_seq} of "
+                              f"{self.fmt.num_chunks} chunks")
+        if num_chunks != self.fmt.num_chunks or total_raw_bytes != self.fmt.total_raw_bytes:
+            raise StreamError("trailer_mismatch", f"trailer says {num_chunks} chunks / "
+                              f"{total_raw_bytes} bytes, the stream had "
+                              f"{self.fmt.num_chunks} / {self.fmt.total_raw_bytes}")
+        if self.hasher.digest() != sha256:
+            raise StreamError("bad_digest", "SHA-256 of the whole stream does not match "
+                              "its trailer")

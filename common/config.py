@@ -1,0 +1,295 @@
+"""The experiment schema: one YAML file is one experiment (paper Fig. 3).
+
+Strict pydantic models (``extra="forbid"``): an unknown key or a wrong type fails with the
+field's path and the valid choices. Discriminated unions on ``name`` select the policy
+backend and the aggregation strategy. This module imports no torch and no lerobot.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+MiB = 1024 * 1024
+# gRPC's default receive limit is 4 MiB; chunks stay well below the 8 MiB message bound
+# of the wire contract even when zstd expands an incompressible frame slightly.
+MAX_CHUNK_SIZE_BYTES = 6 * MiB
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# ---------------------------------------------------------------------------- backends
+class LoraConfig(_Strict):
+    """LoRA adapters through peft (paper default: r=64, alpha=128 on attention and MLP)."""
+
+    r: int = Field(64, ge=1, le=4096)
+    alpha: float = Field(128.0, gt=0)
+    dropout: float = Field(0.0, ge=0.0, lt=1.0)
+    # None: the policy's default attention and MLP projections.
+    target_modules: list[str] | None = None
+
+
+class LerobotBackendConfig(_Strict):
+    """A real lerobot VLA policy at each site."""
+
+    name: Literal["lerobot"] = "lerobot"
+    policy: Literal["smolvla", "pi05", "groot"]
+    # Hub repo id (e.g. lerobot/smolvla_base) or a local pretrained directory.
+    pretrained: str
+    scope: Literal["full", "action_head", "backbone", "lora"] = "full"
+    lora: LoraConfig | None = None
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    batch_size: int = Field(8, ge=1)
+    num_workers: int = Field(0, ge=0)
+    # Override the preset's learning rate (None: the policy's published preset).
+    lr: float | None = Field(None, gt=0)
+    # Torch intra-op threads per site process (1 keeps shared cores stable).
+    torch_threads: int = Field(1, ge=1)
+    seed: int = 0
+
+    @model_validator(mode="after")
+    def _lora_needs_scope(self) -> LerobotBackendConfig:
+        if self.lora is not None and self.scope != "lora":
+            raise ValueError(f"backend.lora is set but backend.scope is {self.scope!r}; "
+                             "set scope: lora to federate the adapters, or drop lora")
+        return self
+
+
+class NumpyBackendConfig(_Strict):
+    """A small deterministic numpy 'policy' for protocol tests and transport benchmarks.
+
+    Not a robot policy: each local step moves the parameters towards a per-site target.
+    """
+
+    name: Literal["numpy"] = "numpy"
+    # Tensor shapes of the scope; names are t000, t001, ...
+    shapes: list[list[int]] = Field(default_factory=lambda: [[64, 32], [32], [7, 64]])
+    lr: float = Field(0.1, gt=0)
+    seed: int = 0
+    # Seconds of simulated compute per local step (0 for protocol tests).
+    step_time_s: float = Field(0.0, ge=0)
+
+
+BackendConfig = Annotated[LerobotBackendConfig | NumpyBackendConfig, Field(discriminator="name")]
+
+
+# ---------------------------------------------------------------------------- data
+class PartitionConfig(_Strict):
+    scheme: Literal["task_round_robin", "iid", "dirichlet", "explicit"] = "task_round_robin"
+    num_clients: int = Field(1, ge=1, le=1024)
+    seed: int = 0
+    # dirichlet: concentration over tasks.
+    alpha: float | None = Field(None, gt=0)
+    # explicit: task indices per client, one list per client.
+    clients: list[list[int]] | None = None
+    # Fraction of each client's episodes held out for the offline validation metric.
+    val_fraction: float = Field(0.0, ge=0.0, lt=1.0)
+
+    @model_validator(mode="after")
+    def _scheme_params(self) -> PartitionConfig:
+        if self.scheme == "dirichlet" and self.alpha is None:
+            raise ValueError("partitioning.alpha is required for scheme 'dirichlet'")
+        if self.scheme == "explicit":
+            if not self.clients:
+                raise ValueError("partitioning.clients (task lists per client) is required "
+                                 "for scheme 'explicit'")
+            if len(self.clients) != self.num_clients:
+                raise ValueError(f"partitioning.clients lists {len(self.clients)} clients "
+                                 f"but num_clients is {self.num_clients}")
+        return self
+
+
+class DataConfig(_Strict):
+    # Hub repo id or a local LeRobotDataset directory; None for the numpy backend.
+    repo_id: str | None = None
+    # Local root of the dataset (lerobot's `root`), when it is not in the HF cache.
+    root: str | None = None
+    partitioning: PartitionConfig = PartitionConfig()
+    # What a site's sample count is: frames (default) or episodes.
+    weighting: Literal["frames", "episodes"] = "frames"
+
+
+# ---------------------------------------------------------------------------- strategies
+class FedAvgConfig(_Strict):
+    name: Literal["fedavg"] = "fedavg"
+    # Server learning rate applied to the mean delta (1.0 is plain FedAvg).
+    server_lr: float = Field(1.0, gt=0)
+
+
+class FedAvgMConfig(_Strict):
+    name: Literal["fedavgm"] = "fedavgm"
+    server_lr: float = Field(1.0, gt=0)
+    momentum: float = Field(0.9, ge=0, lt=1)
+
+
+class FedProxConfig(_Strict):
+    """FedAvg on the server; mu/2 ||theta - theta_global||^2 in each site's local loss."""
+
+    name: Literal["fedprox"] = "fedprox"
+    mu: float = Field(0.01, gt=0)  # paper Sec. IV-C
+
+
+class _FedOptConfig(_Strict):
+    # Reddi et al. 2021, "Adaptive Federated Optimization".
+    lr: float = Field(1e-3, gt=0)  # paper: FedAdam with server lr 1e-3
+    beta1: float = Field(0.9, ge=0, lt=1)
+    beta2: float = Field(0.99, ge=0, lt=1)
+    tau: float = Field(1e-9, gt=0)
+
+
+class FedAdamConfig(_FedOptConfig):
+    name: Literal["fedadam"] = "fedadam"
+
+
+class FedYogiConfig(_FedOptConfig):
+    name: Literal["fedyogi"] = "fedyogi"
+
+
+class FedAdagradConfig(_FedOptConfig):
+    name: Literal["fedadagrad"] = "fedadagrad"
+
+
+StrategyConfig = Annotated[
+    FedAvgConfig | FedAvgMConfig | FedProxConfig | FedAdamConfig | FedYogiConfig
+    | FedAdagradConfig,
+    Field(discriminator="name"),
+]
+
+
+class FLConfig(_Strict):
+    execution: Literal["local", "grpc"] = "local"
+    strategy: StrategyConfig = FedAvgConfig()
+    rounds: int = Field(1, ge=1)
+    local_steps: int = Field(1, ge=1)
+    # Quorum: a round closes at its deadline only with at least this many uploads.
+    min_sites: int | None = Field(None, ge=1)
+    # Seconds a round stays open for uploads once opened.
+    round_timeout_s: float = Field(3600.0, gt=0)
+    # Fraction of registered sites sampled per round (seeded by partitioning.seed).
+    fraction_fit: float = Field(1.0, gt=0, le=1)
+    # Norm clip per update (None: off).
+    clip_update_norm: float | None = Field(None, gt=0)
+
+
+# ---------------------------------------------------------------------------- eval
+class LiberoBenchmarkConfig(_Strict):
+    name: Literal["libero"] = "libero"
+    suites: list[Literal["libero_spatial", "libero_object", "libero_goal", "libero_10"]] = (
+        Field(default_factory=lambda: ["libero_spatial", "libero_object", "libero_goal",
+                                       "libero_10"]))
+
+
+class EvalConfig(_Strict):
+    benchmark: LiberoBenchmarkConfig | None = None
+    n_episodes_per_task: int = Field(10, ge=1)
+    # 0: no evaluation during the experiment.
+    every_n_rounds: int = Field(0, ge=0)
+    # Actions executed from each predicted chunk before replanning (paper: 10, GR00T 16).
+    replan_steps: int | None = Field(None, ge=1)
+    image_size: int = Field(256, ge=16)
+
+
+# ---------------------------------------------------------------------------- transfer
+class TransferConfig(_Strict):
+    chunk_size_bytes: int = Field(4 * MiB, ge=4096, le=MAX_CHUNK_SIZE_BYTES)
+    compression: Literal["none", "zstd", "zstd_byte_shuffle"] = "zstd_byte_shuffle"
+    zstd_level: int = Field(1, ge=-7, le=19)
+
+
+class ServerConfig(_Strict):
+    keep_checkpoints: int = Field(3, ge=1)
+    # Seconds a site's lease lasts without a heartbeat or request.
+    lease_s: float = Field(120.0, gt=0)
+    # After the last round: seconds to wait for sites to learn the experiment is done.
+    done_grace_s: float = Field(30.0, ge=0)
+
+
+class ExperimentConfig(_Strict):
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+    backend: BackendConfig
+    data: DataConfig = DataConfig()
+    fl: FLConfig = FLConfig()
+    eval: EvalConfig = EvalConfig()
+    transfer: TransferConfig = TransferConfig()
+    server: ServerConfig = ServerConfig()
+
+    @property
+    def num_clients(self) -> int:
+        return self.data.partitioning.num_clients
+
+    @property
+    def quorum(self) -> int:
+        """Uploads needed to close a round at its deadline."""
+        return self.fl.min_sites if self.fl.min_sites is not None else self.num_clients
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> ExperimentConfig:
+        if self.fl.min_sites is not None and self.fl.min_sites > self.num_clients:
+            raise ValueError(f"fl.min_sites ({self.fl.min_sites}) exceeds "
+                             f"data.partitioning.num_clients ({self.num_clients})")
+        if isinstance(self.backend, LerobotBackendConfig) and self.data.repo_id is None:
+            raise ValueError("data.repo_id is required for the lerobot backend "
+                             "(a hub repo id or a local LeRobotDataset path)")
+        return self
+
+    def canonical_json(self) -> str:
+        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+
+    def config_hash(self) -> str:
+        """SHA-256 of the resolved config: two runs with one hash ran the same experiment."""
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()
+
+
+class ConfigError(ValueError):
+    """A config file that cannot be used; the message names the field and the valid values."""
+
+
+def _format_validation_error(source: str, err: ValidationError) -> str:
+    lines = [f"{source}: invalid experiment config ({err.error_count()} error(s))"]
+    for e in err.errors():
+        path = ".".join(str(p) for p in e["loc"]) or "<root>"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (not part of the schema)"
+        elif e["type"] == "union_tag_invalid":
+            ctx = e.get("ctx", {})
+            msg = (f"unknown {ctx.get('discriminator', 'name')} {ctx.get('tag')!r}; "
+                   f"valid: {ctx.get('expected_tags')}")
+        elif e["type"] == "literal_error":
+            msg = f"got {e.get('input')!r}; {msg}"
+        lines.append(f"  - {path}: {msg}")
+    return "\n".join(lines)
+
+
+def parse_config(data: Any, source: str = "<config>") -> ExperimentConfig:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: an experiment config is a YAML mapping, "
+                          f"got {type(data).__name__}")
+    try:
+        return ExperimentConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_validation_error(source, err)) from None
+
+
+def load_config(path: str | Path) -> ExperimentConfig:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as err:
+        raise ConfigError(f"cannot read experiment config {p}: {err.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{p}: not valid YAML: {err}") from None
+    return parse_config(data, str(p))
+
+
+def export_json_schema() -> dict[str, Any]:
+    return ExperimentConfig.model_json_schema()

@@ -1,0 +1,144 @@
+"""Tensor layout of a federated scope, and bfloat16 <-> float32 in plain numpy.
+
+A scope is an ordered manifest of tensors. On the wire and in every spool file the scope is
+one flat stream: the tensors concatenated in manifest order, each in the stream's element
+type. numpy has no bfloat16, so bfloat16 travels as uint16 bit patterns: bf16 -> fp32 is a
+16-bit shift, fp32 -> bf16 rounds to nearest even (as torch does).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+DTYPE_ITEMSIZE = {"float32": 4, "bfloat16": 2, "float16": 2}
+
+
+@dataclass(frozen=True, slots=True)
+class TensorSpec:
+    name: str
+    shape: tuple[int, ...]
+    dtype: str  # dtype at the site: float32 | bfloat16 | float16
+
+    @property
+    def numel(self) -> int:
+        return math.prod(self.shape)
+
+
+class ManifestMismatch(ValueError):
+    """Two manifests differ; the message names the first differing tensor."""
+
+
+@dataclass(frozen=True)
+class Manifest:
+    tensors: tuple[TensorSpec, ...]
+
+    @classmethod
+    def of(cls, specs: Iterable[TensorSpec]) -> Manifest:
+        specs = tuple(specs)
+        names = [s.name for s in specs]
+        if len(set(names)) != len(names):
+            dup = next(n for n in names if names.count(n) > 1)
+            raise ValueError(f"manifest lists tensor {dup!r} twice")
+        for s in specs:
+            if s.dtype not in DTYPE_ITEMSIZE:
+                raise ValueError(f"tensor {s.name!r} has dtype {s.dtype!r}; "
+                                 f"valid: {sorted(DTYPE_ITEMSIZE)}")
+            if any(d < 0 for d in s.shape):
+                raise ValueError(f"tensor {s.name!r} has a negative dimension {s.shape}")
+        return cls(specs)
+
+    def __len__(self) -> int:
+        return len(self.tensors)
+
+    @property
+    def numel(self) -> int:
+        return sum(s.numel for s in self.tensors)
+
+    def offsets(self) -> list[tuple[TensorSpec, int, int]]:
+        """(spec, start, stop) in elements of the flat stream."""
+        out, pos = [], 0
+        for s in self.tensors:
+            out.append((s, pos, pos + s.numel))
+            pos += s.numel
+        return out
+
+    def digest(self) -> str:
+        h = hashlib.sha256()
+        for s in self.tensors:
+            h.update(f"{s.name}|{','.join(map(str, s.shape))}|{s.dtype}\n".encode())
+        return h.hexdigest()
+
+    def check_same(self, other: Manifest, *, ours: str = "round", theirs: str = "site") -> None:
+        """Raise ManifestMismatch naming the first tensor where ``other`` differs."""
+        for i, (a, b) in enumerate(zip(self.tensors, other.tensors, strict=False)):
+            if a != b:
+                raise ManifestMismatch(
+                    f"tensor #{i} differs: {ours} has {a.name!r} shape {list(a.shape)} "
+                    f"{a.dtype}, {theirs} has {b.name!r} shape {list(b.shape)} {b.dtype}")
+        if len(self.tensors) != len(other.tensors):
+            longer, who = ((self, ours) if len(self.tensors) > len(other.tensors)
+                           else (other, theirs))
+            first = longer.tensors[min(len(self.tensors), len(other.tensors))]
+            raise ManifestMismatch(
+                f"{ours} has {len(self.tensors)} tensors, {theirs} has {len(other.tensors)}; "
+                f"first extra tensor ({who}): {first.name!r}")
+
+
+# ------------------------------------------------------------------------- bf16 in numpy
+def f32_to_bf16_bits(x: np.ndarray) -> np.ndarray:
+    """Round float32 to bfloat16 (nearest even) and return the uint16 bit patterns."""
+    u = np.ascontiguousarray(x, dtype=np.float32).view(np.uint32)
+    rounding = ((u >> 16) & 1) + np.uint32(0x7FFF)
+    out = ((u + rounding) >> 16).astype(np.uint16)
+    nan = np.isnan(x)
+    if nan.any():
+        out[nan] = 0x7FC0
+    return out
+
+
+def bf16_bits_to_f32(b: np.ndarray) -> np.ndarray:
+    return (np.asarray(b, dtype=np.uint16).astype(np.uint32) << 16).view(np.float32)
+
+
+def bf16_has_nonfinite(b: np.ndarray) -> bool:
+    """True where any bfloat16 pattern is NaN or +-Inf (exponent bits all ones)."""
+    return bool(np.any((np.asarray(b, dtype=np.uint16) & 0x7F80) == 0x7F80))
+
+
+def f32_has_nonfinite(x: np.ndarray) -> bool:
+    return not bool(np.isfinite(x).all())
+
+
+def flatten_f32(manifest: Manifest, arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """Concatenate ``arrays`` as float32 in manifest order (checks names and shapes)."""
+    flat = np.empty(manifest.numel, dtype=np.float32)
+    for spec, start, stop in manifest.offsets():
+        if spec.name not in arrays:
+            raise KeyError(f"tensor {spec.name!r} of the manifest is missing")
+        a = np.asarray(arrays[spec.name])
+        if tuple(a.shape) != spec.shape:
+            raise ValueError(f"tensor {spec.name!r} has shape {list(a.shape)}, "
+                             f"manifest says {list(spec.shape)}")
+        flat[start:stop] = a.reshape(-1)
+    return flat
+
+
+def unflatten(manifest: Manifest, flat: np.ndarray) -> dict[str, np.ndarray]:
+    """Views of ``flat`` per tensor, shaped as the manifest says."""
+    return {spec.name: flat[start:stop].reshape(spec.shape)
+            for spec, start, stop in manifest.offsets()}
+
+
+def sha256_hex(chunks: Sequence[bytes | memoryview] | bytes | memoryview) -> str:
+    h = hashlib.sha256()
+    if isinstance(chunks, (bytes, memoryview)):
+        h.update(chunks)
+    else:
+        for c in chunks:
+            h.update(c)
+    return h.hexdigest()
