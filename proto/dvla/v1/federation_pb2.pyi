@@ -101,6 +101,24 @@ class StreamHeader(_message.Message):
     sha256: bytes
     def __init__(self, wire_dtype: _Optional[_Union[DType, str]] = ..., compression: _Optional[_Union[Compression, str]] = ..., chunk_size_bytes: _Optional[int] = ..., total_raw_bytes: _Optional[int] = ..., num_chunks: _Optional[int] = ..., sha256: _Optional[bytes] = ...) -> None: ...
 
+class GetExperimentRequest(_message.Message):
+    __slots__ = ("site_id", "software_version")
+    SITE_ID_FIELD_NUMBER: _ClassVar[int]
+    SOFTWARE_VERSION_FIELD_NUMBER: _ClassVar[int]
+    site_id: str
+    software_version: str
+    def __init__(self, site_id: _Optional[str] = ..., software_version: _Optional[str] = ...) -> None: ...
+
+class GetExperimentResponse(_message.Message):
+    __slots__ = ("experiment", "config_json", "config_sha256")
+    EXPERIMENT_FIELD_NUMBER: _ClassVar[int]
+    CONFIG_JSON_FIELD_NUMBER: _ClassVar[int]
+    CONFIG_SHA256_FIELD_NUMBER: _ClassVar[int]
+    experiment: str
+    config_json: str
+    config_sha256: str
+    def __init__(self, experiment: _Optional[str] = ..., config_json: _Optional[str] = ..., config_sha256: _Optional[str] = ...) -> None: ...
+
 class RegisterRequest(_message.Message):
     __slots__ = ("site_id", "software_version", "manifest", "initial_sha256", "backend", "supports_proximal", "num_train_samples")
     SITE_ID_FIELD_NUMBER: _ClassVar[int]

@@ -34,6 +34,11 @@ class FederationStub:
         Args:
             channel: A grpc.Channel.
         """
+        self.GetExperiment = channel.unary_unary(
+                '/dvla.v1.Federation/GetExperiment',
+                request_serializer=dvla_dot_v1_dot_federation__pb2.GetExperimentRequest.SerializeToString,
+                response_deserializer=dvla_dot_v1_dot_federation__pb2.GetExperimentResponse.FromString,
+                _registered_method=True)
         self.Register = channel.unary_unary(
                 '/dvla.v1.Federation/Register',
                 request_serializer=dvla_dot_v1_dot_federation__pb2.RegisterRequest.SerializeToString,
@@ -63,6 +68,13 @@ class FederationStub:
 
 class FederationServicer:
     """Missing associated documentation comment in .proto file."""
+
+    def GetExperiment(self, request, context):
+        """What the experiment is: a site builds its policy backend from this before registering.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
 
     def Register(self, request, context):
         """A site announces itself and its scope manifest.
@@ -102,6 +114,11 @@ class FederationServicer:
 
 def add_FederationServicer_to_server(servicer, server):
     rpc_method_handlers = {
+            'GetExperiment': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetExperiment,
+                    request_deserializer=dvla_dot_v1_dot_federation__pb2.GetExperimentRequest.FromString,
+                    response_serializer=dvla_dot_v1_dot_federation__pb2.GetExperimentResponse.SerializeToString,
+            ),
             'Register': grpc.unary_unary_rpc_method_handler(
                     servicer.Register,
                     request_deserializer=dvla_dot_v1_dot_federation__pb2.RegisterRequest.FromString,
@@ -137,6 +154,33 @@ def add_FederationServicer_to_server(servicer, server):
  # This class is part of an EXPERIMENTAL API.
 class Federation:
     """Missing associated documentation comment in .proto file."""
+
+    @staticmethod
+    def GetExperiment(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/dvla.v1.Federation/GetExperiment',
+            dvla_dot_v1_dot_federation__pb2.GetExperimentRequest.SerializeToString,
+            dvla_dot_v1_dot_federation__pb2.GetExperimentResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
 
     @staticmethod
     def Register(request,
