@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import hashlib
 import zlib
-from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal
 
@@ -104,32 +105,45 @@ class ChunkEncoder:
 
     def encode_buffer(self, buf: memoryview, start_seq: int = 0,
                       threads: int = 1) -> Iterator[EncodedChunk]:
-        """Encode ``buf`` (the whole stream) from ``start_seq`` on, in order.
+        """Encode ``buf`` (the whole raw stream) from ``start_seq`` on, in order."""
 
-        With threads > 1 chunks are compressed ahead in a small pool (zstd releases the
-        GIL); at most 2 x threads encoded chunks are held at once.
-        """
-        seqs = range(start_seq, self.fmt.num_chunks)
-
-        def one(seq: int) -> EncodedChunk:
+        def raw(seq: int) -> memoryview:
             off, length = self.fmt.chunk_span(seq)
-            return self.encode(seq, buf[off:off + length])
+            return buf[off:off + length]
 
-        if threads <= 1:
-            yield from map(one, seqs)
-            return
-        with ThreadPoolExecutor(threads, thread_name_prefix="dvla-encode") as pool:
-            pending = []
-            it = iter(seqs)
-            for seq in it:
-                pending.append(pool.submit(one, seq))
-                if len(pending) >= 2 * threads:
-                    break
-            for seq in it:
-                yield pending.pop(0).result()
-                pending.append(pool.submit(one, seq))
-            for f in pending:
-                yield f.result()
+        return self.encode_lazy(raw, start_seq, threads)
+
+    def encode_lazy(self, raw: Callable[[int], memoryview | bytes], start_seq: int = 0,
+                    threads: int = 1) -> Iterator[EncodedChunk]:
+        """Encode chunks whose raw bytes ``raw(seq)`` produces on demand, in order.
+
+        With threads > 1 chunks are produced and compressed ahead in a small pool (zstd
+        and numpy release the GIL); at most 2 x threads chunks are in flight at once, so
+        memory stays bounded whatever the stream's size.
+        """
+        def one(seq: int) -> EncodedChunk:
+            return self.encode(seq, memoryview(raw(seq)))
+
+        return ordered_map(one, range(start_seq, self.fmt.num_chunks), threads)
+
+
+def ordered_map[T](fn: Callable[[int], T], items: range, threads: int) -> Iterator[T]:
+    """``map(fn, items)`` computed ahead in a small thread pool, yielded in order.
+
+    At most 2 x threads results are in flight at once, so memory stays bounded whatever
+    the length of the stream (zstd and numpy release the GIL, so threads do help).
+    """
+    if threads <= 1:
+        yield from map(fn, items)
+        return
+    with ThreadPoolExecutor(threads, thread_name_prefix="dvla-codec") as pool:
+        pending: deque[Future[T]] = deque()
+        for i in items:
+            if len(pending) >= 2 * threads:
+                yield pending.popleft().result()
+            pending.append(pool.submit(fn, i))
+        while pending:
+            yield pending.popleft().result()
 
 
 def decode_chunk(fmt: StreamFormat, expected_seq: int, seq: int, raw_offset: int,
@@ -189,11 +203,20 @@ class StreamVerifier:
 
     def accept(self, seq: int, raw_offset: int, raw_length: int, frame: bytes,
                raw_crc32: int) -> bytes:
-        raw = decode_chunk(self.fmt, self.next_seq, seq, raw_offset, raw_length, frame,
-                           raw_crc32)
+        """Validate and commit the next chunk; return its raw bytes."""
+        raw = self.check(seq, raw_offset, raw_length, frame, raw_crc32)
+        self.commit(raw)
+        return raw
+
+    def check(self, seq: int, raw_offset: int, raw_length: int, frame: bytes,
+              raw_crc32: int) -> bytes:
+        """Validate the next chunk without committing it (the verifier does not move)."""
+        return decode_chunk(self.fmt, self.next_seq, seq, raw_offset, raw_length, frame,
+                            raw_crc32)
+
+    def commit(self, raw: bytes) -> None:
         self.hasher.update(raw)
         self.next_seq += 1
-        return raw
 
     def finish(self, num_chunks: int, total_raw_bytes: int, sha256: bytes) -> None:
         if self.next_seq != self.fmt.num_chunks:

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -44,6 +45,11 @@ class LerobotBackendConfig(_Strict):
     # Hub repo id (e.g. lerobot/smolvla_base) or a local pretrained directory.
     pretrained: str
     scope: Literal["full", "action_head", "backbone", "lora"] = "full"
+    # What happens to the parameters outside the scope. "frozen": only the scope trains
+    # (GR00T's published recipe trains its DiT action head alone, paper Table I).
+    # "personal": everything trains and the remainder stays at the site, never uploaded
+    # (the personalization runs of paper Table III).
+    outside_scope: Literal["frozen", "personal"] = "frozen"
     lora: LoraConfig | None = None
     device: Literal["auto", "cpu", "cuda"] = "auto"
     batch_size: int = Field(8, ge=1)
@@ -59,6 +65,10 @@ class LerobotBackendConfig(_Strict):
         if self.lora is not None and self.scope != "lora":
             raise ValueError(f"backend.lora is set but backend.scope is {self.scope!r}; "
                              "set scope: lora to federate the adapters, or drop lora")
+        if self.outside_scope == "personal" and self.scope == "full":
+            raise ValueError("backend.outside_scope is 'personal' but backend.scope is 'full', "
+                             "which leaves nothing outside the scope; use scope action_head "
+                             "or backbone, or outside_scope: frozen")
         return self
 
 
@@ -194,6 +204,9 @@ class EvalConfig(_Strict):
     # Actions executed from each predicted chunk before replanning (paper: 10, GR00T 16).
     replan_steps: int | None = Field(None, ge=1)
     image_size: int = Field(256, ge=16)
+    # Score each site's own model (the shared scope plus its personal remainder) on the
+    # tasks the site owns, instead of the server's model on every task (paper Table III).
+    personalized: bool = False
 
 
 # ---------------------------------------------------------------------------- transfer
@@ -251,20 +264,70 @@ class ConfigError(ValueError):
     """A config file that cannot be used; the message names the field and the valid values."""
 
 
+@dataclass
+class _Where:
+    """An error's location as the user's YAML spells it, and the schema around it."""
+
+    path: str = ""
+    parent: type[BaseModel] | None = None  # the section holding the last key
+    tags: dict[str, type[BaseModel]] | None = None  # choices when the last key is a union
+
+
+def _model_of(annotation: Any) -> type[BaseModel] | None:
+    for t in (annotation, *get_args(annotation)):
+        if isinstance(t, type) and issubclass(t, BaseModel):
+            return t
+    return None
+
+
+def _locate(loc: tuple[int | str, ...]) -> _Where:
+    # pydantic puts the union member's tag in the loc (backend.lerobot.policy); the YAML
+    # has no such key, so walk the schema and drop it (backend.policy).
+    where, model = _Where(), _model_of(ExperimentConfig)
+    for item in loc:
+        if where.tags is not None and str(item) in where.tags:
+            model, where.tags = where.tags[str(item)], None
+            continue
+        if isinstance(item, int):
+            where.path, model = f"{where.path}[{item}]", None
+            continue
+        where.path = f"{where.path}.{item}" if where.path else item
+        where.parent, where.tags = model, None
+        field = model.model_fields.get(item) if model is not None else None
+        model = _model_of(field.annotation) if field is not None else None
+        if field is not None and isinstance(field.discriminator, str):
+            members = [m for m in get_args(field.annotation) if _model_of(m) is not None]
+            where.tags = {m.model_fields[field.discriminator].default: m for m in members}
+    return where
+
+
+def _describe(e: Any, where: _Where) -> str:
+    kind, value = e["type"], e.get("input")
+    if kind == "extra_forbidden":
+        valid = ", ".join(where.parent.model_fields) if where.parent is not None else "?"
+        return f"unknown key (not part of the schema); valid keys here: {valid}"
+    if kind in ("union_tag_invalid", "union_tag_not_found"):
+        valid = ", ".join(where.tags or {})
+        got = f"unknown name {e['ctx']['tag']!r}" if kind == "union_tag_invalid" \
+            else "no name given"
+        return f"{got}; valid names: {valid}"
+    if kind == "missing":
+        return "required key is missing"
+    msg = str(e["msg"]).removeprefix("Value error, ")
+    if kind == "value_error" or value is None:
+        return msg
+    shown = repr(value) if isinstance(value, str | int | float | bool) else (
+        f"a {'mapping' if isinstance(value, dict) else type(value).__name__}")
+    return f"{msg} (got {shown})"
+
+
 def _format_validation_error(source: str, err: ValidationError) -> str:
     lines = [f"{source}: invalid experiment config ({err.error_count()} error(s))"]
     for e in err.errors():
-        path = ".".join(str(p) for p in e["loc"]) or "<root>"
-        msg = e["msg"]
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key (not part of the schema)"
-        elif e["type"] == "union_tag_invalid":
-            ctx = e.get("ctx", {})
-            msg = (f"unknown {ctx.get('discriminator', 'name')} {ctx.get('tag')!r}; "
-                   f"valid: {ctx.get('expected_tags')}")
-        elif e["type"] == "literal_error":
-            msg = f"got {e.get('input')!r}; {msg}"
-        lines.append(f"  - {path}: {msg}")
+        where = _locate(tuple(e["loc"]))
+        msg = _describe(e, where)
+        # Cross-field checks of a whole section name their fields in the message already.
+        lines.append(f"  - {where.path}: {msg}" if where.path else f"  - {msg}")
     return "\n".join(lines)
 
 
@@ -293,3 +356,8 @@ def load_config(path: str | Path) -> ExperimentConfig:
 
 def export_json_schema() -> dict[str, Any]:
     return ExperimentConfig.model_json_schema()
+
+
+if __name__ == "__main__":
+    # `python -m dvla.common.config > configs/schema.json` regenerates the committed schema.
+    print(json.dumps(export_json_schema(), indent=2, sort_keys=True))

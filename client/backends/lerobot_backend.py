@@ -1,0 +1,316 @@
+"""A real lerobot VLA policy as a site's local trainer (the PolicyBackend contract).
+
+One instance holds the site's policy, lerobot's pre/post-processors, its data shard, and
+an optimizer and LR scheduler built from the policy's published fine-tuning preset
+(``get_optimizer_preset`` / ``get_scheduler_preset``, grad-clip norm). The optimizer and
+scheduler live across rounds, as in one long lerobot training run that the federation
+interrupts to exchange the scope.
+
+Per round the only whole-scope copies are the snapshot of the global taken by
+``set_scope`` (needed for the delta and FedProx) and the delta itself: nothing is copied
+per step. FedProx adds mu * (theta - theta_global) to the scope's gradients after
+backward, which is the gradient of mu/2 ||theta - theta_global||^2 added to the loss,
+without a second pass over the parameters in autograd.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dvla.client.backend import TrainPlan, TrainResult
+from dvla.client.backends import SiteData
+from dvla.client.backends.lerobot_policies import (
+    load_policy,
+    load_policy_config,
+    load_processors,
+    scope_config_overrides,
+    spec_for,
+    uses_bf16_autocast,
+)
+from dvla.client.backends.lerobot_scopes import (
+    freeze_unused,
+    inject_lora,
+    resolve_scope,
+)
+from dvla.client.dataset import load_metadata, load_shard
+from dvla.common.config import ExperimentConfig, LerobotBackendConfig, LoraConfig
+from dvla.common.tensors import Manifest
+
+PERSONAL_FILE = "personal.safetensors"
+OPTIMIZER_FILE = "optimizer.pt"
+PERSONAL_META = "personal.json"
+
+
+def _seed(*parts: object) -> int:
+    digest = hashlib.sha256(":".join(map(str, parts)).encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+def resolve_device(device: str) -> str:
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("backend.device is 'cuda' but torch sees no CUDA device; "
+                         "valid here: auto, cpu")
+    return device
+
+
+def site_source(exp: ExperimentConfig, data: SiteData) -> tuple[str, str | None]:
+    """(source, root) of a site's data: its own source, else the experiment's dataset."""
+    if data.source is None or data.source == exp.data.repo_id:
+        if exp.data.repo_id is None:
+            raise ValueError("the site has no data source and data.repo_id is unset")
+        return exp.data.repo_id, exp.data.root
+    return data.source, None
+
+
+def build_site_policy(cfg: LerobotBackendConfig, device: str,
+                      dataset_stats: dict | None):  # -> (policy, pcfg, pre, post, layout)
+    """Load the pretrained policy for ``cfg.scope``, with adapters when the scope is LoRA."""
+    spec = spec_for(cfg.policy)
+    pcfg = load_policy_config(cfg.pretrained, policy=cfg.policy, device=device,
+                              overrides=scope_config_overrides(cfg.policy, cfg.scope))
+    policy = load_policy(cfg.pretrained, pcfg)
+    freeze_unused(policy, spec)
+    if cfg.scope == "lora":
+        inject_lora(policy, spec, cfg.lora or LoraConfig(), seed=_seed(cfg.seed, "lora"))
+        policy.to(device)
+    layout = resolve_scope(policy, spec, cfg.scope)
+    pre, post = load_processors(pcfg, cfg.pretrained, dataset_stats)
+    return policy, pcfg, pre, post, layout
+
+
+class LerobotBackend:
+    supports_proximal = True
+
+    def __init__(self, exp: ExperimentConfig, *, site_id: str, data: SiteData,
+                 state_dir: Path) -> None:
+        import torch
+
+        cfg = exp.backend
+        if not isinstance(cfg, LerobotBackendConfig):
+            raise TypeError(f"LerobotBackend needs a lerobot backend config, got {cfg.name!r}")
+        torch.set_num_threads(cfg.torch_threads)
+        self.cfg, self.exp, self.site_id = cfg, exp, site_id
+        self.name = f"lerobot/{cfg.policy}"
+        self.state_dir = Path(state_dir)
+        self.device = resolve_device(cfg.device)
+        source, root = site_source(exp, data)
+        meta = load_metadata(source, root)
+        built = build_site_policy(cfg, self.device, meta.stats)
+        self.policy, self.pcfg, self.preprocessor, self.postprocessor, layout = built
+        self.layout = layout
+        self._scope_names = list(layout.scope)
+        self._scope = list(layout.scope.values())
+        self._global = [p.detach().clone() for p in self._scope]
+        from lerobot.datasets.factory import resolve_delta_timestamps
+
+        self.dataset = load_shard(source, root, data.episodes,
+                                  resolve_delta_timestamps(self.pcfg, meta))
+        self._episodes = data.episodes
+        self._rounds_trained = 0
+        self._build_optimizer()
+
+    # ------------------------------------------------------------------ optimizer
+    def _build_optimizer(self) -> None:
+        total_steps = max(1, self.exp.fl.rounds * self.exp.fl.local_steps)
+        if hasattr(self.pcfg, "max_steps"):  # GR00T's warmup is a ratio of its max_steps
+            self.pcfg.max_steps = total_steps
+        opt_cfg = self.pcfg.get_optimizer_preset()
+        sched_cfg = self.pcfg.get_scheduler_preset()
+        if self.cfg.lr is not None:
+            opt_cfg.lr = self.cfg.lr
+            if hasattr(sched_cfg, "peak_lr"):
+                sched_cfg.peak_lr = self.cfg.lr
+                sched_cfg.decay_lr = min(sched_cfg.decay_lr, self.cfg.lr)
+        self.grad_clip_norm = float(opt_cfg.grad_clip_norm)
+        self.optimizer = opt_cfg.build(self._optim_params())
+        self.scheduler = sched_cfg.build(self.optimizer, total_steps) if sched_cfg else None
+
+    def _optim_params(self) -> list[Any]:
+        """The policy's own parameter groups (e.g. GR00T's no-decay group), trainable only."""
+        trainable = {id(p) for p in self.layout.trainable}
+        groups = list(self.policy.get_optim_params())
+        if groups and isinstance(groups[0], dict):
+            out = [{**g, "params": [p for p in g["params"] if id(p) in trainable]}
+                   for g in groups]
+            return [g for g in out if g["params"]]
+        return [p for p in groups if id(p) in trainable]
+
+    # ------------------------------------------------------------------ scope
+    def manifest(self) -> Manifest:
+        return self.layout.manifest
+
+    def get_scope(self) -> dict[str, np.ndarray]:
+        return {n: p.detach().float().cpu().numpy() for n, p in zip(
+            self._scope_names, self._scope, strict=True)}
+
+    def set_scope(self, values: dict[str, np.ndarray]) -> None:
+        import torch
+
+        missing = [n for n in self._scope_names if n not in values]
+        if missing:
+            raise KeyError(f"set_scope lacks {len(missing)} scope tensor(s), first "
+                           f"{missing[0]!r}; the manifest lists {len(self._scope_names)}")
+        with torch.no_grad():
+            for name, param, snap in zip(self._scope_names, self._scope, self._global,
+                                         strict=True):
+                value = np.asarray(values[name])
+                if tuple(value.shape) != tuple(param.shape):
+                    raise ValueError(f"set_scope: {name!r} has shape {list(value.shape)}, the "
+                                     f"policy's is {list(param.shape)}")
+                param.copy_(torch.from_numpy(np.ascontiguousarray(value, np.float32)))
+                snap.copy_(param)  # the global as held here (rounded to the site dtype)
+
+    def num_train_samples(self) -> int:
+        return len(self.dataset)
+
+    # ------------------------------------------------------------------ training
+    def _batches(self, round_seed: int):
+        import torch
+        from lerobot.datasets import EpisodeAwareSampler
+        from lerobot.utils.collate import lerobot_collate_fn
+
+        eps = self.dataset.meta.episodes
+        sampler = EpisodeAwareSampler(
+            eps["dataset_from_index"], eps["dataset_to_index"],
+            episode_indices_to_use=self.dataset.episodes,
+            drop_n_last_frames=getattr(self.pcfg, "drop_n_last_frames", 0), shuffle=True,
+            seed=round_seed, absolute_to_relative_idx=self.dataset.absolute_to_relative_idx)
+        loader = torch.utils.data.DataLoader(
+            self.dataset, batch_size=self.cfg.batch_size, sampler=sampler,
+            num_workers=self.cfg.num_workers, collate_fn=lerobot_collate_fn, drop_last=True,
+            pin_memory=self.device == "cuda")
+        epoch = 0
+        while True:
+            sampler.set_epoch(epoch)
+            yielded = False
+            for batch in loader:
+                yielded = True
+                yield batch
+            if not yielded:
+                raise ValueError(f"the shard has {len(self.dataset)} frames, fewer than "
+                                 f"backend.batch_size ({self.cfg.batch_size})")
+            epoch += 1
+
+    def _autocast(self):
+        import torch
+
+        if self.device == "cuda" and uses_bf16_autocast(self.pcfg):
+            return torch.autocast("cuda", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _step(self, batch: dict[str, Any], mu: float) -> tuple[Any, Any]:
+        import torch
+
+        batch = self.preprocessor(batch)
+        with self._autocast():
+            loss, _ = self.policy.forward(batch)
+        loss.backward()
+        if mu > 0:
+            grads, params, snaps = [], [], []
+            for p, g in zip(self._scope, self._global, strict=True):
+                if p.grad is not None:
+                    grads.append(p.grad)
+                    params.append(p.detach())
+                    snaps.append(g)
+            if grads:
+                torch._foreach_add_(grads, torch._foreach_sub(params, snaps), alpha=mu)
+        trainable = self.layout.trainable
+        clip = self.grad_clip_norm if self.grad_clip_norm > 0 else float("inf")
+        grad_norm = torch.nn.utils.clip_grad_norm_(trainable, clip, error_if_nonfinite=False)
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.scheduler is not None:
+            self.scheduler.step()
+        return loss.detach(), grad_norm.detach()
+
+    def train(self, plan: TrainPlan) -> TrainResult:
+        import torch
+
+        if plan.local_steps < 1:
+            raise ValueError(f"plan.local_steps is {plan.local_steps}; it must be >= 1")
+        round_seed = _seed(self.cfg.seed, self.site_id, plan.round)
+        torch.manual_seed(round_seed)  # flow-matching noise and time draws of this round
+        batches = self._batches(round_seed)
+        self.policy.train()
+        losses, norms, episodes = [], [], set()
+        t0 = time.perf_counter()
+        for _ in range(plan.local_steps):
+            batch = next(batches)
+            episodes.update(int(e) for e in batch["episode_index"].reshape(-1).tolist())
+            loss, grad_norm = self._step(batch, plan.proximal_mu)
+            losses.append(loss)
+            norms.append(grad_norm)
+        if self.device == "cuda":
+            torch.cuda.synchronize()
+        elapsed = max(time.perf_counter() - t0, 1e-9)
+        self._rounds_trained += 1
+        metrics = {"train_loss": float(torch.stack(losses).float().mean()),
+                   "steps_per_s": plan.local_steps / elapsed,
+                   "grad_norm": float(torch.stack(norms).float().mean()),
+                   "lr": float(self.optimizer.param_groups[0]["lr"])}
+        return TrainResult(delta=self._delta(), num_samples=plan.local_steps *
+                           self.cfg.batch_size, num_episodes=len(episodes), metrics=metrics)
+
+    def _delta(self) -> dict[str, np.ndarray]:
+        return {n: (p.detach().float() - g.float()).cpu().numpy()
+                for n, p, g in zip(self._scope_names, self._scope, self._global, strict=True)}
+
+    # ------------------------------------------------------------------ personal state
+    def save_personal(self, directory: Path) -> None:
+        import torch
+        from safetensors.torch import save_file
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        tensors = {n: p.detach().cpu().contiguous() for n, p in self.layout.personal.items()}
+        save_file(tensors, str(directory / PERSONAL_FILE))
+        state = {"optimizer": self.optimizer.state_dict(),
+                 "scheduler": self.scheduler.state_dict() if self.scheduler else None}
+        torch.save(state, directory / OPTIMIZER_FILE)
+        meta = {"backend": self.name, "scope": self.cfg.scope, "site_id": self.site_id,
+                "scope_digest": self.layout.manifest.digest(),
+                "rounds_trained": self._rounds_trained}
+        (directory / PERSONAL_META).write_text(json.dumps(meta, indent=1))
+
+    def load_personal(self, directory: Path) -> bool:
+        import torch
+        from safetensors.torch import load_file
+
+        directory = Path(directory)
+        if not (directory / PERSONAL_META).is_file():
+            return False
+        meta = json.loads((directory / PERSONAL_META).read_text())
+        if meta.get("scope_digest") != self.layout.manifest.digest():
+            raise ValueError(f"{directory} holds personal state of scope {meta.get('scope')!r} "
+                             f"({meta.get('backend')}); this site federates "
+                             f"{self.cfg.scope!r} of {self.name}: remove it or fix the config")
+        tensors = load_file(str(directory / PERSONAL_FILE))
+        if set(tensors) != set(self.layout.personal):
+            raise ValueError(f"{directory / PERSONAL_FILE} holds {len(tensors)} tensors, the "
+                             f"personal part has {len(self.layout.personal)}")
+        with torch.no_grad():
+            for name, param in self.layout.personal.items():
+                param.copy_(tensors[name])
+        state = torch.load(directory / OPTIMIZER_FILE, map_location=self.device,
+                           weights_only=True)
+        self.optimizer.load_state_dict(state["optimizer"])
+        if self.scheduler is not None and state["scheduler"] is not None:
+            self.scheduler.load_state_dict(state["scheduler"])
+        self._rounds_trained = int(meta.get("rounds_trained", 0))
+        return True
+
+
+def build_lerobot_backend(exp: ExperimentConfig, *, site_id: str, data: SiteData,
+                          state_dir: Path) -> LerobotBackend:
+    return LerobotBackend(exp, site_id=site_id, data=data, state_dir=state_dir)

@@ -1,0 +1,150 @@
+"""dvla-client: a site daemon that fine-tunes its local policy in a federation."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+import grpc
+import structlog
+from prometheus_client import CollectorRegistry, start_http_server
+
+from dvla.common import __version__, exitcodes
+from dvla.common.config import ConfigError, ExperimentConfig, parse_config
+from dvla.common.logs import configure_logging
+from dvla.common.readyfile import parse_hostport, write_ready_file
+from dvla.common.wire import GRPC_OPTIONS
+from dvla.v1 import federation_pb2 as pb
+from dvla.v1 import federation_pb2_grpc as pb_grpc
+
+log = structlog.get_logger("dvla.client")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dvla-client", description=__doc__)
+    p.add_argument("--server", required=True, help="aggregation server HOST:PORT")
+    p.add_argument("--site-id", required=True, help="this site's id (letters, digits, _.-)")
+    p.add_argument("--state-dir", required=True,
+                   help="spool, personal parameters and progress; reused on restart")
+    p.add_argument("--data", help="LeRobotDataset repo id or local path of this site's data "
+                   "(default: the experiment's data.repo_id)")
+    p.add_argument("--partition", help="partition manifest JSON (from decent-vla run): "
+                   "restricts --data to this site's episodes")
+    p.add_argument("--metrics-listen", default="127.0.0.1:0",
+                   help="Prometheus address HOST:PORT (port 0 picks a free port)")
+    p.add_argument("--ready-file", help="JSON file written once the metrics port is bound")
+    p.add_argument("--retry-budget-s", type=float, default=600.0,
+                   help="seconds to keep retrying an unreachable server (default 600)")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument("--version", action="version", version=f"dvla-client {__version__}")
+    return p
+
+
+def fetch_experiment(stub: pb_grpc.FederationStub, site_id: str,
+                     budget_s: float) -> ExperimentConfig:
+    """Ask the server what the experiment is, waiting for it to come up."""
+    deadline = time.monotonic() + budget_s
+    while True:
+        try:
+            resp = stub.GetExperiment(pb.GetExperimentRequest(
+                site_id=site_id, software_version=__version__),
+                timeout=max(1.0, deadline - time.monotonic()), wait_for_ready=True)
+            break
+        except grpc.RpcError as err:
+            if err.code() != grpc.StatusCode.DEADLINE_EXCEEDED or time.monotonic() > deadline:
+                raise
+    return parse_config(json.loads(resp.config_json), f"experiment from server "
+                        f"({resp.experiment})")
+
+
+def site_data(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from dvla.client.backends import SiteData
+
+    episodes = val = None
+    if args.partition:
+        try:
+            manifest = json.loads(Path(args.partition).read_text())
+            entry = next(c for c in manifest["clients"] if c["site_id"] == args.site_id)
+        except (OSError, ValueError, KeyError) as err:
+            raise ConfigError(f"cannot read partition manifest {args.partition}: {err}"
+                              ) from None
+        except StopIteration:
+            ids = [c.get("site_id") for c in manifest.get("clients", [])]
+            raise ConfigError(f"partition manifest {args.partition} has no entry for site "
+                              f"{args.site_id!r}; sites in it: {ids}") from None
+        episodes = entry.get("train_episodes", entry.get("episodes"))
+        val = entry.get("val_episodes") or None
+    return SiteData(source=args.data, episodes=episodes, val_episodes=val)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dvla.client.backends import build_backend
+    from dvla.client.metrics import ClientMetrics
+    from dvla.client.site import SiteDaemon
+
+    state_dir = Path(args.state_dir)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    structlog.contextvars.bind_contextvars(site=args.site_id)
+    registry = CollectorRegistry()
+    metrics = ClientMetrics(registry)
+    mhost, mport = parse_hostport(args.metrics_listen)
+    httpd, _ = start_http_server(mport, addr=mhost, registry=registry)
+    if args.ready_file:
+        write_ready_file(Path(args.ready_file), metrics_address=f"{mhost}:{httpd.server_port}",
+                         site_id=args.site_id)
+    parse_hostport(args.server)
+    channel = grpc.insecure_channel(args.server, options=GRPC_OPTIONS)
+    stub = pb_grpc.FederationStub(channel)
+    exp = fetch_experiment(stub, args.site_id, args.retry_budget_s)
+    structlog.contextvars.bind_contextvars(experiment=exp.name)
+    log.info("site.starting", server=args.server, backend=exp.backend.name)
+    backend = build_backend(exp, site_id=args.site_id, data=site_data(args),
+                            state_dir=state_dir)
+    backend.load_personal(state_dir / "personal")
+    daemon = SiteDaemon(stub, exp, args.site_id, backend, state_dir, metrics,
+                        retry_budget_s=args.retry_budget_s)
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("site.signal", signal=signal.Signals(signum).name)
+        daemon.stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        daemon.run()
+    finally:
+        channel.close()
+        httpd.shutdown()
+    return exitcodes.OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    from dvla.client.site import ServerUnreachable, SiteRefused
+
+    args = build_parser().parse_args(argv)
+    configure_logging(args.log_level)
+    try:
+        return run(args)
+    except ConfigError as err:
+        print(f"dvla-client: {err}", file=sys.stderr)
+        return exitcodes.USAGE
+    except SiteRefused as err:
+        print(f"dvla-client: refused by the server: {err}", file=sys.stderr)
+        return exitcodes.REFUSED
+    except ServerUnreachable as err:
+        print(f"dvla-client: {err}", file=sys.stderr)
+        return exitcodes.UNREACHABLE
+    except InterruptedError:
+        print("dvla-client: interrupted", file=sys.stderr)
+        return exitcodes.INTERRUPTED
+    except grpc.RpcError as err:
+        print(f"dvla-client: server error {err.code().name}: {err.details()}", file=sys.stderr)
+        return exitcodes.FAILURE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,281 @@
+"""The site daemon's loop: register, wait for a round, download, train, upload, repeat.
+
+The site dials out; every failure of the link is ridden out by reconnecting with backoff
+and re-registering (the server may have restarted and forgotten the session). Refusals
+(wrong weights, wrong manifest, unsupported strategy) end the process with their reason.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TypeVar
+
+import grpc
+import numpy as np
+import structlog
+
+from dvla.client.backend import PolicyBackend, TrainPlan
+from dvla.client.metrics import ClientMetrics
+from dvla.client.spool import Spool, SpooledDelta
+from dvla.client.transfer import GlobalDownload, TransferStats, is_transient, upload
+from dvla.common import __version__
+from dvla.common.atomic import write_json_atomic
+from dvla.common.codec import StreamError, StreamFormat
+from dvla.common.config import ExperimentConfig
+from dvla.common.tensors import bf16_bits_to_f32, f32_to_bf16_bits, flatten_f32, unflatten
+from dvla.common.wire import DTYPE_TO_PB
+from dvla.v1 import federation_pb2 as pb
+from dvla.v1 import federation_pb2_grpc as pb_grpc
+
+log = structlog.get_logger("dvla.client")
+T = TypeVar("T")
+
+
+class SiteRefused(RuntimeError):
+    """The server refused this site for a reason retrying cannot fix."""
+
+
+class ServerUnreachable(RuntimeError):
+    pass
+
+
+@dataclass
+class Session:
+    token: str
+    heartbeat_s: float
+    upload_initial: bool
+
+
+class SiteDaemon:
+    def __init__(self, stub: pb_grpc.FederationStub, exp: ExperimentConfig, site_id: str,
+                 backend: PolicyBackend, state_dir: Path, metrics: ClientMetrics,
+                 retry_budget_s: float = 600.0) -> None:
+        self.stub = stub
+        self.exp = exp
+        self.site_id = site_id
+        self.backend = backend
+        self.state_dir = state_dir
+        self.metrics = metrics
+        self.retry_budget_s = retry_budget_s
+        self.spool = Spool(state_dir)
+        self.manifest = backend.manifest()
+        self.initial = flatten_f32(self.manifest, backend.get_scope())
+        self.initial_sha256 = _sha(self.initial)
+        self.session: Session | None = None
+        self.last_round = self._load_progress()
+        self._stop = threading.Event()
+
+    # ------------------------------------------------------------------ plumbing
+    def _progress_path(self) -> Path:
+        return self.state_dir / "site.json"
+
+    def _load_progress(self) -> int:
+        try:
+            return int(json.loads(self._progress_path().read_text())["last_round"])
+        except (OSError, ValueError, KeyError):
+            return 0
+
+    def _save_progress(self) -> None:
+        write_json_atomic(self._progress_path(), {"last_round": self.last_round,
+                                                  "site_id": self.site_id})
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _call(self, what: str, fn: Callable[[], T]) -> T:
+        """Run ``fn`` with reconnect/backoff on transient errors and re-register on
+        UNAUTHENTICATED; refusals raise SiteRefused."""
+        deadline = time.monotonic() + self.retry_budget_s
+        delay = 0.05
+        while True:
+            if self._stop.is_set():
+                raise InterruptedError("stopped")
+            try:
+                if self.session is None:
+                    self._register()
+                return fn()
+            except grpc.RpcError as err:
+                code = err.code()
+                if code == grpc.StatusCode.UNAUTHENTICATED:
+                    log.info("site.reregister", during=what)
+                    self.session = None
+                elif is_transient(err):
+                    log.info("server.retry", during=what, code=code.name,
+                             detail=err.details())
+                    self.session = None if code == grpc.StatusCode.UNAVAILABLE else \
+                        self.session
+                elif code in (grpc.StatusCode.FAILED_PRECONDITION,
+                              grpc.StatusCode.PERMISSION_DENIED,
+                              grpc.StatusCode.INVALID_ARGUMENT):
+                    raise SiteRefused(f"{what}: {err.details()}") from None
+                else:
+                    raise
+            except StreamError as err:
+                log.warning("transfer.corrupt", during=what, error=str(err))
+            self.metrics.reconnects.inc()
+            if time.monotonic() > deadline:
+                raise ServerUnreachable(f"{what}: no answer from the server within "
+                                        f"{self.retry_budget_s:.0f} s")
+            self._stop.wait(delay * (1 + random.random()))
+            delay = min(delay * 2, 5.0)
+
+    def _register(self) -> None:
+        req = pb.RegisterRequest(
+            site_id=self.site_id, software_version=__version__,
+            manifest=[pb.TensorSpec(name=s.name, shape=list(s.shape), dtype=DTYPE_TO_PB[s.dtype])
+                      for s in self.manifest.tensors],
+            initial_sha256=bytes.fromhex(self.initial_sha256), backend=self.backend.name,
+            supports_proximal=self.backend.supports_proximal,
+            num_train_samples=self.backend.num_train_samples())
+        resp = self.stub.Register(req, timeout=30)
+        self.session = Session(resp.session_token, resp.heartbeat_interval_s,
+                               resp.upload_initial)
+        log.info("site.registered", completed_rounds=resp.completed_rounds,
+                 total_rounds=resp.total_rounds, scope_params=self.manifest.numel)
+
+    @property
+    def token(self) -> str:
+        assert self.session is not None
+        return self.session.token
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> None:
+        while True:
+            resp = self._call("wait_round", lambda: self.stub.WaitRound(
+                pb.WaitRoundRequest(site_id=self.site_id, session_token=self.token,
+                                    after_round=self.last_round, max_wait_s=20.0),
+                timeout=40))
+            if resp.action == pb.ROUND_ACTION_DONE:
+                log.info("experiment.done", completed_rounds=resp.completed_rounds)
+                return
+            if resp.action == pb.ROUND_ACTION_UPLOAD_INITIAL:
+                self._upload_initial()
+            elif resp.action == pb.ROUND_ACTION_TRAIN:
+                self._round(resp.plan)
+
+    def _upload_initial(self) -> None:
+        t = self.exp.transfer
+        fmt = StreamFormat(t.compression, t.chunk_size_bytes, 4, self.initial.nbytes)
+        stats = TransferStats()
+        raw = memoryview(self.initial).cast("B")
+        self._call("upload_initial", lambda: upload(
+            self.stub, site_id=self.site_id, token=self.token, round=0, kind="initial",
+            raw=raw, sha256=bytes.fromhex(self.initial_sha256), fmt=fmt, level=t.zstd_level,
+            start_seq=0, num_samples=max(1, self.backend.num_train_samples()), num_episodes=0,
+            metrics={}, stats=stats, timeout_s=None))
+        self._count("up", stats)
+        log.info("upload.initial", raw_bytes=stats.raw_bytes, wire_bytes=stats.wire_bytes)
+
+    def _count(self, direction: str, stats: TransferStats) -> None:
+        self.metrics.transfer_bytes.labels(direction=direction, encoding="raw").inc(
+            stats.raw_bytes)
+        self.metrics.transfer_bytes.labels(direction=direction, encoding="wire").inc(
+            stats.wire_bytes)
+
+    def _round(self, plan: pb.RoundPlan) -> None:
+        structlog.contextvars.bind_contextvars(round=plan.round)
+        self.metrics.round.set(plan.round)
+        spooled = self.spool.get(plan.round)
+        if spooled is None or spooled.global_sha256 != plan.global_sha256.hex():
+            spooled = self._train(plan)
+        self._upload_delta(spooled, plan.upload_committed_chunks)
+        self.last_round = plan.round
+        self._save_progress()
+        self.metrics.rounds_completed.inc()
+
+    def _train(self, plan: pb.RoundPlan) -> SpooledDelta:
+        dl = GlobalDownload(plan.round, plan.global_sha256)
+        t0 = time.perf_counter()
+        bits = self._call("download", lambda: dl.run(self.stub, self.site_id, self.token))
+        self._count("down", dl.stats)
+        log.info("download.done", wire_bytes=dl.stats.wire_bytes,
+                 seconds=round(time.perf_counter() - t0, 3))
+        glob = bf16_bits_to_f32(bits)
+        self.backend.set_scope(unflatten(self.manifest, glob))
+        hb = threading.Thread(target=self._heartbeats, args=(plan.round,), daemon=True)
+        stop_hb = threading.Event()
+        self._hb_stop = stop_hb
+        hb.start()
+        t1 = time.perf_counter()
+        try:
+            result = self.backend.train(TrainPlan(plan.round, plan.local_steps,
+                                                  plan.proximal_mu))
+        finally:
+            stop_hb.set()
+        train_s = time.perf_counter() - t1
+        delta = flatten_f32(self.manifest, result.delta)
+        dbits = f32_to_bf16_bits(delta)
+        metrics = {k: float(v) for k, v in result.metrics.items()}
+        self.metrics.train_seconds.set(train_s)
+        if "train_loss" in metrics:
+            self.metrics.train_loss.set(metrics["train_loss"])
+        if "steps_per_s" in metrics:
+            self.metrics.steps_per_second.set(metrics["steps_per_s"])
+        self.backend.save_personal(self.state_dir / "personal")
+        log.info("train.done", steps=plan.local_steps, seconds=round(train_s, 3),
+                 **{k: round(v, 6) for k, v in metrics.items()})
+        return self.spool.put(plan.round, dbits, global_sha256=plan.global_sha256.hex(),
+                              sha256=_sha(dbits), num_samples=result.num_samples,
+                              num_episodes=result.num_episodes, metrics=metrics)
+
+    def _heartbeats(self, round: int) -> None:
+        interval = max(0.5, self.session.heartbeat_s if self.session else 10.0)
+        while not self._hb_stop.wait(interval):
+            try:
+                self.stub.Heartbeat(pb.HeartbeatRequest(
+                    site_id=self.site_id, session_token=self.token, round=round,
+                    state="training"), timeout=10)
+            except grpc.RpcError as err:
+                log.debug("heartbeat.failed", code=err.code().name)
+
+    def _upload_delta(self, sp: SpooledDelta, start_seq: int) -> None:
+        t = self.exp.transfer
+        bits = sp.bits()
+        fmt = StreamFormat(t.compression, t.chunk_size_bytes, 2, bits.nbytes)
+        raw = memoryview(bits).cast("B")
+        stats = TransferStats()
+        tries = {"n": 0}
+
+        def attempt() -> pb.UploadResponse | None:
+            seq = start_seq
+            if tries["n"]:  # a retry: ask the server where this upload stands
+                w = self.stub.WaitRound(pb.WaitRoundRequest(
+                    site_id=self.site_id, session_token=self.token,
+                    after_round=sp.round - 1, max_wait_s=0.0), timeout=30)
+                if w.action != pb.ROUND_ACTION_TRAIN or w.plan.round != sp.round:
+                    return None  # committed meanwhile, or the round went on without us
+                seq = w.plan.upload_committed_chunks
+            tries["n"] += 1
+            resp = upload(self.stub, site_id=self.site_id, token=self.token, round=sp.round,
+                          kind="delta", raw=raw, sha256=bytes.fromhex(sp.sha256), fmt=fmt,
+                          level=t.zstd_level, start_seq=seq,
+                          num_samples=sp.num_samples, num_episodes=sp.num_episodes,
+                          metrics=sp.metrics, stats=stats)
+            if not resp.committed:
+                raise StreamError("stream_incomplete", "upload not committed; resuming")
+            return resp
+
+        t0 = time.perf_counter()
+        try:
+            resp = self._call("upload", attempt)
+        except SiteRefused as err:
+            if "closed" in str(err):  # a straggler: the round went on without us
+                log.warning("upload.late", error=str(err))
+                return
+            raise
+        self._count("up", stats)
+        log.info("upload.done", wire_bytes=stats.wire_bytes, raw_bytes=stats.raw_bytes,
+                 duplicate=bool(resp and resp.duplicate), committed=resp is not None,
+                 seconds=round(time.perf_counter() - t0, 3))
+
+
+def _sha(a: np.ndarray) -> str:
+    import hashlib
+
+    return hashlib.sha256(memoryview(np.ascontiguousarray(a)).cast("B")).hexdigest()

@@ -1,0 +1,113 @@
+"""Site side of the bulk transfers: download the global scope, upload an update.
+
+Both directions resume: a broken download continues at the next chunk it lacks (the
+received bytes and the running digest are kept), and an upload restarts at the chunk the
+server says it holds. gRPC does not retry client-streaming calls by itself.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import grpc
+import numpy as np
+
+from dvla.common.codec import ChunkEncoder, StreamError, StreamFormat, StreamVerifier
+from dvla.common.wire import format_from_pb, header_to_pb
+from dvla.v1 import federation_pb2 as pb
+from dvla.v1 import federation_pb2_grpc as pb_grpc
+
+ENCODE_THREADS = 2
+
+
+@dataclass
+class TransferStats:
+    raw_bytes: int = 0
+    wire_bytes: int = 0
+
+
+class TransferError(RuntimeError):
+    """A transfer failed in a way retrying the same bytes cannot fix."""
+
+
+class GlobalDownload:
+    """The global scope of one round, received chunk by chunk; resumable within a process."""
+
+    def __init__(self, round: int, expected_sha256: bytes) -> None:
+        self.round = round
+        self.expected = expected_sha256
+        self.buf: bytearray | None = None
+        self.verifier: StreamVerifier | None = None
+        self.stats = TransferStats()
+
+    def run(self, stub: pb_grpc.FederationStub, site_id: str, token: str,
+            timeout_s: float | None = None) -> np.ndarray:
+        """Receive (the rest of) the stream; return the bf16 bits as a flat uint16 array."""
+        start = self.verifier.next_seq if self.verifier else 0
+        req = pb.DownloadRequest(site_id=site_id, session_token=token, round=self.round,
+                                 start_seq=start)
+        for msg in stub.Download(req, timeout=timeout_s):
+            item = msg.WhichOneof("item")
+            if item == "header":
+                self._header(msg.header)
+            elif item == "chunk":
+                assert self.verifier is not None and self.buf is not None
+                c = msg.chunk
+                raw = self.verifier.accept(c.seq, c.raw_offset_bytes, c.raw_length_bytes,
+                                           c.frame, c.raw_crc32)
+                self.buf[c.raw_offset_bytes:c.raw_offset_bytes + len(raw)] = raw
+                self.stats.raw_bytes += len(raw)
+                self.stats.wire_bytes += len(c.frame)
+            elif item == "trailer":
+                assert self.verifier is not None and self.buf is not None
+                t = msg.trailer
+                self.verifier.finish(t.num_chunks, t.total_raw_bytes, t.sha256)
+                return np.frombuffer(self.buf, dtype=np.uint16)
+        raise StreamError("stream_incomplete", "download stream ended without a trailer")
+
+    def _header(self, h: pb.StreamHeader) -> None:
+        fmt, dtype = format_from_pb(h)
+        if dtype != "bfloat16":
+            raise TransferError(f"server broadcast dtype {dtype}; this client expects bfloat16")
+        if self.expected and h.sha256 != self.expected:
+            raise TransferError("the broadcast digest differs from the round plan's")
+        if self.verifier is None:
+            self.buf = bytearray(fmt.total_raw_bytes)
+            self.verifier = StreamVerifier(fmt, 0, hashlib.sha256())
+        elif fmt != self.verifier.fmt:
+            raise TransferError("the broadcast changed format between resumed streams")
+
+
+def upload(stub: pb_grpc.FederationStub, *, site_id: str, token: str, round: int, kind: str,
+           raw: memoryview, sha256: bytes, fmt: StreamFormat, level: int, start_seq: int,
+           num_samples: int, num_episodes: int, metrics: dict[str, float],
+           stats: TransferStats, timeout_s: float | None = None) -> pb.UploadResponse:
+    """Send chunks ``start_seq..`` of ``raw`` and the trailer; return the server's answer."""
+    wire_dtype = "float32" if fmt.itemsize == 4 else "bfloat16"
+    kind_pb = pb.PAYLOAD_KIND_INITIAL if kind == "initial" else pb.PAYLOAD_KIND_DELTA
+    enc = ChunkEncoder(fmt, level)
+
+    def messages() -> Iterator[pb.UploadRequest]:
+        yield pb.UploadRequest(open=pb.UploadOpen(
+            site_id=site_id, session_token=token, round=round, kind=kind_pb,
+            stream=header_to_pb(fmt, wire_dtype, sha256), start_seq=start_seq,
+            num_samples=num_samples, num_episodes=num_episodes, metrics=metrics))
+        for ch in enc.encode_buffer(raw, start_seq, threads=ENCODE_THREADS):
+            yield pb.UploadRequest(chunk=pb.Chunk(
+                seq=ch.seq, raw_offset_bytes=ch.raw_offset, raw_length_bytes=ch.raw_length,
+                frame=ch.frame, raw_crc32=ch.raw_crc32))
+            stats.raw_bytes += ch.raw_length
+            stats.wire_bytes += len(ch.frame)
+        yield pb.UploadRequest(trailer=pb.StreamTrailer(
+            num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha256))
+
+    resp: pb.UploadResponse = stub.Upload(messages(), timeout=timeout_s)
+    return resp
+
+
+def is_transient(err: grpc.RpcError) -> bool:
+    """Errors a site rides out by reconnecting (server restart, network blip)."""
+    return err.code() in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED,
+                          grpc.StatusCode.ABORTED, grpc.StatusCode.CANCELLED)

@@ -1,0 +1,103 @@
+"""safetensors files of float32 buffers, written and read without a full copy.
+
+safetensors' own numpy writer serialises every tensor to ``bytes`` first, which doubles
+peak memory for a multi-GB master. The format is simple and public (8-byte little-endian
+header length, a JSON header with dtype/shape/data_offsets, then the raw data), so the
+server streams its buffers straight to disk. Files are ordinary safetensors: torch and
+``safetensors.safe_open`` read them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from dvla.common.tensors import Manifest
+
+_BLOCK_BYTES = 16 * 1024 * 1024
+_MAX_HEADER_BYTES = 100 * 1024 * 1024
+
+
+def write_arrays(path: Path, items: Sequence[tuple[str, np.ndarray]],
+                 metadata: dict[str, str] | None = None) -> None:
+    """Write float32 arrays as one safetensors file, block by block, and fsync it."""
+    hdr: dict[str, object] = {}
+    pos = 0
+    for name, a in items:
+        if a.dtype != np.float32 or not a.flags.c_contiguous:
+            raise ValueError(f"{name}: expected a contiguous float32 array, got {a.dtype}")
+        hdr[name] = {"dtype": "F32", "shape": list(a.shape), "data_offsets": [pos, pos + a.nbytes]}
+        pos += a.nbytes
+    if metadata:
+        hdr["__metadata__"] = metadata
+    raw = json.dumps(hdr, separators=(",", ":")).encode()
+    raw += b" " * (-len(raw) % 8)  # keep the data section 8-byte aligned
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(raw)) + raw)
+        for _, a in items:
+            b = memoryview(a.reshape(-1)).cast("B")
+            for start in range(0, len(b), _BLOCK_BYTES):
+                f.write(b[start:start + _BLOCK_BYTES])
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _read_header(f) -> tuple[dict, int]:  # type: ignore[no-untyped-def]
+    (n,) = struct.unpack("<Q", f.read(8))
+    if n > _MAX_HEADER_BYTES:
+        raise ValueError(f"safetensors header of {n} bytes is not plausible")
+    hdr = json.loads(f.read(n))
+    hdr.pop("__metadata__", None)
+    return hdr, 8 + n
+
+
+def read_arrays(path: Path) -> dict[str, np.ndarray]:
+    """Every float32 tensor of a safetensors file, as numpy arrays."""
+    out = {}
+    with open(path, "rb") as f:
+        hdr, base = _read_header(f)
+        for name, e in hdr.items():
+            if e["dtype"] != "F32":
+                raise ValueError(f"{path}: tensor {name!r} is {e['dtype']}, expected F32")
+            a = np.empty(e["shape"], dtype=np.float32)
+            f.seek(base + e["data_offsets"][0])
+            if f.readinto(memoryview(a.reshape(-1)).cast("B")) != a.nbytes:
+                raise ValueError(f"{path}: tensor {name!r} is truncated")
+            out[name] = a
+    return out
+
+
+def write_flat(path: Path, manifest: Manifest, flat: np.ndarray,
+               metadata: dict[str, str] | None = None) -> None:
+    """Write ``flat`` (float32, manifest order) with one named tensor per manifest entry."""
+    if flat.dtype != np.float32 or flat.size != manifest.numel:
+        raise ValueError(f"flat buffer is {flat.dtype} x {flat.size}, manifest needs "
+                         f"float32 x {manifest.numel}")
+    items = [(s.name, flat[a:b].reshape(s.shape)) for s, a, b in manifest.offsets()]
+    write_arrays(path, items, metadata)
+
+
+def read_flat(path: Path, manifest: Manifest) -> np.ndarray:
+    """Read a file written by write_flat into one float32 buffer (checks the layout)."""
+    flat = np.empty(manifest.numel, dtype=np.float32)
+    with open(path, "rb") as f:
+        hdr, base = _read_header(f)
+        if set(hdr) != {s.name for s in manifest.tensors}:
+            missing = sorted({s.name for s in manifest.tensors} - set(hdr))
+            raise ValueError(f"{path}: tensors differ from the manifest "
+                             f"(missing {missing[:3]}, file has {len(hdr)} tensors)")
+        for spec, start, stop in manifest.offsets():
+            e = hdr[spec.name]
+            if e["dtype"] != "F32" or e["shape"] != list(spec.shape):
+                raise ValueError(f"{path}: tensor {spec.name!r} is {e['dtype']} "
+                                 f"{e['shape']}, manifest says F32 {list(spec.shape)}")
+            f.seek(base + e["data_offsets"][0])
+            view = memoryview(flat[start:stop]).cast("B")
+            if f.readinto(view) != len(view):
+                raise ValueError(f"{path}: tensor {spec.name!r} is truncated")
+    return flat

@@ -1,0 +1,39 @@
+"""Mapping between the protobuf enums of dvla.v1 and the codec's plain names."""
+
+from __future__ import annotations
+
+from dvla.common.codec import Compression, StreamFormat
+from dvla.v1 import federation_pb2 as pb
+
+DTYPE_TO_PB = {"float32": pb.DTYPE_FLOAT32, "bfloat16": pb.DTYPE_BFLOAT16,
+               "float16": pb.DTYPE_FLOAT16}
+DTYPE_FROM_PB = {v: k for k, v in DTYPE_TO_PB.items()}
+COMPRESSION_TO_PB: dict[Compression, int] = {
+    "none": pb.COMPRESSION_NONE, "zstd": pb.COMPRESSION_ZSTD,
+    "zstd_byte_shuffle": pb.COMPRESSION_ZSTD_BYTE_SHUFFLE}
+COMPRESSION_FROM_PB: dict[int, Compression] = {v: k for k, v in COMPRESSION_TO_PB.items()}
+
+# Chunks stay under the contract's 8 MiB message bound; the limit leaves room for the
+# message envelope around a frame of the largest allowed chunk.
+MAX_MESSAGE_BYTES = 8 * 1024 * 1024
+GRPC_OPTIONS = [
+    ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+    ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+]
+
+
+def header_to_pb(fmt: StreamFormat, wire_dtype: str, sha256: bytes) -> pb.StreamHeader:
+    return pb.StreamHeader(wire_dtype=DTYPE_TO_PB[wire_dtype],
+                           compression=COMPRESSION_TO_PB[fmt.compression],
+                           chunk_size_bytes=fmt.chunk_size, total_raw_bytes=fmt.total_raw_bytes,
+                           num_chunks=fmt.num_chunks, sha256=sha256)
+
+
+def format_from_pb(h: pb.StreamHeader) -> tuple[StreamFormat, str]:
+    """The StreamFormat and wire dtype a header describes (ValueError when invalid)."""
+    if h.wire_dtype not in DTYPE_FROM_PB or h.compression not in COMPRESSION_FROM_PB:
+        raise ValueError("stream header has an unknown wire dtype or compression")
+    dtype = DTYPE_FROM_PB[h.wire_dtype]
+    fmt = StreamFormat(COMPRESSION_FROM_PB[h.compression], h.chunk_size_bytes,
+                       4 if dtype == "float32" else 2, h.total_raw_bytes)
+    return fmt, dtype

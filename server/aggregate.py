@@ -1,0 +1,118 @@
+"""Fold a round's spooled bf16 updates into the float32 master, block by block.
+
+Updates are read from their spool files (memory-mapped) in site-id order, so a fixed set
+of updates gives a bit-identical master whatever order they arrived in: floating-point
+addition is not associative, and arrival order must not leak into the result. Memory is
+the master, the strategy state and a few block buffers, whatever the number of sites.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dvla.server.strategy import Strategy
+
+BLOCK_ELEMS = 1 << 20  # 1 Mi elements: 2 MiB of bf16 per site, 4 MiB of float32
+
+
+@dataclass(frozen=True)
+class SpooledUpdate:
+    site_id: str
+    path: Path  # raw bf16 stream of the delta, manifest order
+    weight: float  # sample count (frames or episodes)
+
+
+@dataclass(frozen=True)
+class AggregationStats:
+    seconds: float
+    num_updates: int
+    num_params: int
+
+    @property
+    def params_per_s(self) -> float:
+        return self.num_params * self.num_updates / max(self.seconds, 1e-12)
+
+
+class _Block:
+    """BlockUpdates over [start, stop) of the memory-mapped spools."""
+
+    def __init__(self, maps: list[np.ndarray], weights: np.ndarray, clip: np.ndarray | None,
+                 buf32: np.ndarray) -> None:
+        self._maps = maps
+        self.weights = weights
+        self._clip = clip  # per-update scale factors (norm clipping), or None
+        self._buf = buf32
+        self.start = 0
+        self.stop = 0
+
+    def _f32(self, i: int) -> np.ndarray:
+        n = self.stop - self.start
+        u = self._buf[:n]
+        u[...] = self._maps[i][self.start:self.stop]  # uint16 -> uint32
+        u <<= 16
+        f = u.view(np.float32)
+        if self._clip is not None and self._clip[i] != 1:
+            f *= self._clip[i]
+        return f
+
+    def mean(self) -> np.ndarray:
+        acc = np.zeros(self.stop - self.start, dtype=np.float32)
+        for i, w in enumerate(self.weights):
+            f = self._f32(i)
+            f *= w
+            acc += f
+        return acc
+
+    def stack(self) -> np.ndarray:
+        out = np.empty((len(self._maps), self.stop - self.start), dtype=np.float32)
+        for i in range(len(self._maps)):
+            out[i] = self._f32(i)
+        return out
+
+
+def update_norms(updates: Sequence[SpooledUpdate], numel: int) -> list[float]:
+    """L2 norm of each update (one streaming pass), for norm clipping."""
+    norms = []
+    for u in updates:
+        m = np.memmap(u.path, dtype=np.uint16, mode="r", shape=(numel,))
+        total = 0.0
+        for s in range(0, numel, BLOCK_ELEMS):
+            f = (m[s:s + BLOCK_ELEMS].astype(np.uint32) << 16).view(np.float32)
+            total += float(np.dot(f, f))
+        norms.append(total ** 0.5)
+        del m
+    return norms
+
+
+def aggregate(master: np.ndarray, updates: Sequence[SpooledUpdate], strategy: Strategy,
+              state: dict[str, np.ndarray], round: int,
+              clip_norm: float | None = None) -> AggregationStats:
+    if not updates:
+        raise ValueError("cannot aggregate a round with no updates")
+    t0 = time.perf_counter()
+    ordered = sorted(updates, key=lambda u: u.site_id)
+    numel = master.size
+    total = float(sum(u.weight for u in ordered))
+    if not total > 0:
+        raise ValueError(f"aggregation weights sum to {total}; every update needs weight > 0")
+    weights = np.array([u.weight / total for u in ordered], dtype=np.float32)
+    clip = None
+    if clip_norm is not None:
+        norms = update_norms(ordered, numel)
+        clip = np.array([min(1.0, clip_norm / n) if n > 0 else 1.0 for n in norms],
+                        dtype=np.float32)
+    maps = [np.memmap(u.path, dtype=np.uint16, mode="r", shape=(numel,)) for u in ordered]
+    block = _Block(maps, weights, clip, np.empty(min(BLOCK_ELEMS, numel), dtype=np.uint32))
+    strategy.begin_round(round)
+    for start in range(0, numel, BLOCK_ELEMS):
+        stop = min(start + BLOCK_ELEMS, numel)
+        block.start, block.stop = start, stop
+        strategy.apply(master[start:stop], block,
+                       {k: v[start:stop] for k, v in state.items()})
+    del maps
+    return AggregationStats(time.perf_counter() - t0, len(ordered), numel)

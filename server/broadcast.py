@@ -1,0 +1,75 @@
+"""The round's broadcast: the bfloat16 image of the float32 master, encoded once.
+
+Encoding (cast + compression) happens once per round, not once per site: the frames go to
+a spool file with an in-memory index, and every Download stream (and every resumed one)
+reads them from there. Memory stays bounded: the cast is done chunk by chunk.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dvla.common.codec import ChunkEncoder, Compression, EncodedChunk, StreamFormat, ordered_map
+from dvla.common.tensors import f32_to_bf16_bits
+
+
+@dataclass
+class BroadcastImage:
+    round: int
+    path: Path
+    fmt: StreamFormat
+    sha256: bytes
+    wire_bytes: int
+    # (file offset, frame length, raw crc32) per chunk
+    index: list[tuple[int, int, int]] = field(default_factory=list)
+
+    def chunks(self, start_seq: int = 0) -> Iterator[EncodedChunk]:
+        with open(self.path, "rb") as f:
+            for seq in range(start_seq, len(self.index)):
+                off, length, crc = self.index[seq]
+                f.seek(off)
+                frame = f.read(length)
+                raw_off, raw_len = self.fmt.chunk_span(seq)
+                yield EncodedChunk(seq, raw_off, raw_len, frame, crc)
+
+
+def build_broadcast(master: np.ndarray, round: int, directory: Path, *, chunk_size: int,
+                    compression: Compression, level: int, threads: int = 2) -> BroadcastImage:
+    directory.mkdir(parents=True, exist_ok=True)
+    fmt = StreamFormat(compression, chunk_size, 2, master.size * 2)
+    per_chunk = chunk_size // 2
+    sha = hashlib.sha256()
+
+    def raw(seq: int) -> bytes:
+        a = seq * per_chunk
+        return f32_to_bf16_bits(master[a:a + per_chunk]).tobytes()
+
+    path = directory / f"round-{round:06d}.frames"
+    image = BroadcastImage(round, path, fmt, b"", 0)
+    enc = ChunkEncoder(fmt, level)
+
+    def one(seq: int) -> tuple[bytes, EncodedChunk]:
+        r = raw(seq)
+        return r, enc.encode(seq, memoryview(r))
+
+    with open(path, "wb") as f:
+        pos = 0
+        for r, ch in ordered_map(one, range(fmt.num_chunks), threads):
+            sha.update(r)  # the digest is of the raw stream, in order
+            f.write(ch.frame)
+            image.index.append((pos, len(ch.frame), ch.raw_crc32))
+            pos += len(ch.frame)
+        f.flush()
+        os.fsync(f.fileno())
+    image.sha256 = sha.digest()
+    image.wire_bytes = pos
+    for old in directory.glob("round-*.frames"):
+        if old != path:
+            old.unlink(missing_ok=True)
+    return image

@@ -1,0 +1,115 @@
+"""Round checkpoints: the float32 master, the strategy state and the round's metadata.
+
+Each checkpoint is a directory ``checkpoints/round-NNNNNN/`` holding ``master.safetensors``
+(one tensor per scope entry), ``strategy.safetensors`` (the strategy's float32 buffers)
+and ``meta.json``. It is written under a temporary name and renamed into place, so a
+crash or a failed write (disk full, I/O error) leaves the previous checkpoint as it was.
+The last ``keep`` checkpoints are kept.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dvla.common.atomic import fsync_dir, write_json_atomic
+from dvla.common.safetensors_flat import read_arrays, read_flat, write_arrays, write_flat
+from dvla.common.tensors import Manifest, TensorSpec
+
+_PREFIX = "round-"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint could not be written or read; the previous one is intact."""
+
+
+@dataclass
+class Checkpoint:
+    round: int
+    manifest: Manifest
+    master: np.ndarray  # flat float32
+    strategy_state: dict[str, np.ndarray]
+    meta: dict[str, Any]
+
+
+def manifest_to_json(m: Manifest) -> list[dict[str, Any]]:
+    return [{"name": s.name, "shape": list(s.shape), "dtype": s.dtype} for s in m.tensors]
+
+
+def manifest_from_json(items: list[dict[str, Any]]) -> Manifest:
+    return Manifest.of(TensorSpec(i["name"], tuple(i["shape"]), i["dtype"]) for i in items)
+
+
+class CheckpointStore:
+    def __init__(self, root: Path, keep: int = 3) -> None:
+        self.root = root
+        self.keep = keep
+        root.mkdir(parents=True, exist_ok=True)
+
+    def _dir(self, round: int) -> Path:
+        return self.root / f"{_PREFIX}{round:06d}"
+
+    def rounds(self) -> list[int]:
+        out = []
+        for p in self.root.iterdir():
+            if p.name.startswith(_PREFIX) and p.is_dir() and (p / "meta.json").exists():
+                try:
+                    out.append(int(p.name[len(_PREFIX):]))
+                except ValueError:
+                    continue
+        return sorted(out)
+
+    def latest(self) -> int | None:
+        r = self.rounds()
+        return r[-1] if r else None
+
+    def save(self, ckpt: Checkpoint) -> Path:
+        final = self._dir(ckpt.round)
+        tmp = self.root / f".tmp-{final.name}-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            tmp.mkdir()
+            write_flat(tmp / "master.safetensors", ckpt.manifest, ckpt.master,
+                       metadata={"round": str(ckpt.round), "format": "dvla-master-v1"})
+            write_arrays(tmp / "strategy.safetensors",
+                         [(k, v) for k, v in sorted(ckpt.strategy_state.items())])
+            meta = dict(ckpt.meta, round=ckpt.round,
+                        manifest=manifest_to_json(ckpt.manifest))
+            write_json_atomic(tmp / "meta.json", meta)
+            fsync_dir(tmp)
+            if final.exists():  # a re-run of the same round after a crash: replace it
+                shutil.rmtree(final)
+            os.rename(tmp, final)
+            fsync_dir(self.root)
+        except OSError as err:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise CheckpointError(f"could not write checkpoint of round {ckpt.round} under "
+                                  f"{self.root}: {err}; the previous checkpoint is intact"
+                                  ) from err
+        self._prune()
+        return final
+
+    def _prune(self) -> None:
+        for r in self.rounds()[:-self.keep]:
+            shutil.rmtree(self._dir(r), ignore_errors=True)
+
+    def load(self, round: int | None = None) -> Checkpoint | None:
+        if round is None:
+            round = self.latest()
+            if round is None:
+                return None
+        d = self._dir(round)
+        try:
+            meta = json.loads((d / "meta.json").read_text())
+            manifest = manifest_from_json(meta["manifest"])
+            master = read_flat(d / "master.safetensors", manifest)
+            state = read_arrays(d / "strategy.safetensors")
+        except (OSError, ValueError, KeyError) as err:
+            raise CheckpointError(f"checkpoint {d} is unreadable: {err}") from err
+        return Checkpoint(round, manifest, master, state, meta)

@@ -1,0 +1,124 @@
+"""dvla-server: the aggregation server daemon."""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import os
+import signal
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import grpc
+import structlog
+from prometheus_client import CollectorRegistry, start_http_server
+
+from dvla.common import __version__, exitcodes
+from dvla.common.config import ConfigError, ExperimentConfig, load_config
+from dvla.common.logs import configure_logging
+from dvla.common.readyfile import parse_hostport, write_ready_file
+from dvla.common.wire import GRPC_OPTIONS
+from dvla.server.checkpoint import CheckpointError
+from dvla.server.coordinator import Coordinator
+from dvla.server.federation import Federation
+from dvla.server.metrics import ServerMetrics
+from dvla.server.servicer import FederationServicer
+from dvla.v1 import federation_pb2_grpc as pb_grpc
+
+log = structlog.get_logger("dvla.server")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dvla-server", description=__doc__)
+    p.add_argument("--config", required=True, help="experiment YAML file")
+    p.add_argument("--listen", default="127.0.0.1:50051",
+                   help="gRPC address HOST:PORT (port 0 picks a free port)")
+    p.add_argument("--metrics-listen", default="127.0.0.1:0",
+                   help="Prometheus address HOST:PORT (port 0 picks a free port)")
+    p.add_argument("--state-dir", required=True,
+                   help="checkpoints, spools and round metrics; reused to resume")
+    p.add_argument("--ready-file", help="JSON file written once the ports are bound")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument("--version", action="version", version=f"dvla-server {__version__}")
+    return p
+
+
+class _StateLock:
+    """One server per state directory: a second one would corrupt the checkpoints."""
+
+    def __init__(self, state_dir: Path) -> None:
+        self.f = open(state_dir / ".server.lock", "w")  # noqa: SIM115 (held for the process)
+        try:
+            fcntl.flock(self.f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RuntimeError(f"another dvla-server holds the state directory {state_dir}"
+                               ) from None
+
+
+def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
+    state_dir = Path(args.state_dir)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    _lock = _StateLock(state_dir)  # noqa: F841  (held until exit)
+    structlog.contextvars.bind_contextvars(experiment=exp.name)
+    registry = CollectorRegistry()
+    fed = Federation(exp, state_dir, ServerMetrics(registry))
+    # Long polls and streams each hold a worker: size the pool for every site at once.
+    workers = max(32, 4 * exp.num_clients + 8)
+    server = grpc.server(ThreadPoolExecutor(workers, thread_name_prefix="dvla-grpc"),
+                         options=GRPC_OPTIONS)
+    pb_grpc.add_FederationServicer_to_server(FederationServicer(fed, __version__), server)
+    host, port = parse_hostport(args.listen)
+    bound = server.add_insecure_port(f"{host}:{port}")
+    if bound == 0:
+        raise RuntimeError(f"cannot bind gRPC address {args.listen}")
+    mhost, mport = parse_hostport(args.metrics_listen)
+    httpd, _ = start_http_server(mport, addr=mhost, registry=registry)
+    server.start()
+    grpc_address = f"{host}:{bound}"
+    metrics_address = f"{mhost}:{httpd.server_port}"
+    if args.ready_file:
+        write_ready_file(Path(args.ready_file), grpc_address=grpc_address,
+                         metrics_address=metrics_address, state_dir=str(state_dir))
+    log.info("server.started", grpc_address=grpc_address, metrics_address=metrics_address,
+             completed_rounds=fed.completed, total_rounds=fed.total_rounds)
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("server.signal", signal=signal.Signals(signum).name)
+        fed.stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        outcome = Coordinator(fed).run()
+    finally:
+        server.stop(grace=2.0).wait()
+        httpd.shutdown()
+    if outcome.done:
+        log.info("server.stopped", reason=outcome.reason)
+        return exitcodes.OK
+    log.info("server.stopped", reason=outcome.reason, completed_rounds=fed.completed)
+    print(f"dvla-server: interrupted after round {fed.completed} of {fed.total_rounds}; "
+          f"restart on {state_dir} to resume", file=sys.stderr)
+    return exitcodes.INTERRUPTED
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_logging(args.log_level)
+    try:
+        exp = load_config(args.config)
+        return serve(exp, args)
+    except ConfigError as err:
+        print(f"dvla-server: {err}", file=sys.stderr)
+        return exitcodes.USAGE
+    except CheckpointError as err:
+        print(f"dvla-server: {err}", file=sys.stderr)
+        return exitcodes.CHECKPOINT_FAILED
+    except (RuntimeError, ValueError, OSError) as err:
+        print(f"dvla-server: {err}", file=sys.stderr)
+        return exitcodes.FAILURE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,203 @@
+"""The gRPC servicer: translate requests, delegate to the Federation, map errors to status."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+
+import grpc
+import structlog
+
+from dvla.common.codec import StreamError, StreamFormat
+from dvla.common.tensors import Manifest, TensorSpec
+from dvla.common.wire import COMPRESSION_FROM_PB, DTYPE_FROM_PB, DTYPE_TO_PB, header_to_pb
+from dvla.server.federation import Federation
+from dvla.server.sites import FederationError
+from dvla.server.upload_rules import check_metrics, check_sample_count
+from dvla.server.uploads import UploadRecord, UploadSession
+from dvla.v1 import federation_pb2 as pb
+from dvla.v1 import federation_pb2_grpc as pb_grpc
+
+log = structlog.get_logger("dvla.server")
+
+_STREAM_CODES = {
+    "bad_checksum": grpc.StatusCode.DATA_LOSS,
+    "bad_digest": grpc.StatusCode.DATA_LOSS,
+    "chunk_too_large": grpc.StatusCode.RESOURCE_EXHAUSTED,
+}
+_KIND_FROM_PB = {pb.PAYLOAD_KIND_INITIAL: "initial", pb.PAYLOAD_KIND_DELTA: "delta"}
+_ACTION_TO_PB = {"WAIT": pb.ROUND_ACTION_WAIT, "TRAIN": pb.ROUND_ACTION_TRAIN,
+                 "DONE": pb.ROUND_ACTION_DONE, "UPLOAD_INITIAL": pb.ROUND_ACTION_UPLOAD_INITIAL}
+_MAX_MANIFEST_TENSORS = 200_000
+
+
+class FederationServicer(pb_grpc.FederationServicer):
+    def __init__(self, fed: Federation, software_version: str) -> None:
+        self.fed = fed
+        self.version = software_version
+        self._session_locks: dict[int, threading.Lock] = {}
+
+    def _reject(self, context: grpc.ServicerContext, code: grpc.StatusCode, reason: str,
+                message: str, **kv: object) -> None:
+        self.fed.metrics.updates_rejected.labels(reason=reason).inc()
+        log.warning("request.rejected", reason=reason, code=code.name, error=message, **kv)
+        context.abort(code, message)
+
+    def _fail(self, context: grpc.ServicerContext, err: FederationError, **kv: object) -> None:
+        self._reject(context, grpc.StatusCode[err.code], err.reason, str(err), **kv)
+
+    # ---------------------------------------------------------------- unary RPCs
+    def GetExperiment(self, request, context):  # type: ignore[no-untyped-def]
+        exp = self.fed.exp
+        return pb.GetExperimentResponse(experiment=exp.name, config_json=exp.canonical_json(),
+                                        config_sha256=exp.config_hash())
+
+    def Register(self, request, context):  # type: ignore[no-untyped-def]
+        try:
+            manifest = self._manifest(request)
+            info = self.fed.register(
+                request.site_id, manifest, request.initial_sha256.hex(),
+                request.software_version, request.backend, request.supports_proximal,
+                request.num_train_samples)
+        except FederationError as err:
+            return self._fail(context, err, site=request.site_id)
+        t = self.fed.exp.transfer
+        fmt = self.fed.upload_format("delta")
+        header = header_to_pb(fmt, "bfloat16", b"")
+        header.chunk_size_bytes = t.chunk_size_bytes
+        return pb.RegisterResponse(
+            experiment=self.fed.exp.name, session_token=info["token"],
+            upload_initial=info["upload_initial"], completed_rounds=info["completed_rounds"],
+            total_rounds=self.fed.total_rounds, upload_format=header,
+            heartbeat_interval_s=self.fed.exp.server.lease_s / 4)
+
+    @staticmethod
+    def _manifest(request) -> Manifest:  # type: ignore[no-untyped-def]
+        if not 0 < len(request.manifest) <= _MAX_MANIFEST_TENSORS:
+            raise FederationError("INVALID_ARGUMENT", "bad_manifest",
+                                  f"manifest lists {len(request.manifest)} tensors; "
+                                  f"1..{_MAX_MANIFEST_TENSORS} are valid")
+        specs = []
+        for t in request.manifest:
+            if t.dtype not in DTYPE_FROM_PB:
+                raise FederationError("INVALID_ARGUMENT", "bad_manifest",
+                                      f"tensor {t.name!r} has no valid dtype")
+            specs.append(TensorSpec(t.name, tuple(t.shape), DTYPE_FROM_PB[t.dtype]))
+        try:
+            return Manifest.of(specs)
+        except ValueError as err:
+            raise FederationError("INVALID_ARGUMENT", "bad_manifest", str(err)) from None
+
+    def WaitRound(self, request, context):  # type: ignore[no-untyped-def]
+        try:
+            action, plan = self.fed.wait_round(request.site_id, request.session_token,
+                                               request.after_round, request.max_wait_s)
+        except FederationError as err:
+            return self._fail(context, err, site=request.site_id)
+        resp = pb.WaitRoundResponse(action=_ACTION_TO_PB[action],
+                                    completed_rounds=self.fed.completed)
+        if plan is not None:
+            resp.plan.CopyFrom(pb.RoundPlan(
+                round=plan.round, local_steps=plan.local_steps, proximal_mu=plan.proximal_mu,
+                deadline_s=plan.deadline_s, global_sha256=plan.global_sha256,
+                upload_committed_chunks=plan.upload_committed_chunks))
+        return resp
+
+    def Heartbeat(self, request, context):  # type: ignore[no-untyped-def]
+        try:
+            is_open = self.fed.heartbeat(request.site_id, request.session_token, request.round)
+        except FederationError as err:
+            return self._fail(context, err, site=request.site_id)
+        return pb.HeartbeatResponse(round_open=is_open)
+
+    # ---------------------------------------------------------------- streams
+    def Download(self, request, context) -> Iterator[pb.DownloadResponse]:  # type: ignore[no-untyped-def]
+        try:
+            image = self.fed.download(request.site_id, request.session_token, request.round)
+        except FederationError as err:
+            self._fail(context, err, site=request.site_id)
+            return
+        if request.start_seq > image.fmt.num_chunks:
+            self._reject(context, grpc.StatusCode.OUT_OF_RANGE, "bad_resume",
+                         f"start_seq {request.start_seq} is past the stream's "
+                         f"{image.fmt.num_chunks} chunks")
+        yield pb.DownloadResponse(header=header_to_pb(image.fmt, "bfloat16", image.sha256))
+        for ch in image.chunks(request.start_seq):
+            yield pb.DownloadResponse(chunk=pb.Chunk(
+                seq=ch.seq, raw_offset_bytes=ch.raw_offset, raw_length_bytes=ch.raw_length,
+                frame=ch.frame, raw_crc32=ch.raw_crc32))
+            self.fed.count_download(image.round, ch.raw_length, len(ch.frame))
+        yield pb.DownloadResponse(trailer=pb.StreamTrailer(
+            num_chunks=image.fmt.num_chunks, total_raw_bytes=image.fmt.total_raw_bytes,
+            sha256=image.sha256))
+
+    def Upload(self, request_iterator, context):  # type: ignore[no-untyped-def]
+        it = iter(request_iterator)
+        first = next(it, None)
+        if first is None or first.WhichOneof("item") != "open":
+            return self._reject(context, grpc.StatusCode.INVALID_ARGUMENT, "malformed",
+                                "an upload stream must start with an 'open' message")
+        o = first.open
+        try:
+            kind, fmt, wire_dtype = self._open_format(o)
+            check_sample_count(o.num_samples, o.num_episodes)
+            check_metrics(dict(o.metrics))
+            sess, replay = self.fed.open_upload(o.site_id, o.session_token, o.round, kind, fmt,
+                                                wire_dtype, o.stream.sha256, o.start_seq)
+        except FederationError as err:
+            return self._fail(context, err, site=o.site_id, round=o.round)
+        if replay is not None:
+            log.info("upload.replayed", site=o.site_id, round=o.round)
+            return pb.UploadResponse(committed=True, duplicate=True,
+                                     committed_chunks=fmt.num_chunks)
+        assert sess is not None
+        lock = self._session_locks.setdefault(id(sess), threading.Lock())
+        if not lock.acquire(blocking=False):
+            return self._reject(context, grpc.StatusCode.ABORTED, "concurrent_stream",
+                                "another stream of this upload is still active; retry")
+        try:
+            return self._consume(it, o, sess, context)
+        finally:
+            lock.release()
+
+    def _open_format(self, o) -> tuple[str, StreamFormat, str]:  # type: ignore[no-untyped-def]
+        kind = _KIND_FROM_PB.get(o.kind)
+        wire_dtype = DTYPE_FROM_PB.get(o.stream.wire_dtype)
+        comp = COMPRESSION_FROM_PB.get(o.stream.compression)
+        if kind is None or wire_dtype is None or comp is None:
+            raise FederationError("INVALID_ARGUMENT", "malformed",
+                                  "upload open needs a valid kind, wire dtype and compression")
+        try:
+            fmt = StreamFormat(comp, o.stream.chunk_size_bytes,
+                               2 if wire_dtype != "float32" else 4, o.stream.total_raw_bytes)
+        except ValueError as err:
+            raise FederationError("INVALID_ARGUMENT", "malformed", str(err)) from None
+        return kind, fmt, wire_dtype
+
+    def _consume(self, it, o, sess: UploadSession, context):  # type: ignore[no-untyped-def]
+        for msg in it:
+            item = msg.WhichOneof("item")
+            try:
+                if item == "chunk":
+                    c = msg.chunk
+                    sess.accept(c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame,
+                                c.raw_crc32)
+                elif item == "trailer":
+                    t = msg.trailer
+                    path = sess.finish(t.num_chunks, t.total_raw_bytes, t.sha256)
+                    record = UploadRecord(o.site_id, o.round, sess.kind, t.sha256.hex(),
+                                          o.num_samples, o.num_episodes, dict(o.metrics),
+                                          sess.fmt.total_raw_bytes, sess.wire_bytes, path)
+                    self.fed.commit_upload(sess, record)
+                    return pb.UploadResponse(committed=True,
+                                             committed_chunks=sess.fmt.num_chunks)
+                else:
+                    raise StreamError("malformed", "a second 'open' inside an upload stream")
+            except StreamError as err:
+                if err.reason in ("nonfinite", "bad_digest", "malformed"):
+                    self.fed.drop_session(sess)  # the update itself is bad: start over
+                code = _STREAM_CODES.get(err.reason, grpc.StatusCode.INVALID_ARGUMENT)
+                return self._reject(context, code, err.reason, str(err), site=o.site_id,
+                                    round=o.round)
+        # The stream ended without a trailer (the site half-closed): keep what arrived.
+        return pb.UploadResponse(committed=False, committed_chunks=sess.committed_chunks)

@@ -1,0 +1,81 @@
+"""The site registry: who registered, with which scope, and whose lease is live."""
+
+from __future__ import annotations
+
+import re
+import secrets
+from dataclasses import dataclass, field
+
+from dvla.common.tensors import Manifest
+
+SITE_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+class FederationError(Exception):
+    """A request the federation refuses.
+
+    ``code`` is the gRPC status name the servicer answers with; ``reason`` is a stable,
+    bounded label (the ``reason`` of ``dvla_server_updates_rejected_total``).
+    """
+
+    def __init__(self, code: str, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.reason = reason
+
+
+@dataclass
+class Site:
+    site_id: str
+    token: str
+    software_version: str
+    backend: str
+    supports_proximal: bool
+    num_train_samples: int
+    last_seen: float
+    told_done: bool = False
+
+
+@dataclass
+class SiteRegistry:
+    lease_s: float
+    sites: dict[str, Site] = field(default_factory=dict)
+
+    def register(self, site_id: str, now: float, **info: object) -> Site:
+        if not SITE_ID_RE.match(site_id):
+            raise FederationError("INVALID_ARGUMENT", "bad_site_id",
+                                  f"site id {site_id!r} is not valid: 1-64 characters of "
+                                  "letters, digits, '_', '.', '-', starting alphanumeric")
+        site = Site(site_id=site_id, token=secrets.token_hex(16), last_seen=now,
+                    **info)  # type: ignore[arg-type]
+        self.sites[site_id] = site
+        return site
+
+    def auth(self, site_id: str, token: str, now: float) -> Site:
+        site = self.sites.get(site_id)
+        if site is None or not secrets.compare_digest(site.token, token):
+            raise FederationError("UNAUTHENTICATED", "unknown_session",
+                                  f"site {site_id!r} has no live session on this server "
+                                  "(it restarted, or the site re-registered elsewhere): "
+                                  "register again")
+        site.last_seen = now
+        return site
+
+    def live(self, now: float) -> list[str]:
+        return sorted(s.site_id for s in self.sites.values()
+                      if now - s.last_seen <= self.lease_s)
+
+    def is_live(self, site_id: str, now: float) -> bool:
+        s = self.sites.get(site_id)
+        return s is not None and now - s.last_seen <= self.lease_s
+
+
+def check_manifest(expected: Manifest, got: Manifest, site_id: str) -> None:
+    from dvla.common.tensors import ManifestMismatch
+
+    try:
+        expected.check_same(got, ours="the federation", theirs=f"site {site_id!r}")
+    except ManifestMismatch as err:
+        raise FederationError("FAILED_PRECONDITION", "manifest_mismatch",
+                              f"site {site_id!r} is refused: its scope manifest differs "
+                              f"from the round's: {err}") from None

@@ -1,0 +1,31 @@
+"""Strategy plugins, one file each, and the builder from the experiment's fl.strategy."""
+
+from __future__ import annotations
+
+from dvla.common.config import (
+    FedAdagradConfig,
+    FedAdamConfig,
+    FedAvgConfig,
+    FedAvgMConfig,
+    FedProxConfig,
+    FedYogiConfig,
+    StrategyConfig,
+)
+from dvla.server.strategies.fedavg import FedAvg, FedAvgM
+from dvla.server.strategies.fedopt import FedOpt
+from dvla.server.strategy import Strategy
+
+
+def build_strategy(cfg: StrategyConfig) -> Strategy:
+    match cfg:
+        case FedAvgConfig():
+            return FedAvg(server_lr=cfg.server_lr)
+        case FedProxConfig():
+            # FedProx is FedAvg on the server; the proximal term lives in the site's loss.
+            return FedAvg(server_lr=1.0, mu=cfg.mu, name="fedprox")
+        case FedAvgMConfig():
+            return FedAvgM(server_lr=cfg.server_lr, momentum=cfg.momentum)
+        case FedAdamConfig() | FedYogiConfig() | FedAdagradConfig():
+            return FedOpt(cfg.name, lr=cfg.lr, beta1=cfg.beta1, beta2=cfg.beta2, tau=cfg.tau)
+    raise ValueError(f"unknown strategy {cfg!r}; valid: fedavg, fedavgm, fedprox, fedadam, "
+                     "fedyogi, fedadagrad")

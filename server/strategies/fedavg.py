@@ -1,0 +1,65 @@
+"""FedAvg (McMahan et al. 2017) and FedAvgM (server momentum, Hsu et al. 2019)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from dvla.server.strategy import BlockUpdates
+
+
+class FedAvg:
+    state_names: tuple[str, ...] = ()
+
+    def __init__(self, server_lr: float = 1.0, mu: float = 0.0, name: str = "fedavg") -> None:
+        self.name = name
+        self.server_lr = np.float32(server_lr)
+        self._mu = mu
+
+    def proximal_mu(self) -> float:
+        return self._mu
+
+    def begin_round(self, round: int) -> None:
+        return None
+
+    def apply(self, master: np.ndarray, updates: BlockUpdates,
+              state: dict[str, np.ndarray]) -> None:
+        mean = updates.mean()
+        if self.server_lr != 1:
+            mean *= self.server_lr
+        master += mean
+
+    def scalar_state(self) -> dict[str, Any]:
+        return {}
+
+    def load_scalar_state(self, state: dict[str, Any]) -> None:
+        return None
+
+
+class FedAvgM:
+    name = "fedavgm"
+    state_names = ("momentum",)
+
+    def __init__(self, server_lr: float, momentum: float) -> None:
+        self.server_lr = np.float32(server_lr)
+        self.momentum = np.float32(momentum)
+
+    def proximal_mu(self) -> float:
+        return 0.0
+
+    def begin_round(self, round: int) -> None:
+        return None
+
+    def apply(self, master: np.ndarray, updates: BlockUpdates,
+              state: dict[str, np.ndarray]) -> None:
+        v = state["momentum"]
+        v *= self.momentum
+        v += updates.mean()
+        master += self.server_lr * v
+
+    def scalar_state(self) -> dict[str, Any]:
+        return {}
+
+    def load_scalar_state(self, state: dict[str, Any]) -> None:
+        return None

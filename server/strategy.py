@@ -1,0 +1,56 @@
+"""The Strategy contract: how the server folds a round's updates into the float32 master.
+
+Every strategy of the paper and of Reddi et al.'s family is coordinate-wise, so the server
+applies it block by block over the flat scope: memory stays one master + the strategy's own
+state + a few block buffers, whatever the number of sites. A strategy sees, per block, the
+master slice, its state slices and the round's updates for that block (the weighted mean,
+or every site's values for robust aggregators).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+
+@runtime_checkable
+class BlockUpdates(Protocol):
+    """The round's updates restricted to one block of the flat scope."""
+
+    # Normalised aggregation weights, one per site, in site-id order.
+    weights: np.ndarray
+
+    def mean(self) -> np.ndarray:
+        """Weighted mean delta over the block, float32."""
+        ...
+
+    def stack(self) -> np.ndarray:
+        """Every site's delta over the block, float32, shape (sites, block)."""
+        ...
+
+
+@runtime_checkable
+class Strategy(Protocol):
+    name: str
+    # Names of the float32 state buffers, each the size of the master (checkpointed).
+    state_names: tuple[str, ...]
+
+    def proximal_mu(self) -> float:
+        """FedProx coefficient sent to the sites (0 for every other strategy)."""
+        ...
+
+    def begin_round(self, round: int) -> None:
+        """Called once per round before the first block."""
+        ...
+
+    def apply(self, master: np.ndarray, updates: BlockUpdates,
+              state: dict[str, np.ndarray]) -> None:
+        """Update ``master`` (and ``state``) in place for one block."""
+        ...
+
+    def scalar_state(self) -> dict[str, Any]:
+        """JSON-able scalars (e.g. the step count) for the checkpoint."""
+        ...
+
+    def load_scalar_state(self, state: dict[str, Any]) -> None: ...

@@ -1,0 +1,125 @@
+"""Upload sessions: a site's stream of chunks, validated and spooled to disk.
+
+Each chunk is checked on its own (order, span, size, zstd bound, CRC32, and no NaN/Inf in
+the values) and written at its raw offset in a ``.partial`` spool file. Only a stream whose
+trailer and SHA-256 match is renamed into place and recorded: a site that dies mid-upload
+never reaches the aggregation. A broken stream keeps its session, so the site resumes at
+the next chunk instead of sending everything again.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dvla.common.atomic import fsync_dir, write_json_atomic
+from dvla.common.codec import StreamError, StreamFormat, StreamVerifier
+from dvla.common.tensors import bf16_has_nonfinite, f32_has_nonfinite
+
+
+@dataclass
+class UploadRecord:
+    """A committed upload, as recorded next to its spool file."""
+
+    site_id: str
+    round: int
+    kind: str  # "initial" | "delta"
+    sha256: str
+    num_samples: int
+    num_episodes: int
+    metrics: dict[str, float]
+    raw_bytes: int
+    wire_bytes: int
+    path: Path = field(default=Path())
+
+    def to_json(self) -> dict[str, Any]:
+        d = dict(self.__dict__)
+        d["path"] = self.path.name
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any], directory: Path) -> UploadRecord:
+        d = dict(d)
+        d["path"] = directory / d["path"]
+        return cls(**d)
+
+
+class UploadSession:
+    """One (site, round, kind) upload, possibly spanning several gRPC streams."""
+
+    def __init__(self, directory: Path, site_id: str, round: int, kind: str,
+                 fmt: StreamFormat, sha256: bytes, wire_dtype: str) -> None:
+        self.directory = directory
+        self.site_id = site_id
+        self.round = round
+        self.kind = kind
+        self.fmt = fmt
+        self.sha256 = sha256
+        self.wire_dtype = wire_dtype
+        self.wire_bytes = 0
+        directory.mkdir(parents=True, exist_ok=True)
+        self.partial = directory / f"{site_id}.{kind}.partial"
+        self.final = directory / f"{site_id}.{kind}.bin"
+        self._fd = os.open(self.partial, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+        self.verifier = StreamVerifier(fmt)
+
+    @property
+    def committed_chunks(self) -> int:
+        return self.verifier.next_seq
+
+    def accept(self, seq: int, raw_offset: int, raw_length: int, frame: bytes,
+               raw_crc32: int) -> None:
+        raw = self.verifier.check(seq, raw_offset, raw_length, frame, raw_crc32)
+        values = np.frombuffer(raw, dtype=np.uint16 if self.wire_dtype == "bfloat16"
+                               else np.float32)
+        bad = (bf16_has_nonfinite(values) if self.wire_dtype == "bfloat16"
+               else f32_has_nonfinite(values))
+        if bad:
+            raise StreamError("nonfinite", f"chunk {seq} holds NaN or Inf values; an "
+                              "update must be finite")
+        os.pwrite(self._fd, raw, raw_offset)
+        self.verifier.commit(raw)
+        self.wire_bytes += len(frame)
+
+    def finish(self, num_chunks: int, total_raw_bytes: int, sha256: bytes) -> Path:
+        self.verifier.finish(num_chunks, total_raw_bytes, sha256)
+        if sha256 != self.sha256:
+            raise StreamError("bad_digest", "trailer digest differs from the digest announced "
+                              "when the upload opened")
+        os.fsync(self._fd)
+        os.close(self._fd)
+        self._fd = -1
+        os.replace(self.partial, self.final)
+        fsync_dir(self.directory)
+        return self.final
+
+    def abort(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+        self.partial.unlink(missing_ok=True)
+
+
+def record_path(directory: Path, site_id: str, kind: str) -> Path:
+    return directory / f"{site_id}.{kind}.json"
+
+
+def write_record(rec: UploadRecord) -> None:
+    write_json_atomic(record_path(rec.path.parent, rec.site_id, rec.kind), rec.to_json())
+
+
+def load_records(directory: Path, kind: str) -> dict[str, UploadRecord]:
+    """Committed uploads of one round (survives a server restart)."""
+    out: dict[str, UploadRecord] = {}
+    if not directory.exists():
+        return out
+    for p in sorted(directory.glob(f"*.{kind}.json")):
+        rec = UploadRecord.from_json(json.loads(p.read_text()), directory)
+        if rec.path.exists():
+            out[rec.site_id] = rec
+    return out
