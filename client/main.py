@@ -11,13 +11,13 @@ from pathlib import Path
 
 import grpc
 import structlog
-from prometheus_client import CollectorRegistry, start_http_server
+from prometheus_client import CollectorRegistry, start_http_server, write_to_textfile
 
 from dvla.common import __version__, exitcodes
 from dvla.common.config import ConfigError, ExperimentConfig, parse_config
 from dvla.common.logs import configure_logging
 from dvla.common.readyfile import parse_hostport, write_ready_file
-from dvla.common.wire import GRPC_OPTIONS
+from dvla.common.wire import CLIENT_CHANNEL_OPTIONS
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
 
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         write_ready_file(Path(args.ready_file), metrics_address=f"{mhost}:{httpd.server_port}",
                          site_id=args.site_id)
     parse_hostport(args.server)
-    channel = grpc.insecure_channel(args.server, options=GRPC_OPTIONS)
+    channel = grpc.insecure_channel(args.server, options=CLIENT_CHANNEL_OPTIONS)
     stub = pb_grpc.FederationStub(channel)
     exp = fetch_experiment(stub, args.site_id, args.retry_budget_s)
     structlog.contextvars.bind_contextvars(experiment=exp.name)
@@ -119,6 +119,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         channel.close()
         httpd.shutdown()
+        write_to_textfile(str(state_dir / "metrics.prom"), registry)
     return exitcodes.OK
 
 

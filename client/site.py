@@ -45,6 +45,10 @@ class ServerUnreachable(RuntimeError):
     pass
 
 
+class RoundMoved(RuntimeError):
+    """The round this site works on is no longer open (server restart, round closed)."""
+
+
 @dataclass
 class Session:
     token: str
@@ -88,7 +92,7 @@ class SiteDaemon:
     def stop(self) -> None:
         self._stop.set()
 
-    def _call(self, what: str, fn: Callable[[], T]) -> T:
+    def _call(self, what: str, fn: Callable[[], T], aborted_moves: bool = False) -> T:
         """Run ``fn`` with reconnect/backoff on transient errors and re-register on
         UNAUTHENTICATED; refusals raise SiteRefused."""
         deadline = time.monotonic() + self.retry_budget_s
@@ -102,6 +106,8 @@ class SiteDaemon:
                 return fn()
             except grpc.RpcError as err:
                 code = err.code()
+                if aborted_moves and code == grpc.StatusCode.ABORTED:
+                    raise RoundMoved(err.details()) from None
                 if code == grpc.StatusCode.UNAUTHENTICATED:
                     log.info("site.reregister", during=what)
                     self.session = None
@@ -183,7 +189,11 @@ class SiteDaemon:
         self.metrics.round.set(plan.round)
         spooled = self.spool.get(plan.round)
         if spooled is None or spooled.global_sha256 != plan.global_sha256.hex():
-            spooled = self._train(plan)
+            try:
+                spooled = self._train(plan)
+            except RoundMoved as err:
+                log.info("round.moved", error=str(err))
+                return
         self._upload_delta(spooled, plan.upload_committed_chunks)
         self.last_round = plan.round
         self._save_progress()
@@ -192,7 +202,8 @@ class SiteDaemon:
     def _train(self, plan: pb.RoundPlan) -> SpooledDelta:
         dl = GlobalDownload(plan.round, plan.global_sha256)
         t0 = time.perf_counter()
-        bits = self._call("download", lambda: dl.run(self.stub, self.site_id, self.token))
+        bits = self._call("download", lambda: dl.run(self.stub, self.site_id, self.token),
+                          aborted_moves=True)
         self._count("down", dl.stats)
         log.info("download.done", wire_bytes=dl.stats.wire_bytes,
                  seconds=round(time.perf_counter() - t0, 3))

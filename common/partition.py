@@ -32,7 +32,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
 from dvla.common.config import PartitionConfig
 
 MANIFEST_FORMAT = "dvla.partition/v1"
@@ -52,12 +51,17 @@ def site_id(k: int) -> str:
 
 def _canonical(obj: Any) -> str:
     # Sorted keys and fixed separators: the bytes, and so the hashes, depend only on content.
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                      allow_nan=False)
+    return json.dumps(
+        obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
+    )
 
 
 def _sha256(obj: Any) -> str:
     return hashlib.sha256(_canonical(obj).encode()).hexdigest()
+
+
+class ManifestError(ValueError):
+    """A partition manifest that cannot be trusted: malformed, edited or of another format."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,11 +88,19 @@ class ClientPartition:
 
     def body(self) -> dict[str, Any]:
         """The hashed content of the entry (everything but sha256)."""
-        return {"site_id": self.site_id, "tasks": list(self.tasks),
-                "task_names": None if self.task_names is None else list(self.task_names),
-                "episodes": list(self.episodes), "val_episodes": list(self.val_episodes),
-                "num_episodes": self.num_episodes, "num_frames": self.num_frames,
-                "num_train_frames": self.num_train_frames}
+        return {
+            "site_id": self.site_id,
+            "tasks": list(self.tasks),
+            "task_names": None if self.task_names is None else list(self.task_names),
+            "episodes": list(self.episodes),
+            "val_episodes": list(self.val_episodes),
+            # Redundant with episodes - val_episodes, written out so that a reader of the raw
+            # JSON cannot train on the hold-out by taking `episodes`.
+            "train_episodes": list(self.train_episodes),
+            "num_episodes": self.num_episodes,
+            "num_frames": self.num_frames,
+            "num_train_frames": self.num_train_frames,
+        }
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.body(), "sha256": self.sha256}
@@ -113,16 +125,26 @@ class PartitionManifest:
         for c in self.clients:
             if c.site_id == site:
                 return c
-        raise KeyError(f"no client {site!r} in the partition; valid site ids: "
-                       f"{', '.join(c.site_id for c in self.clients)}")
+        raise KeyError(
+            f"no client {site!r} in the partition; valid site ids: "
+            f"{', '.join(c.site_id for c in self.clients)}"
+        )
 
     def _body(self) -> dict[str, Any]:
-        return {"format": MANIFEST_FORMAT, "scheme": self.scheme, "seed": self.seed,
-                "alpha": self.alpha, "val_fraction": self.val_fraction,
-                "num_clients": self.num_clients,
-                "dataset": {"num_tasks": self.num_tasks, "num_episodes": self.dataset_episodes,
-                            "num_frames": self.dataset_frames},
-                "clients": [c.to_dict() for c in self.clients]}
+        return {
+            "format": MANIFEST_FORMAT,
+            "scheme": self.scheme,
+            "seed": self.seed,
+            "alpha": self.alpha,
+            "val_fraction": self.val_fraction,
+            "num_clients": self.num_clients,
+            "dataset": {
+                "num_tasks": self.num_tasks,
+                "num_episodes": self.dataset_episodes,
+                "num_frames": self.dataset_frames,
+            },
+            "clients": [c.to_dict() for c in self.clients],
+        }
 
     @property
     def sha256(self) -> str:
@@ -138,51 +160,67 @@ class PartitionManifest:
         try:
             data = json.loads(text)
             if not isinstance(data, dict):
-                raise ManifestError(f"partition manifest is a JSON object, got "
-                                    f"{type(data).__name__}")
+                raise ManifestError(
+                    f"partition manifest is a JSON object, got {type(data).__name__}"
+                )
             manifest = _manifest_from_dict(data)
         except ManifestError:
             raise
         except (KeyError, TypeError, ValueError) as err:
-            raise ManifestError(f"partition manifest is malformed ({type(err).__name__}: "
-                                f"{err}); expected what PartitionManifest.to_json writes"
-                                ) from None
+            raise ManifestError(
+                f"partition manifest is malformed ({type(err).__name__}: "
+                f"{err}); expected what PartitionManifest.to_json writes"
+            ) from None
         if data.get("sha256") != manifest.sha256:
-            raise ManifestError("partition manifest total sha256 does not match its content "
-                                "(the file was edited or truncated); regenerate it")
+            raise ManifestError(
+                "partition manifest total sha256 does not match its content "
+                "(the file was edited or truncated); regenerate it"
+            )
         if _canonical(data) != manifest.to_json():
-            raise ManifestError("partition manifest has keys this version does not write; "
-                                "regenerate it with PartitionManifest.to_json")
+            raise ManifestError(
+                "partition manifest differs from what this version writes (unexpected "
+                "keys or values); regenerate it with PartitionManifest.to_json"
+            )
         return manifest
-
-
-class ManifestError(ValueError):
-    """A partition manifest that cannot be trusted: malformed, edited or of another format."""
 
 
 def _manifest_from_dict(data: dict[str, Any]) -> PartitionManifest:
     if data.get("format") != MANIFEST_FORMAT:
-        raise ManifestError(f"partition manifest has format {data.get('format')!r}; "
-                            f"this version reads {MANIFEST_FORMAT!r}")
+        raise ManifestError(
+            f"partition manifest has format {data.get('format')!r}; "
+            f"this version reads {MANIFEST_FORMAT!r}"
+        )
     clients = []
     for entry in data["clients"]:
         names = entry["task_names"]
         client = ClientPartition(
-            site_id=str(entry["site_id"]), tasks=tuple(entry["tasks"]),
+            site_id=str(entry["site_id"]),
+            tasks=tuple(entry["tasks"]),
             task_names=None if names is None else tuple(names),
-            episodes=tuple(entry["episodes"]), val_episodes=tuple(entry["val_episodes"]),
+            episodes=tuple(entry["episodes"]),
+            val_episodes=tuple(entry["val_episodes"]),
             num_frames=int(entry["num_frames"]),
-            num_train_frames=int(entry["num_train_frames"]), sha256=str(entry["sha256"]))
-        if _sha256(client.body()) != client.sha256:
-            raise ManifestError(f"partition manifest entry {client.site_id} does not match "
-                                "its sha256 (the file was edited); regenerate it")
+            num_train_frames=int(entry["num_train_frames"]),
+            sha256=str(entry["sha256"]),
+        )
+        # The hash covers the stored fields; the dict comparison covers the derived ones.
+        if _sha256(client.body()) != client.sha256 or entry != client.to_dict():
+            raise ManifestError(
+                f"partition manifest entry {client.site_id} does not match "
+                "its sha256 (the file was edited); regenerate it"
+            )
         clients.append(client)
     ds = data["dataset"]
     return PartitionManifest(
-        scheme=str(data["scheme"]), seed=int(data["seed"]), alpha=data["alpha"],
-        val_fraction=float(data["val_fraction"]), num_tasks=int(ds["num_tasks"]),
-        dataset_episodes=int(ds["num_episodes"]), dataset_frames=int(ds["num_frames"]),
-        clients=tuple(clients))
+        scheme=str(data["scheme"]),
+        seed=int(data["seed"]),
+        alpha=data["alpha"],
+        val_fraction=float(data["val_fraction"]),
+        num_tasks=int(ds["num_tasks"]),
+        dataset_episodes=int(ds["num_episodes"]),
+        dataset_frames=int(ds["num_frames"]),
+        clients=tuple(clients),
+    )
 
 
 # ---------------------------------------------------------------------------- schemes
@@ -194,42 +232,54 @@ def _episodes_by_task(episodes: Sequence[EpisodeInfo], num_tasks: int) -> list[l
     seen: set[int] = set()
     for ep in episodes:
         if ep.index in seen:
-            raise ValueError(f"episode index {ep.index} appears twice in the episode table; "
-                             "each episode is listed once")
+            raise ValueError(
+                f"episode index {ep.index} appears twice in the episode table; "
+                "each episode is listed once"
+            )
         seen.add(ep.index)
         if not ep.tasks:
             raise ValueError(f"episode {ep.index} has no task; every episode needs one")
         task = ep.tasks[0]
         if not 0 <= task < num_tasks:
-            raise ValueError(f"episode {ep.index} has task index {task}; valid task indices "
-                             f"are 0..{num_tasks - 1} (num_tasks={num_tasks})")
+            raise ValueError(
+                f"episode {ep.index} has task index {task}; valid task indices "
+                f"are 0..{num_tasks - 1} (num_tasks={num_tasks})"
+            )
         by_task[task].append(ep.index)
     return [sorted(eps) for eps in by_task]
 
 
 def _round_robin(num_tasks: int, k: int) -> list[list[int]]:
     if k > num_tasks:
-        raise ValueError(f"task_round_robin gives each client at least one whole task, but "
-                         f"num_clients is {k} and the dataset has {num_tasks} tasks; use "
-                         f"num_clients <= {num_tasks}, or scheme iid or dirichlet")
+        raise ValueError(
+            f"task_round_robin gives each client at least one whole task, but "
+            f"num_clients is {k} and the dataset has {num_tasks} tasks; use "
+            f"num_clients <= {num_tasks}, or scheme iid or dirichlet"
+        )
     return [list(range(c, num_tasks, k)) for c in range(k)]
 
 
 def _explicit(cfg: PartitionConfig, num_tasks: int) -> list[list[int]]:
     if cfg.clients is None or len(cfg.clients) != cfg.num_clients:
         got = "none" if cfg.clients is None else str(len(cfg.clients))
-        raise ValueError(f"scheme explicit needs partitioning.clients with one task list per "
-                         f"client: got {got} lists for num_clients={cfg.num_clients}")
+        raise ValueError(
+            f"scheme explicit needs partitioning.clients with one task list per "
+            f"client: got {got} lists for num_clients={cfg.num_clients}"
+        )
     owner: dict[int, int] = {}
     for c, tasks in enumerate(cfg.clients):
         for t in tasks:
             if not 0 <= t < num_tasks:
-                raise ValueError(f"partitioning.clients[{c}] lists task {t}; valid task "
-                                 f"indices are 0..{num_tasks - 1} (num_tasks={num_tasks})")
+                raise ValueError(
+                    f"partitioning.clients[{c}] lists task {t}; valid task "
+                    f"indices are 0..{num_tasks - 1} (num_tasks={num_tasks})"
+                )
             if t in owner:
                 where = "twice" if owner[t] == c else f"and partitioning.clients[{owner[t]}]"
-                raise ValueError(f"task {t} is listed by partitioning.clients[{c}] {where}; "
-                                 "each task belongs to at most one client")
+                raise ValueError(
+                    f"task {t} is listed by partitioning.clients[{c}] {where}; "
+                    "each task belongs to at most one client"
+                )
             owner[t] = c
     return [sorted(tasks) for tasks in cfg.clients]
 
@@ -241,11 +291,11 @@ def _iid(by_task: list[list[int]], k: int, seed: int) -> list[list[int]]:
     return [shuffled[c::k] for c in range(k)]
 
 
-def _dirichlet(by_task: list[list[int]], k: int, seed: int, alpha: float | None
-               ) -> list[list[int]]:
+def _dirichlet(by_task: list[list[int]], k: int, seed: int, alpha: float | None) -> list[list[int]]:
     if alpha is None:
-        raise ValueError("scheme dirichlet needs partitioning.alpha > 0 (e.g. 0.5; "
-                         "smaller is more skewed)")
+        raise ValueError(
+            "scheme dirichlet needs partitioning.alpha > 0 (e.g. 0.5; smaller is more skewed)"
+        )
     rng = np.random.default_rng(seed)
     out: list[list[int]] = [[] for _ in range(k)]
     for eps in by_task:
@@ -270,21 +320,31 @@ def _val_split(episodes: list[int], fraction: float, seed: int, k: int) -> list[
     return sorted(episodes[i] for i in picks)
 
 
-def _make_client(k: int, tasks: list[int], episodes: list[int], val: list[int],
-                 frames: dict[int, int], task_names: Sequence[str] | None) -> ClientPartition:
+def _make_client(
+    k: int,
+    tasks: list[int],
+    episodes: list[int],
+    val: list[int],
+    frames: dict[int, int],
+    task_names: Sequence[str] | None,
+) -> ClientPartition:
     val_set = set(val)
     fields: dict[str, Any] = dict(
-        site_id=site_id(k), tasks=tuple(tasks),
+        site_id=site_id(k),
+        tasks=tuple(tasks),
         task_names=None if task_names is None else tuple(task_names[t] for t in tasks),
-        episodes=tuple(episodes), val_episodes=tuple(val),
+        episodes=tuple(episodes),
+        val_episodes=tuple(val),
         num_frames=sum(frames[e] for e in episodes),
-        num_train_frames=sum(frames[e] for e in episodes if e not in val_set))
+        num_train_frames=sum(frames[e] for e in episodes if e not in val_set),
+    )
     unhashed = ClientPartition(**fields, sha256="")
     return ClientPartition(**fields, sha256=_sha256(unhashed.body()))
 
 
-def _client_groups(by_task: list[list[int]], num_tasks: int, cfg: PartitionConfig
-                   ) -> tuple[list[list[int]], list[list[int]]]:
+def _client_groups(
+    by_task: list[list[int]], num_tasks: int, cfg: PartitionConfig
+) -> tuple[list[list[int]], list[list[int]]]:
     """(tasks, episodes) per client for the configured scheme."""
     k = cfg.num_clients
     if cfg.scheme in ("task_round_robin", "explicit"):
@@ -298,35 +358,55 @@ def _client_groups(by_task: list[list[int]], num_tasks: int, cfg: PartitionConfi
     elif cfg.scheme == "dirichlet":
         groups = _dirichlet(by_task, k, cfg.seed, cfg.alpha)
     else:
-        raise ValueError(f"unknown partitioning scheme {cfg.scheme!r}; valid: "
-                         "task_round_robin, iid, dirichlet, explicit")
+        raise ValueError(
+            f"unknown partitioning scheme {cfg.scheme!r}; valid: "
+            "task_round_robin, iid, dirichlet, explicit"
+        )
     task_of = {e: t for t, eps in enumerate(by_task) for e in eps}
     return [sorted({task_of[e] for e in g}) for g in groups], [sorted(g) for g in groups]
 
 
-def partition(episodes: list[EpisodeInfo], num_tasks: int, cfg: PartitionConfig, *,
-              task_names: Sequence[str] | None = None) -> PartitionManifest:
+def partition(
+    episodes: list[EpisodeInfo],
+    num_tasks: int,
+    cfg: PartitionConfig,
+    *,
+    task_names: Sequence[str] | None = None,
+) -> PartitionManifest:
     """Split the episode table across cfg.num_clients clients; see the module docstring."""
     if task_names is not None and len(task_names) != num_tasks:
-        raise ValueError(f"task_names has {len(task_names)} names for num_tasks={num_tasks}; "
-                         "give one name per task index, or none")
+        raise ValueError(
+            f"task_names has {len(task_names)} names for num_tasks={num_tasks}; "
+            "give one name per task index, or none"
+        )
     by_task = _episodes_by_task(episodes, num_tasks)
     tasks, groups = _client_groups(by_task, num_tasks, cfg)
     empty = [site_id(c) for c, g in enumerate(groups) if not g]
     if empty:
-        hint = ("raise partitioning.alpha, lower num_clients or try another seed"
-                if cfg.scheme == "dirichlet" else "lower num_clients or give them tasks "
-                "that have episodes")
-        raise ValueError(f"partitioning scheme {cfg.scheme} left {', '.join(empty)} with no "
-                         f"episodes ({len(episodes)} episodes, {cfg.num_clients} clients); "
-                         f"every client needs at least one: {hint}")
+        hint = (
+            "raise partitioning.alpha, lower num_clients or try another seed"
+            if cfg.scheme == "dirichlet"
+            else "lower num_clients or give them tasks that have episodes"
+        )
+        raise ValueError(
+            f"partitioning scheme {cfg.scheme} left {', '.join(empty)} with no "
+            f"episodes ({len(episodes)} episodes, {cfg.num_clients} clients); "
+            f"every client needs at least one: {hint}"
+        )
     frames = {ep.index: ep.num_frames for ep in episodes}
     clients = tuple(
-        _make_client(c, tasks[c], g, _val_split(g, cfg.val_fraction, cfg.seed, c), frames,
-                     task_names)
-        for c, g in enumerate(groups))
+        _make_client(
+            c, tasks[c], g, _val_split(g, cfg.val_fraction, cfg.seed, c), frames, task_names
+        )
+        for c, g in enumerate(groups)
+    )
     return PartitionManifest(
-        scheme=cfg.scheme, seed=cfg.seed,
+        scheme=cfg.scheme,
+        seed=cfg.seed,
         alpha=cfg.alpha if cfg.scheme == "dirichlet" else None,
-        val_fraction=cfg.val_fraction, num_tasks=num_tasks, dataset_episodes=len(episodes),
-        dataset_frames=sum(frames.values()), clients=clients)
+        val_fraction=cfg.val_fraction,
+        num_tasks=num_tasks,
+        dataset_episodes=len(episodes),
+        dataset_frames=sum(frames.values()),
+        clients=clients,
+    )

@@ -20,6 +20,24 @@ GRPC_OPTIONS = [
     ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
     ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
 ]
+# Sites send keepalive pings every 30 s on long polls; the server must not count them as
+# abuse (gRPC's default refuses pings more often than every 5 minutes).
+SERVER_OPTIONS = [
+    *GRPC_OPTIONS,
+    ("grpc.keepalive_permit_without_calls", 1),
+    ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
+    ("grpc.http2.max_ping_strikes", 0),
+]
+# A site rides out a server restart: gRPC's default reconnect backoff grows to 120 s,
+# which would leave a site idle long after its server is back.
+CLIENT_CHANNEL_OPTIONS = [
+    *GRPC_OPTIONS,
+    ("grpc.initial_reconnect_backoff_ms", 100),
+    ("grpc.min_reconnect_backoff_ms", 100),
+    ("grpc.max_reconnect_backoff_ms", 2000),
+    ("grpc.keepalive_time_ms", 30_000),
+    ("grpc.keepalive_timeout_ms", 10_000),
+]
 
 
 def header_to_pb(fmt: StreamFormat, wire_dtype: str, sha256: bytes) -> pb.StreamHeader:

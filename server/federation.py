@@ -212,7 +212,7 @@ class Federation:
             r = self.round
             if r is None or r.number != round:
                 cur = r.number if r else None
-                raise FederationError("FAILED_PRECONDITION", "round_not_open",
+                raise FederationError("ABORTED", "round_not_open",
                                       f"round {round} is not open for download (open round: "
                                       f"{cur})")
             return r.broadcast

@@ -12,13 +12,13 @@ from pathlib import Path
 
 import grpc
 import structlog
-from prometheus_client import CollectorRegistry, start_http_server
+from prometheus_client import CollectorRegistry, start_http_server, write_to_textfile
 
 from dvla.common import __version__, exitcodes
 from dvla.common.config import ConfigError, ExperimentConfig, load_config
 from dvla.common.logs import configure_logging
 from dvla.common.readyfile import parse_hostport, write_ready_file
-from dvla.common.wire import GRPC_OPTIONS
+from dvla.common.wire import SERVER_OPTIONS
 from dvla.server.checkpoint import CheckpointError
 from dvla.server.coordinator import Coordinator
 from dvla.server.federation import Federation
@@ -66,7 +66,7 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
     # Long polls and streams each hold a worker: size the pool for every site at once.
     workers = max(32, 4 * exp.num_clients + 8)
     server = grpc.server(ThreadPoolExecutor(workers, thread_name_prefix="dvla-grpc"),
-                         options=GRPC_OPTIONS)
+                         options=SERVER_OPTIONS)
     pb_grpc.add_FederationServicer_to_server(FederationServicer(fed, __version__), server)
     host, port = parse_hostport(args.listen)
     bound = server.add_insecure_port(f"{host}:{port}")
@@ -94,6 +94,8 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
     finally:
         server.stop(grace=2.0).wait()
         httpd.shutdown()
+        # The final counters, for operators and tests, after the scrape endpoint is gone.
+        write_to_textfile(str(state_dir / "metrics.prom"), registry)
     if outcome.done:
         log.info("server.stopped", reason=outcome.reason)
         return exitcodes.OK

@@ -93,12 +93,28 @@ class Report:
 
 
 # ---------------------------------------------------------------------------- reading
-def _field(obj: dict[str, Any], key: str, kind: type, where: str, *, required: bool = True,
-           nullable: bool = False) -> Any:
+# key -> (type, required, nullable): the contract of the server's rounds.jsonl lines.
+_ROUND_FIELDS: dict[str, tuple[type, bool, bool]] = {
+    "round": (int, True, False),
+    "num_sites": (int, True, False),
+    "train_loss": (float, True, True),
+    "val_loss": (float, False, True),
+    "success_rate": (float, False, True),
+    "bytes_up_wire": (int, True, False),
+    "bytes_down_wire": (int, True, False),
+    "bytes_up_raw": (int, False, False),
+    "bytes_down_raw": (int, False, False),
+    "duration_s": (float, True, False),
+    "aggregation_s": (float, False, False),
+}
+
+
+def _field(obj: dict[str, Any], key: str, where: str) -> Any:
+    kind, required, nullable = _ROUND_FIELDS[key]
     if key not in obj:
         if required:
             raise ReportError(f"{where}: missing key {key!r}")
-        return 0 if kind is int else None if nullable else 0.0
+        return None if nullable else kind(0)
     value = obj[key]
     if value is None and nullable:
         return None
@@ -106,29 +122,21 @@ def _field(obj: dict[str, Any], key: str, kind: type, where: str, *, required: b
     ok = isinstance(value, int) if kind is int else isinstance(value, int | float)
     if not ok or isinstance(value, bool) or (kind is float and not math.isfinite(value)):
         want = "an integer" if kind is int else "a finite number"
-        raise ReportError(f"{where}: {key} is {value!r}; expected {want}"
-                          + (" or null" if nullable else ""))
+        raise ReportError(
+            f"{where}: {key} is {value!r}; expected {want}" + (" or null" if nullable else "")
+        )
     return kind(value)
 
 
 def _parse_round(obj: Any, where: str) -> RoundRecord:
     if not isinstance(obj, dict):
         raise ReportError(f"{where}: expected a JSON object per line, got {type(obj).__name__}")
-    rec = RoundRecord(
-        round=_field(obj, "round", int, where),
-        num_sites=_field(obj, "num_sites", int, where),
-        train_loss=_field(obj, "train_loss", float, where, nullable=True),
-        val_loss=_field(obj, "val_loss", float, where, required=False, nullable=True),
-        success_rate=_field(obj, "success_rate", float, where, required=False, nullable=True),
-        bytes_up_wire=_field(obj, "bytes_up_wire", int, where),
-        bytes_down_wire=_field(obj, "bytes_down_wire", int, where),
-        bytes_up_raw=_field(obj, "bytes_up_raw", int, where, required=False),
-        bytes_down_raw=_field(obj, "bytes_down_raw", int, where, required=False),
-        duration_s=_field(obj, "duration_s", float, where),
-        aggregation_s=_field(obj, "aggregation_s", float, where, required=False))
+    rec = RoundRecord(**{key: _field(obj, key, where) for key in _ROUND_FIELDS})
     if rec.success_rate is not None and not 0.0 <= rec.success_rate <= 1.0:
-        raise ReportError(f"{where}: success_rate is {rec.success_rate}; expected a fraction "
-                          "in [0, 1], not a percentage")
+        raise ReportError(
+            f"{where}: success_rate is {rec.success_rate}; expected a fraction "
+            "in [0, 1], not a percentage"
+        )
     return rec
 
 
@@ -137,17 +145,23 @@ def read_rounds(path: Path) -> tuple[RoundRecord, ...]:
     try:
         text = path.read_text()
     except OSError as err:
-        raise ReportError(f"cannot read {path}: {err.strerror}; a run directory holds "
-                          f"{ROUNDS_FILE} with one JSON line per completed round") from None
+        raise ReportError(
+            f"cannot read {path}: {err.strerror}; a run directory holds "
+            f"{ROUNDS_FILE} with one JSON line per completed round"
+        ) from None
     by_round: dict[int, RoundRecord] = {}
-    for n, line in enumerate(text.splitlines(), start=1):
+    lines = text.splitlines()
+    for n, line in enumerate(lines, start=1):
         if not line.strip():
             continue
         try:
             obj = json.loads(line)
         except json.JSONDecodeError as err:
-            raise ReportError(f"{path}:{n}: not valid JSON ({err.msg}); each line is one "
-                              "round's JSON object") from None
+            if n == len(lines) and not text.endswith("\n"):
+                break  # a torn last append from a crash (the server skips it too)
+            raise ReportError(
+                f"{path}:{n}: not valid JSON ({err.msg}); each line is one round's JSON object"
+            ) from None
         rec = _parse_round(obj, f"{path}:{n}")
         # A server that resumed from a checkpoint may log a round again; the last line wins.
         by_round[rec.round] = rec
@@ -156,8 +170,9 @@ def read_rounds(path: Path) -> tuple[RoundRecord, ...]:
 
 def read_run(run_dir: Path) -> RunData:
     if not run_dir.is_dir():
-        raise ReportError(f"{run_dir}: not a run directory (it should hold config.yaml and "
-                          f"{ROUNDS_FILE})")
+        raise ReportError(
+            f"{run_dir}: not a run directory (it should hold config.yaml and {ROUNDS_FILE})"
+        )
     try:
         config = load_config(run_dir / "config.yaml")
     except ConfigError as err:
@@ -170,10 +185,16 @@ def read_run(run_dir: Path) -> RunData:
         except (OSError, json.JSONDecodeError) as err:
             raise ReportError(f"{summary_path}: unreadable or not JSON ({err})") from None
         if not isinstance(summary, dict):
-            raise ReportError(f"{summary_path}: expected a JSON object, got "
-                              f"{type(summary).__name__}")
-    return RunData(name=run_dir.resolve().name, run_dir=run_dir, config=config,
-                   rounds=read_rounds(run_dir / ROUNDS_FILE), summary=summary)
+            raise ReportError(
+                f"{summary_path}: expected a JSON object, got {type(summary).__name__}"
+            )
+    return RunData(
+        name=run_dir.resolve().name,
+        run_dir=run_dir,
+        config=config,
+        rounds=read_rounds(run_dir / ROUNDS_FILE),
+        summary=summary,
+    )
 
 
 # ---------------------------------------------------------------------------- tables
@@ -199,30 +220,45 @@ def _pct(x: float | None) -> str:
 
 def markdown_table(headers: list[str], rows: list[list[str]]) -> str:
     """A padded pipe table: readable on a terminal and rendered by markdown viewers."""
-    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h)
-              for i, h in enumerate(headers)]
+    widths = [
+        max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headers)
+    ]
+
     def line(cells: list[str]) -> str:
         return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"
+
     rule = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
     return "\n".join([line(headers), rule, *(line(r) for r in rows)])
 
 
+def _round_row(r: RoundRecord, has_val: bool, has_success: bool) -> list[str]:
+    evals = ([_loss(r.val_loss)] if has_val else []) + (
+        [_pct(r.success_rate)] if has_success else []
+    )
+    return [
+        str(r.round),
+        _loss(r.train_loss),
+        *evals,
+        str(r.num_sites),
+        human_bytes(r.bytes_up_wire),
+        human_bytes(r.bytes_down_wire),
+        f"{r.duration_s:.1f}",
+    ]
+
+
 def rounds_table(run: RunData) -> str:
+    """Per-round table; the val and success columns appear only when some round has them."""
     has_val = any(r.val_loss is not None for r in run.rounds)
     has_success = any(r.success_rate is not None for r in run.rounds)
-    headers = ["round", "train_loss", *(["val_loss"] if has_val else []),
-               *(["success"] if has_success else []), "sites", "up", "down", "duration_s"]
-    rows = [[str(r.round), _loss(r.train_loss), *([_loss(r.val_loss)] if has_val else []),
-             *([_pct(r.success_rate)] if has_success else []), str(r.num_sites),
-             human_bytes(r.bytes_up_wire), human_bytes(r.bytes_down_wire),
-             f"{r.duration_s:.1f}"] for r in run.rounds]
-    up = sum(r.bytes_up_wire for r in run.rounds)
-    down = sum(r.bytes_down_wire for r in run.rounds)
+    evals = (["val_loss"] if has_val else []) + (["success"] if has_success else [])
+    headers = ["round", "train_loss", *evals, "sites", "up", "down", "duration_s"]
+    rows = [_round_row(r, has_val, has_success) for r in run.rounds]
+    up = human_bytes(sum(r.bytes_up_wire for r in run.rounds))
+    down = human_bytes(sum(r.bytes_down_wire for r in run.rounds))
     wall = sum(r.duration_s for r in run.rounds)
-    return "\n".join([
-        f"# {run.name} ({run.config.name}): {len(run.rounds)}/{run.config.fl.rounds} rounds",
-        "", markdown_table(headers, rows), "",
-        f"total: up {human_bytes(up)}, down {human_bytes(down)} (wire), {wall:.1f} s"])
+    title = f"# {run.name} ({run.config.name}): {len(run.rounds)}/{run.config.fl.rounds} rounds"
+    total = f"total: up {up}, down {down} (wire), {wall:.1f} s"
+    return "\n".join([title, "", markdown_table(headers, rows), "", total])
 
 
 def _scope(cfg: ExperimentConfig) -> str:
@@ -244,19 +280,24 @@ def _strategy(cfg: ExperimentConfig) -> str:
     return f"{s.name} lr={s.lr:g}"
 
 
+SUMMARY_HEADERS = ["run", "policy", "scope", "strategy", "clients", "rounds",
+                   "final train loss", "best val loss", "best success (round)",
+                   "total bytes"]  # fmt: skip
+
+
+def _summary_row(run: RunData) -> list[str]:
+    b, best = run.config.backend, run.best_success
+    policy = b.policy if isinstance(b, LerobotBackendConfig) else b.name
+    best_text = "-" if best is None else f"{_pct(best[0])} (r{best[1]})"
+    return [run.name, policy, _scope(run.config), _strategy(run.config),
+            str(run.config.num_clients), f"{len(run.rounds)}/{run.config.fl.rounds}",
+            _loss(run.final_train_loss), _loss(run.best_val_loss), best_text,
+            human_bytes(run.total_bytes_wire)]  # fmt: skip
+
+
 def summary_table(runs: list[RunData]) -> str:
-    headers = ["run", "policy", "scope", "strategy", "clients", "rounds", "final train loss",
-               "best val loss", "best success (round)", "total bytes"]
-    rows = []
-    for run in runs:
-        b, best = run.config.backend, run.best_success
-        rows.append([
-            run.name, b.policy if isinstance(b, LerobotBackendConfig) else b.name,
-            _scope(run.config), _strategy(run.config), str(run.config.num_clients),
-            f"{len(run.rounds)}/{run.config.fl.rounds}", _loss(run.final_train_loss),
-            _loss(run.best_val_loss), "-" if best is None else f"{_pct(best[0])} (r{best[1]})",
-            human_bytes(run.total_bytes_wire)])
-    return markdown_table(headers, rows)
+    """One row per run, side by side (the shape of the paper's Table I)."""
+    return markdown_table(SUMMARY_HEADERS, [_summary_row(run) for run in runs])
 
 
 # ---------------------------------------------------------------------------- plots
@@ -271,6 +312,14 @@ def _figure(width: float, height: float) -> Any:
     return fig
 
 
+def _round_axis(ax: Any) -> None:
+    from matplotlib.ticker import MaxNLocator
+
+    ax.set_xlabel("federated round")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # rounds are whole numbers
+    ax.grid(alpha=0.3)
+
+
 def _series(run: RunData, attr: str, scale: float = 1.0) -> tuple[list[int], list[float]]:
     pts = [(r.round, getattr(r, attr)) for r in run.rounds if getattr(r, attr) is not None]
     return [p[0] for p in pts], [scale * p[1] for p in pts]
@@ -282,13 +331,14 @@ def plot_run(run: RunData, path: Path) -> None:
     ax.plot(*_series(run, "train_loss"), label="train loss", color="#1F6FA8")
     if run.best_val_loss is not None:
         ax.plot(*_series(run, "val_loss"), label="val loss", color="#1F6FA8", ls="--")
-    ax.set(xlabel="federated round", ylabel="loss", title=run.name)
-    ax.grid(alpha=0.3)
+    ax.set(ylabel="loss", title=run.name)
+    _round_axis(ax)
     handles, labels = ax.get_legend_handles_labels()
     if run.best_success is not None:
         ax2 = ax.twinx()
-        ax2.plot(*_series(run, "success_rate", 100.0), marker="o", color="#B4653A",
-                 label="success rate")
+        ax2.plot(
+            *_series(run, "success_rate", 100.0), marker="o", color="#B4653A", label="success rate"
+        )
         ax2.set(ylabel="success (%)", ylim=(0, 100))
         more = ax2.get_legend_handles_labels()
         handles, labels = handles + more[0], labels + more[1]
@@ -304,11 +354,11 @@ def plot_runs(runs: list[RunData], path: Path) -> None:
         axes[0].plot(*_series(run, "train_loss"), label=run.name)
         if scored:
             axes[1].plot(*_series(run, "success_rate", 100.0), marker="o", label=run.name)
-    axes[0].set(xlabel="federated round", ylabel="train loss")
+    axes[0].set(ylabel="train loss")
     if scored:
-        axes[1].set(xlabel="federated round", ylabel="success (%)", ylim=(0, 100))
+        axes[1].set(ylabel="success (%)", ylim=(0, 100))
     for ax in axes:
-        ax.grid(alpha=0.3)
+        _round_axis(ax)
         ax.legend(loc="best", fontsize="small")
     fig.savefig(path, dpi=120)
 
@@ -318,8 +368,9 @@ def build_report(run_dirs: list[Path], out: Path | None = None) -> Report:
     """One run: rounds.md and curves.png in out (default RUN/report). Several runs: the
     summary table, and summary.md plus curves.png in out when out is given."""
     if not run_dirs:
-        raise ReportError("no run directories given; pass one (per-round report) or more "
-                          "(summary side by side)")
+        raise ReportError(
+            "no run directories given; pass one (per-round report) or more (summary side by side)"
+        )
     runs = [read_run(Path(d)) for d in run_dirs]
     files: list[Path] = []
     if len(runs) == 1:

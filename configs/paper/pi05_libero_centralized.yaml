@@ -1,0 +1,36 @@
+# Paper Table I, pi0.5 (3.2 B), row 'Centralized': one client holding all 40 tasks.
+# The paper's pi0.5 reference is the publicly released LIBERO checkpoint, rescored
+# in our harness at 50 episodes per task; this file is the in-framework
+# equivalent (one client on the pooled data), scored at the benchmark's 10.
+# The paper trains to convergence without stating a budget; fl.rounds matches the
+# federated run so both models take the same number of optimizer steps.
+# Full fine-tuning: the whole model is the federated scope.
+# Reference benchmark (paper Sec. IV-B): LIBERO, 40 tasks, 1,693 episodes, 273,465 frames;
+# K=8 clients by deterministic task round-robin (5 disjoint tasks each); 250 local steps
+# per round with AdamW at the policy's published preset (backend.lr unset); every score is
+# all 40 tasks x 10 episodes = 400 episodes, reported as the best over evaluated rounds.
+
+name: pi05_libero_centralized
+backend:
+  name: lerobot
+  policy: pi05
+  pretrained: lerobot/pi05_base
+  scope: full
+data:
+  repo_id: HuggingFaceVLA/libero
+  partitioning:
+    scheme: task_round_robin  # all 40 tasks at the one client
+    num_clients: 1
+    seed: 0
+fl:
+  execution: grpc
+  strategy: {name: fedavg}
+  rounds: 100
+  local_steps: 250
+eval:
+  benchmark:
+    name: libero
+    suites: [libero_spatial, libero_object, libero_goal, libero_10]
+  n_episodes_per_task: 10
+  every_n_rounds: 20
+  replan_steps: 10

@@ -1,0 +1,32 @@
+# Paper Table IV, row 'FedProx' (Li et al. 2020) on pi0.5 full fine-tuning:
+# mu = 0.01 in each client's local loss, matched 100-round budget; the FedAvg row is
+# pi05_libero_fedavg.yaml.
+# Reference benchmark (paper Sec. IV-B): LIBERO, 40 tasks, 1,693 episodes, 273,465 frames;
+# K=8 clients by deterministic task round-robin (5 disjoint tasks each); 250 local steps
+# per round with AdamW at the policy's published preset (backend.lr unset); every score is
+# all 40 tasks x 10 episodes = 400 episodes, reported as the best over evaluated rounds.
+
+name: pi05_libero_fedprox
+backend:
+  name: lerobot
+  policy: pi05
+  pretrained: lerobot/pi05_base
+  scope: full
+data:
+  repo_id: HuggingFaceVLA/libero
+  partitioning:
+    scheme: task_round_robin  # client k owns tasks k, k+8, ..., k+32
+    num_clients: 8
+    seed: 0
+fl:
+  execution: grpc
+  strategy: {name: fedprox, mu: 0.01}
+  rounds: 100
+  local_steps: 250
+eval:
+  benchmark:
+    name: libero
+    suites: [libero_spatial, libero_object, libero_goal, libero_10]
+  n_episodes_per_task: 10
+  every_n_rounds: 20
+  replan_steps: 10

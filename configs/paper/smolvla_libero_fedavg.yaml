@@ -1,0 +1,33 @@
+# Paper Table I, SmolVLA (0.45 B), row 'Federated' (FedAvg, K=8).
+# Also Table II row 'Full fine-tuning'.
+# Full fine-tuning: the whole model is the federated scope.
+# Convergence figure (Sec. V-B): evaluated every 20 rounds up to round 160.
+# Reference benchmark (paper Sec. IV-B): LIBERO, 40 tasks, 1,693 episodes, 273,465 frames;
+# K=8 clients by deterministic task round-robin (5 disjoint tasks each); 250 local steps
+# per round with AdamW at the policy's published preset (backend.lr unset); every score is
+# all 40 tasks x 10 episodes = 400 episodes, reported as the best over evaluated rounds.
+
+name: smolvla_libero_fedavg
+backend:
+  name: lerobot
+  policy: smolvla
+  pretrained: lerobot/smolvla_base
+  scope: full
+data:
+  repo_id: HuggingFaceVLA/libero
+  partitioning:
+    scheme: task_round_robin  # client k owns tasks k, k+8, ..., k+32
+    num_clients: 8
+    seed: 0
+fl:
+  execution: grpc
+  strategy: {name: fedavg}
+  rounds: 160
+  local_steps: 250
+eval:
+  benchmark:
+    name: libero
+    suites: [libero_spatial, libero_object, libero_goal, libero_10]
+  n_episodes_per_task: 10
+  every_n_rounds: 20
+  replan_steps: 10

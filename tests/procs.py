@@ -1,0 +1,100 @@
+"""Start real dvla-server / dvla-client processes on loopback for tests.
+
+Every process gets BLAS threads pinned to 1, writes its log to a file, and is found
+through its ready file (port 0, read back), never by a guessed port or a sleep.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dvla.common.readyfile import wait_ready_file
+
+BIN = Path(sys.executable).parent
+
+
+def child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
+               HF_HUB_OFFLINE="1", TOKENIZERS_PARALLELISM="false", PYTHONUNBUFFERED="1")
+    return env
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen[bytes]
+    log: Path
+    ready: dict[str, Any] = field(default_factory=dict)
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def wait(self, timeout: float) -> int:
+        return self.popen.wait(timeout=timeout)
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        if self.alive():
+            self.popen.send_signal(sig)
+            self.popen.wait(timeout=30)
+
+    def tail(self, n: int = 40) -> str:
+        try:
+            lines = self.log.read_text(errors="replace").splitlines()
+        except OSError:
+            return "(no log)"
+        return f"--- {self.name} (rc={self.popen.poll()}) ---\n" + "\n".join(lines[-n:])
+
+
+def _spawn(name: str, argv: list[str], log: Path) -> subprocess.Popen[bytes]:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    f = open(log, "ab")  # noqa: SIM115 (the child owns it)
+    return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=child_env(),
+                            stdin=subprocess.DEVNULL)
+
+
+def start_server(config: Path, state_dir: Path, work: Path, name: str = "server",
+                 timeout_s: float = 60, listen: str = "127.0.0.1:0") -> Proc:
+    ready = work / f"{name}.ready.json"
+    ready.unlink(missing_ok=True)
+    exe = shutil.which("dvla-server", path=str(BIN)) or "dvla-server"
+    p = _spawn(name, [exe, "--config", str(config), "--listen", listen,
+                      "--metrics-listen", "127.0.0.1:0", "--state-dir", str(state_dir),
+                      "--ready-file", str(ready)], work / f"{name}.log")
+    proc = Proc(name, p, work / f"{name}.log")
+    proc.ready = wait_ready_file(ready, timeout_s, alive=proc.alive)
+    return proc
+
+
+def start_client(server: str, site_id: str, state_dir: Path, work: Path,
+                 extra: list[str] | None = None, timeout_s: float = 120) -> Proc:
+    ready = work / f"{site_id}.ready.json"
+    ready.unlink(missing_ok=True)
+    exe = shutil.which("dvla-client", path=str(BIN)) or "dvla-client"
+    argv = [exe, "--server", server, "--site-id", site_id, "--state-dir", str(state_dir),
+            "--ready-file", str(ready), "--retry-budget-s", "120", *(extra or [])]
+    p = _spawn(site_id, argv, work / f"{site_id}.log")
+    proc = Proc(site_id, p, work / f"{site_id}.log")
+    proc.ready = wait_ready_file(ready, timeout_s, alive=proc.alive)
+    return proc
+
+
+def scrape(address: str) -> dict[str, float]:
+    """Prometheus text from a daemon, as {'name{labels}': value}."""
+    import urllib.request
+
+    with urllib.request.urlopen(f"http://{address}/metrics", timeout=10) as r:
+        text = r.read().decode()
+    out = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            key, _, value = line.rpartition(" ")
+            out[key] = float(value)
+    return out
