@@ -1,0 +1,131 @@
+"""decent-vla: run, plan and report experiments; build offline assets.
+
+    decent-vla run EXPERIMENT.yaml [--out runs/NAME] [--resume] [--dry-run]
+    decent-vla demo                 a real federation on loopback (tiny SmolVLA)
+    decent-vla payload EXPERIMENT.yaml
+    decent-vla report RUN [RUN ...] [--out DIR]
+    decent-vla make-dataset OUT     a synthetic LIBERO-like LeRobotDataset
+    decent-vla make-tiny POLICY OUT --dataset DIR   a tiny real lerobot policy
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+from dvla.common import __version__, exitcodes
+from dvla.common.config import ConfigError, load_config
+from dvla.common.logs import configure_logging
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEMO_CONFIG = REPO_ROOT / "configs" / "demo.yaml"
+DEMO_ASSETS = Path(".dvla") / "assets"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="decent-vla", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"decent-vla {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    r = sub.add_parser("run", help="run an experiment: server + sites on this machine")
+    r.add_argument("config", help="experiment YAML file")
+    r.add_argument("--out", help="run directory (default runs/NAME)")
+    r.add_argument("--resume", action="store_true", help="carry on an interrupted run")
+    r.add_argument("--dry-run", action="store_true", help="print the plan and stop")
+    r.add_argument("--listen", default="127.0.0.1:0",
+                   help="server address (execution grpc: where remote sites connect)")
+    d = sub.add_parser("demo", help="build tiny offline assets and run configs/demo.yaml")
+    d.add_argument("--out", default="runs/demo", help="run directory (replaced)")
+    pl = sub.add_parser("payload", help="parameters and bytes per round, full-size model")
+    pl.add_argument("config", help="experiment YAML file")
+    rp = sub.add_parser("report", help="tables and plots of one or more runs")
+    rp.add_argument("runs", nargs="+", help="run directories")
+    rp.add_argument("--out", help="where to write the report (default RUN/report)")
+    md = sub.add_parser("make-dataset", help="write a synthetic LIBERO-like LeRobotDataset")
+    md.add_argument("out", help="output directory (must not exist)")
+    md.add_argument("--tasks", type=int, default=4)
+    md.add_argument("--episodes-per-task", type=int, default=3)
+    md.add_argument("--frames", type=int, default=20, help="frames per episode")
+    md.add_argument("--image-size", type=int, default=64)
+    md.add_argument("--seed", type=int, default=0)
+    mt = sub.add_parser("make-tiny", help="build a tiny real lerobot policy, offline")
+    mt.add_argument("policy", choices=["smolvla", "pi05", "groot"])
+    mt.add_argument("out", help="output pretrained directory")
+    mt.add_argument("--dataset", required=True, help="dataset whose features/stats to use")
+    return p
+
+
+def ensure_demo_assets(root: Path = DEMO_ASSETS) -> None:
+    from dvla.client.dataset import make_synthetic_libero
+    from dvla.client.tiny import build_tiny_policy
+
+    data = root / "libero-synth"
+    if not (data / "meta" / "info.json").exists():
+        shutil.rmtree(data, ignore_errors=True)
+        print(f"building the synthetic LIBERO-like dataset in {data} ...", flush=True)
+        make_synthetic_libero(data, num_tasks=4, episodes_per_task=4, frames_per_episode=24)
+    policy = root / "tiny-smolvla"
+    if not (policy / "config.json").exists():
+        shutil.rmtree(policy, ignore_errors=True)
+        print(f"building a tiny SmolVLA in {policy} ...", flush=True)
+        build_tiny_policy("smolvla", policy, data)
+
+
+def _demo(out: str) -> int:
+    from dvla.client.experiment.launcher import run_command
+
+    ensure_demo_assets()
+    shutil.rmtree(out, ignore_errors=True)
+    return run_command(str(DEMO_CONFIG), out, False, False, "127.0.0.1:0")
+
+
+def _payload(config: str) -> int:
+    from dvla.client.payload import format_payload, payload_report
+
+    print(format_payload(payload_report(load_config(config))))
+    return exitcodes.OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_logging("warning")
+    try:
+        if args.command == "run":
+            from dvla.client.experiment.launcher import run_command
+
+            return run_command(args.config, args.out, args.resume, args.dry_run, args.listen)
+        if args.command == "demo":
+            return _demo(args.out)
+        if args.command == "payload":
+            return _payload(args.config)
+        if args.command == "report":
+            from dvla.client.experiment.report import report_command
+
+            return report_command(args.runs, args.out)
+        if args.command == "make-dataset":
+            from dvla.client.dataset import make_synthetic_libero
+
+            path = make_synthetic_libero(Path(args.out), num_tasks=args.tasks,
+                                         episodes_per_task=args.episodes_per_task,
+                                         frames_per_episode=args.frames,
+                                         image_size=args.image_size, seed=args.seed)
+            print(path)
+            return exitcodes.OK
+        if args.command == "make-tiny":
+            from dvla.client.tiny import build_tiny_policy
+
+            print(build_tiny_policy(args.policy, Path(args.out), Path(args.dataset)))
+            return exitcodes.OK
+    except ConfigError as err:
+        print(f"decent-vla {args.command}: {err}", file=sys.stderr)
+        return exitcodes.USAGE
+    except (ValueError, FileExistsError, FileNotFoundError) as err:
+        print(f"decent-vla {args.command}: {err}", file=sys.stderr)
+        return exitcodes.USAGE
+    return exitcodes.USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,97 @@
+"""The plan of an experiment: its partition and its payload, before anything runs."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from dvla.common.config import ExperimentConfig, LerobotBackendConfig, NumpyBackendConfig
+from dvla.common.partition import PartitionManifest, partition, site_id
+
+
+@dataclass
+class Plan:
+    exp: ExperimentConfig
+    partition: PartitionManifest | None  # None for the numpy backend (no dataset)
+    scope_params: int
+    personal_params: int
+    payload_bytes: int  # bf16 bytes per direction per site per round
+    payload_note: str = ""
+
+    @property
+    def site_ids(self) -> list[str]:
+        return [site_id(k) for k in range(self.exp.num_clients)]
+
+    @property
+    def total_bytes(self) -> int:
+        """Both directions, every site, every round (before compression)."""
+        return 2 * self.payload_bytes * self.exp.num_clients * self.exp.fl.rounds
+
+
+def make_partition(exp: ExperimentConfig) -> PartitionManifest | None:
+    if exp.data.repo_id is None:
+        return None
+    from dvla.client.dataset import episode_table
+
+    tasks, episodes = episode_table(exp.data.repo_id, exp.data.root)
+    return partition(episodes, len(tasks), exp.data.partitioning, task_names=tasks)
+
+
+def payload(exp: ExperimentConfig) -> tuple[int, int, int, str]:
+    """(scope params, personal params, bf16 bytes per direction, note)."""
+    if isinstance(exp.backend, NumpyBackendConfig):
+        import math
+
+        n = sum(math.prod(s) for s in exp.backend.shapes)
+        return n, 0, 2 * n, ""
+    assert isinstance(exp.backend, LerobotBackendConfig)
+    from dvla.client.payload import payload_report
+
+    rep: dict[str, Any] = payload_report(exp)
+    return (int(rep["scope_params"]), int(rep["personal_params"]),
+            int(rep["bytes_per_direction"]), str(rep.get("note", "")))
+
+
+def make_plan(exp: ExperimentConfig, partition_manifest: PartitionManifest | None = None
+              ) -> Plan:
+    part = partition_manifest if partition_manifest is not None else make_partition(exp)
+    scope, personal, nbytes, note = payload(exp)
+    return Plan(exp, part, scope, personal, nbytes, note)
+
+
+def human_bytes(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB"):
+        if abs(n) < 1000 or unit == "TB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.2f} {unit}"
+        n /= 1000
+    return f"{n:.2f} TB"
+
+
+def format_plan(plan: Plan) -> str:
+    exp = plan.exp
+    b = exp.backend
+    policy = f"{b.name}/{b.policy} ({b.pretrained}, scope {b.scope})" \
+        if isinstance(b, LerobotBackendConfig) else "numpy test backend"
+    lines = [
+        f"experiment   {exp.name}  (config sha256 {exp.config_hash()[:16]})",
+        f"policy       {policy}",
+        f"execution    {exp.fl.execution}: {exp.num_clients} site(s), {exp.fl.rounds} rounds "
+        f"x {exp.fl.local_steps} local steps, strategy {exp.fl.strategy.name}",
+        f"scope        {plan.scope_params:,} parameters federated, "
+        f"{plan.personal_params:,} personal",
+        f"payload      {human_bytes(plan.payload_bytes)} bf16 per direction per site per round",
+        f"total        {human_bytes(plan.total_bytes)} over the run (both directions, "
+        "before compression)",
+    ]
+    if plan.payload_note:
+        lines.append(f"note         {plan.payload_note}")
+    if plan.partition is not None:
+        p = plan.partition
+        lines.append(f"partition    {exp.data.partitioning.scheme}, seed "
+                     f"{exp.data.partitioning.seed}, sha256 {p.sha256[:16]}")
+        lines.append(f"  {'site':<10} {'tasks':<24} {'episodes':>8} {'val':>5} {'frames':>9}")
+        for c in p.clients:
+            tasks = ",".join(map(str, c.tasks))
+            lines.append(f"  {c.site_id:<10} {tasks[:24]:<24} {c.num_episodes:>8} "
+                         f"{len(c.val_episodes):>5} {c.num_frames:>9}")
+    return "\n".join(lines)
