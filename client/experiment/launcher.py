@@ -220,7 +220,7 @@ def run_experiment(config_path: Path, out: Path | None, resume: bool, dry_run: b
     exp = load_config(config_path)
     out = out or Path("runs") / exp.name
     if dry_run:
-        print(format_plan(make_plan(exp)))
+        print(format_plan(make_plan(exp, dataset_optional=True)))
         return exitcodes.OK
     prepare_run_dir(exp, config_path, out, resume)
     part = _load_or_make_partition(exp, out)

@@ -52,11 +52,21 @@ def payload(exp: ExperimentConfig) -> tuple[int, int, int, str]:
             int(rep["bytes_per_direction"]), str(rep.get("note", "")))
 
 
-def make_plan(exp: ExperimentConfig, partition_manifest: PartitionManifest | None = None
-              ) -> Plan:
-    part = partition_manifest if partition_manifest is not None else make_partition(exp)
-    scope, personal, nbytes, note = payload(exp)
-    return Plan(exp, part, scope, personal, nbytes, note)
+def make_plan(exp: ExperimentConfig, partition_manifest: PartitionManifest | None = None,
+              *, dataset_optional: bool = False) -> Plan:
+    """The plan; with dataset_optional, a dataset that cannot be read (offline, not yet
+    downloaded) leaves the partition out instead of failing (for --dry-run)."""
+    note = ""
+    part = partition_manifest
+    if part is None:
+        try:
+            part = make_partition(exp)
+        except Exception as err:  # lerobot raises several kinds for an unreachable dataset
+            if not dataset_optional:
+                raise
+            note = f"partition not shown: dataset {exp.data.repo_id} unreadable here ({err})"
+    scope, personal, nbytes, pnote = payload(exp)
+    return Plan(exp, part, scope, personal, nbytes, "; ".join(x for x in (pnote, note) if x))
 
 
 def human_bytes(n: float) -> str:
