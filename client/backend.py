@@ -53,7 +53,10 @@ class PolicyBackend(Protocol):
         ...
 
     def set_scope(self, values: dict[str, np.ndarray]) -> None:
-        """Load the global scope received from the server (float32 arrays)."""
+        """Load the global scope received from the server (float32 arrays).
+
+        The arrays are views of a buffer the daemon reuses next round: copy what you keep.
+        """
         ...
 
     def train(self, plan: TrainPlan) -> TrainResult:

@@ -16,6 +16,7 @@ from prometheus_client import CollectorRegistry, start_http_server, write_to_tex
 from dvla.common import __version__, exitcodes
 from dvla.common.config import ConfigError, ExperimentConfig, parse_config
 from dvla.common.logs import configure_logging
+from dvla.common.memory import tune_malloc
 from dvla.common.readyfile import parse_hostport, write_ready_file
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS
 from dvla.v1 import federation_pb2 as pb
@@ -128,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     configure_logging(args.log_level)
+    tune_malloc()
     try:
         return run(args)
     except ConfigError as err:

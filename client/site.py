@@ -72,6 +72,13 @@ class SiteDaemon:
         self.initial = flatten_f32(self.manifest, backend.get_scope())
         self.initial_sha256 = _sha(self.initial)
         self.session: Session | None = None
+        # Model-sized buffers reused every round: allocating (and page-faulting) several
+        # copies of the scope per round costs more than the transfer on some machines.
+        self._down_buf: bytearray | None = None
+        self._glob = np.empty(self.manifest.numel, dtype=np.float32)
+        self._delta = np.empty(self.manifest.numel, dtype=np.float32)
+        self._dbits = np.empty(self.manifest.numel, dtype=np.uint16)
+        self._spool_writer: threading.Thread | None = None
         self.last_round = self._load_progress()
         self._stop = threading.Event()
 
@@ -195,19 +202,23 @@ class SiteDaemon:
                 log.info("round.moved", error=str(err))
                 return
         self._upload_delta(spooled, plan.upload_committed_chunks)
+        if self._spool_writer is not None:
+            self._spool_writer.join()  # the next round reuses the buffer it writes from
+            self._spool_writer = None
         self.last_round = plan.round
         self._save_progress()
         self.metrics.rounds_completed.inc()
 
     def _train(self, plan: pb.RoundPlan) -> SpooledDelta:
-        dl = GlobalDownload(plan.round, plan.global_sha256)
+        dl = GlobalDownload(plan.round, plan.global_sha256, self._down_buf)
         t0 = time.perf_counter()
         bits = self._call("download", lambda: dl.run(self.stub, self.site_id, self.token),
                           aborted_moves=True)
         self._count("down", dl.stats)
         log.info("download.done", wire_bytes=dl.stats.wire_bytes,
                  seconds=round(time.perf_counter() - t0, 3))
-        glob = bf16_bits_to_f32(bits)
+        self._down_buf = dl.buf
+        glob = bf16_bits_to_f32(bits, out=self._glob)
         self.backend.set_scope(unflatten(self.manifest, glob))
         hb = threading.Thread(target=self._heartbeats, args=(plan.round,), daemon=True)
         stop_hb = threading.Event()
@@ -220,8 +231,8 @@ class SiteDaemon:
         finally:
             stop_hb.set()
         train_s = time.perf_counter() - t1
-        delta = flatten_f32(self.manifest, result.delta)
-        dbits = f32_to_bf16_bits(delta)
+        delta = flatten_f32(self.manifest, result.delta, out=self._delta)
+        dbits = f32_to_bf16_bits(delta, out=self._dbits)
         metrics = {k: float(v) for k, v in result.metrics.items()}
         self.metrics.train_seconds.set(train_s)
         if "train_loss" in metrics:
@@ -231,9 +242,15 @@ class SiteDaemon:
         self.backend.save_personal(self.state_dir / "personal")
         log.info("train.done", steps=plan.local_steps, seconds=round(train_s, 3),
                  **{k: round(v, 6) for k, v in metrics.items()})
-        return self.spool.put(plan.round, dbits, global_sha256=plan.global_sha256.hex(),
-                              sha256=_sha(dbits), num_samples=result.num_samples,
-                              num_episodes=result.num_episodes, metrics=metrics)
+        info = dict(global_sha256=plan.global_sha256.hex(), sha256=_sha(dbits),
+                    num_samples=result.num_samples, num_episodes=result.num_episodes,
+                    metrics=metrics)
+        # The spool (for resuming after a restart) is written while the upload runs.
+        writer = threading.Thread(target=self.spool.put, args=(plan.round, dbits),
+                                  kwargs=info, name="dvla-spool", daemon=True)
+        writer.start()
+        self._spool_writer = writer
+        return SpooledDelta(round=plan.round, path=Path(), in_memory=dbits, **info)
 
     def _heartbeats(self, round: int) -> None:
         interval = max(0.5, self.session.heartbeat_s if self.session else 10.0)
@@ -258,10 +275,14 @@ class SiteDaemon:
             if tries["n"]:  # a retry: ask the server where this upload stands
                 w = self.stub.WaitRound(pb.WaitRoundRequest(
                     site_id=self.site_id, session_token=self.token,
-                    after_round=sp.round - 1, max_wait_s=0.0), timeout=30)
-                if w.action != pb.ROUND_ACTION_TRAIN or w.plan.round != sp.round:
-                    return None  # committed meanwhile, or the round went on without us
-                seq = w.plan.upload_committed_chunks
+                    after_round=sp.round - 1, max_wait_s=10.0), timeout=30)
+                if w.action == pb.ROUND_ACTION_DONE or (
+                        w.action == pb.ROUND_ACTION_TRAIN and w.plan.round != sp.round):
+                    return None  # the round went on without us
+                # TRAIN: resume where the server stands. WAIT: the round is not (re)opened
+                # yet, or our upload is already in; sending from 0 gets a clear answer.
+                seq = w.plan.upload_committed_chunks if w.action == pb.ROUND_ACTION_TRAIN \
+                    else 0
             tries["n"] += 1
             resp = upload(self.stub, site_id=self.site_id, token=self.token, round=sp.round,
                           kind="delta", raw=raw, sha256=bytes.fromhex(sp.sha256), fmt=fmt,

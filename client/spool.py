@@ -26,7 +26,12 @@ class SpooledDelta:
     metrics: dict[str, float]
     path: Path
 
+    # The bits when they are still in memory (just trained); else read from the file.
+    in_memory: np.ndarray | None = None
+
     def bits(self) -> np.ndarray:
+        if self.in_memory is not None:
+            return self.in_memory
         return np.fromfile(self.path, dtype=np.uint16)
 
 
@@ -43,7 +48,7 @@ class Spool:
     def put(self, round: int, bits: np.ndarray, *, global_sha256: str, sha256: str,
             num_samples: int, num_episodes: int, metrics: dict[str, float]) -> SpooledDelta:
         data, meta = self._paths(round)
-        write_bytes_atomic(data, bits.tobytes())
+        write_bytes_atomic(data, memoryview(np.ascontiguousarray(bits)).cast("B"))
         info: dict[str, Any] = {"round": round, "global_sha256": global_sha256,
                                 "sha256": sha256, "num_samples": num_samples,
                                 "num_episodes": num_episodes, "metrics": metrics}

@@ -35,9 +35,11 @@ class TransferError(RuntimeError):
 class GlobalDownload:
     """The global scope of one round, received chunk by chunk; resumable within a process."""
 
-    def __init__(self, round: int, expected_sha256: bytes) -> None:
+    def __init__(self, round: int, expected_sha256: bytes,
+                 buffer: bytearray | None = None) -> None:
         self.round = round
         self.expected = expected_sha256
+        self._reuse = buffer  # a buffer from an earlier round, reused when the size fits
         self.buf: bytearray | None = None
         self.verifier: StreamVerifier | None = None
         self.stats = TransferStats()
@@ -56,7 +58,7 @@ class GlobalDownload:
                 assert self.verifier is not None and self.buf is not None
                 c = msg.chunk
                 raw = self.verifier.accept(c.seq, c.raw_offset_bytes, c.raw_length_bytes,
-                                           c.frame, c.raw_crc32)
+                                           c.frame, c.raw_xxh3_64)
                 self.buf[c.raw_offset_bytes:c.raw_offset_bytes + len(raw)] = raw
                 self.stats.raw_bytes += len(raw)
                 self.stats.wire_bytes += len(c.frame)
@@ -74,7 +76,8 @@ class GlobalDownload:
         if self.expected and h.sha256 != self.expected:
             raise TransferError("the broadcast digest differs from the round plan's")
         if self.verifier is None:
-            self.buf = bytearray(fmt.total_raw_bytes)
+            fits = self._reuse is not None and len(self._reuse) == fmt.total_raw_bytes
+            self.buf = self._reuse if fits else bytearray(fmt.total_raw_bytes)
             self.verifier = StreamVerifier(fmt, 0, hashlib.sha256())
         elif fmt != self.verifier.fmt:
             raise TransferError("the broadcast changed format between resumed streams")
@@ -97,7 +100,7 @@ def upload(stub: pb_grpc.FederationStub, *, site_id: str, token: str, round: int
         for ch in enc.encode_buffer(raw, start_seq, threads=ENCODE_THREADS):
             yield pb.UploadRequest(chunk=pb.Chunk(
                 seq=ch.seq, raw_offset_bytes=ch.raw_offset, raw_length_bytes=ch.raw_length,
-                frame=ch.frame, raw_crc32=ch.raw_crc32))
+                frame=ch.frame, raw_xxh3_64=ch.raw_xxh3_64))
             stats.raw_bytes += ch.raw_length
             stats.wire_bytes += len(ch.frame)
         yield pb.UploadRequest(trailer=pb.StreamTrailer(

@@ -2,7 +2,7 @@
 
 A stream is split into chunks of ``chunk_size`` raw bytes (the last may be shorter). Each
 chunk is sent as its own frame, so a receiver validates and commits it on its own: sequence
-number, raw offset and length, CRC32 of the raw bytes, and a zstd frame whose declared
+number, raw offset and length, XXH3-64 checksum of the raw bytes, and a zstd frame whose declared
 content size must equal the raw length (a frame that decompresses past it, a "zstd bomb",
 is refused before any memory is allocated for it). The stream ends with the SHA-256 of the
 whole. Nothing here knows about gRPC or protobuf.
@@ -11,7 +11,7 @@ whole. Nothing here knows about gRPC or protobuf.
 from __future__ import annotations
 
 import hashlib
-import zlib
+import xxhash
 from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -69,17 +69,29 @@ class EncodedChunk:
     raw_offset: int
     raw_length: int
     frame: bytes
-    raw_crc32: int
+    raw_xxh3_64: int
 
 
 def _shuffle(raw: memoryview, itemsize: int) -> bytes:
-    a = np.frombuffer(raw, dtype=np.uint8)
-    return a.reshape(-1, itemsize).T.tobytes()
+    """Byte planes: all first bytes, then all second bytes, ... (slice copies are ~8x
+    faster than a transposed tobytes)."""
+    if not len(raw):
+        return b""
+    a = np.frombuffer(raw, dtype=np.uint8).reshape(-1, itemsize)
+    out = np.empty((itemsize, a.shape[0]), dtype=np.uint8)
+    for i in range(itemsize):
+        out[i] = a[:, i]
+    return out.data.cast("B")  # type: ignore[return-value]
 
 
 def _unshuffle(data: bytes, itemsize: int) -> bytes:
-    a = np.frombuffer(data, dtype=np.uint8)
-    return a.reshape(itemsize, -1).T.tobytes()
+    if not len(data):
+        return b""
+    planes = np.frombuffer(data, dtype=np.uint8).reshape(itemsize, -1)
+    out = np.empty((planes.shape[1], itemsize), dtype=np.uint8)
+    for i in range(itemsize):
+        out[:, i] = planes[i]
+    return out.data.cast("B")  # type: ignore[return-value]
 
 
 class ChunkEncoder:
@@ -93,7 +105,7 @@ class ChunkEncoder:
         off, length = self.fmt.chunk_span(seq)
         if len(raw) != length:
             raise ValueError(f"chunk {seq} holds {len(raw)} bytes, expected {length}")
-        crc = zlib.crc32(raw)
+        checksum = xxhash.xxh3_64_intdigest(raw)
         comp = self.fmt.compression
         if comp == "none":
             frame = bytes(raw)
@@ -101,7 +113,7 @@ class ChunkEncoder:
             data = _shuffle(raw, self.fmt.itemsize) if comp == "zstd_byte_shuffle" else raw
             frame = zstandard.ZstdCompressor(level=self.level, write_content_size=True
                                              ).compress(data)
-        return EncodedChunk(seq, off, length, frame, crc)
+        return EncodedChunk(seq, off, length, frame, checksum)
 
     def encode_buffer(self, buf: memoryview, start_seq: int = 0,
                       threads: int = 1) -> Iterator[EncodedChunk]:
@@ -147,7 +159,7 @@ def ordered_map[T](fn: Callable[[int], T], items: range, threads: int) -> Iterat
 
 
 def decode_chunk(fmt: StreamFormat, expected_seq: int, seq: int, raw_offset: int,
-                 raw_length: int, frame: bytes, raw_crc32: int) -> bytes:
+                 raw_length: int, frame: bytes, raw_xxh3_64: int) -> bytes:
     """Validate one received chunk against the stream format and return its raw bytes."""
     if seq != expected_seq:
         kind = "duplicate" if seq < expected_seq else "gap"
@@ -186,8 +198,8 @@ def decode_chunk(fmt: StreamFormat, expected_seq: int, seq: int, raw_offset: int
     if len(raw) != length:
         raise StreamError("decompressed_size", f"chunk {seq}: {len(raw)} raw bytes, "
                           f"expected {length}")
-    if zlib.crc32(raw) != raw_crc32:
-        raise StreamError("bad_checksum", f"chunk {seq}: CRC32 mismatch "
+    if xxhash.xxh3_64_intdigest(raw) != raw_xxh3_64:
+        raise StreamError("bad_checksum", f"chunk {seq}: checksum (XXH3-64) mismatch "
                           f"(the bytes were corrupted in transit)")
     return raw
 
@@ -202,17 +214,17 @@ class StreamVerifier:
         self.hasher = hasher if hasher is not None else hashlib.sha256()
 
     def accept(self, seq: int, raw_offset: int, raw_length: int, frame: bytes,
-               raw_crc32: int) -> bytes:
+               raw_xxh3_64: int) -> bytes:
         """Validate and commit the next chunk; return its raw bytes."""
-        raw = self.check(seq, raw_offset, raw_length, frame, raw_crc32)
+        raw = self.check(seq, raw_offset, raw_length, frame, raw_xxh3_64)
         self.commit(raw)
         return raw
 
     def check(self, seq: int, raw_offset: int, raw_length: int, frame: bytes,
-              raw_crc32: int) -> bytes:
+              raw_xxh3_64: int) -> bytes:
         """Validate the next chunk without committing it (the verifier does not move)."""
         return decode_chunk(self.fmt, self.next_seq, seq, raw_offset, raw_length, frame,
-                            raw_crc32)
+                            raw_xxh3_64)
 
     def commit(self, raw: bytes) -> None:
         self.hasher.update(raw)

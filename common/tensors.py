@@ -90,33 +90,69 @@ class Manifest:
 
 
 # ------------------------------------------------------------------------- bf16 in numpy
-def f32_to_bf16_bits(x: np.ndarray) -> np.ndarray:
-    """Round float32 to bfloat16 (nearest even) and return the uint16 bit patterns."""
-    u = np.ascontiguousarray(x, dtype=np.float32).view(np.uint32)
-    rounding = ((u >> 16) & 1) + np.uint32(0x7FFF)
-    out = ((u + rounding) >> 16).astype(np.uint16)
-    nan = np.isnan(x)
-    if nan.any():
-        out[nan] = 0x7FC0
+_BLOCK = 1 << 22  # elements per block of the casts: bounded temporaries, reused pages
+
+
+def _bf16_block(u: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
+    r = tmp[:u.size]
+    np.right_shift(u, 16, out=r)
+    r &= 1
+    r += 0x7FFF
+    r += u
+    r >>= 16
+    out[...] = r
+    # Rounding can carry a NaN's low mantissa bits into an Inf pattern; NaN, Inf and
+    # overflow all land on an all-ones exponent, so only those few need a second look.
+    if int(np.max(out & 0x7FFF, initial=0)) >= 0x7F80:
+        idx = np.flatnonzero((out & 0x7F80) == 0x7F80)
+        src = u[idx]
+        isnan = (src & 0x7FFFFFFF) > 0x7F800000
+        out[idx[isnan]] = ((src[isnan] >> 16) | 0x0040).astype(np.uint16)
+
+
+def f32_to_bf16_bits(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Round float32 to bfloat16 (nearest even) and return the uint16 bit patterns.
+
+    Works block by block (into ``out`` when given, for a buffer reused every round).
+    """
+    u = np.ascontiguousarray(x, dtype=np.float32).reshape(-1).view(np.uint32)
+    if out is None:
+        out = np.empty(u.size, dtype=np.uint16)
+    flat_out = out.reshape(-1)
+    tmp = np.empty(min(_BLOCK, u.size), dtype=np.uint32)
+    for a in range(0, u.size, _BLOCK):
+        _bf16_block(u[a:a + _BLOCK], flat_out[a:a + _BLOCK], tmp)
+    return out.reshape(np.shape(x))
+
+
+def bf16_bits_to_f32(b: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    b = np.asarray(b, dtype=np.uint16)
+    if out is None:
+        out = np.empty(b.shape, dtype=np.float32)
+    o = out.reshape(-1).view(np.uint32)
+    flat = b.reshape(-1)
+    for a in range(0, flat.size, _BLOCK):
+        blk = o[a:a + _BLOCK]
+        blk[...] = flat[a:a + _BLOCK]
+        blk <<= 16
     return out
-
-
-def bf16_bits_to_f32(b: np.ndarray) -> np.ndarray:
-    return (np.asarray(b, dtype=np.uint16).astype(np.uint32) << 16).view(np.float32)
 
 
 def bf16_has_nonfinite(b: np.ndarray) -> bool:
     """True where any bfloat16 pattern is NaN or +-Inf (exponent bits all ones)."""
-    return bool(np.any((np.asarray(b, dtype=np.uint16) & 0x7F80) == 0x7F80))
+    b = np.asarray(b, dtype=np.uint16)
+    return b.size > 0 and int(np.max(b & 0x7FFF)) >= 0x7F80
 
 
 def f32_has_nonfinite(x: np.ndarray) -> bool:
-    return not bool(np.isfinite(x).all())
+    x = np.asarray(x, dtype=np.float32)
+    return x.size > 0 and int(np.max(x.view(np.uint32) & 0x7FFFFFFF)) >= 0x7F800000
 
 
-def flatten_f32(manifest: Manifest, arrays: dict[str, np.ndarray]) -> np.ndarray:
+def flatten_f32(manifest: Manifest, arrays: dict[str, np.ndarray],
+                out: np.ndarray | None = None) -> np.ndarray:
     """Concatenate ``arrays`` as float32 in manifest order (checks names and shapes)."""
-    flat = np.empty(manifest.numel, dtype=np.float32)
+    flat = np.empty(manifest.numel, dtype=np.float32) if out is None else out
     for spec, start, stop in manifest.offsets():
         if spec.name not in arrays:
             raise KeyError(f"tensor {spec.name!r} of the manifest is missing")

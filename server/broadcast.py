@@ -26,17 +26,17 @@ class BroadcastImage:
     fmt: StreamFormat
     sha256: bytes
     wire_bytes: int
-    # (file offset, frame length, raw crc32) per chunk
+    # (file offset, frame length, raw xxh3-64) per chunk
     index: list[tuple[int, int, int]] = field(default_factory=list)
 
     def chunks(self, start_seq: int = 0) -> Iterator[EncodedChunk]:
         with open(self.path, "rb") as f:
             for seq in range(start_seq, len(self.index)):
-                off, length, crc = self.index[seq]
+                off, length, checksum = self.index[seq]
                 f.seek(off)
                 frame = f.read(length)
                 raw_off, raw_len = self.fmt.chunk_span(seq)
-                yield EncodedChunk(seq, raw_off, raw_len, frame, crc)
+                yield EncodedChunk(seq, raw_off, raw_len, frame, checksum)
 
 
 def build_broadcast(master: np.ndarray, round: int, directory: Path, *, chunk_size: int,
@@ -63,7 +63,7 @@ def build_broadcast(master: np.ndarray, round: int, directory: Path, *, chunk_si
         for r, ch in ordered_map(one, range(fmt.num_chunks), threads):
             sha.update(r)  # the digest is of the raw stream, in order
             f.write(ch.frame)
-            image.index.append((pos, len(ch.frame), ch.raw_crc32))
+            image.index.append((pos, len(ch.frame), ch.raw_xxh3_64))
             pos += len(ch.frame)
         f.flush()
         os.fsync(f.fileno())

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import shutil
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import structlog
 
 from dvla.server.aggregate import SpooledUpdate, aggregate
+from dvla.server.broadcast import BroadcastImage
 from dvla.server.checkpoint import Checkpoint, CheckpointError
 from dvla.server.federation import Federation, OpenRound
 
@@ -46,6 +48,9 @@ def _wait_until(fed: Federation, ready, timeout_s: float | None = None) -> bool:
 class Coordinator:
     def __init__(self, fed: Federation) -> None:
         self.fed = fed
+        # The next round's broadcast, encoded (CPU) while the checkpoint is written (I/O).
+        self._prebuilt: tuple[int, Future[BroadcastImage]] | None = None
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="dvla-broadcast")
 
     def run(self) -> Outcome:
         fed = self.fed
@@ -70,12 +75,19 @@ class Coordinator:
         carried = fed.carried_uploads(number)
         if not _wait_until(fed, lambda: carried or self._quorum_live()):
             return False
-        broadcast = fed.make_broadcast(number)
+        t_bc = time.perf_counter()
+        if self._prebuilt is not None and self._prebuilt[0] == number:
+            broadcast = self._prebuilt[1].result()
+        else:
+            broadcast = fed.make_broadcast(number)
+        self._prebuilt = None
+        broadcast_s = time.perf_counter() - t_bc
         with fed.cond:
             now = fed.clock()
             selected = fed.select_sites(number, fed.sites.live(now), set(carried))
             r = OpenRound(number, selected, now, now + fed.exp.fl.round_timeout_s, broadcast,
-                          uploads={k: v for k, v in carried.items() if k in selected})
+                          uploads={k: v for k, v in carried.items() if k in selected},
+                          broadcast_s=broadcast_s)
             fed.round = r
             fed.metrics.round.set(number)
             fed.cond.notify_all()
@@ -129,10 +141,20 @@ class Coordinator:
             "bytes_up_raw": sum(u.raw_bytes for u in updates),
             "bytes_up_wire": sum(u.wire_bytes for u in updates),
             "bytes_down_raw": r.down_raw, "bytes_down_wire": r.down_wire,
-            "aggregation_s": round(stats.seconds, 6), "num_samples": total,
+            "aggregation_s": round(stats.seconds, 6), "broadcast_s": round(r.broadcast_s, 6),
+            "num_samples": total,
             "sites": {u.site_id: dict(u.metrics, num_samples=u.num_samples) for u in updates},
         }
+        if r.number < fed.total_rounds:
+            t_bc = time.perf_counter()
+            fut = self._pool.submit(fed.make_broadcast, r.number + 1)
+            self._prebuilt = (r.number + 1, fut)
+            row["broadcast_s"] = round(r.broadcast_s, 6)
         self._checkpoint(row, t_open)
+        if self._prebuilt is not None:
+            self._prebuilt[1].result()  # the time the next round waits for it, if any
+            row_next = time.perf_counter() - t_bc
+            log.debug("broadcast.prebuilt", round=r.number + 1, seconds=round(row_next, 3))
         if train_loss is not None:
             fed.metrics.train_loss.set(train_loss)
         shutil.rmtree(fed.state_dir / "uploads" / f"round-{r.number:06d}", ignore_errors=True)

@@ -55,6 +55,7 @@ class OpenRound:
     closing: bool = False
     down_raw: int = 0  # broadcast bytes streamed to sites this round
     down_wire: int = 0
+    broadcast_s: float = 0.0  # time to encode the broadcast before the round opened
 
 
 @dataclass

@@ -17,6 +17,7 @@ from prometheus_client import CollectorRegistry, start_http_server, write_to_tex
 from dvla.common import __version__, exitcodes
 from dvla.common.config import ConfigError, ExperimentConfig, load_config
 from dvla.common.logs import configure_logging
+from dvla.common.memory import tune_malloc
 from dvla.common.readyfile import parse_hostport, write_ready_file
 from dvla.common.wire import SERVER_OPTIONS
 from dvla.server.checkpoint import CheckpointError
@@ -108,6 +109,7 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging(args.log_level)
+    tune_malloc()
     try:
         exp = load_config(args.config)
         return serve(exp, args)

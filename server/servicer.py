@@ -125,7 +125,7 @@ class FederationServicer(pb_grpc.FederationServicer):
         for ch in image.chunks(request.start_seq):
             yield pb.DownloadResponse(chunk=pb.Chunk(
                 seq=ch.seq, raw_offset_bytes=ch.raw_offset, raw_length_bytes=ch.raw_length,
-                frame=ch.frame, raw_crc32=ch.raw_crc32))
+                frame=ch.frame, raw_xxh3_64=ch.raw_xxh3_64))
             self.fed.count_download(image.round, ch.raw_length, len(ch.frame))
         yield pb.DownloadResponse(trailer=pb.StreamTrailer(
             num_chunks=image.fmt.num_chunks, total_raw_bytes=image.fmt.total_raw_bytes,
@@ -181,7 +181,7 @@ class FederationServicer(pb_grpc.FederationServicer):
                 if item == "chunk":
                     c = msg.chunk
                     sess.accept(c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame,
-                                c.raw_crc32)
+                                c.raw_xxh3_64)
                 elif item == "trailer":
                     t = msg.trailer
                     path = sess.finish(t.num_chunks, t.total_raw_bytes, t.sha256)

@@ -56,7 +56,7 @@ def check_upload_open(fed: Federation, site_id: str, round: int, kind: str,
     elif kind == "delta":
         r = fed.round
         if r is None or round > r.number:
-            raise FederationError("FAILED_PRECONDITION", "round_future",
+            raise FederationError("ABORTED", "round_future",
                                   f"round {round} is not open yet (open: "
                                   f"{r.number if r else 'none'})")
         if round < r.number or r.closing:

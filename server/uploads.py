@@ -1,6 +1,6 @@
 """Upload sessions: a site's stream of chunks, validated and spooled to disk.
 
-Each chunk is checked on its own (order, span, size, zstd bound, CRC32, and no NaN/Inf in
+Each chunk is checked on its own (order, span, size, zstd bound, XXH3-64, and no NaN/Inf in
 the values) and written at its raw offset in a ``.partial`` spool file. Only a stream whose
 trailer and SHA-256 match is renamed into place and recorded: a site that dies mid-upload
 never reaches the aggregation. A broken stream keeps its session, so the site resumes at
@@ -73,8 +73,8 @@ class UploadSession:
         return self.verifier.next_seq
 
     def accept(self, seq: int, raw_offset: int, raw_length: int, frame: bytes,
-               raw_crc32: int) -> None:
-        raw = self.verifier.check(seq, raw_offset, raw_length, frame, raw_crc32)
+               raw_xxh3_64: int) -> None:
+        raw = self.verifier.check(seq, raw_offset, raw_length, frame, raw_xxh3_64)
         values = np.frombuffer(raw, dtype=np.uint16 if self.wire_dtype == "bfloat16"
                                else np.float32)
         bad = (bf16_has_nonfinite(values) if self.wire_dtype == "bfloat16"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-import zlib
+import xxhash
 
 import numpy as np
 import pytest
@@ -19,7 +19,7 @@ def _roundtrip(data: bytes, fmt: StreamFormat) -> bytes:
     ver = StreamVerifier(fmt)
     out = bytearray(fmt.total_raw_bytes)
     for ch in enc.encode_buffer(memoryview(data), threads=2):
-        raw = ver.accept(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_crc32)
+        raw = ver.accept(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
         out[ch.raw_offset:ch.raw_offset + len(raw)] = raw
     ver.finish(fmt.num_chunks, fmt.total_raw_bytes, hashlib.sha256(data).digest())
     return bytes(out)
@@ -57,7 +57,7 @@ def _chunks(n: int = 10):  # type: ignore[no-untyped-def]
 def _feed(fmt, chunks):  # type: ignore[no-untyped-def]
     ver = StreamVerifier(fmt)
     for c in chunks:
-        ver.accept(c.seq, c.raw_offset, c.raw_length, c.frame, c.raw_crc32)
+        ver.accept(c.seq, c.raw_offset, c.raw_length, c.frame, c.raw_xxh3_64)
     return ver
 
 
@@ -88,12 +88,12 @@ def test_corrupt_frame_fails_checksum_or_frame() -> None:
     flipped = bytes([raw[0] ^ 1]) + raw[1:]
     frame = zstandard.ZstdCompressor(write_content_size=True).compress(flipped)
     ver = StreamVerifier(fmt)
-    with pytest.raises(StreamError, match="CRC32 mismatch") as e:
-        ver.accept(0, c.raw_offset, c.raw_length, frame, c.raw_crc32)
+    with pytest.raises(StreamError, match=r"checksum \(XXH3-64\) mismatch") as e:
+        ver.accept(0, c.raw_offset, c.raw_length, frame, c.raw_xxh3_64)
     assert e.value.reason == "bad_checksum"
     assert ver.next_seq == 0  # nothing committed: the site can resend chunk 0
     with pytest.raises(StreamError, match="not a zstd frame|corrupt"):
-        ver.accept(0, c.raw_offset, c.raw_length, b"\x00" * 64, c.raw_crc32)
+        ver.accept(0, c.raw_offset, c.raw_length, b"\x00" * 64, c.raw_xxh3_64)
 
 
 def test_zstd_bomb_is_refused_before_decompression() -> None:
@@ -101,11 +101,11 @@ def test_zstd_bomb_is_refused_before_decompression() -> None:
     bomb = zstandard.ZstdCompressor(write_content_size=True).compress(b"\0" * (64 << 20))
     assert len(bomb) < 1024 + 64 * 1024  # small on the wire
     with pytest.raises(StreamError, match="declares 67108864 bytes") as e:
-        StreamVerifier(fmt).accept(0, 0, 1024, bomb, zlib.crc32(b"\0" * 1024))
+        StreamVerifier(fmt).accept(0, 0, 1024, bomb, xxhash.xxh3_64_intdigest(b"\0" * 1024))
     assert e.value.reason == "decompressed_size"
     no_size = zstandard.ZstdCompressor(write_content_size=False).compress(b"\0" * 1024)
     with pytest.raises(StreamError, match="declares"):
-        StreamVerifier(fmt).accept(0, 0, 1024, no_size, zlib.crc32(b"\0" * 1024))
+        StreamVerifier(fmt).accept(0, 0, 1024, no_size, xxhash.xxh3_64_intdigest(b"\0" * 1024))
 
 
 def test_wrong_span_and_oversized_frame() -> None:
@@ -113,9 +113,9 @@ def test_wrong_span_and_oversized_frame() -> None:
     c = chunks[1]
     ver = StreamVerifier(fmt, start_seq=1)
     with pytest.raises(StreamError, match="claims offset"):
-        ver.accept(1, 0, c.raw_length, c.frame, c.raw_crc32)
+        ver.accept(1, 0, c.raw_length, c.frame, c.raw_xxh3_64)
     with pytest.raises(StreamError, match="frame is") as e:
-        ver.accept(1, c.raw_offset, c.raw_length, b"x" * (2 << 20), c.raw_crc32)
+        ver.accept(1, c.raw_offset, c.raw_length, b"x" * (2 << 20), c.raw_xxh3_64)
     assert e.value.reason == "chunk_too_large"
 
 
@@ -137,9 +137,9 @@ def test_resumed_stream_continues_from_next_chunk() -> None:
     ver = _feed(fmt, chunks[:4])
     with pytest.raises(StreamError):
         ver.accept(chunks[2].seq, chunks[2].raw_offset, chunks[2].raw_length,
-                   chunks[2].frame, chunks[2].raw_crc32)
+                   chunks[2].frame, chunks[2].raw_xxh3_64)
     for c in chunks[4:]:
-        ver.accept(c.seq, c.raw_offset, c.raw_length, c.frame, c.raw_crc32)
+        ver.accept(c.seq, c.raw_offset, c.raw_length, c.frame, c.raw_xxh3_64)
     ver.finish(fmt.num_chunks, fmt.total_raw_bytes, hashlib.sha256(data).digest())
 
 

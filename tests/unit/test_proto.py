@@ -29,6 +29,6 @@ def test_wire_contract_is_frozen() -> None:
                                              "Download", "Upload", "Heartbeat"]
     chunk = {f.name: f.number for f in pb.Chunk.DESCRIPTOR.fields}
     assert chunk == {"seq": 1, "raw_offset_bytes": 2, "raw_length_bytes": 3, "frame": 4,
-                     "raw_crc32": 5}
+                     "raw_xxh3_64": 5}
     for enum in pb.DESCRIPTOR.enum_types_by_name.values():
         assert enum.values[0].name.endswith("_UNSPECIFIED") and enum.values[0].number == 0

@@ -62,18 +62,18 @@ class TensorSpec(_message.Message):
     def __init__(self, name: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., dtype: _Optional[_Union[DType, str]] = ...) -> None: ...
 
 class Chunk(_message.Message):
-    __slots__ = ("seq", "raw_offset_bytes", "raw_length_bytes", "frame", "raw_crc32")
+    __slots__ = ("seq", "raw_offset_bytes", "raw_length_bytes", "frame", "raw_xxh3_64")
     SEQ_FIELD_NUMBER: _ClassVar[int]
     RAW_OFFSET_BYTES_FIELD_NUMBER: _ClassVar[int]
     RAW_LENGTH_BYTES_FIELD_NUMBER: _ClassVar[int]
     FRAME_FIELD_NUMBER: _ClassVar[int]
-    RAW_CRC32_FIELD_NUMBER: _ClassVar[int]
+    RAW_XXH3_64_FIELD_NUMBER: _ClassVar[int]
     seq: int
     raw_offset_bytes: int
     raw_length_bytes: int
     frame: bytes
-    raw_crc32: int
-    def __init__(self, seq: _Optional[int] = ..., raw_offset_bytes: _Optional[int] = ..., raw_length_bytes: _Optional[int] = ..., frame: _Optional[bytes] = ..., raw_crc32: _Optional[int] = ...) -> None: ...
+    raw_xxh3_64: int
+    def __init__(self, seq: _Optional[int] = ..., raw_offset_bytes: _Optional[int] = ..., raw_length_bytes: _Optional[int] = ..., frame: _Optional[bytes] = ..., raw_xxh3_64: _Optional[int] = ...) -> None: ...
 
 class StreamTrailer(_message.Message):
     __slots__ = ("num_chunks", "total_raw_bytes", "sha256")

@@ -1,0 +1,31 @@
+"""Keep chunk-sized buffers in the process heap instead of returning them to the OS.
+
+glibc serves allocations above its mmap threshold (128 KiB at start) with fresh mmaps and
+unmaps them on free, so every 4 MiB chunk buffer page-faults in anew. On machines where a
+page fault is slow (measured here: a fresh 50 MB numpy array costs 0.2-0.3 s, a reused one
+0.01 s) that halves stream throughput. Raising the threshold to glibc's maximum (32 MiB)
+and the trim threshold keeps those buffers for reuse; model-sized arrays stay mmapped.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+
+
+def tune_malloc(mmap_threshold: int = 32 * 1024 * 1024,
+                trim_threshold: int = 512 * 1024 * 1024) -> bool:
+    """Best effort; False where the C library is not glibc."""
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    ok = mallopt(_M_MMAP_THRESHOLD, mmap_threshold) == 1
+    return mallopt(_M_TRIM_THRESHOLD, trim_threshold) == 1 and ok
