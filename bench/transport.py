@@ -117,6 +117,17 @@ def federation_round(params: int, rounds: int, work: Path) -> dict[str, float]:
     srv.wait(timeout=600)
     t.join()
     rows = [json.loads(x) for x in (work / "server" / "rounds.jsonl").read_text().splitlines()]
+    from datetime import datetime
+
+    stamps = {}
+    for e in _events(work / "server.log"):
+        if e.get("event") in ("round.opened", "checkpoint.written") and e.get("round"):
+            stamps[(e["event"], e["round"])] = datetime.fromisoformat(e["timestamp"])
+    # A round's cycle: from its opening to the next round's opening (broadcast included).
+    cycles = [(stamps[("round.opened", r + 1)] - stamps[("round.opened", r)]).total_seconds()
+              for r in range(2, rounds) if ("round.opened", r + 1) in stamps]
+    cycles.append((stamps[("checkpoint.written", rounds)]
+                   - stamps[("round.opened", rounds)]).total_seconds())
     evs = [e for s in ("site-0", "site-1") for e in _events(work / f"{s}.log")]
     # Round 1 only is steady state for the initial upload; use every round's transfers.
     ups = [e for e in evs if e.get("event") == "upload.done"]
@@ -131,7 +142,7 @@ def federation_round(params: int, rounds: int, work: Path) -> dict[str, float]:
             r["bytes_down_raw"] for r in rows)),
         "agg_gparam_s": sum(2 * params / r["aggregation_s"] for r in last) / len(last) / 1e9,
         "broadcast_s": sum(r["broadcast_s"] for r in last) / len(last),
-        "round_s": sum(r["duration_s"] + r["broadcast_s"] for r in last) / len(last),
+        "round_s": sum(cycles) / len(cycles),
         "peak_rss_mb": peak["kib"] / 1024,
         "master_mb": params * 4 / 2**20,
     }

@@ -229,6 +229,11 @@ def run_experiment(config_path: Path, out: Path | None, resume: bool, dry_run: b
     launcher = Launcher(exp, out, plan, listen)
     progress = Progress(exp, out)
     t0 = time.monotonic()
+
+    def on_term(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM stops the run like Ctrl-C: daemons first
+
+    signal.signal(signal.SIGTERM, on_term)
     try:
         launcher.start_server(out / "config.yaml")
         progress.note(f"server on {launcher.server.ready['grpc_address']} "  # type: ignore[union-attr]
