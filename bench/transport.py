@@ -26,8 +26,8 @@ import grpc
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from dvla.common.readyfile import wait_ready_file  # noqa: E402
-from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, SERVER_OPTIONS  # noqa: E402
+from dvla.common.readyfile import wait_ready_file
+from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, SERVER_OPTIONS
 
 MSG = 4 * 1024 * 1024
 BIN = Path(sys.executable).parent
@@ -137,7 +137,8 @@ def federation_round(params: int, rounds: int, work: Path) -> dict[str, float]:
     return {
         "up_gbps": sum(raw_delta / e["seconds"] for e in ups) / len(ups) / 1e9,
         "down_gbps": sum(raw_delta / e["seconds"] for e in downs) / len(downs) / 1e9,
-        "wire_ratio_up": sum(r["bytes_up_wire"] for r in rows) / sum(r["bytes_up_raw"] for r in rows),
+        "wire_ratio_up": sum(r["bytes_up_wire"] for r in rows)
+        / sum(r["bytes_up_raw"] for r in rows),
         "wire_ratio_down": sum(r["bytes_down_wire"] for r in rows) / max(1, sum(
             r["bytes_down_raw"] for r in rows)),
         "agg_gparam_s": sum(2 * params / r["aggregation_s"] for r in last) / len(last) / 1e9,

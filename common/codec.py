@@ -11,7 +11,6 @@ whole. Nothing here knows about gRPC or protobuf.
 from __future__ import annotations
 
 import hashlib
-import xxhash
 from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -19,6 +18,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+import xxhash
 import zstandard
 
 Compression = Literal["none", "zstd", "zstd_byte_shuffle"]

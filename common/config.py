@@ -189,11 +189,14 @@ class FLConfig(_Strict):
 
 
 # ---------------------------------------------------------------------------- eval
+LiberoSuite = Literal["libero_spatial", "libero_object", "libero_goal", "libero_10"]
+LIBERO_SUITES: tuple[LiberoSuite, ...] = ("libero_spatial", "libero_object", "libero_goal",
+                                          "libero_10")
+
+
 class LiberoBenchmarkConfig(_Strict):
     name: Literal["libero"] = "libero"
-    suites: list[Literal["libero_spatial", "libero_object", "libero_goal", "libero_10"]] = (
-        Field(default_factory=lambda: ["libero_spatial", "libero_object", "libero_goal",
-                                       "libero_10"]))
+    suites: list[LiberoSuite] = Field(default_factory=lambda: list(LIBERO_SUITES))
 
 
 class EvalConfig(_Strict):

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from dvla.common.config import PartitionConfig
 
 MANIFEST_FORMAT = "dvla.partition/v1"

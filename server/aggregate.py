@@ -41,7 +41,7 @@ class AggregationStats:
 class _Block:
     """BlockUpdates over [start, stop) of the memory-mapped spools."""
 
-    def __init__(self, maps: list[np.ndarray], weights: np.ndarray, clip: np.ndarray | None,
+    def __init__(self, maps: Sequence[np.ndarray], weights: np.ndarray, clip: np.ndarray | None,
                  buf32: np.ndarray) -> None:
         self._maps = maps
         self.weights = weights

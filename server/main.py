@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import fcntl
-import os
 import signal
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -60,7 +59,7 @@ class _StateLock:
 def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
     state_dir = Path(args.state_dir)
     state_dir.mkdir(parents=True, exist_ok=True)
-    _lock = _StateLock(state_dir)  # noqa: F841  (held until exit)
+    _lock = _StateLock(state_dir)
     structlog.contextvars.bind_contextvars(experiment=exp.name)
     registry = CollectorRegistry()
     fed = Federation(exp, state_dir, ServerMetrics(registry))

@@ -10,7 +10,7 @@ import structlog
 
 from dvla.common.codec import StreamError, StreamFormat
 from dvla.common.tensors import Manifest, TensorSpec
-from dvla.common.wire import COMPRESSION_FROM_PB, DTYPE_FROM_PB, DTYPE_TO_PB, header_to_pb
+from dvla.common.wire import COMPRESSION_FROM_PB, DTYPE_FROM_PB, header_to_pb
 from dvla.server.federation import Federation
 from dvla.server.sites import FederationError
 from dvla.server.upload_rules import check_metrics, check_sample_count

@@ -235,13 +235,14 @@ def run_experiment(config_path: Path, out: Path | None, resume: bool, dry_run: b
 
     signal.signal(signal.SIGTERM, on_term)
     try:
-        launcher.start_server(out / "config.yaml")
-        progress.note(f"server on {launcher.server.ready['grpc_address']} "  # type: ignore[union-attr]
-                      f"(metrics {launcher.server.ready['metrics_address']})")  # type: ignore[union-attr]
+        server = launcher.start_server(out / "config.yaml")
+        progress.note(f"server on {server.ready['grpc_address']} "
+                      f"(metrics {server.ready['metrics_address']})")
         if exp.fl.execution == "grpc":
+            port = server.ready["grpc_address"].rsplit(":", 1)[1]
             progress.note(f"waiting for {exp.num_clients} site(s): run on each site\n  "
-                          f"dvla-client --server HOST:{launcher.server.ready['grpc_address'].rsplit(':', 1)[1]} "  # type: ignore[union-attr]
-                          "--site-id site-K --state-dir DIR --data DATASET")
+                          f"dvla-client --server HOST:{port} --site-id site-K "
+                          "--state-dir DIR --data DATASET")
         else:
             for sid in plan.site_ids:
                 launcher.start_site(sid)

@@ -11,8 +11,12 @@ import numpy as np
 import pytest
 import yaml
 
-from dvla.client.backends.numpy_backend import NumpyBackend, initial_scope, local_update, \
-    site_targets
+from dvla.client.backends.numpy_backend import (
+    NumpyBackend,
+    initial_scope,
+    local_update,
+    site_targets,
+)
 from dvla.common.config import load_config
 from dvla.common.safetensors_flat import read_flat
 from dvla.common.tensors import Manifest, TensorSpec

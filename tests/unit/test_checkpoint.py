@@ -57,7 +57,7 @@ def test_failed_write_leaves_previous_checkpoint_intact(tmp_path: Path,
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(ckpt_mod, "write_arrays", disk_full)
-    with pytest.raises(CheckpointError, match="No space left.*previous checkpoint is intact"):
+    with pytest.raises(CheckpointError, match=r"No space left.*previous checkpoint is intact"):
         store.save(_ckpt(2, 2.0))
     assert store.rounds() == [1]
     assert (tmp_path / "round-000001" / "master.safetensors").read_bytes() == before

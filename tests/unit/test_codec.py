@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import hashlib
 import os
-import xxhash
 
 import numpy as np
 import pytest
+import xxhash
 import zstandard
 
-from dvla.common.codec import COMPRESSIONS, ChunkEncoder, StreamError, StreamFormat, \
-    StreamVerifier
+from dvla.common.codec import COMPRESSIONS, ChunkEncoder, StreamError, StreamFormat, StreamVerifier
 
 
 def _roundtrip(data: bytes, fmt: StreamFormat) -> bytes:
@@ -71,7 +70,7 @@ def test_missing_chunk_is_a_gap() -> None:
 def test_duplicated_chunk_is_rejected() -> None:
     fmt, chunks, _ = _chunks()
     with pytest.raises(StreamError, match="duplicate") as e:
-        _feed(fmt, chunks[:3] + [chunks[2]])
+        _feed(fmt, [*chunks[:3], chunks[2]])
     assert e.value.reason == "chunk_duplicate"
 
 
@@ -92,12 +91,12 @@ def test_corrupt_frame_fails_checksum_or_frame() -> None:
         ver.accept(0, c.raw_offset, c.raw_length, frame, c.raw_xxh3_64)
     assert e.value.reason == "bad_checksum"
     assert ver.next_seq == 0  # nothing committed: the site can resend chunk 0
-    with pytest.raises(StreamError, match="not a zstd frame|corrupt"):
+    with pytest.raises(StreamError, match=r"not a zstd frame|corrupt"):
         ver.accept(0, c.raw_offset, c.raw_length, b"\x00" * 64, c.raw_xxh3_64)
 
 
 def test_zstd_bomb_is_refused_before_decompression() -> None:
-    fmt, chunks, _ = _chunks()
+    fmt, _, _ = _chunks()
     bomb = zstandard.ZstdCompressor(write_content_size=True).compress(b"\0" * (64 << 20))
     assert len(bomb) < 1024 + 64 * 1024  # small on the wire
     with pytest.raises(StreamError, match="declares 67108864 bytes") as e:

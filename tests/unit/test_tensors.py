@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 import torch
 
-from dvla.common.tensors import Manifest, ManifestMismatch, TensorSpec, bf16_bits_to_f32, \
-    bf16_has_nonfinite, f32_to_bf16_bits, flatten_f32, unflatten
+from dvla.common.tensors import (
+    Manifest,
+    ManifestMismatch,
+    TensorSpec,
+    bf16_bits_to_f32,
+    bf16_has_nonfinite,
+    f32_to_bf16_bits,
+    flatten_f32,
+    unflatten,
+)
 
 
 def test_bf16_rounding_matches_torch() -> None:
@@ -63,7 +71,7 @@ def test_manifest_mismatch_names_the_first_differing_tensor() -> None:
     with pytest.raises(ManifestMismatch, match=r"tensor #1 differs: round has 'y' shape \[3\]"):
         a.check_same(b)
     c = Manifest.of([*a.tensors, TensorSpec("z", (1,), "bfloat16")])
-    with pytest.raises(ManifestMismatch, match="first extra tensor .*'z'"):
+    with pytest.raises(ManifestMismatch, match=r"first extra tensor .*'z'"):
         a.check_same(c)
     a.check_same(Manifest.of(a.tensors))
     with pytest.raises(ValueError, match="twice"):
