@@ -166,9 +166,24 @@ class FedAdagradConfig(_FedOptConfig):
     name: Literal["fedadagrad"] = "fedadagrad"
 
 
+class MedianConfig(_Strict):
+    """Coordinate-wise median of the site deltas (robust to a minority of bad sites)."""
+
+    name: Literal["median"] = "median"
+    server_lr: float = Field(1.0, gt=0)
+
+
+class TrimmedMeanConfig(_Strict):
+    """Coordinate-wise mean after dropping the beta fraction at each end."""
+
+    name: Literal["trimmed_mean"] = "trimmed_mean"
+    server_lr: float = Field(1.0, gt=0)
+    beta: float = Field(0.1, ge=0, lt=0.5)
+
+
 StrategyConfig = Annotated[
     FedAvgConfig | FedAvgMConfig | FedProxConfig | FedAdamConfig | FedYogiConfig
-    | FedAdagradConfig,
+    | FedAdagradConfig | MedianConfig | TrimmedMeanConfig,
     Field(discriminator="name"),
 ]
 

@@ -9,10 +9,13 @@ from dvla.common.config import (
     FedAvgMConfig,
     FedProxConfig,
     FedYogiConfig,
+    MedianConfig,
     StrategyConfig,
+    TrimmedMeanConfig,
 )
 from dvla.server.strategies.fedavg import FedAvg, FedAvgM
 from dvla.server.strategies.fedopt import FedOpt
+from dvla.server.strategies.robust import Median, TrimmedMean
 from dvla.server.strategy import Strategy
 
 
@@ -27,5 +30,9 @@ def build_strategy(cfg: StrategyConfig) -> Strategy:
             return FedAvgM(server_lr=cfg.server_lr, momentum=cfg.momentum)
         case FedAdamConfig() | FedYogiConfig() | FedAdagradConfig():
             return FedOpt(cfg.name, lr=cfg.lr, beta1=cfg.beta1, beta2=cfg.beta2, tau=cfg.tau)
+        case MedianConfig():
+            return Median(server_lr=cfg.server_lr)
+        case TrimmedMeanConfig():
+            return TrimmedMean(server_lr=cfg.server_lr, beta=cfg.beta)
     raise ValueError(f"unknown strategy {cfg!r}; valid: fedavg, fedavgm, fedprox, fedadam, "
-                     "fedyogi, fedadagrad")
+                     "fedyogi, fedadagrad, median, trimmed_mean")

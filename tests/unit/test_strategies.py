@@ -14,6 +14,8 @@ from dvla.common.config import (
     FedAvgMConfig,
     FedProxConfig,
     FedYogiConfig,
+    MedianConfig,
+    TrimmedMeanConfig,
 )
 from dvla.common.tensors import f32_to_bf16_bits
 from dvla.server import aggregate as agg_mod
@@ -23,8 +25,9 @@ from dvla.server.strategy import Strategy
 
 CONFIGS = [FedAvgConfig(), FedAvgConfig(server_lr=0.5), FedProxConfig(mu=0.01),
            FedAvgMConfig(momentum=0.9), FedAdamConfig(lr=0.01), FedYogiConfig(lr=0.01),
-           FedAdagradConfig(lr=0.01)]
-IDS = ["fedavg", "fedavg-lr", "fedprox", "fedavgm", "fedadam", "fedyogi", "fedadagrad"]
+           FedAdagradConfig(lr=0.01), MedianConfig(), TrimmedMeanConfig(beta=0.2)]
+IDS = ["fedavg", "fedavg-lr", "fedprox", "fedavgm", "fedadam", "fedyogi", "fedadagrad",
+       "median", "trimmed_mean"]
 N = 5000
 
 
@@ -113,7 +116,13 @@ def _reference(name: str, cfg, rounds, w):  # type: ignore[no-untyped-def]
     total = sum(w.values())
     for d in rounds:
         mean = sum(w[k] / total * _bf(d[k]) for k in d)
-        if name in ("fedavg", "fedprox"):
+        if name == "median":
+            x = x + np.median(np.stack([_bf(d[k]) for k in sorted(d)]), axis=0)
+        elif name == "trimmed_mean":
+            s = np.sort(np.stack([_bf(d[k]) for k in sorted(d)]), axis=0)
+            k = int(cfg.beta * len(d))
+            x = x + s[k:len(d) - k].mean(axis=0)
+        elif name in ("fedavg", "fedprox"):
             x = x + getattr(cfg, "server_lr", 1.0) * mean
         elif name == "fedavgm":
             m = cfg.momentum * m + mean
@@ -133,9 +142,9 @@ def _reference(name: str, cfg, rounds, w):  # type: ignore[no-untyped-def]
 @pytest.mark.parametrize("cfg", CONFIGS, ids=IDS)
 def test_maths_match_numpy_reference_over_rounds(cfg, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(3)
-    rounds = [{s: rng.standard_normal(N).astype(np.float32) * 1e-2 for s in "abc"}
+    rounds = [{s: rng.standard_normal(N).astype(np.float32) * 1e-2 for s in "abcde"}
               for _ in range(5)]
-    w = {"a": 100.0, "b": 250.0, "c": 50.0}
+    w = {"a": 100.0, "b": 250.0, "c": 50.0, "d": 10.0, "e": 75.0}
     s = build_strategy(cfg)
     master = np.zeros(N, np.float32)
     st = _state(s, N)
@@ -171,3 +180,14 @@ def test_norm_clipping_bounds_each_update(tmp_path: Path) -> None:
 def test_fedprox_sends_mu_and_others_do_not() -> None:
     assert build_strategy(FedProxConfig(mu=0.01)).proximal_mu() == 0.01
     assert all(build_strategy(c).proximal_mu() == 0 for c in CONFIGS if c.name != "fedprox")
+
+
+def test_robust_aggregators_ignore_an_outlier_site(tmp_path: Path) -> None:
+    good = {f"s{i}": np.full(N, 0.01, np.float32) for i in range(4)}
+    bad = {"evil": np.full(N, 1e4, np.float32)}
+    for cfg in (MedianConfig(), TrimmedMeanConfig(beta=0.2)):
+        s = build_strategy(cfg)
+        m = np.zeros(N, np.float32)
+        aggregate(m, _spool(tmp_path, good | bad, dict.fromkeys(good | bad, 1.0),
+                            cfg.name), s, {}, 1)
+        assert np.allclose(m, 0.01, rtol=1e-2), cfg.name
