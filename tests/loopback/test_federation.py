@@ -131,15 +131,17 @@ def test_two_sites_fedavg_matches_independent_computation(tmp_path: Path, procs:
     assert rows[-1]["train_loss"] < rows[0]["train_loss"]
 
 
-def test_server_killed_and_restarted_finishes_bit_identical(tmp_path: Path, procs: list) -> None:
+@pytest.mark.parametrize("strategy", ["fedavg", "fedadam"])
+def test_server_killed_and_restarted_finishes_bit_identical(tmp_path: Path, procs: list,
+                                                            strategy: str) -> None:
     rounds = 5
     clean = tmp_path / "clean"
     clean.mkdir()
-    _run_clean(clean, procs, rounds)
+    _run_clean(clean, procs, rounds, strategy={"name": strategy})
     procs.clear()
     want = (clean / "server" / "checkpoints" / f"round-{rounds:06d}" / "master.safetensors")
 
-    config = _config(tmp_path, rounds, step_time_s=0.1)
+    config = _config(tmp_path, rounds, step_time_s=0.1, strategy={"name": strategy})
     server = start_server(config, tmp_path / "server", tmp_path)
     procs.append(server)
     address = server.ready["grpc_address"]

@@ -1,0 +1,157 @@
+"""An in-process aggregation server on 127.0.0.1:0 and a wire-level test site."""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+from prometheus_client import CollectorRegistry
+
+from dvla.common.codec import ChunkEncoder, StreamFormat
+from dvla.common.config import parse_config
+from dvla.common.tensors import Manifest, TensorSpec, f32_to_bf16_bits
+from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, DTYPE_TO_PB, SERVER_OPTIONS, header_to_pb
+from dvla.server.coordinator import Coordinator
+from dvla.server.federation import Federation
+from dvla.server.metrics import ServerMetrics
+from dvla.server.servicer import FederationServicer
+from dvla.v1 import federation_pb2 as pb
+from dvla.v1 import federation_pb2_grpc as pb_grpc
+
+SHAPES = [[128, 64], [64]]
+
+
+def base_config(**fl: object) -> dict:  # type: ignore[type-arg]
+    return {"name": "component", "backend": {"name": "numpy", "shapes": SHAPES},
+            "data": {"partitioning": {"num_clients": 2}},
+            "fl": {"rounds": 3, "local_steps": 1, **fl},
+            "transfer": {"chunk_size_bytes": 4096, "compression": "zstd"},
+            "server": {"done_grace_s": 0}}
+
+
+@dataclass
+class Server:
+    fed: Federation
+    stub: pb_grpc.FederationStub
+    registry: CollectorRegistry
+    thread: threading.Thread
+
+    def rejected(self, reason: str) -> float:
+        v = self.registry.get_sample_value("dvla_server_updates_rejected_total",
+                                           {"reason": reason})
+        return v or 0.0
+
+
+@pytest.fixture
+def make_server(tmp_path: Path) -> Iterator:  # type: ignore[type-arg]
+    started: list = []
+
+    def make(cfg: dict | None = None) -> Server:  # type: ignore[type-arg]
+        exp = parse_config(cfg or base_config())
+        registry = CollectorRegistry()
+        fed = Federation(exp, tmp_path / f"state{len(started)}", ServerMetrics(registry))
+        server = grpc.server(ThreadPoolExecutor(16), options=SERVER_OPTIONS)
+        pb_grpc.add_FederationServicer_to_server(FederationServicer(fed, "test"), server)
+        port = server.add_insecure_port("127.0.0.1:0")
+        server.start()
+        coord = threading.Thread(target=Coordinator(fed).run, daemon=True)
+        coord.start()
+        channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=CLIENT_CHANNEL_OPTIONS)
+        s = Server(fed, pb_grpc.FederationStub(channel), registry, coord)
+        started.append((server, fed, channel))
+        return s
+
+    yield make
+    for server, fed, channel in started:
+        fed.stop()
+        channel.close()
+        server.stop(0)
+
+
+def manifest() -> Manifest:
+    return Manifest.of(TensorSpec(f"t{i:03d}", tuple(s), "float32") for i, s in enumerate(SHAPES))
+
+
+def manifest_pb(m: Manifest) -> list[pb.TensorSpec]:
+    return [pb.TensorSpec(name=s.name, shape=list(s.shape), dtype=DTYPE_TO_PB[s.dtype])
+            for s in m.tensors]
+
+
+def initial() -> np.ndarray:
+    return np.linspace(-1, 1, manifest().numel, dtype=np.float32)
+
+
+class WireSite:
+    """A site that speaks the real protocol, and can be told to break it."""
+
+    def __init__(self, server: Server, site_id: str) -> None:
+        self.s = server
+        self.site_id = site_id
+        self.token = ""
+
+    def register(self, m: Manifest | None = None, init: np.ndarray | None = None,
+                 proximal: bool = True) -> pb.RegisterResponse:
+        init = initial() if init is None else init
+        resp = self.s.stub.Register(pb.RegisterRequest(
+            site_id=self.site_id, software_version="test",
+            manifest=manifest_pb(m or manifest()),
+            initial_sha256=hashlib.sha256(init.tobytes()).digest(), backend="wire",
+            supports_proximal=proximal, num_train_samples=10), timeout=10)
+        self.token = resp.session_token
+        return resp
+
+    def wait(self, after: int = 0, max_wait: float = 10) -> pb.WaitRoundResponse:
+        return self.s.stub.WaitRound(pb.WaitRoundRequest(
+            site_id=self.site_id, session_token=self.token, after_round=after,
+            max_wait_s=max_wait), timeout=30)
+
+    def messages(self, raw: bytes, *, round: int, kind: int, itemsize: int,
+                 samples: int = 10, metrics: dict | None = None,  # type: ignore[type-arg]
+                 sha: bytes | None = None, start_seq: int = 0) -> list[pb.UploadRequest]:
+        fmt = StreamFormat("zstd", 4096, itemsize, len(raw))
+        sha = sha or hashlib.sha256(raw).digest()
+        dtype = "float32" if itemsize == 4 else "bfloat16"
+        out = [pb.UploadRequest(open=pb.UploadOpen(
+            site_id=self.site_id, session_token=self.token, round=round, kind=kind,
+            stream=header_to_pb(fmt, dtype, sha), start_seq=start_seq, num_samples=samples,
+            metrics=metrics or {"train_loss": 1.0}))]
+        for c in ChunkEncoder(fmt).encode_buffer(memoryview(raw), start_seq):
+            out.append(pb.UploadRequest(chunk=pb.Chunk(
+                seq=c.seq, raw_offset_bytes=c.raw_offset, raw_length_bytes=c.raw_length,
+                frame=c.frame, raw_xxh3_64=c.raw_xxh3_64)))
+        out.append(pb.UploadRequest(trailer=pb.StreamTrailer(
+            num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha)))
+        return out
+
+    def upload(self, msgs: list[pb.UploadRequest]) -> pb.UploadResponse:
+        return self.s.stub.Upload(iter(msgs), timeout=30)
+
+    def upload_initial(self) -> pb.UploadResponse:
+        return self.upload(self.messages(initial().tobytes(), round=0,
+                                         kind=pb.PAYLOAD_KIND_INITIAL, itemsize=4))
+
+    def delta_bits(self, value: float = 0.01) -> bytes:
+        return f32_to_bf16_bits(np.full(manifest().numel, value, np.float32)).tobytes()
+
+    def upload_delta(self, round: int, value: float = 0.01, **kw: object) -> pb.UploadResponse:
+        return self.upload(self.messages(self.delta_bits(value), round=round,
+                                         kind=pb.PAYLOAD_KIND_DELTA, itemsize=2, **kw))
+
+
+def two_sites_in_round(make_server) -> tuple[Server, WireSite, WireSite]:  # type: ignore[no-untyped-def]
+    s = make_server()
+    a, b = WireSite(s, "site-a"), WireSite(s, "site-b")
+    assert a.register().upload_initial
+    b.register()
+    assert a.wait().action == pb.ROUND_ACTION_UPLOAD_INITIAL
+    assert a.upload_initial().committed
+    assert a.wait().action == pb.ROUND_ACTION_TRAIN
+    assert b.wait().action == pb.ROUND_ACTION_TRAIN
+    return s, a, b
