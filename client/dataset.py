@@ -41,15 +41,24 @@ TASK_INSTRUCTIONS = (
 
 def synthetic_features(image_size: int) -> dict[str, dict[str, Any]]:
     """The feature spec of the synthetic dataset (LeRobotDataset.create's ``features``)."""
-    image = {"dtype": "image", "shape": (image_size, image_size, 3),
-             "names": ["height", "width", "channels"]}
+    image = {
+        "dtype": "image",
+        "shape": (image_size, image_size, 3),
+        "names": ["height", "width", "channels"],
+    }
     return {
         CAMERA_KEYS[0]: dict(image),
         CAMERA_KEYS[1]: dict(image),
-        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,),
-                              "names": [f"s{i}" for i in range(STATE_DIM)]},
-        "action": {"dtype": "float32", "shape": (ACTION_DIM,),
-                   "names": [f"a{i}" for i in range(ACTION_DIM)]},
+        "observation.state": {
+            "dtype": "float32",
+            "shape": (STATE_DIM,),
+            "names": [f"s{i}" for i in range(STATE_DIM)],
+        },
+        "action": {
+            "dtype": "float32",
+            "shape": (ACTION_DIM,),
+            "names": [f"a{i}" for i in range(ACTION_DIM)],
+        },
     }
 
 
@@ -58,8 +67,9 @@ def _task_colour(task: int) -> np.ndarray:
     return rng.integers(64, 256, size=3, dtype=np.uint8)
 
 
-def _episode_arrays(task: int, episode_seed: int, frames: int,
-                    size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _episode_arrays(
+    task: int, episode_seed: int, frames: int, size: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Actions, states and the two camera streams of one episode (deterministic)."""
     rng = np.random.default_rng(episode_seed)
     t = np.arange(frames, dtype=np.float32) / FPS
@@ -72,7 +82,7 @@ def _episode_arrays(task: int, episode_seed: int, frames: int,
     actions[:, -1] = np.where(t < t[-1] / 2, -1.0, 1.0) * (1 if task % 2 else -1)  # gripper
     actions = np.clip(actions, -1, 1).astype(np.float32)
     state = np.zeros((frames, STATE_DIM), np.float32)
-    state[:, :ACTION_DIM - 1] = np.cumsum(actions[:, :ACTION_DIM - 1], axis=0) / FPS
+    state[:, : ACTION_DIM - 1] = np.cumsum(actions[:, : ACTION_DIM - 1], axis=0) / FPS
     state[:, ACTION_DIM - 1] = actions[:, -1]
     state[:, ACTION_DIM] = -actions[:, -1]  # LIBERO's state has two gripper fingers
     images = np.zeros((2, frames, size, size, 3), np.uint8)
@@ -82,15 +92,22 @@ def _episode_arrays(task: int, episode_seed: int, frames: int,
     for f in range(frames):
         cx = int((0.5 + 0.35 * np.tanh(state[f, 0])) * (size - side))
         cy = int((0.5 + 0.35 * np.tanh(state[f, 1])) * (size - side))
-        images[0, f, cy:cy + side, cx:cx + side] = colour
+        images[0, f, cy : cy + side, cx : cx + side] = colour
         gx = int((0.5 + 0.4 * actions[f, 2]) * (size - side))
-        images[1, f, size // 2:size // 2 + side, gx:gx + side] = 255
+        images[1, f, size // 2 : size // 2 + side, gx : gx + side] = 255
     return actions, state, images[0], images[1]
 
 
-def make_synthetic_libero(out_dir: Path, *, num_tasks: int = 4, episodes_per_task: int = 3,
-                          frames_per_episode: int = 20, image_size: int = 64, seed: int = 0,
-                          repo_id: str = "dvla/synthetic-libero") -> Path:
+def make_synthetic_libero(
+    out_dir: Path,
+    *,
+    num_tasks: int = 4,
+    episodes_per_task: int = 3,
+    frames_per_episode: int = 20,
+    image_size: int = 64,
+    seed: int = 0,
+    repo_id: str = "dvla/synthetic-libero",
+) -> Path:
     """Write a LIBERO-like LeRobotDataset at ``out_dir`` (which must not exist) offline.
 
     Episodes are ordered task by task (episode e has task e // episodes_per_task).
@@ -99,27 +116,44 @@ def make_synthetic_libero(out_dir: Path, *, num_tasks: int = 4, episodes_per_tas
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     if num_tasks < 1 or episodes_per_task < 1 or frames_per_episode < 2:
-        raise ValueError(f"need num_tasks >= 1, episodes_per_task >= 1 and "
-                         f"frames_per_episode >= 2; got {num_tasks}, {episodes_per_task}, "
-                         f"{frames_per_episode}")
+        raise ValueError(
+            f"need num_tasks >= 1, episodes_per_task >= 1 and "
+            f"frames_per_episode >= 2; got {num_tasks}, {episodes_per_task}, "
+            f"{frames_per_episode}"
+        )
     out_dir = Path(out_dir)
     if out_dir.exists():
-        raise FileExistsError(f"{out_dir} exists; make_synthetic_libero writes a new dataset "
-                              "into a directory that does not exist yet")
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=synthetic_features(image_size),
-                               root=out_dir, robot_type="panda", use_videos=False)
+        raise FileExistsError(
+            f"{out_dir} exists; make_synthetic_libero writes a new dataset "
+            "into a directory that does not exist yet"
+        )
+    ds = LeRobotDataset.create(
+        repo_id=repo_id,
+        fps=FPS,
+        features=synthetic_features(image_size),
+        root=out_dir,
+        robot_type="panda",
+        use_videos=False,
+    )
     for task in range(num_tasks):
         instruction = TASK_INSTRUCTIONS[task % len(TASK_INSTRUCTIONS)]
         if task >= len(TASK_INSTRUCTIONS):
             instruction = f"{instruction} (variant {task // len(TASK_INSTRUCTIONS)})"
         for ep in range(episodes_per_task):
-            arrays = _episode_arrays(task, seed * 100_003 + task * 1_009 + ep,
-                                     frames_per_episode, image_size)
+            arrays = _episode_arrays(
+                task, seed * 100_003 + task * 1_009 + ep, frames_per_episode, image_size
+            )
             actions, state, cam0, cam1 = arrays
             for f in range(frames_per_episode):
-                ds.add_frame({CAMERA_KEYS[0]: cam0[f], CAMERA_KEYS[1]: cam1[f],
-                              "observation.state": state[f], "action": actions[f],
-                              "task": instruction})
+                ds.add_frame(
+                    {
+                        CAMERA_KEYS[0]: cam0[f],
+                        CAMERA_KEYS[1]: cam1[f],
+                        "observation.state": state[f],
+                        "action": actions[f],
+                        "task": instruction,
+                    }
+                )
             ds.save_episode()
     ds.finalize()
     return out_dir
@@ -144,29 +178,44 @@ def episode_table(source: str, root: str | None = None) -> tuple[list[str], list
     """Task strings (by task index) and one EpisodeInfo per episode, for partitioning."""
     meta = load_metadata(source, root)
     task_frame = meta.tasks  # pandas frame indexed by the task string, column task_index
-    tasks_by_index = {int(i): str(t) for t, i in zip(task_frame.index,
-                                                   task_frame["task_index"], strict=True)}
+    tasks_by_index = {
+        int(i): str(t) for t, i in zip(task_frame.index, task_frame["task_index"], strict=True)
+    }
     tasks = [tasks_by_index[i] for i in range(len(tasks_by_index))]
     index_of = {t: i for i, t in tasks_by_index.items()}
     episodes = []
     for ep in meta.episodes:
         ep_tasks = tuple(sorted(index_of[str(t)] for t in ep["tasks"]))
-        episodes.append(EpisodeInfo(index=int(ep["episode_index"]), tasks=ep_tasks,
-                                    num_frames=int(ep["length"])))
+        episodes.append(
+            EpisodeInfo(
+                index=int(ep["episode_index"]), tasks=ep_tasks, num_frames=int(ep["length"])
+            )
+        )
     episodes.sort(key=lambda e: e.index)
     return tasks, episodes
 
 
-def load_shard(source: str, root: str | None = None, episodes: Sequence[int] | None = None,
-               delta_timestamps: dict[str, list[float]] | None = None,
-               image_transforms: Any = None):  # -> LeRobotDataset
+def load_shard(
+    source: str,
+    root: str | None = None,
+    episodes: Sequence[int] | None = None,
+    delta_timestamps: dict[str, list[float]] | None = None,
+    image_transforms: Any = None,
+):  # -> LeRobotDataset
     """A LeRobotDataset over ``episodes`` of ``source`` (None: every episode)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     repo_id, root = resolve_source(source, root)
     eps = None if episodes is None else sorted(int(e) for e in episodes)
     if eps is not None and not eps:
-        raise ValueError(f"the shard of {source} has no episodes; pass None for all episodes "
-                         "or a non-empty list of episode indices")
-    return LeRobotDataset(repo_id, root=root, episodes=eps, delta_timestamps=delta_timestamps,
-                          image_transforms=image_transforms)
+        raise ValueError(
+            f"the shard of {source} has no episodes; pass None for all episodes "
+            "or a non-empty list of episode indices"
+        )
+    return LeRobotDataset(
+        repo_id,
+        root=root,
+        episodes=eps,
+        delta_timestamps=delta_timestamps,
+        image_transforms=image_transforms,
+    )

@@ -58,14 +58,27 @@ _SMOLVLM_SPECIAL = {
 # ------------------------------------------------------------------------- tokenizer
 def _corpus(tasks: Iterable[str]) -> list[str]:
     """Training text: the dataset's instructions plus prompt words the policies add."""
-    extra = ["Task: ", "State: ", "Action: ", "User:", "Assistant:", "0 1 2 3 4 5 6 7 8 9",
-             "the a an on in of to and pick place put open close turn push"]
+    extra = [
+        "Task: ",
+        "State: ",
+        "Action: ",
+        "User:",
+        "Assistant:",
+        "0 1 2 3 4 5 6 7 8 9",
+        "the a an on in of to and pick place put open close turn push",
+    ]
     return [*tasks, *extra] * 4
 
 
-def train_bpe_tokenizer(out_dir: Path, tasks: Iterable[str], *, vocab_size: int = 512,
-                        special: dict[str, str] | None = None, bos: str | None = None,
-                        extra_tokens: Iterable[str] = ()) -> Any:
+def train_bpe_tokenizer(
+    out_dir: Path,
+    tasks: Iterable[str],
+    *,
+    vocab_size: int = 512,
+    special: dict[str, str] | None = None,
+    bos: str | None = None,
+    extra_tokens: Iterable[str] = (),
+) -> Any:
     """Train a byte-level BPE tokenizer locally and save it (a transformers fast tokenizer).
 
     ``special`` maps named special-token attributes (e.g. ``image_token``) to tokens; they
@@ -80,12 +93,20 @@ def train_bpe_tokenizer(out_dir: Path, tasks: Iterable[str], *, vocab_size: int 
     tok = Tokenizer(models.BPE(unk_token="<unk>"))
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tok.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=specials,
-                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet())
+    trainer = trainers.BpeTrainer(
+        vocab_size=vocab_size,
+        special_tokens=specials,
+        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+    )
     tok.train_from_iterator(_corpus(tasks), trainer)
     fast = PreTrainedTokenizerFast(
-        tokenizer_object=tok, eos_token="<|endoftext|>", pad_token="<|endoftext|>",
-        unk_token="<unk>", bos_token=bos, extra_special_tokens=special or None)
+        tokenizer_object=tok,
+        eos_token="<|endoftext|>",
+        pad_token="<|endoftext|>",
+        unk_token="<unk>",
+        bos_token=bos,
+        extra_special_tokens=special or None,
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     fast.save_pretrained(out_dir)
     return fast
@@ -123,34 +144,62 @@ def _make_and_save(cfg, meta, out_dir: Path, **processor_kwargs: Any) -> Path:
 # ------------------------------------------------------------------------- smolvla
 def write_tiny_smolvlm(vlm_dir: Path, tasks: list[str]) -> Path:
     """A SmolVLM directory (config, tokenizer, processor) that SmolVLA reads offline."""
-    from transformers import SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor
-    from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
+    from transformers import SmolVLMConfig as _SmolVLMConfig
+
+    config_cls: Any = _SmolVLMConfig  # its generated __init__ signature confuses mypy
 
     rows_cols = [f"<row_{r}_col_{c}>" for r in range(1, 4) for c in range(1, 4)]
-    tok = train_bpe_tokenizer(vlm_dir, tasks, special=_SMOLVLM_SPECIAL,
-                              extra_tokens=rows_cols)
+    tok = train_bpe_tokenizer(vlm_dir, tasks, special=_SMOLVLM_SPECIAL, extra_tokens=rows_cols)
     patch, scale = 16, 2
-    config = SmolVLMConfig(
-        vision_config={"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1,
-                       "num_attention_heads": 2, "image_size": TINY_IMAGE_SIZE,
-                       "patch_size": patch},
-        text_config={"model_type": "llama", "hidden_size": 64, "intermediate_size": 128,
-                     "num_hidden_layers": 4, "num_attention_heads": 4,
-                     "num_key_value_heads": 2, "head_dim": 16, "vocab_size": len(tok),
-                     "max_position_embeddings": 512, "rms_norm_eps": 1e-5,
-                     "pad_token_id": tok.pad_token_id},
-        scale_factor=scale, image_token_id=tok.convert_tokens_to_ids("<image>"),
-        pad_token_id=tok.pad_token_id)
+    config = config_cls(
+        vision_config={
+            "hidden_size": 32,
+            "intermediate_size": 64,
+            "num_hidden_layers": 1,
+            "num_attention_heads": 2,
+            "image_size": TINY_IMAGE_SIZE,
+            "patch_size": patch,
+        },
+        text_config={
+            "model_type": "llama",
+            "hidden_size": 64,
+            "intermediate_size": 128,
+            "num_hidden_layers": 4,
+            "num_attention_heads": 4,
+            "num_key_value_heads": 2,
+            "head_dim": 16,
+            "vocab_size": len(tok),
+            "max_position_embeddings": 512,
+            "rms_norm_eps": 1e-5,
+            "pad_token_id": tok.pad_token_id,
+        },
+        scale_factor=scale,
+        image_token_id=tok.convert_tokens_to_ids("<image>"),
+        pad_token_id=tok.pad_token_id,
+    )
     config.save_pretrained(vlm_dir)
-    image_proc = SmolVLMImageProcessor(
-        do_image_splitting=False, size={"longest_edge": TINY_IMAGE_SIZE},
-        max_image_size={"longest_edge": TINY_IMAGE_SIZE})
-    video_proc = SmolVLMVideoProcessor(size={"longest_edge": TINY_IMAGE_SIZE},
-                                       max_image_size={"longest_edge": TINY_IMAGE_SIZE})
-    seq_len = (TINY_IMAGE_SIZE // patch) ** 2 // scale**2
-    SmolVLMProcessor(image_processor=image_proc, tokenizer=tok, video_processor=video_proc,
-                     image_seq_len=seq_len).save_pretrained(vlm_dir)
+    write_smolvlm_processor(
+        vlm_dir, tok, TINY_IMAGE_SIZE, (TINY_IMAGE_SIZE // patch) ** 2 // scale**2
+    )
     return vlm_dir
+
+
+def write_smolvlm_processor(
+    vlm_dir: Path, tokenizer: Any, image_size: int, image_seq_len: int
+) -> None:
+    """The SmolVLMProcessor SmolVLA loads (it only reads the tokenizer's token ids)."""
+    from transformers import SmolVLMImageProcessor, SmolVLMProcessor
+    from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
+
+    edge = {"longest_edge": image_size}
+    image_proc = SmolVLMImageProcessor(do_image_splitting=False, size=edge, max_image_size=edge)
+    video_proc = SmolVLMVideoProcessor(size=edge, max_image_size=edge)
+    SmolVLMProcessor(
+        image_processor=image_proc,
+        tokenizer=tokenizer,
+        video_processor=video_proc,
+        image_seq_len=image_seq_len,
+    ).save_pretrained(vlm_dir)
 
 
 def build_tiny_smolvla(out_dir: Path, dataset: Path) -> Path:
@@ -159,11 +208,17 @@ def build_tiny_smolvla(out_dir: Path, dataset: Path) -> Path:
     meta = dataset_meta(dataset)
     vlm_dir = write_tiny_smolvlm(out_dir / "vlm", _task_strings(meta)).resolve()
     cfg = SmolVLAConfig(
-        vlm_model_name=str(vlm_dir), load_vlm_weights=False,
+        vlm_model_name=str(vlm_dir),
+        load_vlm_weights=False,
         resize_imgs_with_padding=(TINY_IMAGE_SIZE, TINY_IMAGE_SIZE),
-        num_vlm_layers=4, chunk_size=TINY_CHUNK_SIZE, n_action_steps=TINY_CHUNK_SIZE,
-        train_expert_only=False, freeze_vision_encoder=False, device="cpu",
-        push_to_hub=False)
+        num_vlm_layers=4,
+        chunk_size=TINY_CHUNK_SIZE,
+        n_action_steps=TINY_CHUNK_SIZE,
+        train_expert_only=False,
+        freeze_vision_encoder=False,
+        device="cpu",
+        push_to_hub=False,
+    )
     return _make_and_save(cfg, meta, out_dir)
 
 

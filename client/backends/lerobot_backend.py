@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -59,8 +60,9 @@ def resolve_device(device: str) -> str:
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("backend.device is 'cuda' but torch sees no CUDA device; "
-                         "valid here: auto, cpu")
+        raise ValueError(
+            "backend.device is 'cuda' but torch sees no CUDA device; valid here: auto, cpu"
+        )
     return device
 
 
@@ -73,12 +75,17 @@ def site_source(exp: ExperimentConfig, data: SiteData) -> tuple[str, str | None]
     return data.source, None
 
 
-def build_site_policy(cfg: LerobotBackendConfig, device: str,
-                      dataset_stats: dict | None):  # -> (policy, pcfg, pre, post, layout)
+def build_site_policy(
+    cfg: LerobotBackendConfig, device: str, dataset_stats: dict | None
+):  # -> (policy, pcfg, pre, post, layout)
     """Load the pretrained policy for ``cfg.scope``, with adapters when the scope is LoRA."""
     spec = spec_for(cfg.policy)
-    pcfg = load_policy_config(cfg.pretrained, policy=cfg.policy, device=device,
-                              overrides=scope_config_overrides(cfg.policy, cfg.scope))
+    overrides = scope_config_overrides(cfg.policy, cfg.scope)
+    if cfg.policy == "groot" and device != "cuda":
+        # GrootPolicy.forward autocasts to bf16 on any device when use_bf16 is set; the
+        # recipe's bf16 is a CUDA recipe, and CPU bf16 matmuls are slow and lossy.
+        overrides["use_bf16"] = False
+    pcfg = load_policy_config(cfg.pretrained, policy=cfg.policy, device=device, overrides=overrides)
     policy = load_policy(cfg.pretrained, pcfg)
     freeze_unused(policy, spec)
     if cfg.scope == "lora":
@@ -92,8 +99,9 @@ def build_site_policy(cfg: LerobotBackendConfig, device: str,
 class LerobotBackend:
     supports_proximal = True
 
-    def __init__(self, exp: ExperimentConfig, *, site_id: str, data: SiteData,
-                 state_dir: Path) -> None:
+    def __init__(
+        self, exp: ExperimentConfig, *, site_id: str, data: SiteData, state_dir: Path
+    ) -> None:
         import torch
 
         cfg = exp.backend
@@ -114,8 +122,9 @@ class LerobotBackend:
         self._global = [p.detach().clone() for p in self._scope]
         from lerobot.datasets.factory import resolve_delta_timestamps
 
-        self.dataset = load_shard(source, root, data.episodes,
-                                  resolve_delta_timestamps(self.pcfg, meta))
+        self.dataset = load_shard(
+            source, root, data.episodes, resolve_delta_timestamps(self.pcfg, meta)
+        )
         self._episodes = data.episodes
         self._rounds_trained = 0
         self._build_optimizer()
@@ -141,8 +150,7 @@ class LerobotBackend:
         trainable = {id(p) for p in self.layout.trainable}
         groups = list(self.policy.get_optim_params())
         if groups and isinstance(groups[0], dict):
-            out = [{**g, "params": [p for p in g["params"] if id(p) in trainable]}
-                   for g in groups]
+            out = [{**g, "params": [p for p in g["params"] if id(p) in trainable]} for g in groups]
             return [g for g in out if g["params"]]
         return [p for p in groups if id(p) in trainable]
 
@@ -151,23 +159,31 @@ class LerobotBackend:
         return self.layout.manifest
 
     def get_scope(self) -> dict[str, np.ndarray]:
-        return {n: p.detach().float().cpu().numpy() for n, p in zip(
-            self._scope_names, self._scope, strict=True)}
+        import torch
+
+        # copy=True: a float32 CPU parameter's .numpy() would alias the live weights.
+        return {
+            n: p.detach().to("cpu", torch.float32, copy=True).numpy()
+            for n, p in zip(self._scope_names, self._scope, strict=True)
+        }
 
     def set_scope(self, values: dict[str, np.ndarray]) -> None:
         import torch
 
         missing = [n for n in self._scope_names if n not in values]
         if missing:
-            raise KeyError(f"set_scope lacks {len(missing)} scope tensor(s), first "
-                           f"{missing[0]!r}; the manifest lists {len(self._scope_names)}")
+            raise KeyError(
+                f"set_scope lacks {len(missing)} scope tensor(s), first "
+                f"{missing[0]!r}; the manifest lists {len(self._scope_names)}"
+            )
         with torch.no_grad():
-            for name, param, snap in zip(self._scope_names, self._scope, self._global,
-                                         strict=True):
+            for name, param, snap in zip(self._scope_names, self._scope, self._global, strict=True):
                 value = np.asarray(values[name])
                 if tuple(value.shape) != tuple(param.shape):
-                    raise ValueError(f"set_scope: {name!r} has shape {list(value.shape)}, the "
-                                     f"policy's is {list(param.shape)}")
+                    raise ValueError(
+                        f"set_scope: {name!r} has shape {list(value.shape)}, the "
+                        f"policy's is {list(param.shape)}"
+                    )
                 param.copy_(torch.from_numpy(np.ascontiguousarray(value, np.float32)))
                 snap.copy_(param)  # the global as held here (rounded to the site dtype)
 
@@ -182,14 +198,23 @@ class LerobotBackend:
 
         eps = self.dataset.meta.episodes
         sampler = EpisodeAwareSampler(
-            eps["dataset_from_index"], eps["dataset_to_index"],
+            eps["dataset_from_index"],
+            eps["dataset_to_index"],
             episode_indices_to_use=self.dataset.episodes,
-            drop_n_last_frames=getattr(self.pcfg, "drop_n_last_frames", 0), shuffle=True,
-            seed=round_seed, absolute_to_relative_idx=self.dataset.absolute_to_relative_idx)
+            drop_n_last_frames=getattr(self.pcfg, "drop_n_last_frames", 0),
+            shuffle=True,
+            seed=round_seed,
+            absolute_to_relative_idx=self.dataset.absolute_to_relative_idx,
+        )
         loader = torch.utils.data.DataLoader(
-            self.dataset, batch_size=self.cfg.batch_size, sampler=sampler,
-            num_workers=self.cfg.num_workers, collate_fn=lerobot_collate_fn, drop_last=True,
-            pin_memory=self.device == "cuda")
+            self.dataset,
+            batch_size=self.cfg.batch_size,
+            sampler=sampler,
+            num_workers=self.cfg.num_workers,
+            collate_fn=lerobot_collate_fn,
+            drop_last=True,
+            pin_memory=self.device == "cuda",
+        )
         epoch = 0
         while True:
             sampler.set_epoch(epoch)
@@ -198,8 +223,10 @@ class LerobotBackend:
                 yielded = True
                 yield batch
             if not yielded:
-                raise ValueError(f"the shard has {len(self.dataset)} frames, fewer than "
-                                 f"backend.batch_size ({self.cfg.batch_size})")
+                raise ValueError(
+                    f"the shard has {len(self.dataset)} frames, fewer than "
+                    f"backend.batch_size ({self.cfg.batch_size})"
+                )
             epoch += 1
 
     def _autocast(self):
@@ -243,7 +270,7 @@ class LerobotBackend:
         torch.manual_seed(round_seed)  # flow-matching noise and time draws of this round
         batches = self._batches(round_seed)
         self.policy.train()
-        losses, norms, episodes = [], [], set()
+        losses, norms, episodes = [], [], set[int]()
         t0 = time.perf_counter()
         for _ in range(plan.local_steps):
             batch = next(batches)
@@ -255,16 +282,24 @@ class LerobotBackend:
             torch.cuda.synchronize()
         elapsed = max(time.perf_counter() - t0, 1e-9)
         self._rounds_trained += 1
-        metrics = {"train_loss": float(torch.stack(losses).float().mean()),
-                   "steps_per_s": plan.local_steps / elapsed,
-                   "grad_norm": float(torch.stack(norms).float().mean()),
-                   "lr": float(self.optimizer.param_groups[0]["lr"])}
-        return TrainResult(delta=self._delta(), num_samples=plan.local_steps *
-                           self.cfg.batch_size, num_episodes=len(episodes), metrics=metrics)
+        metrics = {
+            "train_loss": float(torch.stack(losses).float().mean()),
+            "steps_per_s": plan.local_steps / elapsed,
+            "grad_norm": float(torch.stack(norms).float().mean()),
+            "lr": float(self.optimizer.param_groups[0]["lr"]),
+        }
+        return TrainResult(
+            delta=self._delta(),
+            num_samples=plan.local_steps * self.cfg.batch_size,
+            num_episodes=len(episodes),
+            metrics=metrics,
+        )
 
     def _delta(self) -> dict[str, np.ndarray]:
-        return {n: (p.detach().float() - g.float()).cpu().numpy()
-                for n, p, g in zip(self._scope_names, self._scope, self._global, strict=True)}
+        return {
+            n: (p.detach().float() - g.float()).cpu().numpy()
+            for n, p, g in zip(self._scope_names, self._scope, self._global, strict=True)
+        }
 
     # ------------------------------------------------------------------ personal state
     def save_personal(self, directory: Path) -> None:
@@ -273,15 +308,25 @@ class LerobotBackend:
 
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
+        # Each file is written aside and renamed into place (never a half-written file),
+        # the marker personal.json last. The three renames are not one atomic step.
         tensors = {n: p.detach().cpu().contiguous() for n, p in self.layout.personal.items()}
-        save_file(tensors, str(directory / PERSONAL_FILE))
-        state = {"optimizer": self.optimizer.state_dict(),
-                 "scheduler": self.scheduler.state_dict() if self.scheduler else None}
-        torch.save(state, directory / OPTIMIZER_FILE)
-        meta = {"backend": self.name, "scope": self.cfg.scope, "site_id": self.site_id,
-                "scope_digest": self.layout.manifest.digest(),
-                "rounds_trained": self._rounds_trained}
-        (directory / PERSONAL_META).write_text(json.dumps(meta, indent=1))
+        save_file(tensors, str(directory / f"{PERSONAL_FILE}.tmp"))
+        state = {
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict() if self.scheduler else None,
+        }
+        torch.save(state, directory / f"{OPTIMIZER_FILE}.tmp")
+        meta = {
+            "backend": self.name,
+            "scope": self.cfg.scope,
+            "site_id": self.site_id,
+            "scope_digest": self.layout.manifest.digest(),
+            "rounds_trained": self._rounds_trained,
+        }
+        (directory / f"{PERSONAL_META}.tmp").write_text(json.dumps(meta, indent=1))
+        for name in (PERSONAL_FILE, OPTIMIZER_FILE, PERSONAL_META):
+            os.replace(directory / f"{name}.tmp", directory / name)
 
     def load_personal(self, directory: Path) -> bool:
         import torch
@@ -292,18 +337,21 @@ class LerobotBackend:
             return False
         meta = json.loads((directory / PERSONAL_META).read_text())
         if meta.get("scope_digest") != self.layout.manifest.digest():
-            raise ValueError(f"{directory} holds personal state of scope {meta.get('scope')!r} "
-                             f"({meta.get('backend')}); this site federates "
-                             f"{self.cfg.scope!r} of {self.name}: remove it or fix the config")
+            raise ValueError(
+                f"{directory} holds personal state of scope {meta.get('scope')!r} "
+                f"({meta.get('backend')}); this site federates "
+                f"{self.cfg.scope!r} of {self.name}: remove it or fix the config"
+            )
         tensors = load_file(str(directory / PERSONAL_FILE))
         if set(tensors) != set(self.layout.personal):
-            raise ValueError(f"{directory / PERSONAL_FILE} holds {len(tensors)} tensors, the "
-                             f"personal part has {len(self.layout.personal)}")
+            raise ValueError(
+                f"{directory / PERSONAL_FILE} holds {len(tensors)} tensors, the "
+                f"personal part has {len(self.layout.personal)}"
+            )
         with torch.no_grad():
             for name, param in self.layout.personal.items():
                 param.copy_(tensors[name])
-        state = torch.load(directory / OPTIMIZER_FILE, map_location=self.device,
-                           weights_only=True)
+        state = torch.load(directory / OPTIMIZER_FILE, map_location=self.device, weights_only=True)
         self.optimizer.load_state_dict(state["optimizer"])
         if self.scheduler is not None and state["scheduler"] is not None:
             self.scheduler.load_state_dict(state["scheduler"])
@@ -311,6 +359,7 @@ class LerobotBackend:
         return True
 
 
-def build_lerobot_backend(exp: ExperimentConfig, *, site_id: str, data: SiteData,
-                          state_dir: Path) -> LerobotBackend:
+def build_lerobot_backend(
+    exp: ExperimentConfig, *, site_id: str, data: SiteData, state_dir: Path
+) -> LerobotBackend:
     return LerobotBackend(exp, site_id=site_id, data=data, state_dir=state_dir)

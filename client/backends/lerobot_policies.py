@@ -15,10 +15,13 @@ from typing import Any
 from dvla.client.tiny import POLICIES, build_context
 
 SCOPES = ("full", "action_head", "backbone", "lora")
-# peft's attention and MLP projection names across Llama/Gemma/Qwen (q..o, gate/up/down)
-# and SigLIP (out_proj, fc1/fc2): the paper's "attention and MLP projections".
-_LM_LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "out_proj", "gate_proj",
-                    "up_proj", "down_proj", "fc1", "fc2")
+# The paper's LoRA: "attention and MLP projections", r=64. Its Table II counts are
+# reproduced by (a) for pi0.5, openpi's Gemma LoRA names (q/k/v/o, gate/up/down; they also
+# match SigLIP's q/k/v): 118 M = 0.12 B; (b) for SmolVLA, every attention and MLP
+# projection, SigLIP's out_proj and fc1/fc2 included: 41.6 M = 0.04 B (without them
+# 34.6 M = 0.03 B).
+_GEMMA_LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+_LM_LORA_TARGETS = (*_GEMMA_LORA_TARGETS, "out_proj", "fc1", "fc2")
 
 
 @dataclass(frozen=True)
@@ -40,18 +43,31 @@ class PolicySpec:
 POLICY_SPECS: dict[str, PolicySpec] = {
     "smolvla": PolicySpec(
         name="smolvla",
-        action_head=("model.vlm_with_expert.lm_expert.", "model.state_proj.",
-                     "model.action_in_proj.", "model.action_out_proj.",
-                     "model.action_time_mlp_in.", "model.action_time_mlp_out."),
+        action_head=(
+            "model.vlm_with_expert.lm_expert.",
+            "model.state_proj.",
+            "model.action_in_proj.",
+            "model.action_out_proj.",
+            "model.action_time_mlp_in.",
+            "model.action_time_mlp_out.",
+        ),
         backbone=("model.vlm_with_expert.vlm.",),
     ),
     "pi05": PolicySpec(
         name="pi05",
-        action_head=("model.paligemma_with_expert.gemma_expert.", "model.action_in_proj.",
-                     "model.action_out_proj.", "model.time_mlp_in.", "model.time_mlp_out."),
+        action_head=(
+            "model.paligemma_with_expert.gemma_expert.",
+            "model.action_in_proj.",
+            "model.action_out_proj.",
+            "model.time_mlp_in.",
+            "model.time_mlp_out.",
+        ),
         backbone=("model.paligemma_with_expert.paligemma.",),
-        unused=("model.paligemma_with_expert.paligemma.lm_head.",
-                "model.paligemma_with_expert.gemma_expert.lm_head."),
+        unused=(
+            "model.paligemma_with_expert.paligemma.lm_head.",
+            "model.paligemma_with_expert.gemma_expert.lm_head.",
+        ),
+        lora_targets=_GEMMA_LORA_TARGETS,
     ),
     "groot": PolicySpec(
         name="groot",
@@ -62,9 +78,11 @@ POLICY_SPECS: dict[str, PolicySpec] = {
         lora_within="_groot_model.action_head.",
         # The per-embodiment encoders/decoders are CategorySpecificLinear (no nn.Linear to
         # adapt) and are what a new embodiment must learn: trained full-rank.
-        lora_full_rank=("_groot_model.action_head.state_encoder.",
-                        "_groot_model.action_head.action_encoder.",
-                        "_groot_model.action_head.action_decoder."),
+        lora_full_rank=(
+            "_groot_model.action_head.state_encoder.",
+            "_groot_model.action_head.action_encoder.",
+            "_groot_model.action_head.action_decoder.",
+        ),
     ),
 }
 
@@ -89,20 +107,28 @@ def scope_config_overrides(policy: str, scope: str) -> dict[str, Any]:
         return {"train_expert_only": False, "freeze_vision_encoder": False}
     if policy == "groot":
         tune_backbone = scope in ("action_head", "backbone")
-        return {"tune_llm": tune_backbone, "tune_visual": tune_backbone,
-                "tune_projector": True, "tune_diffusion_model": True, "tune_vlln": True}
+        return {
+            "tune_llm": tune_backbone,
+            "tune_visual": tune_backbone,
+            "tune_projector": True,
+            "tune_diffusion_model": True,
+            "tune_vlln": True,
+        }
     raise ValueError(f"unknown lerobot policy {policy!r}; valid: {', '.join(POLICIES)}")
 
 
-def load_policy_config(pretrained: str, *, policy: str, device: str,
-                       overrides: dict[str, Any] | None = None):  # -> PreTrainedConfig
+def load_policy_config(
+    pretrained: str, *, policy: str, device: str, overrides: dict[str, Any] | None = None
+):  # -> PreTrainedConfig
     import lerobot.policies.factory  # noqa: F401  (registers the policy config classes)
     from lerobot.configs.policies import PreTrainedConfig
 
     cfg = PreTrainedConfig.from_pretrained(pretrained)
     if cfg.type != policy:
-        raise ValueError(f"{pretrained} holds a {cfg.type!r} policy but backend.policy is "
-                         f"{policy!r}; set backend.policy: {cfg.type}")
+        raise ValueError(
+            f"{pretrained} holds a {cfg.type!r} policy but backend.policy is "
+            f"{policy!r}; set backend.policy: {cfg.type}"
+        )
     for key, value in (overrides or {}).items():
         setattr(cfg, key, value)
     cfg.device = device
@@ -116,7 +142,34 @@ def load_policy(pretrained: str, cfg):  # -> PreTrainedPolicy
 
     policy_cls = get_policy_class(cfg.type)
     with build_context(pretrained):
-        return policy_cls.from_pretrained(pretrained, config=cfg)
+        policy = policy_cls.from_pretrained(pretrained, config=cfg)
+    check_weights_match(policy, pretrained)
+    return policy
+
+
+def check_weights_match(policy, pretrained: str) -> None:
+    """Fail when the checkpoint's tensors do not fit the built policy.
+
+    pi0.5's ``from_pretrained`` catches load errors and returns the randomly initialized
+    model; a tiny checkpoint loaded without its size context would train from noise.
+    Only the safetensors header is read (no weights).
+    """
+    from safetensors import safe_open
+
+    weights = Path(pretrained) / "model.safetensors"
+    if not weights.is_file():
+        return  # a hub id: lerobot resolved the file itself
+    state = policy.state_dict()
+    with safe_open(str(weights), framework="pt") as f:
+        for key in f.keys():  # noqa: SIM118  (safe_open has no __iter__)
+            shape = tuple(f.get_slice(key).get_shape())
+            if key not in state or tuple(state[key].shape) != shape:
+                got = tuple(state[key].shape) if key in state else "no such tensor"
+                raise ValueError(
+                    f"{weights}: tensor {key!r} {list(shape)} does not fit the "
+                    f"built {policy.name} policy ({got}); a tiny checkpoint "
+                    "must be loaded inside dvla.client.tiny.build_context"
+                )
 
 
 def load_processors(cfg, pretrained: str, dataset_stats: dict | None):
@@ -128,26 +181,37 @@ def load_processors(cfg, pretrained: str, dataset_stats: dict | None):
     """
     from lerobot.policies.factory import make_pre_post_processors
 
-    has_files = Path(pretrained).is_dir() and (Path(pretrained) / "policy_preprocessor.json"
-                                               ).exists()
+    has_files = (
+        Path(pretrained).is_dir() and (Path(pretrained) / "policy_preprocessor.json").exists()
+    )
     if not Path(pretrained).is_dir() or has_files:
         pre_over: dict[str, Any] = {"device_processor": {"device": str(cfg.device)}}
         post_over: dict[str, Any] = {}
         if dataset_stats is not None:
             features = {**cfg.input_features, **cfg.output_features}
-            pre_over["normalizer_processor"] = {"stats": dataset_stats, "features": features,
-                                                "norm_map": cfg.normalization_mapping}
+            pre_over["normalizer_processor"] = {
+                "stats": dataset_stats,
+                "features": features,
+                "norm_map": cfg.normalization_mapping,
+            }
             post_over["unnormalizer_processor"] = {
-                "stats": dataset_stats, "features": cfg.output_features,
-                "norm_map": cfg.normalization_mapping}
+                "stats": dataset_stats,
+                "features": cfg.output_features,
+                "norm_map": cfg.normalization_mapping,
+            }
         with build_context(pretrained):
-            return make_pre_post_processors(cfg, pretrained_path=pretrained,
-                                            dataset_stats=dataset_stats,
-                                            preprocessor_overrides=pre_over,
-                                            postprocessor_overrides=post_over)
+            return make_pre_post_processors(
+                cfg,
+                pretrained_path=pretrained,
+                dataset_stats=dataset_stats,
+                preprocessor_overrides=pre_over,
+                postprocessor_overrides=post_over,
+            )
     if dataset_stats is None:
-        raise ValueError(f"{pretrained} has no policy_preprocessor.json and no dataset "
-                         "statistics were given; the policy cannot be normalized")
+        raise ValueError(
+            f"{pretrained} has no policy_preprocessor.json and no dataset "
+            "statistics were given; the policy cannot be normalized"
+        )
     with build_context(pretrained):
         return make_pre_post_processors(cfg, dataset_stats=dataset_stats)
 

@@ -11,13 +11,17 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from typing import Any
 
 from dvla.client.backends.lerobot_policies import PolicySpec
 from dvla.common.config import LoraConfig
 from dvla.common.tensors import Manifest, TensorSpec
 
-_DTYPE_NAMES = {"torch.float32": "float32", "torch.bfloat16": "bfloat16",
-                "torch.float16": "float16"}
+_DTYPE_NAMES = {
+    "torch.float32": "float32",
+    "torch.bfloat16": "bfloat16",
+    "torch.float16": "float16",
+}
 _LORA_MARKERS = (".lora_A.", ".lora_B.")
 
 
@@ -25,20 +29,22 @@ _LORA_MARKERS = (".lora_A.", ".lora_B.")
 class ScopeLayout:
     """The scope's and the personal part's parameters, by name, in state-dict order."""
 
-    scope: dict[str, object]  # name -> torch.nn.Parameter
-    personal: dict[str, object]
+    scope: dict[str, Any]  # name -> torch.nn.Parameter
+    personal: dict[str, Any]
     manifest: Manifest
 
     @property
-    def trainable(self) -> list[object]:
+    def trainable(self) -> list[Any]:
         return [*self.scope.values(), *self.personal.values()]
 
 
-def dtype_name(dtype: object) -> str:
+def dtype_name(dtype: Any) -> str:
     name = _DTYPE_NAMES.get(str(dtype))
     if name is None:
-        raise ValueError(f"parameter dtype {dtype} cannot be federated; valid: "
-                         f"{', '.join(_DTYPE_NAMES.values())}")
+        raise ValueError(
+            f"parameter dtype {dtype} cannot be federated; valid: "
+            f"{', '.join(_DTYPE_NAMES.values())}"
+        )
     return name
 
 
@@ -72,8 +78,12 @@ def inject_lora(module, spec: PolicySpec, lora: LoraConfig, *, seed: int) -> int
     from peft import LoraConfig as PeftLoraConfig
     from peft import inject_adapter_in_model
 
-    peft_cfg = PeftLoraConfig(r=lora.r, lora_alpha=lora.alpha, lora_dropout=lora.dropout,
-                              target_modules=lora_target_regex(spec, lora.target_modules))
+    peft_cfg = PeftLoraConfig(
+        r=lora.r,
+        lora_alpha=lora.alpha,
+        lora_dropout=lora.dropout,
+        target_modules=lora_target_regex(spec, lora.target_modules),
+    )
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         inject_adapter_in_model(peft_cfg, module)
@@ -83,9 +93,11 @@ def inject_lora(module, spec: PolicySpec, lora: LoraConfig, *, seed: int) -> int
         adapted += is_adapter and ".lora_A." in name
         param.requires_grad_(is_adapter or _matches(name, spec.lora_full_rank))
     if adapted == 0:
-        raise ValueError(f"LoRA target_modules {lora.target_modules or list(spec.lora_targets)} "
-                         f"matched no module of the {spec.name} policy; give names of its "
-                         "nn.Linear modules (e.g. q_proj, v_proj)")
+        raise ValueError(
+            f"LoRA target_modules {lora.target_modules or list(spec.lora_targets)} "
+            f"matched no module of the {spec.name} policy; give names of its "
+            "nn.Linear modules (e.g. q_proj, v_proj)"
+        )
     return adapted
 
 
@@ -104,16 +116,19 @@ def merge_lora(module) -> None:
 def resolve_scope(module, spec: PolicySpec, scope: str) -> ScopeLayout:
     """Split the trainable parameters into the federated scope and the personal part."""
     prefixes = {"action_head": spec.action_head, "backbone": spec.backbone}.get(scope)
-    scope_params: dict[str, object] = {}
-    personal: dict[str, object] = {}
+    scope_params: dict[str, Any] = {}
+    personal: dict[str, Any] = {}
     for name, param in module.named_parameters():  # tied tensors once, first name
         if not param.requires_grad:
             continue
         in_scope = prefixes is None or _matches(name, prefixes)
         (scope_params if in_scope else personal)[name] = param
     if not scope_params:
-        raise ValueError(f"scope {scope!r} of the {spec.name} policy holds no trainable "
-                         "parameter; check the policy's module names and backend.scope")
-    manifest = Manifest.of(TensorSpec(n, tuple(p.shape), dtype_name(p.dtype))
-                           for n, p in scope_params.items())
+        raise ValueError(
+            f"scope {scope!r} of the {spec.name} policy holds no trainable "
+            "parameter; check the policy's module names and backend.scope"
+        )
+    manifest = Manifest.of(
+        TensorSpec(n, tuple(p.shape), dtype_name(p.dtype)) for n, p in scope_params.items()
+    )
     return ScopeLayout(scope=scope_params, personal=personal, manifest=manifest)
