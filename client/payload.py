@@ -119,13 +119,14 @@ def _libero_features(cfg) -> None:
 
 
 @contextlib.contextmanager
-def full_size_policy(policy: str, scope: str) -> Iterator[Any]:
+def full_size_policy(policy: str, scope: str, outside_scope: str = "personal"
+                     ) -> Iterator[Any]:
     """The full-size policy on the meta device, trainable as a site trains ``scope``."""
     import torch
 
     from dvla.client.backends.lerobot_policies import scope_config_overrides
 
-    overrides = scope_config_overrides(policy, scope)
+    overrides = scope_config_overrides(policy, scope, outside_scope)
     with tempfile.TemporaryDirectory() as tmp, torch.device("meta"):
         if policy == "smolvla":
             from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
@@ -163,17 +164,18 @@ def _full_size_groot(overrides: dict[str, Any]):
     return holder
 
 
-def count_scope(policy: str, scope: str, lora: LoraConfig | None = None) -> dict[str, int]:
+def count_scope(policy: str, scope: str, lora: LoraConfig | None = None,
+                outside_scope: str = "personal") -> dict[str, int]:
     """Scope and personal parameter counts of the full-size ``policy``."""
     from dvla.client.backends.lerobot_policies import spec_for
     from dvla.client.backends.lerobot_scopes import freeze_unused, inject_lora, resolve_scope
 
     spec = spec_for(policy)
-    with full_size_policy(policy, scope) as module:
+    with full_size_policy(policy, scope, outside_scope) as module:
         freeze_unused(module, spec)
         if scope == "lora":
             inject_lora(module, spec, lora or LoraConfig(), seed=0)
-        layout = resolve_scope(module, spec, scope)
+        layout = resolve_scope(module, spec, scope, outside_scope)
         total = sum(p.numel() for p in module.parameters())
         base = sum(p.numel() for n, p in module.named_parameters() if ".lora_" not in n)
     return {
@@ -190,11 +192,12 @@ def payload_report(exp: ExperimentConfig) -> dict[str, Any]:
     cfg = exp.backend
     if not isinstance(cfg, LerobotBackendConfig):
         raise ValueError(f"payload_report needs a lerobot backend, got {cfg.name!r}")
-    return scope_report(cfg.policy, cfg.scope, cfg.lora)
+    return scope_report(cfg.policy, cfg.scope, cfg.lora, cfg.outside_scope)
 
 
-def scope_report(policy: str, scope: str, lora: LoraConfig | None = None) -> dict[str, Any]:
-    counts = count_scope(policy, scope, lora)
+def scope_report(policy: str, scope: str, lora: LoraConfig | None = None,
+                 outside_scope: str = "personal") -> dict[str, Any]:
+    counts = count_scope(policy, scope, lora, outside_scope)
     paper_scope, paper_personal = PAPER.get((policy, scope), (None, None))
     return {
         "policy": policy,

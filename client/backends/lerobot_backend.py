@@ -80,7 +80,7 @@ def build_site_policy(
 ):  # -> (policy, pcfg, pre, post, layout)
     """Load the pretrained policy for ``cfg.scope``, with adapters when the scope is LoRA."""
     spec = spec_for(cfg.policy)
-    overrides = scope_config_overrides(cfg.policy, cfg.scope)
+    overrides = scope_config_overrides(cfg.policy, cfg.scope, cfg.outside_scope)
     if cfg.policy == "groot" and device != "cuda":
         # GrootPolicy.forward autocasts to bf16 on any device when use_bf16 is set; the
         # recipe's bf16 is a CUDA recipe, and CPU bf16 matmuls are slow and lossy.
@@ -91,7 +91,7 @@ def build_site_policy(
     if cfg.scope == "lora":
         inject_lora(policy, spec, cfg.lora or LoraConfig(), seed=_seed(cfg.seed, "lora"))
         policy.to(device)
-    layout = resolve_scope(policy, spec, cfg.scope)
+    layout = resolve_scope(policy, spec, cfg.scope, cfg.outside_scope)
     pre, post = load_processors(pcfg, cfg.pretrained, dataset_stats)
     return policy, pcfg, pre, post, layout
 

@@ -93,20 +93,23 @@ def spec_for(policy: str) -> PolicySpec:
     return POLICY_SPECS[policy]
 
 
-def scope_config_overrides(policy: str, scope: str) -> dict[str, Any]:
+def scope_config_overrides(policy: str, scope: str,
+                           outside_scope: str = "personal") -> dict[str, Any]:
     """Config fields that make the policy train what ``scope`` needs.
 
     full: the policy's fine-tuning recipe (SmolVLA and pi0.5 train the whole model, as the
     paper does; GR00T trains the action head with its backbone frozen). action_head and
-    backbone: every site fully fine-tunes (paper Table III), so nothing is frozen by
-    config. lora: the backend freezes the base itself after injecting the adapters.
+    backbone with ``outside_scope: personal``: every site fully fine-tunes (paper Table
+    III), so nothing is frozen by config; with ``frozen`` the rest is frozen (after
+    loading, by resolve_scope). lora: the backend freezes the base after the adapters.
     """
     if scope not in SCOPES:
         raise ValueError(f"unknown scope {scope!r}; valid: {', '.join(SCOPES)}")
     if policy in ("smolvla", "pi05"):
         return {"train_expert_only": False, "freeze_vision_encoder": False}
     if policy == "groot":
-        tune_backbone = scope in ("action_head", "backbone")
+        tune_backbone = scope == "backbone" or (
+            scope == "action_head" and outside_scope == "personal")
         return {
             "tune_llm": tune_backbone,
             "tune_visual": tune_backbone,

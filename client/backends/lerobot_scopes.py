@@ -113,8 +113,13 @@ def merge_lora(module) -> None:
         setattr(parent, child, wrapper.get_base_layer())
 
 
-def resolve_scope(module, spec: PolicySpec, scope: str) -> ScopeLayout:
-    """Split the trainable parameters into the federated scope and the personal part."""
+def resolve_scope(module, spec: PolicySpec, scope: str,
+                  outside_scope: str = "personal") -> ScopeLayout:
+    """Split the trainable parameters into the federated scope and the personal part.
+
+    With ``outside_scope="frozen"`` the trainable parameters outside the scope are frozen
+    instead of kept personal (e.g. GR00T's action-head-only recipe, paper Table I).
+    """
     prefixes = {"action_head": spec.action_head, "backbone": spec.backbone}.get(scope)
     scope_params: dict[str, Any] = {}
     personal: dict[str, Any] = {}
@@ -122,6 +127,9 @@ def resolve_scope(module, spec: PolicySpec, scope: str) -> ScopeLayout:
         if not param.requires_grad:
             continue
         in_scope = prefixes is None or _matches(name, prefixes)
+        if not in_scope and outside_scope == "frozen":
+            param.requires_grad_(False)
+            continue
         (scope_params if in_scope else personal)[name] = param
     if not scope_params:
         raise ValueError(

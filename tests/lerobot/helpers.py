@@ -25,6 +25,7 @@ def make_exp(
     local_steps: int = 5,
     lora: dict[str, Any] | None = None,
     batch_size: int = 4,
+    outside_scope: str | None = None,
 ) -> ExperimentConfig:
     backend: dict[str, Any] = {
         "name": "lerobot",
@@ -37,6 +38,8 @@ def make_exp(
     }
     if lora is not None:
         backend["lora"] = lora
+    if scope in ("action_head", "backbone"):
+        backend["outside_scope"] = outside_scope or "personal"
     return parse_config(
         {
             "name": f"test-{policy}-{scope}",
