@@ -23,7 +23,7 @@ fl:
   execution: local
   strategy: {name: fedavg}
   rounds: 3
-  local_steps: 10
+  local_steps: 20
 transfer:
   chunk_size_bytes: 1048576
   compression: zstd_byte_shuffle

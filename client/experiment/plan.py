@@ -38,18 +38,33 @@ def make_partition(exp: ExperimentConfig) -> PartitionManifest | None:
 
 
 def payload(exp: ExperimentConfig) -> tuple[int, int, int, str]:
-    """(scope params, personal params, bf16 bytes per direction, note)."""
+    """(scope params, personal params, bf16 bytes per direction, note).
+
+    A local pretrained directory is measured as it is (the policy the sites will load);
+    a hub id is measured on the full-size reference architecture built on the meta
+    device, which needs no weights and no network.
+    """
     if isinstance(exp.backend, NumpyBackendConfig):
         import math
 
         n = sum(math.prod(s) for s in exp.backend.shapes)
         return n, 0, 2 * n, ""
     assert isinstance(exp.backend, LerobotBackendConfig)
+    from pathlib import Path
+
+    if Path(exp.backend.pretrained).is_dir():
+        from dvla.client.backends.lerobot_backend import build_site_policy
+
+        *_, layout = build_site_policy(exp.backend, "cpu", None)
+        scope = layout.manifest.numel
+        personal = sum(int(p.numel()) for p in layout.personal.values())
+        return scope, personal, 2 * scope, f"measured on {exp.backend.pretrained}"
     from dvla.client.payload import payload_report
 
     rep: dict[str, Any] = payload_report(exp)
     return (int(rep["scope_params"]), int(rep["personal_params"]),
-            int(rep["bytes_per_direction"]), str(rep.get("note", "")))
+            int(rep["bytes_per_direction"]),
+            "full-size reference architecture (meta device). " + str(rep.get("note", "")))
 
 
 def make_plan(exp: ExperimentConfig, partition_manifest: PartitionManifest | None = None,
