@@ -93,7 +93,7 @@ def federation_round(params: int, rounds: int, work: Path) -> dict[str, float]:
     srv_log = open(work / "server.log", "wb")  # noqa: SIM115
     srv = subprocess.Popen([str(BIN / "dvla-server"), "--config", str(work / "exp.yaml"),
                             "--listen", "127.0.0.1:0", "--state-dir", str(work / "server"),
-                            "--ready-file", str(ready)], stdout=srv_log,
+                            "--ready-file", str(ready), "--insecure"], stdout=srv_log,
                            stderr=subprocess.STDOUT, env=env)
     addr = wait_ready_file(ready, 60, alive=lambda: srv.poll() is None)["grpc_address"]
     sites = []

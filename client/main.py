@@ -18,6 +18,7 @@ from dvla.common.config import ConfigError, ExperimentConfig, parse_config
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
 from dvla.common.readyfile import parse_hostport, write_ready_file
+from dvla.common.tls import TlsError, check_plaintext, site_credentials
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
@@ -38,6 +39,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metrics-listen", default="127.0.0.1:0",
                    help="Prometheus address HOST:PORT (port 0 picks a free port)")
     p.add_argument("--ready-file", help="JSON file written once the metrics port is bound")
+    p.add_argument("--tls-dir", help="mutual TLS: ca.crt, site.crt, site.key "
+                   "(deploy/make-certs.sh); the certificate's name must be --site-id")
+    p.add_argument("--insecure", action="store_true",
+                   help="plaintext to a loopback server (no site identity)")
+    p.add_argument("--insecure-remote", action="store_true",
+                   help="with --insecure: allow plaintext to a non-loopback server")
     p.add_argument("--retry-budget-s", type=float, default=600.0,
                    help="seconds to keep retrying an unreachable server (default 600)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
@@ -97,8 +104,13 @@ def run(args: argparse.Namespace) -> int:
     if args.ready_file:
         write_ready_file(Path(args.ready_file), metrics_address=f"{mhost}:{httpd.server_port}",
                          site_id=args.site_id)
-    parse_hostport(args.server)
-    channel = grpc.insecure_channel(args.server, options=CLIENT_CHANNEL_OPTIONS)
+    host, _ = parse_hostport(args.server)
+    if args.tls_dir:
+        channel = grpc.secure_channel(args.server, site_credentials(Path(args.tls_dir)),
+                                      options=CLIENT_CHANNEL_OPTIONS)
+    else:
+        check_plaintext(host, args.insecure, args.insecure_remote, "dvla-client")
+        channel = grpc.insecure_channel(args.server, options=CLIENT_CHANNEL_OPTIONS)
     stub = pb_grpc.FederationStub(channel)
     exp = fetch_experiment(stub, args.site_id, args.retry_budget_s)
     structlog.contextvars.bind_contextvars(experiment=exp.name)
@@ -132,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     tune_malloc()
     try:
         return run(args)
-    except ConfigError as err:
+    except (ConfigError, TlsError) as err:
         print(f"dvla-client: {err}", file=sys.stderr)
         return exitcodes.USAGE
     except SiteRefused as err:
@@ -145,8 +157,13 @@ def main(argv: list[str] | None = None) -> int:
         print("dvla-client: interrupted", file=sys.stderr)
         return exitcodes.INTERRUPTED
     except grpc.RpcError as err:
-        print(f"dvla-client: server error {err.code().name}: {err.details()}", file=sys.stderr)
-        return exitcodes.FAILURE
+        refused = err.code() in (grpc.StatusCode.PERMISSION_DENIED,
+                                 grpc.StatusCode.UNAUTHENTICATED,
+                                 grpc.StatusCode.FAILED_PRECONDITION,
+                                 grpc.StatusCode.INVALID_ARGUMENT)
+        what = "refused by the server" if refused else f"server error {err.code().name}"
+        print(f"dvla-client: {what}: {err.details()}", file=sys.stderr)
+        return exitcodes.REFUSED if refused else exitcodes.FAILURE
 
 
 if __name__ == "__main__":

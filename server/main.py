@@ -18,6 +18,7 @@ from dvla.common.config import ConfigError, ExperimentConfig, load_config
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
 from dvla.common.readyfile import parse_hostport, write_ready_file
+from dvla.common.tls import TlsError, check_plaintext, server_credentials
 from dvla.common.wire import SERVER_OPTIONS
 from dvla.server.checkpoint import CheckpointError
 from dvla.server.coordinator import Coordinator
@@ -39,6 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--state-dir", required=True,
                    help="checkpoints, spools and round metrics; reused to resume")
     p.add_argument("--ready-file", help="JSON file written once the ports are bound")
+    p.add_argument("--tls-dir", help="mutual TLS: ca.crt, server.crt, server.key "
+                   "(deploy/make-certs.sh); sites must present a certificate of this CA")
+    p.add_argument("--insecure", action="store_true",
+                   help="plaintext, no site identity (loopback only)")
+    p.add_argument("--insecure-remote", action="store_true",
+                   help="with --insecure: allow plaintext on a non-loopback address")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--version", action="version", version=f"dvla-server {__version__}")
     return p
@@ -67,9 +74,14 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
     workers = max(32, 4 * exp.num_clients + 8)
     server = grpc.server(ThreadPoolExecutor(workers, thread_name_prefix="dvla-grpc"),
                          options=SERVER_OPTIONS)
-    pb_grpc.add_FederationServicer_to_server(FederationServicer(fed, __version__), server)
     host, port = parse_hostport(args.listen)
-    bound = server.add_insecure_port(f"{host}:{port}")
+    tls = args.tls_dir is not None
+    if not tls:
+        check_plaintext(host, args.insecure, args.insecure_remote, "dvla-server")
+    servicer = FederationServicer(fed, __version__, require_identity=tls)
+    pb_grpc.add_FederationServicer_to_server(servicer, server)
+    bound = (server.add_secure_port(f"{host}:{port}", server_credentials(Path(args.tls_dir)))
+             if tls else server.add_insecure_port(f"{host}:{port}"))
     if bound == 0:
         raise RuntimeError(f"cannot bind gRPC address {args.listen}")
     mhost, mport = parse_hostport(args.metrics_listen)
@@ -81,6 +93,7 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
         write_ready_file(Path(args.ready_file), grpc_address=grpc_address,
                          metrics_address=metrics_address, state_dir=str(state_dir))
     log.info("server.started", grpc_address=grpc_address, metrics_address=metrics_address,
+             transport="mutual-tls" if tls else "plaintext",
              completed_rounds=fed.completed, total_rounds=fed.total_rounds)
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -112,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         exp = load_config(args.config)
         return serve(exp, args)
-    except ConfigError as err:
+    except (ConfigError, TlsError) as err:
         print(f"dvla-server: {err}", file=sys.stderr)
         return exitcodes.USAGE
     except CheckpointError as err:

@@ -10,6 +10,7 @@ import structlog
 
 from dvla.common.codec import StreamError, StreamFormat
 from dvla.common.tensors import Manifest, TensorSpec
+from dvla.common.tls import peer_common_name
 from dvla.common.wire import COMPRESSION_FROM_PB, DTYPE_FROM_PB, header_to_pb
 from dvla.server.federation import Federation
 from dvla.server.sites import FederationError
@@ -32,9 +33,12 @@ _MAX_MANIFEST_TENSORS = 200_000
 
 
 class FederationServicer(pb_grpc.FederationServicer):
-    def __init__(self, fed: Federation, software_version: str) -> None:
+    def __init__(self, fed: Federation, software_version: str,
+                 require_identity: bool = False) -> None:
         self.fed = fed
         self.version = software_version
+        # With mutual TLS a site acts only under the id its certificate names.
+        self.require_identity = require_identity
         self._session_locks: dict[int, threading.Lock] = {}
 
     def _reject(self, context: grpc.ServicerContext, code: grpc.StatusCode, reason: str,
@@ -43,17 +47,31 @@ class FederationServicer(pb_grpc.FederationServicer):
         log.warning("request.rejected", reason=reason, code=code.name, error=message, **kv)
         context.abort(code, message)
 
+    def _identity(self, context: grpc.ServicerContext, site_id: str) -> None:
+        if not self.require_identity:
+            return
+        cn = peer_common_name(context)
+        if cn != site_id:
+            raise FederationError("PERMISSION_DENIED", "identity_mismatch",
+                                  f"site id {site_id!r} does not match the client "
+                                  f"certificate (CN {cn!r}); a site acts only as itself")
+
     def _fail(self, context: grpc.ServicerContext, err: FederationError, **kv: object) -> None:
         self._reject(context, grpc.StatusCode[err.code], err.reason, str(err), **kv)
 
     # ---------------------------------------------------------------- unary RPCs
     def GetExperiment(self, request, context):  # type: ignore[no-untyped-def]
+        try:
+            self._identity(context, request.site_id)
+        except FederationError as err:
+            return self._fail(context, err, site=request.site_id)
         exp = self.fed.exp
         return pb.GetExperimentResponse(experiment=exp.name, config_json=exp.canonical_json(),
                                         config_sha256=exp.config_hash())
 
     def Register(self, request, context):  # type: ignore[no-untyped-def]
         try:
+            self._identity(context, request.site_id)
             manifest = self._manifest(request)
             info = self.fed.register(
                 request.site_id, manifest, request.initial_sha256.hex(),
@@ -90,6 +108,7 @@ class FederationServicer(pb_grpc.FederationServicer):
 
     def WaitRound(self, request, context):  # type: ignore[no-untyped-def]
         try:
+            self._identity(context, request.site_id)
             action, plan = self.fed.wait_round(request.site_id, request.session_token,
                                                request.after_round, request.max_wait_s)
         except FederationError as err:
@@ -105,6 +124,7 @@ class FederationServicer(pb_grpc.FederationServicer):
 
     def Heartbeat(self, request, context):  # type: ignore[no-untyped-def]
         try:
+            self._identity(context, request.site_id)
             is_open = self.fed.heartbeat(request.site_id, request.session_token, request.round)
         except FederationError as err:
             return self._fail(context, err, site=request.site_id)
@@ -113,6 +133,7 @@ class FederationServicer(pb_grpc.FederationServicer):
     # ---------------------------------------------------------------- streams
     def Download(self, request, context) -> Iterator[pb.DownloadResponse]:  # type: ignore[no-untyped-def]
         try:
+            self._identity(context, request.site_id)
             image = self.fed.download(request.site_id, request.session_token, request.round)
         except FederationError as err:
             self._fail(context, err, site=request.site_id)
@@ -139,6 +160,7 @@ class FederationServicer(pb_grpc.FederationServicer):
                                 "an upload stream must start with an 'open' message")
         o = first.open
         try:
+            self._identity(context, o.site_id)
             kind, fmt, wire_dtype = self._open_format(o)
             check_sample_count(o.num_samples, o.num_episodes)
             check_metrics(dict(o.metrics))

@@ -61,13 +61,16 @@ def _spawn(name: str, argv: list[str], log: Path) -> subprocess.Popen[bytes]:
 
 
 def start_server(config: Path, state_dir: Path, work: Path, name: str = "server",
-                 timeout_s: float = 60, listen: str = "127.0.0.1:0") -> Proc:
+                 timeout_s: float = 60, listen: str = "127.0.0.1:0",
+                 tls_dir: Path | None = None) -> Proc:
     ready = work / f"{name}.ready.json"
     ready.unlink(missing_ok=True)
     exe = shutil.which("dvla-server", path=str(BIN)) or "dvla-server"
     p = _spawn(name, [exe, "--config", str(config), "--listen", listen,
                       "--metrics-listen", "127.0.0.1:0", "--state-dir", str(state_dir),
-                      "--ready-file", str(ready)], work / f"{name}.log")
+                      "--ready-file", str(ready),
+                      *(["--tls-dir", str(tls_dir)] if tls_dir else ["--insecure"])],
+               work / f"{name}.log")
     proc = Proc(name, p, work / f"{name}.log")
     proc.ready = wait_ready_file(ready, timeout_s, alive=proc.alive)
     return proc
@@ -80,6 +83,8 @@ def start_client(server: str, site_id: str, state_dir: Path, work: Path,
     exe = shutil.which("dvla-client", path=str(BIN)) or "dvla-client"
     argv = [exe, "--server", server, "--site-id", site_id, "--state-dir", str(state_dir),
             "--ready-file", str(ready), "--retry-budget-s", "120", *(extra or [])]
+    if "--tls-dir" not in argv:
+        argv.append("--insecure")
     p = _spawn(site_id, argv, work / f"{site_id}.log")
     proc = Proc(site_id, p, work / f"{site_id}.log")
     proc.ready = wait_ready_file(ready, timeout_s, alive=proc.alive)

@@ -36,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--dry-run", action="store_true", help="print the plan and stop")
     r.add_argument("--listen", default="127.0.0.1:0",
                    help="server address (execution grpc: where remote sites connect)")
+    r.add_argument("--tls-dir", help="execution grpc: the server's mutual-TLS files "
+                   "(deploy/make-certs.sh OUT/server)")
     d = sub.add_parser("demo", help="build tiny offline assets and run configs/demo.yaml")
     d.add_argument("--out", default="runs/demo", help="run directory (replaced)")
     pl = sub.add_parser("payload", help="parameters and bytes per round, full-size model")
@@ -95,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             from dvla.client.experiment.launcher import run_command
 
-            return run_command(args.config, args.out, args.resume, args.dry_run, args.listen)
+            return run_command(args.config, args.out, args.resume, args.dry_run, args.listen,
+                               args.tls_dir)
         if args.command == "demo":
             return _demo(args.out)
         if args.command == "payload":

@@ -114,7 +114,8 @@ def _load_or_make_partition(exp: ExperimentConfig, out: Path) -> PartitionManife
 
 
 class Launcher:
-    def __init__(self, exp: ExperimentConfig, out: Path, plan: Plan, listen: str) -> None:
+    def __init__(self, exp: ExperimentConfig, out: Path, plan: Plan, listen: str,
+                 tls_dir: str | None = None) -> None:
         self.exp = exp
         self.out = out
         self.plan = plan
@@ -122,12 +123,16 @@ class Launcher:
         self.server: Daemon | None = None
         self.sites: list[Daemon] = []
         self.t0 = time.monotonic()
+        # Local sites reach the server over loopback in plaintext; a server for remote
+        # sites (execution grpc) takes mutual TLS (--tls-dir).
+        self.transport = ["--tls-dir", tls_dir] if tls_dir else ["--insecure"]
 
     def start_server(self, config: Path) -> Daemon:
         ready = self.out / "server.ready.json"
         d = _spawn("server", [_bin("dvla-server"), "--config", str(config), "--listen",
                               self.listen, "--metrics-listen", "127.0.0.1:0", "--state-dir",
-                              str(self.out / "server"), "--ready-file", str(ready)],
+                              str(self.out / "server"), "--ready-file", str(ready),
+                              *self.transport],
                    self.out / "logs", ready)
         d.ready = wait_ready_file(ready, 120, alive=d.alive)
         self.server = d
@@ -139,7 +144,7 @@ class Launcher:
         ready.parent.mkdir(parents=True, exist_ok=True)
         argv = [_bin("dvla-client"), "--server", self.server.ready["grpc_address"],
                 "--site-id", sid, "--state-dir", str(self.out / "sites" / sid),
-                "--ready-file", str(ready)]
+                "--ready-file", str(ready), "--insecure"]
         if self.exp.data.repo_id:
             argv += ["--data", self.exp.data.repo_id]
         if self.plan.partition is not None:
@@ -216,7 +221,8 @@ def export_final(exp: ExperimentConfig, out: Path) -> Path | None:
 
 
 def run_experiment(config_path: Path, out: Path | None, resume: bool, dry_run: bool,
-                   listen: str = "127.0.0.1:0", export: bool = True) -> int:
+                   listen: str = "127.0.0.1:0", export: bool = True,
+                   tls_dir: str | None = None) -> int:
     exp = load_config(config_path)
     out = out or Path("runs") / exp.name
     if dry_run:
@@ -226,7 +232,10 @@ def run_experiment(config_path: Path, out: Path | None, resume: bool, dry_run: b
     part = _load_or_make_partition(exp, out)
     plan = make_plan(exp, part)
     print(format_plan(plan), flush=True)
-    launcher = Launcher(exp, out, plan, listen)
+    if tls_dir and exp.fl.execution == "local":
+        raise RunError("--tls-dir is for execution grpc (remote sites); local sites talk "
+                       "to the server over loopback")
+    launcher = Launcher(exp, out, plan, listen, tls_dir)
     progress = Progress(exp, out)
     t0 = time.monotonic()
 
@@ -267,10 +276,10 @@ def run_experiment(config_path: Path, out: Path | None, resume: bool, dry_run: b
 
 
 def run_command(config: str, out: str | None, resume: bool, dry_run: bool,
-                listen: str) -> int:
+                listen: str, tls_dir: str | None = None) -> int:
     try:
         return run_experiment(Path(config), Path(out) if out else None, resume, dry_run,
-                              listen)
+                              listen, tls_dir=tls_dir)
     except (ConfigError, RunError, ValueError) as err:
         print(f"decent-vla run: {err}", file=sys.stderr)
         return exitcodes.USAGE if isinstance(err, ConfigError) else exitcodes.FAILURE

@@ -1,0 +1,67 @@
+"""Transport security: mutual TLS credentials, and the rule for plaintext.
+
+Mutual TLS is the default; plaintext needs an explicit ``--insecure`` and, on an address
+other than loopback, also ``--insecure-remote`` (a federation's server is reachable from
+the internet, and a site's delta is its training signal). The file layout is what
+``deploy/make-certs.sh`` writes: ``ca.crt`` plus ``server.crt``/``server.key`` for the
+server, ``site.crt``/``site.key`` for a site.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+
+import grpc
+
+
+class TlsError(ValueError):
+    pass
+
+
+def is_loopback(host: str) -> bool:
+    if host in ("localhost", ""):
+        return host == "localhost"
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def check_plaintext(host: str, insecure: bool, insecure_remote: bool, who: str) -> None:
+    if not insecure:
+        raise TlsError(f"{who}: no --tls-dir given; pass --tls-dir DIR for mutual TLS "
+                       "(deploy/make-certs.sh makes the files), or --insecure for "
+                       "plaintext on loopback")
+    if not is_loopback(host) and not insecure_remote:
+        raise TlsError(f"{who}: refusing plaintext on the non-loopback address {host!r}: "
+                       "use --tls-dir DIR, or add --insecure-remote to force it")
+
+
+def _read(directory: Path, name: str) -> bytes:
+    p = directory / name
+    try:
+        return p.read_bytes()
+    except OSError as err:
+        raise TlsError(f"cannot read {p}: {err.strerror}; --tls-dir must hold ca.crt and "
+                       "the certificate and key that deploy/make-certs.sh writes") from None
+
+
+def server_credentials(directory: Path) -> grpc.ServerCredentials:
+    return grpc.ssl_server_credentials(
+        [(_read(directory, "server.key"), _read(directory, "server.crt"))],
+        root_certificates=_read(directory, "ca.crt"), require_client_auth=True)
+
+
+def site_credentials(directory: Path) -> grpc.ChannelCredentials:
+    return grpc.ssl_channel_credentials(
+        root_certificates=_read(directory, "ca.crt"),
+        private_key=_read(directory, "site.key"),
+        certificate_chain=_read(directory, "site.crt"))
+
+
+def peer_common_name(context: grpc.ServicerContext) -> str | None:
+    """The verified client certificate's CN, or None on a plaintext connection."""
+    auth = context.auth_context()
+    cn = auth.get("x509_common_name")
+    return cn[0].decode() if cn else None
