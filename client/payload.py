@@ -21,6 +21,7 @@ per round.
 from __future__ import annotations
 
 import contextlib
+import functools
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -164,6 +165,7 @@ def _full_size_groot(overrides: dict[str, Any]):
     return holder
 
 
+@functools.lru_cache(maxsize=32)  # building a full-size policy, even on meta, takes seconds
 def count_scope(policy: str, scope: str, lora: LoraConfig | None = None,
                 outside_scope: str = "personal") -> dict[str, int]:
     """Scope and personal parameter counts of the full-size ``policy``."""

@@ -1,0 +1,48 @@
+"""Every paper config plans offline: its payload from the full-size architecture."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from dvla.client.experiment.plan import format_plan, make_plan
+from dvla.common.config import load_config
+
+pytestmark = pytest.mark.lerobot
+PAPER = sorted((Path(__file__).resolve().parents[2] / "configs" / "paper").glob("*.yaml"))
+
+# (scope params, personal params) in billions, to 2 decimals: paper Tables II and III,
+# with the documented differences (pi0.5's unused LM heads and SmolVLA's frozen last
+# VLM layer are never sent, so they count neither as scope nor as personal).
+EXPECTED = {
+    "pi05_libero_fedavg": (3.35, 0.0), "pi05_libero_centralized": (3.35, 0.0),
+    "pi05_libero_fedadam": (3.35, 0.0), "pi05_libero_fedprox": (3.35, 0.0),
+    "pi05_libero_lora": (0.12, 0.0),
+    "pi05_libero_personal_action_head": (0.43, 2.92),
+    "pi05_libero_personal_backbone": (2.92, 0.43),
+    "groot_libero_fedavg": (1.62, 0.0), "groot_libero_centralized": (1.62, 0.0),
+    "groot_libero_lora": (0.39, 0.0),
+    "groot_libero_personal_action_head": (1.62, 1.52),
+    "groot_libero_personal_backbone": (1.52, 1.62),
+    "smolvla_libero_fedavg": (0.39, 0.0), "smolvla_libero_centralized": (0.39, 0.0),
+    "smolvla_libero_lora": (0.04, 0.0),
+    "smolvla_libero_personal_action_head": (0.10, 0.29),
+    "smolvla_libero_personal_backbone": (0.29, 0.10),
+}
+
+
+def test_every_paper_config_has_an_expectation() -> None:
+    assert {p.stem for p in PAPER} == set(EXPECTED)
+
+
+@pytest.mark.parametrize("path", PAPER, ids=[p.stem for p in PAPER])
+def test_paper_config_dry_run_plan(path: Path) -> None:
+    exp = load_config(path)
+    plan = make_plan(exp, dataset_optional=True)
+    scope_b, personal_b = EXPECTED[path.stem]
+    assert round(plan.scope_params / 1e9, 2) == scope_b
+    assert round(plan.personal_params / 1e9, 2) == personal_b
+    assert plan.payload_bytes == 2 * plan.scope_params
+    text = format_plan(plan)
+    assert f"{exp.num_clients} site(s)" in text and "bf16 per direction" in text
