@@ -17,7 +17,7 @@ import numpy as np
 
 from dvla.server.strategy import Strategy
 
-BLOCK_ELEMS = 1 << 20  # 1 Mi elements: 2 MiB of bf16 per site, 4 MiB of float32
+BLOCK_ELEMS = 1 << 16  # 64 Ki elements: a block's passes stay in cache (measured fastest)
 
 
 @dataclass(frozen=True)

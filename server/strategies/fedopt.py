@@ -30,6 +30,7 @@ class FedOpt:
         self.beta2 = np.float32(beta2)
         self.tau = np.float32(tau)
         self.rounds = 0
+        self._tmp: np.ndarray | None = None
 
     def proximal_mu(self) -> float:
         return 0.0
@@ -39,19 +40,37 @@ class FedOpt:
 
     def apply(self, master: np.ndarray, updates: BlockUpdates,
               state: dict[str, np.ndarray]) -> None:
-        delta = updates.mean()
+        delta = updates.mean()  # a fresh buffer: ours to overwrite
         m, v = state["m"], state["v"]
+        tmp = self._scratch(delta.size)
+        # In place, one block at a time: each pass stays in cache (no model-sized
+        # temporaries, and the strategy costs less than the aggregation that feeds it).
         m *= self.beta1
-        m += (1 - self.beta1) * delta
-        sq = np.square(delta, out=delta)  # delta is ours (a fresh buffer): reuse it
+        np.multiply(delta, 1 - self.beta1, out=tmp)
+        m += tmp
+        sq = np.square(delta, out=delta)
         if self.name == "fedadam":
             v *= self.beta2
-            v += (1 - self.beta2) * sq
+            sq *= 1 - self.beta2
+            v += sq
         elif self.name == "fedyogi":
-            v -= (1 - self.beta2) * sq * np.sign(v - sq)
+            np.subtract(v, sq, out=tmp)
+            np.sign(tmp, out=tmp)
+            tmp *= sq
+            tmp *= 1 - self.beta2
+            v -= tmp
         else:
             v += sq
-        master += self.lr * m / (np.sqrt(v) + self.tau)
+        np.sqrt(v, out=tmp)
+        tmp += self.tau
+        np.divide(m, tmp, out=tmp)
+        tmp *= self.lr
+        master += tmp
+
+    def _scratch(self, n: int) -> np.ndarray:
+        if self._tmp is None or self._tmp.size < n:
+            self._tmp = np.empty(n, dtype=np.float32)
+        return self._tmp[:n]
 
     def scalar_state(self) -> dict[str, Any]:
         return {"rounds": self.rounds}

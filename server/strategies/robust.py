@@ -44,11 +44,37 @@ class _Robust:
         return None
 
 
+_NETWORK_MAX_SITES = 16
+
+
+def sort_columns(a: np.ndarray) -> np.ndarray:
+    """Sort each column of ``a`` (sites x block) in place, ascending.
+
+    For few sites an odd-even transposition network of element-wise min/max over whole
+    rows is several times faster than numpy's per-column sort along a strided axis.
+    """
+    n = a.shape[0]
+    if n > _NETWORK_MAX_SITES:
+        a[...] = np.sort(a.T, axis=1).T
+        return a
+    tmp = np.empty(a.shape[1], dtype=a.dtype)
+    for phase in range(n):
+        for i in range(phase % 2, n - 1, 2):
+            np.minimum(a[i], a[i + 1], out=tmp)
+            np.maximum(a[i], a[i + 1], out=a[i + 1])
+            a[i] = tmp
+    return a
+
+
 class Median(_Robust):
     name = "median"
 
     def combine(self, stacked: np.ndarray) -> np.ndarray:
-        return np.median(stacked, axis=0)
+        n = stacked.shape[0]
+        s = sort_columns(stacked)
+        if n % 2:
+            return s[n // 2]
+        return (s[n // 2 - 1] + s[n // 2]) * np.float32(0.5)
 
 
 class TrimmedMean(_Robust):
@@ -61,5 +87,5 @@ class TrimmedMean(_Robust):
     def combine(self, stacked: np.ndarray) -> np.ndarray:
         n = stacked.shape[0]
         k = math.floor(self.beta * n)  # beta < 0.5 keeps at least one update
-        s = np.sort(stacked, axis=0)
-        return s[k:n - k].mean(axis=0, dtype=np.float64)
+        s = sort_columns(stacked)
+        return s[k:n - k].mean(axis=0, dtype=np.float32)
