@@ -60,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def ensure_demo_assets(root: Path = DEMO_ASSETS) -> None:
+    """The demo's tiny SmolVLA and synthetic dataset, built once (offline, seconds)."""
     from dvla.client.dataset import make_synthetic_libero
     from dvla.client.tiny import build_tiny_policy
 

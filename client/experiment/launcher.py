@@ -230,7 +230,7 @@ def run_experiment(config_path: Path, out: Path | None, resume: bool, dry_run: b
         return exitcodes.OK
     prepare_run_dir(exp, config_path, out, resume)
     part = _load_or_make_partition(exp, out)
-    plan = make_plan(exp, part)
+    plan = make_plan(exp, part, with_payload=False)
     print(format_plan(plan), flush=True)
     if tls_dir and exp.fl.execution == "local":
         raise RunError("--tls-dir is for execution grpc (remote sites); local sites talk "

@@ -13,9 +13,10 @@ from dvla.common.partition import PartitionManifest, partition, site_id
 class Plan:
     exp: ExperimentConfig
     partition: PartitionManifest | None  # None for the numpy backend (no dataset)
-    scope_params: int
-    personal_params: int
-    payload_bytes: int  # bf16 bytes per direction per site per round
+    # None when not measured (a real run skips it: the sites measure it for real)
+    scope_params: int | None
+    personal_params: int | None
+    payload_bytes: int | None  # bf16 bytes per direction per site per round
     payload_note: str = ""
 
     @property
@@ -23,8 +24,10 @@ class Plan:
         return [site_id(k) for k in range(self.exp.num_clients)]
 
     @property
-    def total_bytes(self) -> int:
+    def total_bytes(self) -> int | None:
         """Both directions, every site, every round (before compression)."""
+        if self.payload_bytes is None:
+            return None
         return 2 * self.payload_bytes * self.exp.num_clients * self.exp.fl.rounds
 
 
@@ -68,7 +71,7 @@ def payload(exp: ExperimentConfig) -> tuple[int, int, int, str]:
 
 
 def make_plan(exp: ExperimentConfig, partition_manifest: PartitionManifest | None = None,
-              *, dataset_optional: bool = False) -> Plan:
+              *, dataset_optional: bool = False, with_payload: bool = True) -> Plan:
     """The plan; with dataset_optional, a dataset that cannot be read (offline, not yet
     downloaded) leaves the partition out instead of failing (for --dry-run)."""
     note = ""
@@ -80,6 +83,8 @@ def make_plan(exp: ExperimentConfig, partition_manifest: PartitionManifest | Non
             if not dataset_optional:
                 raise
             note = f"partition not shown: dataset {exp.data.repo_id} unreadable here ({err})"
+    if not with_payload:
+        return Plan(exp, part, None, None, None, note)
     scope, personal, nbytes, pnote = payload(exp)
     return Plan(exp, part, scope, personal, nbytes, "; ".join(x for x in (pnote, note) if x))
 
@@ -102,12 +107,18 @@ def format_plan(plan: Plan) -> str:
         f"policy       {policy}",
         f"execution    {exp.fl.execution}: {exp.num_clients} site(s), {exp.fl.rounds} rounds "
         f"x {exp.fl.local_steps} local steps, strategy {exp.fl.strategy.name}",
-        f"scope        {plan.scope_params:,} parameters federated, "
-        f"{plan.personal_params:,} personal",
-        f"payload      {human_bytes(plan.payload_bytes)} bf16 per direction per site per round",
-        f"total        {human_bytes(plan.total_bytes)} over the run (both directions, "
-        "before compression)",
     ]
+    if plan.payload_bytes is None or plan.total_bytes is None:
+        lines.append("payload      measured by the sites; shown per round below "
+                     "(`--dry-run` or `decent-vla payload` estimate it)")
+    else:
+        lines += [
+            f"scope        {plan.scope_params:,} parameters federated, "
+            f"{plan.personal_params:,} personal",
+            f"payload      {human_bytes(plan.payload_bytes)} bf16 per direction per site "
+            "per round",
+            f"total        {human_bytes(plan.total_bytes)} over the run (both directions, "
+            "before compression)"]
     if plan.payload_note:
         lines.append(f"note         {plan.payload_note}")
     if plan.partition is not None:
