@@ -42,7 +42,10 @@ class InstantBackend:
         return self._m
 
     def get_scope(self) -> dict[str, np.ndarray]:
-        return {s.name: np.zeros(s.shape, np.float32) for s in self._m.tensors}
+        # Weights like a trained network's (std 0.02), identical at every site.
+        rng = np.random.default_rng(0)
+        return {s.name: rng.standard_normal(s.shape, dtype=np.float32) * np.float32(0.02)
+                for s in self._m.tensors}
 
     def set_scope(self, values: dict[str, np.ndarray]) -> None:
         return None
