@@ -81,6 +81,7 @@ class SiteDaemon:
         self._spool_writer: threading.Thread | None = None
         self.last_round = self._load_progress()
         self._stop = threading.Event()
+        self._wakers: set[threading.Event] = set()
 
     # ------------------------------------------------------------------ plumbing
     def _progress_path(self) -> Path:
@@ -98,6 +99,8 @@ class SiteDaemon:
 
     def stop(self) -> None:
         self._stop.set()
+        for w in list(self._wakers):
+            w.set()
 
     def _call(self, what: str, fn: Callable[[], T], aborted_moves: bool = False) -> T:
         """Run ``fn`` with reconnect/backoff on transient errors and re-register on
@@ -157,13 +160,28 @@ class SiteDaemon:
         assert self.session is not None
         return self.session.token
 
+    def _wait_round(self, after_round: int, max_wait_s: float) -> pb.WaitRoundResponse:
+        """The long poll, cancelled at once when the daemon is asked to stop."""
+        fut = self.stub.WaitRound.future(pb.WaitRoundRequest(
+            site_id=self.site_id, session_token=self.token, after_round=after_round,
+            max_wait_s=max_wait_s), timeout=max_wait_s + 20)
+        done = threading.Event()
+        fut.add_done_callback(lambda _f: done.set())
+        self._wakers.add(done)
+        try:
+            done.wait()
+        finally:
+            self._wakers.discard(done)
+        if self._stop.is_set() and not fut.done():
+            fut.cancel()
+            raise InterruptedError("stopped")
+        resp: pb.WaitRoundResponse = fut.result()
+        return resp
+
     # ------------------------------------------------------------------ loop
     def run(self) -> None:
         while True:
-            resp = self._call("wait_round", lambda: self.stub.WaitRound(
-                pb.WaitRoundRequest(site_id=self.site_id, session_token=self.token,
-                                    after_round=self.last_round, max_wait_s=20.0),
-                timeout=40))
+            resp = self._call("wait_round", lambda: self._wait_round(self.last_round, 20.0))
             if resp.action == pb.ROUND_ACTION_DONE:
                 log.info("experiment.done", completed_rounds=resp.completed_rounds)
                 return
@@ -273,9 +291,7 @@ class SiteDaemon:
         def attempt() -> pb.UploadResponse | None:
             seq = start_seq
             if tries["n"]:  # a retry: ask the server where this upload stands
-                w = self.stub.WaitRound(pb.WaitRoundRequest(
-                    site_id=self.site_id, session_token=self.token,
-                    after_round=sp.round - 1, max_wait_s=10.0), timeout=30)
+                w = self._wait_round(sp.round - 1, 10.0)
                 if w.action == pb.ROUND_ACTION_DONE or (
                         w.action == pb.ROUND_ACTION_TRAIN and w.plan.round != sp.round):
                     return None  # the round went on without us
