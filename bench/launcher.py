@@ -73,10 +73,10 @@ def by_hand(config: Path, work: Path) -> tuple[float, float, list[float]]:
     (work / "partition.json").write_text(part.to_json())
     t0 = time.time()
     ready = work / "ready.json"
+    log = open(work / "server.log", "wb")  # noqa: SIM115 (the child writes it)
     srv = subprocess.Popen([str(BIN / "dvla-server"), "--config", str(config), "--listen",
                             "127.0.0.1:0", "--state-dir", str(work / "server"), "--ready-file",
-                            str(ready), "--insecure"], stdout=open(work / "server.log", "wb"),
-                           stderr=subprocess.STDOUT)
+                            str(ready), "--insecure"], stdout=log, stderr=subprocess.STDOUT)
     addr = wait_ready_file(ready, 60, alive=lambda: srv.poll() is None)["grpc_address"]
     sites = [subprocess.Popen([str(BIN / "dvla-client"), "--server", addr, "--site-id", s,
                                "--state-dir", str(work / s), "--partition",

@@ -19,12 +19,12 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from dvla.common import config as C  # noqa: E402
-from dvla.common.memory import tune_malloc  # noqa: E402
-from dvla.common.tensors import f32_to_bf16_bits  # noqa: E402
-from dvla.server.aggregate import SpooledUpdate, aggregate  # noqa: E402
-from dvla.server.strategies import build_strategy  # noqa: E402
-from dvla.server.strategy import BlockUpdates  # noqa: E402
+from dvla.common import config as C
+from dvla.common.memory import tune_malloc
+from dvla.common.tensors import f32_to_bf16_bits
+from dvla.server.aggregate import SpooledUpdate, aggregate
+from dvla.server.strategies import build_strategy
+from dvla.server.strategy import BlockUpdates
 
 
 class MeanOnly:

@@ -8,8 +8,7 @@ import pytest
 
 from dvla.common.tensors import Manifest, TensorSpec
 from dvla.v1 import federation_pb2 as pb
-from tests.component.conftest import WireSite, base_config, initial, manifest, \
-    two_sites_in_round
+from tests.component.conftest import WireSite, base_config, initial, manifest, two_sites_in_round
 
 
 def _code(fn) -> tuple[grpc.StatusCode, str]:  # type: ignore[no-untyped-def]
@@ -147,7 +146,7 @@ def test_hostile_uploads_are_refused_and_change_nothing(make_server, case, code,
 
 
 def test_interrupted_upload_resumes_from_the_next_chunk(make_server) -> None:  # type: ignore[no-untyped-def]
-    s, a, b = two_sites_in_round(make_server)
+    _, a, _ = two_sites_in_round(make_server)
     msgs = a.messages(a.delta_bits(), round=1, kind=pb.PAYLOAD_KIND_DELTA, itemsize=2)
     first = a.upload(msgs[:4])  # open + 3 chunks, then the stream ends without a trailer
     assert not first.committed and first.committed_chunks == 3

@@ -8,6 +8,7 @@ from typing import Any
 
 import pytest
 import yaml
+
 from dvla.common.config import (
     ConfigError,
     ExperimentConfig,

@@ -7,6 +7,7 @@ import json
 import math
 
 import pytest
+
 from dvla.common.config import PartitionConfig
 from dvla.common.partition import (
     EpisodeInfo,

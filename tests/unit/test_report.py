@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+
 from dvla.client.experiment.report import (
     PNG_MAGIC,
     ReportError,
