@@ -19,7 +19,7 @@ help: ## list the targets
 $(STAMP): pyproject.toml
 	$(SYS_PY) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --progress-bar off -e '.[lerobot,dev]'
+	$(PY) -m pip install --progress-bar off -e '.[lerobot,dev,libero]'
 	touch $(STAMP)
 
 install: $(STAMP) ## create .venv and install decent-vla with lerobot (first use: a few minutes)

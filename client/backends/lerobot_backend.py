@@ -122,8 +122,13 @@ class LerobotBackend:
         self._global = [p.detach().clone() for p in self._scope]
         from lerobot.datasets.factory import resolve_delta_timestamps
 
-        self.dataset = load_shard(
-            source, root, data.episodes, resolve_delta_timestamps(self.pcfg, meta)
+        delta_timestamps = resolve_delta_timestamps(self.pcfg, meta)
+        self.dataset = load_shard(source, root, data.episodes, delta_timestamps)
+        # The partition's seeded hold-out (never trained on): the offline val metric.
+        self.val_dataset = (
+            load_shard(source, root, data.val_episodes, delta_timestamps)
+            if data.val_episodes
+            else None
         )
         self._episodes = data.episodes
         self._rounds_trained = 0
@@ -287,12 +292,28 @@ class LerobotBackend:
             "steps_per_s": plan.local_steps / elapsed,
             "grad_norm": float(torch.stack(norms).float().mean()),
             "lr": float(self.optimizer.param_groups[0]["lr"]),
+            **self.validate(),
         }
         return TrainResult(
             delta=self._delta(),
             num_samples=plan.local_steps * self.cfg.batch_size,
             num_episodes=len(episodes),
             metrics=metrics,
+        )
+
+    def validate(self) -> dict[str, float]:
+        """val_loss (and val_action_mse) on the held-out episodes; {} without a hold-out."""
+        if self.val_dataset is None:
+            return {}
+        from dvla.client.eval.validation import validation_metrics
+
+        return validation_metrics(
+            self.policy,
+            self.preprocessor,
+            self.val_dataset,
+            batch_size=self.cfg.batch_size,
+            device=self.device,
+            autocast=self._autocast,
         )
 
     def _delta(self) -> dict[str, np.ndarray]:

@@ -6,6 +6,7 @@
     decent-vla report RUN [RUN ...] [--out DIR]
     decent-vla make-dataset OUT     a synthetic LIBERO-like LeRobotDataset
     decent-vla make-tiny POLICY OUT --dataset DIR   a tiny real lerobot policy
+    decent-vla eval PRETRAINED|RUN [--round N] [--site site-K] [--tasks ...]   LIBERO
 """
 
 from __future__ import annotations
@@ -56,7 +57,49 @@ def build_parser() -> argparse.ArgumentParser:
     mt.add_argument("policy", choices=["smolvla", "pi05", "groot"])
     mt.add_argument("out", help="output pretrained directory")
     mt.add_argument("--dataset", required=True, help="dataset whose features/stats to use")
+    add_eval_parser(sub)
     return p
+
+
+def add_eval_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    ev = sub.add_parser("eval", help="LIBERO success rates of a policy or of a run's round")
+    ev.add_argument("target", help="lerobot pretrained directory, or a run directory")
+    ev.add_argument("--round", type=int, help="the run's round to score (default: latest)")
+    ev.add_argument("--site", help="personalized: site-K's own model on its own tasks")
+    ev.add_argument("--variant", default="base",
+                    choices=["base", "language", "object", "position", "task"],
+                    help="robustness axis (paper Table V); default: the benchmark itself")
+    ev.add_argument("--tasks", help="restrict, e.g. libero_spatial:0,libero_goal:3-5")
+    ev.add_argument("--max-steps", type=int, help="cap each episode's steps (smoke tests)")
+    ev.add_argument("--image-size", type=int, help="camera pixels (default eval.image_size)")
+    ev.add_argument("--episodes", type=int, help="episodes per task "
+                    "(default eval.n_episodes_per_task)")
+    ev.add_argument("--replan-steps", type=int, help="actions executed per predicted chunk "
+                    "(default eval.replan_steps, else 10; GR00T 16)")
+    ev.add_argument("--n-envs", type=int, default=1, help="parallel environment processes")
+    ev.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ev.add_argument("--out", help="results directory (default RUN/eval/round-N[/site-K])")
+    ev.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from dvla.client.eval.command import EvalRequest, run_eval
+    from dvla.client.eval.libero_setup import LiberoUnavailable
+
+    configure_logging("info")
+    req = EvalRequest(target=Path(args.target), round=args.round, site=args.site,
+                      variant=args.variant, tasks=args.tasks, max_steps=args.max_steps,
+                      image_size=args.image_size, n_envs=args.n_envs, episodes=args.episodes,
+                      replan_steps=args.replan_steps, out=Path(args.out) if args.out else None,
+                      device=args.device, quiet=args.quiet)
+    try:
+        doc = run_eval(req)
+    except LiberoUnavailable as err:
+        print(f"decent-vla eval: LIBERO cannot run here: {err}", file=sys.stderr)
+        return exitcodes.FAILURE
+    print(f"success {100 * doc['success_overall']:.2f}% over {doc['num_episodes']} episodes; "
+          f"results: {doc['paths']['json']}")
+    return exitcodes.OK
 
 
 def ensure_demo_assets(root: Path = DEMO_ASSETS) -> None:
@@ -122,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
 
             print(build_tiny_policy(args.policy, Path(args.out), Path(args.dataset)))
             return exitcodes.OK
+        if args.command == "eval":
+            return _eval(args)
     except ConfigError as err:
         print(f"decent-vla {args.command}: {err}", file=sys.stderr)
         return exitcodes.USAGE

@@ -168,8 +168,16 @@ class Launcher:
         """Until the server exits: show progress; a site that fails is reported."""
         assert self.server is not None
         failed: set[str] = set()
+        # --- eval hook (issue 6): eval.every_n_rounds > 0 scores each due round's
+        # checkpoint in its own process; poll() only pins files and spawns, never waits.
+        from dvla.client.eval.schedule import make_round_evaluator
+
+        evaluator = make_round_evaluator(self.exp, self.out, self.plan.site_ids)
+        # --- end eval hook
         while self.server.alive():
             progress.update(self.server, self.sites)
+            if evaluator is not None:  # eval hook
+                evaluator.poll()
             for s in self.sites:
                 rc = s.popen.poll()
                 if rc not in (None, 0) and s.name not in failed:
@@ -186,7 +194,10 @@ class Launcher:
                 s.popen.wait(timeout=60)
             except subprocess.TimeoutExpired:
                 s.popen.terminate()
-        return self.server.popen.wait()
+        rc = self.server.popen.wait()
+        if evaluator is not None:  # eval hook: the queued evaluations are the run's score
+            evaluator.drain(progress.note)
+        return rc
 
 
 def _summary(exp: ExperimentConfig, out: Path, rc: int, wall_s: float) -> dict[str, Any]:

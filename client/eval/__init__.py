@@ -1,0 +1,1 @@
+"""Evaluation: the offline validation metric, LIBERO rollouts, results and robustness."""

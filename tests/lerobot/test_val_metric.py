@@ -1,0 +1,109 @@
+"""The offline validation metric: held-out loss per site, reported through the server."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+from pathlib import Path
+
+import pytest
+import yaml
+
+from dvla.client.backend import TrainPlan
+from dvla.client.backends import SiteData, build_backend
+from tests.lerobot.helpers import make_exp
+from tests.procs import BIN, child_env
+
+pytestmark = [pytest.mark.lerobot]
+
+TRAIN, VAL = [0, 1, 3, 4], [2, 5]  # tasks 0 and 1; one held-out episode of each
+
+
+def _backend(tiny_policies, synthetic_dataset, tmp: Path, policy: str, val=VAL):  # type: ignore[no-untyped-def]
+    exp = make_exp(
+        tiny_policies(policy), synthetic_dataset, policy, rounds=2, local_steps=2, batch_size=2
+    )
+    data = SiteData(source=None, episodes=TRAIN, val_episodes=val)
+    return build_backend(exp, site_id="site-0", data=data, state_dir=tmp)
+
+
+@pytest.mark.parametrize("policy", ["smolvla", "pi05", "groot"])
+def test_val_metrics_are_finite_and_deterministic(
+    tiny_policies,
+    synthetic_dataset,  # type: ignore[no-untyped-def]
+    tmp_path: Path,
+    policy: str,
+) -> None:
+    backend = _backend(tiny_policies, synthetic_dataset, tmp_path, policy)
+    first, again = backend.validate(), backend.validate()
+    assert set(first) == {"val_loss", "val_action_mse"}
+    assert all(math.isfinite(v) and v >= 0 for v in first.values())
+    assert first == again  # same weights, same number
+    metrics = backend.train(TrainPlan(round=1, local_steps=2)).metrics
+    assert math.isfinite(metrics["val_loss"]) and math.isfinite(metrics["val_action_mse"])
+    assert metrics["val_loss"] != first["val_loss"]  # measured after the round's steps
+
+
+def test_validation_leaves_the_training_stream_alone(
+    tiny_policies,
+    synthetic_dataset,  # type: ignore[no-untyped-def]
+    tmp_path: Path,
+) -> None:
+    # The val metric draws its noise from its own seed inside fork_rng: a run with a
+    # hold-out trains bit-identically to one without.
+    with_val = _backend(tiny_policies, synthetic_dataset, tmp_path / "a", "smolvla")
+    without = _backend(tiny_policies, synthetic_dataset, tmp_path / "b", "smolvla", val=None)
+    assert without.validate() == {}
+    for r in (1, 2):
+        a = with_val.train(TrainPlan(round=r, local_steps=2))
+        b = without.train(TrainPlan(round=r, local_steps=2))
+        assert a.metrics["train_loss"] == b.metrics["train_loss"]
+        assert "val_loss" in a.metrics and "val_loss" not in b.metrics
+
+
+@pytest.mark.loopback
+def test_val_loss_reaches_rounds_jsonl(
+    tiny_policies,
+    synthetic_dataset,  # type: ignore[no-untyped-def]
+    tmp_path: Path,
+) -> None:
+    backend = {
+        "name": "lerobot",
+        "policy": "smolvla",
+        "pretrained": str(tiny_policies("smolvla")),
+        "device": "cpu",
+        "batch_size": 2,
+    }
+    cfg = {
+        "name": "val-metric",
+        "backend": backend,
+        "data": {
+            "repo_id": str(synthetic_dataset),
+            "partitioning": {"num_clients": 2, "val_fraction": 0.25},
+        },
+        "fl": {"rounds": 2, "local_steps": 2},
+        "transfer": {"chunk_size_bytes": 65536},
+        "server": {"done_grace_s": 10},
+    }
+    config = tmp_path / "exp.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [str(BIN / "decent-vla"), "run", str(config), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=child_env(),
+        timeout=600,
+    )
+    logs = "\n".join(p.read_text()[-2000:] for p in (out / "logs").glob("*.log"))
+    assert r.returncode == 0, r.stderr[-3000:] + logs
+    part = json.loads((out / "partition.json").read_text())
+    assert all(c["val_episodes"] for c in part["clients"])  # each site holds some out
+    rows = [json.loads(x) for x in (out / "server" / "rounds.jsonl").read_text().splitlines()]
+    assert [row["round"] for row in rows] == [1, 2]
+    for row in rows:
+        assert math.isfinite(row["val_loss"])
+        assert set(row["sites"]) == {"site-0", "site-1"}
+        for site in row["sites"].values():
+            assert math.isfinite(site["val_loss"]) and math.isfinite(site["val_action_mse"])
