@@ -22,7 +22,7 @@ import structlog
 
 from dvla.client.backend import PolicyBackend, TrainPlan
 from dvla.client.metrics import ClientMetrics
-from dvla.client.spool import Spool, SpooledDelta
+from dvla.client.spool import DownloadSpool, Spool, SpooledDelta
 from dvla.client.transfer import GlobalDownload, TransferStats, is_transient, upload
 from dvla.common import __version__
 from dvla.common.atomic import write_json_atomic
@@ -219,16 +219,31 @@ class SiteDaemon:
             except RoundMoved as err:
                 log.info("round.moved", error=str(err))
                 return
-        self._upload_delta(spooled, plan.upload_committed_chunks)
+        else:
+            log.info("upload.resume", from_chunk=plan.upload_committed_chunks,
+                     reason="delta found in the spool")
+        accepted = self._upload_delta(spooled, plan.upload_committed_chunks)
         if self._spool_writer is not None:
             self._spool_writer.join()  # the next round reuses the buffer it writes from
             self._spool_writer = None
         self.last_round = plan.round
         self._save_progress()
-        self.metrics.rounds_completed.inc()
+        if accepted:
+            self.metrics.rounds_completed.inc()
 
     def _train(self, plan: pb.RoundPlan) -> SpooledDelta:
-        dl = GlobalDownload(plan.round, plan.global_sha256, self._down_buf)
+        t = self.exp.transfer
+        fmt = StreamFormat(t.compression, t.chunk_size_bytes, 2, self.manifest.numel * 2)
+        try:  # received chunks go to disk too, so a restarted process resumes the download
+            spool: DownloadSpool | None = DownloadSpool(self.state_dir / "download",
+                                                        plan.round, plan.global_sha256)
+        except OSError as err:
+            log.warning("download.spool_failed", error=str(err))
+            spool = None
+        dl = GlobalDownload(plan.round, plan.global_sha256, self._down_buf, spool, fmt)
+        if dl.resumed_from:
+            log.info("download.resumed", from_chunk=dl.resumed_from,
+                     num_chunks=fmt.num_chunks, reason="chunks found in the spool")
         t0 = time.perf_counter()
         bits = self._call("download", lambda: dl.run(self.stub, self.site_id, self.token),
                           aborted_moves=True)
@@ -280,7 +295,8 @@ class SiteDaemon:
             except grpc.RpcError as err:
                 log.debug("heartbeat.failed", code=err.code().name)
 
-    def _upload_delta(self, sp: SpooledDelta, start_seq: int) -> None:
+    def _upload_delta(self, sp: SpooledDelta, start_seq: int) -> bool:
+        """Upload (the rest of) a delta; True when the server counted it."""
         t = self.exp.transfer
         bits = sp.bits()
         fmt = StreamFormat(t.compression, t.chunk_size_bytes, 2, bits.nbytes)
@@ -299,6 +315,7 @@ class SiteDaemon:
                 # yet, or our upload is already in; sending from 0 gets a clear answer.
                 seq = w.plan.upload_committed_chunks if w.action == pb.ROUND_ACTION_TRAIN \
                     else 0
+                log.info("upload.resume", from_chunk=seq, reason="retry")
             tries["n"] += 1
             resp = upload(self.stub, site_id=self.site_id, token=self.token, round=sp.round,
                           kind="delta", raw=raw, sha256=bytes.fromhex(sp.sha256), fmt=fmt,
@@ -314,13 +331,15 @@ class SiteDaemon:
             resp = self._call("upload", attempt)
         except SiteRefused as err:
             if "closed" in str(err):  # a straggler: the round went on without us
+                self._count("up", stats)
                 log.warning("upload.late", error=str(err))
-                return
+                return False
             raise
         self._count("up", stats)
         log.info("upload.done", wire_bytes=stats.wire_bytes, raw_bytes=stats.raw_bytes,
                  duplicate=bool(resp and resp.duplicate), committed=resp is not None,
                  seconds=round(time.perf_counter() - t0, 3))
+        return resp is not None
 
 
 def _sha(a: np.ndarray) -> str:

@@ -1,19 +1,25 @@
 """The site's spool: each round's delta is written here before it is uploaded.
 
 A site whose process restarts mid-upload finds its delta (and the digest of the global it
-was trained from) and resumes the upload instead of training the round again.
+was trained from) and resumes the upload instead of training the round again. The global
+scope being downloaded is spooled too, chunk by chunk, so a restart mid-download resumes
+at the first chunk it lacks.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import xxhash
 
 from dvla.common.atomic import write_bytes_atomic, write_json_atomic
+from dvla.common.codec import StreamFormat
 
 
 @dataclass
@@ -68,3 +74,68 @@ class Spool:
         for m in metas[:-self.keep] if self.keep else []:
             m.unlink(missing_ok=True)
             m.with_name(m.name.replace(".json", ".bf16")).unlink(missing_ok=True)
+
+
+class DownloadSpool:
+    """The received prefix of one round's global stream, on disk.
+
+    Each chunk is written at its raw offset in ``round-NNNNNN.<digest>.bf16``, then its
+    XXH3-64 is appended to the ``.xxh3`` side file, so a killed process leaves a prefix
+    whose checksums say which chunks are whole. Nothing is fsynced: a restart re-checks
+    every chunk against its checksum, and the stream's SHA-256 still guards the whole.
+    """
+
+    def __init__(self, directory: Path, round: int, sha256: bytes) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        stem = f"round-{round:06d}.{sha256[:8].hex()}"
+        self.data = directory / f"{stem}.bf16"
+        self.sums = directory / f"{stem}.xxh3"
+        for old in directory.iterdir():  # another round's (or broadcast's) leftovers
+            if old.name.split(".")[:2] != stem.split("."):
+                old.unlink(missing_ok=True)
+        self._fd = -1
+        self._sums_fd = -1
+
+    def load(self, fmt: StreamFormat, buf: bytearray) -> int:
+        """Copy the whole chunks spooled so far into ``buf``; return how many there are."""
+        try:
+            size = self.data.stat().st_size
+            sums = self.sums.read_bytes()
+        except OSError:
+            return 0
+        if size != fmt.total_raw_bytes:
+            return 0
+        n = 0
+        view = memoryview(buf)
+        with open(self.data, "rb") as f:
+            for (want,) in struct.iter_unpack("<Q", sums[:len(sums) // 8 * 8]):
+                off, length = fmt.chunk_span(n)
+                part = view[off:off + length]
+                if n >= fmt.num_chunks or f.readinto(part) != length \
+                        or xxhash.xxh3_64_intdigest(part) != want:
+                    break
+                n += 1
+        return n
+
+    def open(self, fmt: StreamFormat, chunks: int) -> None:
+        """Append from chunk ``chunks`` on (the spooled prefix is kept)."""
+        self._fd = os.open(self.data, os.O_RDWR | os.O_CREAT, 0o600)
+        os.ftruncate(self._fd, fmt.total_raw_bytes)
+        self._sums_fd = os.open(self.sums, os.O_RDWR | os.O_CREAT, 0o600)
+        os.ftruncate(self._sums_fd, chunks * 8)
+        os.lseek(self._sums_fd, chunks * 8, os.SEEK_SET)
+
+    def append(self, raw_offset: int, raw: bytes, raw_xxh3_64: int) -> None:
+        os.pwrite(self._fd, raw, raw_offset)
+        os.write(self._sums_fd, struct.pack("<Q", raw_xxh3_64))
+
+    def close(self) -> None:
+        for fd in (self._fd, self._sums_fd):
+            if fd >= 0:
+                os.close(fd)
+        self._fd = self._sums_fd = -1
+
+    def discard(self) -> None:
+        self.close()
+        self.data.unlink(missing_ok=True)
+        self.sums.unlink(missing_ok=True)

@@ -1,8 +1,9 @@
 """Site side of the bulk transfers: download the global scope, upload an update.
 
 Both directions resume: a broken download continues at the next chunk it lacks (the
-received bytes and the running digest are kept), and an upload restarts at the chunk the
-server says it holds. gRPC does not retry client-streaming calls by itself.
+received bytes and the running digest are kept, and spooled to disk so a restarted process
+resumes too), and an upload restarts at the chunk the server says it holds. gRPC does not
+retry client-streaming calls by itself.
 """
 
 from __future__ import annotations
@@ -13,13 +14,16 @@ from dataclasses import dataclass
 
 import grpc
 import numpy as np
+import structlog
 
+from dvla.client.spool import DownloadSpool
 from dvla.common.codec import ChunkEncoder, StreamError, StreamFormat, StreamVerifier
 from dvla.common.wire import format_from_pb, header_to_pb
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
 
 ENCODE_THREADS = 2
+log = structlog.get_logger("dvla.client")
 
 
 @dataclass
@@ -33,16 +37,56 @@ class TransferError(RuntimeError):
 
 
 class GlobalDownload:
-    """The global scope of one round, received chunk by chunk; resumable within a process."""
+    """The global scope of one round, received chunk by chunk and resumable.
+
+    With a ``spool`` and the stream format the experiment implies, the chunks a killed
+    process had received are taken from disk and the download asks only for the rest.
+    """
 
     def __init__(self, round: int, expected_sha256: bytes,
-                 buffer: bytearray | None = None) -> None:
+                 buffer: bytearray | None = None, spool: DownloadSpool | None = None,
+                 fmt: StreamFormat | None = None) -> None:
         self.round = round
         self.expected = expected_sha256
         self._reuse = buffer  # a buffer from an earlier round, reused when the size fits
         self.buf: bytearray | None = None
         self.verifier: StreamVerifier | None = None
         self.stats = TransferStats()
+        self.spool = spool
+        self.resumed_from = 0  # chunks taken from the spool of an earlier process
+        if spool is not None and fmt is not None:
+            self._start(fmt, spool.load(fmt, self._alloc(fmt)))
+
+    def _alloc(self, fmt: StreamFormat) -> bytearray:
+        fits = self._reuse is not None and len(self._reuse) == fmt.total_raw_bytes
+        self.buf = self._reuse if fits and self._reuse is not None \
+            else bytearray(fmt.total_raw_bytes)
+        return self.buf
+
+    def _start(self, fmt: StreamFormat, chunks: int) -> None:
+        assert self.buf is not None
+        have = min(chunks * fmt.chunk_size, fmt.total_raw_bytes)
+        self.verifier = StreamVerifier(fmt, chunks, hashlib.sha256(memoryview(self.buf)[:have]))
+        self.resumed_from = chunks
+        if self.spool is not None:
+            try:
+                self.spool.open(fmt, chunks)
+            except OSError as err:
+                self._spool_failed(err)
+
+    def _spool_append(self, raw_offset: int, raw: bytes, raw_xxh3_64: int) -> None:
+        assert self.spool is not None
+        try:
+            self.spool.append(raw_offset, raw, raw_xxh3_64)
+        except OSError as err:
+            self._spool_failed(err)
+
+    def _spool_failed(self, err: OSError) -> None:
+        """The spool only speeds up a restart: when the disk refuses it, go on without."""
+        log.warning("download.spool_failed", error=str(err))
+        if self.spool is not None:
+            self.spool.close()
+        self.spool = None
 
     def run(self, stub: pb_grpc.FederationStub, site_id: str, token: str,
             timeout_s: float | None = None) -> np.ndarray:
@@ -60,14 +104,27 @@ class GlobalDownload:
                 raw = self.verifier.accept(c.seq, c.raw_offset_bytes, c.raw_length_bytes,
                                            c.frame, c.raw_xxh3_64)
                 self.buf[c.raw_offset_bytes:c.raw_offset_bytes + len(raw)] = raw
+                if self.spool is not None:
+                    self._spool_append(c.raw_offset_bytes, raw, c.raw_xxh3_64)
                 self.stats.raw_bytes += len(raw)
                 self.stats.wire_bytes += len(c.frame)
             elif item == "trailer":
                 assert self.verifier is not None and self.buf is not None
                 t = msg.trailer
-                self.verifier.finish(t.num_chunks, t.total_raw_bytes, t.sha256)
+                try:
+                    self.verifier.finish(t.num_chunks, t.total_raw_bytes, t.sha256)
+                except StreamError:
+                    self._reset()  # a bad whole: the retry starts from the first chunk
+                    raise
+                if self.spool is not None:
+                    self.spool.discard()  # the round's delta is spooled from here on
                 return np.frombuffer(self.buf, dtype=np.uint16)
         raise StreamError("stream_incomplete", "download stream ended without a trailer")
+
+    def _reset(self) -> None:
+        self.verifier = None
+        if self.spool is not None:
+            self.spool.discard()
 
     def _header(self, h: pb.StreamHeader) -> None:
         fmt, dtype = format_from_pb(h)
@@ -76,9 +133,8 @@ class GlobalDownload:
         if self.expected and h.sha256 != self.expected:
             raise TransferError("the broadcast digest differs from the round plan's")
         if self.verifier is None:
-            fits = self._reuse is not None and len(self._reuse) == fmt.total_raw_bytes
-            self.buf = self._reuse if fits else bytearray(fmt.total_raw_bytes)
-            self.verifier = StreamVerifier(fmt, 0, hashlib.sha256())
+            self._alloc(fmt)
+            self._start(fmt, 0)
         elif fmt != self.verifier.fmt:
             raise TransferError("the broadcast changed format between resumed streams")
 

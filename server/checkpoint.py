@@ -9,6 +9,7 @@ The last ``keep`` checkpoints are kept.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -23,6 +24,24 @@ from dvla.common.safetensors_flat import read_arrays, read_flat, write_arrays, w
 from dvla.common.tensors import Manifest, TensorSpec
 
 _PREFIX = "round-"
+# Test-only fault injection, read by the store when it is created:
+# DVLA_FAULT_CHECKPOINT_WRITE=ROUND[:ATTEMPTS] makes writing the checkpoint of round ROUND
+# fail with ENOSPC after its master file is written (the first ATTEMPTS tries; every try
+# when ATTEMPTS is left out). It lets a test see how a real server process handles a full
+# disk. Never set it outside tests.
+FAULT_ENV = "DVLA_FAULT_CHECKPOINT_WRITE"
+
+
+def _fault_from_env() -> tuple[int, int] | None:
+    value = os.environ.get(FAULT_ENV, "").strip()
+    if not value:
+        return None
+    round_s, _, attempts_s = value.partition(":")
+    try:
+        return int(round_s), int(attempts_s) if attempts_s else 1 << 30
+    except ValueError:
+        raise ValueError(f"{FAULT_ENV}={value!r} is not ROUND or ROUND:ATTEMPTS "
+                         "(test-only fault injection)") from None
 
 
 class CheckpointError(RuntimeError):
@@ -51,6 +70,13 @@ class CheckpointStore:
         self.root = root
         self.keep = keep
         root.mkdir(parents=True, exist_ok=True)
+        self._fault = _fault_from_env()
+
+    def drop_partial(self) -> None:
+        """Remove half-written checkpoints of a process killed mid-write. Only the server
+        that holds the state directory's lock may call it (no other writer owns them)."""
+        for tmp in self.root.glob(".tmp-*"):
+            shutil.rmtree(tmp, ignore_errors=True)
 
     def _dir(self, round: int) -> Path:
         return self.root / f"{_PREFIX}{round:06d}"
@@ -77,6 +103,7 @@ class CheckpointStore:
             tmp.mkdir()
             write_flat(tmp / "master.safetensors", ckpt.manifest, ckpt.master,
                        metadata={"round": str(ckpt.round), "format": "dvla-master-v1"})
+            self._injected_fault(ckpt.round)
             write_arrays(tmp / "strategy.safetensors",
                          [(k, v) for k, v in sorted(ckpt.strategy_state.items())])
             meta = dict(ckpt.meta, round=ckpt.round,
@@ -94,6 +121,12 @@ class CheckpointStore:
                                   ) from err
         self._prune()
         return final
+
+    def _injected_fault(self, round: int) -> None:
+        if self._fault is None or self._fault[0] != round or self._fault[1] <= 0:
+            return
+        self._fault = (round, self._fault[1] - 1)
+        raise OSError(errno.ENOSPC, f"No space left on device (injected by {FAULT_ENV})")
 
     def _prune(self) -> None:
         for r in self.rounds()[:-self.keep]:

@@ -73,6 +73,7 @@ class Coordinator:
     def _run_round(self, number: int) -> bool:
         fed = self.fed
         carried = fed.carried_uploads(number)
+        chosen = fed.load_selection(number)  # the round was open before a restart
         if not _wait_until(fed, lambda: carried or self._quorum_live()):
             return False
         t_bc = time.perf_counter()
@@ -84,7 +85,10 @@ class Coordinator:
         broadcast_s = time.perf_counter() - t_bc
         with fed.cond:
             now = fed.clock()
-            selected = fed.select_sites(number, fed.sites.live(now), set(carried))
+            selected = set(carried) | (chosen if chosen is not None else
+                                       fed.select_sites(number, fed.sites.live(now),
+                                                        set(carried)))
+            fed.save_selection(number, selected)
             r = OpenRound(number, selected, now, now + fed.exp.fl.round_timeout_s, broadcast,
                           uploads={k: v for k, v in carried.items() if k in selected},
                           broadcast_s=broadcast_s)
@@ -115,7 +119,7 @@ class Coordinator:
                             quorum=fed.exp.quorum)
             return False
         pending = r.selected - set(r.uploads)
-        if all(not fed.sites.is_live(s, now) for s in pending):
+        if all(fed.site_lost(s, now) for s in pending):
             log.warning("round.sites_lost", round=r.number, sites=sorted(pending))
             return True
         return now >= r.deadline

@@ -9,7 +9,9 @@ master, outside the lock, while no round is accepting uploads.
 
 from __future__ import annotations
 
+import json
 import math
+import shutil
 import threading
 import time
 from collections.abc import Callable
@@ -20,6 +22,7 @@ from typing import Any
 import numpy as np
 import structlog
 
+from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamFormat
 from dvla.common.config import ExperimentConfig
 from dvla.common.tensors import Manifest
@@ -75,6 +78,7 @@ class Federation:
         self.cond = threading.Condition()
         self.sites = SiteRegistry(exp.server.lease_s)
         self.store = CheckpointStore(state_dir / "checkpoints", exp.server.keep_checkpoints)
+        self.store.drop_partial()
         self.strategy = build_strategy(exp.fl.strategy)
         self.roundlog = RoundLog(state_dir)
         self.sessions: dict[tuple[str, int, str], UploadSession] = {}
@@ -86,6 +90,9 @@ class Federation:
         self.bootstrap: Bootstrap | None = None
         self.round: OpenRound | None = None
         self.stopping = False
+        # A restarted server knows no leases: every site gets lease_s from the start to
+        # come back before a round counts it as lost.
+        self.started_at = clock()
         self._restore()
 
     # ------------------------------------------------------------------ state
@@ -110,8 +117,19 @@ class Federation:
         self.strategy.load_scalar_state(ckpt.meta.get("strategy_scalars", {}))
         self.roundlog.reconcile(self.completed, ckpt.meta.get("round_metrics"))
         self.metrics.round.set(self.completed)
+        self._drop_stale_uploads()
         log.info("resume.loaded", completed_rounds=self.completed,
                  num_params=self.manifest.numel)
+
+    def _drop_stale_uploads(self) -> None:
+        """Spools of rounds already checkpointed (a crash between checkpoint and clean-up)."""
+        for d in (self.state_dir / "uploads").glob("round-*"):
+            try:
+                number = int(d.name.removeprefix("round-"))
+            except ValueError:
+                continue
+            if number <= self.completed:
+                shutil.rmtree(d, ignore_errors=True)
 
     def _fresh_state(self, loaded: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         assert self.master is not None
@@ -185,7 +203,9 @@ class Federation:
                     self.cond.notify_all()
                 if action != "WAIT" or now >= deadline or self.stopping:
                     return action, plan
-                self.cond.wait(timeout=deadline - now)
+                # Wake within the lease: a site held in a long poll is alive, and the
+                # auth() above renews its lease.
+                self.cond.wait(timeout=min(deadline - now, self.sites.lease_s / 4))
 
     def _next_action(self, site_id: str, after_round: int, now: float
                      ) -> tuple[str, Plan | None]:
@@ -225,6 +245,24 @@ class Federation:
             if self.round is not None and self.round.number == round:
                 self.round.down_raw += raw
                 self.round.down_wire += wire
+
+    def touch(self, site_id: str) -> None:
+        """Renew a site's lease while its transfer makes progress (no lock: one float)."""
+        site = self.sites.sites.get(site_id)
+        if site is not None:
+            site.last_seen = self.clock()
+
+    def site_lost(self, site_id: str, now: float) -> bool:
+        """A round stops waiting for a site once its lease ran out (and the server has run
+        a lease's length: after a restart, sites need that long to reconnect)."""
+        return not self.sites.is_live(site_id, now) and now - self.started_at > \
+            self.sites.lease_s
+
+    def accepting(self, round: int) -> bool:
+        """Whether uploads for ``round`` can still count (read without the lock: a hint;
+        commit_upload decides under it)."""
+        r = self.round
+        return r is not None and r.number == round and not r.closing
 
     def heartbeat(self, site_id: str, token: str, round: int) -> bool:
         with self.cond:
@@ -270,6 +308,11 @@ class Federation:
 
         with self.cond:
             self.sessions.pop((sess.site_id, sess.round, sess.kind), None)
+            if record.kind == "delta" and not self.accepting(record.round):
+                record.path.unlink(missing_ok=True)
+                raise FederationError("FAILED_PRECONDITION", "round_closed",
+                                      f"round {record.round} is closed; late uploads are "
+                                      "dropped")
             write_record(record)
             self.metrics.updates_committed.labels(kind=record.kind).inc()
             self.metrics.transfer_bytes.labels(direction="up", encoding="raw").inc(
@@ -317,6 +360,20 @@ class Federation:
         now = self.clock()
         return all(s.told_done for s in self.sites.sites.values()
                    if now - s.last_seen <= self.sites.lease_s)
+
+    def _selection_path(self, number: int) -> Path:
+        return self.state_dir / "uploads" / f"round-{number:06d}" / "selected.json"
+
+    def save_selection(self, number: int, selected: set[str]) -> None:
+        """Persist a round's sites when it opens: a restarted server reopens the round
+        with the same sites instead of those that happen to have reconnected."""
+        write_json_atomic(self._selection_path(number), sorted(selected))
+
+    def load_selection(self, number: int) -> set[str] | None:
+        try:
+            return set(json.loads(self._selection_path(number).read_text()))
+        except (OSError, ValueError):
+            return None
 
     def carried_uploads(self, number: int) -> dict[str, UploadRecord]:
         """Uploads committed for this round before a server restart."""

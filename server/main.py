@@ -105,6 +105,7 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
     try:
         outcome = Coordinator(fed).run()
     finally:
+        fed.stop()  # long polls answer now, not at their deadline (a failed checkpoint)
         server.stop(grace=2.0).wait()
         httpd.shutdown()
         # The final counters, for operators and tests, after the scrape endpoint is gone.

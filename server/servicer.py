@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Iterator
 
 import grpc
@@ -39,7 +38,6 @@ class FederationServicer(pb_grpc.FederationServicer):
         self.version = software_version
         # With mutual TLS a site acts only under the id its certificate names.
         self.require_identity = require_identity
-        self._session_locks: dict[int, threading.Lock] = {}
 
     def _reject(self, context: grpc.ServicerContext, code: grpc.StatusCode, reason: str,
                 message: str, **kv: object) -> None:
@@ -148,6 +146,7 @@ class FederationServicer(pb_grpc.FederationServicer):
                 seq=ch.seq, raw_offset_bytes=ch.raw_offset, raw_length_bytes=ch.raw_length,
                 frame=ch.frame, raw_xxh3_64=ch.raw_xxh3_64))
             self.fed.count_download(image.round, ch.raw_length, len(ch.frame))
+            self.fed.touch(request.site_id)
         yield pb.DownloadResponse(trailer=pb.StreamTrailer(
             num_chunks=image.fmt.num_chunks, total_raw_bytes=image.fmt.total_raw_bytes,
             sha256=image.sha256))
@@ -173,14 +172,17 @@ class FederationServicer(pb_grpc.FederationServicer):
             return pb.UploadResponse(committed=True, duplicate=True,
                                      committed_chunks=fmt.num_chunks)
         assert sess is not None
-        lock = self._session_locks.setdefault(id(sess), threading.Lock())
-        if not lock.acquire(blocking=False):
+        if not sess.stream_lock.acquire(blocking=False):
             return self._reject(context, grpc.StatusCode.ABORTED, "concurrent_stream",
                                 "another stream of this upload is still active; retry")
         try:
             return self._consume(it, o, sess, context)
+        except grpc.RpcError:
+            # The site went away mid-stream; the session keeps what it committed.
+            self._interrupted(o, sess, "cancelled")
+            raise
         finally:
-            lock.release()
+            sess.stream_lock.release()
 
     def _open_format(self, o) -> tuple[str, StreamFormat, str]:  # type: ignore[no-untyped-def]
         kind = _KIND_FROM_PB.get(o.kind)
@@ -200,26 +202,50 @@ class FederationServicer(pb_grpc.FederationServicer):
         for msg in it:
             item = msg.WhichOneof("item")
             try:
+                if sess.kind == "delta" and not self.fed.accepting(sess.round):
+                    raise FederationError("FAILED_PRECONDITION", "round_closed",
+                                          f"round {sess.round} is closed; late uploads are "
+                                          "dropped")
                 if item == "chunk":
                     c = msg.chunk
                     sess.accept(c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame,
                                 c.raw_xxh3_64)
+                    self.fed.touch(o.site_id)
                 elif item == "trailer":
-                    t = msg.trailer
-                    path = sess.finish(t.num_chunks, t.total_raw_bytes, t.sha256)
-                    record = UploadRecord(o.site_id, o.round, sess.kind, t.sha256.hex(),
-                                          o.num_samples, o.num_episodes, dict(o.metrics),
-                                          sess.fmt.total_raw_bytes, sess.wire_bytes, path)
-                    self.fed.commit_upload(sess, record)
-                    return pb.UploadResponse(committed=True,
-                                             committed_chunks=sess.fmt.num_chunks)
+                    return self._commit(o, sess, msg.trailer)
                 else:
                     raise StreamError("malformed", "a second 'open' inside an upload stream")
+            except FederationError as err:
+                self.fed.drop_session(sess)
+                return self._fail(context, err, site=o.site_id, round=o.round)
             except StreamError as err:
                 if err.reason in ("nonfinite", "bad_digest", "malformed"):
                     self.fed.drop_session(sess)  # the update itself is bad: start over
                 code = _STREAM_CODES.get(err.reason, grpc.StatusCode.INVALID_ARGUMENT)
                 return self._reject(context, code, err.reason, str(err), site=o.site_id,
                                     round=o.round)
-        # The stream ended without a trailer (the site half-closed): keep what arrived.
+        # The stream ended without a trailer (the site half-closed, or its link broke and
+        # gRPC ended the stream before it marked the call cancelled): keep what arrived.
+        self._interrupted(o, sess, "ended")
         return pb.UploadResponse(committed=False, committed_chunks=sess.committed_chunks)
+
+    @staticmethod
+    def _interrupted(o, sess: UploadSession, how: str) -> None:  # type: ignore[no-untyped-def]
+        log.info("upload.interrupted", site=o.site_id, round=o.round, how=how,
+                 committed_chunks=sess.committed_chunks, num_chunks=sess.fmt.num_chunks)
+
+    def _commit(self, o, sess: UploadSession, t) -> pb.UploadResponse:  # type: ignore[no-untyped-def]
+        try:
+            path = sess.finish(t.num_chunks, t.total_raw_bytes, t.sha256)
+        except OSError:
+            if sess.kind == "delta" and not self.fed.accepting(sess.round):
+                # The round closed and its spool directory went while this stream ran.
+                raise FederationError("FAILED_PRECONDITION", "round_closed",
+                                      f"round {sess.round} is closed; late uploads are "
+                                      "dropped") from None
+            raise
+        record = UploadRecord(o.site_id, o.round, sess.kind, t.sha256.hex(), o.num_samples,
+                              o.num_episodes, dict(o.metrics), sess.fmt.total_raw_bytes,
+                              sess.wire_bytes, path)
+        self.fed.commit_upload(sess, record)
+        return pb.UploadResponse(committed=True, committed_chunks=sess.fmt.num_chunks)

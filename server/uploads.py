@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -67,6 +68,9 @@ class UploadSession:
         self.final = directory / f"{site_id}.{kind}.bin"
         self._fd = os.open(self.partial, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
         self.verifier = StreamVerifier(fmt)
+        # One gRPC stream at a time feeds a session (a resumed stream may overlap the
+        # broken one until the server notices it is gone).
+        self.stream_lock = threading.Lock()
 
     @property
     def committed_chunks(self) -> int:

@@ -53,16 +53,17 @@ class Proc:
         return f"--- {self.name} (rc={self.popen.poll()}) ---\n" + "\n".join(lines[-n:])
 
 
-def _spawn(name: str, argv: list[str], log: Path) -> subprocess.Popen[bytes]:
+def _spawn(name: str, argv: list[str], log: Path,
+           env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
     log.parent.mkdir(parents=True, exist_ok=True)
     f = open(log, "ab")  # noqa: SIM115 (the child owns it)
-    return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=child_env(),
-                            stdin=subprocess.DEVNULL)
+    return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT,
+                            env=child_env() | (env or {}), stdin=subprocess.DEVNULL)
 
 
 def start_server(config: Path, state_dir: Path, work: Path, name: str = "server",
                  timeout_s: float = 60, listen: str = "127.0.0.1:0",
-                 tls_dir: Path | None = None) -> Proc:
+                 tls_dir: Path | None = None, env: dict[str, str] | None = None) -> Proc:
     ready = work / f"{name}.ready.json"
     ready.unlink(missing_ok=True)
     exe = shutil.which("dvla-server", path=str(BIN)) or "dvla-server"
@@ -70,7 +71,7 @@ def start_server(config: Path, state_dir: Path, work: Path, name: str = "server"
                       "--metrics-listen", "127.0.0.1:0", "--state-dir", str(state_dir),
                       "--ready-file", str(ready),
                       *(["--tls-dir", str(tls_dir)] if tls_dir else ["--insecure"])],
-               work / f"{name}.log")
+               work / f"{name}.log", env)
     proc = Proc(name, p, work / f"{name}.log")
     proc.ready = wait_ready_file(ready, timeout_s, alive=proc.alive)
     return proc
