@@ -37,12 +37,15 @@ def plain_lerobot(pretrained: Path, dataset: Path, steps: int, batch: int):  # t
         cfg.device = "cpu"
         policy = get_policy_class(cfg.type).from_pretrained(str(pretrained), config=cfg)
     meta = LeRobotDatasetMetadata("dvla/synthetic-libero", root=dataset)
-    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(pretrained),
-                                      dataset_stats=meta.stats)
-    ds = LeRobotDataset("dvla/synthetic-libero", root=dataset,
-                        delta_timestamps=resolve_delta_timestamps(cfg, meta))
-    loader = torch.utils.data.DataLoader(ds, batch_size=batch, shuffle=True, drop_last=True,
-                                         num_workers=0)
+    pre, _ = make_pre_post_processors(
+        cfg, pretrained_path=str(pretrained), dataset_stats=meta.stats
+    )
+    ds = LeRobotDataset(
+        "dvla/synthetic-libero", root=dataset, delta_timestamps=resolve_delta_timestamps(cfg, meta)
+    )
+    loader = torch.utils.data.DataLoader(
+        ds, batch_size=batch, shuffle=True, drop_last=True, num_workers=0
+    )
     opt = cfg.get_optimizer_preset().build(policy.get_optim_params())
     clip = cfg.get_optimizer_preset().grad_clip_norm
     policy.train()
@@ -72,10 +75,20 @@ def via_backend(pretrained: Path, dataset: Path, steps: int, batch: int, state: 
     from dvla.common.config import parse_config
 
     policy = __import__("json").loads((pretrained / "config.json").read_text())["type"]
-    exp = parse_config({"name": "bench", "backend": {
-        "name": "lerobot", "policy": policy, "pretrained": str(pretrained), "device": "cpu",
-        "batch_size": batch}, "data": {"repo_id": str(dataset)},
-        "fl": {"rounds": 100, "local_steps": steps}})
+    exp = parse_config(
+        {
+            "name": "bench",
+            "backend": {
+                "name": "lerobot",
+                "policy": policy,
+                "pretrained": str(pretrained),
+                "device": "cpu",
+                "batch_size": batch,
+            },
+            "data": {"repo_id": str(dataset)},
+            "fl": {"rounds": 100, "local_steps": steps},
+        }
+    )
     backend = build_backend(exp, site_id="site-0", data=SiteData(None), state_dir=state)
     rounds = iter(range(1, 10**6))
 
@@ -100,8 +113,10 @@ def main() -> int:
     from dvla.client.dataset import make_synthetic_libero
     from dvla.client.tiny import build_tiny_policy
 
-    print(f"{'policy':<8} {'plain s':>8} {'backend s':>9} {'overhead':>9}  "
-          f"({a.steps} steps, batch 4, median of {a.reps})")
+    print(
+        f"{'policy':<8} {'plain s':>8} {'backend s':>9} {'overhead':>9}  "
+        f"({a.steps} steps, batch 4, median of {a.reps})"
+    )
     with tempfile.TemporaryDirectory(prefix="dvla-bench-") as d:
         data = make_synthetic_libero(Path(d) / "data")
         for policy in a.policy:

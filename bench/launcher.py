@@ -74,15 +74,42 @@ def by_hand(config: Path, work: Path) -> tuple[float, float, list[float]]:
     t0 = time.time()
     ready = work / "ready.json"
     log = open(work / "server.log", "wb")  # noqa: SIM115 (the child writes it)
-    srv = subprocess.Popen([str(BIN / "dvla-server"), "--config", str(config), "--listen",
-                            "127.0.0.1:0", "--state-dir", str(work / "server"), "--ready-file",
-                            str(ready), "--insecure"], stdout=log, stderr=subprocess.STDOUT)
+    srv = subprocess.Popen(
+        [
+            str(BIN / "dvla-server"),
+            "--config",
+            str(config),
+            "--listen",
+            "127.0.0.1:0",
+            "--state-dir",
+            str(work / "server"),
+            "--ready-file",
+            str(ready),
+            "--insecure",
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     addr = wait_ready_file(ready, 60, alive=lambda: srv.poll() is None)["grpc_address"]
-    sites = [subprocess.Popen([str(BIN / "dvla-client"), "--server", addr, "--site-id", s,
-                               "--state-dir", str(work / s), "--partition",
-                               str(work / "partition.json"), "--insecure"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-             for s in ("site-0", "site-1")]
+    sites = [
+        subprocess.Popen(
+            [
+                str(BIN / "dvla-client"),
+                "--server",
+                addr,
+                "--site-id",
+                s,
+                "--state-dir",
+                str(work / s),
+                "--partition",
+                str(work / "partition.json"),
+                "--insecure",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        for s in ("site-0", "site-1")
+    ]
     for p in (*sites, srv):
         p.wait(timeout=900)
     wall = time.time() - t0
@@ -92,9 +119,13 @@ def by_hand(config: Path, work: Path) -> tuple[float, float, list[float]]:
 
 def launched(config: Path, work: Path) -> tuple[float, float, list[float]]:
     t0 = time.time()
-    subprocess.run([str(BIN / "decent-vla"), "run", str(config), "--out", str(work / "run")],
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True,
-                   timeout=900)
+    subprocess.run(
+        [str(BIN / "decent-vla"), "run", str(config), "--out", str(work / "run")],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        check=True,
+        timeout=900,
+    )
     wall = time.time() - t0
     first, cycles, _ = _timeline(work / "run" / "logs" / "server.log", t0)
     return first, wall, cycles
@@ -120,15 +151,17 @@ def main() -> int:
     h_tail = h_wall - h_first - sum(h_cycles)
     l_tail = l_wall - l_first - sum(l_cycles)
     print(f"{'':<28} {'by hand':>9} {'decent-vla':>10} {'overhead':>9}")
-    print(f"{'start -> round 1 opened, s':<28} {h_first:>9.2f} {l_first:>10.2f} "
-          f"{l_first - h_first:>9.2f}")
-    print(f"{'mean round cycle, s':<28} {h_round:>9.2f} {l_round:>10.2f} "
-          f"{l_round - h_round:>9.2f}")
-    print(f"{'after the last round, s':<28} {h_tail:>9.2f} {l_tail:>10.2f} "
-          f"{l_tail - h_tail:>9.2f}")
+    print(
+        f"{'start -> round 1 opened, s':<28} {h_first:>9.2f} {l_first:>10.2f} "
+        f"{l_first - h_first:>9.2f}"
+    )
+    print(f"{'mean round cycle, s':<28} {h_round:>9.2f} {l_round:>10.2f} {l_round - h_round:>9.2f}")
+    print(f"{'after the last round, s':<28} {h_tail:>9.2f} {l_tail:>10.2f} {l_tail - h_tail:>9.2f}")
     per_round = (l_round - h_round) / h_round * 100
-    print(f"launcher overhead per round: {per_round:+.1f}% of the demo's round "
-          f"({h_round:.2f} s); after the run it also exports the final policy")
+    print(
+        f"launcher overhead per round: {per_round:+.1f}% of the demo's round "
+        f"({h_round:.2f} s); after the run it also exports the final policy"
+    )
     return 0
 
 

@@ -31,12 +31,13 @@ class InstantBackend:
     supports_proximal = True
 
     def __init__(self, shapes: list[list[int]], site_id: str) -> None:
-        self._m = Manifest.of(TensorSpec(f"t{i:03d}", tuple(s), "float32")
-                              for i, s in enumerate(shapes))
+        self._m = Manifest.of(
+            TensorSpec(f"t{i:03d}", tuple(s), "float32") for i, s in enumerate(shapes)
+        )
         rng = np.random.default_rng(abs(hash(site_id)) % 2**32)
         n = sum(math.prod(s) for s in shapes)
         # A delta the size of one small AdamW step: bf16 of it compresses like a real one.
-        self._delta = (rng.standard_normal(n, dtype=np.float32) * 1e-4)
+        self._delta = rng.standard_normal(n, dtype=np.float32) * 1e-4
 
     def manifest(self) -> Manifest:
         return self._m
@@ -44,8 +45,10 @@ class InstantBackend:
     def get_scope(self) -> dict[str, np.ndarray]:
         # Weights like a trained network's (std 0.02), identical at every site.
         rng = np.random.default_rng(0)
-        return {s.name: rng.standard_normal(s.shape, dtype=np.float32) * np.float32(0.02)
-                for s in self._m.tensors}
+        return {
+            s.name: rng.standard_normal(s.shape, dtype=np.float32) * np.float32(0.02)
+            for s in self._m.tensors
+        }
 
     def set_scope(self, values: dict[str, np.ndarray]) -> None:
         return None
@@ -56,7 +59,7 @@ class InstantBackend:
     def train(self, plan: TrainPlan) -> TrainResult:
         out, pos = {}, 0
         for s in self._m.tensors:
-            out[s.name] = self._delta[pos:pos + s.numel].reshape(s.shape)
+            out[s.name] = self._delta[pos : pos + s.numel].reshape(s.shape)
             pos += s.numel
         return TrainResult(out, 1000, 10, {"train_loss": 1.0})
 
@@ -79,8 +82,14 @@ def main() -> int:
     stub = pb_grpc.FederationStub(channel)
     exp = fetch_experiment(stub, a.site_id, 120)
     backend = InstantBackend(exp.backend.shapes, a.site_id)  # type: ignore[union-attr]
-    SiteDaemon(stub, exp, a.site_id, backend, Path(a.state_dir),  # type: ignore[arg-type]
-               ClientMetrics(CollectorRegistry())).run()
+    SiteDaemon(
+        stub,
+        exp,
+        a.site_id,
+        backend,
+        Path(a.state_dir),  # type: ignore[arg-type]
+        ClientMetrics(CollectorRegistry()),
+    ).run()
     return 0
 
 

@@ -39,8 +39,9 @@ class MeanOnly:
     def begin_round(self, round: int) -> None:
         return None
 
-    def apply(self, master: np.ndarray, updates: BlockUpdates,
-              state: dict[str, np.ndarray]) -> None:
+    def apply(
+        self, master: np.ndarray, updates: BlockUpdates, state: dict[str, np.ndarray]
+    ) -> None:
         updates.mean()
 
     def scalar_state(self) -> dict[str, Any]:
@@ -64,8 +65,9 @@ def timed(strategy: Any, master: np.ndarray, ups: list[SpooledUpdate], reps: int
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--params", type=float, default=50e6)
-    ap.add_argument("--sites", type=int, nargs="+", default=[2, 8],
-                    help="site counts (8 is the paper's K)")
+    ap.add_argument(
+        "--sites", type=int, nargs="+", default=[2, 8], help="site counts (8 is the paper's K)"
+    )
     ap.add_argument("--reps", type=int, default=3)
     a = ap.parse_args()
     tune_malloc()
@@ -84,18 +86,30 @@ def run(n: int, sites: int, reps: int) -> None:
             ups.append(SpooledUpdate(f"site-{i}", p, 100.0 + i))
         master = np.zeros(n, np.float32)
         base = timed(MeanOnly(), master, ups, reps)
-        print(f"\nscope {n / 1e6:.0f}M params, {sites} sites; aggregation (weighted mean) "
-              f"{base:.3f} s = {base / n * 1e9:.2f} ns/param = "
-              f"{sites * n / base / 1e9:.2f} Gparam/s folded")
-        print(f"{'strategy':<14} {'round s':>8} {'strategy s':>10} {'ns/param':>9} "
-              f"{'vs aggregation':>14}")
-        for cfg in (C.FedAvgConfig(), C.FedAvgMConfig(), C.FedProxConfig(), C.FedAdamConfig(),
-                    C.FedYogiConfig(), C.FedAdagradConfig(), C.MedianConfig(),
-                    C.TrimmedMeanConfig()):
+        print(
+            f"\nscope {n / 1e6:.0f}M params, {sites} sites; aggregation (weighted mean) "
+            f"{base:.3f} s = {base / n * 1e9:.2f} ns/param = "
+            f"{sites * n / base / 1e9:.2f} Gparam/s folded"
+        )
+        print(
+            f"{'strategy':<14} {'round s':>8} {'strategy s':>10} {'ns/param':>9} "
+            f"{'vs aggregation':>14}"
+        )
+        for cfg in (
+            C.FedAvgConfig(),
+            C.FedAvgMConfig(),
+            C.FedProxConfig(),
+            C.FedAdamConfig(),
+            C.FedYogiConfig(),
+            C.FedAdagradConfig(),
+            C.MedianConfig(),
+            C.TrimmedMeanConfig(),
+        ):
             t = timed(build_strategy(cfg), master, ups, reps)
             own = max(t - base, 0.0)
-            print(f"{cfg.name:<14} {t:>8.3f} {own:>10.3f} {own / n * 1e9:>9.2f} "
-                  f"{own / base:>13.2f}x")
+            print(
+                f"{cfg.name:<14} {t:>8.3f} {own:>10.3f} {own / n * 1e9:>9.2f} {own / base:>13.2f}x"
+            )
 
 
 if __name__ == "__main__":

@@ -30,43 +30,68 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dvla-client", description=__doc__)
     p.add_argument("--server", required=True, help="aggregation server HOST:PORT")
     p.add_argument("--site-id", required=True, help="this site's id (letters, digits, _.-)")
-    p.add_argument("--state-dir", required=True,
-                   help="spool, personal parameters and progress; reused on restart")
-    p.add_argument("--data", help="LeRobotDataset repo id or local path of this site's data "
-                   "(default: the experiment's data.repo_id)")
-    p.add_argument("--partition", help="partition manifest JSON (from decent-vla run): "
-                   "restricts --data to this site's episodes")
-    p.add_argument("--metrics-listen", default="127.0.0.1:0",
-                   help="Prometheus address HOST:PORT (port 0 picks a free port)")
+    p.add_argument(
+        "--state-dir",
+        required=True,
+        help="spool, personal parameters and progress; reused on restart",
+    )
+    p.add_argument(
+        "--data",
+        help="LeRobotDataset repo id or local path of this site's data "
+        "(default: the experiment's data.repo_id)",
+    )
+    p.add_argument(
+        "--partition",
+        help="partition manifest JSON (from decent-vla run): "
+        "restricts --data to this site's episodes",
+    )
+    p.add_argument(
+        "--metrics-listen",
+        default="127.0.0.1:0",
+        help="Prometheus address HOST:PORT (port 0 picks a free port)",
+    )
     p.add_argument("--ready-file", help="JSON file written once the metrics port is bound")
-    p.add_argument("--tls-dir", help="mutual TLS: ca.crt, site.crt, site.key "
-                   "(deploy/make-certs.sh); the certificate's name must be --site-id")
-    p.add_argument("--insecure", action="store_true",
-                   help="plaintext to a loopback server (no site identity)")
-    p.add_argument("--insecure-remote", action="store_true",
-                   help="with --insecure: allow plaintext to a non-loopback server")
-    p.add_argument("--retry-budget-s", type=float, default=600.0,
-                   help="seconds to keep retrying an unreachable server (default 600)")
+    p.add_argument(
+        "--tls-dir",
+        help="mutual TLS: ca.crt, site.crt, site.key "
+        "(deploy/make-certs.sh); the certificate's name must be --site-id",
+    )
+    p.add_argument(
+        "--insecure", action="store_true", help="plaintext to a loopback server (no site identity)"
+    )
+    p.add_argument(
+        "--insecure-remote",
+        action="store_true",
+        help="with --insecure: allow plaintext to a non-loopback server",
+    )
+    p.add_argument(
+        "--retry-budget-s",
+        type=float,
+        default=600.0,
+        help="seconds to keep retrying an unreachable server (default 600)",
+    )
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--version", action="version", version=f"dvla-client {__version__}")
     return p
 
 
-def fetch_experiment(stub: pb_grpc.FederationStub, site_id: str,
-                     budget_s: float) -> ExperimentConfig:
+def fetch_experiment(
+    stub: pb_grpc.FederationStub, site_id: str, budget_s: float
+) -> ExperimentConfig:
     """Ask the server what the experiment is, waiting for it to come up."""
     deadline = time.monotonic() + budget_s
     while True:
         try:
-            resp = stub.GetExperiment(pb.GetExperimentRequest(
-                site_id=site_id, software_version=__version__),
-                timeout=max(1.0, deadline - time.monotonic()), wait_for_ready=True)
+            resp = stub.GetExperiment(
+                pb.GetExperimentRequest(site_id=site_id, software_version=__version__),
+                timeout=max(1.0, deadline - time.monotonic()),
+                wait_for_ready=True,
+            )
             break
         except grpc.RpcError as err:
             if err.code() != grpc.StatusCode.DEADLINE_EXCEEDED or time.monotonic() > deadline:
                 raise
-    return parse_config(json.loads(resp.config_json), f"experiment from server "
-                        f"({resp.experiment})")
+    return parse_config(json.loads(resp.config_json), f"experiment from server ({resp.experiment})")
 
 
 def site_data(args: argparse.Namespace):  # type: ignore[no-untyped-def]
@@ -78,12 +103,13 @@ def site_data(args: argparse.Namespace):  # type: ignore[no-untyped-def]
             manifest = json.loads(Path(args.partition).read_text())
             entry = next(c for c in manifest["clients"] if c["site_id"] == args.site_id)
         except (OSError, ValueError, KeyError) as err:
-            raise ConfigError(f"cannot read partition manifest {args.partition}: {err}"
-                              ) from None
+            raise ConfigError(f"cannot read partition manifest {args.partition}: {err}") from None
         except StopIteration:
             ids = [c.get("site_id") for c in manifest.get("clients", [])]
-            raise ConfigError(f"partition manifest {args.partition} has no entry for site "
-                              f"{args.site_id!r}; sites in it: {ids}") from None
+            raise ConfigError(
+                f"partition manifest {args.partition} has no entry for site "
+                f"{args.site_id!r}; sites in it: {ids}"
+            ) from None
         episodes = entry.get("train_episodes", entry.get("episodes"))
         val = entry.get("val_episodes") or None
     return SiteData(source=args.data, episodes=episodes, val_episodes=val)
@@ -102,12 +128,16 @@ def run(args: argparse.Namespace) -> int:
     mhost, mport = parse_hostport(args.metrics_listen)
     httpd, _ = start_http_server(mport, addr=mhost, registry=registry)
     if args.ready_file:
-        write_ready_file(Path(args.ready_file), metrics_address=f"{mhost}:{httpd.server_port}",
-                         site_id=args.site_id)
+        write_ready_file(
+            Path(args.ready_file),
+            metrics_address=f"{mhost}:{httpd.server_port}",
+            site_id=args.site_id,
+        )
     host, _ = parse_hostport(args.server)
     if args.tls_dir:
-        channel = grpc.secure_channel(args.server, site_credentials(Path(args.tls_dir)),
-                                      options=CLIENT_CHANNEL_OPTIONS)
+        channel = grpc.secure_channel(
+            args.server, site_credentials(Path(args.tls_dir)), options=CLIENT_CHANNEL_OPTIONS
+        )
     else:
         check_plaintext(host, args.insecure, args.insecure_remote, "dvla-client")
         channel = grpc.insecure_channel(args.server, options=CLIENT_CHANNEL_OPTIONS)
@@ -115,11 +145,11 @@ def run(args: argparse.Namespace) -> int:
     exp = fetch_experiment(stub, args.site_id, args.retry_budget_s)
     structlog.contextvars.bind_contextvars(experiment=exp.name)
     log.info("site.starting", server=args.server, backend=exp.backend.name)
-    backend = build_backend(exp, site_id=args.site_id, data=site_data(args),
-                            state_dir=state_dir)
+    backend = build_backend(exp, site_id=args.site_id, data=site_data(args), state_dir=state_dir)
     backend.load_personal(state_dir / "personal")
-    daemon = SiteDaemon(stub, exp, args.site_id, backend, state_dir, metrics,
-                        retry_budget_s=args.retry_budget_s)
+    daemon = SiteDaemon(
+        stub, exp, args.site_id, backend, state_dir, metrics, retry_budget_s=args.retry_budget_s
+    )
 
     def on_signal(signum: int, _frame: object) -> None:
         log.info("site.signal", signal=signal.Signals(signum).name)
@@ -157,10 +187,12 @@ def main(argv: list[str] | None = None) -> int:
         print("dvla-client: interrupted", file=sys.stderr)
         return exitcodes.INTERRUPTED
     except grpc.RpcError as err:
-        refused = err.code() in (grpc.StatusCode.PERMISSION_DENIED,
-                                 grpc.StatusCode.UNAUTHENTICATED,
-                                 grpc.StatusCode.FAILED_PRECONDITION,
-                                 grpc.StatusCode.INVALID_ARGUMENT)
+        refused = err.code() in (
+            grpc.StatusCode.PERMISSION_DENIED,
+            grpc.StatusCode.UNAUTHENTICATED,
+            grpc.StatusCode.FAILED_PRECONDITION,
+            grpc.StatusCode.INVALID_ARGUMENT,
+        )
         what = "refused by the server" if refused else f"server error {err.code().name}"
         print(f"dvla-client: {what}: {err.details()}", file=sys.stderr)
         return exitcodes.REFUSED if refused else exitcodes.FAILURE

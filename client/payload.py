@@ -120,8 +120,7 @@ def _libero_features(cfg) -> None:
 
 
 @contextlib.contextmanager
-def full_size_policy(policy: str, scope: str, outside_scope: str = "personal"
-                     ) -> Iterator[Any]:
+def full_size_policy(policy: str, scope: str, outside_scope: str = "personal") -> Iterator[Any]:
     """The full-size policy on the meta device, trainable as a site trains ``scope``."""
     import torch
 
@@ -166,8 +165,9 @@ def _full_size_groot(overrides: dict[str, Any]):
 
 
 @functools.lru_cache(maxsize=32)  # building a full-size policy, even on meta, takes seconds
-def count_scope(policy: str, scope: str, lora: LoraConfig | None = None,
-                outside_scope: str = "personal") -> dict[str, int]:
+def count_scope(
+    policy: str, scope: str, lora: LoraConfig | None = None, outside_scope: str = "personal"
+) -> dict[str, int]:
     """Scope and personal parameter counts of the full-size ``policy``."""
     from dvla.client.backends.lerobot_policies import spec_for
     from dvla.client.backends.lerobot_scopes import freeze_unused, inject_lora, resolve_scope
@@ -197,8 +197,9 @@ def payload_report(exp: ExperimentConfig) -> dict[str, Any]:
     return scope_report(cfg.policy, cfg.scope, cfg.lora, cfg.outside_scope)
 
 
-def scope_report(policy: str, scope: str, lora: LoraConfig | None = None,
-                 outside_scope: str = "personal") -> dict[str, Any]:
+def scope_report(
+    policy: str, scope: str, lora: LoraConfig | None = None, outside_scope: str = "personal"
+) -> dict[str, Any]:
     counts = count_scope(policy, scope, lora, outside_scope)
     paper_scope, paper_personal = PAPER.get((policy, scope), (None, None))
     return {

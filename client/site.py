@@ -57,9 +57,16 @@ class Session:
 
 
 class SiteDaemon:
-    def __init__(self, stub: pb_grpc.FederationStub, exp: ExperimentConfig, site_id: str,
-                 backend: PolicyBackend, state_dir: Path, metrics: ClientMetrics,
-                 retry_budget_s: float = 600.0) -> None:
+    def __init__(
+        self,
+        stub: pb_grpc.FederationStub,
+        exp: ExperimentConfig,
+        site_id: str,
+        backend: PolicyBackend,
+        state_dir: Path,
+        metrics: ClientMetrics,
+        retry_budget_s: float = 600.0,
+    ) -> None:
         self.stub = stub
         self.exp = exp
         self.site_id = site_id
@@ -94,8 +101,9 @@ class SiteDaemon:
             return 0
 
     def _save_progress(self) -> None:
-        write_json_atomic(self._progress_path(), {"last_round": self.last_round,
-                                                  "site_id": self.site_id})
+        write_json_atomic(
+            self._progress_path(), {"last_round": self.last_round, "site_id": self.site_id}
+        )
 
     def stop(self) -> None:
         self._stop.set()
@@ -122,13 +130,13 @@ class SiteDaemon:
                     log.info("site.reregister", during=what)
                     self.session = None
                 elif is_transient(err):
-                    log.info("server.retry", during=what, code=code.name,
-                             detail=err.details())
-                    self.session = None if code == grpc.StatusCode.UNAVAILABLE else \
-                        self.session
-                elif code in (grpc.StatusCode.FAILED_PRECONDITION,
-                              grpc.StatusCode.PERMISSION_DENIED,
-                              grpc.StatusCode.INVALID_ARGUMENT):
+                    log.info("server.retry", during=what, code=code.name, detail=err.details())
+                    self.session = None if code == grpc.StatusCode.UNAVAILABLE else self.session
+                elif code in (
+                    grpc.StatusCode.FAILED_PRECONDITION,
+                    grpc.StatusCode.PERMISSION_DENIED,
+                    grpc.StatusCode.INVALID_ARGUMENT,
+                ):
                     raise SiteRefused(f"{what}: {err.details()}") from None
                 else:
                     raise
@@ -136,24 +144,33 @@ class SiteDaemon:
                 log.warning("transfer.corrupt", during=what, error=str(err))
             self.metrics.reconnects.inc()
             if time.monotonic() > deadline:
-                raise ServerUnreachable(f"{what}: no answer from the server within "
-                                        f"{self.retry_budget_s:.0f} s")
+                raise ServerUnreachable(
+                    f"{what}: no answer from the server within {self.retry_budget_s:.0f} s"
+                )
             self._stop.wait(delay * (1 + random.random()))
             delay = min(delay * 2, 5.0)
 
     def _register(self) -> None:
         req = pb.RegisterRequest(
-            site_id=self.site_id, software_version=__version__,
-            manifest=[pb.TensorSpec(name=s.name, shape=list(s.shape), dtype=DTYPE_TO_PB[s.dtype])
-                      for s in self.manifest.tensors],
-            initial_sha256=bytes.fromhex(self.initial_sha256), backend=self.backend.name,
+            site_id=self.site_id,
+            software_version=__version__,
+            manifest=[
+                pb.TensorSpec(name=s.name, shape=list(s.shape), dtype=DTYPE_TO_PB[s.dtype])
+                for s in self.manifest.tensors
+            ],
+            initial_sha256=bytes.fromhex(self.initial_sha256),
+            backend=self.backend.name,
             supports_proximal=self.backend.supports_proximal,
-            num_train_samples=self.backend.num_train_samples())
+            num_train_samples=self.backend.num_train_samples(),
+        )
         resp = self.stub.Register(req, timeout=30)
-        self.session = Session(resp.session_token, resp.heartbeat_interval_s,
-                               resp.upload_initial)
-        log.info("site.registered", completed_rounds=resp.completed_rounds,
-                 total_rounds=resp.total_rounds, scope_params=self.manifest.numel)
+        self.session = Session(resp.session_token, resp.heartbeat_interval_s, resp.upload_initial)
+        log.info(
+            "site.registered",
+            completed_rounds=resp.completed_rounds,
+            total_rounds=resp.total_rounds,
+            scope_params=self.manifest.numel,
+        )
 
     @property
     def token(self) -> str:
@@ -162,9 +179,15 @@ class SiteDaemon:
 
     def _wait_round(self, after_round: int, max_wait_s: float) -> pb.WaitRoundResponse:
         """The long poll, cancelled at once when the daemon is asked to stop."""
-        fut = self.stub.WaitRound.future(pb.WaitRoundRequest(
-            site_id=self.site_id, session_token=self.token, after_round=after_round,
-            max_wait_s=max_wait_s), timeout=max_wait_s + 20)
+        fut = self.stub.WaitRound.future(
+            pb.WaitRoundRequest(
+                site_id=self.site_id,
+                session_token=self.token,
+                after_round=after_round,
+                max_wait_s=max_wait_s,
+            ),
+            timeout=max_wait_s + 20,
+        )
         done = threading.Event()
         fut.add_done_callback(lambda _f: done.set())
         self._wakers.add(done)
@@ -195,19 +218,34 @@ class SiteDaemon:
         fmt = StreamFormat(t.compression, t.chunk_size_bytes, 4, self.initial.nbytes)
         stats = TransferStats()
         raw = memoryview(self.initial).cast("B")
-        self._call("upload_initial", lambda: upload(
-            self.stub, site_id=self.site_id, token=self.token, round=0, kind="initial",
-            raw=raw, sha256=bytes.fromhex(self.initial_sha256), fmt=fmt, level=t.zstd_level,
-            start_seq=0, num_samples=max(1, self.backend.num_train_samples()), num_episodes=0,
-            metrics={}, stats=stats, timeout_s=None))
+        self._call(
+            "upload_initial",
+            lambda: upload(
+                self.stub,
+                site_id=self.site_id,
+                token=self.token,
+                round=0,
+                kind="initial",
+                raw=raw,
+                sha256=bytes.fromhex(self.initial_sha256),
+                fmt=fmt,
+                level=t.zstd_level,
+                start_seq=0,
+                num_samples=max(1, self.backend.num_train_samples()),
+                num_episodes=0,
+                metrics={},
+                stats=stats,
+                timeout_s=None,
+            ),
+        )
         self._count("up", stats)
         log.info("upload.initial", raw_bytes=stats.raw_bytes, wire_bytes=stats.wire_bytes)
 
     def _count(self, direction: str, stats: TransferStats) -> None:
-        self.metrics.transfer_bytes.labels(direction=direction, encoding="raw").inc(
-            stats.raw_bytes)
+        self.metrics.transfer_bytes.labels(direction=direction, encoding="raw").inc(stats.raw_bytes)
         self.metrics.transfer_bytes.labels(direction=direction, encoding="wire").inc(
-            stats.wire_bytes)
+            stats.wire_bytes
+        )
 
     def _round(self, plan: pb.RoundPlan) -> None:
         structlog.contextvars.bind_contextvars(round=plan.round)
@@ -220,8 +258,11 @@ class SiteDaemon:
                 log.info("round.moved", error=str(err))
                 return
         else:
-            log.info("upload.resume", from_chunk=plan.upload_committed_chunks,
-                     reason="delta found in the spool")
+            log.info(
+                "upload.resume",
+                from_chunk=plan.upload_committed_chunks,
+                reason="delta found in the spool",
+            )
         accepted = self._upload_delta(spooled, plan.upload_committed_chunks)
         if self._spool_writer is not None:
             self._spool_writer.join()  # the next round reuses the buffer it writes from
@@ -235,21 +276,30 @@ class SiteDaemon:
         t = self.exp.transfer
         fmt = StreamFormat(t.compression, t.chunk_size_bytes, 2, self.manifest.numel * 2)
         try:  # received chunks go to disk too, so a restarted process resumes the download
-            spool: DownloadSpool | None = DownloadSpool(self.state_dir / "download",
-                                                        plan.round, plan.global_sha256)
+            spool: DownloadSpool | None = DownloadSpool(
+                self.state_dir / "download", plan.round, plan.global_sha256
+            )
         except OSError as err:
             log.warning("download.spool_failed", error=str(err))
             spool = None
         dl = GlobalDownload(plan.round, plan.global_sha256, self._down_buf, spool, fmt)
         if dl.resumed_from:
-            log.info("download.resumed", from_chunk=dl.resumed_from,
-                     num_chunks=fmt.num_chunks, reason="chunks found in the spool")
+            log.info(
+                "download.resumed",
+                from_chunk=dl.resumed_from,
+                num_chunks=fmt.num_chunks,
+                reason="chunks found in the spool",
+            )
         t0 = time.perf_counter()
-        bits = self._call("download", lambda: dl.run(self.stub, self.site_id, self.token),
-                          aborted_moves=True)
+        bits = self._call(
+            "download", lambda: dl.run(self.stub, self.site_id, self.token), aborted_moves=True
+        )
         self._count("down", dl.stats)
-        log.info("download.done", wire_bytes=dl.stats.wire_bytes,
-                 seconds=round(time.perf_counter() - t0, 3))
+        log.info(
+            "download.done",
+            wire_bytes=dl.stats.wire_bytes,
+            seconds=round(time.perf_counter() - t0, 3),
+        )
         self._down_buf = dl.buf
         glob = bf16_bits_to_f32(bits, out=self._glob)
         self.backend.set_scope(unflatten(self.manifest, glob))
@@ -259,8 +309,7 @@ class SiteDaemon:
         hb.start()
         t1 = time.perf_counter()
         try:
-            result = self.backend.train(TrainPlan(plan.round, plan.local_steps,
-                                                  plan.proximal_mu))
+            result = self.backend.train(TrainPlan(plan.round, plan.local_steps, plan.proximal_mu))
         finally:
             stop_hb.set()
         train_s = time.perf_counter() - t1
@@ -273,14 +322,27 @@ class SiteDaemon:
         if "steps_per_s" in metrics:
             self.metrics.steps_per_second.set(metrics["steps_per_s"])
         self.backend.save_personal(self.state_dir / "personal")
-        log.info("train.done", steps=plan.local_steps, seconds=round(train_s, 3),
-                 **{k: round(v, 6) for k, v in metrics.items()})
-        info = dict(global_sha256=plan.global_sha256.hex(), sha256=_sha(dbits),
-                    num_samples=result.num_samples, num_episodes=result.num_episodes,
-                    metrics=metrics)
+        log.info(
+            "train.done",
+            steps=plan.local_steps,
+            seconds=round(train_s, 3),
+            **{k: round(v, 6) for k, v in metrics.items()},
+        )
+        info = dict(
+            global_sha256=plan.global_sha256.hex(),
+            sha256=_sha(dbits),
+            num_samples=result.num_samples,
+            num_episodes=result.num_episodes,
+            metrics=metrics,
+        )
         # The spool (for resuming after a restart) is written while the upload runs.
-        writer = threading.Thread(target=self.spool.put, args=(plan.round, dbits),
-                                  kwargs=info, name="dvla-spool", daemon=True)
+        writer = threading.Thread(
+            target=self.spool.put,
+            args=(plan.round, dbits),
+            kwargs=info,
+            name="dvla-spool",
+            daemon=True,
+        )
         writer.start()
         self._spool_writer = writer
         return SpooledDelta(round=plan.round, path=Path(), in_memory=dbits, **info)
@@ -289,9 +351,15 @@ class SiteDaemon:
         interval = max(0.5, self.session.heartbeat_s if self.session else 10.0)
         while not self._hb_stop.wait(interval):
             try:
-                self.stub.Heartbeat(pb.HeartbeatRequest(
-                    site_id=self.site_id, session_token=self.token, round=round,
-                    state="training"), timeout=10)
+                self.stub.Heartbeat(
+                    pb.HeartbeatRequest(
+                        site_id=self.site_id,
+                        session_token=self.token,
+                        round=round,
+                        state="training",
+                    ),
+                    timeout=10,
+                )
             except grpc.RpcError as err:
                 log.debug("heartbeat.failed", code=err.code().name)
 
@@ -309,19 +377,30 @@ class SiteDaemon:
             if tries["n"]:  # a retry: ask the server where this upload stands
                 w = self._wait_round(sp.round - 1, 10.0)
                 if w.action == pb.ROUND_ACTION_DONE or (
-                        w.action == pb.ROUND_ACTION_TRAIN and w.plan.round != sp.round):
+                    w.action == pb.ROUND_ACTION_TRAIN and w.plan.round != sp.round
+                ):
                     return None  # the round went on without us
                 # TRAIN: resume where the server stands. WAIT: the round is not (re)opened
                 # yet, or our upload is already in; sending from 0 gets a clear answer.
-                seq = w.plan.upload_committed_chunks if w.action == pb.ROUND_ACTION_TRAIN \
-                    else 0
+                seq = w.plan.upload_committed_chunks if w.action == pb.ROUND_ACTION_TRAIN else 0
                 log.info("upload.resume", from_chunk=seq, reason="retry")
             tries["n"] += 1
-            resp = upload(self.stub, site_id=self.site_id, token=self.token, round=sp.round,
-                          kind="delta", raw=raw, sha256=bytes.fromhex(sp.sha256), fmt=fmt,
-                          level=t.zstd_level, start_seq=seq,
-                          num_samples=sp.num_samples, num_episodes=sp.num_episodes,
-                          metrics=sp.metrics, stats=stats)
+            resp = upload(
+                self.stub,
+                site_id=self.site_id,
+                token=self.token,
+                round=sp.round,
+                kind="delta",
+                raw=raw,
+                sha256=bytes.fromhex(sp.sha256),
+                fmt=fmt,
+                level=t.zstd_level,
+                start_seq=seq,
+                num_samples=sp.num_samples,
+                num_episodes=sp.num_episodes,
+                metrics=sp.metrics,
+                stats=stats,
+            )
             if not resp.committed:
                 raise StreamError("stream_incomplete", "upload not committed; resuming")
             return resp
@@ -336,9 +415,14 @@ class SiteDaemon:
                 return False
             raise
         self._count("up", stats)
-        log.info("upload.done", wire_bytes=stats.wire_bytes, raw_bytes=stats.raw_bytes,
-                 duplicate=bool(resp and resp.duplicate), committed=resp is not None,
-                 seconds=round(time.perf_counter() - t0, 3))
+        log.info(
+            "upload.done",
+            wire_bytes=stats.wire_bytes,
+            raw_bytes=stats.raw_bytes,
+            duplicate=bool(resp and resp.duplicate),
+            committed=resp is not None,
+            seconds=round(time.perf_counter() - t0, 3),
+        )
         return resp is not None
 
 

@@ -51,13 +51,27 @@ class Spool:
         stem = f"round-{round:06d}.delta"
         return self.dir / f"{stem}.bf16", self.dir / f"{stem}.json"
 
-    def put(self, round: int, bits: np.ndarray, *, global_sha256: str, sha256: str,
-            num_samples: int, num_episodes: int, metrics: dict[str, float]) -> SpooledDelta:
+    def put(
+        self,
+        round: int,
+        bits: np.ndarray,
+        *,
+        global_sha256: str,
+        sha256: str,
+        num_samples: int,
+        num_episodes: int,
+        metrics: dict[str, float],
+    ) -> SpooledDelta:
         data, meta = self._paths(round)
         write_bytes_atomic(data, memoryview(np.ascontiguousarray(bits)).cast("B"))
-        info: dict[str, Any] = {"round": round, "global_sha256": global_sha256,
-                                "sha256": sha256, "num_samples": num_samples,
-                                "num_episodes": num_episodes, "metrics": metrics}
+        info: dict[str, Any] = {
+            "round": round,
+            "global_sha256": global_sha256,
+            "sha256": sha256,
+            "num_samples": num_samples,
+            "num_episodes": num_episodes,
+            "metrics": metrics,
+        }
         write_json_atomic(meta, info)
         self._prune()
         return SpooledDelta(path=data, **info)
@@ -71,7 +85,7 @@ class Spool:
 
     def _prune(self) -> None:
         metas = sorted(self.dir.glob("round-*.delta.json"))
-        for m in metas[:-self.keep] if self.keep else []:
+        for m in metas[: -self.keep] if self.keep else []:
             m.unlink(missing_ok=True)
             m.with_name(m.name.replace(".json", ".bf16")).unlink(missing_ok=True)
 
@@ -108,11 +122,14 @@ class DownloadSpool:
         n = 0
         view = memoryview(buf)
         with open(self.data, "rb") as f:
-            for (want,) in struct.iter_unpack("<Q", sums[:len(sums) // 8 * 8]):
+            for (want,) in struct.iter_unpack("<Q", sums[: len(sums) // 8 * 8]):
                 off, length = fmt.chunk_span(n)
-                part = view[off:off + length]
-                if n >= fmt.num_chunks or f.readinto(part) != length \
-                        or xxhash.xxh3_64_intdigest(part) != want:
+                part = view[off : off + length]
+                if (
+                    n >= fmt.num_chunks
+                    or f.readinto(part) != length
+                    or xxhash.xxh3_64_intdigest(part) != want
+                ):
                     break
                 n += 1
         return n

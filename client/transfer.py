@@ -43,9 +43,14 @@ class GlobalDownload:
     process had received are taken from disk and the download asks only for the rest.
     """
 
-    def __init__(self, round: int, expected_sha256: bytes,
-                 buffer: bytearray | None = None, spool: DownloadSpool | None = None,
-                 fmt: StreamFormat | None = None) -> None:
+    def __init__(
+        self,
+        round: int,
+        expected_sha256: bytes,
+        buffer: bytearray | None = None,
+        spool: DownloadSpool | None = None,
+        fmt: StreamFormat | None = None,
+    ) -> None:
         self.round = round
         self.expected = expected_sha256
         self._reuse = buffer  # a buffer from an earlier round, reused when the size fits
@@ -59,8 +64,9 @@ class GlobalDownload:
 
     def _alloc(self, fmt: StreamFormat) -> bytearray:
         fits = self._reuse is not None and len(self._reuse) == fmt.total_raw_bytes
-        self.buf = self._reuse if fits and self._reuse is not None \
-            else bytearray(fmt.total_raw_bytes)
+        self.buf = (
+            self._reuse if fits and self._reuse is not None else bytearray(fmt.total_raw_bytes)
+        )
         return self.buf
 
     def _start(self, fmt: StreamFormat, chunks: int) -> None:
@@ -88,12 +94,14 @@ class GlobalDownload:
             self.spool.close()
         self.spool = None
 
-    def run(self, stub: pb_grpc.FederationStub, site_id: str, token: str,
-            timeout_s: float | None = None) -> np.ndarray:
+    def run(
+        self, stub: pb_grpc.FederationStub, site_id: str, token: str, timeout_s: float | None = None
+    ) -> np.ndarray:
         """Receive (the rest of) the stream; return the bf16 bits as a flat uint16 array."""
         start = self.verifier.next_seq if self.verifier else 0
-        req = pb.DownloadRequest(site_id=site_id, session_token=token, round=self.round,
-                                 start_seq=start)
+        req = pb.DownloadRequest(
+            site_id=site_id, session_token=token, round=self.round, start_seq=start
+        )
         for msg in stub.Download(req, timeout=timeout_s):
             item = msg.WhichOneof("item")
             if item == "header":
@@ -101,9 +109,10 @@ class GlobalDownload:
             elif item == "chunk":
                 assert self.verifier is not None and self.buf is not None
                 c = msg.chunk
-                raw = self.verifier.accept(c.seq, c.raw_offset_bytes, c.raw_length_bytes,
-                                           c.frame, c.raw_xxh3_64)
-                self.buf[c.raw_offset_bytes:c.raw_offset_bytes + len(raw)] = raw
+                raw = self.verifier.accept(
+                    c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame, c.raw_xxh3_64
+                )
+                self.buf[c.raw_offset_bytes : c.raw_offset_bytes + len(raw)] = raw
                 if self.spool is not None:
                     self._spool_append(c.raw_offset_bytes, raw, c.raw_xxh3_64)
                 self.stats.raw_bytes += len(raw)
@@ -139,28 +148,60 @@ class GlobalDownload:
             raise TransferError("the broadcast changed format between resumed streams")
 
 
-def upload(stub: pb_grpc.FederationStub, *, site_id: str, token: str, round: int, kind: str,
-           raw: memoryview, sha256: bytes, fmt: StreamFormat, level: int, start_seq: int,
-           num_samples: int, num_episodes: int, metrics: dict[str, float],
-           stats: TransferStats, timeout_s: float | None = None) -> pb.UploadResponse:
+def upload(
+    stub: pb_grpc.FederationStub,
+    *,
+    site_id: str,
+    token: str,
+    round: int,
+    kind: str,
+    raw: memoryview,
+    sha256: bytes,
+    fmt: StreamFormat,
+    level: int,
+    start_seq: int,
+    num_samples: int,
+    num_episodes: int,
+    metrics: dict[str, float],
+    stats: TransferStats,
+    timeout_s: float | None = None,
+) -> pb.UploadResponse:
     """Send chunks ``start_seq..`` of ``raw`` and the trailer; return the server's answer."""
     wire_dtype = "float32" if fmt.itemsize == 4 else "bfloat16"
     kind_pb = pb.PAYLOAD_KIND_INITIAL if kind == "initial" else pb.PAYLOAD_KIND_DELTA
     enc = ChunkEncoder(fmt, level)
 
     def messages() -> Iterator[pb.UploadRequest]:
-        yield pb.UploadRequest(open=pb.UploadOpen(
-            site_id=site_id, session_token=token, round=round, kind=kind_pb,
-            stream=header_to_pb(fmt, wire_dtype, sha256), start_seq=start_seq,
-            num_samples=num_samples, num_episodes=num_episodes, metrics=metrics))
+        yield pb.UploadRequest(
+            open=pb.UploadOpen(
+                site_id=site_id,
+                session_token=token,
+                round=round,
+                kind=kind_pb,
+                stream=header_to_pb(fmt, wire_dtype, sha256),
+                start_seq=start_seq,
+                num_samples=num_samples,
+                num_episodes=num_episodes,
+                metrics=metrics,
+            )
+        )
         for ch in enc.encode_buffer(raw, start_seq, threads=ENCODE_THREADS):
-            yield pb.UploadRequest(chunk=pb.Chunk(
-                seq=ch.seq, raw_offset_bytes=ch.raw_offset, raw_length_bytes=ch.raw_length,
-                frame=ch.frame, raw_xxh3_64=ch.raw_xxh3_64))
+            yield pb.UploadRequest(
+                chunk=pb.Chunk(
+                    seq=ch.seq,
+                    raw_offset_bytes=ch.raw_offset,
+                    raw_length_bytes=ch.raw_length,
+                    frame=ch.frame,
+                    raw_xxh3_64=ch.raw_xxh3_64,
+                )
+            )
             stats.raw_bytes += ch.raw_length
             stats.wire_bytes += len(ch.frame)
-        yield pb.UploadRequest(trailer=pb.StreamTrailer(
-            num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha256))
+        yield pb.UploadRequest(
+            trailer=pb.StreamTrailer(
+                num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha256
+            )
+        )
 
     resp: pb.UploadResponse = stub.Upload(messages(), timeout=timeout_s)
     return resp
@@ -168,5 +209,9 @@ def upload(stub: pb_grpc.FederationStub, *, site_id: str, token: str, round: int
 
 def is_transient(err: grpc.RpcError) -> bool:
     """Errors a site rides out by reconnecting (server restart, network blip)."""
-    return err.code() in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED,
-                          grpc.StatusCode.ABORTED, grpc.StatusCode.CANCELLED)
+    return err.code() in (
+        grpc.StatusCode.UNAVAILABLE,
+        grpc.StatusCode.DEADLINE_EXCEEDED,
+        grpc.StatusCode.ABORTED,
+        grpc.StatusCode.CANCELLED,
+    )

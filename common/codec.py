@@ -47,11 +47,12 @@ class StreamFormat:
         if self.compression not in COMPRESSIONS:
             raise ValueError(f"compression {self.compression!r}; valid: {COMPRESSIONS}")
         if self.chunk_size <= 0 or self.chunk_size % 4:
-            raise ValueError(f"chunk size must be a positive multiple of 4, "
-                             f"got {self.chunk_size}")
+            raise ValueError(f"chunk size must be a positive multiple of 4, got {self.chunk_size}")
         if self.total_raw_bytes % self.itemsize:
-            raise ValueError(f"stream of {self.total_raw_bytes} bytes is not a whole number "
-                             f"of {self.itemsize}-byte elements")
+            raise ValueError(
+                f"stream of {self.total_raw_bytes} bytes is not a whole number "
+                f"of {self.itemsize}-byte elements"
+            )
 
     @property
     def num_chunks(self) -> int:
@@ -111,28 +112,32 @@ class ChunkEncoder:
             frame = bytes(raw)
         else:
             data = _shuffle(raw, self.fmt.itemsize) if comp == "zstd_byte_shuffle" else raw
-            frame = zstandard.ZstdCompressor(level=self.level, write_content_size=True
-                                             ).compress(data)
+            frame = zstandard.ZstdCompressor(level=self.level, write_content_size=True).compress(
+                data
+            )
         return EncodedChunk(seq, off, length, frame, checksum)
 
-    def encode_buffer(self, buf: memoryview, start_seq: int = 0,
-                      threads: int = 1) -> Iterator[EncodedChunk]:
+    def encode_buffer(
+        self, buf: memoryview, start_seq: int = 0, threads: int = 1
+    ) -> Iterator[EncodedChunk]:
         """Encode ``buf`` (the whole raw stream) from ``start_seq`` on, in order."""
 
         def raw(seq: int) -> memoryview:
             off, length = self.fmt.chunk_span(seq)
-            return buf[off:off + length]
+            return buf[off : off + length]
 
         return self.encode_lazy(raw, start_seq, threads)
 
-    def encode_lazy(self, raw: Callable[[int], memoryview | bytes], start_seq: int = 0,
-                    threads: int = 1) -> Iterator[EncodedChunk]:
+    def encode_lazy(
+        self, raw: Callable[[int], memoryview | bytes], start_seq: int = 0, threads: int = 1
+    ) -> Iterator[EncodedChunk]:
         """Encode chunks whose raw bytes ``raw(seq)`` produces on demand, in order.
 
         With threads > 1 chunks are produced and compressed ahead in a small pool (zstd
         and numpy release the GIL); at most 2 x threads chunks are in flight at once, so
         memory stays bounded whatever the stream's size.
         """
+
         def one(seq: int) -> EncodedChunk:
             return self.encode(seq, memoryview(raw(seq)))
 
@@ -158,23 +163,38 @@ def ordered_map[T](fn: Callable[[int], T], items: range, threads: int) -> Iterat
             yield pending.popleft().result()
 
 
-def decode_chunk(fmt: StreamFormat, expected_seq: int, seq: int, raw_offset: int,
-                 raw_length: int, frame: bytes, raw_xxh3_64: int) -> bytes:
+def decode_chunk(
+    fmt: StreamFormat,
+    expected_seq: int,
+    seq: int,
+    raw_offset: int,
+    raw_length: int,
+    frame: bytes,
+    raw_xxh3_64: int,
+) -> bytes:
     """Validate one received chunk against the stream format and return its raw bytes."""
     if seq != expected_seq:
         kind = "duplicate" if seq < expected_seq else "gap"
-        raise StreamError(f"chunk_{kind}", f"chunk seq {seq} out of order "
-                          f"(expected {expected_seq}: {kind})")
+        raise StreamError(
+            f"chunk_{kind}", f"chunk seq {seq} out of order (expected {expected_seq}: {kind})"
+        )
     if seq >= fmt.num_chunks:
-        raise StreamError("chunk_extra", f"chunk seq {seq} past the stream's "
-                          f"{fmt.num_chunks} chunks")
+        raise StreamError(
+            "chunk_extra", f"chunk seq {seq} past the stream's {fmt.num_chunks} chunks"
+        )
     off, length = fmt.chunk_span(seq)
     if raw_offset != off or raw_length != length:
-        raise StreamError("chunk_span", f"chunk {seq} claims offset {raw_offset} length "
-                          f"{raw_length}; the stream format gives offset {off} length {length}")
+        raise StreamError(
+            "chunk_span",
+            f"chunk {seq} claims offset {raw_offset} length "
+            f"{raw_length}; the stream format gives offset {off} length {length}",
+        )
     if len(frame) > length + _FRAME_SLACK_BYTES:
-        raise StreamError("chunk_too_large", f"chunk {seq} frame is {len(frame)} bytes for "
-                          f"{length} raw bytes (limit {length + _FRAME_SLACK_BYTES})")
+        raise StreamError(
+            "chunk_too_large",
+            f"chunk {seq} frame is {len(frame)} bytes for "
+            f"{length} raw bytes (limit {length + _FRAME_SLACK_BYTES})",
+        )
     if fmt.compression == "none":
         raw = frame
     else:
@@ -183,48 +203,58 @@ def decode_chunk(fmt: StreamFormat, expected_seq: int, seq: int, raw_offset: int
         except zstandard.ZstdError as err:
             raise StreamError("bad_frame", f"chunk {seq}: not a zstd frame ({err})") from None
         if declared != length:
-            raise StreamError("decompressed_size", f"chunk {seq}: zstd frame declares "
-                              f"{declared} bytes, the chunk holds {length}")
+            raise StreamError(
+                "decompressed_size",
+                f"chunk {seq}: zstd frame declares {declared} bytes, the chunk holds {length}",
+            )
         try:
             raw = zstandard.ZstdDecompressor().decompress(frame, max_output_size=length)
         except zstandard.ZstdError as err:
-            raise StreamError("bad_frame", f"chunk {seq}: zstd frame is corrupt "
-                              f"({err})") from None
+            raise StreamError("bad_frame", f"chunk {seq}: zstd frame is corrupt ({err})") from None
         if fmt.compression == "zstd_byte_shuffle":
             if len(raw) != length:
-                raise StreamError("decompressed_size", f"chunk {seq}: decompressed to "
-                                  f"{len(raw)} bytes, expected {length}")
+                raise StreamError(
+                    "decompressed_size",
+                    f"chunk {seq}: decompressed to {len(raw)} bytes, expected {length}",
+                )
             raw = _unshuffle(raw, fmt.itemsize)
     if len(raw) != length:
-        raise StreamError("decompressed_size", f"chunk {seq}: {len(raw)} raw bytes, "
-                          f"expected {length}")
+        raise StreamError(
+            "decompressed_size", f"chunk {seq}: {len(raw)} raw bytes, expected {length}"
+        )
     if xxhash.xxh3_64_intdigest(raw) != raw_xxh3_64:
-        raise StreamError("bad_checksum", f"chunk {seq}: checksum (XXH3-64) mismatch "
-                          f"(the bytes were corrupted in transit)")
+        raise StreamError(
+            "bad_checksum",
+            f"chunk {seq}: checksum (XXH3-64) mismatch (the bytes were corrupted in transit)",
+        )
     return raw
 
 
 class StreamVerifier:
     """Tracks the expected next chunk and the running SHA-256 of a received stream."""
 
-    def __init__(self, fmt: StreamFormat, start_seq: int = 0,
-                 hasher: hashlib._Hash | None = None) -> None:
+    def __init__(
+        self, fmt: StreamFormat, start_seq: int = 0, hasher: hashlib._Hash | None = None
+    ) -> None:
         self.fmt = fmt
         self.next_seq = start_seq
         self.hasher = hasher if hasher is not None else hashlib.sha256()
 
-    def accept(self, seq: int, raw_offset: int, raw_length: int, frame: bytes,
-               raw_xxh3_64: int) -> bytes:
+    def accept(
+        self, seq: int, raw_offset: int, raw_length: int, frame: bytes, raw_xxh3_64: int
+    ) -> bytes:
         """Validate and commit the next chunk; return its raw bytes."""
         raw = self.check(seq, raw_offset, raw_length, frame, raw_xxh3_64)
         self.commit(raw)
         return raw
 
-    def check(self, seq: int, raw_offset: int, raw_length: int, frame: bytes,
-              raw_xxh3_64: int) -> bytes:
+    def check(
+        self, seq: int, raw_offset: int, raw_length: int, frame: bytes, raw_xxh3_64: int
+    ) -> bytes:
         """Validate the next chunk without committing it (the verifier does not move)."""
-        return decode_chunk(self.fmt, self.next_seq, seq, raw_offset, raw_length, frame,
-                            raw_xxh3_64)
+        return decode_chunk(
+            self.fmt, self.next_seq, seq, raw_offset, raw_length, frame, raw_xxh3_64
+        )
 
     def commit(self, raw: bytes) -> None:
         self.hasher.update(raw)
@@ -232,12 +262,18 @@ class StreamVerifier:
 
     def finish(self, num_chunks: int, total_raw_bytes: int, sha256: bytes) -> None:
         if self.next_seq != self.fmt.num_chunks:
-            raise StreamError("stream_incomplete", f"stream ended after {self.next_seq} of "
-                              f"{self.fmt.num_chunks} chunks")
+            raise StreamError(
+                "stream_incomplete",
+                f"stream ended after {self.next_seq} of {self.fmt.num_chunks} chunks",
+            )
         if num_chunks != self.fmt.num_chunks or total_raw_bytes != self.fmt.total_raw_bytes:
-            raise StreamError("trailer_mismatch", f"trailer says {num_chunks} chunks / "
-                              f"{total_raw_bytes} bytes, the stream had "
-                              f"{self.fmt.num_chunks} / {self.fmt.total_raw_bytes}")
+            raise StreamError(
+                "trailer_mismatch",
+                f"trailer says {num_chunks} chunks / "
+                f"{total_raw_bytes} bytes, the stream had "
+                f"{self.fmt.num_chunks} / {self.fmt.total_raw_bytes}",
+            )
         if self.hasher.digest() != sha256:
-            raise StreamError("bad_digest", "SHA-256 of the whole stream does not match "
-                              "its trailer")
+            raise StreamError(
+                "bad_digest", "SHA-256 of the whole stream does not match its trailer"
+            )

@@ -63,12 +63,16 @@ class LerobotBackendConfig(_Strict):
     @model_validator(mode="after")
     def _lora_needs_scope(self) -> LerobotBackendConfig:
         if self.lora is not None and self.scope != "lora":
-            raise ValueError(f"backend.lora is set but backend.scope is {self.scope!r}; "
-                             "set scope: lora to federate the adapters, or drop lora")
+            raise ValueError(
+                f"backend.lora is set but backend.scope is {self.scope!r}; "
+                "set scope: lora to federate the adapters, or drop lora"
+            )
         if self.outside_scope == "personal" and self.scope == "full":
-            raise ValueError("backend.outside_scope is 'personal' but backend.scope is 'full', "
-                             "which leaves nothing outside the scope; use scope action_head "
-                             "or backbone, or outside_scope: frozen")
+            raise ValueError(
+                "backend.outside_scope is 'personal' but backend.scope is 'full', "
+                "which leaves nothing outside the scope; use scope action_head "
+                "or backbone, or outside_scope: frozen"
+            )
         return self
 
 
@@ -108,11 +112,14 @@ class PartitionConfig(_Strict):
             raise ValueError("partitioning.alpha is required for scheme 'dirichlet'")
         if self.scheme == "explicit":
             if not self.clients:
-                raise ValueError("partitioning.clients (task lists per client) is required "
-                                 "for scheme 'explicit'")
+                raise ValueError(
+                    "partitioning.clients (task lists per client) is required for scheme 'explicit'"
+                )
             if len(self.clients) != self.num_clients:
-                raise ValueError(f"partitioning.clients lists {len(self.clients)} clients "
-                                 f"but num_clients is {self.num_clients}")
+                raise ValueError(
+                    f"partitioning.clients lists {len(self.clients)} clients "
+                    f"but num_clients is {self.num_clients}"
+                )
         return self
 
 
@@ -182,8 +189,14 @@ class TrimmedMeanConfig(_Strict):
 
 
 StrategyConfig = Annotated[
-    FedAvgConfig | FedAvgMConfig | FedProxConfig | FedAdamConfig | FedYogiConfig
-    | FedAdagradConfig | MedianConfig | TrimmedMeanConfig,
+    FedAvgConfig
+    | FedAvgMConfig
+    | FedProxConfig
+    | FedAdamConfig
+    | FedYogiConfig
+    | FedAdagradConfig
+    | MedianConfig
+    | TrimmedMeanConfig,
     Field(discriminator="name"),
 ]
 
@@ -205,8 +218,12 @@ class FLConfig(_Strict):
 
 # ---------------------------------------------------------------------------- eval
 LiberoSuite = Literal["libero_spatial", "libero_object", "libero_goal", "libero_10"]
-LIBERO_SUITES: tuple[LiberoSuite, ...] = ("libero_spatial", "libero_object", "libero_goal",
-                                          "libero_10")
+LIBERO_SUITES: tuple[LiberoSuite, ...] = (
+    "libero_spatial",
+    "libero_object",
+    "libero_goal",
+    "libero_10",
+)
 
 
 class LiberoBenchmarkConfig(_Strict):
@@ -263,11 +280,15 @@ class ExperimentConfig(_Strict):
     @model_validator(mode="after")
     def _cross_checks(self) -> ExperimentConfig:
         if self.fl.min_sites is not None and self.fl.min_sites > self.num_clients:
-            raise ValueError(f"fl.min_sites ({self.fl.min_sites}) exceeds "
-                             f"data.partitioning.num_clients ({self.num_clients})")
+            raise ValueError(
+                f"fl.min_sites ({self.fl.min_sites}) exceeds "
+                f"data.partitioning.num_clients ({self.num_clients})"
+            )
         if isinstance(self.backend, LerobotBackendConfig) and self.data.repo_id is None:
-            raise ValueError("data.repo_id is required for the lerobot backend "
-                             "(a hub repo id or a local LeRobotDataset path)")
+            raise ValueError(
+                "data.repo_id is required for the lerobot backend "
+                "(a hub repo id or a local LeRobotDataset path)"
+            )
         return self
 
     def canonical_json(self) -> str:
@@ -326,16 +347,20 @@ def _describe(e: Any, where: _Where) -> str:
         return f"unknown key (not part of the schema); valid keys here: {valid}"
     if kind in ("union_tag_invalid", "union_tag_not_found"):
         valid = ", ".join(where.tags or {})
-        got = f"unknown name {e['ctx']['tag']!r}" if kind == "union_tag_invalid" \
-            else "no name given"
+        got = (
+            f"unknown name {e['ctx']['tag']!r}" if kind == "union_tag_invalid" else "no name given"
+        )
         return f"{got}; valid names: {valid}"
     if kind == "missing":
         return "required key is missing"
     msg = str(e["msg"]).removeprefix("Value error, ")
     if kind == "value_error" or value is None:
         return msg
-    shown = repr(value) if isinstance(value, str | int | float | bool) else (
-        f"a {'mapping' if isinstance(value, dict) else type(value).__name__}")
+    shown = (
+        repr(value)
+        if isinstance(value, str | int | float | bool)
+        else (f"a {'mapping' if isinstance(value, dict) else type(value).__name__}")
+    )
     return f"{msg} (got {shown})"
 
 
@@ -351,8 +376,9 @@ def _format_validation_error(source: str, err: ValidationError) -> str:
 
 def parse_config(data: Any, source: str = "<config>") -> ExperimentConfig:
     if not isinstance(data, dict):
-        raise ConfigError(f"{source}: an experiment config is a YAML mapping, "
-                          f"got {type(data).__name__}")
+        raise ConfigError(
+            f"{source}: an experiment config is a YAML mapping, got {type(data).__name__}"
+        )
     try:
         return ExperimentConfig.model_validate(data)
     except ValidationError as err:

@@ -16,8 +16,9 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 
 
-def tune_malloc(mmap_threshold: int = 32 * 1024 * 1024,
-                trim_threshold: int = 512 * 1024 * 1024) -> bool:
+def tune_malloc(
+    mmap_threshold: int = 32 * 1024 * 1024, trim_threshold: int = 512 * 1024 * 1024
+) -> bool:
     """Best effort; False where the C library is not glibc."""
     name = ctypes.util.find_library("c")
     if not name:

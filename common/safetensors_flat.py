@@ -23,8 +23,9 @@ _BLOCK_BYTES = 16 * 1024 * 1024
 _MAX_HEADER_BYTES = 100 * 1024 * 1024
 
 
-def write_arrays(path: Path, items: Sequence[tuple[str, np.ndarray]],
-                 metadata: dict[str, str] | None = None) -> None:
+def write_arrays(
+    path: Path, items: Sequence[tuple[str, np.ndarray]], metadata: dict[str, str] | None = None
+) -> None:
     """Write float32 arrays as one safetensors file, block by block, and fsync it."""
     hdr: dict[str, object] = {}
     pos = 0
@@ -42,7 +43,7 @@ def write_arrays(path: Path, items: Sequence[tuple[str, np.ndarray]],
         for _, a in items:
             b = memoryview(a.reshape(-1)).cast("B")
             for start in range(0, len(b), _BLOCK_BYTES):
-                f.write(b[start:start + _BLOCK_BYTES])
+                f.write(b[start : start + _BLOCK_BYTES])
         f.flush()
         os.fsync(f.fileno())
 
@@ -72,12 +73,14 @@ def read_arrays(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def write_flat(path: Path, manifest: Manifest, flat: np.ndarray,
-               metadata: dict[str, str] | None = None) -> None:
+def write_flat(
+    path: Path, manifest: Manifest, flat: np.ndarray, metadata: dict[str, str] | None = None
+) -> None:
     """Write ``flat`` (float32, manifest order) with one named tensor per manifest entry."""
     if flat.dtype != np.float32 or flat.size != manifest.numel:
-        raise ValueError(f"flat buffer is {flat.dtype} x {flat.size}, manifest needs "
-                         f"float32 x {manifest.numel}")
+        raise ValueError(
+            f"flat buffer is {flat.dtype} x {flat.size}, manifest needs float32 x {manifest.numel}"
+        )
     items = [(s.name, flat[a:b].reshape(s.shape)) for s, a, b in manifest.offsets()]
     write_arrays(path, items, metadata)
 
@@ -89,13 +92,17 @@ def read_flat(path: Path, manifest: Manifest) -> np.ndarray:
         hdr, base = _read_header(f)
         if set(hdr) != {s.name for s in manifest.tensors}:
             missing = sorted({s.name for s in manifest.tensors} - set(hdr))
-            raise ValueError(f"{path}: tensors differ from the manifest "
-                             f"(missing {missing[:3]}, file has {len(hdr)} tensors)")
+            raise ValueError(
+                f"{path}: tensors differ from the manifest "
+                f"(missing {missing[:3]}, file has {len(hdr)} tensors)"
+            )
         for spec, start, stop in manifest.offsets():
             e = hdr[spec.name]
             if e["dtype"] != "F32" or e["shape"] != list(spec.shape):
-                raise ValueError(f"{path}: tensor {spec.name!r} is {e['dtype']} "
-                                 f"{e['shape']}, manifest says F32 {list(spec.shape)}")
+                raise ValueError(
+                    f"{path}: tensor {spec.name!r} is {e['dtype']} "
+                    f"{e['shape']}, manifest says F32 {list(spec.shape)}"
+                )
             f.seek(base + e["data_offsets"][0])
             view = memoryview(flat[start:stop]).cast("B")
             if f.readinto(view) != len(view):

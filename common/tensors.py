@@ -46,8 +46,9 @@ class Manifest:
             raise ValueError(f"manifest lists tensor {dup!r} twice")
         for s in specs:
             if s.dtype not in DTYPE_ITEMSIZE:
-                raise ValueError(f"tensor {s.name!r} has dtype {s.dtype!r}; "
-                                 f"valid: {sorted(DTYPE_ITEMSIZE)}")
+                raise ValueError(
+                    f"tensor {s.name!r} has dtype {s.dtype!r}; valid: {sorted(DTYPE_ITEMSIZE)}"
+                )
             if any(d < 0 for d in s.shape):
                 raise ValueError(f"tensor {s.name!r} has a negative dimension {s.shape}")
         return cls(specs)
@@ -79,14 +80,17 @@ class Manifest:
             if a != b:
                 raise ManifestMismatch(
                     f"tensor #{i} differs: {ours} has {a.name!r} shape {list(a.shape)} "
-                    f"{a.dtype}, {theirs} has {b.name!r} shape {list(b.shape)} {b.dtype}")
+                    f"{a.dtype}, {theirs} has {b.name!r} shape {list(b.shape)} {b.dtype}"
+                )
         if len(self.tensors) != len(other.tensors):
-            longer, who = ((self, ours) if len(self.tensors) > len(other.tensors)
-                           else (other, theirs))
+            longer, who = (
+                (self, ours) if len(self.tensors) > len(other.tensors) else (other, theirs)
+            )
             first = longer.tensors[min(len(self.tensors), len(other.tensors))]
             raise ManifestMismatch(
                 f"{ours} has {len(self.tensors)} tensors, {theirs} has {len(other.tensors)}; "
-                f"first extra tensor ({who}): {first.name!r}")
+                f"first extra tensor ({who}): {first.name!r}"
+            )
 
 
 # ------------------------------------------------------------------------- bf16 in numpy
@@ -94,7 +98,7 @@ _BLOCK = 1 << 22  # elements per block of the casts: bounded temporaries, reused
 
 
 def _bf16_block(u: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
-    r = tmp[:u.size]
+    r = tmp[: u.size]
     np.right_shift(u, 16, out=r)
     r &= 1
     r += 0x7FFF
@@ -121,7 +125,7 @@ def f32_to_bf16_bits(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray
     flat_out = out.reshape(-1)
     tmp = np.empty(min(_BLOCK, u.size), dtype=np.uint32)
     for a in range(0, u.size, _BLOCK):
-        _bf16_block(u[a:a + _BLOCK], flat_out[a:a + _BLOCK], tmp)
+        _bf16_block(u[a : a + _BLOCK], flat_out[a : a + _BLOCK], tmp)
     return out.reshape(np.shape(x))
 
 
@@ -132,8 +136,8 @@ def bf16_bits_to_f32(b: np.ndarray, out: np.ndarray | None = None) -> np.ndarray
     o = out.reshape(-1).view(np.uint32)
     flat = b.reshape(-1)
     for a in range(0, flat.size, _BLOCK):
-        blk = o[a:a + _BLOCK]
-        blk[...] = flat[a:a + _BLOCK]
+        blk = o[a : a + _BLOCK]
+        blk[...] = flat[a : a + _BLOCK]
         blk <<= 16
     return out
 
@@ -149,8 +153,9 @@ def f32_has_nonfinite(x: np.ndarray) -> bool:
     return x.size > 0 and int(np.max(x.view(np.uint32) & 0x7FFFFFFF)) >= 0x7F800000
 
 
-def flatten_f32(manifest: Manifest, arrays: dict[str, np.ndarray],
-                out: np.ndarray | None = None) -> np.ndarray:
+def flatten_f32(
+    manifest: Manifest, arrays: dict[str, np.ndarray], out: np.ndarray | None = None
+) -> np.ndarray:
     """Concatenate ``arrays`` as float32 in manifest order (checks names and shapes)."""
     flat = np.empty(manifest.numel, dtype=np.float32) if out is None else out
     for spec, start, stop in manifest.offsets():
@@ -158,16 +163,18 @@ def flatten_f32(manifest: Manifest, arrays: dict[str, np.ndarray],
             raise KeyError(f"tensor {spec.name!r} of the manifest is missing")
         a = np.asarray(arrays[spec.name])
         if tuple(a.shape) != spec.shape:
-            raise ValueError(f"tensor {spec.name!r} has shape {list(a.shape)}, "
-                             f"manifest says {list(spec.shape)}")
+            raise ValueError(
+                f"tensor {spec.name!r} has shape {list(a.shape)}, manifest says {list(spec.shape)}"
+            )
         flat[start:stop] = a.reshape(-1)
     return flat
 
 
 def unflatten(manifest: Manifest, flat: np.ndarray) -> dict[str, np.ndarray]:
     """Views of ``flat`` per tensor, shaped as the manifest says."""
-    return {spec.name: flat[start:stop].reshape(spec.shape)
-            for spec, start, stop in manifest.offsets()}
+    return {
+        spec.name: flat[start:stop].reshape(spec.shape) for spec, start, stop in manifest.offsets()
+    }
 
 
 def sha256_hex(chunks: Sequence[bytes | memoryview] | bytes | memoryview) -> str:

@@ -30,12 +30,16 @@ def is_loopback(host: str) -> bool:
 
 def check_plaintext(host: str, insecure: bool, insecure_remote: bool, who: str) -> None:
     if not insecure:
-        raise TlsError(f"{who}: no --tls-dir given; pass --tls-dir DIR for mutual TLS "
-                       "(deploy/make-certs.sh makes the files), or --insecure for "
-                       "plaintext on loopback")
+        raise TlsError(
+            f"{who}: no --tls-dir given; pass --tls-dir DIR for mutual TLS "
+            "(deploy/make-certs.sh makes the files), or --insecure for "
+            "plaintext on loopback"
+        )
     if not is_loopback(host) and not insecure_remote:
-        raise TlsError(f"{who}: refusing plaintext on the non-loopback address {host!r}: "
-                       "use --tls-dir DIR, or add --insecure-remote to force it")
+        raise TlsError(
+            f"{who}: refusing plaintext on the non-loopback address {host!r}: "
+            "use --tls-dir DIR, or add --insecure-remote to force it"
+        )
 
 
 def _read(directory: Path, name: str) -> bytes:
@@ -43,21 +47,26 @@ def _read(directory: Path, name: str) -> bytes:
     try:
         return p.read_bytes()
     except OSError as err:
-        raise TlsError(f"cannot read {p}: {err.strerror}; --tls-dir must hold ca.crt and "
-                       "the certificate and key that deploy/make-certs.sh writes") from None
+        raise TlsError(
+            f"cannot read {p}: {err.strerror}; --tls-dir must hold ca.crt and "
+            "the certificate and key that deploy/make-certs.sh writes"
+        ) from None
 
 
 def server_credentials(directory: Path) -> grpc.ServerCredentials:
     return grpc.ssl_server_credentials(
         [(_read(directory, "server.key"), _read(directory, "server.crt"))],
-        root_certificates=_read(directory, "ca.crt"), require_client_auth=True)
+        root_certificates=_read(directory, "ca.crt"),
+        require_client_auth=True,
+    )
 
 
 def site_credentials(directory: Path) -> grpc.ChannelCredentials:
     return grpc.ssl_channel_credentials(
         root_certificates=_read(directory, "ca.crt"),
         private_key=_read(directory, "site.key"),
-        certificate_chain=_read(directory, "site.crt"))
+        certificate_chain=_read(directory, "site.crt"),
+    )
 
 
 def peer_common_name(context: grpc.ServicerContext) -> str | None:

@@ -5,12 +5,17 @@ from __future__ import annotations
 from dvla.common.codec import Compression, StreamFormat
 from dvla.v1 import federation_pb2 as pb
 
-DTYPE_TO_PB = {"float32": pb.DTYPE_FLOAT32, "bfloat16": pb.DTYPE_BFLOAT16,
-               "float16": pb.DTYPE_FLOAT16}
+DTYPE_TO_PB = {
+    "float32": pb.DTYPE_FLOAT32,
+    "bfloat16": pb.DTYPE_BFLOAT16,
+    "float16": pb.DTYPE_FLOAT16,
+}
 DTYPE_FROM_PB = {v: k for k, v in DTYPE_TO_PB.items()}
 COMPRESSION_TO_PB: dict[Compression, int] = {
-    "none": pb.COMPRESSION_NONE, "zstd": pb.COMPRESSION_ZSTD,
-    "zstd_byte_shuffle": pb.COMPRESSION_ZSTD_BYTE_SHUFFLE}
+    "none": pb.COMPRESSION_NONE,
+    "zstd": pb.COMPRESSION_ZSTD,
+    "zstd_byte_shuffle": pb.COMPRESSION_ZSTD_BYTE_SHUFFLE,
+}
 COMPRESSION_FROM_PB: dict[int, Compression] = {v: k for k, v in COMPRESSION_TO_PB.items()}
 
 # Chunks stay under the contract's 8 MiB message bound; the limit leaves room for the
@@ -41,10 +46,14 @@ CLIENT_CHANNEL_OPTIONS = [
 
 
 def header_to_pb(fmt: StreamFormat, wire_dtype: str, sha256: bytes) -> pb.StreamHeader:
-    return pb.StreamHeader(wire_dtype=DTYPE_TO_PB[wire_dtype],
-                           compression=COMPRESSION_TO_PB[fmt.compression],
-                           chunk_size_bytes=fmt.chunk_size, total_raw_bytes=fmt.total_raw_bytes,
-                           num_chunks=fmt.num_chunks, sha256=sha256)
+    return pb.StreamHeader(
+        wire_dtype=DTYPE_TO_PB[wire_dtype],
+        compression=COMPRESSION_TO_PB[fmt.compression],
+        chunk_size_bytes=fmt.chunk_size,
+        total_raw_bytes=fmt.total_raw_bytes,
+        num_chunks=fmt.num_chunks,
+        sha256=sha256,
+    )
 
 
 def format_from_pb(h: pb.StreamHeader) -> tuple[StreamFormat, str]:
@@ -52,6 +61,10 @@ def format_from_pb(h: pb.StreamHeader) -> tuple[StreamFormat, str]:
     if h.wire_dtype not in DTYPE_FROM_PB or h.compression not in COMPRESSION_FROM_PB:
         raise ValueError("stream header has an unknown wire dtype or compression")
     dtype = DTYPE_FROM_PB[h.wire_dtype]
-    fmt = StreamFormat(COMPRESSION_FROM_PB[h.compression], h.chunk_size_bytes,
-                       4 if dtype == "float32" else 2, h.total_raw_bytes)
+    fmt = StreamFormat(
+        COMPRESSION_FROM_PB[h.compression],
+        h.chunk_size_bytes,
+        4 if dtype == "float32" else 2,
+        h.total_raw_bytes,
+    )
     return fmt, dtype

@@ -41,8 +41,13 @@ class AggregationStats:
 class _Block:
     """BlockUpdates over [start, stop) of the memory-mapped spools."""
 
-    def __init__(self, maps: Sequence[np.ndarray], weights: np.ndarray, clip: np.ndarray | None,
-                 buf32: np.ndarray) -> None:
+    def __init__(
+        self,
+        maps: Sequence[np.ndarray],
+        weights: np.ndarray,
+        clip: np.ndarray | None,
+        buf32: np.ndarray,
+    ) -> None:
         self._maps = maps
         self.weights = weights
         self._clip = clip  # per-update scale factors (norm clipping), or None
@@ -53,7 +58,7 @@ class _Block:
     def _f32(self, i: int) -> np.ndarray:
         n = self.stop - self.start
         u = self._buf[:n]
-        u[...] = self._maps[i][self.start:self.stop]  # uint16 -> uint32
+        u[...] = self._maps[i][self.start : self.stop]  # uint16 -> uint32
         u <<= 16
         f = u.view(np.float32)
         if self._clip is not None and self._clip[i] != 1:
@@ -82,16 +87,21 @@ def update_norms(updates: Sequence[SpooledUpdate], numel: int) -> list[float]:
         m = np.memmap(u.path, dtype=np.uint16, mode="r", shape=(numel,))
         total = 0.0
         for s in range(0, numel, BLOCK_ELEMS):
-            f = (m[s:s + BLOCK_ELEMS].astype(np.uint32) << 16).view(np.float32)
+            f = (m[s : s + BLOCK_ELEMS].astype(np.uint32) << 16).view(np.float32)
             total += float(np.dot(f, f))
-        norms.append(total ** 0.5)
+        norms.append(total**0.5)
         del m
     return norms
 
 
-def aggregate(master: np.ndarray, updates: Sequence[SpooledUpdate], strategy: Strategy,
-              state: dict[str, np.ndarray], round: int,
-              clip_norm: float | None = None) -> AggregationStats:
+def aggregate(
+    master: np.ndarray,
+    updates: Sequence[SpooledUpdate],
+    strategy: Strategy,
+    state: dict[str, np.ndarray],
+    round: int,
+    clip_norm: float | None = None,
+) -> AggregationStats:
     if not updates:
         raise ValueError("cannot aggregate a round with no updates")
     t0 = time.perf_counter()
@@ -104,15 +114,15 @@ def aggregate(master: np.ndarray, updates: Sequence[SpooledUpdate], strategy: St
     clip = None
     if clip_norm is not None:
         norms = update_norms(ordered, numel)
-        clip = np.array([min(1.0, clip_norm / n) if n > 0 else 1.0 for n in norms],
-                        dtype=np.float32)
+        clip = np.array(
+            [min(1.0, clip_norm / n) if n > 0 else 1.0 for n in norms], dtype=np.float32
+        )
     maps = [np.memmap(u.path, dtype=np.uint16, mode="r", shape=(numel,)) for u in ordered]
     block = _Block(maps, weights, clip, np.empty(min(BLOCK_ELEMS, numel), dtype=np.uint32))
     strategy.begin_round(round)
     for start in range(0, numel, BLOCK_ELEMS):
         stop = min(start + BLOCK_ELEMS, numel)
         block.start, block.stop = start, stop
-        strategy.apply(master[start:stop], block,
-                       {k: v[start:stop] for k, v in state.items()})
+        strategy.apply(master[start:stop], block, {k: v[start:stop] for k, v in state.items()})
     del maps
     return AggregationStats(time.perf_counter() - t0, len(ordered), numel)

@@ -39,8 +39,16 @@ class BroadcastImage:
                 yield EncodedChunk(seq, raw_off, raw_len, frame, checksum)
 
 
-def build_broadcast(master: np.ndarray, round: int, directory: Path, *, chunk_size: int,
-                    compression: Compression, level: int, threads: int = 2) -> BroadcastImage:
+def build_broadcast(
+    master: np.ndarray,
+    round: int,
+    directory: Path,
+    *,
+    chunk_size: int,
+    compression: Compression,
+    level: int,
+    threads: int = 2,
+) -> BroadcastImage:
     directory.mkdir(parents=True, exist_ok=True)
     fmt = StreamFormat(compression, chunk_size, 2, master.size * 2)
     per_chunk = chunk_size // 2
@@ -48,7 +56,7 @@ def build_broadcast(master: np.ndarray, round: int, directory: Path, *, chunk_si
 
     def raw(seq: int) -> bytes:
         a = seq * per_chunk
-        return f32_to_bf16_bits(master[a:a + per_chunk]).tobytes()
+        return f32_to_bf16_bits(master[a : a + per_chunk]).tobytes()
 
     path = directory / f"round-{round:06d}.frames"
     image = BroadcastImage(round, path, fmt, b"", 0)

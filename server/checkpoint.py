@@ -40,8 +40,9 @@ def _fault_from_env() -> tuple[int, int] | None:
     try:
         return int(round_s), int(attempts_s) if attempts_s else 1 << 30
     except ValueError:
-        raise ValueError(f"{FAULT_ENV}={value!r} is not ROUND or ROUND:ATTEMPTS "
-                         "(test-only fault injection)") from None
+        raise ValueError(
+            f"{FAULT_ENV}={value!r} is not ROUND or ROUND:ATTEMPTS (test-only fault injection)"
+        ) from None
 
 
 class CheckpointError(RuntimeError):
@@ -86,7 +87,7 @@ class CheckpointStore:
         for p in self.root.iterdir():
             if p.name.startswith(_PREFIX) and p.is_dir() and (p / "meta.json").exists():
                 try:
-                    out.append(int(p.name[len(_PREFIX):]))
+                    out.append(int(p.name[len(_PREFIX) :]))
                 except ValueError:
                     continue
         return sorted(out)
@@ -101,13 +102,18 @@ class CheckpointStore:
         shutil.rmtree(tmp, ignore_errors=True)
         try:
             tmp.mkdir()
-            write_flat(tmp / "master.safetensors", ckpt.manifest, ckpt.master,
-                       metadata={"round": str(ckpt.round), "format": "dvla-master-v1"})
+            write_flat(
+                tmp / "master.safetensors",
+                ckpt.manifest,
+                ckpt.master,
+                metadata={"round": str(ckpt.round), "format": "dvla-master-v1"},
+            )
             self._injected_fault(ckpt.round)
-            write_arrays(tmp / "strategy.safetensors",
-                         [(k, v) for k, v in sorted(ckpt.strategy_state.items())])
-            meta = dict(ckpt.meta, round=ckpt.round,
-                        manifest=manifest_to_json(ckpt.manifest))
+            write_arrays(
+                tmp / "strategy.safetensors",
+                [(k, v) for k, v in sorted(ckpt.strategy_state.items())],
+            )
+            meta = dict(ckpt.meta, round=ckpt.round, manifest=manifest_to_json(ckpt.manifest))
             write_json_atomic(tmp / "meta.json", meta)
             fsync_dir(tmp)
             if final.exists():  # a re-run of the same round after a crash: replace it
@@ -116,9 +122,10 @@ class CheckpointStore:
             fsync_dir(self.root)
         except OSError as err:
             shutil.rmtree(tmp, ignore_errors=True)
-            raise CheckpointError(f"could not write checkpoint of round {ckpt.round} under "
-                                  f"{self.root}: {err}; the previous checkpoint is intact"
-                                  ) from err
+            raise CheckpointError(
+                f"could not write checkpoint of round {ckpt.round} under "
+                f"{self.root}: {err}; the previous checkpoint is intact"
+            ) from err
         self._prune()
         return final
 
@@ -129,7 +136,7 @@ class CheckpointStore:
         raise OSError(errno.ENOSPC, f"No space left on device (injected by {FAULT_ENV})")
 
     def _prune(self) -> None:
-        for r in self.rounds()[:-self.keep]:
+        for r in self.rounds()[: -self.keep]:
             shutil.rmtree(self._dir(r), ignore_errors=True)
 
     def load(self, round: int | None = None) -> Checkpoint | None:

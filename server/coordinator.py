@@ -85,18 +85,31 @@ class Coordinator:
         broadcast_s = time.perf_counter() - t_bc
         with fed.cond:
             now = fed.clock()
-            selected = set(carried) | (chosen if chosen is not None else
-                                       fed.select_sites(number, fed.sites.live(now),
-                                                        set(carried)))
+            selected = set(carried) | (
+                chosen
+                if chosen is not None
+                else fed.select_sites(number, fed.sites.live(now), set(carried))
+            )
             fed.save_selection(number, selected)
-            r = OpenRound(number, selected, now, now + fed.exp.fl.round_timeout_s, broadcast,
-                          uploads={k: v for k, v in carried.items() if k in selected},
-                          broadcast_s=broadcast_s)
+            r = OpenRound(
+                number,
+                selected,
+                now,
+                now + fed.exp.fl.round_timeout_s,
+                broadcast,
+                uploads={k: v for k, v in carried.items() if k in selected},
+                broadcast_s=broadcast_s,
+            )
             fed.round = r
             fed.metrics.round.set(number)
             fed.cond.notify_all()
-        log.info("round.opened", round=number, sites=sorted(selected),
-                 carried=sorted(carried), global_wire_bytes=broadcast.wire_bytes)
+        log.info(
+            "round.opened",
+            round=number,
+            sites=sorted(selected),
+            carried=sorted(carried),
+            global_wire_bytes=broadcast.wire_bytes,
+        )
         t_open = time.perf_counter()
         if not _wait_until(fed, lambda: self._can_close(r)):
             return False
@@ -115,8 +128,9 @@ class Coordinator:
         if got < fed.exp.quorum:
             if now >= r.deadline:
                 r.deadline = now + fed.exp.fl.round_timeout_s
-                log.warning("round.quorum_missed", round=r.number, uploads=got,
-                            quorum=fed.exp.quorum)
+                log.warning(
+                    "round.quorum_missed", round=r.number, uploads=got, quorum=fed.exp.quorum
+                )
             return False
         pending = r.selected - set(r.uploads)
         if all(fed.site_lost(s, now) for s in pending):
@@ -128,24 +142,35 @@ class Coordinator:
         fed = self.fed
         assert fed.master is not None
         weight = "num_episodes" if fed.exp.data.weighting == "episodes" else "num_samples"
-        spooled = [SpooledUpdate(u.site_id, u.path, float(getattr(u, weight) or 1))
-                   for u in updates]
-        stats = aggregate(fed.master, spooled, fed.strategy, fed.strategy_state, r.number,
-                          fed.exp.fl.clip_update_norm)
+        spooled = [
+            SpooledUpdate(u.site_id, u.path, float(getattr(u, weight) or 1)) for u in updates
+        ]
+        stats = aggregate(
+            fed.master,
+            spooled,
+            fed.strategy,
+            fed.strategy_state,
+            r.number,
+            fed.exp.fl.clip_update_norm,
+        )
         fed.metrics.aggregation_seconds.observe(stats.seconds)
         total = sum(u.num_samples for u in updates)
-        losses = [(u.metrics["train_loss"], u.num_samples) for u in updates
-                  if "train_loss" in u.metrics]
-        train_loss = (sum(v * n for v, n in losses) / sum(n for _, n in losses)
-                      if losses else None)
+        losses = [
+            (u.metrics["train_loss"], u.num_samples) for u in updates if "train_loss" in u.metrics
+        ]
+        train_loss = sum(v * n for v, n in losses) / sum(n for _, n in losses) if losses else None
         vals = [(u.metrics["val_loss"], u.num_samples) for u in updates if "val_loss" in u.metrics]
         row = {
-            "round": r.number, "num_sites": len(updates), "train_loss": train_loss,
+            "round": r.number,
+            "num_sites": len(updates),
+            "train_loss": train_loss,
             "val_loss": (sum(v * n for v, n in vals) / sum(n for _, n in vals)) if vals else None,
             "bytes_up_raw": sum(u.raw_bytes for u in updates),
             "bytes_up_wire": sum(u.wire_bytes for u in updates),
-            "bytes_down_raw": r.down_raw, "bytes_down_wire": r.down_wire,
-            "aggregation_s": round(stats.seconds, 6), "broadcast_s": round(r.broadcast_s, 6),
+            "bytes_down_raw": r.down_raw,
+            "bytes_down_wire": r.down_wire,
+            "aggregation_s": round(stats.seconds, 6),
+            "broadcast_s": round(r.broadcast_s, 6),
             "num_samples": total,
             "sites": {u.site_id: dict(u.metrics, num_samples=u.num_samples) for u in updates},
         }
@@ -169,10 +194,16 @@ class Coordinator:
         number = fed.completed + (1 if round_metrics is not None else 0)
         if round_metrics is not None and t_open is not None:
             round_metrics["duration_s"] = round(time.perf_counter() - t_open, 6)
-        meta = {"experiment": fed.exp.name, "config_sha256": fed.exp.config_hash(),
-                "initial_sha256": fed.initial_sha256, "completed_rounds": number,
-                "strategy": fed.strategy.name, "strategy_scalars": fed.strategy.scalar_state(),
-                "round_metrics": round_metrics, "written_unix": time.time()}
+        meta = {
+            "experiment": fed.exp.name,
+            "config_sha256": fed.exp.config_hash(),
+            "initial_sha256": fed.initial_sha256,
+            "completed_rounds": number,
+            "strategy": fed.strategy.name,
+            "strategy_scalars": fed.strategy.scalar_state(),
+            "round_metrics": round_metrics,
+            "written_unix": time.time(),
+        }
         ckpt = Checkpoint(number, fed.manifest, fed.master, fed.strategy_state, meta)
         for attempt in range(1, CHECKPOINT_ATTEMPTS + 1):
             try:

@@ -69,8 +69,13 @@ class Bootstrap:
 
 
 class Federation:
-    def __init__(self, exp: ExperimentConfig, state_dir: Path, metrics: ServerMetrics,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        exp: ExperimentConfig,
+        state_dir: Path,
+        metrics: ServerMetrics,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.exp = exp
         self.state_dir = state_dir
         self.metrics = metrics
@@ -118,8 +123,7 @@ class Federation:
         self.roundlog.reconcile(self.completed, ckpt.meta.get("round_metrics"))
         self.metrics.round.set(self.completed)
         self._drop_stale_uploads()
-        log.info("resume.loaded", completed_rounds=self.completed,
-                 num_params=self.manifest.numel)
+        log.info("resume.loaded", completed_rounds=self.completed, num_params=self.manifest.numel)
 
     def _drop_stale_uploads(self) -> None:
         """Spools of rounds already checkpointed (a crash between checkpoint and clean-up)."""
@@ -150,48 +154,74 @@ class Federation:
         return StreamFormat(t.compression, t.chunk_size_bytes, itemsize, m.numel * itemsize)
 
     # ------------------------------------------------------------------ site API
-    def register(self, site_id: str, manifest: Manifest, initial_sha256: str,
-                 software_version: str, backend: str, supports_proximal: bool,
-                 num_train_samples: int) -> dict[str, Any]:
+    def register(
+        self,
+        site_id: str,
+        manifest: Manifest,
+        initial_sha256: str,
+        software_version: str,
+        backend: str,
+        supports_proximal: bool,
+        num_train_samples: int,
+    ) -> dict[str, Any]:
         now = self.clock()
         with self.cond:
             if self.strategy.proximal_mu() > 0 and not supports_proximal:
                 raise FederationError(
-                    "FAILED_PRECONDITION", "proximal_unsupported",
+                    "FAILED_PRECONDITION",
+                    "proximal_unsupported",
                     f"site {site_id!r} is refused: the experiment uses {self.strategy.name} "
                     f"(mu={self.strategy.proximal_mu()}) and backend {backend!r} cannot add "
-                    "the proximal term to its local loss")
+                    "the proximal term to its local loss",
+                )
             expected = self.manifest or (self.bootstrap.manifest if self.bootstrap else None)
             expected_sha = self.initial_sha256 or (
-                self.bootstrap.initial_sha256 if self.bootstrap else "")
+                self.bootstrap.initial_sha256 if self.bootstrap else ""
+            )
             if expected is not None:
                 check_manifest(expected, manifest, site_id)
             if expected_sha and initial_sha256 != expected_sha:
                 raise FederationError(
-                    "FAILED_PRECONDITION", "initial_mismatch",
+                    "FAILED_PRECONDITION",
+                    "initial_mismatch",
                     f"site {site_id!r} is refused: it starts from different initial weights "
                     f"(scope digest {initial_sha256[:16]}... vs the federation's "
                     f"{expected_sha[:16]}...); every site must load the same pretrained "
-                    "checkpoint")
+                    "checkpoint",
+                )
             site = self.sites.register(
-                site_id, now, software_version=software_version, backend=backend,
-                supports_proximal=supports_proximal, num_train_samples=num_train_samples)
+                site_id,
+                now,
+                software_version=software_version,
+                backend=backend,
+                supports_proximal=supports_proximal,
+                num_train_samples=num_train_samples,
+            )
             upload_initial = False
             if self.master is None and self.bootstrap is None:
                 self.bootstrap = Bootstrap(manifest, initial_sha256, site_id)
                 upload_initial = True
             self._update_active(now)
             self.cond.notify_all()
-            log.info("site.registered", site=site_id, backend=backend,
-                     version=software_version, upload_initial=upload_initial)
-            return {"token": site.token, "upload_initial": upload_initial,
-                    "completed_rounds": self.completed}
+            log.info(
+                "site.registered",
+                site=site_id,
+                backend=backend,
+                version=software_version,
+                upload_initial=upload_initial,
+            )
+            return {
+                "token": site.token,
+                "upload_initial": upload_initial,
+                "completed_rounds": self.completed,
+            }
 
     def _update_active(self, now: float) -> None:
         self.metrics.active_sites.set(len(self.sites.live(now)))
 
-    def wait_round(self, site_id: str, token: str, after_round: int,
-                   max_wait_s: float) -> tuple[str, Plan | None]:
+    def wait_round(
+        self, site_id: str, token: str, after_round: int, max_wait_s: float
+    ) -> tuple[str, Plan | None]:
         deadline = self.clock() + max(0.0, min(max_wait_s, 60.0))
         with self.cond:
             while True:
@@ -207,25 +237,33 @@ class Federation:
                 # auth() above renews its lease.
                 self.cond.wait(timeout=min(deadline - now, self.sites.lease_s / 4))
 
-    def _next_action(self, site_id: str, after_round: int, now: float
-                     ) -> tuple[str, Plan | None]:
+    def _next_action(self, site_id: str, after_round: int, now: float) -> tuple[str, Plan | None]:
         if self.done:
             return "DONE", None
         if self.master is None:
-            if self.bootstrap is not None and not self.sites.is_live(self.bootstrap.site_id,
-                                                                     now):
+            if self.bootstrap is not None and not self.sites.is_live(self.bootstrap.site_id, now):
                 self.bootstrap.site_id = site_id  # the first bootstrap site went away
             if self.bootstrap is not None and self.bootstrap.site_id == site_id:
                 return "UPLOAD_INITIAL", None
             return "WAIT", None
         r = self.round
-        if r is None or r.closing or site_id not in r.selected or site_id in r.uploads \
-                or after_round >= r.number:
+        if (
+            r is None
+            or r.closing
+            or site_id not in r.selected
+            or site_id in r.uploads
+            or after_round >= r.number
+        ):
             return "WAIT", None
         sess = self.sessions.get((site_id, r.number, "delta"))
-        return "TRAIN", Plan(r.number, self.exp.fl.local_steps, self.strategy.proximal_mu(),
-                             max(0.0, r.deadline - now), r.broadcast.sha256,
-                             sess.committed_chunks if sess else 0)
+        return "TRAIN", Plan(
+            r.number,
+            self.exp.fl.local_steps,
+            self.strategy.proximal_mu(),
+            max(0.0, r.deadline - now),
+            r.broadcast.sha256,
+            sess.committed_chunks if sess else 0,
+        )
 
     def download(self, site_id: str, token: str, round: int) -> BroadcastImage:
         with self.cond:
@@ -233,9 +271,11 @@ class Federation:
             r = self.round
             if r is None or r.number != round:
                 cur = r.number if r else None
-                raise FederationError("ABORTED", "round_not_open",
-                                      f"round {round} is not open for download (open round: "
-                                      f"{cur})")
+                raise FederationError(
+                    "ABORTED",
+                    "round_not_open",
+                    f"round {round} is not open for download (open round: {cur})",
+                )
             return r.broadcast
 
     def count_download(self, round: int, raw: int, wire: int) -> None:
@@ -255,8 +295,7 @@ class Federation:
     def site_lost(self, site_id: str, now: float) -> bool:
         """A round stops waiting for a site once its lease ran out (and the server has run
         a lease's length: after a restart, sites need that long to reconnect)."""
-        return not self.sites.is_live(site_id, now) and now - self.started_at > \
-            self.sites.lease_s
+        return not self.sites.is_live(site_id, now) and now - self.started_at > self.sites.lease_s
 
     def accepting(self, round: int) -> bool:
         """Whether uploads for ``round`` can still count (read without the lock: a hint;
@@ -273,9 +312,17 @@ class Federation:
             return r is not None and r.number == round and not r.closing
 
     # ------------------------------------------------------------------ uploads
-    def open_upload(self, site_id: str, token: str, round: int, kind: str,
-                    fmt: StreamFormat, wire_dtype: str, sha256: bytes, start_seq: int,
-                    ) -> tuple[UploadSession | None, UploadRecord | None]:
+    def open_upload(
+        self,
+        site_id: str,
+        token: str,
+        round: int,
+        kind: str,
+        fmt: StreamFormat,
+        wire_dtype: str,
+        sha256: bytes,
+        start_seq: int,
+    ) -> tuple[UploadSession | None, UploadRecord | None]:
         """The session to feed chunks to, or (None, record) for a replay of a committed one."""
         from dvla.server.upload_rules import check_upload_open
 
@@ -291,16 +338,21 @@ class Federation:
                 sess = None
             if sess is None:
                 if start_seq != 0:
-                    raise FederationError("ABORTED", "resume_mismatch",
-                                          f"no unfinished upload to resume at chunk "
-                                          f"{start_seq}; start at chunk 0")
+                    raise FederationError(
+                        "ABORTED",
+                        "resume_mismatch",
+                        f"no unfinished upload to resume at chunk {start_seq}; start at chunk 0",
+                    )
                 directory = self.state_dir / "uploads" / f"round-{round:06d}"
                 sess = UploadSession(directory, site_id, round, kind, fmt, sha256, wire_dtype)
                 self.sessions[key] = sess
             elif start_seq != sess.committed_chunks:
-                raise FederationError("ABORTED", "resume_mismatch",
-                                      f"upload resumes at chunk {start_seq} but the server "
-                                      f"holds {sess.committed_chunks}; resume there")
+                raise FederationError(
+                    "ABORTED",
+                    "resume_mismatch",
+                    f"upload resumes at chunk {start_seq} but the server "
+                    f"holds {sess.committed_chunks}; resume there",
+                )
             return sess, None
 
     def commit_upload(self, sess: UploadSession, record: UploadRecord) -> None:
@@ -310,22 +362,29 @@ class Federation:
             self.sessions.pop((sess.site_id, sess.round, sess.kind), None)
             if record.kind == "delta" and not self.accepting(record.round):
                 record.path.unlink(missing_ok=True)
-                raise FederationError("FAILED_PRECONDITION", "round_closed",
-                                      f"round {record.round} is closed; late uploads are "
-                                      "dropped")
+                raise FederationError(
+                    "FAILED_PRECONDITION",
+                    "round_closed",
+                    f"round {record.round} is closed; late uploads are dropped",
+                )
             write_record(record)
             self.metrics.updates_committed.labels(kind=record.kind).inc()
-            self.metrics.transfer_bytes.labels(direction="up", encoding="raw").inc(
-                record.raw_bytes)
+            self.metrics.transfer_bytes.labels(direction="up", encoding="raw").inc(record.raw_bytes)
             self.metrics.transfer_bytes.labels(direction="up", encoding="wire").inc(
-                record.wire_bytes)
+                record.wire_bytes
+            )
             if record.kind == "initial":
                 self._adopt_initial(record)
             elif self.round is not None and self.round.number == record.round:
                 self.round.uploads[record.site_id] = record
-            log.info("upload.committed", site=record.site_id, round=record.round,
-                     kind=record.kind, num_samples=record.num_samples,
-                     wire_bytes=record.wire_bytes)
+            log.info(
+                "upload.committed",
+                site=record.site_id,
+                round=record.round,
+                kind=record.kind,
+                num_samples=record.num_samples,
+                wire_bytes=record.wire_bytes,
+            )
             self.cond.notify_all()
 
     def _adopt_initial(self, record: UploadRecord) -> None:
@@ -358,8 +417,11 @@ class Federation:
 
     def all_told_done(self) -> bool:
         now = self.clock()
-        return all(s.told_done for s in self.sites.sites.values()
-                   if now - s.last_seen <= self.sites.lease_s)
+        return all(
+            s.told_done
+            for s in self.sites.sites.values()
+            if now - s.last_seen <= self.sites.lease_s
+        )
 
     def _selection_path(self, number: int) -> Path:
         return self.state_dir / "uploads" / f"round-{number:06d}" / "selected.json"
@@ -382,6 +444,11 @@ class Federation:
     def make_broadcast(self, number: int) -> BroadcastImage:
         assert self.master is not None
         t = self.exp.transfer
-        return build_broadcast(self.master, number, self.state_dir / "broadcast",
-                               chunk_size=t.chunk_size_bytes, compression=t.compression,
-                               level=t.zstd_level)
+        return build_broadcast(
+            self.master,
+            number,
+            self.state_dir / "broadcast",
+            chunk_size=t.chunk_size_bytes,
+            compression=t.compression,
+            level=t.zstd_level,
+        )

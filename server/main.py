@@ -33,19 +33,33 @@ log = structlog.get_logger("dvla.server")
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dvla-server", description=__doc__)
     p.add_argument("--config", required=True, help="experiment YAML file")
-    p.add_argument("--listen", default="127.0.0.1:50051",
-                   help="gRPC address HOST:PORT (port 0 picks a free port)")
-    p.add_argument("--metrics-listen", default="127.0.0.1:0",
-                   help="Prometheus address HOST:PORT (port 0 picks a free port)")
-    p.add_argument("--state-dir", required=True,
-                   help="checkpoints, spools and round metrics; reused to resume")
+    p.add_argument(
+        "--listen",
+        default="127.0.0.1:50051",
+        help="gRPC address HOST:PORT (port 0 picks a free port)",
+    )
+    p.add_argument(
+        "--metrics-listen",
+        default="127.0.0.1:0",
+        help="Prometheus address HOST:PORT (port 0 picks a free port)",
+    )
+    p.add_argument(
+        "--state-dir", required=True, help="checkpoints, spools and round metrics; reused to resume"
+    )
     p.add_argument("--ready-file", help="JSON file written once the ports are bound")
-    p.add_argument("--tls-dir", help="mutual TLS: ca.crt, server.crt, server.key "
-                   "(deploy/make-certs.sh); sites must present a certificate of this CA")
-    p.add_argument("--insecure", action="store_true",
-                   help="plaintext, no site identity (loopback only)")
-    p.add_argument("--insecure-remote", action="store_true",
-                   help="with --insecure: allow plaintext on a non-loopback address")
+    p.add_argument(
+        "--tls-dir",
+        help="mutual TLS: ca.crt, server.crt, server.key "
+        "(deploy/make-certs.sh); sites must present a certificate of this CA",
+    )
+    p.add_argument(
+        "--insecure", action="store_true", help="plaintext, no site identity (loopback only)"
+    )
+    p.add_argument(
+        "--insecure-remote",
+        action="store_true",
+        help="with --insecure: allow plaintext on a non-loopback address",
+    )
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--version", action="version", version=f"dvla-server {__version__}")
     return p
@@ -59,8 +73,9 @@ class _StateLock:
         try:
             fcntl.flock(self.f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise RuntimeError(f"another dvla-server holds the state directory {state_dir}"
-                               ) from None
+            raise RuntimeError(
+                f"another dvla-server holds the state directory {state_dir}"
+            ) from None
 
 
 def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
@@ -72,16 +87,20 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
     fed = Federation(exp, state_dir, ServerMetrics(registry))
     # Long polls and streams each hold a worker: size the pool for every site at once.
     workers = max(32, 4 * exp.num_clients + 8)
-    server = grpc.server(ThreadPoolExecutor(workers, thread_name_prefix="dvla-grpc"),
-                         options=SERVER_OPTIONS)
+    server = grpc.server(
+        ThreadPoolExecutor(workers, thread_name_prefix="dvla-grpc"), options=SERVER_OPTIONS
+    )
     host, port = parse_hostport(args.listen)
     tls = args.tls_dir is not None
     if not tls:
         check_plaintext(host, args.insecure, args.insecure_remote, "dvla-server")
     servicer = FederationServicer(fed, __version__, require_identity=tls)
     pb_grpc.add_FederationServicer_to_server(servicer, server)
-    bound = (server.add_secure_port(f"{host}:{port}", server_credentials(Path(args.tls_dir)))
-             if tls else server.add_insecure_port(f"{host}:{port}"))
+    bound = (
+        server.add_secure_port(f"{host}:{port}", server_credentials(Path(args.tls_dir)))
+        if tls
+        else server.add_insecure_port(f"{host}:{port}")
+    )
     if bound == 0:
         raise RuntimeError(f"cannot bind gRPC address {args.listen}")
     mhost, mport = parse_hostport(args.metrics_listen)
@@ -90,11 +109,20 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
     grpc_address = f"{host}:{bound}"
     metrics_address = f"{mhost}:{httpd.server_port}"
     if args.ready_file:
-        write_ready_file(Path(args.ready_file), grpc_address=grpc_address,
-                         metrics_address=metrics_address, state_dir=str(state_dir))
-    log.info("server.started", grpc_address=grpc_address, metrics_address=metrics_address,
-             transport="mutual-tls" if tls else "plaintext",
-             completed_rounds=fed.completed, total_rounds=fed.total_rounds)
+        write_ready_file(
+            Path(args.ready_file),
+            grpc_address=grpc_address,
+            metrics_address=metrics_address,
+            state_dir=str(state_dir),
+        )
+    log.info(
+        "server.started",
+        grpc_address=grpc_address,
+        metrics_address=metrics_address,
+        transport="mutual-tls" if tls else "plaintext",
+        completed_rounds=fed.completed,
+        total_rounds=fed.total_rounds,
+    )
 
     def on_signal(signum: int, _frame: object) -> None:
         log.info("server.signal", signal=signal.Signals(signum).name)
@@ -114,8 +142,11 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
         log.info("server.stopped", reason=outcome.reason)
         return exitcodes.OK
     log.info("server.stopped", reason=outcome.reason, completed_rounds=fed.completed)
-    print(f"dvla-server: interrupted after round {fed.completed} of {fed.total_rounds}; "
-          f"restart on {state_dir} to resume", file=sys.stderr)
+    print(
+        f"dvla-server: interrupted after round {fed.completed} of {fed.total_rounds}; "
+        f"restart on {state_dir} to resume",
+        file=sys.stderr,
+    )
     return exitcodes.INTERRUPTED
 
 

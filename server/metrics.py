@@ -9,34 +9,52 @@ class ServerMetrics:
     def __init__(self, registry: CollectorRegistry) -> None:
         self.registry = registry
         self.rounds_completed = Counter(
-            "dvla_server_rounds_completed", "Rounds aggregated and checkpointed",
-            registry=registry)
-        self.round = Gauge("dvla_server_round", "The current round (open or last completed)",
-                           registry=registry)
+            "dvla_server_rounds_completed", "Rounds aggregated and checkpointed", registry=registry
+        )
+        self.round = Gauge(
+            "dvla_server_round", "The current round (open or last completed)", registry=registry
+        )
         self.round_duration = Histogram(
-            "dvla_server_round_duration_seconds", "Wall time from round open to checkpoint",
+            "dvla_server_round_duration_seconds",
+            "Wall time from round open to checkpoint",
             buckets=(0.1, 0.5, 1, 2, 5, 10, 30, 60, 120, 300, 600, 1800, 3600, 7200),
-            registry=registry)
-        self.active_sites = Gauge("dvla_server_active_sites",
-                                  "Registered sites whose lease is live", registry=registry)
+            registry=registry,
+        )
+        self.active_sites = Gauge(
+            "dvla_server_active_sites", "Registered sites whose lease is live", registry=registry
+        )
         self.transfer_bytes = Counter(
-            "dvla_server_transfer_bytes", "Scope bytes moved, raw (uncompressed) and on "
-            "the wire", ["direction", "encoding"], registry=registry)
+            "dvla_server_transfer_bytes",
+            "Scope bytes moved, raw (uncompressed) and on the wire",
+            ["direction", "encoding"],
+            registry=registry,
+        )
         self.aggregation_seconds = Histogram(
-            "dvla_server_aggregation_seconds", "Time to fold a round's updates into the master",
-            buckets=(0.01, 0.05, 0.1, 0.25, 0.5, 1, 2, 5, 10, 30, 60, 120), registry=registry)
+            "dvla_server_aggregation_seconds",
+            "Time to fold a round's updates into the master",
+            buckets=(0.01, 0.05, 0.1, 0.25, 0.5, 1, 2, 5, 10, 30, 60, 120),
+            registry=registry,
+        )
         self.updates_rejected = Counter(
-            "dvla_server_updates_rejected", "Requests or uploads refused, by reason",
-            ["reason"], registry=registry)
+            "dvla_server_updates_rejected",
+            "Requests or uploads refused, by reason",
+            ["reason"],
+            registry=registry,
+        )
         self.updates_committed = Counter(
-            "dvla_server_updates_committed", "Uploads verified and counted", ["kind"],
-            registry=registry)
+            "dvla_server_updates_committed",
+            "Uploads verified and counted",
+            ["kind"],
+            registry=registry,
+        )
         self.checkpoint_failures = Counter(
-            "dvla_server_checkpoint_failures", "Checkpoint writes that failed",
-            registry=registry)
-        self.train_loss = Gauge("dvla_server_train_loss",
-                                "Sample-weighted mean train loss of the last round",
-                                registry=registry)
+            "dvla_server_checkpoint_failures", "Checkpoint writes that failed", registry=registry
+        )
+        self.train_loss = Gauge(
+            "dvla_server_train_loss",
+            "Sample-weighted mean train loss of the last round",
+            registry=registry,
+        )
         for d in ("up", "down"):
             for e in ("raw", "wire"):
                 self.transfer_bytes.labels(direction=d, encoding=e)

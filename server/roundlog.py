@@ -8,8 +8,18 @@ import json
 from pathlib import Path
 from typing import Any
 
-CSV_FIELDS = ("round", "num_sites", "train_loss", "val_loss", "bytes_up_raw", "bytes_up_wire",
-              "bytes_down_raw", "bytes_down_wire", "duration_s", "aggregation_s")
+CSV_FIELDS = (
+    "round",
+    "num_sites",
+    "train_loss",
+    "val_loss",
+    "bytes_up_raw",
+    "bytes_up_wire",
+    "bytes_down_raw",
+    "bytes_down_wire",
+    "duration_s",
+    "aggregation_s",
+)
 
 
 class RoundLog:

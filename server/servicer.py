@@ -26,21 +26,32 @@ _STREAM_CODES = {
     "chunk_too_large": grpc.StatusCode.RESOURCE_EXHAUSTED,
 }
 _KIND_FROM_PB = {pb.PAYLOAD_KIND_INITIAL: "initial", pb.PAYLOAD_KIND_DELTA: "delta"}
-_ACTION_TO_PB = {"WAIT": pb.ROUND_ACTION_WAIT, "TRAIN": pb.ROUND_ACTION_TRAIN,
-                 "DONE": pb.ROUND_ACTION_DONE, "UPLOAD_INITIAL": pb.ROUND_ACTION_UPLOAD_INITIAL}
+_ACTION_TO_PB = {
+    "WAIT": pb.ROUND_ACTION_WAIT,
+    "TRAIN": pb.ROUND_ACTION_TRAIN,
+    "DONE": pb.ROUND_ACTION_DONE,
+    "UPLOAD_INITIAL": pb.ROUND_ACTION_UPLOAD_INITIAL,
+}
 _MAX_MANIFEST_TENSORS = 200_000
 
 
 class FederationServicer(pb_grpc.FederationServicer):
-    def __init__(self, fed: Federation, software_version: str,
-                 require_identity: bool = False) -> None:
+    def __init__(
+        self, fed: Federation, software_version: str, require_identity: bool = False
+    ) -> None:
         self.fed = fed
         self.version = software_version
         # With mutual TLS a site acts only under the id its certificate names.
         self.require_identity = require_identity
 
-    def _reject(self, context: grpc.ServicerContext, code: grpc.StatusCode, reason: str,
-                message: str, **kv: object) -> None:
+    def _reject(
+        self,
+        context: grpc.ServicerContext,
+        code: grpc.StatusCode,
+        reason: str,
+        message: str,
+        **kv: object,
+    ) -> None:
         self.fed.metrics.updates_rejected.labels(reason=reason).inc()
         log.warning("request.rejected", reason=reason, code=code.name, error=message, **kv)
         context.abort(code, message)
@@ -50,9 +61,12 @@ class FederationServicer(pb_grpc.FederationServicer):
             return
         cn = peer_common_name(context)
         if cn != site_id:
-            raise FederationError("PERMISSION_DENIED", "identity_mismatch",
-                                  f"site id {site_id!r} does not match the client "
-                                  f"certificate (CN {cn!r}); a site acts only as itself")
+            raise FederationError(
+                "PERMISSION_DENIED",
+                "identity_mismatch",
+                f"site id {site_id!r} does not match the client "
+                f"certificate (CN {cn!r}); a site acts only as itself",
+            )
 
     def _fail(self, context: grpc.ServicerContext, err: FederationError, **kv: object) -> None:
         self._reject(context, grpc.StatusCode[err.code], err.reason, str(err), **kv)
@@ -64,17 +78,23 @@ class FederationServicer(pb_grpc.FederationServicer):
         except FederationError as err:
             return self._fail(context, err, site=request.site_id)
         exp = self.fed.exp
-        return pb.GetExperimentResponse(experiment=exp.name, config_json=exp.canonical_json(),
-                                        config_sha256=exp.config_hash())
+        return pb.GetExperimentResponse(
+            experiment=exp.name, config_json=exp.canonical_json(), config_sha256=exp.config_hash()
+        )
 
     def Register(self, request, context):  # type: ignore[no-untyped-def]
         try:
             self._identity(context, request.site_id)
             manifest = self._manifest(request)
             info = self.fed.register(
-                request.site_id, manifest, request.initial_sha256.hex(),
-                request.software_version, request.backend, request.supports_proximal,
-                request.num_train_samples)
+                request.site_id,
+                manifest,
+                request.initial_sha256.hex(),
+                request.software_version,
+                request.backend,
+                request.supports_proximal,
+                request.num_train_samples,
+            )
         except FederationError as err:
             return self._fail(context, err, site=request.site_id)
         t = self.fed.exp.transfer
@@ -82,22 +102,30 @@ class FederationServicer(pb_grpc.FederationServicer):
         header = header_to_pb(fmt, "bfloat16", b"")
         header.chunk_size_bytes = t.chunk_size_bytes
         return pb.RegisterResponse(
-            experiment=self.fed.exp.name, session_token=info["token"],
-            upload_initial=info["upload_initial"], completed_rounds=info["completed_rounds"],
-            total_rounds=self.fed.total_rounds, upload_format=header,
-            heartbeat_interval_s=self.fed.exp.server.lease_s / 4)
+            experiment=self.fed.exp.name,
+            session_token=info["token"],
+            upload_initial=info["upload_initial"],
+            completed_rounds=info["completed_rounds"],
+            total_rounds=self.fed.total_rounds,
+            upload_format=header,
+            heartbeat_interval_s=self.fed.exp.server.lease_s / 4,
+        )
 
     @staticmethod
     def _manifest(request) -> Manifest:  # type: ignore[no-untyped-def]
         if not 0 < len(request.manifest) <= _MAX_MANIFEST_TENSORS:
-            raise FederationError("INVALID_ARGUMENT", "bad_manifest",
-                                  f"manifest lists {len(request.manifest)} tensors; "
-                                  f"1..{_MAX_MANIFEST_TENSORS} are valid")
+            raise FederationError(
+                "INVALID_ARGUMENT",
+                "bad_manifest",
+                f"manifest lists {len(request.manifest)} tensors; "
+                f"1..{_MAX_MANIFEST_TENSORS} are valid",
+            )
         specs = []
         for t in request.manifest:
             if t.dtype not in DTYPE_FROM_PB:
-                raise FederationError("INVALID_ARGUMENT", "bad_manifest",
-                                      f"tensor {t.name!r} has no valid dtype")
+                raise FederationError(
+                    "INVALID_ARGUMENT", "bad_manifest", f"tensor {t.name!r} has no valid dtype"
+                )
             specs.append(TensorSpec(t.name, tuple(t.shape), DTYPE_FROM_PB[t.dtype]))
         try:
             return Manifest.of(specs)
@@ -107,17 +135,25 @@ class FederationServicer(pb_grpc.FederationServicer):
     def WaitRound(self, request, context):  # type: ignore[no-untyped-def]
         try:
             self._identity(context, request.site_id)
-            action, plan = self.fed.wait_round(request.site_id, request.session_token,
-                                               request.after_round, request.max_wait_s)
+            action, plan = self.fed.wait_round(
+                request.site_id, request.session_token, request.after_round, request.max_wait_s
+            )
         except FederationError as err:
             return self._fail(context, err, site=request.site_id)
-        resp = pb.WaitRoundResponse(action=_ACTION_TO_PB[action],
-                                    completed_rounds=self.fed.completed)
+        resp = pb.WaitRoundResponse(
+            action=_ACTION_TO_PB[action], completed_rounds=self.fed.completed
+        )
         if plan is not None:
-            resp.plan.CopyFrom(pb.RoundPlan(
-                round=plan.round, local_steps=plan.local_steps, proximal_mu=plan.proximal_mu,
-                deadline_s=plan.deadline_s, global_sha256=plan.global_sha256,
-                upload_committed_chunks=plan.upload_committed_chunks))
+            resp.plan.CopyFrom(
+                pb.RoundPlan(
+                    round=plan.round,
+                    local_steps=plan.local_steps,
+                    proximal_mu=plan.proximal_mu,
+                    deadline_s=plan.deadline_s,
+                    global_sha256=plan.global_sha256,
+                    upload_committed_chunks=plan.upload_committed_chunks,
+                )
+            )
         return resp
 
     def Heartbeat(self, request, context):  # type: ignore[no-untyped-def]
@@ -137,44 +173,74 @@ class FederationServicer(pb_grpc.FederationServicer):
             self._fail(context, err, site=request.site_id)
             return
         if request.start_seq > image.fmt.num_chunks:
-            self._reject(context, grpc.StatusCode.OUT_OF_RANGE, "bad_resume",
-                         f"start_seq {request.start_seq} is past the stream's "
-                         f"{image.fmt.num_chunks} chunks")
+            self._reject(
+                context,
+                grpc.StatusCode.OUT_OF_RANGE,
+                "bad_resume",
+                f"start_seq {request.start_seq} is past the stream's {image.fmt.num_chunks} chunks",
+            )
         yield pb.DownloadResponse(header=header_to_pb(image.fmt, "bfloat16", image.sha256))
         for ch in image.chunks(request.start_seq):
-            yield pb.DownloadResponse(chunk=pb.Chunk(
-                seq=ch.seq, raw_offset_bytes=ch.raw_offset, raw_length_bytes=ch.raw_length,
-                frame=ch.frame, raw_xxh3_64=ch.raw_xxh3_64))
+            yield pb.DownloadResponse(
+                chunk=pb.Chunk(
+                    seq=ch.seq,
+                    raw_offset_bytes=ch.raw_offset,
+                    raw_length_bytes=ch.raw_length,
+                    frame=ch.frame,
+                    raw_xxh3_64=ch.raw_xxh3_64,
+                )
+            )
             self.fed.count_download(image.round, ch.raw_length, len(ch.frame))
             self.fed.touch(request.site_id)
-        yield pb.DownloadResponse(trailer=pb.StreamTrailer(
-            num_chunks=image.fmt.num_chunks, total_raw_bytes=image.fmt.total_raw_bytes,
-            sha256=image.sha256))
+        yield pb.DownloadResponse(
+            trailer=pb.StreamTrailer(
+                num_chunks=image.fmt.num_chunks,
+                total_raw_bytes=image.fmt.total_raw_bytes,
+                sha256=image.sha256,
+            )
+        )
 
     def Upload(self, request_iterator, context):  # type: ignore[no-untyped-def]
         it = iter(request_iterator)
         first = next(it, None)
         if first is None or first.WhichOneof("item") != "open":
-            return self._reject(context, grpc.StatusCode.INVALID_ARGUMENT, "malformed",
-                                "an upload stream must start with an 'open' message")
+            return self._reject(
+                context,
+                grpc.StatusCode.INVALID_ARGUMENT,
+                "malformed",
+                "an upload stream must start with an 'open' message",
+            )
         o = first.open
         try:
             self._identity(context, o.site_id)
             kind, fmt, wire_dtype = self._open_format(o)
             check_sample_count(o.num_samples, o.num_episodes)
             check_metrics(dict(o.metrics))
-            sess, replay = self.fed.open_upload(o.site_id, o.session_token, o.round, kind, fmt,
-                                                wire_dtype, o.stream.sha256, o.start_seq)
+            sess, replay = self.fed.open_upload(
+                o.site_id,
+                o.session_token,
+                o.round,
+                kind,
+                fmt,
+                wire_dtype,
+                o.stream.sha256,
+                o.start_seq,
+            )
         except FederationError as err:
             return self._fail(context, err, site=o.site_id, round=o.round)
         if replay is not None:
             log.info("upload.replayed", site=o.site_id, round=o.round)
-            return pb.UploadResponse(committed=True, duplicate=True,
-                                     committed_chunks=fmt.num_chunks)
+            return pb.UploadResponse(
+                committed=True, duplicate=True, committed_chunks=fmt.num_chunks
+            )
         assert sess is not None
         if not sess.stream_lock.acquire(blocking=False):
-            return self._reject(context, grpc.StatusCode.ABORTED, "concurrent_stream",
-                                "another stream of this upload is still active; retry")
+            return self._reject(
+                context,
+                grpc.StatusCode.ABORTED,
+                "concurrent_stream",
+                "another stream of this upload is still active; retry",
+            )
         try:
             return self._consume(it, o, sess, context)
         except grpc.RpcError:
@@ -189,11 +255,18 @@ class FederationServicer(pb_grpc.FederationServicer):
         wire_dtype = DTYPE_FROM_PB.get(o.stream.wire_dtype)
         comp = COMPRESSION_FROM_PB.get(o.stream.compression)
         if kind is None or wire_dtype is None or comp is None:
-            raise FederationError("INVALID_ARGUMENT", "malformed",
-                                  "upload open needs a valid kind, wire dtype and compression")
+            raise FederationError(
+                "INVALID_ARGUMENT",
+                "malformed",
+                "upload open needs a valid kind, wire dtype and compression",
+            )
         try:
-            fmt = StreamFormat(comp, o.stream.chunk_size_bytes,
-                               2 if wire_dtype != "float32" else 4, o.stream.total_raw_bytes)
+            fmt = StreamFormat(
+                comp,
+                o.stream.chunk_size_bytes,
+                2 if wire_dtype != "float32" else 4,
+                o.stream.total_raw_bytes,
+            )
         except ValueError as err:
             raise FederationError("INVALID_ARGUMENT", "malformed", str(err)) from None
         return kind, fmt, wire_dtype
@@ -203,13 +276,16 @@ class FederationServicer(pb_grpc.FederationServicer):
             item = msg.WhichOneof("item")
             try:
                 if sess.kind == "delta" and not self.fed.accepting(sess.round):
-                    raise FederationError("FAILED_PRECONDITION", "round_closed",
-                                          f"round {sess.round} is closed; late uploads are "
-                                          "dropped")
+                    raise FederationError(
+                        "FAILED_PRECONDITION",
+                        "round_closed",
+                        f"round {sess.round} is closed; late uploads are dropped",
+                    )
                 if item == "chunk":
                     c = msg.chunk
-                    sess.accept(c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame,
-                                c.raw_xxh3_64)
+                    sess.accept(
+                        c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame, c.raw_xxh3_64
+                    )
                     self.fed.touch(o.site_id)
                 elif item == "trailer":
                     return self._commit(o, sess, msg.trailer)
@@ -222,8 +298,9 @@ class FederationServicer(pb_grpc.FederationServicer):
                 if err.reason in ("nonfinite", "bad_digest", "malformed"):
                     self.fed.drop_session(sess)  # the update itself is bad: start over
                 code = _STREAM_CODES.get(err.reason, grpc.StatusCode.INVALID_ARGUMENT)
-                return self._reject(context, code, err.reason, str(err), site=o.site_id,
-                                    round=o.round)
+                return self._reject(
+                    context, code, err.reason, str(err), site=o.site_id, round=o.round
+                )
         # The stream ended without a trailer (the site half-closed, or its link broke and
         # gRPC ended the stream before it marked the call cancelled): keep what arrived.
         self._interrupted(o, sess, "ended")
@@ -231,8 +308,14 @@ class FederationServicer(pb_grpc.FederationServicer):
 
     @staticmethod
     def _interrupted(o, sess: UploadSession, how: str) -> None:  # type: ignore[no-untyped-def]
-        log.info("upload.interrupted", site=o.site_id, round=o.round, how=how,
-                 committed_chunks=sess.committed_chunks, num_chunks=sess.fmt.num_chunks)
+        log.info(
+            "upload.interrupted",
+            site=o.site_id,
+            round=o.round,
+            how=how,
+            committed_chunks=sess.committed_chunks,
+            num_chunks=sess.fmt.num_chunks,
+        )
 
     def _commit(self, o, sess: UploadSession, t) -> pb.UploadResponse:  # type: ignore[no-untyped-def]
         try:
@@ -240,12 +323,23 @@ class FederationServicer(pb_grpc.FederationServicer):
         except OSError:
             if sess.kind == "delta" and not self.fed.accepting(sess.round):
                 # The round closed and its spool directory went while this stream ran.
-                raise FederationError("FAILED_PRECONDITION", "round_closed",
-                                      f"round {sess.round} is closed; late uploads are "
-                                      "dropped") from None
+                raise FederationError(
+                    "FAILED_PRECONDITION",
+                    "round_closed",
+                    f"round {sess.round} is closed; late uploads are dropped",
+                ) from None
             raise
-        record = UploadRecord(o.site_id, o.round, sess.kind, t.sha256.hex(), o.num_samples,
-                              o.num_episodes, dict(o.metrics), sess.fmt.total_raw_bytes,
-                              sess.wire_bytes, path)
+        record = UploadRecord(
+            o.site_id,
+            o.round,
+            sess.kind,
+            t.sha256.hex(),
+            o.num_samples,
+            o.num_episodes,
+            dict(o.metrics),
+            sess.fmt.total_raw_bytes,
+            sess.wire_bytes,
+            path,
+        )
         self.fed.commit_upload(sess, record)
         return pb.UploadResponse(committed=True, committed_chunks=sess.fmt.num_chunks)

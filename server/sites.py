@@ -43,27 +43,31 @@ class SiteRegistry:
 
     def register(self, site_id: str, now: float, **info: object) -> Site:
         if not SITE_ID_RE.match(site_id):
-            raise FederationError("INVALID_ARGUMENT", "bad_site_id",
-                                  f"site id {site_id!r} is not valid: 1-64 characters of "
-                                  "letters, digits, '_', '.', '-', starting alphanumeric")
-        site = Site(site_id=site_id, token=secrets.token_hex(16), last_seen=now,
-                    **info)  # type: ignore[arg-type]
+            raise FederationError(
+                "INVALID_ARGUMENT",
+                "bad_site_id",
+                f"site id {site_id!r} is not valid: 1-64 characters of "
+                "letters, digits, '_', '.', '-', starting alphanumeric",
+            )
+        site = Site(site_id=site_id, token=secrets.token_hex(16), last_seen=now, **info)  # type: ignore[arg-type]
         self.sites[site_id] = site
         return site
 
     def auth(self, site_id: str, token: str, now: float) -> Site:
         site = self.sites.get(site_id)
         if site is None or not secrets.compare_digest(site.token, token):
-            raise FederationError("UNAUTHENTICATED", "unknown_session",
-                                  f"site {site_id!r} has no live session on this server "
-                                  "(it restarted, or the site re-registered elsewhere): "
-                                  "register again")
+            raise FederationError(
+                "UNAUTHENTICATED",
+                "unknown_session",
+                f"site {site_id!r} has no live session on this server "
+                "(it restarted, or the site re-registered elsewhere): "
+                "register again",
+            )
         site.last_seen = now
         return site
 
     def live(self, now: float) -> list[str]:
-        return sorted(s.site_id for s in self.sites.values()
-                      if now - s.last_seen <= self.lease_s)
+        return sorted(s.site_id for s in self.sites.values() if now - s.last_seen <= self.lease_s)
 
     def is_live(self, site_id: str, now: float) -> bool:
         s = self.sites.get(site_id)
@@ -76,6 +80,8 @@ def check_manifest(expected: Manifest, got: Manifest, site_id: str) -> None:
     try:
         expected.check_same(got, ours="the federation", theirs=f"site {site_id!r}")
     except ManifestMismatch as err:
-        raise FederationError("FAILED_PRECONDITION", "manifest_mismatch",
-                              f"site {site_id!r} is refused: its scope manifest differs "
-                              f"from the round's: {err}") from None
+        raise FederationError(
+            "FAILED_PRECONDITION",
+            "manifest_mismatch",
+            f"site {site_id!r} is refused: its scope manifest differs from the round's: {err}",
+        ) from None

@@ -44,8 +44,9 @@ class Strategy(Protocol):
         """Called once per round before the first block."""
         ...
 
-    def apply(self, master: np.ndarray, updates: BlockUpdates,
-              state: dict[str, np.ndarray]) -> None:
+    def apply(
+        self, master: np.ndarray, updates: BlockUpdates, state: dict[str, np.ndarray]
+    ) -> None:
         """Update ``master`` (and ``state``) in place for one block."""
         ...
 

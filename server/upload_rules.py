@@ -24,8 +24,7 @@ def check_sample_count(num_samples: int, num_episodes: int) -> None:
     if not 0 < num_samples <= MAX_SAMPLES:
         raise _bad("bad_sample_count", f"num_samples {num_samples} is outside 1..{MAX_SAMPLES}")
     if not 0 <= num_episodes <= MAX_SAMPLES:
-        raise _bad("bad_sample_count", f"num_episodes {num_episodes} is outside "
-                   f"0..{MAX_SAMPLES}")
+        raise _bad("bad_sample_count", f"num_episodes {num_episodes} is outside 0..{MAX_SAMPLES}")
 
 
 def check_metrics(metrics: dict[str, float]) -> None:
@@ -35,45 +34,71 @@ def check_metrics(metrics: dict[str, float]) -> None:
         raise _bad("bad_metadata", f"{len(metrics)} metrics sent; at most {MAX_METRICS}")
     for k, v in metrics.items():
         if not k or len(k) > MAX_METRIC_NAME or not k.replace("_", "").isalnum():
-            raise _bad("bad_metadata", f"metric name {k[:80]!r} is not 1-{MAX_METRIC_NAME} "
-                       "characters of letters, digits and '_'")
+            raise _bad(
+                "bad_metadata",
+                f"metric name {k[:80]!r} is not 1-{MAX_METRIC_NAME} "
+                "characters of letters, digits and '_'",
+            )
         if not math.isfinite(v):
             raise _bad("bad_metadata", f"metric {k!r} is {v}; metrics must be finite")
 
 
-def check_upload_open(fed: Federation, site_id: str, round: int, kind: str,
-                      fmt: StreamFormat, wire_dtype: str, sha256: bytes
-                      ) -> UploadRecord | None:
+def check_upload_open(
+    fed: Federation,
+    site_id: str,
+    round: int,
+    kind: str,
+    fmt: StreamFormat,
+    wire_dtype: str,
+    sha256: bytes,
+) -> UploadRecord | None:
     """Raise FederationError for a refused upload; return the record of a replayed one."""
     if kind == "initial":
         if fed.master is not None:
-            raise FederationError("FAILED_PRECONDITION", "initial_not_expected",
-                                  "the federation already has its initial global model")
+            raise FederationError(
+                "FAILED_PRECONDITION",
+                "initial_not_expected",
+                "the federation already has its initial global model",
+            )
         if fed.bootstrap is None or fed.bootstrap.site_id != site_id:
-            raise FederationError("PERMISSION_DENIED", "not_selected",
-                                  f"site {site_id!r} was not asked for the initial scope")
+            raise FederationError(
+                "PERMISSION_DENIED",
+                "not_selected",
+                f"site {site_id!r} was not asked for the initial scope",
+            )
         want_dtype = "float32"
     elif kind == "delta":
         r = fed.round
         if r is None or round > r.number:
-            raise FederationError("ABORTED", "round_future",
-                                  f"round {round} is not open yet (open: "
-                                  f"{r.number if r else 'none'})")
+            raise FederationError(
+                "ABORTED",
+                "round_future",
+                f"round {round} is not open yet (open: {r.number if r else 'none'})",
+            )
         if round < r.number or r.closing:
             rec = r.uploads.get(site_id) if round == r.number else None
             if rec is None:
-                raise FederationError("FAILED_PRECONDITION", "round_closed",
-                                      f"round {round} is closed; late uploads are dropped")
+                raise FederationError(
+                    "FAILED_PRECONDITION",
+                    "round_closed",
+                    f"round {round} is closed; late uploads are dropped",
+                )
         if site_id not in r.selected:
-            raise FederationError("PERMISSION_DENIED", "not_selected",
-                                  f"site {site_id!r} is not sampled for round {round}")
+            raise FederationError(
+                "PERMISSION_DENIED",
+                "not_selected",
+                f"site {site_id!r} is not sampled for round {round}",
+            )
         rec = r.uploads.get(site_id)
         if rec is not None:
             if rec.sha256 == sha256.hex():
                 return rec  # a replay: acknowledged, counted once
-            raise FederationError("ALREADY_EXISTS", "duplicate_upload",
-                                  f"site {site_id!r} already has an accepted update for "
-                                  f"round {round}; one update per site per round")
+            raise FederationError(
+                "ALREADY_EXISTS",
+                "duplicate_upload",
+                f"site {site_id!r} already has an accepted update for "
+                f"round {round}; one update per site per round",
+            )
         want_dtype = "bfloat16"
     else:
         raise _bad("bad_kind", f"payload kind {kind!r}; valid: initial, delta")
@@ -81,11 +106,15 @@ def check_upload_open(fed: Federation, site_id: str, round: int, kind: str,
         raise _bad("wire_dtype", f"a {kind} upload travels as {want_dtype}, got {wire_dtype}")
     want = fed.upload_format(kind)
     if fmt.total_raw_bytes != want.total_raw_bytes:
-        raise _bad("size_mismatch", f"upload of {fmt.total_raw_bytes} bytes; the scope is "
-                   f"{want.total_raw_bytes} bytes as {want_dtype}")
+        raise _bad(
+            "size_mismatch",
+            f"upload of {fmt.total_raw_bytes} bytes; the scope is "
+            f"{want.total_raw_bytes} bytes as {want_dtype}",
+        )
     if fmt.chunk_size != want.chunk_size:
-        raise _bad("chunk_size", f"chunk size {fmt.chunk_size}; this experiment uses "
-                   f"{want.chunk_size}")
+        raise _bad(
+            "chunk_size", f"chunk size {fmt.chunk_size}; this experiment uses {want.chunk_size}"
+        )
     if len(sha256) != 32:
         raise _bad("bad_digest", "the stream digest must be 32 bytes of SHA-256")
     return None

@@ -53,8 +53,16 @@ class UploadRecord:
 class UploadSession:
     """One (site, round, kind) upload, possibly spanning several gRPC streams."""
 
-    def __init__(self, directory: Path, site_id: str, round: int, kind: str,
-                 fmt: StreamFormat, sha256: bytes, wire_dtype: str) -> None:
+    def __init__(
+        self,
+        directory: Path,
+        site_id: str,
+        round: int,
+        kind: str,
+        fmt: StreamFormat,
+        sha256: bytes,
+        wire_dtype: str,
+    ) -> None:
         self.directory = directory
         self.site_id = site_id
         self.round = round
@@ -76,16 +84,22 @@ class UploadSession:
     def committed_chunks(self) -> int:
         return self.verifier.next_seq
 
-    def accept(self, seq: int, raw_offset: int, raw_length: int, frame: bytes,
-               raw_xxh3_64: int) -> None:
+    def accept(
+        self, seq: int, raw_offset: int, raw_length: int, frame: bytes, raw_xxh3_64: int
+    ) -> None:
         raw = self.verifier.check(seq, raw_offset, raw_length, frame, raw_xxh3_64)
-        values = np.frombuffer(raw, dtype=np.uint16 if self.wire_dtype == "bfloat16"
-                               else np.float32)
-        bad = (bf16_has_nonfinite(values) if self.wire_dtype == "bfloat16"
-               else f32_has_nonfinite(values))
+        values = np.frombuffer(
+            raw, dtype=np.uint16 if self.wire_dtype == "bfloat16" else np.float32
+        )
+        bad = (
+            bf16_has_nonfinite(values)
+            if self.wire_dtype == "bfloat16"
+            else f32_has_nonfinite(values)
+        )
         if bad:
-            raise StreamError("nonfinite", f"chunk {seq} holds NaN or Inf values; an "
-                              "update must be finite")
+            raise StreamError(
+                "nonfinite", f"chunk {seq} holds NaN or Inf values; an update must be finite"
+            )
         os.pwrite(self._fd, raw, raw_offset)
         self.verifier.commit(raw)
         self.wire_bytes += len(frame)
@@ -93,8 +107,10 @@ class UploadSession:
     def finish(self, num_chunks: int, total_raw_bytes: int, sha256: bytes) -> Path:
         self.verifier.finish(num_chunks, total_raw_bytes, sha256)
         if sha256 != self.sha256:
-            raise StreamError("bad_digest", "trailer digest differs from the digest announced "
-                              "when the upload opened")
+            raise StreamError(
+                "bad_digest",
+                "trailer digest differs from the digest announced when the upload opened",
+            )
         os.fsync(self._fd)
         os.close(self._fd)
         self._fd = -1

@@ -22,8 +22,14 @@ BIN = Path(sys.executable).parent
 
 def child_env() -> dict[str, str]:
     env = dict(os.environ)
-    env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
-               HF_HUB_OFFLINE="1", TOKENIZERS_PARALLELISM="false", PYTHONUNBUFFERED="1")
+    env.update(
+        OMP_NUM_THREADS="1",
+        OPENBLAS_NUM_THREADS="1",
+        MKL_NUM_THREADS="1",
+        HF_HUB_OFFLINE="1",
+        TOKENIZERS_PARALLELISM="false",
+        PYTHONUNBUFFERED="1",
+    )
     return env
 
 
@@ -53,37 +59,82 @@ class Proc:
         return f"--- {self.name} (rc={self.popen.poll()}) ---\n" + "\n".join(lines[-n:])
 
 
-def _spawn(name: str, argv: list[str], log: Path,
-           env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+def _spawn(
+    name: str, argv: list[str], log: Path, env: dict[str, str] | None = None
+) -> subprocess.Popen[bytes]:
     log.parent.mkdir(parents=True, exist_ok=True)
     f = open(log, "ab")  # noqa: SIM115 (the child owns it)
-    return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT,
-                            env=child_env() | (env or {}), stdin=subprocess.DEVNULL)
+    return subprocess.Popen(
+        argv,
+        stdout=f,
+        stderr=subprocess.STDOUT,
+        env=child_env() | (env or {}),
+        stdin=subprocess.DEVNULL,
+    )
 
 
-def start_server(config: Path, state_dir: Path, work: Path, name: str = "server",
-                 timeout_s: float = 60, listen: str = "127.0.0.1:0",
-                 tls_dir: Path | None = None, env: dict[str, str] | None = None) -> Proc:
+def start_server(
+    config: Path,
+    state_dir: Path,
+    work: Path,
+    name: str = "server",
+    timeout_s: float = 60,
+    listen: str = "127.0.0.1:0",
+    tls_dir: Path | None = None,
+    env: dict[str, str] | None = None,
+) -> Proc:
     ready = work / f"{name}.ready.json"
     ready.unlink(missing_ok=True)
     exe = shutil.which("dvla-server", path=str(BIN)) or "dvla-server"
-    p = _spawn(name, [exe, "--config", str(config), "--listen", listen,
-                      "--metrics-listen", "127.0.0.1:0", "--state-dir", str(state_dir),
-                      "--ready-file", str(ready),
-                      *(["--tls-dir", str(tls_dir)] if tls_dir else ["--insecure"])],
-               work / f"{name}.log", env)
+    p = _spawn(
+        name,
+        [
+            exe,
+            "--config",
+            str(config),
+            "--listen",
+            listen,
+            "--metrics-listen",
+            "127.0.0.1:0",
+            "--state-dir",
+            str(state_dir),
+            "--ready-file",
+            str(ready),
+            *(["--tls-dir", str(tls_dir)] if tls_dir else ["--insecure"]),
+        ],
+        work / f"{name}.log",
+        env,
+    )
     proc = Proc(name, p, work / f"{name}.log")
     proc.ready = wait_ready_file(ready, timeout_s, alive=proc.alive)
     return proc
 
 
-def start_client(server: str, site_id: str, state_dir: Path, work: Path,
-                 extra: list[str] | None = None, timeout_s: float = 120) -> Proc:
+def start_client(
+    server: str,
+    site_id: str,
+    state_dir: Path,
+    work: Path,
+    extra: list[str] | None = None,
+    timeout_s: float = 120,
+) -> Proc:
     ready = work / f"{site_id}.ready.json"
     ready.unlink(missing_ok=True)
     exe = shutil.which("dvla-client", path=str(BIN)) or "dvla-client"
-    argv = [exe, "--server", server, "--site-id", site_id, "--state-dir", str(state_dir),
-            "--ready-file", str(ready), "--retry-budget-s", "120", *(extra or [])]
+    argv = [
+        exe,
+        "--server",
+        server,
+        "--site-id",
+        site_id,
+        "--state-dir",
+        str(state_dir),
+        "--ready-file",
+        str(ready),
+        "--retry-budget-s",
+        "120",
+        *(extra or []),
+    ]
     if "--tls-dir" not in argv:
         argv.append("--insecure")
     p = _spawn(site_id, argv, work / f"{site_id}.log")

@@ -25,8 +25,9 @@ class SiteData:
     val_episodes: list[int] | None = None
 
 
-def build_backend(exp: ExperimentConfig, *, site_id: str, data: SiteData,
-                  state_dir: Path) -> PolicyBackend:
+def build_backend(
+    exp: ExperimentConfig, *, site_id: str, data: SiteData, state_dir: Path
+) -> PolicyBackend:
     cfg = exp.backend
     if isinstance(cfg, NumpyBackendConfig):
         from dvla.client.backends.numpy_backend import NumpyBackend

@@ -93,8 +93,9 @@ def spec_for(policy: str) -> PolicySpec:
     return POLICY_SPECS[policy]
 
 
-def scope_config_overrides(policy: str, scope: str,
-                           outside_scope: str = "personal") -> dict[str, Any]:
+def scope_config_overrides(
+    policy: str, scope: str, outside_scope: str = "personal"
+) -> dict[str, Any]:
     """Config fields that make the policy train what ``scope`` needs.
 
     full: the policy's fine-tuning recipe (SmolVLA and pi0.5 train the whole model, as the
@@ -109,7 +110,8 @@ def scope_config_overrides(policy: str, scope: str,
         return {"train_expert_only": False, "freeze_vision_encoder": False}
     if policy == "groot":
         tune_backbone = scope == "backbone" or (
-            scope == "action_head" and outside_scope == "personal")
+            scope == "action_head" and outside_scope == "personal"
+        )
         return {
             "tune_llm": tune_backbone,
             "tune_visual": tune_backbone,

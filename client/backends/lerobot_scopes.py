@@ -113,8 +113,9 @@ def merge_lora(module) -> None:
         setattr(parent, child, wrapper.get_base_layer())
 
 
-def resolve_scope(module, spec: PolicySpec, scope: str,
-                  outside_scope: str = "personal") -> ScopeLayout:
+def resolve_scope(
+    module, spec: PolicySpec, scope: str, outside_scope: str = "personal"
+) -> ScopeLayout:
     """Split the trainable parameters into the federated scope and the personal part.
 
     With ``outside_scope="frozen"`` the trainable parameters outside the scope are frozen

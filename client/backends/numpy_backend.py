@@ -25,18 +25,27 @@ def _site_seed(seed: int, site_id: str) -> int:
 def initial_scope(cfg: NumpyBackendConfig) -> dict[str, np.ndarray]:
     """Every site starts from this (seeded by the config only, not the site)."""
     rng = np.random.default_rng(cfg.seed)
-    return {f"t{i:03d}": rng.standard_normal(shape, dtype=np.float32)
-            for i, shape in enumerate(cfg.shapes)}
+    return {
+        f"t{i:03d}": rng.standard_normal(shape, dtype=np.float32)
+        for i, shape in enumerate(cfg.shapes)
+    }
 
 
 def site_targets(cfg: NumpyBackendConfig, site_id: str) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(_site_seed(cfg.seed, site_id))
-    return {f"t{i:03d}": rng.standard_normal(shape, dtype=np.float32)
-            for i, shape in enumerate(cfg.shapes)}
+    return {
+        f"t{i:03d}": rng.standard_normal(shape, dtype=np.float32)
+        for i, shape in enumerate(cfg.shapes)
+    }
 
 
-def local_update(values: dict[str, np.ndarray], targets: dict[str, np.ndarray], lr: float,
-                 steps: int, proximal_mu: float = 0.0) -> dict[str, np.ndarray]:
+def local_update(
+    values: dict[str, np.ndarray],
+    targets: dict[str, np.ndarray],
+    lr: float,
+    steps: int,
+    proximal_mu: float = 0.0,
+) -> dict[str, np.ndarray]:
     """``steps`` gradient steps on 1/2||x - target||^2 (+ mu/2 ||x - x0||^2), in float32."""
     out = {}
     for name, x0 in values.items():
@@ -58,8 +67,9 @@ class NumpyBackend:
         self.site_id = site_id
         self._values = initial_scope(cfg)
         self._targets = site_targets(cfg, site_id)
-        self._manifest = Manifest.of(TensorSpec(n, tuple(a.shape), "float32")
-                                     for n, a in self._values.items())
+        self._manifest = Manifest.of(
+            TensorSpec(n, tuple(a.shape), "float32") for n, a in self._values.items()
+        )
 
     def manifest(self) -> Manifest:
         return self._manifest
@@ -68,8 +78,7 @@ class NumpyBackend:
         return {k: v.copy() for k, v in self._values.items()}
 
     def set_scope(self, values: dict[str, np.ndarray]) -> None:
-        self._values = {k: np.asarray(values[k], dtype=np.float32).copy()
-                        for k in self._values}
+        self._values = {k: np.asarray(values[k], dtype=np.float32).copy() for k in self._values}
 
     def num_train_samples(self) -> int:
         return 100 + (_site_seed(self.cfg.seed, self.site_id) % 100)
@@ -78,14 +87,18 @@ class NumpyBackend:
         t0 = time.perf_counter()
         if self.cfg.step_time_s:
             time.sleep(self.cfg.step_time_s * plan.local_steps)  # simulated compute
-        local = local_update(self._values, self._targets, self.cfg.lr, plan.local_steps,
-                             plan.proximal_mu)
+        local = local_update(
+            self._values, self._targets, self.cfg.lr, plan.local_steps, plan.proximal_mu
+        )
         delta = {k: local[k] - self._values[k] for k in local}
         loss = float(sum(0.5 * np.sum((local[k] - self._targets[k]) ** 2) for k in local))
         dt = max(time.perf_counter() - t0, 1e-9)
-        return TrainResult(delta=delta, num_samples=self.num_train_samples(),
-                           num_episodes=10, metrics={"train_loss": loss,
-                                                     "steps_per_s": plan.local_steps / dt})
+        return TrainResult(
+            delta=delta,
+            num_samples=self.num_train_samples(),
+            num_episodes=10,
+            metrics={"train_loss": loss, "steps_per_s": plan.local_steps / dt},
+        )
 
     def save_personal(self, directory: Path) -> None:  # nothing stays personal
         return None

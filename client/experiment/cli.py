@@ -1,12 +1,12 @@
 """decent-vla: run, plan and report experiments; build offline assets.
 
-    decent-vla run EXPERIMENT.yaml [--out runs/NAME] [--resume] [--dry-run]
-    decent-vla demo                 a real federation on loopback (tiny SmolVLA)
-    decent-vla payload EXPERIMENT.yaml
-    decent-vla report RUN [RUN ...] [--out DIR]
-    decent-vla make-dataset OUT     a synthetic LIBERO-like LeRobotDataset
-    decent-vla make-tiny POLICY OUT --dataset DIR   a tiny real lerobot policy
-    decent-vla eval PRETRAINED|RUN [--round N] [--site site-K] [--tasks ...]   LIBERO
+decent-vla run EXPERIMENT.yaml [--out runs/NAME] [--resume] [--dry-run]
+decent-vla demo                 a real federation on loopback (tiny SmolVLA)
+decent-vla payload EXPERIMENT.yaml
+decent-vla report RUN [RUN ...] [--out DIR]
+decent-vla make-dataset OUT     a synthetic LIBERO-like LeRobotDataset
+decent-vla make-tiny POLICY OUT --dataset DIR   a tiny real lerobot policy
+decent-vla eval PRETRAINED|RUN [--round N] [--site site-K] [--tasks ...]   LIBERO
 """
 
 from __future__ import annotations
@@ -26,8 +26,9 @@ DEMO_ASSETS = Path(".dvla") / "assets"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="decent-vla", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="decent-vla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--version", action="version", version=f"decent-vla {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     r = sub.add_parser("run", help="run an experiment: server + sites on this machine")
@@ -35,10 +36,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", help="run directory (default runs/NAME)")
     r.add_argument("--resume", action="store_true", help="carry on an interrupted run")
     r.add_argument("--dry-run", action="store_true", help="print the plan and stop")
-    r.add_argument("--listen", default="127.0.0.1:0",
-                   help="server address (execution grpc: where remote sites connect)")
-    r.add_argument("--tls-dir", help="execution grpc: the server's mutual-TLS files "
-                   "(deploy/make-certs.sh OUT/server)")
+    r.add_argument(
+        "--listen",
+        default="127.0.0.1:0",
+        help="server address (execution grpc: where remote sites connect)",
+    )
+    r.add_argument(
+        "--tls-dir",
+        help="execution grpc: the server's mutual-TLS files (deploy/make-certs.sh OUT/server)",
+    )
     d = sub.add_parser("demo", help="build tiny offline assets and run configs/demo.yaml")
     d.add_argument("--out", default="runs/demo", help="run directory (replaced)")
     pl = sub.add_parser("payload", help="parameters and bytes per round, full-size model")
@@ -66,16 +72,23 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     ev.add_argument("target", help="lerobot pretrained directory, or a run directory")
     ev.add_argument("--round", type=int, help="the run's round to score (default: latest)")
     ev.add_argument("--site", help="personalized: site-K's own model on its own tasks")
-    ev.add_argument("--variant", default="base",
-                    choices=["base", "language", "object", "position", "task"],
-                    help="robustness axis (paper Table V); default: the benchmark itself")
+    ev.add_argument(
+        "--variant",
+        default="base",
+        choices=["base", "language", "object", "position", "task"],
+        help="robustness axis (paper Table V); default: the benchmark itself",
+    )
     ev.add_argument("--tasks", help="restrict, e.g. libero_spatial:0,libero_goal:3-5")
     ev.add_argument("--max-steps", type=int, help="cap each episode's steps (smoke tests)")
     ev.add_argument("--image-size", type=int, help="camera pixels (default eval.image_size)")
-    ev.add_argument("--episodes", type=int, help="episodes per task "
-                    "(default eval.n_episodes_per_task)")
-    ev.add_argument("--replan-steps", type=int, help="actions executed per predicted chunk "
-                    "(default eval.replan_steps, else 10; GR00T 16)")
+    ev.add_argument(
+        "--episodes", type=int, help="episodes per task (default eval.n_episodes_per_task)"
+    )
+    ev.add_argument(
+        "--replan-steps",
+        type=int,
+        help="actions executed per predicted chunk (default eval.replan_steps, else 10; GR00T 16)",
+    )
     ev.add_argument("--n-envs", type=int, default=1, help="parallel environment processes")
     ev.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ev.add_argument("--out", help="results directory (default RUN/eval/round-N[/site-K])")
@@ -87,18 +100,30 @@ def _eval(args: argparse.Namespace) -> int:
     from dvla.client.eval.libero_setup import LiberoUnavailable
 
     configure_logging("info")
-    req = EvalRequest(target=Path(args.target), round=args.round, site=args.site,
-                      variant=args.variant, tasks=args.tasks, max_steps=args.max_steps,
-                      image_size=args.image_size, n_envs=args.n_envs, episodes=args.episodes,
-                      replan_steps=args.replan_steps, out=Path(args.out) if args.out else None,
-                      device=args.device, quiet=args.quiet)
+    req = EvalRequest(
+        target=Path(args.target),
+        round=args.round,
+        site=args.site,
+        variant=args.variant,
+        tasks=args.tasks,
+        max_steps=args.max_steps,
+        image_size=args.image_size,
+        n_envs=args.n_envs,
+        episodes=args.episodes,
+        replan_steps=args.replan_steps,
+        out=Path(args.out) if args.out else None,
+        device=args.device,
+        quiet=args.quiet,
+    )
     try:
         doc = run_eval(req)
     except LiberoUnavailable as err:
         print(f"decent-vla eval: LIBERO cannot run here: {err}", file=sys.stderr)
         return exitcodes.FAILURE
-    print(f"success {100 * doc['success_overall']:.2f}% over {doc['num_episodes']} episodes; "
-          f"results: {doc['paths']['json']}")
+    print(
+        f"success {100 * doc['success_overall']:.2f}% over {doc['num_episodes']} episodes; "
+        f"results: {doc['paths']['json']}"
+    )
     return exitcodes.OK
 
 
@@ -141,8 +166,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             from dvla.client.experiment.launcher import run_command
 
-            return run_command(args.config, args.out, args.resume, args.dry_run, args.listen,
-                               args.tls_dir)
+            return run_command(
+                args.config, args.out, args.resume, args.dry_run, args.listen, args.tls_dir
+            )
         if args.command == "demo":
             return _demo(args.out)
         if args.command == "payload":
@@ -154,10 +180,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "make-dataset":
             from dvla.client.dataset import make_synthetic_libero
 
-            path = make_synthetic_libero(Path(args.out), num_tasks=args.tasks,
-                                         episodes_per_task=args.episodes_per_task,
-                                         frames_per_episode=args.frames,
-                                         image_size=args.image_size, seed=args.seed)
+            path = make_synthetic_libero(
+                Path(args.out),
+                num_tasks=args.tasks,
+                episodes_per_task=args.episodes_per_task,
+                frames_per_episode=args.frames,
+                image_size=args.image_size,
+                seed=args.seed,
+            )
             print(path)
             return exitcodes.OK
         if args.command == "make-tiny":

@@ -76,8 +76,14 @@ def _spawn(name: str, argv: list[str], logs: Path, ready: Path) -> Daemon:
     ready.unlink(missing_ok=True)
     log_path = logs / f"{name}.log"
     f = open(log_path, "ab")  # noqa: SIM115 (the child writes it for its whole life)
-    p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                         env=child_env(), start_new_session=True)
+    p = subprocess.Popen(
+        argv,
+        stdout=f,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        env=child_env(),
+        start_new_session=True,
+    )
     return Daemon(name, p, log_path, _log=f)
 
 
@@ -85,19 +91,24 @@ def prepare_run_dir(exp: ExperimentConfig, config_path: Path, out: Path, resume:
     stored = out / "config.sha256"
     if resume:
         if not stored.exists():
-            raise RunError(f"--resume: {out} holds no run (no config.sha256); start it "
-                           "without --resume")
+            raise RunError(
+                f"--resume: {out} holds no run (no config.sha256); start it without --resume"
+            )
         if stored.read_text().strip() != exp.config_hash():
-            raise RunError(f"--resume: {config_path} differs from the config {out} was "
-                           "started with; resume with the same file, or use a new --out")
+            raise RunError(
+                f"--resume: {config_path} differs from the config {out} was "
+                "started with; resume with the same file, or use a new --out"
+            )
         return
     if stored.exists():
-        raise RunError(f"{out} already holds a run; pass --resume to carry it on, or "
-                       "choose another --out")
+        raise RunError(
+            f"{out} already holds a run; pass --resume to carry it on, or choose another --out"
+        )
     out.mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(exist_ok=True)
-    write_bytes_atomic(out / "config.yaml",
-                       yaml.safe_dump(exp.model_dump(mode="json"), sort_keys=False).encode())
+    write_bytes_atomic(
+        out / "config.yaml", yaml.safe_dump(exp.model_dump(mode="json"), sort_keys=False).encode()
+    )
     write_bytes_atomic(stored, (exp.config_hash() + "\n").encode())
 
 
@@ -114,8 +125,9 @@ def _load_or_make_partition(exp: ExperimentConfig, out: Path) -> PartitionManife
 
 
 class Launcher:
-    def __init__(self, exp: ExperimentConfig, out: Path, plan: Plan, listen: str,
-                 tls_dir: str | None = None) -> None:
+    def __init__(
+        self, exp: ExperimentConfig, out: Path, plan: Plan, listen: str, tls_dir: str | None = None
+    ) -> None:
         self.exp = exp
         self.out = out
         self.plan = plan
@@ -129,11 +141,25 @@ class Launcher:
 
     def start_server(self, config: Path) -> Daemon:
         ready = self.out / "server.ready.json"
-        d = _spawn("server", [_bin("dvla-server"), "--config", str(config), "--listen",
-                              self.listen, "--metrics-listen", "127.0.0.1:0", "--state-dir",
-                              str(self.out / "server"), "--ready-file", str(ready),
-                              *self.transport],
-                   self.out / "logs", ready)
+        d = _spawn(
+            "server",
+            [
+                _bin("dvla-server"),
+                "--config",
+                str(config),
+                "--listen",
+                self.listen,
+                "--metrics-listen",
+                "127.0.0.1:0",
+                "--state-dir",
+                str(self.out / "server"),
+                "--ready-file",
+                str(ready),
+                *self.transport,
+            ],
+            self.out / "logs",
+            ready,
+        )
         d.ready = wait_ready_file(ready, 120, alive=d.alive)
         self.server = d
         return d
@@ -142,9 +168,18 @@ class Launcher:
         assert self.server is not None
         ready = self.out / "sites" / f"{sid}.ready.json"
         ready.parent.mkdir(parents=True, exist_ok=True)
-        argv = [_bin("dvla-client"), "--server", self.server.ready["grpc_address"],
-                "--site-id", sid, "--state-dir", str(self.out / "sites" / sid),
-                "--ready-file", str(ready), "--insecure"]
+        argv = [
+            _bin("dvla-client"),
+            "--server",
+            self.server.ready["grpc_address"],
+            "--site-id",
+            sid,
+            "--state-dir",
+            str(self.out / "sites" / sid),
+            "--ready-file",
+            str(ready),
+            "--insecure",
+        ]
         if self.exp.data.repo_id:
             argv += ["--data", self.exp.data.repo_id]
         if self.plan.partition is not None:
@@ -206,8 +241,12 @@ def _summary(exp: ExperimentConfig, out: Path, rc: int, wall_s: float) -> dict[s
     if p.exists():
         rows = [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
     return {
-        "experiment": exp.name, "config_sha256": exp.config_hash(), "server_exit_code": rc,
-        "completed": rc == 0, "rounds_completed": len(rows), "rounds_planned": exp.fl.rounds,
+        "experiment": exp.name,
+        "config_sha256": exp.config_hash(),
+        "server_exit_code": rc,
+        "completed": rc == 0,
+        "rounds_completed": len(rows),
+        "rounds_planned": exp.fl.rounds,
         "final_train_loss": rows[-1]["train_loss"] if rows else None,
         "bytes_up_wire": sum(r["bytes_up_wire"] for r in rows),
         "bytes_down_wire": sum(r["bytes_down_wire"] for r in rows),
@@ -231,9 +270,15 @@ def export_final(exp: ExperimentConfig, out: Path) -> Path | None:
     return export_pretrained(exp, values, out / "final_policy")
 
 
-def run_experiment(config_path: Path, out: Path | None, resume: bool, dry_run: bool,
-                   listen: str = "127.0.0.1:0", export: bool = True,
-                   tls_dir: str | None = None) -> int:
+def run_experiment(
+    config_path: Path,
+    out: Path | None,
+    resume: bool,
+    dry_run: bool,
+    listen: str = "127.0.0.1:0",
+    export: bool = True,
+    tls_dir: str | None = None,
+) -> int:
     exp = load_config(config_path)
     out = out or Path("runs") / exp.name
     if dry_run:
@@ -244,8 +289,10 @@ def run_experiment(config_path: Path, out: Path | None, resume: bool, dry_run: b
     plan = make_plan(exp, part, with_payload=False)
     print(format_plan(plan), flush=True)
     if tls_dir and exp.fl.execution == "local":
-        raise RunError("--tls-dir is for execution grpc (remote sites); local sites talk "
-                       "to the server over loopback")
+        raise RunError(
+            "--tls-dir is for execution grpc (remote sites); local sites talk "
+            "to the server over loopback"
+        )
     launcher = Launcher(exp, out, plan, listen, tls_dir)
     progress = Progress(exp, out)
     t0 = time.monotonic()
@@ -256,20 +303,25 @@ def run_experiment(config_path: Path, out: Path | None, resume: bool, dry_run: b
     signal.signal(signal.SIGTERM, on_term)
     try:
         server = launcher.start_server(out / "config.yaml")
-        progress.note(f"server on {server.ready['grpc_address']} "
-                      f"(metrics {server.ready['metrics_address']})")
+        progress.note(
+            f"server on {server.ready['grpc_address']} (metrics {server.ready['metrics_address']})"
+        )
         if exp.fl.execution == "grpc":
             port = server.ready["grpc_address"].rsplit(":", 1)[1]
-            progress.note(f"waiting for {exp.num_clients} site(s): run on each site\n  "
-                          f"dvla-client --server HOST:{port} --site-id site-K "
-                          "--state-dir DIR --data DATASET")
+            progress.note(
+                f"waiting for {exp.num_clients} site(s): run on each site\n  "
+                f"dvla-client --server HOST:{port} --site-id site-K "
+                "--state-dir DIR --data DATASET"
+            )
         else:
             for sid in plan.site_ids:
                 launcher.start_site(sid)
         rc = launcher.watch(progress)
     except KeyboardInterrupt:
-        progress.note(f"interrupted: stopping; carry on with `decent-vla run {config_path} "
-                      f"--out {out} --resume`")
+        progress.note(
+            f"interrupted: stopping; carry on with `decent-vla run {config_path} "
+            f"--out {out} --resume`"
+        )
         launcher.stop_all()
         return exitcodes.INTERRUPTED
     except (RuntimeError, TimeoutError) as err:
@@ -286,11 +338,18 @@ def run_experiment(config_path: Path, out: Path | None, resume: bool, dry_run: b
     return exitcodes.OK if rc == 0 else rc
 
 
-def run_command(config: str, out: str | None, resume: bool, dry_run: bool,
-                listen: str, tls_dir: str | None = None) -> int:
+def run_command(
+    config: str,
+    out: str | None,
+    resume: bool,
+    dry_run: bool,
+    listen: str,
+    tls_dir: str | None = None,
+) -> int:
     try:
-        return run_experiment(Path(config), Path(out) if out else None, resume, dry_run,
-                              listen, tls_dir=tls_dir)
+        return run_experiment(
+            Path(config), Path(out) if out else None, resume, dry_run, listen, tls_dir=tls_dir
+        )
     except (ConfigError, RunError, ValueError) as err:
         print(f"decent-vla run: {err}", file=sys.stderr)
         return exitcodes.USAGE if isinstance(err, ConfigError) else exitcodes.FAILURE

@@ -65,13 +65,21 @@ def payload(exp: ExperimentConfig) -> tuple[int, int, int, str]:
     from dvla.client.payload import payload_report
 
     rep: dict[str, Any] = payload_report(exp)
-    return (int(rep["scope_params"]), int(rep["personal_params"]),
-            int(rep["bytes_per_direction"]),
-            "full-size reference architecture (meta device). " + str(rep.get("note", "")))
+    return (
+        int(rep["scope_params"]),
+        int(rep["personal_params"]),
+        int(rep["bytes_per_direction"]),
+        "full-size reference architecture (meta device). " + str(rep.get("note", "")),
+    )
 
 
-def make_plan(exp: ExperimentConfig, partition_manifest: PartitionManifest | None = None,
-              *, dataset_optional: bool = False, with_payload: bool = True) -> Plan:
+def make_plan(
+    exp: ExperimentConfig,
+    partition_manifest: PartitionManifest | None = None,
+    *,
+    dataset_optional: bool = False,
+    with_payload: bool = True,
+) -> Plan:
     """The plan; with dataset_optional, a dataset that cannot be read (offline, not yet
     downloaded) leaves the partition out instead of failing (for --dry-run)."""
     note = ""
@@ -100,8 +108,11 @@ def human_bytes(n: float) -> str:
 def format_plan(plan: Plan) -> str:
     exp = plan.exp
     b = exp.backend
-    policy = f"{b.name}/{b.policy} ({b.pretrained}, scope {b.scope})" \
-        if isinstance(b, LerobotBackendConfig) else "numpy test backend"
+    policy = (
+        f"{b.name}/{b.policy} ({b.pretrained}, scope {b.scope})"
+        if isinstance(b, LerobotBackendConfig)
+        else "numpy test backend"
+    )
     lines = [
         f"experiment   {exp.name}  (config sha256 {exp.config_hash()[:16]})",
         f"policy       {policy}",
@@ -109,25 +120,31 @@ def format_plan(plan: Plan) -> str:
         f"x {exp.fl.local_steps} local steps, strategy {exp.fl.strategy.name}",
     ]
     if plan.payload_bytes is None or plan.total_bytes is None:
-        lines.append("payload      measured by the sites; shown per round below "
-                     "(`--dry-run` or `decent-vla payload` estimate it)")
+        lines.append(
+            "payload      measured by the sites; shown per round below "
+            "(`--dry-run` or `decent-vla payload` estimate it)"
+        )
     else:
         lines += [
             f"scope        {plan.scope_params:,} parameters federated, "
             f"{plan.personal_params:,} personal",
-            f"payload      {human_bytes(plan.payload_bytes)} bf16 per direction per site "
-            "per round",
+            f"payload      {human_bytes(plan.payload_bytes)} bf16 per direction per site per round",
             f"total        {human_bytes(plan.total_bytes)} over the run (both directions, "
-            "before compression)"]
+            "before compression)",
+        ]
     if plan.payload_note:
         lines.append(f"note         {plan.payload_note}")
     if plan.partition is not None:
         p = plan.partition
-        lines.append(f"partition    {exp.data.partitioning.scheme}, seed "
-                     f"{exp.data.partitioning.seed}, sha256 {p.sha256[:16]}")
+        lines.append(
+            f"partition    {exp.data.partitioning.scheme}, seed "
+            f"{exp.data.partitioning.seed}, sha256 {p.sha256[:16]}"
+        )
         lines.append(f"  {'site':<10} {'tasks':<24} {'episodes':>8} {'val':>5} {'frames':>9}")
         for c in p.clients:
             tasks = ",".join(map(str, c.tasks))
-            lines.append(f"  {c.site_id:<10} {tasks[:24]:<24} {c.num_episodes:>8} "
-                         f"{len(c.val_episodes):>5} {c.num_frames:>9}")
+            lines.append(
+                f"  {c.site_id:<10} {tasks[:24]:<24} {c.num_episodes:>8} "
+                f"{len(c.val_episodes):>5} {c.num_frames:>9}"
+            )
     return "\n".join(lines)

@@ -61,13 +61,15 @@ class Progress:
 
     def update(self, server: Any, sites: list[Any], final: bool = False) -> None:
         rows = self._rows()
-        for r in rows[self.printed:]:
+        for r in rows[self.printed :]:
             loss = r.get("train_loss")
-            self.note(f"round {r['round']:>4}/{self.exp.fl.rounds}  sites {r['num_sites']}  "
-                      f"train_loss {loss if loss is None else f'{loss:.4f}'}  "
-                      f"up {human_bytes(r['bytes_up_wire'])}  "
-                      f"down {human_bytes(r['bytes_down_wire'])}  "
-                      f"{r.get('duration_s', 0):.2f} s")
+            self.note(
+                f"round {r['round']:>4}/{self.exp.fl.rounds}  sites {r['num_sites']}  "
+                f"train_loss {loss if loss is None else f'{loss:.4f}'}  "
+                f"up {human_bytes(r['bytes_up_wire'])}  "
+                f"down {human_bytes(r['bytes_down_wire'])}  "
+                f"{r.get('duration_s', 0):.2f} s"
+            )
         self.printed = len(rows)
         if not self.tty or final:
             return
@@ -85,6 +87,8 @@ class Progress:
         if rows:
             per = sum(r.get("duration_s", 0) for r in rows) / len(rows)
             eta = f"  ~{per * (self.exp.fl.rounds - len(rows)):.0f} s left"
-        self.stream.write(f"\r\x1b[2K[{elapsed:6.1f} s] round {current}/{self.exp.fl.rounds}"
-                          f"  {' '.join(states)}{eta}")
+        self.stream.write(
+            f"\r\x1b[2K[{elapsed:6.1f} s] round {current}/{self.exp.fl.rounds}"
+            f"  {' '.join(states)}{eta}"
+        )
         self.stream.flush()

@@ -34,5 +34,7 @@ def build_strategy(cfg: StrategyConfig) -> Strategy:
             return Median(server_lr=cfg.server_lr)
         case TrimmedMeanConfig():
             return TrimmedMean(server_lr=cfg.server_lr, beta=cfg.beta)
-    raise ValueError(f"unknown strategy {cfg!r}; valid: fedavg, fedavgm, fedprox, fedadam, "
-                     "fedyogi, fedadagrad, median, trimmed_mean")
+    raise ValueError(
+        f"unknown strategy {cfg!r}; valid: fedavg, fedavgm, fedprox, fedadam, "
+        "fedyogi, fedadagrad, median, trimmed_mean"
+    )

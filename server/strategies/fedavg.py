@@ -23,8 +23,9 @@ class FedAvg:
     def begin_round(self, round: int) -> None:
         return None
 
-    def apply(self, master: np.ndarray, updates: BlockUpdates,
-              state: dict[str, np.ndarray]) -> None:
+    def apply(
+        self, master: np.ndarray, updates: BlockUpdates, state: dict[str, np.ndarray]
+    ) -> None:
         mean = updates.mean()
         if self.server_lr != 1:
             mean *= self.server_lr
@@ -51,8 +52,9 @@ class FedAvgM:
     def begin_round(self, round: int) -> None:
         return None
 
-    def apply(self, master: np.ndarray, updates: BlockUpdates,
-              state: dict[str, np.ndarray]) -> None:
+    def apply(
+        self, master: np.ndarray, updates: BlockUpdates, state: dict[str, np.ndarray]
+    ) -> None:
         v = state["momentum"]
         v *= self.momentum
         v += updates.mean()

@@ -20,8 +20,7 @@ _VARIANTS = ("fedadam", "fedyogi", "fedadagrad")
 class FedOpt:
     state_names = ("m", "v")
 
-    def __init__(self, variant: str, *, lr: float, beta1: float, beta2: float,
-                 tau: float) -> None:
+    def __init__(self, variant: str, *, lr: float, beta1: float, beta2: float, tau: float) -> None:
         if variant not in _VARIANTS:
             raise ValueError(f"unknown FedOpt variant {variant!r}; valid: {_VARIANTS}")
         self.name = variant
@@ -38,8 +37,9 @@ class FedOpt:
     def begin_round(self, round: int) -> None:
         self.rounds += 1
 
-    def apply(self, master: np.ndarray, updates: BlockUpdates,
-              state: dict[str, np.ndarray]) -> None:
+    def apply(
+        self, master: np.ndarray, updates: BlockUpdates, state: dict[str, np.ndarray]
+    ) -> None:
         delta = updates.mean()  # a fresh buffer: ours to overwrite
         m, v = state["m"], state["v"]
         tmp = self._scratch(delta.size)

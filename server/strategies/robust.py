@@ -30,8 +30,9 @@ class _Robust:
     def combine(self, stacked: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
-    def apply(self, master: np.ndarray, updates: BlockUpdates,
-              state: dict[str, np.ndarray]) -> None:
+    def apply(
+        self, master: np.ndarray, updates: BlockUpdates, state: dict[str, np.ndarray]
+    ) -> None:
         step = self.combine(updates.stack()).astype(np.float32, copy=False)
         if self.server_lr != 1:
             step *= self.server_lr
@@ -88,4 +89,4 @@ class TrimmedMean(_Robust):
         n = stacked.shape[0]
         k = math.floor(self.beta * n)  # beta < 0.5 keeps at least one update
         s = sort_columns(stacked)
-        return s[k:n - k].mean(axis=0, dtype=np.float32)
+        return s[k : n - k].mean(axis=0, dtype=np.float32)

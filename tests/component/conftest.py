@@ -29,11 +29,14 @@ SHAPES = [[128, 64], [64]]
 
 
 def base_config(**fl: object) -> dict:  # type: ignore[type-arg]
-    return {"name": "component", "backend": {"name": "numpy", "shapes": SHAPES},
-            "data": {"partitioning": {"num_clients": 2}},
-            "fl": {"rounds": 3, "local_steps": 1, **fl},
-            "transfer": {"chunk_size_bytes": 4096, "compression": "zstd"},
-            "server": {"done_grace_s": 0}}
+    return {
+        "name": "component",
+        "backend": {"name": "numpy", "shapes": SHAPES},
+        "data": {"partitioning": {"num_clients": 2}},
+        "fl": {"rounds": 3, "local_steps": 1, **fl},
+        "transfer": {"chunk_size_bytes": 4096, "compression": "zstd"},
+        "server": {"done_grace_s": 0},
+    }
 
 
 @dataclass
@@ -44,8 +47,7 @@ class Server:
     thread: threading.Thread
 
     def rejected(self, reason: str) -> float:
-        v = self.registry.get_sample_value("dvla_server_updates_rejected_total",
-                                           {"reason": reason})
+        v = self.registry.get_sample_value("dvla_server_updates_rejected_total", {"reason": reason})
         return v or 0.0
 
 
@@ -80,8 +82,10 @@ def manifest() -> Manifest:
 
 
 def manifest_pb(m: Manifest) -> list[pb.TensorSpec]:
-    return [pb.TensorSpec(name=s.name, shape=list(s.shape), dtype=DTYPE_TO_PB[s.dtype])
-            for s in m.tensors]
+    return [
+        pb.TensorSpec(name=s.name, shape=list(s.shape), dtype=DTYPE_TO_PB[s.dtype])
+        for s in m.tensors
+    ]
 
 
 def initial() -> np.ndarray:
@@ -96,53 +100,103 @@ class WireSite:
         self.site_id = site_id
         self.token = ""
 
-    def register(self, m: Manifest | None = None, init: np.ndarray | None = None,
-                 proximal: bool = True) -> pb.RegisterResponse:
+    def register(
+        self, m: Manifest | None = None, init: np.ndarray | None = None, proximal: bool = True
+    ) -> pb.RegisterResponse:
         init = initial() if init is None else init
-        resp = self.s.stub.Register(pb.RegisterRequest(
-            site_id=self.site_id, software_version="test",
-            manifest=manifest_pb(m or manifest()),
-            initial_sha256=hashlib.sha256(init.tobytes()).digest(), backend="wire",
-            supports_proximal=proximal, num_train_samples=10), timeout=10)
+        resp = self.s.stub.Register(
+            pb.RegisterRequest(
+                site_id=self.site_id,
+                software_version="test",
+                manifest=manifest_pb(m or manifest()),
+                initial_sha256=hashlib.sha256(init.tobytes()).digest(),
+                backend="wire",
+                supports_proximal=proximal,
+                num_train_samples=10,
+            ),
+            timeout=10,
+        )
         self.token = resp.session_token
         return resp
 
     def wait(self, after: int = 0, max_wait: float = 10) -> pb.WaitRoundResponse:
-        return self.s.stub.WaitRound(pb.WaitRoundRequest(
-            site_id=self.site_id, session_token=self.token, after_round=after,
-            max_wait_s=max_wait), timeout=30)
+        return self.s.stub.WaitRound(
+            pb.WaitRoundRequest(
+                site_id=self.site_id,
+                session_token=self.token,
+                after_round=after,
+                max_wait_s=max_wait,
+            ),
+            timeout=30,
+        )
 
-    def messages(self, raw: bytes, *, round: int, kind: int, itemsize: int,
-                 samples: int = 10, metrics: dict | None = None,  # type: ignore[type-arg]
-                 sha: bytes | None = None, start_seq: int = 0) -> list[pb.UploadRequest]:
+    def messages(
+        self,
+        raw: bytes,
+        *,
+        round: int,
+        kind: int,
+        itemsize: int,
+        samples: int = 10,
+        metrics: dict | None = None,  # type: ignore[type-arg]
+        sha: bytes | None = None,
+        start_seq: int = 0,
+    ) -> list[pb.UploadRequest]:
         fmt = StreamFormat("zstd", 4096, itemsize, len(raw))
         sha = sha or hashlib.sha256(raw).digest()
         dtype = "float32" if itemsize == 4 else "bfloat16"
-        out = [pb.UploadRequest(open=pb.UploadOpen(
-            site_id=self.site_id, session_token=self.token, round=round, kind=kind,
-            stream=header_to_pb(fmt, dtype, sha), start_seq=start_seq, num_samples=samples,
-            metrics=metrics or {"train_loss": 1.0}))]
+        out = [
+            pb.UploadRequest(
+                open=pb.UploadOpen(
+                    site_id=self.site_id,
+                    session_token=self.token,
+                    round=round,
+                    kind=kind,
+                    stream=header_to_pb(fmt, dtype, sha),
+                    start_seq=start_seq,
+                    num_samples=samples,
+                    metrics=metrics or {"train_loss": 1.0},
+                )
+            )
+        ]
         for c in ChunkEncoder(fmt).encode_buffer(memoryview(raw), start_seq):
-            out.append(pb.UploadRequest(chunk=pb.Chunk(
-                seq=c.seq, raw_offset_bytes=c.raw_offset, raw_length_bytes=c.raw_length,
-                frame=c.frame, raw_xxh3_64=c.raw_xxh3_64)))
-        out.append(pb.UploadRequest(trailer=pb.StreamTrailer(
-            num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha)))
+            out.append(
+                pb.UploadRequest(
+                    chunk=pb.Chunk(
+                        seq=c.seq,
+                        raw_offset_bytes=c.raw_offset,
+                        raw_length_bytes=c.raw_length,
+                        frame=c.frame,
+                        raw_xxh3_64=c.raw_xxh3_64,
+                    )
+                )
+            )
+        out.append(
+            pb.UploadRequest(
+                trailer=pb.StreamTrailer(
+                    num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha
+                )
+            )
+        )
         return out
 
     def upload(self, msgs: list[pb.UploadRequest]) -> pb.UploadResponse:
         return self.s.stub.Upload(iter(msgs), timeout=30)
 
     def upload_initial(self) -> pb.UploadResponse:
-        return self.upload(self.messages(initial().tobytes(), round=0,
-                                         kind=pb.PAYLOAD_KIND_INITIAL, itemsize=4))
+        return self.upload(
+            self.messages(initial().tobytes(), round=0, kind=pb.PAYLOAD_KIND_INITIAL, itemsize=4)
+        )
 
     def delta_bits(self, value: float = 0.01) -> bytes:
         return f32_to_bf16_bits(np.full(manifest().numel, value, np.float32)).tobytes()
 
     def upload_delta(self, round: int, value: float = 0.01, **kw: object) -> pb.UploadResponse:
-        return self.upload(self.messages(self.delta_bits(value), round=round,
-                                         kind=pb.PAYLOAD_KIND_DELTA, itemsize=2, **kw))
+        return self.upload(
+            self.messages(
+                self.delta_bits(value), round=round, kind=pb.PAYLOAD_KIND_DELTA, itemsize=2, **kw
+            )
+        )
 
 
 def two_sites_in_round(make_server) -> tuple[Server, WireSite, WireSite]:  # type: ignore[no-untyped-def]

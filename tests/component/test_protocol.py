@@ -70,26 +70,33 @@ def test_round_aggregates_uploads_and_replays_count_once(make_server) -> None:  
     np.testing.assert_allclose(s.fed.master, initial() + 0.5, rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("case,code,reason", [
-    ("bad_checksum", grpc.StatusCode.DATA_LOSS, "bad_checksum"),
-    ("zstd_bomb", grpc.StatusCode.INVALID_ARGUMENT, "decompressed_size"),
-    ("oversized_chunk", grpc.StatusCode.RESOURCE_EXHAUSTED, "chunk_too_large"),
-    ("out_of_order", grpc.StatusCode.INVALID_ARGUMENT, "chunk_gap"),
-    ("nan", grpc.StatusCode.INVALID_ARGUMENT, "nonfinite"),
-    ("inf", grpc.StatusCode.INVALID_ARGUMENT, "nonfinite"),
-    ("samples_zero", grpc.StatusCode.INVALID_ARGUMENT, "bad_sample_count"),
-    ("samples_huge", grpc.StatusCode.INVALID_ARGUMENT, "bad_sample_count"),
-    ("metadata", grpc.StatusCode.INVALID_ARGUMENT, "bad_metadata"),
-    ("wrong_size", grpc.StatusCode.INVALID_ARGUMENT, "size_mismatch"),
-    ("wrong_dtype", grpc.StatusCode.INVALID_ARGUMENT, "wire_dtype"),
-    ("future_round", grpc.StatusCode.ABORTED, "round_future"),
-    ("closed_round", grpc.StatusCode.FAILED_PRECONDITION, "round_closed"),
-    ("no_open", grpc.StatusCode.INVALID_ARGUMENT, "malformed"),
-    ("bad_digest", grpc.StatusCode.DATA_LOSS, "bad_digest"),
-    ("bad_token", grpc.StatusCode.UNAUTHENTICATED, "unknown_session"),
-])
-def test_hostile_uploads_are_refused_and_change_nothing(make_server, case, code,  # type: ignore[no-untyped-def]
-                                                        reason) -> None:
+@pytest.mark.parametrize(
+    "case,code,reason",
+    [
+        ("bad_checksum", grpc.StatusCode.DATA_LOSS, "bad_checksum"),
+        ("zstd_bomb", grpc.StatusCode.INVALID_ARGUMENT, "decompressed_size"),
+        ("oversized_chunk", grpc.StatusCode.RESOURCE_EXHAUSTED, "chunk_too_large"),
+        ("out_of_order", grpc.StatusCode.INVALID_ARGUMENT, "chunk_gap"),
+        ("nan", grpc.StatusCode.INVALID_ARGUMENT, "nonfinite"),
+        ("inf", grpc.StatusCode.INVALID_ARGUMENT, "nonfinite"),
+        ("samples_zero", grpc.StatusCode.INVALID_ARGUMENT, "bad_sample_count"),
+        ("samples_huge", grpc.StatusCode.INVALID_ARGUMENT, "bad_sample_count"),
+        ("metadata", grpc.StatusCode.INVALID_ARGUMENT, "bad_metadata"),
+        ("wrong_size", grpc.StatusCode.INVALID_ARGUMENT, "size_mismatch"),
+        ("wrong_dtype", grpc.StatusCode.INVALID_ARGUMENT, "wire_dtype"),
+        ("future_round", grpc.StatusCode.ABORTED, "round_future"),
+        ("closed_round", grpc.StatusCode.FAILED_PRECONDITION, "round_closed"),
+        ("no_open", grpc.StatusCode.INVALID_ARGUMENT, "malformed"),
+        ("bad_digest", grpc.StatusCode.DATA_LOSS, "bad_digest"),
+        ("bad_token", grpc.StatusCode.UNAUTHENTICATED, "unknown_session"),
+    ],
+)
+def test_hostile_uploads_are_refused_and_change_nothing(
+    make_server,
+    case,
+    code,  # type: ignore[no-untyped-def]
+    reason,
+) -> None:
     import zstandard
 
     s, a, b = two_sites_in_round(make_server)
@@ -110,8 +117,9 @@ def test_hostile_uploads_are_refused_and_change_nothing(make_server, case, code,
         v[5] = np.nan if case == "nan" else np.inf
         from dvla.common.tensors import f32_to_bf16_bits
 
-        msgs = a.messages(f32_to_bf16_bits(v).tobytes(), round=1, kind=pb.PAYLOAD_KIND_DELTA,
-                          itemsize=2)
+        msgs = a.messages(
+            f32_to_bf16_bits(v).tobytes(), round=1, kind=pb.PAYLOAD_KIND_DELTA, itemsize=2
+        )
     elif case == "samples_zero":
         msgs[0].open.num_samples = 0
     elif case == "samples_huge":
@@ -154,8 +162,7 @@ def test_interrupted_upload_resumes_from_the_next_chunk(make_server) -> None:  #
     assert w.plan.upload_committed_chunks == 3
     code, msg = _code(lambda: a.upload(msgs[:1] + msgs[2:]))  # resend from 0: refused
     assert code == grpc.StatusCode.ABORTED and "holds 3" in msg
-    rest = a.messages(a.delta_bits(), round=1, kind=pb.PAYLOAD_KIND_DELTA, itemsize=2,
-                      start_seq=3)
+    rest = a.messages(a.delta_bits(), round=1, kind=pb.PAYLOAD_KIND_DELTA, itemsize=2, start_seq=3)
     done = a.upload(rest)
     assert done.committed
     assert len(rest) - 2 == len(msgs) - 2 - 3  # only the missing chunks were re-sent

@@ -41,14 +41,30 @@ class FaultReport:
         self.figures.append(line)
 
     def table(self) -> str:
-        head = ("fault", "times injected", "survived", "rounds lost", "bytes re-sent",
-                "final checkpoint equal to clean run")
-        body = [(r.fault, str(r.injected), "yes" if r.survived else "NO",
-                 "-" if r.rounds_lost is None else str(r.rounds_lost), r.bytes_resent,
-                 r.equal_clean) for r in self.rows]
+        head = (
+            "fault",
+            "times injected",
+            "survived",
+            "rounds lost",
+            "bytes re-sent",
+            "final checkpoint equal to clean run",
+        )
+        body = [
+            (
+                r.fault,
+                str(r.injected),
+                "yes" if r.survived else "NO",
+                "-" if r.rounds_lost is None else str(r.rounds_lost),
+                r.bytes_resent,
+                r.equal_clean,
+            )
+            for r in self.rows
+        ]
         widths = [max(len(x) for x in col) for col in zip(head, *body, strict=True)]
-        line = lambda cells: "| " + " | ".join(  # noqa: E731
-            c.ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"
+
+        def line(cells: list[str]) -> str:
+            return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"
+
         out = [line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
         out += [line(b) for b in body]
         if self.figures:
@@ -107,8 +123,9 @@ def clean(tmp_path_factory: pytest.TempPathFactory) -> Iterator[CleanRun]:
     try:
         lab.start_server()
         sites = [lab.start_site("site-0")]
-        harness.wait_for(lambda: harness.ckpt_dir(lab.state, 0).exists(), 60,
-                         "the initial global", procs)
+        harness.wait_for(
+            lambda: harness.ckpt_dir(lab.state, 0).exists(), 60, "the initial global", procs
+        )
         sites.append(lab.start_site("site-1"))
         harness.finish([*sites, lab.server])
         run = CleanRun(lab.state, cfg)

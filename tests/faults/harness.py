@@ -43,14 +43,27 @@ INITIAL_BYTES = NUMEL * 4
 IN_FLIGHT_MAX_BYTES = 1 << 20
 
 
-def config(tmp: Path, rounds: int, *, name: str = "exp.yaml", num_clients: int = 2,
-           step_time_s: float = 0.0, local_steps: int = 3, fl: dict[str, Any] | None = None,
-           server: dict[str, Any] | None = None, shapes: list[list[int]] | None = None,
-           chunk: int = CHUNK) -> Path:
+def config(
+    tmp: Path,
+    rounds: int,
+    *,
+    name: str = "exp.yaml",
+    num_clients: int = 2,
+    step_time_s: float = 0.0,
+    local_steps: int = 3,
+    fl: dict[str, Any] | None = None,
+    server: dict[str, Any] | None = None,
+    shapes: list[list[int]] | None = None,
+    chunk: int = CHUNK,
+) -> Path:
     cfg = {
         "name": "faults",
-        "backend": {"name": "numpy", "shapes": shapes or SHAPES, "lr": 0.2,
-                    "step_time_s": step_time_s},
+        "backend": {
+            "name": "numpy",
+            "shapes": shapes or SHAPES,
+            "lr": 0.2,
+            "step_time_s": step_time_s,
+        },
         "data": {"partitioning": {"num_clients": num_clients}},
         "fl": {"rounds": rounds, "local_steps": local_steps, **(fl or {})},
         "transfer": {"chunk_size_bytes": chunk, "compression": "zstd_byte_shuffle"},
@@ -63,8 +76,13 @@ def config(tmp: Path, rounds: int, *, name: str = "exp.yaml", num_clients: int =
 
 
 # ---------------------------------------------------------------------- waiting
-def wait_for(cond: Callable[[], Any], timeout_s: float, what: str,
-             procs: Iterable[Proc] = (), poll_s: float = 0.01) -> Any:
+def wait_for(
+    cond: Callable[[], Any],
+    timeout_s: float,
+    what: str,
+    procs: Iterable[Proc] = (),
+    poll_s: float = 0.01,
+) -> Any:
     """Poll ``cond`` until it is truthy; fail with the daemons' log tails at the deadline
     or when one of ``procs`` exits."""
     deadline = time.monotonic() + timeout_s
@@ -141,8 +159,9 @@ def rounds_lost(state: Path, rounds: int) -> int:
     """Rounds of the experiment that never completed (the last checkpoint's view), and
     rounds the round log lists other than once each."""
     done = [r for r in (state / "checkpoints").iterdir() if (r / "meta.json").exists()]
-    completed = max((json.loads((r / "meta.json").read_text())["completed_rounds"]
-                     for r in done), default=0)
+    completed = max(
+        (json.loads((r / "meta.json").read_text())["completed_rounds"] for r in done), default=0
+    )
     logged = [r["round"] for r in round_rows(state)]
     misses = sum(1 for n in range(1, rounds + 1) if logged.count(n) != 1)
     return max(rounds - completed, misses)
@@ -186,8 +205,14 @@ class Lab:
     def start_server(self, env: dict[str, str] | None = None) -> Proc:
         self._server_starts += 1
         name = "server" if self._server_starts == 1 else f"server{self._server_starts}"
-        p = start_server(self.config, self.state, self.tmp, name=name, listen=self.address,
-                         env={"DVLA_FAULT_CHECKPOINT_WRITE": "", **(env or {})})
+        p = start_server(
+            self.config,
+            self.state,
+            self.tmp,
+            name=name,
+            listen=self.address,
+            env={"DVLA_FAULT_CHECKPOINT_WRITE": "", **(env or {})},
+        )
         p.log_offset = 0  # type: ignore[attr-defined]
         self.procs.append(p)
         self._server = p
@@ -200,12 +225,12 @@ class Lab:
         assert self._server is not None, "no server started"
         return self._server
 
-    def start_site(self, site_id: str, via: str | None = None,
-                   extra: list[str] | None = None) -> Proc:
+    def start_site(
+        self, site_id: str, via: str | None = None, extra: list[str] | None = None
+    ) -> Proc:
         log = self.tmp / f"{site_id}.log"
         offset = log.stat().st_size if log.exists() else 0
-        p = start_client(via or self.address, site_id, self.tmp / site_id, self.tmp,
-                         extra=extra)
+        p = start_client(via or self.address, site_id, self.tmp / site_id, self.tmp, extra=extra)
         p.log_offset = offset  # type: ignore[attr-defined]
         p.name = f"{site_id}#{sum(1 for q in self.procs if q.name.startswith(site_id)) + 1}"
         self.procs.append(p)

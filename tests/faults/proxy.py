@@ -30,11 +30,11 @@ DIRECTIONS = ("up", "down")
 class _Conn:
     client: socket.socket
     upstream: socket.socket
-    held: dict[str, bytearray] = field(default_factory=lambda: {d: bytearray()
-                                                                for d in DIRECTIONS})
+    held: dict[str, bytearray] = field(default_factory=lambda: {d: bytearray() for d in DIRECTIONS})
     # One sender per direction at a time: the pump, or release() flushing held bytes.
-    send_locks: dict[str, threading.Lock] = field(default_factory=lambda: {
-        d: threading.Lock() for d in DIRECTIONS})
+    send_locks: dict[str, threading.Lock] = field(
+        default_factory=lambda: {d: threading.Lock() for d in DIRECTIONS}
+    )
     closed: bool = False
 
     def close(self, reset: bool = False) -> None:
@@ -59,8 +59,13 @@ class Fired:
 
 
 class Proxy:
-    def __init__(self, upstream: str, name: str = "proxy", max_connections: int = 32,
-                 hold_limit_bytes: int = 16 << 20) -> None:
+    def __init__(
+        self,
+        upstream: str,
+        name: str = "proxy",
+        max_connections: int = 32,
+        hold_limit_bytes: int = 16 << 20,
+    ) -> None:
         host, _, port = upstream.rpartition(":")
         if host not in ("127.0.0.1", "localhost"):
             raise ValueError(f"the fault proxy is for loopback only, got upstream {upstream!r}")
@@ -99,8 +104,10 @@ class Proxy:
             while not self.fired:
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise TimeoutError(f"{self.name}: armed fault did not fire within "
-                                       f"{timeout_s:.0f} s (forwarded {self.forwarded})")
+                    raise TimeoutError(
+                        f"{self.name}: armed fault did not fire within "
+                        f"{timeout_s:.0f} s (forwarded {self.forwarded})"
+                    )
                 self._cond.wait(left)
             return self.fired[-1]
 
@@ -201,7 +208,7 @@ class Proxy:
             room = at - self.forwarded[direction]
             if room >= len(data):
                 return data, None
-            now, rest = data[:max(0, room)], data[max(0, room):]
+            now, rest = data[: max(0, room)], data[max(0, room) :]
             self._trigger = None
             self.fired.append(Fired(kind, direction, at, time.monotonic()))
             self._cond.notify_all()
@@ -211,8 +218,7 @@ class Proxy:
                 return now, None
             return now, "cut"
 
-    def _pump(self, conn: _Conn, direction: str, src: socket.socket,
-              dst: socket.socket) -> None:
+    def _pump(self, conn: _Conn, direction: str, src: socket.socket, dst: socket.socket) -> None:
         try:
             while not conn.closed:
                 data = src.recv(65536)
@@ -226,8 +232,11 @@ class Proxy:
                     self._cut_all()
                     return
                 with self._cond:  # a stall holding too much stops reading (back-pressure)
-                    while len(conn.held[direction]) > self.hold_limit and not conn.closed \
-                            and direction in self._stalled:
+                    while (
+                        len(conn.held[direction]) > self.hold_limit
+                        and not conn.closed
+                        and direction in self._stalled
+                    ):
                         self._cond.wait(1.0)
         except OSError:
             pass

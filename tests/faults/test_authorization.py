@@ -25,8 +25,9 @@ def _refused(site: WireSite, msgs: list[pb.UploadRequest]) -> tuple[grpc.StatusC
     return e.value.code(), e.value.details() or ""
 
 
-def _federate(tmp: Path, procs: list, attack: bool
-              ) -> tuple[h.Lab, dict[str, tuple[grpc.StatusCode, str]]]:
+def _federate(
+    tmp: Path, procs: list, attack: bool
+) -> tuple[h.Lab, dict[str, tuple[grpc.StatusCode, str]]]:
     cfg = h.config(tmp, ROUNDS)
     lab = h.Lab(tmp, procs, cfg)
     lab.start_server()
@@ -64,24 +65,38 @@ def _federate(tmp: Path, procs: list, attack: bool
     return lab, seen
 
 
-def test_one_update_per_site_per_round_and_replays_count_once(tmp_path: Path, procs: list,
-                                                              fault_report) -> None:
+def test_one_update_per_site_per_round_and_replays_count_once(
+    tmp_path: Path, procs: list, fault_report
+) -> None:
     row = fault_report.row("replayed / duplicate / closed / future / unsampled uploads")
     clean_lab, _ = _federate(tmp_path / "clean", procs, attack=False)
     lab, seen = _federate(tmp_path / "attack", procs, attack=True)
     m = h.prom(lab.state / "metrics.prom")
     row.injected = 2 + len(seen)  # two replays, then the refused requests
     assert seen["future"][0] == C.ABORTED and "round 5 is not open yet" in seen["future"][1]
-    assert seen["second"][0] == C.ALREADY_EXISTS and \
-        "one update per site per round" in seen["second"][1]
-    assert seen["closed"][0] == C.FAILED_PRECONDITION and \
-        "round 1 is closed; late uploads are dropped" in seen["closed"][1]
-    assert seen["not_sampled"][0] == C.PERMISSION_DENIED and \
-        "'site-c' is not sampled for round 2" in seen["not_sampled"][1]
-    rejected = {k.split('"')[1]: v for k, v in m.items()
-                if k.startswith("dvla_server_updates_rejected_total{")}
-    assert rejected == {"round_future": 1, "duplicate_upload": 2, "round_closed": 1,
-                        "not_selected": 1}, rejected
+    assert (
+        seen["second"][0] == C.ALREADY_EXISTS
+        and "one update per site per round" in seen["second"][1]
+    )
+    assert (
+        seen["closed"][0] == C.FAILED_PRECONDITION
+        and "round 1 is closed; late uploads are dropped" in seen["closed"][1]
+    )
+    assert (
+        seen["not_sampled"][0] == C.PERMISSION_DENIED
+        and "'site-c' is not sampled for round 2" in seen["not_sampled"][1]
+    )
+    rejected = {
+        k.split('"')[1]: v
+        for k, v in m.items()
+        if k.startswith("dvla_server_updates_rejected_total{")
+    }
+    assert rejected == {
+        "round_future": 1,
+        "duplicate_upload": 2,
+        "round_closed": 1,
+        "not_selected": 1,
+    }, rejected
     # Each site counted once per round, replays included.
     assert m['dvla_server_updates_committed_total{kind="delta"}'] == 2 * ROUNDS
     rows = h.round_rows(lab.state)

@@ -13,8 +13,9 @@ pytestmark = pytest.mark.loopback
 ROUNDS = 3
 
 
-def test_connection_cut_mid_upload_and_mid_download(tmp_path: Path, procs: list, clean,
-                                                    fault_report) -> None:
+def test_connection_cut_mid_upload_and_mid_download(
+    tmp_path: Path, procs: list, clean, fault_report
+) -> None:
     up_row = fault_report.row("connection cut mid-upload (proxy RST)")
     down_row = fault_report.row("connection cut mid-download (proxy RST)")
     lab = h.Lab(tmp_path, procs, h.config(tmp_path, ROUNDS))
@@ -64,10 +65,11 @@ def test_connection_cut_mid_upload_and_mid_download(tmp_path: Path, procs: list,
 
     equal = h.master_bytes(lab.state, ROUNDS) == clean.master(ROUNDS)
     lost = h.rounds_lost(lab.state, ROUNDS)
-    up_row.bytes_resent = (f"{up_resent} B ({up_resent // h.CHUNK} chunks in flight, "
-                           "0 committed)")
-    down_row.bytes_resent = (f"{down_resent} B ({down_resent // h.CHUNK} chunks in flight) "
-                             "streamed twice, 0 B accepted twice")
+    up_row.bytes_resent = f"{up_resent} B ({up_resent // h.CHUNK} chunks in flight, 0 committed)"
+    down_row.bytes_resent = (
+        f"{down_resent} B ({down_resent // h.CHUNK} chunks in flight) "
+        "streamed twice, 0 B accepted twice"
+    )
     for row in (up_row, down_row):
         row.rounds_lost = lost
         row.equal_clean = "yes" if equal else "no"
@@ -76,5 +78,6 @@ def test_connection_cut_mid_upload_and_mid_download(tmp_path: Path, procs: list,
         f"mid-upload cut: server held {committed_at_cut}/{cut[0]['num_chunks']} chunks, the "
         f"site resumed at chunk {committed_at_cut} and re-sent {up_resent} B = "
         f"{up_resent / h.CHUNK:.1f} chunks of {h.CHUNK} B (in flight at the cut); "
-        f"mid-download cut: {down_resent} B re-streamed, 0 B accepted twice")
+        f"mid-download cut: {down_resent} B re-streamed, 0 B accepted twice"
+    )
     up_row.survived = down_row.survived = True

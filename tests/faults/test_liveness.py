@@ -51,15 +51,25 @@ def test_dead_site_and_late_joiner(tmp_path: Path, procs: list, fault_report) ->
     dead = fault_report.row("site SIGKILL mid-round, never restarted (quorum 2)")
     join = fault_report.row("site joins mid-experiment")
     rounds = 6
-    cfg = h.config(tmp_path, rounds, num_clients=4, step_time_s=0.2, fl={"min_sites": 2},
-                   server={"lease_s": LEASE_S})
+    cfg = h.config(
+        tmp_path,
+        rounds,
+        num_clients=4,
+        step_time_s=0.2,
+        fl={"min_sites": 2},
+        server={"lease_s": LEASE_S},
+    )
     lab = h.Lab(tmp_path, procs, cfg)
     try:
         lab.start_server()
         gate = Gate(lab, cfg)
         sites = [lab.start_site(s) for s in ("site-0", "site-1", "site-2")]
-        h.wait_for(lambda: lab.metrics()["dvla_server_active_sites"] == 4, 60,
-                   "four registered sites", procs)
+        h.wait_for(
+            lambda: lab.metrics()["dvla_server_active_sites"] == 4,
+            60,
+            "four registered sites",
+            procs,
+        )
         gate.open()
         victim = sites[2]
         h.wait_for(lambda: h.events(victim, "download.done"), 60, "site-2 training", procs)
@@ -85,27 +95,34 @@ def test_dead_site_and_late_joiner(tmp_path: Path, procs: list, fault_report) ->
     trained = [e["round"] for e in h.events(joiner, "train.done")]
     assert trained and trained[0] in (reg + 1, reg + 2) and trained[0] >= 2, (reg, trained)
     assert trained == list(range(trained[0], rounds + 1))
-    assert all("site-3" in m for m in members[trained[0] - 1:])
+    assert all("site-3" in m for m in members[trained[0] - 1 :])
     equal = _replay_equal(lab, rounds)
     for row in (dead, join):
         row.rounds_lost = h.rounds_lost(lab.state, rounds)
         row.equal_clean = "n/a; replay: " + ("yes" if equal else "no")
     assert equal and dead.rounds_lost == 0
-    fault_report.figure(f"dead site: round 1 closed {t_close:.2f} s after the kill (lease "
-                        f"{LEASE_S:.0f} s) with the quorum; joiner registered after round "
-                        f"{reg}, first trained round {trained[0]}")
+    fault_report.figure(
+        f"dead site: round 1 closed {t_close:.2f} s after the kill (lease "
+        f"{LEASE_S:.0f} s) with the quorum; joiner registered after round "
+        f"{reg}, first trained round {trained[0]}"
+    )
     dead.survived = join.survived = True
 
 
-def test_heartbeats_keep_a_slow_site_and_a_straggler_is_dropped(tmp_path: Path, procs: list,
-                                                                 fault_report) -> None:
+def test_heartbeats_keep_a_slow_site_and_a_straggler_is_dropped(
+    tmp_path: Path, procs: list, fault_report
+) -> None:
     slow = fault_report.row("slow site: training 2.4 s > lease 2 s, heartbeats")
     late = fault_report.row("straggler uploads after its round closed")
     rounds = 4
     # Quorum 1: without heartbeats the first upload would close each round alone.
-    cfg = h.config(tmp_path, rounds, step_time_s=0.8, fl={"min_sites": 1,
-                                                           "round_timeout_s": 120},
-                   server={"lease_s": LEASE_S})
+    cfg = h.config(
+        tmp_path,
+        rounds,
+        step_time_s=0.8,
+        fl={"min_sites": 1, "round_timeout_s": 120},
+        server={"lease_s": LEASE_S},
+    )
     lab = h.Lab(tmp_path, procs, cfg)
     try:
         lab.start_server()
@@ -113,13 +130,18 @@ def test_heartbeats_keep_a_slow_site_and_a_straggler_is_dropped(tmp_path: Path, 
         gate = Gate(lab, cfg)
         a = lab.start_site("site-0")
         b = lab.start_site("site-1", via=p1.address)
-        h.wait_for(lambda: lab.metrics()["dvla_server_active_sites"] == 3, 60,
-                   "three registered sites", procs)
+        h.wait_for(
+            lambda: lab.metrics()["dvla_server_active_sites"] == 3,
+            60,
+            "three registered sites",
+            procs,
+        )
         gate.open()
         h.wait_for(lambda: h.events(b, "download.done"), 60, "site-1 training", procs)
         t_dl = time.monotonic()
-        h.wait_for(lambda: time.monotonic() - t_dl > LEASE_S * 1.1, 10, "a lease to pass",
-                   poll_s=0.05)
+        h.wait_for(
+            lambda: time.monotonic() - t_dl > LEASE_S * 1.1, 10, "a lease to pass", poll_s=0.05
+        )
         active_mid_training = lab.metrics()["dvla_server_active_sites"]
         slow.injected = 1
         h.wait_for(h.ckpt_dir(lab.state, 1).exists, 60, "round 1", procs)
@@ -137,10 +159,10 @@ def test_heartbeats_keep_a_slow_site_and_a_straggler_is_dropped(tmp_path: Path, 
     assert members[0] == ["site-0", "site-1"], members  # leases held through training
     assert members[1] == ["site-0"], members
     assert [e["round"] for e in h.events(b, "upload.late")] == [2]
-    assert "round 2 is closed; late uploads are dropped" in \
-        h.events(b, "upload.late")[0]["error"]
-    rejected = [e for e in h.events(lab.server, "request.rejected")
-                if e["reason"] == "round_closed"]
+    assert "round 2 is closed; late uploads are dropped" in h.events(b, "upload.late")[0]["error"]
+    rejected = [
+        e for e in h.events(lab.server, "request.rejected") if e["reason"] == "round_closed"
+    ]
     assert len(rejected) == 1 and rejected[0]["site"] == "site-1", rejected
     assert not list((lab.state / "uploads").glob("round-000002/*"))  # nothing left behind
     assert any("site-1" in m for m in members[2:])  # and it carried on
@@ -149,7 +171,9 @@ def test_heartbeats_keep_a_slow_site_and_a_straggler_is_dropped(tmp_path: Path, 
         row.rounds_lost = h.rounds_lost(lab.state, rounds)
         row.equal_clean = "n/a; replay: " + ("yes" if equal else "no")
     assert equal and slow.rounds_lost == 0
-    fault_report.figure(f"slow site: {active_mid_training:.0f} active sites {LEASE_S * 1.1:.1f} s "
-                        "into training; straggler's late upload refused (round_closed), "
-                        f"membership {members}")
+    fault_report.figure(
+        f"slow site: {active_mid_training:.0f} active sites {LEASE_S * 1.1:.1f} s "
+        "into training; straggler's late upload refused (round_closed), "
+        f"membership {members}"
+    )
     slow.survived = late.survived = True

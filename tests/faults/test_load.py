@@ -31,8 +31,9 @@ def _delta(i: int, r: int, numel: int) -> np.ndarray:
 
 
 def test_32_sites_and_reconnect_storms(tmp_path: Path, procs: list, fault_report) -> None:
-    row = fault_report.row(f"{SITES} sites at once + {STORMS_PER_GAP * (ROUNDS - 1)} "
-                           "reconnect storms")
+    row = fault_report.row(
+        f"{SITES} sites at once + {STORMS_PER_GAP * (ROUNDS - 1)} reconnect storms"
+    )
     cfg = h.config(tmp_path, ROUNDS, num_clients=SITES, shapes=[[128, 64], [64]], chunk=4096)
     lab = h.Lab(tmp_path, procs, cfg)
     server = lab.start_server()
@@ -64,8 +65,14 @@ def test_32_sites_and_reconnect_storms(tmp_path: Path, procs: list, fault_report
                         break
                 assert plan.action == pb.ROUND_ACTION_TRAIN and plan.plan.round == r, plan
                 assert w.download(r).size == x.numel
-                resp = w.upload(w.messages(_delta(i, r, x.numel).tobytes(), round=r,
-                                           kind=pb.PAYLOAD_KIND_DELTA, itemsize=2))
+                resp = w.upload(
+                    w.messages(
+                        _delta(i, r, x.numel).tobytes(),
+                        round=r,
+                        kind=pb.PAYLOAD_KIND_DELTA,
+                        itemsize=2,
+                    )
+                )
                 assert resp.committed and not resp.duplicate
                 if r < ROUNDS:
                     for _ in range(STORMS_PER_GAP):
@@ -124,8 +131,10 @@ def test_32_sites_and_reconnect_storms(tmp_path: Path, procs: list, fault_report
         aggregate(master, ups, FedAvg(), {}, r)
     assert h.bit_equal(master, h.read_master(lab.state, ROUNDS, cfg))
     growth = rss_after_storm[-1] - rss_after_storm[0]
-    gaps = [rss_after_storm[g:g + STORMS_PER_GAP]
-            for g in range(0, len(rss_after_storm), STORMS_PER_GAP)]
+    gaps = [
+        rss_after_storm[g : g + STORMS_PER_GAP]
+        for g in range(0, len(rss_after_storm), STORMS_PER_GAP)
+    ]
     in_gap = max(g[-1] - g[0] for g in gaps)  # storms alone, no round between them
     peak = max(samples)
     row.rounds_lost = h.rounds_lost(lab.state, ROUNDS)
@@ -143,5 +152,6 @@ def test_32_sites_and_reconnect_storms(tmp_path: Path, procs: list, fault_report
         f"{growth / 1024:+.1f} MiB, at most {in_gap / 1024:+.1f} MiB over the "
         f"{STORMS_PER_GAP} storms between two rounds; server threads "
         f"{threads_after_storm[0]}->{threads_after_storm[-1]}); {ROUNDS} rounds x {SITES} "
-        f"sites in {elapsed:.1f} s")
+        f"sites in {elapsed:.1f} s"
+    )
     row.survived = True

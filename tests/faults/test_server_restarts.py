@@ -28,9 +28,9 @@ def _records(state: Path, round: int) -> int:
 
 
 @pytest.mark.parametrize("point", list(POINTS))
-def test_server_killed_and_restarted_finishes_bit_identical(tmp_path: Path, procs: list,
-                                                            clean, fault_report,
-                                                            point: str) -> None:
+def test_server_killed_and_restarted_finishes_bit_identical(
+    tmp_path: Path, procs: list, clean, fault_report, point: str
+) -> None:
     row = fault_report.row(POINTS[point])
     lab = h.Lab(tmp_path, procs, h.config(tmp_path, ROUNDS))
     try:
@@ -47,27 +47,29 @@ def test_server_killed_and_restarted_finishes_bit_identical(tmp_path: Path, proc
             h.wait_for(lambda: _records(lab.state, 1) == 1, 60, "site-0's upload", live)
             want = 1  # the round that has to complete after the restart
         elif point == "checkpoint":
-            h.wait_for(h.ckpt_dir(lab.state, 1).exists, 60, "checkpoint 1", live,
-                       poll_s=0.0005)
+            h.wait_for(h.ckpt_dir(lab.state, 1).exists, 60, "checkpoint 1", live, poll_s=0.0005)
             want = 2
         else:
-            h.wait_for(lambda: _records(lab.state, 2) == 2, 60, "round 2's uploads", live,
-                       poll_s=0.0002)
+            h.wait_for(
+                lambda: _records(lab.state, 2) == 2, 60, "round 2's uploads", live, poll_s=0.0002
+            )
             want = 2
         h.sigkill(server)
         row.injected = 1
         hit = point
         if point == "aggregation":
             tmp_ckpt = list((lab.state / "checkpoints").glob(".tmp-*"))
-            hit = ("checkpoint write" if tmp_ckpt else "aggregation") \
-                if not h.ckpt_dir(lab.state, 2).exists() else "after the checkpoint"
+            hit = (
+                ("checkpoint write" if tmp_ckpt else "aggregation")
+                if not h.ckpt_dir(lab.state, 2).exists()
+                else "after the checkpoint"
+            )
         p1.reset()
         t0 = time.monotonic()
         server2 = lab.start_server()
         t_ready = time.monotonic() - t0
         assert server2.ready["grpc_address"] == server.ready["grpc_address"]
-        h.wait_for(h.ckpt_dir(lab.state, want).exists, 60, f"checkpoint {want}",
-                   [a, b, server2])
+        h.wait_for(h.ckpt_dir(lab.state, want).exists, 60, f"checkpoint {want}", [a, b, server2])
         t_round = time.monotonic() - t0
         h.finish([a, b, server2])
     finally:
@@ -76,10 +78,13 @@ def test_server_killed_and_restarted_finishes_bit_identical(tmp_path: Path, proc
     if point == "uploads":  # the round was redone with both sites, site-0's delta carried
         assert h.membership(lab.state)[0] == ["site-0", "site-1"]
         assert [e["round"] for e in h.events(a, "upload.done")] == [1, 2, 3]
-    up = sum(h.xfer(h.prom(tmp_path / s / "metrics.prom"), "client", "up")
-             for s in ("site-0", "site-1"))
-    down = sum(h.xfer(h.prom(tmp_path / s / "metrics.prom"), "client", "down")
-               for s in ("site-0", "site-1"))
+    up = sum(
+        h.xfer(h.prom(tmp_path / s / "metrics.prom"), "client", "up") for s in ("site-0", "site-1")
+    )
+    down = sum(
+        h.xfer(h.prom(tmp_path / s / "metrics.prom"), "client", "down")
+        for s in ("site-0", "site-1")
+    )
     up_resent = up - h.INITIAL_BYTES - 2 * ROUNDS * h.DELTA_BYTES
     down_resent = down - 2 * ROUNDS * h.DELTA_BYTES
     equal = h.master_bytes(lab.state, ROUNDS) == clean.master(ROUNDS)
@@ -88,6 +93,8 @@ def test_server_killed_and_restarted_finishes_bit_identical(tmp_path: Path, proc
     row.equal_clean = "yes" if equal else "no"
     assert equal and row.rounds_lost == 0
     assert up_resent <= h.DELTA_BYTES and down_resent <= h.DELTA_BYTES
-    fault_report.figure(f"server restart ({point}, hit: {hit}): serving again {t_ready:.2f} s "
-                        f"after the restart, round {want} checkpointed {t_round:.2f} s after")
+    fault_report.figure(
+        f"server restart ({point}, hit: {hit}): serving again {t_ready:.2f} s "
+        f"after the restart, round {want} checkpointed {t_round:.2f} s after"
+    )
     row.survived = True

@@ -19,8 +19,9 @@ def _spooled_chunks(site_state: Path) -> int:
     return sums[0].stat().st_size // 8 if sums else 0
 
 
-def test_sites_killed_mid_transfer_resume_after_restart(tmp_path: Path, procs: list, clean,
-                                                        fault_report) -> None:
+def test_sites_killed_mid_transfer_resume_after_restart(
+    tmp_path: Path, procs: list, clean, fault_report
+) -> None:
     up_row = fault_report.row("site SIGKILL mid-upload, restart on its state dir")
     down_row = fault_report.row("site SIGKILL mid-download, restart on its state dir")
     lab = h.Lab(tmp_path, procs, h.config(tmp_path, ROUNDS))
@@ -38,16 +39,24 @@ def test_sites_killed_mid_transfer_resume_after_restart(tmp_path: Path, procs: l
         # spool, some of site-0's download chunks.
         spool = tmp_path / "site-1" / "spool" / "round-000001.delta.json"
         h.wait_for(spool.exists, 30, "site-1's spooled delta", procs)
-        h.wait_for(lambda: _spooled_chunks(tmp_path / "site-0") > 0, 30,
-                   "site-0's spooled download chunks", procs)
+        h.wait_for(
+            lambda: _spooled_chunks(tmp_path / "site-0") > 0,
+            30,
+            "site-0's spooled download chunks",
+            procs,
+        )
         h.sigkill(a)
         h.sigkill(b)
         down_row.injected = up_row.injected = 1
         held = _spooled_chunks(tmp_path / "site-0")
         p0.reset()  # what the dead sites had in flight goes nowhere
         p1.reset()
-        cut = h.wait_for(lambda: h.events(lab.server, "upload.interrupted"), 30,
-                         "the server to see site-1's upload break", [lab.server])
+        cut = h.wait_for(
+            lambda: h.events(lab.server, "upload.interrupted"),
+            30,
+            "the server to see site-1's upload break",
+            [lab.server],
+        )
         committed = cut[0]["committed_chunks"]
         a2 = lab.start_site("site-0", via=p0.address)
         b2 = lab.start_site("site-1", via=p1.address)
@@ -79,7 +88,9 @@ def test_sites_killed_mid_transfer_resume_after_restart(tmp_path: Path, procs: l
         row.rounds_lost = lost
         row.equal_clean = "yes" if equal else "no"
     assert equal and lost == 0
-    fault_report.figure(f"site restart mid-upload: resumed at chunk {committed} of "
-                        f"{cut[0]['num_chunks']} from the spool, no retraining; restart "
-                        f"mid-download: resumed at chunk {held} from the download spool")
+    fault_report.figure(
+        f"site restart mid-upload: resumed at chunk {committed} of "
+        f"{cut[0]['num_chunks']} from the spool, no retraining; restart "
+        f"mid-download: resumed at chunk {held} from the download spool"
+    )
     up_row.survived = down_row.survived = True

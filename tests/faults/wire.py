@@ -20,8 +20,10 @@ from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
 
 # No client-side send limit: a hostile site may send what it likes, the server must cope.
-CHANNEL_OPTIONS = [("grpc.max_receive_message_length", 64 << 20),
-                   ("grpc.max_send_message_length", -1)]
+CHANNEL_OPTIONS = [
+    ("grpc.max_receive_message_length", 64 << 20),
+    ("grpc.max_send_message_length", -1),
+]
 
 
 class Experiment:
@@ -59,37 +61,64 @@ class WireSite:
         self.channel.close()
 
     # ------------------------------------------------------------------ unary
-    def register(self, manifest: Manifest | None = None, init_sha: bytes | None = None,
-                 samples: int = 10, site_id: str | None = None) -> pb.RegisterResponse:
+    def register(
+        self,
+        manifest: Manifest | None = None,
+        init_sha: bytes | None = None,
+        samples: int = 10,
+        site_id: str | None = None,
+    ) -> pb.RegisterResponse:
         m = manifest or self.x.manifest
-        resp = self.stub.Register(pb.RegisterRequest(
-            site_id=site_id or self.site_id, software_version="wire-test",
-            manifest=[pb.TensorSpec(name=s.name, shape=list(s.shape),
-                                    dtype=DTYPE_TO_PB[s.dtype]) for s in m.tensors],
-            initial_sha256=init_sha or hashlib.sha256(self.x.initial.tobytes()).digest(),
-            backend="wire", supports_proximal=True, num_train_samples=samples),
-            timeout=30, wait_for_ready=True)
+        resp = self.stub.Register(
+            pb.RegisterRequest(
+                site_id=site_id or self.site_id,
+                software_version="wire-test",
+                manifest=[
+                    pb.TensorSpec(name=s.name, shape=list(s.shape), dtype=DTYPE_TO_PB[s.dtype])
+                    for s in m.tensors
+                ],
+                initial_sha256=init_sha or hashlib.sha256(self.x.initial.tobytes()).digest(),
+                backend="wire",
+                supports_proximal=True,
+                num_train_samples=samples,
+            ),
+            timeout=30,
+            wait_for_ready=True,
+        )
         if site_id is None:
             self.token = resp.session_token
         return resp
 
     def wait(self, after: int = 0, max_wait: float = 10) -> pb.WaitRoundResponse:
-        return self.stub.WaitRound(pb.WaitRoundRequest(
-            site_id=self.site_id, session_token=self.token, after_round=after,
-            max_wait_s=max_wait), timeout=max_wait + 30)
+        return self.stub.WaitRound(
+            pb.WaitRoundRequest(
+                site_id=self.site_id,
+                session_token=self.token,
+                after_round=after,
+                max_wait_s=max_wait,
+            ),
+            timeout=max_wait + 30,
+        )
 
     def heartbeat(self, round: int) -> bool:
-        return bool(self.stub.Heartbeat(pb.HeartbeatRequest(
-            site_id=self.site_id, session_token=self.token, round=round, state="training"),
-            timeout=30).round_open)
+        return bool(
+            self.stub.Heartbeat(
+                pb.HeartbeatRequest(
+                    site_id=self.site_id, session_token=self.token, round=round, state="training"
+                ),
+                timeout=30,
+            ).round_open
+        )
 
     # ------------------------------------------------------------------ streams
     def download(self, round: int) -> np.ndarray:
         """The round's global scope as bf16 bits (the whole stream, verified)."""
         verifier: StreamVerifier | None = None
         buf = bytearray()
-        for msg in self.stub.Download(pb.DownloadRequest(
-                site_id=self.site_id, session_token=self.token, round=round), timeout=60):
+        for msg in self.stub.Download(
+            pb.DownloadRequest(site_id=self.site_id, session_token=self.token, round=round),
+            timeout=60,
+        ):
             item = msg.WhichOneof("item")
             if item == "header":
                 fmt, _ = format_from_pb(msg.header)
@@ -98,46 +127,87 @@ class WireSite:
             elif item == "chunk":
                 assert verifier is not None
                 c = msg.chunk
-                raw = verifier.accept(c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame,
-                                      c.raw_xxh3_64)
-                buf[c.raw_offset_bytes:c.raw_offset_bytes + len(raw)] = raw
+                raw = verifier.accept(
+                    c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame, c.raw_xxh3_64
+                )
+                buf[c.raw_offset_bytes : c.raw_offset_bytes + len(raw)] = raw
             else:
                 assert verifier is not None
                 t = msg.trailer
                 verifier.finish(t.num_chunks, t.total_raw_bytes, t.sha256)
         return np.frombuffer(bytes(buf), dtype=np.uint16)
 
-    def messages(self, raw: bytes, *, round: int, kind: int, itemsize: int,
-                 samples: int = 10, episodes: int = 0,
-                 metrics: dict[str, float] | None = None, sha: bytes | None = None,
-                 start_seq: int = 0) -> list[pb.UploadRequest]:
+    def messages(
+        self,
+        raw: bytes,
+        *,
+        round: int,
+        kind: int,
+        itemsize: int,
+        samples: int = 10,
+        episodes: int = 0,
+        metrics: dict[str, float] | None = None,
+        sha: bytes | None = None,
+        start_seq: int = 0,
+    ) -> list[pb.UploadRequest]:
         fmt = StreamFormat(self.x.compression, self.x.chunk_size, itemsize, len(raw))
         sha = sha or hashlib.sha256(raw).digest()
         dtype = "float32" if itemsize == 4 else "bfloat16"
-        out = [pb.UploadRequest(open=pb.UploadOpen(
-            site_id=self.site_id, session_token=self.token, round=round, kind=kind,
-            stream=header_to_pb(fmt, dtype, sha), start_seq=start_seq, num_samples=samples,
-            num_episodes=episodes, metrics=metrics if metrics is not None else
-            {"train_loss": 1.0}))]
+        out = [
+            pb.UploadRequest(
+                open=pb.UploadOpen(
+                    site_id=self.site_id,
+                    session_token=self.token,
+                    round=round,
+                    kind=kind,
+                    stream=header_to_pb(fmt, dtype, sha),
+                    start_seq=start_seq,
+                    num_samples=samples,
+                    num_episodes=episodes,
+                    metrics=metrics if metrics is not None else {"train_loss": 1.0},
+                )
+            )
+        ]
         for c in ChunkEncoder(fmt).encode_buffer(memoryview(raw), start_seq):
-            out.append(pb.UploadRequest(chunk=pb.Chunk(
-                seq=c.seq, raw_offset_bytes=c.raw_offset, raw_length_bytes=c.raw_length,
-                frame=c.frame, raw_xxh3_64=c.raw_xxh3_64)))
-        out.append(pb.UploadRequest(trailer=pb.StreamTrailer(
-            num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha)))
+            out.append(
+                pb.UploadRequest(
+                    chunk=pb.Chunk(
+                        seq=c.seq,
+                        raw_offset_bytes=c.raw_offset,
+                        raw_length_bytes=c.raw_length,
+                        frame=c.frame,
+                        raw_xxh3_64=c.raw_xxh3_64,
+                    )
+                )
+            )
+        out.append(
+            pb.UploadRequest(
+                trailer=pb.StreamTrailer(
+                    num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha
+                )
+            )
+        )
         return out
 
-    def upload(self, msgs: Iterable[pb.UploadRequest], timeout: float = 60,
-               metadata: list[tuple[str, str]] | None = None) -> pb.UploadResponse:
+    def upload(
+        self,
+        msgs: Iterable[pb.UploadRequest],
+        timeout: float = 60,
+        metadata: list[tuple[str, str]] | None = None,
+    ) -> pb.UploadResponse:
         return self.stub.Upload(iter(list(msgs)), timeout=timeout, metadata=metadata)
 
     def upload_initial(self) -> pb.UploadResponse:
-        return self.upload(self.messages(self.x.initial.tobytes(), round=0,
-                                         kind=pb.PAYLOAD_KIND_INITIAL, itemsize=4))
+        return self.upload(
+            self.messages(
+                self.x.initial.tobytes(), round=0, kind=pb.PAYLOAD_KIND_INITIAL, itemsize=4
+            )
+        )
 
     def delta_bits(self, value: float) -> bytes:
         return f32_to_bf16_bits(np.full(self.x.numel, value, np.float32)).tobytes()
 
     def delta_messages(self, round: int, value: float, **kw: object) -> list[pb.UploadRequest]:
-        return self.messages(self.delta_bits(value), round=round, kind=pb.PAYLOAD_KIND_DELTA,
-                             itemsize=2, **kw)  # type: ignore[arg-type]
+        return self.messages(
+            self.delta_bits(value), round=round, kind=pb.PAYLOAD_KIND_DELTA, itemsize=2, **kw
+        )  # type: ignore[arg-type]

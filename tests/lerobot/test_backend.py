@@ -173,12 +173,14 @@ def test_lora_adapters_start_equal_on_every_site(tiny_policies, synthetic_datase
 
 
 def test_outside_scope_frozen_freezes_the_rest(tiny_policies, synthetic_dataset, tmp_path):
-    b = _backend(tiny_policies, synthetic_dataset, tmp_path, "smolvla", "action_head",
-                 outside_scope="frozen")
+    b = _backend(
+        tiny_policies, synthetic_dataset, tmp_path, "smolvla", "action_head", outside_scope="frozen"
+    )
     assert b.layout.personal == {}
     rest = [n for n, p in b.policy.named_parameters() if n not in b.layout.scope]
-    assert rest and all(not p.requires_grad for n, p in b.policy.named_parameters()
-                        if n in set(rest))
+    assert rest and all(
+        not p.requires_grad for n, p in b.policy.named_parameters() if n in set(rest)
+    )
     before = params_by_name(b, rest[:5])
     b.train(TrainPlan(round=0, local_steps=2))
     after = params_by_name(b, rest[:5])

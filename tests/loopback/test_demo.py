@@ -14,8 +14,14 @@ pytestmark = [pytest.mark.loopback, pytest.mark.lerobot]
 
 
 def test_demo_federates_and_exports_a_lerobot_policy(tmp_path: Path) -> None:
-    r = subprocess.run([str(BIN / "decent-vla"), "demo"], cwd=tmp_path, capture_output=True,
-                       text=True, env=child_env(), timeout=900)
+    r = subprocess.run(
+        [str(BIN / "decent-vla"), "demo"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env=child_env(),
+        timeout=900,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     for n in (1, 2, 3):
         assert f"round    {n}/3  sites 2  train_loss" in r.stderr

@@ -30,8 +30,12 @@ SITES = ("site-0", "site-1")
 def _config(tmp: Path, rounds: int, step_time_s: float = 0.0, **fl: object) -> Path:
     cfg = {
         "name": "loopback",
-        "backend": {"name": "numpy", "shapes": [[300, 40], [40], [7, 300]], "lr": 0.2,
-                    "step_time_s": step_time_s},
+        "backend": {
+            "name": "numpy",
+            "shapes": [[300, 40], [40], [7, 300]],
+            "lr": 0.2,
+            "step_time_s": step_time_s,
+        },
         "data": {"partitioning": {"num_clients": 2}},
         "fl": {"rounds": rounds, "local_steps": 3, **fl},
         "transfer": {"chunk_size_bytes": 8192, "compression": "zstd_byte_shuffle"},
@@ -67,8 +71,9 @@ def expected_master(config: Path, rounds: int) -> dict[str, np.ndarray]:
 
 def _manifest(config: Path) -> Manifest:
     cfg = load_config(config).backend
-    return Manifest.of(TensorSpec(k, tuple(v.shape), "float32")
-                       for k, v in initial_scope(cfg).items())
+    return Manifest.of(
+        TensorSpec(k, tuple(v.shape), "float32") for k, v in initial_scope(cfg).items()
+    )
 
 
 def _prom(path: Path) -> dict[str, float]:
@@ -102,8 +107,9 @@ def test_two_sites_fedavg_matches_independent_computation(tmp_path: Path, procs:
     flat = read_flat(ckpts / "round-000003" / "master.safetensors", manifest)
     want = expected_master(config, rounds)
     for spec, a, b in manifest.offsets():
-        np.testing.assert_allclose(flat[a:b].reshape(spec.shape), want[spec.name],
-                                   rtol=2e-6, atol=2e-6)
+        np.testing.assert_allclose(
+            flat[a:b].reshape(spec.shape), want[spec.name], rtol=2e-6, atol=2e-6
+        )
     # The round-0 checkpoint holds the sites' initial scope exactly.
     init = read_flat(ckpts / "round-000000" / "master.safetensors", manifest)
     cfg = load_config(config).backend
@@ -120,26 +126,31 @@ def test_two_sites_fedavg_matches_independent_computation(tmp_path: Path, procs:
             assert srv[key_s] == sum(c[key_c] for c in sites) > 0, (d, e)
     numel = manifest.numel
     # Up: one float32 initial scope + a bf16 delta per site per round.
-    assert srv['dvla_server_transfer_bytes_total{direction="up",encoding="raw"}'] == \
-        numel * 4 + rounds * len(SITES) * numel * 2
+    assert (
+        srv['dvla_server_transfer_bytes_total{direction="up",encoding="raw"}']
+        == numel * 4 + rounds * len(SITES) * numel * 2
+    )
     assert srv["dvla_server_rounds_completed_total"] == rounds
     rows = [json.loads(x) for x in (tmp_path / "server" / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [1, 2, 3]
-    assert sum(r["bytes_down_wire"] for r in rows) == \
-        srv['dvla_server_transfer_bytes_total{direction="down",encoding="wire"}']
+    assert (
+        sum(r["bytes_down_wire"] for r in rows)
+        == srv['dvla_server_transfer_bytes_total{direction="down",encoding="wire"}']
+    )
     assert all(r["num_sites"] == 2 and r["train_loss"] > 0 for r in rows)
     assert rows[-1]["train_loss"] < rows[0]["train_loss"]
 
 
 @pytest.mark.parametrize("strategy", ["fedavg", "fedadam"])
-def test_server_killed_and_restarted_finishes_bit_identical(tmp_path: Path, procs: list,
-                                                            strategy: str) -> None:
+def test_server_killed_and_restarted_finishes_bit_identical(
+    tmp_path: Path, procs: list, strategy: str
+) -> None:
     rounds = 5
     clean = tmp_path / "clean"
     clean.mkdir()
     _run_clean(clean, procs, rounds, strategy={"name": strategy})
     procs.clear()
-    want = (clean / "server" / "checkpoints" / f"round-{rounds:06d}" / "master.safetensors")
+    want = clean / "server" / "checkpoints" / f"round-{rounds:06d}" / "master.safetensors"
 
     config = _config(tmp_path, rounds, step_time_s=0.1, strategy={"name": strategy})
     server = start_server(config, tmp_path / "server", tmp_path)
@@ -154,8 +165,7 @@ def test_server_killed_and_restarted_finishes_bit_identical(tmp_path: Path, proc
         time.sleep(0.02)
     server.kill(signal.SIGKILL)
     t0 = time.monotonic()
-    restarted = start_server(config, tmp_path / "server", tmp_path, name="server2",
-                             listen=address)
+    restarted = start_server(config, tmp_path / "server", tmp_path, name="server2", listen=address)
     procs.append(restarted)
     metrics_addr = restarted.ready["metrics_address"]
     assert scrape(metrics_addr)["dvla_server_round"] >= 2

@@ -22,37 +22,59 @@ def assets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     from dvla.client.tiny import build_tiny_policy
 
     root = tmp_path_factory.mktemp("assets")
-    data = make_synthetic_libero(root / "data", num_tasks=4, episodes_per_task=2,
-                                 frames_per_episode=12)
+    data = make_synthetic_libero(
+        root / "data", num_tasks=4, episodes_per_task=2, frames_per_episode=12
+    )
     out = {"data": data}
     for policy in ("smolvla", "pi05", "groot"):
         out[policy] = build_tiny_policy(policy, root / policy, data)
     return out
 
 
-def _run(assets: dict[str, Path], tmp: Path, policy: str, scope: str,
-         extra: dict | None = None) -> Path:  # type: ignore[type-arg]
-    backend = {"name": "lerobot", "policy": policy, "pretrained": str(assets[policy]),
-               "scope": scope, "device": "cpu", "batch_size": 2, **(extra or {})}
-    cfg = {"name": f"{policy}-{scope}", "backend": backend,
-           "data": {"repo_id": str(assets["data"]),
-                    "partitioning": {"num_clients": 2, "val_fraction": 0.25}},
-           "fl": {"rounds": 2, "local_steps": 2},
-           "transfer": {"chunk_size_bytes": 65536},
-           "server": {"done_grace_s": 10}}
+def _run(
+    assets: dict[str, Path], tmp: Path, policy: str, scope: str, extra: dict | None = None
+) -> Path:  # type: ignore[type-arg]
+    backend = {
+        "name": "lerobot",
+        "policy": policy,
+        "pretrained": str(assets[policy]),
+        "scope": scope,
+        "device": "cpu",
+        "batch_size": 2,
+        **(extra or {}),
+    }
+    cfg = {
+        "name": f"{policy}-{scope}",
+        "backend": backend,
+        "data": {
+            "repo_id": str(assets["data"]),
+            "partitioning": {"num_clients": 2, "val_fraction": 0.25},
+        },
+        "fl": {"rounds": 2, "local_steps": 2},
+        "transfer": {"chunk_size_bytes": 65536},
+        "server": {"done_grace_s": 10},
+    }
     config = tmp / "exp.yaml"
     config.write_text(yaml.safe_dump(cfg))
     out = tmp / "run"
-    r = subprocess.run([str(BIN / "decent-vla"), "run", str(config), "--out", str(out)],
-                       capture_output=True, text=True, env=child_env(), timeout=600)
+    r = subprocess.run(
+        [str(BIN / "decent-vla"), "run", str(config), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=child_env(),
+        timeout=600,
+    )
     logs = "\n".join(p.read_text()[-2000:] for p in (out / "logs").glob("*.log"))
     assert r.returncode == 0, r.stderr[-3000:] + logs
     return out
 
 
 def _site_manifest(out: Path) -> dict[str, list[int]]:
-    meta = json.loads(sorted((out / "server" / "checkpoints").glob("round-*"))[-1]
-                      .joinpath("meta.json").read_text())
+    meta = json.loads(
+        sorted((out / "server" / "checkpoints").glob("round-*"))[-1]
+        .joinpath("meta.json")
+        .read_text()
+    )
     return {t["name"]: t["shape"] for t in meta["manifest"]}
 
 
@@ -85,8 +107,10 @@ def test_partial_federation_keeps_the_rest_personal(assets, tmp_path: Path) -> N
     out = _run(assets, tmp_path, "smolvla", "action_head", {"outside_scope": "personal"})
     shared = _site_manifest(out)
     assert all(".lm_expert." in k or "model.vlm_with_expert" not in k for k in shared)
-    personal = [read_arrays(p) if p.suffix == ".safetensors" else None
-                for p in sorted((out / "sites").glob("site-*/personal/personal.safetensors"))]
+    personal = [
+        read_arrays(p) if p.suffix == ".safetensors" else None
+        for p in sorted((out / "sites").glob("site-*/personal/personal.safetensors"))
+    ]
     assert len(personal) == 2
     a, b = personal
     assert a is not None and b is not None and a.keys() == b.keys()

@@ -17,20 +17,27 @@ pytestmark = pytest.mark.loopback
 
 
 def _config(tmp: Path, rounds: int = 4, step_time_s: float = 0.0) -> Path:
-    cfg = {"name": "run-test",
-           "backend": {"name": "numpy", "shapes": [[100, 30], [30]], "step_time_s": step_time_s},
-           "data": {"partitioning": {"num_clients": 2}},
-           "fl": {"rounds": rounds, "local_steps": 2},
-           "transfer": {"chunk_size_bytes": 4096},
-           "server": {"done_grace_s": 10}}
+    cfg = {
+        "name": "run-test",
+        "backend": {"name": "numpy", "shapes": [[100, 30], [30]], "step_time_s": step_time_s},
+        "data": {"partitioning": {"num_clients": 2}},
+        "fl": {"rounds": rounds, "local_steps": 2},
+        "transfer": {"chunk_size_bytes": 4096},
+        "server": {"done_grace_s": 10},
+    }
     p = tmp / "exp.yaml"
     p.write_text(yaml.safe_dump(cfg))
     return p
 
 
 def _run(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([str(BIN / "decent-vla"), "run", *args], capture_output=True,
-                          text=True, env=child_env(), timeout=timeout)
+    return subprocess.run(
+        [str(BIN / "decent-vla"), "run", *args],
+        capture_output=True,
+        text=True,
+        env=child_env(),
+        timeout=timeout,
+    )
 
 
 def test_run_writes_the_run_directory(tmp_path: Path) -> None:
@@ -39,8 +46,9 @@ def test_run_writes_the_run_directory(tmp_path: Path) -> None:
     r = _run(str(config), "--out", str(out))
     assert r.returncode == 0, r.stderr[-3000:]
     assert "round    4/4" in r.stderr
-    assert (out / "config.sha256").read_text().strip() == \
-        __import__("dvla.common.config", fromlist=["x"]).load_config(config).config_hash()
+    assert (out / "config.sha256").read_text().strip() == __import__(
+        "dvla.common.config", fromlist=["x"]
+    ).load_config(config).config_hash()
     assert (out / "config.yaml").exists()
     rows = (out / "server" / "rounds.jsonl").read_text().splitlines()
     assert len(rows) == 4
@@ -68,9 +76,13 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path: Path) -> None:
     assert _run(str(_config(tmp_path, rounds=5)), "--out", str(clean)).returncode == 0
     config = _config(tmp_path, rounds=5, step_time_s=0.1)  # same maths, slower rounds
     out = tmp_path / "interrupted"
-    p = subprocess.Popen([str(BIN / "decent-vla"), "run", str(config), "--out", str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env=child_env())
+    p = subprocess.Popen(
+        [str(BIN / "decent-vla"), "run", str(config), "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=child_env(),
+    )
     ckpt = out / "server" / "checkpoints" / "round-000002"
     deadline = time.monotonic() + 90
     while not ckpt.exists():  # a condition with a deadline, not a guess
@@ -80,8 +92,11 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path: Path) -> None:
     _, err = p.communicate(timeout=60)
     assert p.returncode == 3, err[-2000:]
     assert "--resume" in err
-    done = json.loads(x)["round"] if (x := (out / "server" / "rounds.jsonl").read_text()
-                                      .splitlines()[-1]) else 0
+    done = (
+        json.loads(x)["round"]
+        if (x := (out / "server" / "rounds.jsonl").read_text().splitlines()[-1])
+        else 0
+    )
     assert 2 <= done < 5
     other = tmp_path / "other"
     other.mkdir()
@@ -92,6 +107,7 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path: Path) -> None:
     a = out / "server" / "checkpoints" / "round-000005" / "master.safetensors"
     b = clean / "server" / "checkpoints" / "round-000005" / "master.safetensors"
     assert a.read_bytes() == b.read_bytes()
-    rounds = [json.loads(x)["round"] for x in
-              (out / "server" / "rounds.jsonl").read_text().splitlines()]
+    rounds = [
+        json.loads(x)["round"] for x in (out / "server" / "rounds.jsonl").read_text().splitlines()
+    ]
     assert rounds == [1, 2, 3, 4, 5]

@@ -19,8 +19,9 @@ M = Manifest.of([TensorSpec("w", (3, 4), "float32"), TensorSpec("b", (4,), "bflo
 
 def _ckpt(r: int, value: float) -> Checkpoint:
     master = np.full(M.numel, value, np.float32)
-    return Checkpoint(r, M, master, {"m": master * 2}, {"initial_sha256": "ab",
-                                                        "completed_rounds": r})
+    return Checkpoint(
+        r, M, master, {"m": master * 2}, {"initial_sha256": "ab", "completed_rounds": r}
+    )
 
 
 def test_flat_file_is_standard_safetensors(tmp_path: Path) -> None:
@@ -47,8 +48,9 @@ def test_store_keeps_last_n_and_loads_latest(tmp_path: Path) -> None:
     assert store.load(2).master[0] == 2.0  # type: ignore[union-attr]
 
 
-def test_failed_write_leaves_previous_checkpoint_intact(tmp_path: Path,
-                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+def test_failed_write_leaves_previous_checkpoint_intact(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     store = CheckpointStore(tmp_path, keep=3)
     store.save(_ckpt(1, 1.0))
     before = (tmp_path / "round-000001" / "master.safetensors").read_bytes()

@@ -18,7 +18,8 @@ def _ckpt(r: int) -> Checkpoint:
 
 
 def test_injected_disk_full_fails_the_first_attempts_and_keeps_the_previous(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv(FAULT_ENV, "2:2")
     store = CheckpointStore(tmp_path)
     store.save(_ckpt(1))

@@ -19,7 +19,7 @@ def _roundtrip(data: bytes, fmt: StreamFormat) -> bytes:
     out = bytearray(fmt.total_raw_bytes)
     for ch in enc.encode_buffer(memoryview(data), threads=2):
         raw = ver.accept(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
-        out[ch.raw_offset:ch.raw_offset + len(raw)] = raw
+        out[ch.raw_offset : ch.raw_offset + len(raw)] = raw
     ver.finish(fmt.num_chunks, fmt.total_raw_bytes, hashlib.sha256(data).digest())
     return bytes(out)
 
@@ -135,8 +135,13 @@ def test_resumed_stream_continues_from_next_chunk() -> None:
     fmt, chunks, data = _chunks()
     ver = _feed(fmt, chunks[:4])
     with pytest.raises(StreamError):
-        ver.accept(chunks[2].seq, chunks[2].raw_offset, chunks[2].raw_length,
-                   chunks[2].frame, chunks[2].raw_xxh3_64)
+        ver.accept(
+            chunks[2].seq,
+            chunks[2].raw_offset,
+            chunks[2].raw_length,
+            chunks[2].frame,
+            chunks[2].raw_xxh3_64,
+        )
     for c in chunks[4:]:
         ver.accept(c.seq, c.raw_offset, c.raw_length, c.frame, c.raw_xxh3_64)
     ver.finish(fmt.num_chunks, fmt.total_raw_bytes, hashlib.sha256(data).digest())

@@ -16,8 +16,11 @@ from dvla.common.wire import header_to_pb
 from dvla.v1 import federation_pb2 as pb
 
 FMT = StreamFormat("zstd", 4096, 2, 5 * 4096 + 1000)  # 6 chunks, the last one short
-RAW = np.random.default_rng(0).integers(0, 1 << 16, FMT.total_raw_bytes // 2,
-                                        dtype=np.uint16).tobytes()
+RAW = (
+    np.random.default_rng(0)
+    .integers(0, 1 << 16, FMT.total_raw_bytes // 2, dtype=np.uint16)
+    .tobytes()
+)
 SHA = hashlib.sha256(RAW).digest()
 
 
@@ -28,19 +31,28 @@ class Stub:
         self.stop_after = stop_after
         self.starts: list[int] = []
 
-    def Download(self, req: pb.DownloadRequest, timeout: float | None = None
-                 ) -> Iterator[pb.DownloadResponse]:
+    def Download(
+        self, req: pb.DownloadRequest, timeout: float | None = None
+    ) -> Iterator[pb.DownloadResponse]:
         self.starts.append(req.start_seq)
         yield pb.DownloadResponse(header=header_to_pb(FMT, "bfloat16", SHA))
-        for n, c in enumerate(ChunkEncoder(FMT).encode_buffer(memoryview(RAW),
-                                                               req.start_seq)):
+        for n, c in enumerate(ChunkEncoder(FMT).encode_buffer(memoryview(RAW), req.start_seq)):
             if self.stop_after is not None and n == self.stop_after:
                 return
-            yield pb.DownloadResponse(chunk=pb.Chunk(
-                seq=c.seq, raw_offset_bytes=c.raw_offset, raw_length_bytes=c.raw_length,
-                frame=c.frame, raw_xxh3_64=c.raw_xxh3_64))
-        yield pb.DownloadResponse(trailer=pb.StreamTrailer(
-            num_chunks=FMT.num_chunks, total_raw_bytes=FMT.total_raw_bytes, sha256=SHA))
+            yield pb.DownloadResponse(
+                chunk=pb.Chunk(
+                    seq=c.seq,
+                    raw_offset_bytes=c.raw_offset,
+                    raw_length_bytes=c.raw_length,
+                    frame=c.frame,
+                    raw_xxh3_64=c.raw_xxh3_64,
+                )
+            )
+        yield pb.DownloadResponse(
+            trailer=pb.StreamTrailer(
+                num_chunks=FMT.num_chunks, total_raw_bytes=FMT.total_raw_bytes, sha256=SHA
+            )
+        )
 
 
 def _download(tmp: Path) -> GlobalDownload:
@@ -73,7 +85,7 @@ def test_a_torn_or_corrupt_spool_keeps_only_whole_chunks(tmp_path: Path) -> None
         f.write(b"\xff\xff")  # chunk 2 damaged: chunks 0 and 1 are still good
     buf = bytearray(FMT.total_raw_bytes)
     assert spool.load(FMT, buf) == 2
-    assert buf[:2 * 4096] == RAW[:2 * 4096]
+    assert buf[: 2 * 4096] == RAW[: 2 * 4096]
 
 
 def test_another_round_or_broadcast_starts_afresh(tmp_path: Path) -> None:

@@ -10,10 +10,19 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_generated_code_matches_proto(tmp_path: Path) -> None:
-    subprocess.run([sys.executable, "-m", "grpc_tools.protoc", f"-I{ROOT / 'proto'}",
-                    f"--python_out={tmp_path}", f"--pyi_out={tmp_path}",
-                    f"--grpc_python_out={tmp_path}",
-                    str(ROOT / "proto/dvla/v1/federation.proto")], check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "grpc_tools.protoc",
+            f"-I{ROOT / 'proto'}",
+            f"--python_out={tmp_path}",
+            f"--pyi_out={tmp_path}",
+            f"--grpc_python_out={tmp_path}",
+            str(ROOT / "proto/dvla/v1/federation.proto"),
+        ],
+        check=True,
+    )
     for name in ("federation_pb2.py", "federation_pb2.pyi", "federation_pb2_grpc.py"):
         fresh = (tmp_path / "dvla/v1" / name).read_text()
         committed = (ROOT / "proto/dvla/v1" / name).read_text()
@@ -25,10 +34,21 @@ def test_wire_contract_is_frozen() -> None:
     from dvla.v1 import federation_pb2 as pb
 
     svc = pb.DESCRIPTOR.services_by_name["Federation"]
-    assert [m.name for m in svc.methods] == ["GetExperiment", "Register", "WaitRound",
-                                             "Download", "Upload", "Heartbeat"]
+    assert [m.name for m in svc.methods] == [
+        "GetExperiment",
+        "Register",
+        "WaitRound",
+        "Download",
+        "Upload",
+        "Heartbeat",
+    ]
     chunk = {f.name: f.number for f in pb.Chunk.DESCRIPTOR.fields}
-    assert chunk == {"seq": 1, "raw_offset_bytes": 2, "raw_length_bytes": 3, "frame": 4,
-                     "raw_xxh3_64": 5}
+    assert chunk == {
+        "seq": 1,
+        "raw_offset_bytes": 2,
+        "raw_length_bytes": 3,
+        "frame": 4,
+        "raw_xxh3_64": 5,
+    }
     for enum in pb.DESCRIPTOR.enum_types_by_name.values():
         assert enum.values[0].name.endswith("_UNSPECIFIED") and enum.values[0].number == 0

@@ -23,16 +23,34 @@ from dvla.server.aggregate import SpooledUpdate, aggregate
 from dvla.server.strategies import build_strategy
 from dvla.server.strategy import Strategy
 
-CONFIGS = [FedAvgConfig(), FedAvgConfig(server_lr=0.5), FedProxConfig(mu=0.01),
-           FedAvgMConfig(momentum=0.9), FedAdamConfig(lr=0.01), FedYogiConfig(lr=0.01),
-           FedAdagradConfig(lr=0.01), MedianConfig(), TrimmedMeanConfig(beta=0.2)]
-IDS = ["fedavg", "fedavg-lr", "fedprox", "fedavgm", "fedadam", "fedyogi", "fedadagrad",
-       "median", "trimmed_mean"]
+CONFIGS = [
+    FedAvgConfig(),
+    FedAvgConfig(server_lr=0.5),
+    FedProxConfig(mu=0.01),
+    FedAvgMConfig(momentum=0.9),
+    FedAdamConfig(lr=0.01),
+    FedYogiConfig(lr=0.01),
+    FedAdagradConfig(lr=0.01),
+    MedianConfig(),
+    TrimmedMeanConfig(beta=0.2),
+]
+IDS = [
+    "fedavg",
+    "fedavg-lr",
+    "fedprox",
+    "fedavgm",
+    "fedadam",
+    "fedyogi",
+    "fedadagrad",
+    "median",
+    "trimmed_mean",
+]
 N = 5000
 
 
-def _spool(tmp: Path, deltas: dict[str, np.ndarray], weights: dict[str, float],
-           tag: str = "") -> list[SpooledUpdate]:
+def _spool(
+    tmp: Path, deltas: dict[str, np.ndarray], weights: dict[str, float], tag: str = ""
+) -> list[SpooledUpdate]:
     out = []
     for site, d in deltas.items():
         p = tmp / f"{tag}{site}.bin"
@@ -56,8 +74,9 @@ def test_zero_delta_leaves_master_unchanged(cfg, tmp_path: Path) -> None:  # typ
     s = build_strategy(cfg)
     master = np.random.default_rng(0).standard_normal(N).astype(np.float32)
     before = master.copy()
-    ups = _spool(tmp_path, {"a": np.zeros(N, np.float32), "b": np.zeros(N, np.float32)},
-                 {"a": 1, "b": 3})
+    ups = _spool(
+        tmp_path, {"a": np.zeros(N, np.float32), "b": np.zeros(N, np.float32)}, {"a": 1, "b": 3}
+    )
     state = _state(s, N)
     aggregate(master, ups, s, state, 1)
     assert np.array_equal(master, before)
@@ -86,8 +105,13 @@ def test_arrival_order_does_not_change_the_master(cfg, tmp_path: Path) -> None: 
 @pytest.mark.parametrize("cfg", CONFIGS, ids=IDS)
 def test_state_round_trips_through_a_fresh_instance(cfg, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(2)
-    rounds = [{"a": rng.standard_normal(N).astype(np.float32) * 1e-2,
-               "b": rng.standard_normal(N).astype(np.float32) * 1e-2} for _ in range(4)]
+    rounds = [
+        {
+            "a": rng.standard_normal(N).astype(np.float32) * 1e-2,
+            "b": rng.standard_normal(N).astype(np.float32) * 1e-2,
+        }
+        for _ in range(4)
+    ]
     w = {"a": 2.0, "b": 1.0}
     s = build_strategy(cfg)
     m1 = np.zeros(N, np.float32)
@@ -121,7 +145,7 @@ def _reference(name: str, cfg, rounds, w):  # type: ignore[no-untyped-def]
         elif name == "trimmed_mean":
             s = np.sort(np.stack([_bf(d[k]) for k in sorted(d)]), axis=0)
             k = int(cfg.beta * len(d))
-            x = x + s[k:len(d) - k].mean(axis=0)
+            x = x + s[k : len(d) - k].mean(axis=0)
         elif name in ("fedavg", "fedprox"):
             x = x + getattr(cfg, "server_lr", 1.0) * mean
         elif name == "fedavgm":
@@ -142,8 +166,9 @@ def _reference(name: str, cfg, rounds, w):  # type: ignore[no-untyped-def]
 @pytest.mark.parametrize("cfg", CONFIGS, ids=IDS)
 def test_maths_match_numpy_reference_over_rounds(cfg, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(3)
-    rounds = [{s: rng.standard_normal(N).astype(np.float32) * 1e-2 for s in "abcde"}
-              for _ in range(5)]
+    rounds = [
+        {s: rng.standard_normal(N).astype(np.float32) * 1e-2 for s in "abcde"} for _ in range(5)
+    ]
     w = {"a": 100.0, "b": 250.0, "c": 50.0, "d": 10.0, "e": 75.0}
     s = build_strategy(cfg)
     master = np.zeros(N, np.float32)
@@ -156,8 +181,10 @@ def test_maths_match_numpy_reference_over_rounds(cfg, tmp_path: Path) -> None:  
 
 def test_block_boundaries_do_not_matter(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     rng = np.random.default_rng(4)
-    d = {"a": rng.standard_normal(N).astype(np.float32), "b": rng.standard_normal(N).astype(
-        np.float32)}
+    d = {
+        "a": rng.standard_normal(N).astype(np.float32),
+        "b": rng.standard_normal(N).astype(np.float32),
+    }
     w = {"a": 1.0, "b": 2.0}
     out = []
     for block in (N, 777):
@@ -188,6 +215,7 @@ def test_robust_aggregators_ignore_an_outlier_site(tmp_path: Path) -> None:
     for cfg in (MedianConfig(), TrimmedMeanConfig(beta=0.2)):
         s = build_strategy(cfg)
         m = np.zeros(N, np.float32)
-        aggregate(m, _spool(tmp_path, good | bad, dict.fromkeys(good | bad, 1.0),
-                            cfg.name), s, {}, 1)
+        aggregate(
+            m, _spool(tmp_path, good | bad, dict.fromkeys(good | bad, 1.0), cfg.name), s, {}, 1
+        )
         assert np.allclose(m, 0.01, rtol=1e-2), cfg.name

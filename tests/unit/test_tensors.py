@@ -20,14 +20,16 @@ from dvla.common.tensors import (
 
 def test_bf16_rounding_matches_torch() -> None:
     rng = np.random.default_rng(0)
-    x = np.concatenate([rng.standard_normal(100_000).astype(np.float32) * 10 ** e
-                        for e in (-8, -3, 0, 3, 30)])
+    x = np.concatenate(
+        [rng.standard_normal(100_000).astype(np.float32) * 10**e for e in (-8, -3, 0, 3, 30)]
+    )
     x = np.concatenate([x, np.array([0.0, -0.0, np.inf, -np.inf, 1e-40], np.float32)])
     ours = f32_to_bf16_bits(x)
     ref = torch.from_numpy(x).to(torch.bfloat16).view(torch.int16).numpy().view(np.uint16)
     assert np.array_equal(ours, ref)
-    assert np.array_equal(bf16_bits_to_f32(ours),
-                          torch.from_numpy(x).to(torch.bfloat16).float().numpy())
+    assert np.array_equal(
+        bf16_bits_to_f32(ours), torch.from_numpy(x).to(torch.bfloat16).float().numpy()
+    )
 
 
 def test_nan_stays_nan_and_is_detected() -> None:
@@ -51,10 +53,18 @@ def test_delta_in_fp32_then_cast_keeps_small_updates() -> None:
 
 
 def test_flatten_unflatten_round_trip_and_checks() -> None:
-    m = Manifest.of([TensorSpec("a", (2, 3), "float32"), TensorSpec("b", (), "bfloat16"),
-                     TensorSpec("c", (4,), "float32")])
-    arrays = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.float32(7.0),
-              "c": np.ones(4, np.float32)}
+    m = Manifest.of(
+        [
+            TensorSpec("a", (2, 3), "float32"),
+            TensorSpec("b", (), "bfloat16"),
+            TensorSpec("c", (4,), "float32"),
+        ]
+    )
+    arrays = {
+        "a": np.arange(6, dtype=np.float32).reshape(2, 3),
+        "b": np.float32(7.0),
+        "c": np.ones(4, np.float32),
+    }
     flat = flatten_f32(m, arrays)
     assert flat.tolist() == [0, 1, 2, 3, 4, 5, 7, 1, 1, 1, 1]
     back = unflatten(m, flat)
