@@ -17,7 +17,7 @@ _M_MMAP_THRESHOLD = -3
 
 
 def tune_malloc(
-    mmap_threshold: int = 32 * 1024 * 1024, trim_threshold: int = 512 * 1024 * 1024
+    mmap_threshold: int = 32 * 1024 * 1024, trim_threshold: int = 64 * 1024 * 1024
 ) -> bool:
     """Best effort; False where the C library is not glibc."""
     name = ctypes.util.find_library("c")

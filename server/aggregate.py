@@ -1,6 +1,6 @@
 """Fold a round's spooled bf16 updates into the float32 master, block by block.
 
-Updates are read from their spool files (memory-mapped) in site-id order, so a fixed set
+Updates are read from their spool files (block by block) in site-id order, so a fixed set
 of updates gives a bit-identical master whatever order they arrived in: floating-point
 addition is not associative, and arrival order must not leak into the result. Memory is
 the master, the strategy state and a few block buffers, whatever the number of sites.
@@ -8,6 +8,7 @@ the master, the strategy state and a few block buffers, whatever the number of s
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -38,17 +39,46 @@ class AggregationStats:
         return self.num_params * self.num_updates / max(self.seconds, 1e-12)
 
 
+class SpoolReader:
+    """Blocks of a spooled bf16 update, read with pread into one reused buffer.
+
+    Not a memory map: mapped pages of every site's spool would count in the server's
+    resident memory (measured: +2 bytes x scope per site), and reads here are sequential.
+    """
+
+    def __init__(self, path: Path, numel: int) -> None:
+        self.fd = os.open(path, os.O_RDONLY)
+        size = os.fstat(self.fd).st_size
+        if size != 2 * numel:
+            os.close(self.fd)
+            raise ValueError(
+                f"spooled update {path} holds {size} bytes, the scope needs {2 * numel}"
+            )
+        self._buf = np.empty(min(BLOCK_ELEMS, numel), dtype=np.uint16)
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        out = self._buf[: stop - start]
+        view = memoryview(out).cast("B")
+        got = os.preadv(self.fd, [view], 2 * start)
+        if got != len(view):
+            raise OSError(f"short read from a spooled update ({got} of {len(view)} bytes)")
+        return out
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
 class _Block:
-    """BlockUpdates over [start, stop) of the memory-mapped spools."""
+    """BlockUpdates over [start, stop) of the spooled updates."""
 
     def __init__(
         self,
-        maps: Sequence[np.ndarray],
+        readers: Sequence[SpoolReader],
         weights: np.ndarray,
         clip: np.ndarray | None,
         buf32: np.ndarray,
     ) -> None:
-        self._maps = maps
+        self._readers = readers
         self.weights = weights
         self._clip = clip  # per-update scale factors (norm clipping), or None
         self._buf = buf32
@@ -58,7 +88,7 @@ class _Block:
     def _f32(self, i: int) -> np.ndarray:
         n = self.stop - self.start
         u = self._buf[:n]
-        u[...] = self._maps[i][self.start : self.stop]  # uint16 -> uint32
+        u[...] = self._readers[i].read(self.start, self.stop)  # uint16 -> uint32
         u <<= 16
         f = u.view(np.float32)
         if self._clip is not None and self._clip[i] != 1:
@@ -74,8 +104,8 @@ class _Block:
         return acc
 
     def stack(self) -> np.ndarray:
-        out = np.empty((len(self._maps), self.stop - self.start), dtype=np.float32)
-        for i in range(len(self._maps)):
+        out = np.empty((len(self._readers), self.stop - self.start), dtype=np.float32)
+        for i in range(len(self._readers)):
             out[i] = self._f32(i)
         return out
 
@@ -84,13 +114,17 @@ def update_norms(updates: Sequence[SpooledUpdate], numel: int) -> list[float]:
     """L2 norm of each update (one streaming pass), for norm clipping."""
     norms = []
     for u in updates:
-        m = np.memmap(u.path, dtype=np.uint16, mode="r", shape=(numel,))
+        r = SpoolReader(u.path, numel)
         total = 0.0
-        for s in range(0, numel, BLOCK_ELEMS):
-            f = (m[s : s + BLOCK_ELEMS].astype(np.uint32) << 16).view(np.float32)
-            total += float(np.dot(f, f))
+        try:
+            for s in range(0, numel, BLOCK_ELEMS):
+                f = (r.read(s, min(s + BLOCK_ELEMS, numel)).astype(np.uint32) << 16).view(
+                    np.float32
+                )
+                total += float(np.dot(f, f))
+        finally:
+            r.close()
         norms.append(total**0.5)
-        del m
     return norms
 
 
@@ -117,12 +151,15 @@ def aggregate(
         clip = np.array(
             [min(1.0, clip_norm / n) if n > 0 else 1.0 for n in norms], dtype=np.float32
         )
-    maps = [np.memmap(u.path, dtype=np.uint16, mode="r", shape=(numel,)) for u in ordered]
-    block = _Block(maps, weights, clip, np.empty(min(BLOCK_ELEMS, numel), dtype=np.uint32))
-    strategy.begin_round(round)
-    for start in range(0, numel, BLOCK_ELEMS):
-        stop = min(start + BLOCK_ELEMS, numel)
-        block.start, block.stop = start, stop
-        strategy.apply(master[start:stop], block, {k: v[start:stop] for k, v in state.items()})
-    del maps
+    readers = [SpoolReader(u.path, numel) for u in ordered]
+    try:
+        block = _Block(readers, weights, clip, np.empty(min(BLOCK_ELEMS, numel), np.uint32))
+        strategy.begin_round(round)
+        for start in range(0, numel, BLOCK_ELEMS):
+            stop = min(start + BLOCK_ELEMS, numel)
+            block.start, block.stop = start, stop
+            strategy.apply(master[start:stop], block, {k: v[start:stop] for k, v in state.items()})
+    finally:
+        for r in readers:
+            r.close()
     return AggregationStats(time.perf_counter() - t0, len(ordered), numel)
