@@ -11,7 +11,6 @@ baseline is measured in the same run. Prints figures, asserts nothing.
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import tempfile
@@ -23,25 +22,16 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from dvla.common.logs import read_json_events  # noqa: E402
 from dvla.common.readyfile import wait_ready_file  # noqa: E402
 
 BIN = Path(sys.executable).parent
 
 
-def _events(log: Path) -> list[dict]:  # type: ignore[type-arg]
-    out = []
-    for line in log.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except ValueError:
-            continue
-    return out
-
-
 def _timeline(server_log: Path, t0_unix: float) -> tuple[float, list[float], float]:
     """(first round opened - start, round cycles, last checkpoint - start) in seconds."""
     opened, written = {}, {}
-    for e in _events(server_log):
+    for e in read_json_events(server_log):
         ts = datetime.fromisoformat(e["timestamp"]).timestamp()
         if e.get("event") == "round.opened":
             opened[e["round"]] = ts

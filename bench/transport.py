@@ -26,6 +26,7 @@ import grpc
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from dvla.common.logs import read_json_events
 from dvla.common.readyfile import wait_ready_file
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, SERVER_OPTIONS
 
@@ -60,16 +61,6 @@ def raw_grpc_ceiling(total_bytes: int = 1 << 30) -> float:
     ch.close()
     server.stop(0)
     return n * MSG / dt / 1e9
-
-
-def _events(log: Path) -> list[dict]:  # type: ignore[type-arg]
-    out = []
-    for line in log.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except ValueError:
-            continue
-    return out
 
 
 def _rss_peak_kib(pid: int) -> int:
@@ -150,7 +141,7 @@ def federation_round(params: int, rounds: int, work: Path) -> dict[str, float]:
     from datetime import datetime
 
     stamps = {}
-    for e in _events(work / "server.log"):
+    for e in read_json_events(work / "server.log"):
         if e.get("event") in ("round.opened", "checkpoint.written") and e.get("round"):
             stamps[(e["event"], e["round"])] = datetime.fromisoformat(e["timestamp"])
     # A round's cycle: from its opening to the next round's opening (broadcast included).
@@ -162,7 +153,7 @@ def federation_round(params: int, rounds: int, work: Path) -> dict[str, float]:
     cycles.append(
         (stamps[("checkpoint.written", rounds)] - stamps[("round.opened", rounds)]).total_seconds()
     )
-    evs = [e for s in ("site-0", "site-1") for e in _events(work / f"{s}.log")]
+    evs = [e for s in ("site-0", "site-1") for e in read_json_events(work / f"{s}.log")]
     # Round 1 only is steady state for the initial upload; use every round's transfers.
     ups = [e for e in evs if e.get("event") == "upload.done"]
     downs = [e for e in evs if e.get("event") == "download.done"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import grpc
 import numpy as np
@@ -148,8 +149,7 @@ class GlobalDownload:
             raise TransferError("the broadcast changed format between resumed streams")
 
 
-def upload(
-    stub: pb_grpc.FederationStub,
+def upload_messages(
     *,
     site_id: str,
     token: str,
@@ -163,47 +163,54 @@ def upload(
     num_samples: int,
     num_episodes: int,
     metrics: dict[str, float],
-    stats: TransferStats,
-    timeout_s: float | None = None,
-) -> pb.UploadResponse:
-    """Send chunks ``start_seq..`` of ``raw`` and the trailer; return the server's answer."""
+    stats: TransferStats | None = None,
+    threads: int = ENCODE_THREADS,
+) -> Iterator[pb.UploadRequest]:
+    """The messages of one upload stream: open, chunks ``start_seq..`` of ``raw``, trailer."""
     wire_dtype = "float32" if fmt.itemsize == 4 else "bfloat16"
     kind_pb = pb.PAYLOAD_KIND_INITIAL if kind == "initial" else pb.PAYLOAD_KIND_DELTA
-    enc = ChunkEncoder(fmt, level)
-
-    def messages() -> Iterator[pb.UploadRequest]:
+    yield pb.UploadRequest(
+        open=pb.UploadOpen(
+            site_id=site_id,
+            session_token=token,
+            round=round,
+            kind=kind_pb,
+            stream=header_to_pb(fmt, wire_dtype, sha256),
+            start_seq=start_seq,
+            num_samples=num_samples,
+            num_episodes=num_episodes,
+            metrics=metrics,
+        )
+    )
+    for ch in ChunkEncoder(fmt, level).encode_buffer(raw, start_seq, threads=threads):
         yield pb.UploadRequest(
-            open=pb.UploadOpen(
-                site_id=site_id,
-                session_token=token,
-                round=round,
-                kind=kind_pb,
-                stream=header_to_pb(fmt, wire_dtype, sha256),
-                start_seq=start_seq,
-                num_samples=num_samples,
-                num_episodes=num_episodes,
-                metrics=metrics,
+            chunk=pb.Chunk(
+                seq=ch.seq,
+                raw_offset_bytes=ch.raw_offset,
+                raw_length_bytes=ch.raw_length,
+                frame=ch.frame,
+                raw_xxh3_64=ch.raw_xxh3_64,
             )
         )
-        for ch in enc.encode_buffer(raw, start_seq, threads=ENCODE_THREADS):
-            yield pb.UploadRequest(
-                chunk=pb.Chunk(
-                    seq=ch.seq,
-                    raw_offset_bytes=ch.raw_offset,
-                    raw_length_bytes=ch.raw_length,
-                    frame=ch.frame,
-                    raw_xxh3_64=ch.raw_xxh3_64,
-                )
-            )
+        if stats is not None:
             stats.raw_bytes += ch.raw_length
             stats.wire_bytes += len(ch.frame)
-        yield pb.UploadRequest(
-            trailer=pb.StreamTrailer(
-                num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha256
-            )
+    yield pb.UploadRequest(
+        trailer=pb.StreamTrailer(
+            num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha256
         )
+    )
 
-    resp: pb.UploadResponse = stub.Upload(messages(), timeout=timeout_s)
+
+def upload(
+    stub: pb_grpc.FederationStub,
+    *,
+    stats: TransferStats,
+    timeout_s: float | None = None,
+    **stream: Any,
+) -> pb.UploadResponse:
+    """Send one upload stream (see upload_messages); return the server's answer."""
+    resp: pb.UploadResponse = stub.Upload(upload_messages(stats=stats, **stream), timeout=timeout_s)
     return resp
 
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
+from pathlib import Path
+from typing import Any
 
 import structlog
 
@@ -31,3 +34,16 @@ def configure_logging(level: str = "info", json_logs: bool | None = None) -> Non
         logger_factory=structlog.PrintLoggerFactory(file=sys.stderr),
         cache_logger_on_first_use=True,
     )
+
+
+def read_json_events(path: Path) -> list[dict[str, Any]]:
+    """The JSON log events of a daemon's log file (other lines, e.g. a traceback, skipped)."""
+    out = []
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            event = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(event, dict):
+            out.append(event)
+    return out

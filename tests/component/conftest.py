@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 from prometheus_client import CollectorRegistry
 
-from dvla.common.codec import ChunkEncoder, StreamFormat
+from dvla.client.transfer import upload_messages
+from dvla.common.codec import StreamFormat
 from dvla.common.config import parse_config
 from dvla.common.tensors import Manifest, TensorSpec, f32_to_bf16_bits
-from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, DTYPE_TO_PB, SERVER_OPTIONS, header_to_pb
+from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, DTYPE_TO_PB, SERVER_OPTIONS
 from dvla.server.coordinator import Coordinator
 from dvla.server.federation import Federation
 from dvla.server.metrics import ServerMetrics
@@ -143,42 +144,23 @@ class WireSite:
         start_seq: int = 0,
     ) -> list[pb.UploadRequest]:
         fmt = StreamFormat("zstd", 4096, itemsize, len(raw))
-        sha = sha or hashlib.sha256(raw).digest()
-        dtype = "float32" if itemsize == 4 else "bfloat16"
-        out = [
-            pb.UploadRequest(
-                open=pb.UploadOpen(
-                    site_id=self.site_id,
-                    session_token=self.token,
-                    round=round,
-                    kind=kind,
-                    stream=header_to_pb(fmt, dtype, sha),
-                    start_seq=start_seq,
-                    num_samples=samples,
-                    metrics=metrics or {"train_loss": 1.0},
-                )
-            )
-        ]
-        for c in ChunkEncoder(fmt).encode_buffer(memoryview(raw), start_seq):
-            out.append(
-                pb.UploadRequest(
-                    chunk=pb.Chunk(
-                        seq=c.seq,
-                        raw_offset_bytes=c.raw_offset,
-                        raw_length_bytes=c.raw_length,
-                        frame=c.frame,
-                        raw_xxh3_64=c.raw_xxh3_64,
-                    )
-                )
-            )
-        out.append(
-            pb.UploadRequest(
-                trailer=pb.StreamTrailer(
-                    num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha
-                )
+        return list(
+            upload_messages(
+                site_id=self.site_id,
+                token=self.token,
+                round=round,
+                kind="initial" if kind == pb.PAYLOAD_KIND_INITIAL else "delta",
+                raw=memoryview(raw),
+                sha256=sha or hashlib.sha256(raw).digest(),
+                fmt=fmt,
+                level=1,
+                start_seq=start_seq,
+                num_samples=samples,
+                num_episodes=0,
+                metrics=metrics or {"train_loss": 1.0},
+                threads=1,
             )
         )
-        return out
 
     def upload(self, msgs: list[pb.UploadRequest]) -> pb.UploadResponse:
         return self.s.stub.Upload(iter(msgs), timeout=30)

@@ -12,10 +12,11 @@ import grpc
 import numpy as np
 
 from dvla.client.backends.numpy_backend import NumpyBackend, initial_scope
-from dvla.common.codec import ChunkEncoder, StreamFormat, StreamVerifier
+from dvla.client.transfer import upload_messages
+from dvla.common.codec import StreamFormat, StreamVerifier
 from dvla.common.config import ExperimentConfig, NumpyBackendConfig, load_config
 from dvla.common.tensors import Manifest, f32_to_bf16_bits, flatten_f32
-from dvla.common.wire import DTYPE_TO_PB, format_from_pb, header_to_pb
+from dvla.common.wire import DTYPE_TO_PB, format_from_pb
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
 
@@ -151,43 +152,23 @@ class WireSite:
         start_seq: int = 0,
     ) -> list[pb.UploadRequest]:
         fmt = StreamFormat(self.x.compression, self.x.chunk_size, itemsize, len(raw))
-        sha = sha or hashlib.sha256(raw).digest()
-        dtype = "float32" if itemsize == 4 else "bfloat16"
-        out = [
-            pb.UploadRequest(
-                open=pb.UploadOpen(
-                    site_id=self.site_id,
-                    session_token=self.token,
-                    round=round,
-                    kind=kind,
-                    stream=header_to_pb(fmt, dtype, sha),
-                    start_seq=start_seq,
-                    num_samples=samples,
-                    num_episodes=episodes,
-                    metrics=metrics if metrics is not None else {"train_loss": 1.0},
-                )
-            )
-        ]
-        for c in ChunkEncoder(fmt).encode_buffer(memoryview(raw), start_seq):
-            out.append(
-                pb.UploadRequest(
-                    chunk=pb.Chunk(
-                        seq=c.seq,
-                        raw_offset_bytes=c.raw_offset,
-                        raw_length_bytes=c.raw_length,
-                        frame=c.frame,
-                        raw_xxh3_64=c.raw_xxh3_64,
-                    )
-                )
-            )
-        out.append(
-            pb.UploadRequest(
-                trailer=pb.StreamTrailer(
-                    num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha
-                )
+        return list(
+            upload_messages(
+                site_id=self.site_id,
+                token=self.token,
+                round=round,
+                kind="initial" if kind == pb.PAYLOAD_KIND_INITIAL else "delta",
+                raw=memoryview(raw),
+                sha256=sha or hashlib.sha256(raw).digest(),
+                fmt=fmt,
+                level=1,
+                start_seq=start_seq,
+                num_samples=samples,
+                num_episodes=episodes,
+                metrics=metrics if metrics is not None else {"train_loss": 1.0},
+                threads=1,
             )
         )
-        return out
 
     def upload(
         self,
