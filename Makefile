@@ -42,10 +42,11 @@ proto: $(STAMP) ## regenerate the Python code of proto/dvla/v1
 	$(PY) -m grpc_tools.protoc -Iproto --python_out=proto --pyi_out=proto \
 	    --grpc_python_out=proto proto/dvla/v1/federation.proto
 
-bench: $(STAMP) ## benchmarks: transport, strategies, launcher (print figures; no assertions)
+bench: $(STAMP) ## benchmarks: transport, strategies, launcher, backend (print figures only)
 	$(PY) bench/transport.py
 	$(PY) bench/strategies.py
 	$(PY) bench/launcher.py
+	$(PY) bench/backend_overhead.py
 
 clean: ## remove build outputs (keeps .venv)
 	rm -rf build *.egg-info .pytest_cache .mypy_cache .ruff_cache
