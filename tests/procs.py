@@ -155,3 +155,46 @@ def scrape(address: str) -> dict[str, float]:
             key, _, value = line.rpartition(" ")
             out[key] = float(value)
     return out
+
+
+def run_tiny_federation(
+    pretrained: Path,
+    dataset: Path,
+    tmp: Path,
+    policy: str,
+    scope: str = "full",
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    """`decent-vla run` of a tiny lerobot policy at 2 sites, 2 rounds; the run directory."""
+    import yaml
+
+    backend = {
+        "name": "lerobot",
+        "policy": policy,
+        "pretrained": str(pretrained),
+        "scope": scope,
+        "device": "cpu",
+        "batch_size": 2,
+        **(extra or {}),
+    }
+    cfg = {
+        "name": f"{policy}-{scope}",
+        "backend": backend,
+        "data": {"repo_id": str(dataset), "partitioning": {"num_clients": 2, "val_fraction": 0.25}},
+        "fl": {"rounds": 2, "local_steps": 2},
+        "transfer": {"chunk_size_bytes": 65536},
+        "server": {"done_grace_s": 10},
+    }
+    config = tmp / "exp.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    out = tmp / "run"
+    r = subprocess.run(
+        [str(BIN / "decent-vla"), "run", str(config), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=child_env(),
+        timeout=600,
+    )
+    logs = "\n".join(p.read_text()[-2000:] for p in (out / "logs").glob("*.log"))
+    assert r.returncode == 0, r.stderr[-3000:] + logs
+    return out

@@ -4,16 +4,14 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
 from pathlib import Path
 
 import pytest
-import yaml
 
 from dvla.client.backend import TrainPlan
 from dvla.client.backends import SiteData, build_backend
 from tests.lerobot.helpers import make_exp
-from tests.procs import BIN, child_env
+from tests.procs import run_tiny_federation
 
 pytestmark = [pytest.mark.lerobot]
 
@@ -68,36 +66,7 @@ def test_val_loss_reaches_rounds_jsonl(
     synthetic_dataset,  # type: ignore[no-untyped-def]
     tmp_path: Path,
 ) -> None:
-    backend = {
-        "name": "lerobot",
-        "policy": "smolvla",
-        "pretrained": str(tiny_policies("smolvla")),
-        "device": "cpu",
-        "batch_size": 2,
-    }
-    cfg = {
-        "name": "val-metric",
-        "backend": backend,
-        "data": {
-            "repo_id": str(synthetic_dataset),
-            "partitioning": {"num_clients": 2, "val_fraction": 0.25},
-        },
-        "fl": {"rounds": 2, "local_steps": 2},
-        "transfer": {"chunk_size_bytes": 65536},
-        "server": {"done_grace_s": 10},
-    }
-    config = tmp_path / "exp.yaml"
-    config.write_text(yaml.safe_dump(cfg))
-    out = tmp_path / "run"
-    r = subprocess.run(
-        [str(BIN / "decent-vla"), "run", str(config), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        env=child_env(),
-        timeout=600,
-    )
-    logs = "\n".join(p.read_text()[-2000:] for p in (out / "logs").glob("*.log"))
-    assert r.returncode == 0, r.stderr[-3000:] + logs
+    out = run_tiny_federation(tiny_policies("smolvla"), synthetic_dataset, tmp_path, "smolvla")
     part = json.loads((out / "partition.json").read_text())
     assert all(c["val_episodes"] for c in part["clients"])  # each site holds some out
     rows = [json.loads(x) for x in (out / "server" / "rounds.jsonl").read_text().splitlines()]

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import json
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from dvla.common.safetensors_flat import read_arrays
-from tests.procs import BIN, child_env
+from tests.procs import run_tiny_federation
 
 pytestmark = [pytest.mark.loopback, pytest.mark.lerobot]
 
@@ -34,39 +32,7 @@ def assets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 def _run(
     assets: dict[str, Path], tmp: Path, policy: str, scope: str, extra: dict | None = None
 ) -> Path:  # type: ignore[type-arg]
-    backend = {
-        "name": "lerobot",
-        "policy": policy,
-        "pretrained": str(assets[policy]),
-        "scope": scope,
-        "device": "cpu",
-        "batch_size": 2,
-        **(extra or {}),
-    }
-    cfg = {
-        "name": f"{policy}-{scope}",
-        "backend": backend,
-        "data": {
-            "repo_id": str(assets["data"]),
-            "partitioning": {"num_clients": 2, "val_fraction": 0.25},
-        },
-        "fl": {"rounds": 2, "local_steps": 2},
-        "transfer": {"chunk_size_bytes": 65536},
-        "server": {"done_grace_s": 10},
-    }
-    config = tmp / "exp.yaml"
-    config.write_text(yaml.safe_dump(cfg))
-    out = tmp / "run"
-    r = subprocess.run(
-        [str(BIN / "decent-vla"), "run", str(config), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        env=child_env(),
-        timeout=600,
-    )
-    logs = "\n".join(p.read_text()[-2000:] for p in (out / "logs").glob("*.log"))
-    assert r.returncode == 0, r.stderr[-3000:] + logs
-    return out
+    return run_tiny_federation(assets[policy], assets["data"], tmp, policy, scope, extra)
 
 
 def _site_manifest(out: Path) -> dict[str, list[int]]:
