@@ -18,7 +18,7 @@ from dvla.common.config import ConfigError, ExperimentConfig, parse_config
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
 from dvla.common.readyfile import parse_hostport, write_ready_file
-from dvla.common.tls import TlsError, check_plaintext, site_credentials
+from dvla.common.tls import TlsError, add_transport_args, check_plaintext, site_credentials
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
@@ -51,18 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="Prometheus address HOST:PORT (port 0 picks a free port)",
     )
     p.add_argument("--ready-file", help="JSON file written once the metrics port is bound")
-    p.add_argument(
-        "--tls-dir",
-        help="mutual TLS: ca.crt, site.crt, site.key "
-        "(deploy/make-certs.sh); the certificate's name must be --site-id",
-    )
-    p.add_argument(
-        "--insecure", action="store_true", help="plaintext to a loopback server (no site identity)"
-    )
-    p.add_argument(
-        "--insecure-remote",
-        action="store_true",
-        help="with --insecure: allow plaintext to a non-loopback server",
+    add_transport_args(
+        p,
+        files="site.crt, site.key",
+        identity="the certificate's name must be --site-id",
+        peer="to the server",
     )
     p.add_argument(
         "--retry-budget-s",

@@ -9,6 +9,7 @@ server, ``site.crt``/``site.key`` for a site.
 
 from __future__ import annotations
 
+import argparse
 import ipaddress
 from pathlib import Path
 
@@ -74,3 +75,18 @@ def peer_common_name(context: grpc.ServicerContext) -> str | None:
     auth = context.auth_context()
     cn = auth.get("x509_common_name")
     return cn[0].decode() if cn else None
+
+
+def add_transport_args(p: argparse.ArgumentParser, *, files: str, identity: str, peer: str) -> None:
+    """--tls-dir / --insecure / --insecure-remote, the same on both daemons."""
+    p.add_argument(
+        "--tls-dir", help=f"mutual TLS: ca.crt, {files} (deploy/make-certs.sh); {identity}"
+    )
+    p.add_argument(
+        "--insecure", action="store_true", help=f"plaintext {peer} on loopback (no site identity)"
+    )
+    p.add_argument(
+        "--insecure-remote",
+        action="store_true",
+        help=f"with --insecure: allow plaintext {peer} off loopback",
+    )

@@ -178,12 +178,11 @@ class Coordinator:
             t_bc = time.perf_counter()
             fut = self._pool.submit(fed.make_broadcast, r.number + 1)
             self._prebuilt = (r.number + 1, fut)
-            row["broadcast_s"] = round(r.broadcast_s, 6)
         self._checkpoint(row, t_open)
         if self._prebuilt is not None:
             self._prebuilt[1].result()  # the time the next round waits for it, if any
-            row_next = time.perf_counter() - t_bc
-            log.debug("broadcast.prebuilt", round=r.number + 1, seconds=round(row_next, 3))
+            seconds = time.perf_counter() - t_bc
+            log.debug("broadcast.prebuilt", round=r.number + 1, seconds=round(seconds, 3))
         if train_loss is not None:
             fed.metrics.train_loss.set(train_loss)
         shutil.rmtree(fed.state_dir / "uploads" / f"round-{r.number:06d}", ignore_errors=True)

@@ -18,7 +18,7 @@ from dvla.common.config import ConfigError, ExperimentConfig, load_config
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
 from dvla.common.readyfile import parse_hostport, write_ready_file
-from dvla.common.tls import TlsError, check_plaintext, server_credentials
+from dvla.common.tls import TlsError, add_transport_args, check_plaintext, server_credentials
 from dvla.common.wire import SERVER_OPTIONS
 from dvla.server.checkpoint import CheckpointError
 from dvla.server.coordinator import Coordinator
@@ -47,18 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--state-dir", required=True, help="checkpoints, spools and round metrics; reused to resume"
     )
     p.add_argument("--ready-file", help="JSON file written once the ports are bound")
-    p.add_argument(
-        "--tls-dir",
-        help="mutual TLS: ca.crt, server.crt, server.key "
-        "(deploy/make-certs.sh); sites must present a certificate of this CA",
-    )
-    p.add_argument(
-        "--insecure", action="store_true", help="plaintext, no site identity (loopback only)"
-    )
-    p.add_argument(
-        "--insecure-remote",
-        action="store_true",
-        help="with --insecure: allow plaintext on a non-loopback address",
+    add_transport_args(
+        p,
+        files="server.crt, server.key",
+        identity="sites must present a certificate of this CA",
+        peer="serving",
     )
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--version", action="version", version=f"dvla-server {__version__}")
