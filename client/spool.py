@@ -4,10 +4,15 @@ A site whose process restarts mid-upload finds its delta (and the digest of the 
 was trained from) and resumes the upload instead of training the round again. The global
 scope being downloaded is spooled too, chunk by chunk, so a restart mid-download resumes
 at the first chunk it lacks.
+
+Nothing bulky is fsynced (fsyncing a 200 MB delta every round cost seconds on the disks
+measured here): the small JSON beside each spool is written atomically and names the
+SHA-256 of the data, and a spool is only used after its data matches it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import struct
@@ -18,7 +23,7 @@ from typing import Any
 import numpy as np
 import xxhash
 
-from dvla.common.atomic import write_bytes_atomic, write_json_atomic
+from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamFormat
 
 
@@ -39,6 +44,15 @@ class SpooledDelta:
         if self.in_memory is not None:
             return self.in_memory
         return np.fromfile(self.path, dtype=np.uint16)
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    view = memoryview(bytearray(8 * 1024 * 1024))
+    with open(path, "rb", buffering=0) as f:
+        while n := f.readinto(view):
+            h.update(view[:n])
+    return h.hexdigest()
 
 
 class Spool:
@@ -63,7 +77,9 @@ class Spool:
         metrics: dict[str, float],
     ) -> SpooledDelta:
         data, meta = self._paths(round)
-        write_bytes_atomic(data, memoryview(np.ascontiguousarray(bits)).cast("B"))
+        meta.unlink(missing_ok=True)  # a meta never names data that is being rewritten
+        with open(data, "wb") as f:
+            f.write(memoryview(np.ascontiguousarray(bits)).cast("B"))
         info: dict[str, Any] = {
             "round": round,
             "global_sha256": global_sha256,
@@ -80,7 +96,12 @@ class Spool:
         data, meta = self._paths(round)
         if not (data.exists() and meta.exists()):
             return None
-        info = json.loads(meta.read_text())
+        try:
+            info = json.loads(meta.read_text())
+        except (OSError, ValueError):
+            return None
+        if _file_sha256(data) != info.get("sha256"):
+            return None  # cut short by a crash before it reached the disk: train again
         return SpooledDelta(path=data, **info)
 
     def _prune(self) -> None:

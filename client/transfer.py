@@ -158,7 +158,7 @@ def upload_messages(
     raw: memoryview,
     sha256: bytes,
     fmt: StreamFormat,
-    level: int,
+    level: int | None,
     start_seq: int,
     num_samples: int,
     num_episodes: int,

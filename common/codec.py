@@ -11,6 +11,7 @@ whole. Nothing here knows about gRPC or protobuf.
 from __future__ import annotations
 
 import hashlib
+import threading
 from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -95,10 +96,48 @@ def _unshuffle(data: bytes, itemsize: int) -> bytes:
     return out.data.cast("B")  # type: ignore[return-value]
 
 
-class ChunkEncoder:
-    """Encodes chunks of a raw buffer; thread-safe (one zstd context per call)."""
+# zstd tuned for the byte planes of float tensors (``level=None``): the exponent plane is
+# almost all literals, so the smallest match finder zstd allows (hash_log 6, min_match 7)
+# leaves the work to its Huffman coder. Measured on bf16 deltas here: compression 2.8x and
+# decompression 1.5x faster than level 1, and 2% smaller (bench/codec.py).
+PLANE_PARAMS = dict(
+    window_log=20,
+    hash_log=6,
+    chain_log=6,
+    search_log=1,
+    min_match=7,
+    target_length=0,
+    strategy=zstandard.STRATEGY_FAST,
+    write_content_size=True,
+)
+_local = threading.local()
 
-    def __init__(self, fmt: StreamFormat, level: int = 1) -> None:
+
+def compressor(level: int | None) -> zstandard.ZstdCompressor:
+    """This thread's compressor for ``level`` (None: the byte-plane profile)."""
+    cache = _local.__dict__.setdefault("compressors", {})
+    c = cache.get(level)
+    if c is None:
+        if level is None:
+            params = zstandard.ZstdCompressionParameters(**PLANE_PARAMS)
+            c = zstandard.ZstdCompressor(compression_params=params)
+        else:
+            c = zstandard.ZstdCompressor(level=level, write_content_size=True)
+        cache[level] = c
+    return c
+
+
+def _decompressor() -> zstandard.ZstdDecompressor:
+    d = getattr(_local, "decompressor", None)
+    if d is None:
+        d = _local.decompressor = zstandard.ZstdDecompressor()
+    return d
+
+
+class ChunkEncoder:
+    """Encodes chunks of a raw buffer; thread-safe (one zstd context per thread)."""
+
+    def __init__(self, fmt: StreamFormat, level: int | None = None) -> None:
         self.fmt = fmt
         self.level = level
 
@@ -112,9 +151,7 @@ class ChunkEncoder:
             frame = bytes(raw)
         else:
             data = _shuffle(raw, self.fmt.itemsize) if comp == "zstd_byte_shuffle" else raw
-            frame = zstandard.ZstdCompressor(level=self.level, write_content_size=True).compress(
-                data
-            )
+            frame = compressor(self.level).compress(data)
         return EncodedChunk(seq, off, length, frame, checksum)
 
     def encode_buffer(
@@ -208,7 +245,7 @@ def decode_chunk(
                 f"chunk {seq}: zstd frame declares {declared} bytes, the chunk holds {length}",
             )
         try:
-            raw = zstandard.ZstdDecompressor().decompress(frame, max_output_size=length)
+            raw = _decompressor().decompress(frame, max_output_size=length)
         except zstandard.ZstdError as err:
             raise StreamError("bad_frame", f"chunk {seq}: zstd frame is corrupt ({err})") from None
         if fmt.compression == "zstd_byte_shuffle":

@@ -248,7 +248,9 @@ class EvalConfig(_Strict):
 class TransferConfig(_Strict):
     chunk_size_bytes: int = Field(4 * MiB, ge=4096, le=MAX_CHUNK_SIZE_BYTES)
     compression: Literal["none", "zstd", "zstd_byte_shuffle"] = "zstd_byte_shuffle"
-    zstd_level: int = Field(1, ge=-7, le=19)
+    # None: zstd tuned for float byte planes (fastest, and smallest on bf16 deltas);
+    # a number: that standard zstd level (negative levels trade size for speed).
+    zstd_level: int | None = Field(None, ge=-7, le=19)
 
 
 class ServerConfig(_Strict):

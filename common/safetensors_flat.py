@@ -10,23 +10,23 @@ server streams its buffers straight to disk. Files are ordinary safetensors: tor
 from __future__ import annotations
 
 import json
-import os
 import struct
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from dvla.common.direct_io import DirectWriter
 from dvla.common.tensors import Manifest
 
-_BLOCK_BYTES = 16 * 1024 * 1024
 _MAX_HEADER_BYTES = 100 * 1024 * 1024
 
 
 def write_arrays(
     path: Path, items: Sequence[tuple[str, np.ndarray]], metadata: dict[str, str] | None = None
 ) -> None:
-    """Write float32 arrays as one safetensors file, block by block, and fsync it."""
+    """Write float32 arrays as one safetensors file, with O_DIRECT where the disk has it,
+    and fsync it."""
     hdr: dict[str, object] = {}
     pos = 0
     for name, a in items:
@@ -38,14 +38,10 @@ def write_arrays(
         hdr["__metadata__"] = metadata
     raw = json.dumps(hdr, separators=(",", ":")).encode()
     raw += b" " * (-len(raw) % 8)  # keep the data section 8-byte aligned
-    with open(path, "wb") as f:
+    with DirectWriter(path) as f:
         f.write(struct.pack("<Q", len(raw)) + raw)
         for _, a in items:
-            b = memoryview(a.reshape(-1)).cast("B")
-            for start in range(0, len(b), _BLOCK_BYTES):
-                f.write(b[start : start + _BLOCK_BYTES])
-        f.flush()
-        os.fsync(f.fileno())
+            f.write(memoryview(a.reshape(-1)).cast("B"))
 
 
 def _read_header(f) -> tuple[dict, int]:  # type: ignore[no-untyped-def]

@@ -2,13 +2,13 @@
 
 Encoding (cast + compression) happens once per round, not once per site: the frames go to
 a spool file with an in-memory index, and every Download stream (and every resumed one)
-reads them from there. Memory stays bounded: the cast is done chunk by chunk.
+reads them from there. Memory stays bounded: the cast is done chunk by chunk. The file is
+not fsynced: a restarted server builds the broadcast again from its checkpoint.
 """
 
 from __future__ import annotations
 
 import hashlib
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,7 +46,7 @@ def build_broadcast(
     *,
     chunk_size: int,
     compression: Compression,
-    level: int,
+    level: int | None,
     threads: int = 2,
 ) -> BroadcastImage:
     directory.mkdir(parents=True, exist_ok=True)
@@ -73,8 +73,6 @@ def build_broadcast(
             f.write(ch.frame)
             image.index.append((pos, len(ch.frame), ch.raw_xxh3_64))
             pos += len(ch.frame)
-        f.flush()
-        os.fsync(f.fileno())
     image.sha256 = sha.digest()
     image.wire_bytes = pos
     for old in directory.glob("round-*.frames"):

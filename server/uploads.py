@@ -5,10 +5,16 @@ the values) and written at its raw offset in a ``.partial`` spool file. Only a s
 trailer and SHA-256 match is renamed into place and recorded: a site that dies mid-upload
 never reaches the aggregation. A broken stream keeps its session, so the site resumes at
 the next chunk instead of sending everything again.
+
+Spool data is not fsynced: the record written at commit names the upload's SHA-256, and a
+restarted server checks every spool against it before the upload counts again (a spool cut
+short by a machine crash is dropped and its site sends it again). fsyncing 2 x 200 MB per
+round cost more than the rest of the round on the disks measured here.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import threading
@@ -17,10 +23,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import structlog
 
-from dvla.common.atomic import fsync_dir, write_json_atomic
+from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamError, StreamFormat, StreamVerifier
 from dvla.common.tensors import bf16_has_nonfinite, f32_has_nonfinite
+
+log = structlog.get_logger("dvla.server")
 
 
 @dataclass
@@ -111,11 +120,9 @@ class UploadSession:
                 "bad_digest",
                 "trailer digest differs from the digest announced when the upload opened",
             )
-        os.fsync(self._fd)
         os.close(self._fd)
         self._fd = -1
         os.replace(self.partial, self.final)
-        fsync_dir(self.directory)
         return self.final
 
     def abort(self) -> None:
@@ -133,13 +140,33 @@ def write_record(rec: UploadRecord) -> None:
     write_json_atomic(record_path(rec.path.parent, rec.site_id, rec.kind), rec.to_json())
 
 
+def spool_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    buf = bytearray(8 * 1024 * 1024)
+    view = memoryview(buf)
+    with open(path, "rb", buffering=0) as f:
+        while n := f.readinto(view):
+            h.update(view[:n])
+    return h.hexdigest()
+
+
 def load_records(directory: Path, kind: str) -> dict[str, UploadRecord]:
-    """Committed uploads of one round (survives a server restart)."""
+    """Committed uploads of one round (survives a server restart).
+
+    Each spool is checked against the SHA-256 its record names; one that does not match
+    (its data never reached the disk before a machine crash) is dropped with its record.
+    """
     out: dict[str, UploadRecord] = {}
     if not directory.exists():
         return out
     for p in sorted(directory.glob(f"*.{kind}.json")):
         rec = UploadRecord.from_json(json.loads(p.read_text()), directory)
-        if rec.path.exists():
-            out[rec.site_id] = rec
+        if not rec.path.exists():
+            continue
+        if spool_sha256(rec.path) != rec.sha256:
+            log.warning("upload.spool_corrupt", site=rec.site_id, round=rec.round, kind=kind)
+            p.unlink(missing_ok=True)
+            rec.path.unlink(missing_ok=True)
+            continue
+        out[rec.site_id] = rec
     return out

@@ -161,7 +161,7 @@ class WireSite:
                 raw=memoryview(raw),
                 sha256=sha or hashlib.sha256(raw).digest(),
                 fmt=fmt,
-                level=1,
+                level=None,
                 start_seq=start_seq,
                 num_samples=samples,
                 num_episodes=episodes,
