@@ -110,10 +110,17 @@ class GlobalDownload:
             elif item == "chunk":
                 assert self.verifier is not None and self.buf is not None
                 c = msg.chunk
+                fmt = self.verifier.fmt
+                off, length = fmt.chunk_span(min(c.seq, fmt.num_chunks - 1))
+                # Decoded straight into the global's buffer (a refused chunk is re-sent).
                 raw = self.verifier.accept(
-                    c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame, c.raw_xxh3_64
+                    c.seq,
+                    c.raw_offset_bytes,
+                    c.raw_length_bytes,
+                    c.frame,
+                    c.raw_xxh3_64,
+                    out=memoryview(self.buf)[off : off + length],
                 )
-                self.buf[c.raw_offset_bytes : c.raw_offset_bytes + len(raw)] = raw
                 if self.spool is not None:
                     self._spool_append(c.raw_offset_bytes, raw, c.raw_xxh3_64)
                 self.stats.raw_bytes += len(raw)

@@ -11,6 +11,7 @@ whole. Nothing here knows about gRPC or protobuf.
 from __future__ import annotations
 
 import hashlib
+import sys
 import threading
 from collections import deque
 from collections.abc import Callable, Iterator
@@ -74,26 +75,45 @@ class EncodedChunk:
     raw_xxh3_64: int
 
 
-def _shuffle(raw: memoryview, itemsize: int) -> bytes:
-    """Byte planes: all first bytes, then all second bytes, ... (slice copies are ~8x
-    faster than a transposed tobytes)."""
+_LITTLE = sys.byteorder == "little"
+
+
+def _shuffle(raw: memoryview, itemsize: int) -> memoryview:
+    """Byte planes: all first bytes, then all second bytes, ...
+
+    Two-byte elements (bf16, the hot path) are split with a shift and two narrowing
+    copies (4.4 GB/s here, 2x the strided copies the generic path uses)."""
     if not len(raw):
-        return b""
+        return memoryview(b"")
+    if itemsize == 2 and _LITTLE:
+        x = np.frombuffer(raw, dtype=np.uint16)
+        n = x.size
+        out = np.empty(2 * n, dtype=np.uint8)
+        np.copyto(out[:n], x, casting="unsafe")  # low bytes
+        np.copyto(out[n:], x >> 8, casting="unsafe")
+        return out.data.cast("B")
     a = np.frombuffer(raw, dtype=np.uint8).reshape(-1, itemsize)
-    out = np.empty((itemsize, a.shape[0]), dtype=np.uint8)
+    planes = np.empty((itemsize, a.shape[0]), dtype=np.uint8)
     for i in range(itemsize):
-        out[i] = a[:, i]
-    return out.data.cast("B")  # type: ignore[return-value]
+        planes[i] = a[:, i]
+    return planes.data.cast("B")
 
 
-def _unshuffle(data: bytes, itemsize: int) -> bytes:
+def _unshuffle(data: bytes, itemsize: int, out: memoryview | None = None) -> memoryview:
+    """Interleave byte planes back into elements, into ``out`` when given."""
+    dest = np.empty(len(data), dtype=np.uint8) if out is None else np.frombuffer(out, np.uint8)
     if not len(data):
-        return b""
+        return dest.data.cast("B")
     planes = np.frombuffer(data, dtype=np.uint8).reshape(itemsize, -1)
-    out = np.empty((planes.shape[1], itemsize), dtype=np.uint8)
-    for i in range(itemsize):
-        out[:, i] = planes[i]
-    return out.data.cast("B")  # type: ignore[return-value]
+    if itemsize == 2 and _LITTLE and dest.ctypes.data % 2 == 0:
+        d16 = dest.view(np.uint16)
+        np.left_shift(planes[1], 8, out=d16, dtype=np.uint16)
+        np.bitwise_or(d16, planes[0], out=d16)
+    else:
+        grid = dest.reshape(-1, itemsize)
+        for i in range(itemsize):
+            grid[:, i] = planes[i]
+    return dest.data.cast("B")
 
 
 # zstd tuned for the byte planes of float tensors (``level=None``): the exponent plane is
@@ -208,8 +228,11 @@ def decode_chunk(
     raw_length: int,
     frame: bytes,
     raw_xxh3_64: int,
-) -> bytes:
-    """Validate one received chunk against the stream format and return its raw bytes."""
+    out: memoryview | None = None,
+) -> bytes | memoryview:
+    """Validate one received chunk against the stream format and return its raw bytes
+    (in ``out``, a buffer of the chunk's raw length, when given: a byte-shuffled chunk
+    is decoded straight into it). ``out`` may hold garbage when the chunk is refused."""
     if seq != expected_seq:
         kind = "duplicate" if seq < expected_seq else "gap"
         raise StreamError(
@@ -254,7 +277,8 @@ def decode_chunk(
                     "decompressed_size",
                     f"chunk {seq}: decompressed to {len(raw)} bytes, expected {length}",
                 )
-            raw = _unshuffle(raw, fmt.itemsize)
+            raw = _unshuffle(raw, fmt.itemsize, out)
+            out = None  # decoded in place
     if len(raw) != length:
         raise StreamError(
             "decompressed_size", f"chunk {seq}: {len(raw)} raw bytes, expected {length}"
@@ -264,6 +288,9 @@ def decode_chunk(
             "bad_checksum",
             f"chunk {seq}: checksum (XXH3-64) mismatch (the bytes were corrupted in transit)",
         )
+    if out is not None:
+        out[:] = raw
+        return out
     return raw
 
 
@@ -278,22 +305,34 @@ class StreamVerifier:
         self.hasher = hasher if hasher is not None else hashlib.sha256()
 
     def accept(
-        self, seq: int, raw_offset: int, raw_length: int, frame: bytes, raw_xxh3_64: int
-    ) -> bytes:
-        """Validate and commit the next chunk; return its raw bytes."""
-        raw = self.check(seq, raw_offset, raw_length, frame, raw_xxh3_64)
+        self,
+        seq: int,
+        raw_offset: int,
+        raw_length: int,
+        frame: bytes,
+        raw_xxh3_64: int,
+        out: memoryview | None = None,
+    ) -> bytes | memoryview:
+        """Validate and commit the next chunk; return its raw bytes (see decode_chunk)."""
+        raw = self.check(seq, raw_offset, raw_length, frame, raw_xxh3_64, out)
         self.commit(raw)
         return raw
 
     def check(
-        self, seq: int, raw_offset: int, raw_length: int, frame: bytes, raw_xxh3_64: int
-    ) -> bytes:
+        self,
+        seq: int,
+        raw_offset: int,
+        raw_length: int,
+        frame: bytes,
+        raw_xxh3_64: int,
+        out: memoryview | None = None,
+    ) -> bytes | memoryview:
         """Validate the next chunk without committing it (the verifier does not move)."""
         return decode_chunk(
-            self.fmt, self.next_seq, seq, raw_offset, raw_length, frame, raw_xxh3_64
+            self.fmt, self.next_seq, seq, raw_offset, raw_length, frame, raw_xxh3_64, out
         )
 
-    def commit(self, raw: bytes) -> None:
+    def commit(self, raw: bytes | memoryview) -> None:
         self.hasher.update(raw)
         self.next_seq += 1
 

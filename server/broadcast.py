@@ -9,6 +9,7 @@ not fsynced: a restarted server builds the broadcast again from its checkpoint.
 from __future__ import annotations
 
 import hashlib
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,7 +59,10 @@ def build_broadcast(
         a = seq * per_chunk
         return f32_to_bf16_bits(master[a : a + per_chunk]).tobytes()
 
-    path = directory / f"round-{round:06d}.frames"
+    # Two files, by the round's parity, rewritten in place: their page cache is reused
+    # (a new file per round paid for fresh pages), and a download still reading the last
+    # round's frames is not overwritten by the next one.
+    path = directory / f"frames-{round % 2}.bin"
     image = BroadcastImage(round, path, fmt, b"", 0)
     enc = ChunkEncoder(fmt, level)
 
@@ -66,16 +70,18 @@ def build_broadcast(
         r = raw(seq)
         return r, enc.encode(seq, memoryview(r))
 
-    with open(path, "wb") as f:
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
         pos = 0
         for r, ch in ordered_map(one, range(fmt.num_chunks), threads):
             sha.update(r)  # the digest is of the raw stream, in order
-            f.write(ch.frame)
+            os.pwrite(fd, ch.frame, pos)
             image.index.append((pos, len(ch.frame), ch.raw_xxh3_64))
             pos += len(ch.frame)
+        if os.fstat(fd).st_size > pos:
+            os.ftruncate(fd, pos)
+    finally:
+        os.close(fd)
     image.sha256 = sha.digest()
     image.wire_bytes = pos
-    for old in directory.glob("round-*.frames"):
-        if old != path:
-            old.unlink(missing_ok=True)
     return image

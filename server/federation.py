@@ -367,7 +367,7 @@ class Federation:
                     "round_closed",
                     f"round {record.round} is closed; late uploads are dropped",
                 )
-            write_record(record)
+            write_record(sess.directory, record)
             self.metrics.updates_committed.labels(kind=record.kind).inc()
             self.metrics.transfer_bytes.labels(direction="up", encoding="raw").inc(record.raw_bytes)
             self.metrics.transfer_bytes.labels(direction="up", encoding="wire").inc(

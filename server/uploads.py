@@ -1,15 +1,18 @@
 """Upload sessions: a site's stream of chunks, validated and spooled to disk.
 
 Each chunk is checked on its own (order, span, size, zstd bound, XXH3-64, and no NaN/Inf in
-the values) and written at its raw offset in a ``.partial`` spool file. Only a stream whose
-trailer and SHA-256 match is renamed into place and recorded: a site that dies mid-upload
-never reaches the aggregation. A broken stream keeps its session, so the site resumes at
-the next chunk instead of sending everything again.
+the values) and written at its raw offset in the site's spool slot. Only a stream whose
+trailer and SHA-256 match gets a record in the round's directory: a site that dies
+mid-upload never reaches the aggregation. A broken stream keeps its session, so the site
+resumes at the next chunk instead of sending everything again.
 
-Spool data is not fsynced: the record written at commit names the upload's SHA-256, and a
-restarted server checks every spool against it before the upload counts again (a spool cut
-short by a machine crash is dropped and its site sends it again). fsyncing 2 x 200 MB per
-round cost more than the rest of the round on the disks measured here.
+Spool slots (``uploads/slots/SITE.KIND.PARITY.bin``, the parity of the round) are rewritten
+in place round after round: their page cache is reused, where a new file per round cost
+more in page allocation than decoding the chunks. Two parities keep the slot of a round
+whose checkpoint may still be in flight apart from the next round's. Spool data is not
+fsynced: the record names the upload's SHA-256, and a restarted server checks every spool
+against it before the upload counts again (a spool cut short by a machine crash is dropped
+and its site sends it again).
 """
 
 from __future__ import annotations
@@ -47,9 +50,9 @@ class UploadRecord:
     wire_bytes: int
     path: Path = field(default=Path())
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self, directory: Path) -> dict[str, Any]:
         d = dict(self.__dict__)
-        d["path"] = self.path.name
+        d["path"] = os.path.relpath(self.path, directory)
         return d
 
     @classmethod
@@ -57,6 +60,17 @@ class UploadRecord:
         d = dict(d)
         d["path"] = directory / d["path"]
         return cls(**d)
+
+
+_local = threading.local()
+
+
+def _scratch(length: int) -> memoryview:
+    """This thread's buffer for decoding one chunk (reused: fresh pages are slow here)."""
+    buf: bytearray | None = getattr(_local, "buf", None)
+    if buf is None or len(buf) < length:
+        buf = _local.buf = bytearray(length)
+    return memoryview(buf)[:length]
 
 
 class UploadSession:
@@ -81,9 +95,12 @@ class UploadSession:
         self.wire_dtype = wire_dtype
         self.wire_bytes = 0
         directory.mkdir(parents=True, exist_ok=True)
-        self.partial = directory / f"{site_id}.{kind}.partial"
-        self.final = directory / f"{site_id}.{kind}.bin"
-        self._fd = os.open(self.partial, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+        slots = directory.parent / "slots"
+        slots.mkdir(exist_ok=True)
+        self.path = slots / f"{site_id}.{kind}.{round % 2}.bin"
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
+        if os.fstat(self._fd).st_size != fmt.total_raw_bytes:
+            os.ftruncate(self._fd, fmt.total_raw_bytes)
         self.verifier = StreamVerifier(fmt)
         # One gRPC stream at a time feeds a session (a resumed stream may overlap the
         # broken one until the server notices it is gone).
@@ -96,7 +113,9 @@ class UploadSession:
     def accept(
         self, seq: int, raw_offset: int, raw_length: int, frame: bytes, raw_xxh3_64: int
     ) -> None:
-        raw = self.verifier.check(seq, raw_offset, raw_length, frame, raw_xxh3_64)
+        raw = self.verifier.check(
+            seq, raw_offset, raw_length, frame, raw_xxh3_64, _scratch(raw_length)
+        )
         values = np.frombuffer(
             raw, dtype=np.uint16 if self.wire_dtype == "bfloat16" else np.float32
         )
@@ -122,22 +141,21 @@ class UploadSession:
             )
         os.close(self._fd)
         self._fd = -1
-        os.replace(self.partial, self.final)
-        return self.final
+        return self.path
 
     def abort(self) -> None:
+        """Give the session up; what it spooled stays unrecorded (the slot is reused)."""
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1
-        self.partial.unlink(missing_ok=True)
 
 
 def record_path(directory: Path, site_id: str, kind: str) -> Path:
     return directory / f"{site_id}.{kind}.json"
 
 
-def write_record(rec: UploadRecord) -> None:
-    write_json_atomic(record_path(rec.path.parent, rec.site_id, rec.kind), rec.to_json())
+def write_record(directory: Path, rec: UploadRecord) -> None:
+    write_json_atomic(record_path(directory, rec.site_id, rec.kind), rec.to_json(directory))
 
 
 def spool_sha256(path: Path) -> str:

@@ -70,7 +70,9 @@ def test_a_new_process_resumes_from_the_spooled_chunks(tmp_path: Path) -> None:
     bits = again.run(stub, "s", "t")  # type: ignore[arg-type]
     assert stub.starts == [4] and bits.tobytes() == RAW
     assert again.stats.raw_bytes == FMT.total_raw_bytes - 4 * 4096
-    assert not list(tmp_path.iterdir())  # cleaned once complete
+    # Once complete, only the data file stays (reused by the next round), and no
+    # checksum file vouches for it any more.
+    assert [p.name for p in tmp_path.iterdir()] == ["global.bf16"]
 
 
 def test_a_torn_or_corrupt_spool_keeps_only_whole_chunks(tmp_path: Path) -> None:
@@ -92,6 +94,6 @@ def test_another_round_or_broadcast_starts_afresh(tmp_path: Path) -> None:
     first = _download(tmp_path)
     with pytest.raises(StreamError):
         first.run(Stub(stop_after=3), "s", "t")  # type: ignore[arg-type]
-    other = DownloadSpool(tmp_path, 4, SHA)  # round 4: round 3's leftovers go
+    other = DownloadSpool(tmp_path, 4, SHA)  # round 4: round 3's checksums go
     assert other.load(FMT, bytearray(FMT.total_raw_bytes)) == 0
-    assert not list(tmp_path.iterdir())
+    assert [p.name for p in tmp_path.iterdir()] == ["global.bf16"]  # data kept for reuse
