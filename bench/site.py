@@ -19,11 +19,11 @@ from dvla.client.backend import TrainPlan, TrainResult
 from dvla.client.main import fetch_experiment
 from dvla.client.metrics import ClientMetrics
 from dvla.client.site import SiteDaemon
+from dvla.common.chunkwire import federation_stub
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
 from dvla.common.tensors import Manifest, TensorSpec
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS
-from dvla.v1 import federation_pb2_grpc as pb_grpc
 
 
 class InstantBackend:
@@ -79,7 +79,7 @@ def main() -> int:
     configure_logging("info", json_logs=True)
     tune_malloc()
     channel = grpc.insecure_channel(a.server, options=CLIENT_CHANNEL_OPTIONS)
-    stub = pb_grpc.FederationStub(channel)
+    stub = federation_stub(channel)
     exp = fetch_experiment(stub, a.site_id, 120)
     backend = InstantBackend(exp.backend.shapes, a.site_id)  # type: ignore[union-attr]
     SiteDaemon(

@@ -14,6 +14,7 @@ import structlog
 from prometheus_client import CollectorRegistry, start_http_server, write_to_textfile
 
 from dvla.common import __version__, exitcodes
+from dvla.common.chunkwire import federation_stub
 from dvla.common.config import ConfigError, ExperimentConfig, parse_config
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
@@ -134,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         check_plaintext(host, args.insecure, args.insecure_remote, "dvla-client")
         channel = grpc.insecure_channel(args.server, options=CLIENT_CHANNEL_OPTIONS)
-    stub = pb_grpc.FederationStub(channel)
+    stub = federation_stub(channel)
     exp = fetch_experiment(stub, args.site_id, args.retry_budget_s)
     structlog.contextvars.bind_contextvars(experiment=exp.name)
     log.info("site.starting", server=args.server, backend=exp.backend.name)

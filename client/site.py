@@ -26,7 +26,7 @@ from dvla.client.spool import DownloadSpool, Spool, SpooledDelta
 from dvla.client.transfer import GlobalDownload, TransferStats, is_transient, upload
 from dvla.common import __version__
 from dvla.common.atomic import write_json_atomic
-from dvla.common.codec import StreamError, StreamFormat
+from dvla.common.codec import StreamError, StreamFormat, stream_digest
 from dvla.common.config import ExperimentConfig
 from dvla.common.tensors import bf16_bits_to_f32, f32_to_bf16_bits, flatten_f32, unflatten
 from dvla.common.wire import DTYPE_TO_PB
@@ -74,10 +74,10 @@ class SiteDaemon:
         self.state_dir = state_dir
         self.metrics = metrics
         self.retry_budget_s = retry_budget_s
-        self.spool = Spool(state_dir)
+        self.spool = Spool(state_dir, exp.transfer.chunk_size_bytes)
         self.manifest = backend.manifest()
         self.initial = flatten_f32(self.manifest, backend.get_scope())
-        self.initial_sha256 = _sha(self.initial)
+        self.initial_sha256 = stream_digest(self.initial, exp.transfer.chunk_size_bytes).hex()
         self.session: Session | None = None
         # Model-sized buffers reused every round: allocating (and page-faulting) several
         # copies of the scope per round costs more than the transfer on some machines.
@@ -330,7 +330,7 @@ class SiteDaemon:
         )
         info = dict(
             global_sha256=plan.global_sha256.hex(),
-            sha256=_sha(dbits),
+            sha256=stream_digest(dbits, self.exp.transfer.chunk_size_bytes).hex(),
             num_samples=result.num_samples,
             num_episodes=result.num_episodes,
             metrics=metrics,
@@ -424,9 +424,3 @@ class SiteDaemon:
             seconds=round(time.perf_counter() - t0, 3),
         )
         return resp is not None
-
-
-def _sha(a: np.ndarray) -> str:
-    import hashlib
-
-    return hashlib.sha256(memoryview(np.ascontiguousarray(a)).cast("B")).hexdigest()

@@ -7,12 +7,11 @@ at the first chunk it lacks.
 
 Nothing bulky is fsynced (fsyncing a 200 MB delta every round cost seconds on the disks
 measured here): the small JSON beside each spool is written atomically and names the
-SHA-256 of the data, and a spool is only used after its data matches it.
+stream digest of the data, and a spool is only used after its data matches it.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import struct
@@ -24,7 +23,7 @@ import numpy as np
 import xxhash
 
 from dvla.common.atomic import write_json_atomic
-from dvla.common.codec import StreamFormat
+from dvla.common.codec import StreamFormat, file_digest
 
 
 @dataclass
@@ -59,17 +58,9 @@ def write_in_place(path: Path, data: memoryview) -> None:
         os.close(fd)
 
 
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    view = memoryview(bytearray(8 * 1024 * 1024))
-    with open(path, "rb", buffering=0) as f:
-        while n := f.readinto(view):
-            h.update(view[:n])
-    return h.hexdigest()
-
-
 class Spool:
-    def __init__(self, state_dir: Path, keep: int = 2) -> None:
+    def __init__(self, state_dir: Path, chunk_size: int, keep: int = 2) -> None:
+        self.chunk_size = chunk_size  # the stream digest's chunking
         self.dir = state_dir / "spool"
         self.dir.mkdir(parents=True, exist_ok=True)
         self.keep = keep
@@ -117,7 +108,7 @@ class Spool:
             info = json.loads(meta.read_text())
         except (OSError, ValueError):
             return None
-        if _file_sha256(data) != info.get("sha256"):
+        if file_digest(data, self.chunk_size).hex() != info.get("sha256"):
             return None  # cut short by a crash before it reached the disk: train again
         return SpooledDelta(path=data, **info)
 

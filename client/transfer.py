@@ -8,7 +8,6 @@ retry client-streaming calls by itself.
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -18,7 +17,14 @@ import numpy as np
 import structlog
 
 from dvla.client.spool import DownloadSpool
-from dvla.common.codec import ChunkEncoder, StreamError, StreamFormat, StreamVerifier
+from dvla.common.chunkwire import ChunkMessage
+from dvla.common.codec import (
+    ChunkEncoder,
+    StreamDigest,
+    StreamError,
+    StreamFormat,
+    StreamVerifier,
+)
 from dvla.common.wire import format_from_pb, header_to_pb
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
@@ -72,8 +78,12 @@ class GlobalDownload:
 
     def _start(self, fmt: StreamFormat, chunks: int) -> None:
         assert self.buf is not None
-        have = min(chunks * fmt.chunk_size, fmt.total_raw_bytes)
-        self.verifier = StreamVerifier(fmt, chunks, hashlib.sha256(memoryview(self.buf)[:have]))
+        digest = StreamDigest()
+        view = memoryview(self.buf)
+        for seq in range(chunks):
+            off, length = fmt.chunk_span(seq)
+            digest.update(view[off : off + length])
+        self.verifier = StreamVerifier(fmt, chunks, digest)
         self.resumed_from = chunks
         if self.spool is not None:
             try:
@@ -172,7 +182,7 @@ def upload_messages(
     metrics: dict[str, float],
     stats: TransferStats | None = None,
     threads: int = ENCODE_THREADS,
-) -> Iterator[pb.UploadRequest]:
+) -> Iterator[pb.UploadRequest | ChunkMessage]:
     """The messages of one upload stream: open, chunks ``start_seq..`` of ``raw``, trailer."""
     wire_dtype = "float32" if fmt.itemsize == 4 else "bfloat16"
     kind_pb = pb.PAYLOAD_KIND_INITIAL if kind == "initial" else pb.PAYLOAD_KIND_DELTA
@@ -190,15 +200,7 @@ def upload_messages(
         )
     )
     for ch in ChunkEncoder(fmt, level).encode_buffer(raw, start_seq, threads=threads):
-        yield pb.UploadRequest(
-            chunk=pb.Chunk(
-                seq=ch.seq,
-                raw_offset_bytes=ch.raw_offset,
-                raw_length_bytes=ch.raw_length,
-                frame=ch.frame,
-                raw_xxh3_64=ch.raw_xxh3_64,
-            )
-        )
+        yield ChunkMessage(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
         if stats is not None:
             stats.raw_bytes += ch.raw_length
             stats.wire_bytes += len(ch.frame)

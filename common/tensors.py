@@ -105,8 +105,7 @@ def _bf16_block(u: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
     r &= 1
     r += 0x7FFF
     r += u
-    r >>= 16
-    out[...] = r
+    np.right_shift(r, 16, out=out, casting="unsafe")  # the narrowing cast in the same pass
     # Rounding can carry a NaN's low mantissa bits into an Inf pattern; NaN, Inf and
     # overflow all land on an all-ones exponent, so only those few need a second look.
     if int(np.max(out & 0x7FFF, initial=0)) >= 0x7F80:

@@ -8,7 +8,6 @@ not fsynced: a restarted server builds the broadcast again from its checkpoint.
 
 from __future__ import annotations
 
-import hashlib
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -16,7 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-from dvla.common.codec import ChunkEncoder, Compression, EncodedChunk, StreamFormat, ordered_map
+from dvla.common.codec import (
+    ChunkEncoder,
+    Compression,
+    EncodedChunk,
+    StreamDigest,
+    StreamFormat,
+    ordered_map,
+)
 from dvla.common.tensors import f32_to_bf16_bits
 
 
@@ -53,7 +59,7 @@ def build_broadcast(
     directory.mkdir(parents=True, exist_ok=True)
     fmt = StreamFormat(compression, chunk_size, 2, master.size * 2)
     per_chunk = chunk_size // 2
-    sha = hashlib.sha256()
+    sha = StreamDigest()
 
     def raw(seq: int) -> bytes:
         a = seq * per_chunk

@@ -439,7 +439,11 @@ class Federation:
 
     def carried_uploads(self, number: int) -> dict[str, UploadRecord]:
         """Uploads committed for this round before a server restart."""
-        return load_records(self.state_dir / "uploads" / f"round-{number:06d}", "delta")
+        return load_records(
+            self.state_dir / "uploads" / f"round-{number:06d}",
+            "delta",
+            self.exp.transfer.chunk_size_bytes,
+        )
 
     def make_broadcast(self, number: int) -> BroadcastImage:
         assert self.master is not None

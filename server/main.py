@@ -14,6 +14,7 @@ import structlog
 from prometheus_client import CollectorRegistry, start_http_server, write_to_textfile
 
 from dvla.common import __version__, exitcodes
+from dvla.common.chunkwire import add_federation_servicer
 from dvla.common.config import ConfigError, ExperimentConfig, load_config
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
@@ -25,7 +26,6 @@ from dvla.server.coordinator import Coordinator
 from dvla.server.federation import Federation
 from dvla.server.metrics import ServerMetrics
 from dvla.server.servicer import FederationServicer
-from dvla.v1 import federation_pb2_grpc as pb_grpc
 
 log = structlog.get_logger("dvla.server")
 
@@ -88,7 +88,7 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
     if not tls:
         check_plaintext(host, args.insecure, args.insecure_remote, "dvla-server")
     servicer = FederationServicer(fed, __version__, require_identity=tls)
-    pb_grpc.add_FederationServicer_to_server(servicer, server)
+    add_federation_servicer(servicer, server)
     bound = (
         server.add_secure_port(f"{host}:{port}", server_credentials(Path(args.tls_dir)))
         if tls

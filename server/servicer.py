@@ -7,6 +7,7 @@ from collections.abc import Iterator
 import grpc
 import structlog
 
+from dvla.common.chunkwire import ChunkMessage
 from dvla.common.codec import StreamError, StreamFormat
 from dvla.common.tensors import Manifest, TensorSpec
 from dvla.common.tls import peer_common_name
@@ -181,15 +182,7 @@ class FederationServicer(pb_grpc.FederationServicer):
             )
         yield pb.DownloadResponse(header=header_to_pb(image.fmt, "bfloat16", image.sha256))
         for ch in image.chunks(request.start_seq):
-            yield pb.DownloadResponse(
-                chunk=pb.Chunk(
-                    seq=ch.seq,
-                    raw_offset_bytes=ch.raw_offset,
-                    raw_length_bytes=ch.raw_length,
-                    frame=ch.frame,
-                    raw_xxh3_64=ch.raw_xxh3_64,
-                )
-            )
+            yield ChunkMessage(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
             self.fed.count_download(image.round, ch.raw_length, len(ch.frame))
             self.fed.touch(request.site_id)
         yield pb.DownloadResponse(

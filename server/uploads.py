@@ -10,14 +10,13 @@ Spool slots (``uploads/slots/SITE.KIND.PARITY.bin``, the parity of the round) ar
 in place round after round: their page cache is reused, where a new file per round cost
 more in page allocation than decoding the chunks. Two parities keep the slot of a round
 whose checkpoint may still be in flight apart from the next round's. Spool data is not
-fsynced: the record names the upload's SHA-256, and a restarted server checks every spool
+fsynced: the record names the upload's stream digest, and a restarted server checks every spool
 against it before the upload counts again (a spool cut short by a machine crash is dropped
 and its site sends it again).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import threading
@@ -29,7 +28,7 @@ import numpy as np
 import structlog
 
 from dvla.common.atomic import write_json_atomic
-from dvla.common.codec import StreamError, StreamFormat, StreamVerifier
+from dvla.common.codec import StreamError, StreamFormat, StreamVerifier, file_digest
 from dvla.common.tensors import bf16_has_nonfinite, f32_has_nonfinite
 
 log = structlog.get_logger("dvla.server")
@@ -158,20 +157,10 @@ def write_record(directory: Path, rec: UploadRecord) -> None:
     write_json_atomic(record_path(directory, rec.site_id, rec.kind), rec.to_json(directory))
 
 
-def spool_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    buf = bytearray(8 * 1024 * 1024)
-    view = memoryview(buf)
-    with open(path, "rb", buffering=0) as f:
-        while n := f.readinto(view):
-            h.update(view[:n])
-    return h.hexdigest()
-
-
-def load_records(directory: Path, kind: str) -> dict[str, UploadRecord]:
+def load_records(directory: Path, kind: str, chunk_size: int) -> dict[str, UploadRecord]:
     """Committed uploads of one round (survives a server restart).
 
-    Each spool is checked against the SHA-256 its record names; one that does not match
+    Each spool is checked against the stream digest its record names; one that does not match
     (its data never reached the disk before a machine crash) is dropped with its record.
     """
     out: dict[str, UploadRecord] = {}
@@ -181,7 +170,7 @@ def load_records(directory: Path, kind: str) -> dict[str, UploadRecord]:
         rec = UploadRecord.from_json(json.loads(p.read_text()), directory)
         if not rec.path.exists():
             continue
-        if spool_sha256(rec.path) != rec.sha256:
+        if file_digest(rec.path, chunk_size).hex() != rec.sha256:
             log.warning("upload.spool_corrupt", site=rec.site_id, round=rec.round, kind=kind)
             p.unlink(missing_ok=True)
             rec.path.unlink(missing_ok=True)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import threading
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -15,7 +14,8 @@ import pytest
 from prometheus_client import CollectorRegistry
 
 from dvla.client.transfer import upload_messages
-from dvla.common.codec import StreamFormat
+from dvla.common.chunkwire import add_federation_servicer, federation_stub
+from dvla.common.codec import StreamFormat, stream_digest
 from dvla.common.config import parse_config
 from dvla.common.tensors import Manifest, TensorSpec, f32_to_bf16_bits
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, DTYPE_TO_PB, SERVER_OPTIONS
@@ -61,13 +61,13 @@ def make_server(tmp_path: Path) -> Iterator:  # type: ignore[type-arg]
         registry = CollectorRegistry()
         fed = Federation(exp, tmp_path / f"state{len(started)}", ServerMetrics(registry))
         server = grpc.server(ThreadPoolExecutor(16), options=SERVER_OPTIONS)
-        pb_grpc.add_FederationServicer_to_server(FederationServicer(fed, "test"), server)
+        add_federation_servicer(FederationServicer(fed, "test"), server)
         port = server.add_insecure_port("127.0.0.1:0")
         server.start()
         coord = threading.Thread(target=Coordinator(fed).run, daemon=True)
         coord.start()
         channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=CLIENT_CHANNEL_OPTIONS)
-        s = Server(fed, pb_grpc.FederationStub(channel), registry, coord)
+        s = Server(fed, federation_stub(channel), registry, coord)
         started.append((server, fed, channel))
         return s
 
@@ -110,7 +110,7 @@ class WireSite:
                 site_id=self.site_id,
                 software_version="test",
                 manifest=manifest_pb(m or manifest()),
-                initial_sha256=hashlib.sha256(init.tobytes()).digest(),
+                initial_sha256=stream_digest(init, 4096),
                 backend="wire",
                 supports_proximal=proximal,
                 num_train_samples=10,
@@ -151,7 +151,7 @@ class WireSite:
                 round=round,
                 kind="initial" if kind == pb.PAYLOAD_KIND_INITIAL else "delta",
                 raw=memoryview(raw),
-                sha256=sha or hashlib.sha256(raw).digest(),
+                sha256=sha or stream_digest(raw, 4096),
                 fmt=fmt,
                 level=None,
                 start_seq=start_seq,

@@ -4,7 +4,6 @@ in-process server, with the experiment's own manifest and initial weights)."""
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -13,12 +12,12 @@ import numpy as np
 
 from dvla.client.backends.numpy_backend import NumpyBackend, initial_scope
 from dvla.client.transfer import upload_messages
-from dvla.common.codec import StreamFormat, StreamVerifier
+from dvla.common.chunkwire import federation_stub
+from dvla.common.codec import StreamFormat, StreamVerifier, stream_digest
 from dvla.common.config import ExperimentConfig, NumpyBackendConfig, load_config
 from dvla.common.tensors import Manifest, f32_to_bf16_bits, flatten_f32
 from dvla.common.wire import DTYPE_TO_PB, format_from_pb
 from dvla.v1 import federation_pb2 as pb
-from dvla.v1 import federation_pb2_grpc as pb_grpc
 
 # No client-side send limit: a hostile site may send what it likes, the server must cope.
 CHANNEL_OPTIONS = [
@@ -51,12 +50,12 @@ class WireSite:
         self.x = experiment
         self.token = ""
         self.channel = grpc.insecure_channel(address, options=CHANNEL_OPTIONS)
-        self.stub = pb_grpc.FederationStub(self.channel)
+        self.stub = federation_stub(self.channel)
 
     def reconnect(self) -> None:
         self.channel.close()
         self.channel = grpc.insecure_channel(self.address, options=CHANNEL_OPTIONS)
-        self.stub = pb_grpc.FederationStub(self.channel)
+        self.stub = federation_stub(self.channel)
 
     def close(self) -> None:
         self.channel.close()
@@ -78,7 +77,7 @@ class WireSite:
                     pb.TensorSpec(name=s.name, shape=list(s.shape), dtype=DTYPE_TO_PB[s.dtype])
                     for s in m.tensors
                 ],
-                initial_sha256=init_sha or hashlib.sha256(self.x.initial.tobytes()).digest(),
+                initial_sha256=init_sha or stream_digest(self.x.initial, self.x.chunk_size),
                 backend="wire",
                 supports_proximal=True,
                 num_train_samples=samples,
@@ -159,7 +158,7 @@ class WireSite:
                 round=round,
                 kind="initial" if kind == pb.PAYLOAD_KIND_INITIAL else "delta",
                 raw=memoryview(raw),
-                sha256=sha or hashlib.sha256(raw).digest(),
+                sha256=sha or stream_digest(raw, self.x.chunk_size),
                 fmt=fmt,
                 level=None,
                 start_seq=start_seq,

@@ -10,7 +10,16 @@ import pytest
 import xxhash
 import zstandard
 
-from dvla.common.codec import COMPRESSIONS, ChunkEncoder, StreamError, StreamFormat, StreamVerifier
+from dvla.common.codec import (
+    COMPRESSIONS,
+    ChunkEncoder,
+    StreamError,
+    StreamFormat,
+    StreamVerifier,
+    decode_chunk,
+    file_digest,
+    stream_digest,
+)
 
 
 def _roundtrip(data: bytes, fmt: StreamFormat) -> bytes:
@@ -20,7 +29,7 @@ def _roundtrip(data: bytes, fmt: StreamFormat) -> bytes:
     for ch in enc.encode_buffer(memoryview(data), threads=2):
         raw = ver.accept(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
         out[ch.raw_offset : ch.raw_offset + len(raw)] = raw
-    ver.finish(fmt.num_chunks, fmt.total_raw_bytes, hashlib.sha256(data).digest())
+    ver.finish(fmt.num_chunks, fmt.total_raw_bytes, stream_digest(data, fmt.chunk_size))
     return bytes(out)
 
 
@@ -122,13 +131,13 @@ def test_trailer_must_match_the_stream() -> None:
     fmt, chunks, data = _chunks()
     ver = _feed(fmt, chunks)
     with pytest.raises(StreamError, match="does not match"):
-        ver.finish(fmt.num_chunks, fmt.total_raw_bytes, hashlib.sha256(b"other").digest())
+        ver.finish(fmt.num_chunks, fmt.total_raw_bytes, stream_digest(b"other", fmt.chunk_size))
     with pytest.raises(StreamError, match="trailer says"):
-        ver.finish(fmt.num_chunks + 1, fmt.total_raw_bytes, hashlib.sha256(data).digest())
+        ver.finish(fmt.num_chunks + 1, fmt.total_raw_bytes, stream_digest(data, fmt.chunk_size))
     short = _feed(fmt, chunks[:-1])
     with pytest.raises(StreamError, match="ended after 9 of 10"):
-        short.finish(fmt.num_chunks, fmt.total_raw_bytes, hashlib.sha256(data).digest())
-    ver.finish(fmt.num_chunks, fmt.total_raw_bytes, hashlib.sha256(data).digest())
+        short.finish(fmt.num_chunks, fmt.total_raw_bytes, stream_digest(data, fmt.chunk_size))
+    ver.finish(fmt.num_chunks, fmt.total_raw_bytes, stream_digest(data, fmt.chunk_size))
 
 
 def test_resumed_stream_continues_from_next_chunk() -> None:
@@ -144,7 +153,7 @@ def test_resumed_stream_continues_from_next_chunk() -> None:
         )
     for c in chunks[4:]:
         ver.accept(c.seq, c.raw_offset, c.raw_length, c.frame, c.raw_xxh3_64)
-    ver.finish(fmt.num_chunks, fmt.total_raw_bytes, hashlib.sha256(data).digest())
+    ver.finish(fmt.num_chunks, fmt.total_raw_bytes, stream_digest(data, fmt.chunk_size))
 
 
 def test_format_validation() -> None:
@@ -154,3 +163,29 @@ def test_format_validation() -> None:
         StreamFormat("zstd", 1024, 4, 6)
     with pytest.raises(ValueError, match="valid"):
         StreamFormat("lz4", 1024, 2, 6)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("nbytes", [0, 1, 4095, 4096, 4097, 3 * 4096])
+def test_stream_digest_is_a_sha256_hash_list_of_xxh3_128_chunk_digests(nbytes, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    data = np.random.default_rng(nbytes).bytes(nbytes)
+    h = hashlib.sha256()
+    for off in range(0, max(1, nbytes), 4096):
+        h.update(xxhash.xxh3_128_digest(data[off : off + 4096]))
+    assert stream_digest(data, 4096) == h.digest()
+    (tmp_path / "spool").write_bytes(data)
+    assert file_digest(tmp_path / "spool", 4096) == h.digest()
+    # The chunking is part of the digest: every party uses the experiment's chunk size.
+    if nbytes > 4096:
+        assert stream_digest(data, 8192) != h.digest()
+
+
+@pytest.mark.parametrize("compression", COMPRESSIONS)
+def test_a_chunk_decodes_into_the_buffer_given(compression) -> None:  # type: ignore[no-untyped-def]
+    data = np.random.default_rng(1).integers(0, 1 << 16, 3000, dtype=np.uint16).tobytes()
+    fmt = StreamFormat(compression, 8192, 2, len(data))
+    (ch,) = list(ChunkEncoder(fmt).encode_buffer(memoryview(data)))
+    out = bytearray(len(data) + 8)
+    view = memoryview(out)[4 : 4 + len(data)]  # an odd-aligned slice of a larger buffer
+    got = decode_chunk(fmt, 0, ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64, view)
+    assert bytes(got) == data and bytes(out[4 : 4 + len(data)]) == data
+    assert out[:4] == bytes(4) and out[-4:] == bytes(4)

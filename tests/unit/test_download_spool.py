@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -11,7 +10,7 @@ import pytest
 
 from dvla.client.spool import DownloadSpool
 from dvla.client.transfer import GlobalDownload
-from dvla.common.codec import ChunkEncoder, StreamError, StreamFormat
+from dvla.common.codec import ChunkEncoder, StreamError, StreamFormat, stream_digest
 from dvla.common.wire import header_to_pb
 from dvla.v1 import federation_pb2 as pb
 
@@ -21,7 +20,7 @@ RAW = (
     .integers(0, 1 << 16, FMT.total_raw_bytes // 2, dtype=np.uint16)
     .tobytes()
 )
-SHA = hashlib.sha256(RAW).digest()
+SHA = stream_digest(RAW, FMT.chunk_size)
 
 
 class Stub:

@@ -1,0 +1,216 @@
+"""Chunk messages without protobuf's copies: the bulk path of Upload and Download.
+
+On the wire a chunk is an ordinary protobuf message (``UploadRequest`` or
+``DownloadResponse`` with its field 2, a ``Chunk``), and any protobuf peer reads and writes
+it. This module encodes and decodes those messages by hand, because protobuf's Python
+runtime copies a multi-MB frame three times on the way out (into the Chunk, into the outer
+message, into the serialized bytes) and twice on the way in (out of gRPC's bytes, out of
+the message as ``bytes``): here encoding joins a few header bytes and the frame once, and
+decoding hands the frame out as a memoryview of the bytes gRPC received. The issue's own
+figures put one protobuf message per chunk at half the raw gRPC byte throughput.
+
+Every other message (open, header, trailer) goes through protobuf; so does a chunk
+message with anything unexpected in it, so the decoder never accepts what protobuf
+would not.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from typing import Any
+
+import grpc
+
+from dvla.v1 import federation_pb2 as pb
+
+SERVICE = "dvla.v1.Federation"
+_OUTER_TAG = 0x12  # field 2 (chunk), length-delimited: the same in both stream messages
+_U64 = (1 << 64) - 1
+_fixed64 = struct.Struct("<Q")
+
+
+class ChunkMessage:
+    """A decoded (or to be encoded) chunk message; quacks like the protobuf one."""
+
+    __slots__ = ("frame", "raw_length_bytes", "raw_offset_bytes", "raw_xxh3_64", "seq")
+
+    def __init__(
+        self,
+        seq: int,
+        raw_offset_bytes: int,
+        raw_length_bytes: int,
+        frame: bytes | memoryview,
+        raw_xxh3_64: int,
+    ) -> None:
+        self.seq = seq
+        self.raw_offset_bytes = raw_offset_bytes
+        self.raw_length_bytes = raw_length_bytes
+        self.frame = frame
+        self.raw_xxh3_64 = raw_xxh3_64
+
+    def WhichOneof(self, name: str) -> str:
+        return "chunk"
+
+    @property
+    def chunk(self) -> ChunkMessage:
+        return self
+
+    def SerializeToString(self) -> bytes:
+        return encode_chunk(
+            self.seq, self.raw_offset_bytes, self.raw_length_bytes, self.frame, self.raw_xxh3_64
+        )
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n > 0x7F:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def encode_chunk(
+    seq: int, raw_offset: int, raw_length: int, frame: bytes | memoryview, raw_xxh3_64: int
+) -> bytes:
+    """The bytes protobuf would write for the message ``{chunk: {...}}`` (proto3: fields
+    in number order, zero scalars left out), with one copy of the frame."""
+    head = bytearray()
+    if seq:
+        head += b"\x08" + _varint(seq)
+    if raw_offset:
+        head += b"\x10" + _varint(raw_offset)
+    if raw_length:
+        head += b"\x18" + _varint(raw_length)
+    if len(frame):
+        head += b"\x22" + _varint(len(frame))
+    tail = b"\x29" + _fixed64.pack(raw_xxh3_64) if raw_xxh3_64 else b""
+    body = len(head) + len(frame) + len(tail)
+    return b"".join((bytes((_OUTER_TAG,)), _varint(body), head, frame, tail))
+
+
+def _read_varint(mv: memoryview, pos: int) -> tuple[int, int]:
+    n = shift = 0
+    while True:
+        b = mv[pos]
+        pos += 1
+        n |= (b & 0x7F) << shift
+        if b < 0x80:
+            return n & _U64, pos
+        shift += 7
+        if shift >= 70:
+            raise ValueError("varint too long")
+
+
+def _parse(data: bytes) -> ChunkMessage | None:
+    mv = memoryview(data)
+    if not len(mv) or mv[0] != _OUTER_TAG:
+        return None
+    length, pos = _read_varint(mv, 1)
+    if pos + length != len(mv):
+        return None  # more than one field at the top: let protobuf sort it out
+    fields = {1: 0, 2: 0, 3: 0, 5: 0}
+    frame: memoryview = mv[0:0]
+    while pos < len(mv):
+        key, pos = _read_varint(mv, pos)
+        field, wire = key >> 3, key & 7
+        if wire == 0:
+            value, pos = _read_varint(mv, pos)
+            if field in (1, 2, 3):
+                fields[field] = value
+        elif wire == 1:
+            if pos + 8 > len(mv):
+                return None
+            if field == 5:
+                (fields[5],) = _fixed64.unpack_from(mv, pos)
+            pos += 8
+        elif wire == 2:
+            n, pos = _read_varint(mv, pos)
+            if pos + n > len(mv):
+                return None
+            if field == 4:
+                frame = mv[pos : pos + n]
+            pos += n
+        elif wire == 5:
+            pos += 4
+        else:
+            return None
+        if (field in (1, 2, 3) and wire != 0) or (field == 4 and wire != 2):
+            return None
+        if field == 5 and wire != 1:
+            return None
+    if pos != len(mv):
+        return None
+    return ChunkMessage(fields[1], fields[2], fields[3] & 0xFFFFFFFF, frame, fields[5])
+
+
+def chunk_decoder(fallback: Callable[[bytes], Any]) -> Callable[[bytes], Any]:
+    """A deserializer: chunk messages by hand, anything else by ``fallback``."""
+
+    def decode(data: bytes) -> Any:
+        try:
+            msg = _parse(data)
+        except (IndexError, ValueError):
+            msg = None
+        return msg if msg is not None else fallback(data)
+
+    return decode
+
+
+def _serialize(msg: Any) -> bytes:
+    out: bytes = msg.SerializeToString()
+    return out
+
+
+decode_upload_request = chunk_decoder(pb.UploadRequest.FromString)
+decode_download_response = chunk_decoder(pb.DownloadResponse.FromString)
+
+
+def federation_stub(channel: grpc.Channel) -> Any:
+    """The generated Federation stub, with Upload and Download on the chunk fast path."""
+    from dvla.v1 import federation_pb2_grpc as pb_grpc
+
+    stub = pb_grpc.FederationStub(channel)
+    stub.Upload = channel.stream_unary(
+        f"/{SERVICE}/Upload",
+        request_serializer=_serialize,
+        response_deserializer=pb.UploadResponse.FromString,
+    )
+    stub.Download = channel.unary_stream(
+        f"/{SERVICE}/Download",
+        request_serializer=pb.DownloadRequest.SerializeToString,
+        response_deserializer=decode_download_response,
+    )
+    return stub
+
+
+def add_federation_servicer(servicer: Any, server: grpc.Server) -> None:
+    """Register the servicer like the generated code, with the chunk fast path."""
+    h = grpc
+    unary = [
+        ("GetExperiment", pb.GetExperimentRequest, pb.GetExperimentResponse),
+        ("Register", pb.RegisterRequest, pb.RegisterResponse),
+        ("WaitRound", pb.WaitRoundRequest, pb.WaitRoundResponse),
+        ("Heartbeat", pb.HeartbeatRequest, pb.HeartbeatResponse),
+    ]
+    handlers: dict[str, grpc.RpcMethodHandler] = {
+        name: h.unary_unary_rpc_method_handler(
+            getattr(servicer, name),
+            request_deserializer=req.FromString,
+            response_serializer=resp.SerializeToString,
+        )
+        for name, req, resp in unary
+    }
+    handlers["Download"] = h.unary_stream_rpc_method_handler(
+        servicer.Download,
+        request_deserializer=pb.DownloadRequest.FromString,
+        response_serializer=_serialize,
+    )
+    handlers["Upload"] = h.stream_unary_rpc_method_handler(
+        servicer.Upload,
+        request_deserializer=decode_upload_request,
+        response_serializer=pb.UploadResponse.SerializeToString,
+    )
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))
+    server.add_registered_method_handlers(SERVICE, handlers)
