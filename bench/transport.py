@@ -73,11 +73,11 @@ def _rss_peak_kib(pid: int) -> int:
     return 0
 
 
-def federation_round(params: int, rounds: int, work: Path) -> dict[str, float]:
+def federation_round(params: int, rounds: int, work: Path, num_sites: int = 2) -> dict[str, float]:
     cfg = {
         "name": f"bench-{params}",
         "backend": {"name": "numpy", "shapes": [[params]]},
-        "data": {"partitioning": {"num_clients": 2}},
+        "data": {"partitioning": {"num_clients": num_sites}},
         "fl": {"rounds": rounds, "local_steps": 1},
         "transfer": {"chunk_size_bytes": MSG, "compression": "zstd_byte_shuffle"},
         "server": {"done_grace_s": 5, "keep_checkpoints": 1},
@@ -105,7 +105,8 @@ def federation_round(params: int, rounds: int, work: Path) -> dict[str, float]:
     )
     addr = wait_ready_file(ready, 60, alive=lambda: srv.poll() is None)["grpc_address"]
     sites = []
-    for s in ("site-0", "site-1"):
+    names = [f"site-{i}" for i in range(num_sites)]
+    for s in names:
         f = open(work / f"{s}.log", "wb")  # noqa: SIM115
         sites.append(
             subprocess.Popen(
@@ -153,7 +154,7 @@ def federation_round(params: int, rounds: int, work: Path) -> dict[str, float]:
     cycles.append(
         (stamps[("checkpoint.written", rounds)] - stamps[("round.opened", rounds)]).total_seconds()
     )
-    evs = [e for s in ("site-0", "site-1") for e in read_json_events(work / f"{s}.log")]
+    evs = [e for s in names for e in read_json_events(work / f"{s}.log")]
     # Round 1 only is steady state for the initial upload; use every round's transfers.
     ups = [e for e in evs if e.get("event") == "upload.done"]
     downs = [e for e in evs if e.get("event") == "download.done"]

@@ -15,10 +15,27 @@ import os
 import threading
 from types import TracebackType
 
+import numpy as np
+
 ALIGN = 4096
 BLOCK_BYTES = 8 * 1024 * 1024
 
 _local = threading.local()
+
+
+def aligned_empty(shape: int | tuple[int, ...], dtype: np.dtype | type = np.float32) -> np.ndarray:
+    """An uninitialised array whose data starts on a page: O_DIRECT writes it in place."""
+    dt = np.dtype(dtype)
+    n = int(np.prod(shape)) * dt.itemsize
+    raw = np.empty(n + ALIGN, dtype=np.uint8)
+    skip = -raw.ctypes.data % ALIGN
+    return raw[skip : skip + n].view(dt).reshape(shape)
+
+
+def aligned_zeros(shape: int | tuple[int, ...], dtype: np.dtype | type = np.float32) -> np.ndarray:
+    a = aligned_empty(shape, dtype)
+    a.fill(0)
+    return a
 
 
 def _block() -> memoryview:
@@ -52,6 +69,23 @@ class DirectWriter:
 
     def write(self, data: bytes | memoryview) -> None:
         mv = memoryview(data).cast("B")
+        self.size += len(mv)
+        aligned = (
+            self.direct
+            and not self._fill % ALIGN
+            and len(mv) >= ALIGN
+            and not np.frombuffer(mv, dtype=np.uint8).ctypes.data % ALIGN
+        )
+        if aligned:
+            if self._fill:  # whole pages gathered so far (a header) go first
+                self._flush(self._fill)
+            # A page-aligned source at a page-aligned offset: the disk reads it in place.
+            whole = len(mv) // ALIGN * ALIGN
+            done = 0
+            while done < whole:
+                done += os.pwrite(self._fd, mv[done:whole], self._pos + done)
+            self._pos += whole
+            mv = mv[whole:]
         while len(mv):
             n = min(len(mv), BLOCK_BYTES - self._fill)
             self._buf[self._fill : self._fill + n] = mv[:n]
@@ -59,7 +93,6 @@ class DirectWriter:
             mv = mv[n:]
             if self._fill == BLOCK_BYTES:
                 self._flush(BLOCK_BYTES)
-        self.size += len(memoryview(data).cast("B"))
 
     def _flush(self, length: int) -> None:
         view = self._buf[:length]

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dvla.common.direct_io import DirectWriter
+from dvla.common.direct_io import ALIGN, DirectWriter, aligned_empty
 from dvla.common.tensors import Manifest
 
 _MAX_HEADER_BYTES = 100 * 1024 * 1024
@@ -37,7 +37,9 @@ def write_arrays(
     if metadata:
         hdr["__metadata__"] = metadata
     raw = json.dumps(hdr, separators=(",", ":")).encode()
-    raw += b" " * (-len(raw) % 8)  # keep the data section 8-byte aligned
+    # Pad the header (safetensors allows trailing spaces) so the data starts on a page:
+    # O_DIRECT then writes page-aligned buffers (the master) without a copy.
+    raw += b" " * (-(8 + len(raw)) % ALIGN)
     with DirectWriter(path) as f:
         f.write(struct.pack("<Q", len(raw)) + raw)
         for _, a in items:
@@ -61,7 +63,7 @@ def read_arrays(path: Path) -> dict[str, np.ndarray]:
         for name, e in hdr.items():
             if e["dtype"] != "F32":
                 raise ValueError(f"{path}: tensor {name!r} is {e['dtype']}, expected F32")
-            a = np.empty(e["shape"], dtype=np.float32)
+            a = aligned_empty(tuple(e["shape"]), np.float32)
             f.seek(base + e["data_offsets"][0])
             if f.readinto(memoryview(a.reshape(-1)).cast("B")) != a.nbytes:
                 raise ValueError(f"{path}: tensor {name!r} is truncated")
@@ -83,7 +85,7 @@ def write_flat(
 
 def read_flat(path: Path, manifest: Manifest) -> np.ndarray:
     """Read a file written by write_flat into one float32 buffer (checks the layout)."""
-    flat = np.empty(manifest.numel, dtype=np.float32)
+    flat = aligned_empty(manifest.numel, np.float32)
     with open(path, "rb") as f:
         hdr, base = _read_header(f)
         if set(hdr) != {s.name for s in manifest.tensors}:

@@ -25,6 +25,7 @@ import structlog
 from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamFormat
 from dvla.common.config import ExperimentConfig
+from dvla.common.direct_io import aligned_empty, aligned_zeros
 from dvla.common.tensors import Manifest
 from dvla.server.broadcast import BroadcastImage, build_broadcast
 from dvla.server.checkpoint import CheckpointStore
@@ -141,7 +142,7 @@ class Federation:
         for name in self.strategy.state_names:
             a = loaded.get(name)
             if a is None or a.shape != self.master.shape:
-                a = np.zeros_like(self.master)
+                a = aligned_zeros(self.master.shape, np.float32)
             out[name] = a
         return out
 
@@ -391,7 +392,10 @@ class Federation:
         assert self.bootstrap is not None
         self.manifest = self.bootstrap.manifest
         self.initial_sha256 = record.sha256
-        self.master = np.fromfile(record.path, dtype=np.float32)
+        master = aligned_empty(record.raw_bytes // 4, np.float32)  # O_DIRECT checkpoints
+        with open(record.path, "rb", buffering=0) as f:
+            f.readinto(memoryview(master).cast("B"))
+        self.master = master
         self.strategy_state = self._fresh_state({})
         self.bootstrap = None
 
