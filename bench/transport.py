@@ -1,7 +1,8 @@
 """Transport benchmark: a real dvla-server and 2 sites on loopback, beside the raw gRPC
 ceiling measured in the same run. Prints figures; asserts nothing.
 
-    python bench/transport.py [--params 100e6 400e6] [--rounds 2]
+    python bench/transport.py [--params 100e6 400e6] [--rounds 4] [--sites 2 1]
+                              [--compression zstd_byte_shuffle none]
 
 Per scope size: upload and download throughput per stream (raw bytes / stream seconds),
 wire/raw byte ratio, aggregation throughput, round time (communication + aggregation,
@@ -34,8 +35,9 @@ MSG = 4 * 1024 * 1024
 BIN = Path(sys.executable).parent
 
 
-def raw_grpc_ceiling(total_bytes: int = 1 << 30) -> float:
-    """GB/s of one client-streaming call of 4 MiB byte messages, no protobuf."""
+def raw_grpc_ceiling(total_bytes: int = 1 << 30, streams: int = 1) -> float:
+    """GB/s of ``streams`` concurrent client-streaming calls of 4 MiB byte messages, no
+    protobuf (all streams together)."""
     got = {"n": 0}
 
     def sink(it, ctx):  # type: ignore[no-untyped-def]
@@ -46,21 +48,27 @@ def raw_grpc_ceiling(total_bytes: int = 1 << 30) -> float:
     handler = grpc.method_handlers_generic_handler(
         "bench.Raw", {"Sink": grpc.stream_unary_rpc_method_handler(sink)}
     )
-    server = grpc.server(ThreadPoolExecutor(4), options=SERVER_OPTIONS)
+    server = grpc.server(ThreadPoolExecutor(4 + streams), options=SERVER_OPTIONS)
     server.add_generic_rpc_handlers((handler,))
     port = server.add_insecure_port("127.0.0.1:0")
     server.start()
-    ch = grpc.insecure_channel(f"127.0.0.1:{port}", options=CLIENT_CHANNEL_OPTIONS)
-    call = ch.stream_unary("/bench.Raw/Sink")
+    chans = [
+        grpc.insecure_channel(f"127.0.0.1:{port}", options=CLIENT_CHANNEL_OPTIONS)
+        for _ in range(streams)
+    ]
+    calls = [ch.stream_unary("/bench.Raw/Sink") for ch in chans]
     payload = os.urandom(MSG)
-    n = total_bytes // MSG
-    call(iter([payload] * 4))  # warm-up
+    n = total_bytes // MSG // streams
+    for call in calls:
+        call(iter([payload] * 4))  # warm-up
     t0 = time.perf_counter()
-    call(iter([payload] * n))
+    with ThreadPoolExecutor(streams) as pool:
+        list(pool.map(lambda c: c(iter([payload] * n)), calls))
     dt = time.perf_counter() - t0
-    ch.close()
+    for ch in chans:
+        ch.close()
     server.stop(0)
-    return n * MSG / dt / 1e9
+    return streams * n * MSG / dt / 1e9
 
 
 def _rss_peak_kib(pid: int) -> int:
@@ -73,13 +81,19 @@ def _rss_peak_kib(pid: int) -> int:
     return 0
 
 
-def federation_round(params: int, rounds: int, work: Path, num_sites: int = 2) -> dict[str, float]:
+def federation_round(
+    params: int,
+    rounds: int,
+    work: Path,
+    num_sites: int = 2,
+    compression: str = "zstd_byte_shuffle",
+) -> dict[str, float]:
     cfg = {
         "name": f"bench-{params}",
         "backend": {"name": "numpy", "shapes": [[params]]},
         "data": {"partitioning": {"num_clients": num_sites}},
         "fl": {"rounds": rounds, "local_steps": 1},
-        "transfer": {"chunk_size_bytes": MSG, "compression": "zstd_byte_shuffle"},
+        "transfer": {"chunk_size_bytes": MSG, "compression": compression},
         "server": {"done_grace_s": 5, "keep_checkpoints": 1},
     }
     (work / "exp.yaml").write_text(yaml.safe_dump(cfg))
@@ -167,7 +181,9 @@ def federation_round(params: int, rounds: int, work: Path, num_sites: int = 2) -
         / sum(r["bytes_up_raw"] for r in rows),
         "wire_ratio_down": sum(r["bytes_down_wire"] for r in rows)
         / max(1, sum(r["bytes_down_raw"] for r in rows)),
-        "agg_gparam_s": sum(2 * params / r["aggregation_s"] for r in last) / len(last) / 1e9,
+        "agg_gparam_s": sum(num_sites * params / r["aggregation_s"] for r in last)
+        / len(last)
+        / 1e9,
         "broadcast_s": sum(r["broadcast_s"] for r in last) / len(last),
         "round_s": sum(cycles) / len(cycles),
         "peak_rss_mb": peak["kib"] / 1024,
@@ -178,27 +194,45 @@ def federation_round(params: int, rounds: int, work: Path, num_sites: int = 2) -
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--params", nargs="+", type=float, default=[100e6, 400e6])
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--sites", nargs="+", type=int, default=[2])
+    ap.add_argument("--compression", nargs="+", default=["zstd_byte_shuffle"])
     a = ap.parse_args()
     ceiling = raw_grpc_ceiling()
-    print(f"raw gRPC ceiling (one stream, 4 MiB byte messages): {ceiling:.2f} GB/s")
+    ceilings = {k: raw_grpc_ceiling(streams=k) for k in sorted(set(a.sites)) if k > 1}
+    ceilings[1] = ceiling
+    print(f"raw gRPC ceiling (4 MiB byte messages, no protobuf): one stream {ceiling:.2f} GB/s")
+    for k, c in sorted(ceilings.items()):
+        if k > 1:
+            print(f"  {k} concurrent streams: {c:.2f} GB/s together")
     print(
-        f"{'params':>8} {'up GB/s':>8} {'down GB/s':>9} {'up %ceil':>8} {'wire/raw up':>11} "
-        f"{'down':>6} {'agg Gp/s':>8} {'bcast s':>7} {'round s':>7} {'peak RSS MB':>11} "
-        f"{'master MB':>9} {'RSS-master':>10}"
+        "per stream: raw bytes / that stream's seconds (%ceil: of one raw stream); all: the "
+        "sum over the sites' concurrent streams (%ceil: of as many raw streams together)"
+    )
+    print(
+        f"{'params':>7} {'sites':>5} {'codec':>17} {'up/strm':>7} {'%ceil':>5} {'up all':>6} "
+        f"{'%ceil':>5} {'dn/strm':>7} {'%ceil':>5} {'dn all':>6} {'%ceil':>5} {'wire/raw':>8} "
+        f"{'agg Gp/s':>8} "
+        f"{'round s':>7} {'RSS MB':>7} {'master':>6} {'RSS-mst':>7}"
     )
     for n in a.params:
-        params = int(n)
-        with tempfile.TemporaryDirectory(prefix="dvla-bench-") as d:
-            r = federation_round(params, a.rounds, Path(d))
-        print(
-            f"{params / 1e6:>7.0f}M {r['up_gbps']:>8.2f} {r['down_gbps']:>9.2f} "
-            f"{100 * r['up_gbps'] / ceiling:>7.0f}% {r['wire_ratio_up']:>11.3f} "
-            f"{r['wire_ratio_down']:>6.3f} {r['agg_gparam_s']:>8.2f} {r['broadcast_s']:>7.2f} "
-            f"{r['round_s']:>7.2f} {r['peak_rss_mb']:>11.0f} {r['master_mb']:>9.0f} "
-            f"{r['peak_rss_mb'] - r['master_mb']:>10.0f}",
-            flush=True,
-        )
+        for sites in a.sites:
+            for comp in a.compression:
+                params = int(n)
+                with tempfile.TemporaryDirectory(prefix="dvla-bench-") as d:
+                    r = federation_round(params, a.rounds, Path(d), sites, comp)
+                print(
+                    f"{params / 1e6:>6.0f}M {sites:>5} {comp:>17} {r['up_gbps']:>7.2f} "
+                    f"{100 * r['up_gbps'] / ceiling:>4.0f}% {sites * r['up_gbps']:>6.2f} "
+                    f"{100 * sites * r['up_gbps'] / ceilings[sites]:>4.0f}% "
+                    f"{r['down_gbps']:>7.2f} {100 * r['down_gbps'] / ceiling:>4.0f}% "
+                    f"{sites * r['down_gbps']:>6.2f} "
+                    f"{100 * sites * r['down_gbps'] / ceilings[sites]:>4.0f}% "
+                    f"{r['wire_ratio_up']:>8.3f} "
+                    f"{r['agg_gparam_s']:>8.2f} {r['round_s']:>7.2f} {r['peak_rss_mb']:>7.0f} "
+                    f"{r['master_mb']:>6.0f} {r['peak_rss_mb'] - r['master_mb']:>7.0f}",
+                    flush=True,
+                )
     return 0
 
 
