@@ -82,6 +82,7 @@ class _Block:
         self.weights = weights
         self._clip = clip  # per-update scale factors (norm clipping), or None
         self._buf = buf32
+        self._stack: np.ndarray | None = None  # reused across blocks
         self.start = 0
         self.stop = 0
 
@@ -104,9 +105,17 @@ class _Block:
         return acc
 
     def stack(self) -> np.ndarray:
-        out = np.empty((len(self._readers), self.stop - self.start), dtype=np.float32)
-        for i in range(len(self._readers)):
-            out[i] = self._f32(i)
+        """Every update's block, sites x block, each cast straight into its row."""
+        n = self.stop - self.start
+        if self._stack is None or self._stack.shape[1] < n:
+            self._stack = np.empty((len(self._readers), n), dtype=np.float32)
+        out = self._stack[:, :n]
+        for i, r in enumerate(self._readers):
+            u = out[i].view(np.uint32)
+            u[...] = r.read(self.start, self.stop)  # uint16 -> uint32
+            u <<= 16
+            if self._clip is not None and self._clip[i] != 1:
+                out[i] *= self._clip[i]
         return out
 
 

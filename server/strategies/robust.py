@@ -7,7 +7,9 @@ model. Weights are not used (each site counts once), as in the papers.
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -45,26 +47,55 @@ class _Robust:
         return None
 
 
-_NETWORK_MAX_SITES = 16
+_NETWORK_MAX_SITES = 32
 
 
-def sort_columns(a: np.ndarray) -> np.ndarray:
-    """Sort each column of ``a`` (sites x block) in place, ascending.
+@functools.lru_cache(maxsize=64)
+def selection_network(n: int, keep: tuple[int, ...]) -> tuple[tuple[int, int], ...]:
+    """Comparators of Batcher's merge-exchange sort of ``n`` wires (Knuth, TAOCP 5.2.2,
+    Algorithm M: 19 for 8 wires) that can reach the sorted positions ``keep``.
 
-    For few sites an odd-even transposition network of element-wise min/max over whole
-    rows is several times faster than numpy's per-column sort along a strided axis.
-    """
+    Pruned backwards: a comparator whose two outputs feed none of the kept positions
+    does not change them, so it is dropped."""
+    pairs: list[tuple[int, int]] = []
+    if n > 1:
+        t = math.ceil(math.log2(n))
+        p = 1 << (t - 1)
+        while p > 0:
+            q, r, d = 1 << (t - 1), 0, p
+            while True:
+                pairs.extend((i, i + d) for i in range(n - d) if i & p == r)
+                if q == p:
+                    break
+                d, q, r = q - p, q >> 1, p
+            p >>= 1
+    live = set(keep)
+    needed: list[tuple[int, int]] = []
+    for i, j in reversed(pairs):
+        if i in live or j in live:
+            needed.append((i, j))
+            live.update((i, j))
+    return tuple(reversed(needed))
+
+
+def sorted_rows(a: np.ndarray, keep: Sequence[int]) -> list[np.ndarray]:
+    """Rows whose ``k``-th holds, for each ``k`` in ``keep``, the k-th smallest value of
+    every column of ``a`` (sites x block). ``a`` is overwritten.
+
+    For up to 32 sites a sorting network of element-wise min/max over whole rows runs
+    several times faster than numpy's sort along a strided axis; the rows are swapped by
+    reference, so each comparator costs two passes (no copy)."""
     n = a.shape[0]
     if n > _NETWORK_MAX_SITES:
         a[...] = np.sort(a.T, axis=1).T
-        return a
-    tmp = np.empty(a.shape[1], dtype=a.dtype)
-    for phase in range(n):
-        for i in range(phase % 2, n - 1, 2):
-            np.minimum(a[i], a[i + 1], out=tmp)
-            np.maximum(a[i], a[i + 1], out=a[i + 1])
-            a[i] = tmp
-    return a
+        return list(a)
+    rows = list(a)
+    spare = np.empty(a.shape[1], dtype=a.dtype)
+    for i, j in selection_network(n, tuple(sorted(set(keep)))):
+        np.minimum(rows[i], rows[j], out=spare)
+        np.maximum(rows[i], rows[j], out=rows[j])
+        rows[i], spare = spare, rows[i]
+    return rows
 
 
 class Median(_Robust):
@@ -72,10 +103,12 @@ class Median(_Robust):
 
     def combine(self, stacked: np.ndarray) -> np.ndarray:
         n = stacked.shape[0]
-        s = sort_columns(stacked)
         if n % 2:
-            return s[n // 2]
-        return (s[n // 2 - 1] + s[n // 2]) * np.float32(0.5)
+            return sorted_rows(stacked, (n // 2,))[n // 2]
+        s = sorted_rows(stacked, (n // 2 - 1, n // 2))
+        out = s[n // 2 - 1] + s[n // 2]
+        out *= np.float32(0.5)
+        return out
 
 
 class TrimmedMean(_Robust):
@@ -88,5 +121,9 @@ class TrimmedMean(_Robust):
     def combine(self, stacked: np.ndarray) -> np.ndarray:
         n = stacked.shape[0]
         k = math.floor(self.beta * n)  # beta < 0.5 keeps at least one update
-        s = sort_columns(stacked)
-        return s[k : n - k].mean(axis=0, dtype=np.float32)
+        rows = sorted_rows(stacked, tuple(range(k, n - k))) if k else list(stacked)
+        out = rows[k].copy()
+        for r in rows[k + 1 : n - k]:
+            out += r
+        out *= np.float32(1.0 / (n - 2 * k))
+        return out
