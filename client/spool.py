@@ -124,7 +124,7 @@ class DownloadSpool:
     Each chunk is written at its raw offset in ``round-NNNNNN.<digest>.bf16``, then its
     XXH3-64 is appended to the ``.xxh3`` side file, so a killed process leaves a prefix
     whose checksums say which chunks are whole. Nothing is fsynced: a restart re-checks
-    every chunk against its checksum, and the stream's SHA-256 still guards the whole.
+    every chunk against its checksum, and the stream digest still guards the whole.
     """
 
     def __init__(self, directory: Path, round: int, sha256: bytes) -> None:

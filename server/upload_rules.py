@@ -116,5 +116,5 @@ def check_upload_open(
             "chunk_size", f"chunk size {fmt.chunk_size}; this experiment uses {want.chunk_size}"
         )
     if len(sha256) != 32:
-        raise _bad("bad_digest", "the stream digest must be 32 bytes of SHA-256")
+        raise _bad("bad_digest", "the stream digest must be 32 bytes (a SHA-256 hash list)")
     return None

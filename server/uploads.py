@@ -2,7 +2,7 @@
 
 Each chunk is checked on its own (order, span, size, zstd bound, XXH3-64, and no NaN/Inf in
 the values) and written at its raw offset in the site's spool slot. Only a stream whose
-trailer and SHA-256 match gets a record in the round's directory: a site that dies
+trailer and stream digest match gets a record in the round's directory: a site that dies
 mid-upload never reaches the aggregation. A broken stream keeps its session, so the site
 resumes at the next chunk instead of sending everything again.
 

@@ -78,7 +78,9 @@ def test_sites_killed_mid_transfer_resume_after_restart(
     down_after = h.xfer(h.prom(tmp_path / "site-0" / "metrics.prom"), "client", "down")
     down_resent = down_after - (ROUNDS * h.DELTA_BYTES - held * h.CHUNK)
     assert down_resent == 0, down_resent
-    assert not list((tmp_path / "site-0" / "download").iterdir())  # cleaned once complete
+    # Once complete no checksum file vouches for the data file, which stays for reuse.
+    left = sorted(p.name for p in (tmp_path / "site-0" / "download").iterdir())
+    assert left == ["global.bf16"], left
 
     equal = h.master_bytes(lab.state, ROUNDS) == clean.master(ROUNDS)
     lost = h.rounds_lost(lab.state, ROUNDS)
