@@ -280,7 +280,7 @@ def decode_chunk(
     seq: int,
     raw_offset: int,
     raw_length: int,
-    frame: bytes,
+    frame: bytes | memoryview,
     raw_xxh3_64: int,
     out: memoryview | None = None,
 ) -> bytes | memoryview:
@@ -309,6 +309,7 @@ def decode_chunk(
             f"chunk {seq} frame is {len(frame)} bytes for "
             f"{length} raw bytes (limit {length + _FRAME_SLACK_BYTES})",
         )
+    raw: bytes | memoryview
     if fmt.compression == "none":
         raw = frame
     else:
