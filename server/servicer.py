@@ -15,7 +15,7 @@ from dvla.common.wire import COMPRESSION_FROM_PB, DTYPE_FROM_PB, header_to_pb
 from dvla.server.federation import Federation
 from dvla.server.sites import FederationError
 from dvla.server.upload_rules import check_metrics, check_sample_count
-from dvla.server.uploads import UploadRecord, UploadSession
+from dvla.server.uploads import ChunkPipe, UploadRecord, UploadSession
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
 
@@ -265,9 +265,10 @@ class FederationServicer(pb_grpc.FederationServicer):
         return kind, fmt, wire_dtype
 
     def _consume(self, it, o, sess: UploadSession, context):  # type: ignore[no-untyped-def]
-        for msg in it:
-            item = msg.WhichOneof("item")
-            try:
+        pipe = ChunkPipe(sess)
+        try:
+            for msg in it:
+                item = msg.WhichOneof("item")
                 if sess.kind == "delta" and not self.fed.accepting(sess.round):
                     raise FederationError(
                         "FAILED_PRECONDITION",
@@ -275,25 +276,26 @@ class FederationServicer(pb_grpc.FederationServicer):
                         f"round {sess.round} is closed; late uploads are dropped",
                     )
                 if item == "chunk":
-                    c = msg.chunk
-                    sess.accept(
-                        c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame, c.raw_xxh3_64
-                    )
+                    pipe.put(msg.chunk)
                     self.fed.touch(o.site_id)
                 elif item == "trailer":
+                    pipe.finish()
                     return self._commit(o, sess, msg.trailer)
                 else:
                     raise StreamError("malformed", "a second 'open' inside an upload stream")
-            except FederationError as err:
-                self.fed.drop_session(sess)
-                return self._fail(context, err, site=o.site_id, round=o.round)
-            except StreamError as err:
-                if err.reason in ("nonfinite", "bad_digest", "malformed"):
-                    self.fed.drop_session(sess)  # the update itself is bad: start over
-                code = _STREAM_CODES.get(err.reason, grpc.StatusCode.INVALID_ARGUMENT)
-                return self._reject(
-                    context, code, err.reason, str(err), site=o.site_id, round=o.round
-                )
+            pipe.finish()
+        except FederationError as err:
+            pipe.close()
+            self.fed.drop_session(sess)
+            return self._fail(context, err, site=o.site_id, round=o.round)
+        except StreamError as err:
+            pipe.close()
+            if err.reason in ("nonfinite", "bad_digest", "malformed"):
+                self.fed.drop_session(sess)  # the update itself is bad: start over
+            code = _STREAM_CODES.get(err.reason, grpc.StatusCode.INVALID_ARGUMENT)
+            return self._reject(context, code, err.reason, str(err), site=o.site_id, round=o.round)
+        finally:
+            pipe.close()
         # The stream ended without a trailer (the site half-closed, or its link broke and
         # gRPC ended the stream before it marked the call cancelled): keep what arrived.
         self._interrupted(o, sess, "ended")
