@@ -25,6 +25,7 @@ from dvla.common.codec import (
     StreamFormat,
     StreamVerifier,
 )
+from dvla.common.pipeline import OrderedWorker
 from dvla.common.wire import format_from_pb, header_to_pb
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
@@ -113,40 +114,51 @@ class GlobalDownload:
         req = pb.DownloadRequest(
             site_id=site_id, session_token=token, round=self.round, start_seq=start
         )
-        for msg in stub.Download(req, timeout=timeout_s):
-            item = msg.WhichOneof("item")
-            if item == "header":
-                self._header(msg.header)
-            elif item == "chunk":
-                assert self.verifier is not None and self.buf is not None
-                c = msg.chunk
-                fmt = self.verifier.fmt
-                off, length = fmt.chunk_span(min(c.seq, fmt.num_chunks - 1))
-                # Decoded straight into the global's buffer (a refused chunk is re-sent).
-                raw = self.verifier.accept(
-                    c.seq,
-                    c.raw_offset_bytes,
-                    c.raw_length_bytes,
-                    c.frame,
-                    c.raw_xxh3_64,
-                    out=memoryview(self.buf)[off : off + length],
-                )
-                if self.spool is not None:
-                    self._spool_append(c.raw_offset_bytes, raw, c.raw_xxh3_64)
-                self.stats.raw_bytes += len(raw)
-                self.stats.wire_bytes += len(c.frame)
-            elif item == "trailer":
-                assert self.verifier is not None and self.buf is not None
-                t = msg.trailer
-                try:
-                    self.verifier.finish(t.num_chunks, t.total_raw_bytes, t.sha256)
-                except StreamError:
-                    self._reset()  # a bad whole: the retry starts from the first chunk
-                    raise
-                if self.spool is not None:
-                    self.spool.discard()  # the round's delta is spooled from here on
-                return np.frombuffer(self.buf, dtype=np.uint16)
+        # Chunks are decoded on a worker while this thread receives the next one.
+        worker = OrderedWorker(self._chunk, name="dvla-download")
+        try:
+            for msg in stub.Download(req, timeout=timeout_s):
+                item = msg.WhichOneof("item")
+                if item == "header":
+                    self._header(msg.header)
+                elif item == "chunk":
+                    if self.verifier is None:
+                        raise StreamError("malformed", "download chunk before the stream header")
+                    worker.put(msg.chunk)
+                elif item == "trailer":
+                    worker.finish()
+                    assert self.verifier is not None and self.buf is not None
+                    t = msg.trailer
+                    try:
+                        self.verifier.finish(t.num_chunks, t.total_raw_bytes, t.sha256)
+                    except StreamError:
+                        self._reset()  # a bad whole: the retry starts from the first chunk
+                        raise
+                    if self.spool is not None:
+                        self.spool.discard()  # the round's delta is spooled from here on
+                    return np.frombuffer(self.buf, dtype=np.uint16)
+            worker.finish()
+        finally:
+            worker.close()
         raise StreamError("stream_incomplete", "download stream ended without a trailer")
+
+    def _chunk(self, c: Any) -> None:
+        assert self.verifier is not None and self.buf is not None
+        fmt = self.verifier.fmt
+        off, length = fmt.chunk_span(min(c.seq, fmt.num_chunks - 1))
+        # Decoded straight into the global's buffer (a refused chunk is re-sent).
+        raw = self.verifier.accept(
+            c.seq,
+            c.raw_offset_bytes,
+            c.raw_length_bytes,
+            c.frame,
+            c.raw_xxh3_64,
+            out=memoryview(self.buf)[off : off + length],
+        )
+        if self.spool is not None:
+            self._spool_append(c.raw_offset_bytes, raw, c.raw_xxh3_64)
+        self.stats.raw_bytes += len(raw)
+        self.stats.wire_bytes += len(c.frame)
 
     def _reset(self) -> None:
         self.verifier = None

@@ -9,13 +9,14 @@ import structlog
 
 from dvla.common.chunkwire import ChunkMessage
 from dvla.common.codec import StreamError, StreamFormat
+from dvla.common.pipeline import OrderedWorker
 from dvla.common.tensors import Manifest, TensorSpec
 from dvla.common.tls import peer_common_name
 from dvla.common.wire import COMPRESSION_FROM_PB, DTYPE_FROM_PB, header_to_pb
 from dvla.server.federation import Federation
 from dvla.server.sites import FederationError
 from dvla.server.upload_rules import check_metrics, check_sample_count
-from dvla.server.uploads import ChunkPipe, UploadRecord, UploadSession
+from dvla.server.uploads import UploadRecord, UploadSession
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
 
@@ -265,7 +266,13 @@ class FederationServicer(pb_grpc.FederationServicer):
         return kind, fmt, wire_dtype
 
     def _consume(self, it, o, sess: UploadSession, context):  # type: ignore[no-untyped-def]
-        pipe = ChunkPipe(sess)
+        # Chunks are checked and spooled on a worker while this thread reads the next.
+        pipe = OrderedWorker(
+            lambda c: sess.accept(
+                c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame, c.raw_xxh3_64
+            ),
+            name="dvla-upload",
+        )
         try:
             for msg in it:
                 item = msg.WhichOneof("item")

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -148,53 +147,6 @@ class UploadSession:
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1
-
-
-class ChunkPipe:
-    """Chunks of one stream checked and spooled by a worker thread, in order, while the
-    gRPC thread reads the next message: decoding overlaps the transfer (zstd, numpy and
-    pwrite release the GIL). Measured on one stream here: 0.68 -> 0.80 GB/s.
-
-    At most ``depth`` chunks wait (bounded memory). The worker's first error stops it;
-    ``put`` and ``finish`` raise it in the gRPC thread, which answers the site with it.
-    """
-
-    def __init__(self, sess: UploadSession, depth: int = 2) -> None:
-        self._sess = sess
-        self._q: queue.Queue[Any] = queue.Queue(depth)
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="dvla-upload", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while (c := self._q.get()) is not None:
-            if self._error is not None:
-                continue  # drain what was queued after a failure
-            try:
-                self._sess.accept(
-                    c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame, c.raw_xxh3_64
-                )
-            except BaseException as err:  # re-raised in the gRPC thread
-                self._error = err
-
-    def _raise(self) -> None:
-        if self._error is not None:
-            err, self._error = self._error, None
-            raise err
-
-    def put(self, chunk: Any) -> None:
-        self._raise()
-        self._q.put(chunk)
-
-    def finish(self) -> None:
-        """Wait until every chunk put so far is spooled; raise the worker's error."""
-        self.close()
-        self._raise()
-
-    def close(self) -> None:
-        if self._thread.is_alive():
-            self._q.put(None)
-            self._thread.join()
 
 
 def record_path(directory: Path, site_id: str, kind: str) -> Path:
