@@ -54,9 +54,10 @@ class FedOpt:
             sq *= 1 - self.beta2
             v += sq
         elif self.name == "fedyogi":
+            # v -= (1 - beta2) * sq * sign(v - sq), with copysign for sign-then-multiply
+            # (one pass fewer; only v == sq > 0 exactly, where sign is 0, differs).
             np.subtract(v, sq, out=tmp)
-            np.sign(tmp, out=tmp)
-            tmp *= sq
+            np.copysign(sq, tmp, out=tmp)
             tmp *= 1 - self.beta2
             v -= tmp
         else:
