@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import xxhash
 
-from dvla.common.atomic import write_json_atomic
+from dvla.common.atomic import open_in_place, write_json_atomic
 from dvla.common.codec import StreamFormat, file_digest
 
 
@@ -47,10 +47,8 @@ class SpooledDelta:
 
 def write_in_place(path: Path, data: memoryview) -> None:
     """Overwrite ``path`` with ``data`` keeping its pages (cut or grown to fit)."""
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    fd = open_in_place(path, len(data))
     try:
-        if os.fstat(fd).st_size != len(data):
-            os.ftruncate(fd, len(data))
         done = 0
         while done < len(data):
             done += os.pwrite(fd, data[done:], done)
@@ -166,9 +164,7 @@ class DownloadSpool:
 
     def open(self, fmt: StreamFormat, chunks: int) -> None:
         """Append from chunk ``chunks`` on (the spooled prefix is kept)."""
-        self._fd = os.open(self.data, os.O_RDWR | os.O_CREAT, 0o600)
-        if os.fstat(self._fd).st_size != fmt.total_raw_bytes:
-            os.ftruncate(self._fd, fmt.total_raw_bytes)
+        self._fd = open_in_place(self.data, fmt.total_raw_bytes)
         self._sums_fd = os.open(self.sums, os.O_RDWR | os.O_CREAT, 0o600)
         os.ftruncate(self._sums_fd, chunks * 8)
         os.lseek(self._sums_fd, chunks * 8, os.SEEK_SET)

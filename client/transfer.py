@@ -20,10 +20,10 @@ from dvla.client.spool import DownloadSpool
 from dvla.common.chunkwire import ChunkMessage
 from dvla.common.codec import (
     ChunkEncoder,
-    StreamDigest,
     StreamError,
     StreamFormat,
     StreamVerifier,
+    digest_chunks,
 )
 from dvla.common.pipeline import OrderedWorker
 from dvla.common.wire import format_from_pb, header_to_pb
@@ -79,11 +79,8 @@ class GlobalDownload:
 
     def _start(self, fmt: StreamFormat, chunks: int) -> None:
         assert self.buf is not None
-        digest = StreamDigest()
-        view = memoryview(self.buf)
-        for seq in range(chunks):
-            off, length = fmt.chunk_span(seq)
-            digest.update(view[off : off + length])
+        have = min(chunks * fmt.chunk_size, fmt.total_raw_bytes)
+        digest = digest_chunks(memoryview(self.buf)[:have], fmt.chunk_size)
         self.verifier = StreamVerifier(fmt, chunks, digest)
         self.resumed_from = chunks
         if self.spool is not None:

@@ -93,13 +93,23 @@ class StreamDigest:
         return self._sha.hexdigest()
 
 
-def stream_digest(data: bytes | memoryview | np.ndarray, chunk_size: int) -> bytes:
-    """StreamDigest of a whole buffer cut into ``chunk_size`` chunks."""
+def digest_chunks(data: bytes | memoryview | np.ndarray, chunk_size: int) -> StreamDigest:
+    """A StreamDigest of ``data`` cut into ``chunk_size`` chunks, left open: no chunk for
+    empty data (the prefix of a stream received so far)."""
     view = memoryview(np.ascontiguousarray(data) if isinstance(data, np.ndarray) else data)
     view = view.cast("B")
     d = StreamDigest()
-    for off in range(0, max(1, len(view)), chunk_size):
+    for off in range(0, len(view), chunk_size):
         d.update(view[off : off + chunk_size])
+    return d
+
+
+def stream_digest(data: bytes | memoryview | np.ndarray, chunk_size: int) -> bytes:
+    """StreamDigest of a whole stream (an empty stream is one empty chunk)."""
+    view = memoryview(np.ascontiguousarray(data) if isinstance(data, np.ndarray) else data)
+    d = digest_chunks(view, chunk_size)
+    if not view.nbytes:
+        d.update(b"")
     return d.digest()
 
 
@@ -108,15 +118,10 @@ def file_digest(path: str | os.PathLike[str], chunk_size: int) -> bytes:
     d = StreamDigest()
     buf = memoryview(bytearray(chunk_size))
     with open(path, "rb", buffering=0) as f:
-        first = True
-        while True:
-            n = f.readinto(buf)
-            if not n and not first:
-                break
+        n = f.readinto(buf)
+        d.update(buf[:n])  # an empty stream is one empty chunk
+        while n == chunk_size and (n := f.readinto(buf)):
             d.update(buf[:n])
-            first = False
-            if n < chunk_size:
-                break
     return d.digest()
 
 

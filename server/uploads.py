@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import structlog
 
-from dvla.common.atomic import write_json_atomic
+from dvla.common.atomic import open_in_place, write_json_atomic
 from dvla.common.codec import StreamError, StreamFormat, StreamVerifier, file_digest
 from dvla.common.tensors import bf16_has_nonfinite, f32_has_nonfinite
 
@@ -97,9 +97,7 @@ class UploadSession:
         slots = directory.parent / "slots"
         slots.mkdir(exist_ok=True)
         self.path = slots / f"{site_id}.{kind}.{round % 2}.bin"
-        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
-        if os.fstat(self._fd).st_size != fmt.total_raw_bytes:
-            os.ftruncate(self._fd, fmt.total_raw_bytes)
+        self._fd = open_in_place(self.path, fmt.total_raw_bytes)
         self.verifier = StreamVerifier(fmt)
         # One gRPC stream at a time feeds a session (a resumed stream may overlap the
         # broken one until the server notices it is gone).
