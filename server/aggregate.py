@@ -82,7 +82,7 @@ class _Block:
         self.weights = weights
         self._clip = clip  # per-update scale factors (norm clipping), or None
         self._buf = buf32
-        self._stack: np.ndarray | None = None  # reused across blocks
+        self._stack: np.ndarray | None = None  # flat, reused across blocks
         self.start = 0
         self.stop = 0
 
@@ -107,9 +107,10 @@ class _Block:
     def stack(self) -> np.ndarray:
         """Every update's block, sites x block, each cast straight into its row."""
         n = self.stop - self.start
-        if self._stack is None or self._stack.shape[1] < n:
-            self._stack = np.empty((len(self._readers), n), dtype=np.float32)
-        out = self._stack[:, :n]
+        k = len(self._readers)
+        if self._stack is None or self._stack.size < k * n:
+            self._stack = np.empty(k * n, dtype=np.float32)
+        out = self._stack[: k * n].reshape(k, n)  # C-contiguous, whatever the block length
         for i, r in enumerate(self._readers):
             u = out[i].view(np.uint32)
             u[...] = r.read(self.start, self.stop)  # uint16 -> uint32

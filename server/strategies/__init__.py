@@ -1,4 +1,8 @@
-"""Strategy plugins, one file each, and the builder from the experiment's fl.strategy."""
+"""Strategy plugins, one file each, and the builder from the experiment's fl.strategy.
+
+FedOpt and the robust aggregators run numba kernels (``kernels.py``); they are imported
+when one is built, so a FedAvg server never loads numba (about 70 MB resident).
+"""
 
 from __future__ import annotations
 
@@ -14,8 +18,6 @@ from dvla.common.config import (
     TrimmedMeanConfig,
 )
 from dvla.server.strategies.fedavg import FedAvg, FedAvgM
-from dvla.server.strategies.fedopt import FedOpt
-from dvla.server.strategies.robust import Median, TrimmedMean
 from dvla.server.strategy import Strategy
 
 
@@ -29,10 +31,16 @@ def build_strategy(cfg: StrategyConfig) -> Strategy:
         case FedAvgMConfig():
             return FedAvgM(server_lr=cfg.server_lr, momentum=cfg.momentum)
         case FedAdamConfig() | FedYogiConfig() | FedAdagradConfig():
+            from dvla.server.strategies.fedopt import FedOpt
+
             return FedOpt(cfg.name, lr=cfg.lr, beta1=cfg.beta1, beta2=cfg.beta2, tau=cfg.tau)
         case MedianConfig():
+            from dvla.server.strategies.robust import Median
+
             return Median(server_lr=cfg.server_lr)
         case TrimmedMeanConfig():
+            from dvla.server.strategies.robust import TrimmedMean
+
             return TrimmedMean(server_lr=cfg.server_lr, beta=cfg.beta)
     raise ValueError(
         f"unknown strategy {cfg!r}; valid: fedavg, fedavgm, fedprox, fedadam, "

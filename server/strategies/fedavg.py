@@ -43,8 +43,12 @@ class FedAvgM:
     state_names = ("momentum",)
 
     def __init__(self, server_lr: float, momentum: float) -> None:
+        # Here, not at the top: a FedAvg server never loads numba (kernels.py).
+        from dvla.server.strategies.kernels import fedavgm_step
+
         self.server_lr = np.float32(server_lr)
         self.momentum = np.float32(momentum)
+        self._step = fedavgm_step
 
     def proximal_mu(self) -> float:
         return 0.0
@@ -55,10 +59,8 @@ class FedAvgM:
     def apply(
         self, master: np.ndarray, updates: BlockUpdates, state: dict[str, np.ndarray]
     ) -> None:
-        v = state["momentum"]
-        v *= self.momentum
-        v += updates.mean()
-        master += self.server_lr * v
+        # v = momentum * v + mean; master += server_lr * v, in one fused pass.
+        self._step(master, state["momentum"], updates.mean(), self.momentum, self.server_lr)
 
     def scalar_state(self) -> dict[str, Any]:
         return {}

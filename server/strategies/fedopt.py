@@ -4,6 +4,9 @@ Reddi et al. 2021, "Adaptive Federated Optimization", Algorithm 2, as written th
 round's mean delta is the (negative) pseudo-gradient, m and v are float32 moments over the
 scope, and there is no bias correction. The paper under reproduction uses FedAdam with
 server lr 1e-3.
+
+Each block is one fused step (``kernels.py``): the master and both moments are read and
+written once, bit-identical to the numpy passes it replaced.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from dvla.server.strategies import kernels
 from dvla.server.strategy import BlockUpdates
 
 _VARIANTS = ("fedadam", "fedyogi", "fedadagrad")
@@ -29,7 +33,7 @@ class FedOpt:
         self.beta2 = np.float32(beta2)
         self.tau = np.float32(tau)
         self.rounds = 0
-        self._tmp: np.ndarray | None = None
+        self._step = kernels.STEPS[variant]
 
     def proximal_mu(self) -> float:
         return 0.0
@@ -40,38 +44,9 @@ class FedOpt:
     def apply(
         self, master: np.ndarray, updates: BlockUpdates, state: dict[str, np.ndarray]
     ) -> None:
-        delta = updates.mean()  # a fresh buffer: ours to overwrite
-        m, v = state["m"], state["v"]
-        tmp = self._scratch(delta.size)
-        # In place, one block at a time: each pass stays in cache (no model-sized
-        # temporaries, and the strategy costs less than the aggregation that feeds it).
-        m *= self.beta1
-        np.multiply(delta, 1 - self.beta1, out=tmp)
-        m += tmp
-        sq = np.square(delta, out=delta)
-        if self.name == "fedadam":
-            v *= self.beta2
-            sq *= 1 - self.beta2
-            v += sq
-        elif self.name == "fedyogi":
-            # v -= (1 - beta2) * sq * sign(v - sq), with copysign for sign-then-multiply
-            # (one pass fewer; only v == sq > 0 exactly, where sign is 0, differs).
-            np.subtract(v, sq, out=tmp)
-            np.copysign(sq, tmp, out=tmp)
-            tmp *= 1 - self.beta2
-            v -= tmp
-        else:
-            v += sq
-        np.sqrt(v, out=tmp)
-        tmp += self.tau
-        np.divide(m, tmp, out=tmp)
-        tmp *= self.lr
-        master += tmp
-
-    def _scratch(self, n: int) -> np.ndarray:
-        if self._tmp is None or self._tmp.size < n:
-            self._tmp = np.empty(n, dtype=np.float32)
-        return self._tmp[:n]
+        delta = updates.mean()
+        b1, b2 = self.beta1, self.beta2
+        self._step(master, state["m"], state["v"], delta, b1, 1 - b1, b2, 1 - b2, self.lr, self.tau)
 
     def scalar_state(self) -> dict[str, Any]:
         return {"rounds": self.rounds}

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from dvla.server.strategies import kernels
 from dvla.server.strategy import BlockUpdates
 
 
@@ -29,16 +30,17 @@ class _Robust:
     def begin_round(self, round: int) -> None:
         return None
 
-    def combine(self, stacked: np.ndarray) -> np.ndarray:
+    def select(self, stacked: np.ndarray) -> tuple[int, int, np.float32]:
+        """Partly sort ``stacked`` (sites x block) in place; the step is the sum of its
+        rows ``lo..hi`` times ``scale``."""
         raise NotImplementedError
 
     def apply(
         self, master: np.ndarray, updates: BlockUpdates, state: dict[str, np.ndarray]
     ) -> None:
-        step = self.combine(updates.stack()).astype(np.float32, copy=False)
-        if self.server_lr != 1:
-            step *= self.server_lr
-        master += step
+        stacked = updates.stack()
+        lo, hi, scale = self.select(stacked)
+        kernels.fold_rows(master, stacked, lo, hi, scale, self.server_lr)
 
     def scalar_state(self) -> dict[str, Any]:
         return {}
@@ -78,37 +80,43 @@ def selection_network(n: int, keep: tuple[int, ...]) -> tuple[tuple[int, int], .
     return tuple(reversed(needed))
 
 
+@functools.lru_cache(maxsize=64)
+def _network_array(n: int, keep: tuple[int, ...]) -> np.ndarray:
+    return np.array(selection_network(n, keep), dtype=np.int64).reshape(-1, 2)
+
+
 def sorted_rows(a: np.ndarray, keep: Sequence[int]) -> list[np.ndarray]:
     """Rows whose ``k``-th holds, for each ``k`` in ``keep``, the k-th smallest value of
     every column of ``a`` (sites x block). ``a`` is overwritten.
 
-    For up to 32 sites a sorting network of element-wise min/max over whole rows runs
-    several times faster than numpy's sort along a strided axis; the rows are swapped by
-    reference, so each comparator costs two passes (no copy)."""
+    For up to 32 sites a sorting network runs several times faster than numpy's sort
+    along a strided axis: ``kernels.compare_exchange`` applies it to tiles of columns
+    that stay in cache (the numpy form, a min and a max ufunc per comparator, was half
+    as fast)."""
     n = a.shape[0]
     if n > _NETWORK_MAX_SITES:
         a[...] = np.sort(a.T, axis=1).T
         return list(a)
-    rows = list(a)
-    spare = np.empty(a.shape[1], dtype=a.dtype)
-    for i, j in selection_network(n, tuple(sorted(set(keep)))):
-        np.minimum(rows[i], rows[j], out=spare)
-        np.maximum(rows[i], rows[j], out=rows[j])
-        rows[i], spare = spare, rows[i]
-    return rows
+    pairs = _network_array(n, tuple(sorted(set(keep))))
+    if a.flags.c_contiguous:
+        kernels.compare_exchange(a, pairs)
+    else:
+        work = np.ascontiguousarray(a)
+        kernels.compare_exchange(work, pairs)
+        a[...] = work
+    return list(a)
 
 
 class Median(_Robust):
     name = "median"
 
-    def combine(self, stacked: np.ndarray) -> np.ndarray:
+    def select(self, stacked: np.ndarray) -> tuple[int, int, np.float32]:
         n = stacked.shape[0]
         if n % 2:
-            return sorted_rows(stacked, (n // 2,))[n // 2]
-        s = sorted_rows(stacked, (n // 2 - 1, n // 2))
-        out = s[n // 2 - 1] + s[n // 2]
-        out *= np.float32(0.5)
-        return out
+            sorted_rows(stacked, (n // 2,))
+            return n // 2, n // 2, np.float32(1.0)
+        sorted_rows(stacked, (n // 2 - 1, n // 2))
+        return n // 2 - 1, n // 2, np.float32(0.5)
 
 
 class TrimmedMean(_Robust):
@@ -118,12 +126,9 @@ class TrimmedMean(_Robust):
         super().__init__(server_lr)
         self.beta = beta
 
-    def combine(self, stacked: np.ndarray) -> np.ndarray:
+    def select(self, stacked: np.ndarray) -> tuple[int, int, np.float32]:
         n = stacked.shape[0]
         k = math.floor(self.beta * n)  # beta < 0.5 keeps at least one update
-        rows = sorted_rows(stacked, tuple(range(k, n - k))) if k else list(stacked)
-        out = rows[k].copy()
-        for r in rows[k + 1 : n - k]:
-            out += r
-        out *= np.float32(1.0 / (n - 2 * k))
-        return out
+        if k:
+            sorted_rows(stacked, tuple(range(k, n - k)))
+        return k, n - k - 1, np.float32(1.0 / (n - 2 * k))
