@@ -130,5 +130,18 @@ class TrimmedMean(_Robust):
         n = stacked.shape[0]
         k = math.floor(self.beta * n)  # beta < 0.5 keeps at least one update
         if k:
-            sorted_rows(stacked, tuple(range(k, n - k)))
+            sorted_rows(stacked, _trim_positions(n, k))
         return k, n - k - 1, np.float32(1.0 / (n - 2 * k))
+
+
+@functools.lru_cache(maxsize=64)
+def _trim_positions(n: int, k: int) -> tuple[int, ...]:
+    """Sorted positions that leave the n - 2k middle values on rows k..n-k-1.
+
+    A comparator network only permutes values between wires, so once the k smallest and
+    the k largest sit on their rows, the middle rows hold exactly the middle values (in
+    some order). Selecting the 2k extremes is much cheaper than sorting the middle when k
+    is small (16 sites, k = 1: 22 comparators instead of 63); the cheaper one is used."""
+    middle = tuple(range(k, n - k))
+    extremes = tuple(range(k)) + tuple(range(n - k, n))
+    return min(middle, extremes, key=lambda keep: len(selection_network(n, keep)))
