@@ -1,6 +1,6 @@
 """Server-side strategy cost per round, against the aggregation itself, on one scope.
 
-    python bench/strategies.py [--params 50e6] [--sites 2]
+    python bench/strategies.py [--params 50e6] [--sites 2 8 16]
 
 "aggregation" is the weighted mean of the sites' spooled bf16 deltas (what every
 strategy needs); each strategy's own cost is its round time minus that. Prints figures,
@@ -66,7 +66,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--params", type=float, default=50e6)
     ap.add_argument(
-        "--sites", type=int, nargs="+", default=[2, 8], help="site counts (8 is the paper's K)"
+        "--sites", type=int, nargs="+", default=[2, 8, 16], help="site counts (8 is the paper's K)"
     )
     ap.add_argument("--reps", type=int, default=3)
     a = ap.parse_args()
