@@ -1,10 +1,11 @@
 """Transport benchmark: a real dvla-server and 2 sites on loopback, beside the raw gRPC
 ceiling measured in the same run. Prints figures; asserts nothing.
 
-    python bench/transport.py [--params 100e6 400e6] [--rounds 4] [--sites 2 1]
+    python bench/transport.py [--params 100e6 400e6] [--rounds 6] [--sites 2 1]
                               [--compression zstd_byte_shuffle none]
 
-Per scope size: upload and download throughput per stream (raw bytes / stream seconds),
+Per scope size, in steady state (from round 3 on; rounds 1-2 are printed apart): upload
+and download throughput per stream (raw bytes / stream seconds),
 wire/raw byte ratio, aggregation throughput, round time (communication + aggregation,
 i.e. the server's round wall time; the bench sites train instantly) and the server's
 peak RSS against its fp32 master.
@@ -32,6 +33,10 @@ from dvla.common.readyfile import wait_ready_file
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, SERVER_OPTIONS
 
 MSG = 4 * 1024 * 1024
+# Steady state starts at round 3: by then each spool slot that rotates between rounds
+# (server uploads, broadcast frames, site deltas) has been written once. Rounds 1-2 pay
+# for fresh page-cache pages, about 4 us a page on this VM; they are printed apart.
+STEADY_ROUND = 3
 BIN = Path(sys.executable).parent
 
 
@@ -162,21 +167,29 @@ def federation_round(
     # A round's cycle: from its opening to the next round's opening (broadcast included).
     cycles = [
         (stamps[("round.opened", r + 1)] - stamps[("round.opened", r)]).total_seconds()
-        for r in range(2, rounds)
+        for r in range(min(STEADY_ROUND, rounds), rounds)
         if ("round.opened", r + 1) in stamps
     ]
     cycles.append(
         (stamps[("checkpoint.written", rounds)] - stamps[("round.opened", rounds)]).total_seconds()
     )
     evs = [e for s in names for e in read_json_events(work / f"{s}.log")]
-    # Round 1 only is steady state for the initial upload; use every round's transfers.
-    ups = [e for e in evs if e.get("event") == "upload.done"]
-    downs = [e for e in evs if e.get("event") == "download.done"]
     raw_delta = params * 2
+
+    def gbps(event: str, steady: bool) -> float:
+        got = [
+            raw_delta / e["seconds"]
+            for e in evs
+            if e.get("event") == event and (e["round"] >= STEADY_ROUND) == steady
+        ]
+        return sum(got) / len(got) / 1e9 if got else float("nan")
+
     last = rows[1:] or rows
     return {
-        "up_gbps": sum(raw_delta / e["seconds"] for e in ups) / len(ups) / 1e9,
-        "down_gbps": sum(raw_delta / e["seconds"] for e in downs) / len(downs) / 1e9,
+        "up_gbps": gbps("upload.done", True),
+        "down_gbps": gbps("download.done", True),
+        "up_cold_gbps": gbps("upload.done", False),
+        "down_cold_gbps": gbps("download.done", False),
         "wire_ratio_up": sum(r["bytes_up_wire"] for r in rows)
         / sum(r["bytes_up_raw"] for r in rows),
         "wire_ratio_down": sum(r["bytes_down_wire"] for r in rows)
@@ -194,7 +207,7 @@ def federation_round(
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--params", nargs="+", type=float, default=[100e6, 400e6])
-    ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--sites", nargs="+", type=int, default=[2])
     ap.add_argument("--compression", nargs="+", default=["zstd_byte_shuffle"])
     a = ap.parse_args()
@@ -207,7 +220,8 @@ def main() -> int:
             print(f"  {k} concurrent streams: {c:.2f} GB/s together")
     print(
         "per stream: raw bytes / that stream's seconds (%ceil: of one raw stream); all: the "
-        "sum over the sites' concurrent streams (%ceil: of as many raw streams together)"
+        "sum over the sites' concurrent streams (%ceil: of as many raw streams together); "
+        f"transfers and round time from round {STEADY_ROUND} on (steady state)"
     )
     print(
         f"{'params':>7} {'sites':>5} {'codec':>17} {'up/strm':>7} {'%ceil':>5} {'up all':>6} "
@@ -231,6 +245,12 @@ def main() -> int:
                     f"{r['wire_ratio_up']:>8.3f} "
                     f"{r['agg_gparam_s']:>8.2f} {r['round_s']:>7.2f} {r['peak_rss_mb']:>7.0f} "
                     f"{r['master_mb']:>6.0f} {r['peak_rss_mb'] - r['master_mb']:>7.0f}",
+                    flush=True,
+                )
+                print(
+                    f"{'':>31} rounds 1-2 (cold page cache): up/strm {r['up_cold_gbps']:.2f} "
+                    f"{100 * r['up_cold_gbps'] / ceiling:.0f}%, dn/strm "
+                    f"{r['down_cold_gbps']:.2f} {100 * r['down_cold_gbps'] / ceiling:.0f}%",
                     flush=True,
                 )
     return 0
