@@ -73,6 +73,7 @@ class Coordinator:
     def _run_round(self, number: int) -> bool:
         fed = self.fed
         carried = fed.carried_uploads(number)
+        fed.resume_uploads(number, carried)  # deltas cut short by a restart carry on
         chosen = fed.load_selection(number)  # the round was open before a restart
         if not _wait_until(fed, lambda: carried or self._quorum_live()):
             return False

@@ -33,7 +33,7 @@ from dvla.server.metrics import ServerMetrics
 from dvla.server.roundlog import RoundLog
 from dvla.server.sites import FederationError, SiteRegistry, check_manifest
 from dvla.server.strategies import build_strategy
-from dvla.server.uploads import UploadRecord, UploadSession, load_records
+from dvla.server.uploads import UploadRecord, UploadSession, load_records, resume_sessions
 
 log = structlog.get_logger("dvla.server")
 
@@ -361,6 +361,7 @@ class Federation:
 
         with self.cond:
             self.sessions.pop((sess.site_id, sess.round, sess.kind), None)
+            sess.forget()
             if record.kind == "delta" and not self.accepting(record.round):
                 record.path.unlink(missing_ok=True)
                 raise FederationError(
@@ -448,6 +449,19 @@ class Federation:
             "delta",
             self.exp.transfer.chunk_size_bytes,
         )
+
+    def resume_uploads(self, number: int, carried: dict[str, UploadRecord]) -> None:
+        """Unfinished deltas of this round from before a server restart: their sites carry
+        on from the next chunk the spool holds (the round plan says which)."""
+        found = resume_sessions(
+            self.state_dir / "uploads" / f"round-{number:06d}",
+            "delta",
+            self.upload_format("delta"),
+            set(carried),
+        )
+        with self.cond:
+            for site_id, sess in found.items():
+                self.sessions.setdefault((site_id, number, "delta"), sess)
 
     def make_broadcast(self, number: int) -> BroadcastImage:
         assert self.master is not None

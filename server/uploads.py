@@ -13,12 +13,20 @@ whose checkpoint may still be in flight apart from the next round's. Spool data 
 fsynced: the record names the upload's stream digest, and a restarted server checks every spool
 against it before the upload counts again (a spool cut short by a machine crash is dropped
 and its site sends it again).
+
+An unfinished upload survives a server restart too: the session writes what it is
+(``SITE.KIND.open.json``) when it opens, and appends each accepted chunk's XXH3-64 and
+frame length to ``SITE.KIND.sums``. When the round reopens after a restart,
+``resume_sessions`` checks the slot's chunks against those sums and rebuilds the stream
+digest of the prefix that matches; the site carries on from the next chunk instead of
+chunk 0 (for a 3.6 GB pi0.5 delta, seconds instead of minutes).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import struct
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,10 +34,19 @@ from typing import Any
 
 import numpy as np
 import structlog
+import xxhash
 
 from dvla.common.atomic import open_in_place, write_json_atomic
-from dvla.common.codec import StreamError, StreamFormat, StreamVerifier, file_digest
+from dvla.common.codec import (
+    StreamDigest,
+    StreamError,
+    StreamFormat,
+    StreamVerifier,
+    file_digest,
+)
 from dvla.common.tensors import bf16_has_nonfinite, f32_has_nonfinite
+
+_SUM = struct.Struct("<QI")  # per accepted chunk: its raw XXH3-64 and frame length
 
 log = structlog.get_logger("dvla.server")
 
@@ -84,6 +101,7 @@ class UploadSession:
         fmt: StreamFormat,
         sha256: bytes,
         wire_dtype: str,
+        _resume: tuple[StreamVerifier, int] | None = None,
     ) -> None:
         self.directory = directory
         self.site_id = site_id
@@ -93,15 +111,39 @@ class UploadSession:
         self.sha256 = sha256
         self.wire_dtype = wire_dtype
         self.wire_bytes = 0
+        self._fd = self._sums_fd = -1
         directory.mkdir(parents=True, exist_ok=True)
         slots = directory.parent / "slots"
         slots.mkdir(exist_ok=True)
         self.path = slots / f"{site_id}.{kind}.{round % 2}.bin"
         self._fd = open_in_place(self.path, fmt.total_raw_bytes)
-        self.verifier = StreamVerifier(fmt)
+        self.meta_path = directory / f"{site_id}.{kind}.open.json"
+        self.sums_path = directory / f"{site_id}.{kind}.sums"
+        if _resume is None:
+            self.verifier = StreamVerifier(fmt)
+            write_json_atomic(self.meta_path, self._meta())
+            flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND
+        else:
+            self.verifier, self.wire_bytes = _resume
+            flags = os.O_WRONLY | os.O_APPEND
+        self._sums_fd = os.open(self.sums_path, flags, 0o600)
         # One gRPC stream at a time feeds a session (a resumed stream may overlap the
         # broken one until the server notices it is gone).
         self.stream_lock = threading.Lock()
+
+    def _meta(self) -> dict[str, Any]:
+        f = self.fmt
+        return {
+            "site_id": self.site_id,
+            "round": self.round,
+            "kind": self.kind,
+            "sha256": self.sha256.hex(),
+            "wire_dtype": self.wire_dtype,
+            "compression": f.compression,
+            "chunk_size": f.chunk_size,
+            "itemsize": f.itemsize,
+            "total_raw_bytes": f.total_raw_bytes,
+        }
 
     @property
     def committed_chunks(self) -> int:
@@ -126,6 +168,7 @@ class UploadSession:
                 "nonfinite", f"chunk {seq} holds NaN or Inf values; an update must be finite"
             )
         os.pwrite(self._fd, raw, raw_offset)
+        os.write(self._sums_fd, _SUM.pack(raw_xxh3_64, len(frame)))  # after its data
         self.verifier.commit(raw)
         self.wire_bytes += len(frame)
 
@@ -145,6 +188,57 @@ class UploadSession:
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1
+        self.forget()
+
+    def forget(self) -> None:
+        """Drop what a restarted server would resume this session from (once it is
+        committed or given up)."""
+        if self._sums_fd >= 0:
+            os.close(self._sums_fd)
+            self._sums_fd = -1
+        self.meta_path.unlink(missing_ok=True)
+        self.sums_path.unlink(missing_ok=True)
+
+    @classmethod
+    def resume(cls, meta_path: Path, fmt: StreamFormat) -> UploadSession | None:
+        """The unfinished session ``meta_path`` describes, up to the first chunk whose
+        spooled bytes do not match their recorded XXH3-64 (None if it is not for ``fmt``)."""
+        meta = json.loads(meta_path.read_text())
+        got = StreamFormat(
+            meta["compression"], meta["chunk_size"], meta["itemsize"], meta["total_raw_bytes"]
+        )
+        if got != fmt:
+            return None
+        directory = meta_path.parent
+        site_id, kind, round = str(meta["site_id"]), str(meta["kind"]), int(meta["round"])
+        sums_path = directory / f"{site_id}.{kind}.sums"
+        slot = directory.parent / "slots" / f"{site_id}.{kind}.{round % 2}.bin"
+        sums = sums_path.read_bytes() if sums_path.exists() else b""
+        whole = sums[: len(sums) // _SUM.size * _SUM.size]  # a cut-off last entry is dropped
+        hasher, seq, wire = StreamDigest(), 0, 0
+        if slot.exists() and os.path.getsize(slot) == fmt.total_raw_bytes:
+            buf = memoryview(bytearray(fmt.chunk_size))
+            with open(slot, "rb", buffering=0) as f:
+                for checksum, frame_len in _SUM.iter_unpack(whole):
+                    _, length = fmt.chunk_span(seq)
+                    if seq >= fmt.num_chunks or f.readinto(buf[:length]) != length:
+                        break
+                    if xxhash.xxh3_64_intdigest(buf[:length]) != checksum:
+                        break  # never reached the disk (a machine crash): re-sent from here
+                    hasher.update(buf[:length])
+                    seq, wire = seq + 1, wire + frame_len
+        with open(sums_path, "wb") as out:  # appends go on after the chunks that checked out
+            out.write(whole[: seq * _SUM.size])
+        return cls(
+            directory,
+            site_id,
+            round,
+            kind,
+            fmt,
+            bytes.fromhex(meta["sha256"]),
+            str(meta["wire_dtype"]),
+            _resume=(StreamVerifier(fmt, seq, hasher), wire),
+        )
 
 
 def record_path(directory: Path, site_id: str, kind: str) -> Path:
@@ -174,4 +268,37 @@ def load_records(directory: Path, kind: str, chunk_size: int) -> dict[str, Uploa
             rec.path.unlink(missing_ok=True)
             continue
         out[rec.site_id] = rec
+    return out
+
+
+def resume_sessions(
+    directory: Path, kind: str, fmt: StreamFormat, skip: set[str]
+) -> dict[str, UploadSession]:
+    """Unfinished uploads of one round that a restarted server carries on, by site.
+
+    ``skip``: sites whose upload is already committed (their leftovers are dropped)."""
+    out: dict[str, UploadSession] = {}
+    if not directory.exists():
+        return out
+    for meta in sorted(directory.glob(f"*.{kind}.open.json")):
+        site_id = meta.name.removesuffix(f".{kind}.open.json")
+        sess = None
+        if site_id not in skip:
+            try:
+                sess = UploadSession.resume(meta, fmt)
+            except (OSError, ValueError, KeyError, TypeError) as err:
+                log.warning("upload.resume_dropped", site=site_id, kind=kind, error=str(err))
+        if sess is None:
+            meta.unlink(missing_ok=True)
+            (directory / f"{site_id}.{kind}.sums").unlink(missing_ok=True)
+            continue
+        out[site_id] = sess
+        log.info(
+            "upload.resumable",
+            site=site_id,
+            round=sess.round,
+            kind=kind,
+            committed_chunks=sess.committed_chunks,
+            num_chunks=fmt.num_chunks,
+        )
     return out

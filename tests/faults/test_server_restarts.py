@@ -75,9 +75,16 @@ def test_server_killed_and_restarted_finishes_bit_identical(
     finally:
         lab.close()
 
+    resumed = ""
     if point == "uploads":  # the round was redone with both sites, site-0's delta carried
         assert h.membership(lab.state)[0] == ["site-0", "site-1"]
         assert [e["round"] for e in h.events(a, "upload.done")] == [1, 2, 3]
+        # site-1 carried on from what the killed server had spooled, not from chunk 0
+        at = [e["from_chunk"] for e in h.events(b, "upload.resume") if e["round"] == 1]
+        assert at and max(at) > 0, f"site-1 resumed its round-1 upload at {at}"
+        resumed = (
+            f"; site-1 resumed its upload at chunk {max(at)} of {-(-h.DELTA_BYTES // h.CHUNK)}"
+        )
     up = sum(
         h.xfer(h.prom(tmp_path / s / "metrics.prom"), "client", "up") for s in ("site-0", "site-1")
     )
@@ -95,6 +102,6 @@ def test_server_killed_and_restarted_finishes_bit_identical(
     assert up_resent <= h.DELTA_BYTES and down_resent <= h.DELTA_BYTES
     fault_report.figure(
         f"server restart ({point}, hit: {hit}): serving again {t_ready:.2f} s "
-        f"after the restart, round {want} checkpointed {t_round:.2f} s after"
+        f"after the restart, round {want} checkpointed {t_round:.2f} s after{resumed}"
     )
     row.survived = True
