@@ -18,22 +18,22 @@ import numpy as np
 from dvla.server.strategies import kernels
 from dvla.server.strategy import BlockUpdates
 
-_VARIANTS = ("fedadam", "fedyogi", "fedadagrad")
-
 
 class FedOpt:
     state_names = ("m", "v")
 
     def __init__(self, variant: str, *, lr: float, beta1: float, beta2: float, tau: float) -> None:
-        if variant not in _VARIANTS:
-            raise ValueError(f"unknown FedOpt variant {variant!r}; valid: {_VARIANTS}")
+        if variant not in kernels.FEDOPT_VARIANTS:
+            raise ValueError(
+                f"unknown FedOpt variant {variant!r}; valid: {kernels.FEDOPT_VARIANTS}"
+            )
         self.name = variant
         self.lr = np.float32(lr)
         self.beta1 = np.float32(beta1)
         self.beta2 = np.float32(beta2)
         self.tau = np.float32(tau)
         self.rounds = 0
-        self._step = kernels.STEPS[variant]
+        self._variant = kernels.FEDOPT_VARIANTS.index(variant)
 
     def proximal_mu(self) -> float:
         return 0.0
@@ -46,7 +46,19 @@ class FedOpt:
     ) -> None:
         delta = updates.mean()
         b1, b2 = self.beta1, self.beta2
-        self._step(master, state["m"], state["v"], delta, b1, 1 - b1, b2, 1 - b2, self.lr, self.tau)
+        kernels.fedopt_step(
+            self._variant,
+            master,
+            state["m"],
+            state["v"],
+            delta,
+            b1,
+            1 - b1,
+            b2,
+            1 - b2,
+            self.lr,
+            self.tau,
+        )
 
     def scalar_state(self) -> dict[str, Any]:
         return {"rounds": self.rounds}

@@ -31,42 +31,26 @@ def _kernel(signature: str) -> Any:
     return numba.njit(signature, nogil=True, cache=True, boundscheck=False, error_model="numpy")
 
 
-_STEP_SIG = "void(f4[::1], f4[::1], f4[::1], f4[::1], f4, f4, f4, f4, f4, f4)"
+FEDOPT_VARIANTS = ("fedadam", "fedyogi", "fedadagrad")  # the ``variant`` of fedopt_step
 
 
-# (master, m, v, delta, beta1, 1 - beta1, beta2, 1 - beta2, lr, tau), all float32.
-@_kernel(_STEP_SIG)
-def fedadam_step(x, m, v, d, b1, c1, b2, c2, lr, tau):  # type: ignore[no-untyped-def]
-    for i in range(x.size):
-        di = d[i]
-        mi = m[i] * b1 + di * c1
-        vi = v[i] * b2 + (di * di) * c2
-        m[i] = mi
-        v[i] = vi
-        x[i] = x[i] + (mi / (np.sqrt(vi) + tau)) * lr
-
-
-@_kernel(_STEP_SIG)
-def fedyogi_step(x, m, v, d, b1, c1, b2, c2, lr, tau):  # type: ignore[no-untyped-def]
+# (variant, master, m, v, delta, beta1, 1 - beta1, beta2, 1 - beta2, lr, tau). The branch on
+# the variant is loop-invariant: LLVM hoists it, and each variant's loop vectorises on its own
+# (measured: as fast as three separate kernels).
+@_kernel("void(i8, f4[::1], f4[::1], f4[::1], f4[::1], f4, f4, f4, f4, f4, f4)")
+def fedopt_step(variant, x, m, v, d, b1, c1, b2, c2, lr, tau):  # type: ignore[no-untyped-def]
     for i in range(x.size):
         di = d[i]
         mi = m[i] * b1 + di * c1
         sq = di * di
         vi = v[i]
-        # v -= (1 - beta2) * sq * sign(v - sq); copysign differs from sign only where
-        # v == sq > 0 exactly (sign is 0 there).
-        vi = vi - math.copysign(sq, vi - sq) * c2
-        m[i] = mi
-        v[i] = vi
-        x[i] = x[i] + (mi / (np.sqrt(vi) + tau)) * lr
-
-
-@_kernel(_STEP_SIG)
-def fedadagrad_step(x, m, v, d, b1, c1, b2, c2, lr, tau):  # type: ignore[no-untyped-def]
-    for i in range(x.size):
-        di = d[i]
-        mi = m[i] * b1 + di * c1
-        vi = v[i] + di * di
+        if variant == 0:  # FedAdam
+            vi = vi * b2 + sq * c2
+        elif variant == 1:  # FedYogi: v -= (1 - beta2) * sq * sign(v - sq); copysign
+            # differs from sign only where v == sq > 0 exactly (sign is 0 there).
+            vi = vi - math.copysign(sq, vi - sq) * c2
+        else:  # FedAdagrad
+            vi = vi + sq
         m[i] = mi
         v[i] = vi
         x[i] = x[i] + (mi / (np.sqrt(vi) + tau)) * lr
@@ -80,8 +64,6 @@ def fedavgm_step(x, v, d, mu, lr):  # type: ignore[no-untyped-def]
         v[i] = vi
         x[i] = x[i] + vi * lr
 
-
-STEPS = {"fedadam": fedadam_step, "fedyogi": fedyogi_step, "fedadagrad": fedadagrad_step}
 
 _TILE = 1024  # columns per tile: a comparator's two rows stay in L1 (measured fastest)
 

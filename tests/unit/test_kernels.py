@@ -56,7 +56,8 @@ def test_fedopt_steps_are_bit_identical_to_the_numpy_passes(variant: str) -> Non
     for _ in range(4):
         d = rng.standard_normal(n, dtype=F) * F(1e-4)
         d[:10] = 0  # zero pseudo-gradient: v == sq == 0 for Yogi's sign
-        kernels.STEPS[variant](*got, d, b1, 1 - b1, b2, 1 - b2, lr, tau)
+        kind = kernels.FEDOPT_VARIANTS.index(variant)
+        kernels.fedopt_step(kind, *got, d, b1, 1 - b1, b2, 1 - b2, lr, tau)
         _numpy_fedopt(variant, *want, d, b1, b2, lr, tau)
     for g, w in zip(got, want, strict=True):
         assert g.tobytes() == w.tobytes()
