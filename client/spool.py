@@ -20,10 +20,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import xxhash
 
 from dvla.common.atomic import open_in_place, write_json_atomic
-from dvla.common.codec import StreamFormat, file_digest
+from dvla.common.codec import StreamFormat, file_digest, spooled_prefix
 
 
 @dataclass
@@ -141,26 +140,11 @@ class DownloadSpool:
     def load(self, fmt: StreamFormat, buf: bytearray) -> int:
         """Copy the whole chunks spooled so far into ``buf``; return how many there are."""
         try:
-            size = self.data.stat().st_size
             sums = self.sums.read_bytes()
         except OSError:
             return 0
-        if size != fmt.total_raw_bytes:
-            return 0
-        n = 0
-        view = memoryview(buf)
-        with open(self.data, "rb") as f:
-            for (want,) in struct.iter_unpack("<Q", sums[: len(sums) // 8 * 8]):
-                off, length = fmt.chunk_span(n)
-                part = view[off : off + length]
-                if (
-                    n >= fmt.num_chunks
-                    or f.readinto(part) != length
-                    or xxhash.xxh3_64_intdigest(part) != want
-                ):
-                    break
-                n += 1
-        return n
+        wanted = (w for (w,) in struct.iter_unpack("<Q", sums[: len(sums) // 8 * 8]))
+        return sum(1 for _ in spooled_prefix(self.data, fmt, wanted, memoryview(buf)))
 
     def open(self, fmt: StreamFormat, chunks: int) -> None:
         """Append from chunk ``chunks`` on (the spooled prefix is kept)."""

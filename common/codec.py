@@ -20,7 +20,7 @@ import os
 import sys
 import threading
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal
@@ -123,6 +123,33 @@ def file_digest(path: str | os.PathLike[str], chunk_size: int) -> bytes:
         while n == chunk_size and (n := f.readinto(buf)):
             d.update(buf[:n])
     return d.digest()
+
+
+def spooled_prefix(
+    path: str | os.PathLike[str],
+    fmt: StreamFormat,
+    checksums: Iterable[int],
+    dest: memoryview | None = None,
+) -> Iterator[memoryview]:
+    """Chunks 0, 1, ... of a spool of ``fmt``'s raw stream whose bytes match ``checksums``
+    (each chunk's XXH3-64, as recorded when it was written), up to the first that does
+    not: what a killed process had written, minus what never reached the disk. Each chunk
+    is read into ``dest`` at its raw offset when given, else into one reused buffer."""
+    try:
+        if os.path.getsize(path) != fmt.total_raw_bytes:
+            return
+    except OSError:
+        return
+    scratch = memoryview(bytearray(fmt.chunk_size if dest is None else 0))
+    with open(path, "rb", buffering=0) as f:
+        for seq, want in enumerate(checksums):
+            if seq >= fmt.num_chunks:
+                return
+            off, length = fmt.chunk_span(seq)
+            part = scratch[:length] if dest is None else dest[off : off + length]
+            if f.readinto(part) != length or xxhash.xxh3_64_intdigest(part) != want:
+                return
+            yield part
 
 
 @dataclass(frozen=True, slots=True)

@@ -34,7 +34,6 @@ from typing import Any
 
 import numpy as np
 import structlog
-import xxhash
 
 from dvla.common.atomic import open_in_place, write_json_atomic
 from dvla.common.codec import (
@@ -43,6 +42,7 @@ from dvla.common.codec import (
     StreamFormat,
     StreamVerifier,
     file_digest,
+    spooled_prefix,
 )
 from dvla.common.tensors import bf16_has_nonfinite, f32_has_nonfinite
 
@@ -215,18 +215,12 @@ class UploadSession:
         slot = directory.parent / "slots" / f"{site_id}.{kind}.{round % 2}.bin"
         sums = sums_path.read_bytes() if sums_path.exists() else b""
         whole = sums[: len(sums) // _SUM.size * _SUM.size]  # a cut-off last entry is dropped
-        hasher, seq, wire = StreamDigest(), 0, 0
-        if slot.exists() and os.path.getsize(slot) == fmt.total_raw_bytes:
-            buf = memoryview(bytearray(fmt.chunk_size))
-            with open(slot, "rb", buffering=0) as f:
-                for checksum, frame_len in _SUM.iter_unpack(whole):
-                    _, length = fmt.chunk_span(seq)
-                    if seq >= fmt.num_chunks or f.readinto(buf[:length]) != length:
-                        break
-                    if xxhash.xxh3_64_intdigest(buf[:length]) != checksum:
-                        break  # never reached the disk (a machine crash): re-sent from here
-                    hasher.update(buf[:length])
-                    seq, wire = seq + 1, wire + frame_len
+        entries = list(_SUM.iter_unpack(whole))
+        hasher, seq = StreamDigest(), 0
+        for chunk in spooled_prefix(slot, fmt, (checksum for checksum, _ in entries)):
+            hasher.update(chunk)
+            seq += 1
+        wire = sum(frame_len for _, frame_len in entries[:seq])
         with open(sums_path, "wb") as out:  # appends go on after the chunks that checked out
             out.write(whole[: seq * _SUM.size])
         return cls(
