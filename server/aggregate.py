@@ -86,9 +86,10 @@ class _Block:
         self.start = 0
         self.stop = 0
 
-    def _f32(self, i: int) -> np.ndarray:
-        n = self.stop - self.start
-        u = self._buf[:n]
+    def _f32(self, i: int, into: np.ndarray | None = None) -> np.ndarray:
+        """Update ``i``'s block as float32, cast into ``into`` (uint32, the block's length)
+        or into the shared buffer."""
+        u = self._buf[: self.stop - self.start] if into is None else into
         u[...] = self._readers[i].read(self.start, self.stop)  # uint16 -> uint32
         u <<= 16
         f = u.view(np.float32)
@@ -111,12 +112,8 @@ class _Block:
         if self._stack is None or self._stack.size < k * n:
             self._stack = np.empty(k * n, dtype=np.float32)
         out = self._stack[: k * n].reshape(k, n)  # C-contiguous, whatever the block length
-        for i, r in enumerate(self._readers):
-            u = out[i].view(np.uint32)
-            u[...] = r.read(self.start, self.stop)  # uint16 -> uint32
-            u <<= 16
-            if self._clip is not None and self._clip[i] != 1:
-                out[i] *= self._clip[i]
+        for i in range(k):
+            self._f32(i, out[i].view(np.uint32))
         return out
 
 
