@@ -205,7 +205,8 @@ def _unshuffle(data: bytes, itemsize: int, out: memoryview | None = None) -> mem
 # zstd tuned for the byte planes of float tensors (``level=None``): the exponent plane is
 # almost all literals, so the smallest match finder zstd allows (hash_log 6, min_match 7)
 # leaves the work to its Huffman coder. Measured on bf16 deltas here: compression 2.8x and
-# decompression 1.5x faster than level 1, and 2% smaller (bench/codec.py).
+# decompression 1.5x faster than level 1, and 2% smaller (4 MiB chunks,
+# measured with the zstandard module; no bench script keeps this figure).
 PLANE_PARAMS = dict(
     window_log=20,
     hash_log=6,
