@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from dvla.common.atomic import open_in_place, write_json_atomic
+from dvla.common.atomic import open_in_place, pwrite_all, write_json_atomic
 from dvla.common.codec import StreamFormat, file_digest, spooled_prefix
 
 
@@ -48,9 +48,7 @@ def write_in_place(path: Path, data: memoryview) -> None:
     """Overwrite ``path`` with ``data`` keeping its pages (cut or grown to fit)."""
     fd = open_in_place(path, len(data))
     try:
-        done = 0
-        while done < len(data):
-            done += os.pwrite(fd, data[done:], done)
+        pwrite_all(fd, data, 0)
     finally:
         os.close(fd)
 

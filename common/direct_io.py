@@ -17,6 +17,8 @@ from types import TracebackType
 
 import numpy as np
 
+from dvla.common.atomic import pwrite_all
+
 ALIGN = 4096
 BLOCK_BYTES = 8 * 1024 * 1024
 
@@ -81,9 +83,7 @@ class DirectWriter:
                 self._flush(self._fill)
             # A page-aligned source at a page-aligned offset: the disk reads it in place.
             whole = len(mv) // ALIGN * ALIGN
-            done = 0
-            while done < whole:
-                done += os.pwrite(self._fd, mv[done:whole], self._pos + done)
+            pwrite_all(self._fd, mv[:whole], self._pos)
             self._pos += whole
             mv = mv[whole:]
         while len(mv):
@@ -95,10 +95,7 @@ class DirectWriter:
                 self._flush(BLOCK_BYTES)
 
     def _flush(self, length: int) -> None:
-        view = self._buf[:length]
-        done = 0
-        while done < length:
-            done += os.pwrite(self._fd, view[done:], self._pos + done)
+        pwrite_all(self._fd, self._buf[:length], self._pos)
         self._pos += length
         self._fill = 0
 
