@@ -11,18 +11,32 @@ export MKL_NUM_THREADS ?= 1
 export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: help install demo test test-fast lint proto proto-check bench clean
+.PHONY: help install lock demo test test-fast lint proto proto-check bench clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
 
-$(STAMP): pyproject.toml
+LOCK_UV := .dvla/lock-tools/bin/uv
+
+# The lock is the whole resolution with hashes; nothing outside it is installed (--no-deps),
+# and the project itself goes in last without a build sandbox (its setuptools is locked).
+$(STAMP): pyproject.toml requirements.lock
+	@$(SYS_PY) deploy/lock.py --check
 	$(SYS_PY) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --progress-bar off -e '.[lerobot,dev,libero]'
+	@echo "installing the locked environment (first use: about 4 min, 6 GB; torch is a CUDA build)"
+	$(PY) -m pip install --quiet --disable-pip-version-check --require-hashes --no-deps \
+	    -r requirements.lock
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
-install: $(STAMP) ## create .venv and install decent-vla with lerobot (first use: a few minutes)
+install: $(STAMP) ## create .venv from requirements.lock (first use: a few minutes)
+
+$(LOCK_UV):
+	$(SYS_PY) -m venv .dvla/lock-tools
+	.dvla/lock-tools/bin/pip install --quiet uv==0.13.15
+
+lock: $(LOCK_UV) ## re-resolve requirements.lock from pyproject.toml (the only way it changes)
+	$(SYS_PY) deploy/lock.py --uv $(LOCK_UV)
 
 demo: $(STAMP) ## run a real federation on loopback: tiny SmolVLA, server + 2 sites
 	$(VENV)/bin/decent-vla demo
