@@ -1,7 +1,11 @@
-"""Backing up and restoring a server's state, as docs/operators.md tells an operator to:
-stop the server with SIGTERM (exit 3), copy its state directory with `cp -a`, lose the
-original, restore the copy on another path and start the server there. The sites ride
-out the outage, and the experiment ends bit-identical to the clean run."""
+"""Backing up and restoring a server's state, as docs/operators.md tells an operator to.
+
+Cold: stop the server with SIGTERM (exit 3), copy its state directory with `cp -a`, lose
+the original, restore the copy on another path and start the server there; the sites
+ride out the outage. Hot and older: copy one finished checkpoint and the round log while
+the server runs, lose the server after later rounds, restore that checkpoint alone; the
+sites have moved past it, so each is stopped and its progress file removed. Both end
+bit-identical to the clean run."""
 
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ from tests.faults.conftest import CLEAN_ROUNDS
 pytestmark = pytest.mark.loopback
 ROUNDS = CLEAN_ROUNDS  # the clean run's final master is the reference
 STOP_AFTER = 2  # the server is stopped once this round's checkpoint exists
+SITES = ("site-0", "site-1")
 
 
 def _copy(src: Path, dst: Path) -> None:
@@ -92,4 +97,55 @@ def test_state_restored_on_a_new_path_resumes_bit_identical(
         f"backup/restore: stopped after round {stopped_at} of {ROUNDS}, state copied "
         f"with cp -a ({sum(map(len, _tree(backup).values()))} B), resumed on a new path"
     )
+    row.survived = True
+
+
+def test_older_checkpoint_copied_live_restores_after_sites_roll_back(
+    tmp_path: Path, procs: list, clean, fault_report
+) -> None:
+    row = fault_report.row("server state lost; restored from an older live-copied checkpoint")
+    lab = h.Lab(tmp_path, procs, h.config(tmp_path, ROUNDS))
+    backup = tmp_path / "backup"
+    try:
+        server = lab.start_server()
+        a = lab.start_site("site-0")
+        h.wait_for(lambda: h.ckpt_dir(lab.state, 0).exists(), 60, "initial global", procs)
+        b = lab.start_site("site-1")
+        live = [a, b, server]
+        h.wait_for(h.ckpt_dir(lab.state, 1).exists, 60, "checkpoint 1", live)
+        # While it runs: a checkpoint directory is complete once renamed into place and
+        # never written again; the round log is appended to, and the restored server
+        # drops rows past its checkpoint.
+        (backup / "checkpoints").mkdir(parents=True)
+        _copy(h.ckpt_dir(lab.state, 1), backup / "checkpoints" / "round-000001")
+        _copy(lab.state / "rounds.jsonl", backup / "rounds.jsonl")
+        h.wait_for(h.ckpt_dir(lab.state, 3).exists, 60, "checkpoint 3", live)
+        h.sigkill(server)  # the disk is lost with it
+        row.injected = 1
+        shutil.rmtree(lab.state)
+
+        # The sites finished rounds the restored server has not: roll them back.
+        for site in (a, b):
+            site.popen.send_signal(signal.SIGTERM)
+            assert site.wait(timeout=120) == exitcodes.INTERRUPTED, site.tail(60)
+        progress = [json.loads((tmp_path / s / "site.json").read_text()) for s in SITES]
+        assert min(p["last_round"] for p in progress) >= 2, progress
+        for s in SITES:
+            (tmp_path / s / "site.json").unlink()
+
+        restored = tmp_path / "restored"
+        _copy(backup, restored)
+        lab.state = restored
+        server2 = lab.start_server()
+        sites = [lab.start_site(s) for s in SITES]
+        h.finish([*sites, server2])
+    finally:
+        lab.close()
+
+    assert h.events(server2, "resume.loaded")[0]["completed_rounds"] == 1
+    assert h.membership(restored) == [["site-0", "site-1"]] * ROUNDS
+    row.rounds_lost = h.rounds_lost(restored, ROUNDS)
+    equal = h.master_bytes(restored, ROUNDS) == clean.master(ROUNDS)
+    row.equal_clean = "yes" if equal else "no"
+    assert equal and row.rounds_lost == 0
     row.survived = True
