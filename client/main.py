@@ -8,21 +8,33 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import grpc
 import structlog
-from prometheus_client import CollectorRegistry, start_http_server, write_to_textfile
+from prometheus_client import CollectorRegistry, write_to_textfile
 
 from dvla.common import __version__, exitcodes
 from dvla.common.chunkwire import federation_stub
 from dvla.common.config import ConfigError, ExperimentConfig, parse_config
+from dvla.common.httpd import start_ops_server
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
 from dvla.common.readyfile import parse_hostport, write_ready_file
-from dvla.common.tls import TlsError, add_transport_args, check_plaintext, site_credentials
+from dvla.common.tls import (
+    TlsError,
+    add_transport_args,
+    check_plaintext,
+    record_certificate_expiry,
+    site_credentials,
+)
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
+
+if TYPE_CHECKING:  # heavy at run time (the backends); imported where they are used
+    from dvla.client.metrics import ClientMetrics
+    from dvla.client.site import SiteDaemon
 
 log = structlog.get_logger("dvla.client")
 
@@ -109,24 +121,58 @@ def site_data(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     return SiteData(source=args.data, episodes=episodes, val_episodes=val)
 
 
+class SiteReadiness:
+    """``/readyz`` of a site: ready while it holds a session with the server (it lost it
+    when the server restarted or became unreachable) and is not stopping."""
+
+    def __init__(self) -> None:
+        self.daemon: SiteDaemon | None = None  # once the backend is built
+        self.stopping = False
+
+    def __call__(self) -> tuple[bool, str]:
+        if self.stopping:
+            return False, "stopping"
+        if self.daemon is None:
+            return False, "fetching the experiment and building the policy backend"
+        if self.daemon.session is None:
+            return False, "registering with the server"
+        return True, "registered with the server"
+
+
 def run(args: argparse.Namespace) -> int:
-    from dvla.client.backends import build_backend
     from dvla.client.metrics import ClientMetrics
-    from dvla.client.site import SiteDaemon
 
     state_dir = Path(args.state_dir)
     state_dir.mkdir(parents=True, exist_ok=True)
     structlog.contextvars.bind_contextvars(site=args.site_id)
     registry = CollectorRegistry()
     metrics = ClientMetrics(registry)
+    if args.tls_dir:
+        record_certificate_expiry(Path(args.tls_dir) / "site.crt", metrics.certificate_expires)
+    readiness = SiteReadiness()
     mhost, mport = parse_hostport(args.metrics_listen)
-    httpd, _ = start_http_server(mport, addr=mhost, registry=registry)
+    httpd = start_ops_server(mhost, mport, registry, readiness)
     if args.ready_file:
         write_ready_file(
             Path(args.ready_file),
-            metrics_address=f"{mhost}:{httpd.server_port}",
+            metrics_address=f"{mhost}:{httpd.port}",
             site_id=args.site_id,
         )
+    try:
+        return _serve(args, state_dir, metrics, readiness)
+    finally:
+        readiness.stopping = True
+        httpd.shutdown()
+        httpd.server_close()
+        write_to_textfile(str(state_dir / "metrics.prom"), registry)
+
+
+def _serve(
+    args: argparse.Namespace, state_dir: Path, metrics: ClientMetrics, readiness: SiteReadiness
+) -> int:
+    from dvla.client.backends import build_backend
+    from dvla.client.site import SiteDaemon
+
     host, _ = parse_hostport(args.server)
     if args.tls_dir:
         channel = grpc.secure_channel(
@@ -144,9 +190,11 @@ def run(args: argparse.Namespace) -> int:
     daemon = SiteDaemon(
         stub, exp, args.site_id, backend, state_dir, metrics, retry_budget_s=args.retry_budget_s
     )
+    readiness.daemon = daemon
 
     def on_signal(signum: int, _frame: object) -> None:
         log.info("site.signal", signal=signal.Signals(signum).name)
+        readiness.stopping = True  # before the stop: probes see it while the site winds down
         daemon.stop()
 
     signal.signal(signal.SIGTERM, on_signal)
@@ -155,8 +203,6 @@ def run(args: argparse.Namespace) -> int:
         daemon.run()
     finally:
         channel.close()
-        httpd.shutdown()
-        write_to_textfile(str(state_dir / "metrics.prom"), registry)
     return exitcodes.OK
 
 

@@ -319,6 +319,8 @@ class SiteDaemon:
         self.metrics.train_seconds.set(train_s)
         if "train_loss" in metrics:
             self.metrics.train_loss.set(metrics["train_loss"])
+        if "val_loss" in metrics:
+            self.metrics.val_loss.set(metrics["val_loss"])
         if "steps_per_s" in metrics:
             self.metrics.steps_per_second.set(metrics["steps_per_s"])
         self.backend.save_personal(self.state_dir / "personal")

@@ -11,9 +11,17 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+import shutil
+import ssl
+import subprocess
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import grpc
+import structlog
+
+log = structlog.get_logger("dvla.tls")
 
 
 class TlsError(ValueError):
@@ -68,6 +76,41 @@ def site_credentials(directory: Path) -> grpc.ChannelCredentials:
         private_key=_read(directory, "site.key"),
         certificate_chain=_read(directory, "site.crt"),
     )
+
+
+def certificate_not_after(cert: Path) -> float:
+    """The certificate's notAfter as unix seconds (for the expiry metric and alert).
+
+    The ``cryptography`` package is not in the locked environment, so ``openssl`` reads
+    the date (deploy/make-certs.sh needs it anyway) and the stdlib parses its format.
+    """
+    openssl = shutil.which("openssl")
+    if openssl is None:
+        raise TlsError(f"cannot read the expiry of {cert}: openssl is not installed")
+    r = subprocess.run(
+        [openssl, "x509", "-enddate", "-noout", "-in", str(cert)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    key, _, value = r.stdout.strip().partition("=")
+    if r.returncode != 0 or key != "notAfter":
+        raise TlsError(f"cannot read the expiry of {cert}: {r.stderr.strip() or r.stdout!r}")
+    # openssl prints e.g. "Mar 19 08:15:02 2029 GMT", the format ssl parses.
+    return float(ssl.cert_time_to_seconds(value))
+
+
+def record_certificate_expiry(cert: Path, record: Callable[[float], None]) -> None:
+    """Hand the certificate's notAfter to ``record`` (the expiry gauge) and log it. An
+    unreadable date costs only the metric: the credentials are loaded (and checked) apart."""
+    try:
+        not_after = certificate_not_after(cert)
+    except TlsError as err:
+        log.warning("tls.expiry_unknown", path=str(cert), error=str(err))
+        return
+    record(not_after)
+    days_left = (not_after - time.time()) / 86400
+    log.info("tls.certificate", path=str(cert), days_left=round(days_left, 1))
 
 
 def peer_common_name(context: grpc.ServicerContext) -> str | None:

@@ -51,6 +51,13 @@ class Coordinator:
         # The next round's broadcast, encoded (CPU) while the checkpoint is written (I/O).
         self._prebuilt: tuple[int, Future[BroadcastImage]] | None = None
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="dvla-broadcast")
+        # Counted at scrape time: the federation only recounts on a register or heartbeat,
+        # so a site that died while the others wait would stay "active" until the next one.
+        fed.metrics.active_sites.set_function(self._live_sites)
+
+    def _live_sites(self) -> int:
+        with self.fed.cond:
+            return len(self.fed.sites.live(self.fed.clock()))
 
     def run(self) -> Outcome:
         fed = self.fed
@@ -103,6 +110,7 @@ class Coordinator:
             )
             fed.round = r
             fed.metrics.round.set(number)
+            fed.metrics.selected_sites.set(len(selected))
             fed.cond.notify_all()
         log.info(
             "round.opened",
@@ -117,6 +125,9 @@ class Coordinator:
         with fed.cond:
             r.closing = True
             updates = sorted(r.uploads.values(), key=lambda u: u.site_id)
+        # No round waits on a site now: the "selected site gone" alert compares this with
+        # the active sites, and sites may leave once the experiment is done.
+        fed.metrics.selected_sites.set(0)
         self._close(r, updates, t_open)
         return True
 

@@ -11,20 +11,29 @@ from pathlib import Path
 
 import grpc
 import structlog
-from prometheus_client import CollectorRegistry, start_http_server, write_to_textfile
+from prometheus_client import CollectorRegistry, write_to_textfile
 
 from dvla.common import __version__, exitcodes
 from dvla.common.chunkwire import add_federation_servicer
 from dvla.common.config import ConfigError, ExperimentConfig, load_config
+from dvla.common.httpd import start_ops_server
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
 from dvla.common.readyfile import parse_hostport, write_ready_file
-from dvla.common.tls import TlsError, add_transport_args, check_plaintext, server_credentials
+from dvla.common.tls import (
+    TlsError,
+    add_transport_args,
+    check_plaintext,
+    record_certificate_expiry,
+    server_credentials,
+)
 from dvla.common.wire import SERVER_OPTIONS
 from dvla.server.checkpoint import CheckpointError
 from dvla.server.coordinator import Coordinator
 from dvla.server.federation import Federation
+from dvla.server.health import ServingState, add_health, begin_drain
 from dvla.server.metrics import ServerMetrics
+from dvla.server.scope import ScopeUnknown, expected_scope
 from dvla.server.servicer import FederationServicer
 
 log = structlog.get_logger("dvla.server")
@@ -53,6 +62,17 @@ def build_parser() -> argparse.ArgumentParser:
         identity="sites must present a certificate of this CA",
         peer="serving",
     )
+    p.add_argument(
+        "--bootstrap-site",
+        metavar="SITE_ID",
+        help="the site whose manifest and initial weights seed the federation, when the "
+        "experiment does not define its scope (no scope_pin, not the numpy backend)",
+    )
+    p.add_argument(
+        "--reflection",
+        action="store_true",
+        help="serve gRPC server reflection (grpcurl, grpc_cli list the services)",
+    )
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--version", action="version", version=f"dvla-server {__version__}")
     return p
@@ -71,24 +91,28 @@ class _StateLock:
             ) from None
 
 
-def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
-    state_dir = Path(args.state_dir)
-    state_dir.mkdir(parents=True, exist_ok=True)
-    _lock = _StateLock(state_dir)
-    structlog.contextvars.bind_contextvars(experiment=exp.name)
-    registry = CollectorRegistry()
-    fed = Federation(exp, state_dir, ServerMetrics(registry))
-    # Long polls and streams each hold a worker: size the pool for every site at once.
-    workers = max(32, 4 * exp.num_clients + 8)
+def _grpc_server(
+    exp: ExperimentConfig, args: argparse.Namespace, fed: Federation, state: ServingState
+) -> tuple[grpc.Server, str]:
+    """The gRPC server with the Federation and health services, bound (not started)."""
+    # Long polls and streams each hold a worker: size the pool for every site at once,
+    # with room for peers that hold a stream until the stream guard cuts them off
+    # (server/streams.py). Past maximum_concurrent_rpcs gRPC answers RESOURCE_EXHAUSTED
+    # at once instead of queueing the call behind busy workers.
+    workers = max(256, 8 * exp.num_clients + 64)
     server = grpc.server(
-        ThreadPoolExecutor(workers, thread_name_prefix="dvla-grpc"), options=SERVER_OPTIONS
+        ThreadPoolExecutor(workers, thread_name_prefix="dvla-grpc"),
+        options=SERVER_OPTIONS,
+        maximum_concurrent_rpcs=workers - 8,
     )
     host, port = parse_hostport(args.listen)
     tls = args.tls_dir is not None
     if not tls:
         check_plaintext(host, args.insecure, args.insecure_remote, "dvla-server")
     servicer = FederationServicer(fed, __version__, require_identity=tls)
+    servicer.guard.start()
     add_federation_servicer(servicer, server)
+    add_health(state, server, reflection=args.reflection)
     bound = (
         server.add_secure_port(f"{host}:{port}", server_credentials(Path(args.tls_dir)))
         if tls
@@ -96,48 +120,88 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
     )
     if bound == 0:
         raise RuntimeError(f"cannot bind gRPC address {args.listen}")
+    return server, f"{host}:{bound}"
+
+
+def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
+    state_dir = Path(args.state_dir)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    _lock = _StateLock(state_dir)
+    structlog.contextvars.bind_contextvars(experiment=exp.name)
+    registry = CollectorRegistry()
+    metrics = ServerMetrics(registry)
+    if args.tls_dir is not None:
+        record_certificate_expiry(Path(args.tls_dir) / "server.crt", metrics.certificate_expires)
+    state = ServingState()
+    # Up before the resume: liveness answers while a large checkpoint loads (not ready).
     mhost, mport = parse_hostport(args.metrics_listen)
-    httpd, _ = start_http_server(mport, addr=mhost, registry=registry)
+    httpd = start_ops_server(mhost, mport, registry, state.readiness)
+    try:
+        scope = expected_scope(exp, args.bootstrap_site)
+        log.info(
+            "scope.expected",
+            source=scope.source,
+            manifest_sha256=scope.manifest_sha256,
+            num_params=scope.num_params,
+            bootstrap_site=scope.bootstrap_site,
+        )
+        fed = Federation(exp, state_dir, metrics, scope=scope)
+        return _run(exp, args, fed, state, httpd.port)
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
+        # The final counters, for operators and tests, after the scrape endpoint is gone.
+        write_to_textfile(str(state_dir / "metrics.prom"), registry)
+
+
+def _run(
+    exp: ExperimentConfig,
+    args: argparse.Namespace,
+    fed: Federation,
+    state: ServingState,
+    metrics_port: int,
+) -> int:
+    server, grpc_address = _grpc_server(exp, args, fed, state)
     server.start()
-    grpc_address = f"{host}:{bound}"
-    metrics_address = f"{mhost}:{httpd.server_port}"
+    state.serving()
+    mhost, _ = parse_hostport(args.metrics_listen)
+    metrics_address = f"{mhost}:{metrics_port}"
     if args.ready_file:
         write_ready_file(
             Path(args.ready_file),
             grpc_address=grpc_address,
             metrics_address=metrics_address,
-            state_dir=str(state_dir),
+            state_dir=str(fed.state_dir),
         )
     log.info(
         "server.started",
         grpc_address=grpc_address,
         metrics_address=metrics_address,
-        transport="mutual-tls" if tls else "plaintext",
+        transport="plaintext" if args.tls_dir is None else "mutual-tls",
         completed_rounds=fed.completed,
         total_rounds=fed.total_rounds,
     )
 
     def on_signal(signum: int, _frame: object) -> None:
-        log.info("server.signal", signal=signal.Signals(signum).name)
-        fed.stop()
+        name = signal.Signals(signum).name
+        log.info("server.signal", signal=name)
+        begin_drain(state, fed.stop, f"stopping on {name}")
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
         outcome = Coordinator(fed).run()
     finally:
+        state.draining("shutting down")
         fed.stop()  # long polls answer now, not at their deadline (a failed checkpoint)
         server.stop(grace=2.0).wait()
-        httpd.shutdown()
-        # The final counters, for operators and tests, after the scrape endpoint is gone.
-        write_to_textfile(str(state_dir / "metrics.prom"), registry)
     if outcome.done:
         log.info("server.stopped", reason=outcome.reason)
         return exitcodes.OK
     log.info("server.stopped", reason=outcome.reason, completed_rounds=fed.completed)
     print(
         f"dvla-server: interrupted after round {fed.completed} of {fed.total_rounds}; "
-        f"restart on {state_dir} to resume",
+        f"restart on {fed.state_dir} to resume",
         file=sys.stderr,
     )
     return exitcodes.INTERRUPTED
@@ -150,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         exp = load_config(args.config)
         return serve(exp, args)
-    except (ConfigError, TlsError) as err:
+    except (ConfigError, TlsError, ScopeUnknown) as err:
         print(f"dvla-server: {err}", file=sys.stderr)
         return exitcodes.USAGE
     except CheckpointError as err:

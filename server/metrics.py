@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector
 
 
 class ServerMetrics:
     def __init__(self, registry: CollectorRegistry) -> None:
         self.registry = registry
+        # process_start_time_seconds (and memory, CPU, fds): the no-progress alert needs to
+        # know how long the process has run (deploy/prometheus/alerts.yml).
+        ProcessCollector(registry=registry)
         self.rounds_completed = Counter(
             "dvla_server_rounds_completed", "Rounds aggregated and checkpointed", registry=registry
         )
@@ -22,6 +25,11 @@ class ServerMetrics:
         )
         self.active_sites = Gauge(
             "dvla_server_active_sites", "Registered sites whose lease is live", registry=registry
+        )
+        self.selected_sites = Gauge(
+            "dvla_server_selected_sites",
+            "Sites selected for the open round (0 between rounds)",
+            registry=registry,
         )
         self.transfer_bytes = Counter(
             "dvla_server_transfer_bytes",
@@ -55,6 +63,18 @@ class ServerMetrics:
             "Sample-weighted mean train loss of the last round",
             registry=registry,
         )
+        # Registered only under TLS: a plaintext daemon has no certificate, and a 0 here
+        # would read as "expired" to the expiry alert.
+        self.tls_certificate_expiry: Gauge | None = None
         for d in ("up", "down"):
             for e in ("raw", "wire"):
                 self.transfer_bytes.labels(direction=d, encoding=e)
+
+    def certificate_expires(self, not_after_unix_s: float) -> None:
+        if self.tls_certificate_expiry is None:
+            self.tls_certificate_expiry = Gauge(
+                "dvla_server_tls_certificate_expiry_timestamp_seconds",
+                "notAfter of the server's TLS certificate, unix seconds",
+                registry=self.registry,
+            )
+        self.tls_certificate_expiry.set(not_after_unix_s)

@@ -82,6 +82,7 @@ def start_server(
     listen: str = "127.0.0.1:0",
     tls_dir: Path | None = None,
     env: dict[str, str] | None = None,
+    extra: list[str] | None = None,
 ) -> Proc:
     ready = work / f"{name}.ready.json"
     ready.unlink(missing_ok=True)
@@ -101,6 +102,7 @@ def start_server(
             "--ready-file",
             str(ready),
             *(["--tls-dir", str(tls_dir)] if tls_dir else ["--insecure"]),
+            *(extra or []),
         ],
         work / f"{name}.log",
         env,

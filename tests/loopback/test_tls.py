@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from dvla.common.tls import certificate_not_after
 from tests.procs import BIN, child_env, start_client, start_server
 
 pytestmark = pytest.mark.loopback
@@ -60,6 +61,15 @@ def test_federation_over_mutual_tls(certs: Path, tmp_path: Path, procs: list) ->
     for p in (*sites, server):
         assert p.wait(timeout=120) == 0, p.tail()
     assert "mutual-tls" in server.log.read_text()
+    # Each daemon exported its own certificate's notAfter for the expiry alert.
+    for who, state, cert in (
+        ("server", "server", certs / "server" / "server.crt"),
+        *(("client", s, certs / s / "site.crt") for s in ("site-0", "site-1")),
+    ):
+        lines = (tmp_path / state / "metrics.prom").read_text().splitlines()
+        name = f"dvla_{who}_tls_certificate_expiry_timestamp_seconds "
+        got = [float(x.removeprefix(name)) for x in lines if x.startswith(name)]
+        assert got == [certificate_not_after(cert)], (state, got)
 
 
 def test_a_site_cannot_act_under_another_sites_id(certs: Path, tmp_path: Path, procs: list) -> None:
