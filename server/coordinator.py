@@ -217,8 +217,10 @@ class Coordinator:
         }
         ckpt = Checkpoint(number, fed.manifest, fed.master, fed.strategy_state, meta)
         for attempt in range(1, CHECKPOINT_ATTEMPTS + 1):
+            t_save = time.perf_counter()
             try:
                 path = fed.store.save(ckpt)
+                fed.metrics.checkpoint_seconds.observe(time.perf_counter() - t_save)
                 break
             except CheckpointError as err:
                 fed.metrics.checkpoint_failures.inc()

@@ -55,6 +55,12 @@ class ServerMetrics:
             ["kind"],
             registry=registry,
         )
+        self.checkpoint_seconds = Histogram(
+            "dvla_server_checkpoint_seconds",
+            "Time to write and fsync a round checkpoint (successful writes)",
+            buckets=(0.01, 0.05, 0.1, 0.25, 0.5, 1, 2, 5, 10, 30, 60, 120),
+            registry=registry,
+        )
         self.checkpoint_failures = Counter(
             "dvla_server_checkpoint_failures", "Checkpoint writes that failed", registry=registry
         )
