@@ -49,10 +49,6 @@ class ServingState:
         # enter_graceful_shutdown freezes the status, so nothing can flip it back.
         self.health.enter_graceful_shutdown()
 
-    @property
-    def phase(self) -> str:
-        return self._phase
-
     def readiness(self) -> tuple[bool, str]:
         """For ``/readyz``: the same answer as the gRPC health check of ""."""
         with self._lock:
