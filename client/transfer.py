@@ -236,6 +236,9 @@ def is_transient(err: grpc.RpcError) -> bool:
     """Errors a site rides out by reconnecting (server restart, network blip)."""
     return err.code() in (
         grpc.StatusCode.UNAVAILABLE,
+        # The server's stream limits (server/streams.py) or gRPC's concurrency cap: busy,
+        # so back off and retry.
+        grpc.StatusCode.RESOURCE_EXHAUSTED,
         grpc.StatusCode.DEADLINE_EXCEEDED,
         grpc.StatusCode.ABORTED,
         grpc.StatusCode.CANCELLED,

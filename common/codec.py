@@ -307,19 +307,17 @@ def ordered_map[T](fn: Callable[[int], T], items: range, threads: int) -> Iterat
             yield pending.popleft().result()
 
 
-def decode_chunk(
+def check_chunk_header(
     fmt: StreamFormat,
     expected_seq: int,
     seq: int,
     raw_offset: int,
     raw_length: int,
-    frame: bytes | memoryview,
-    raw_xxh3_64: int,
-    out: memoryview | None = None,
-) -> bytes | memoryview:
-    """Validate one received chunk against the stream format and return its raw bytes
-    (in ``out``, a buffer of the chunk's raw length, when given: a byte-shuffled chunk
-    is decoded straight into it). ``out`` may hold garbage when the chunk is refused."""
+    frame_length: int,
+) -> int:
+    """Check what a chunk claims (order, span, frame size) against the stream format,
+    before any memory or CPU is spent on its frame; return its raw length. Every number
+    here comes from the peer: only the format's own figures size anything."""
     if seq != expected_seq:
         kind = "duplicate" if seq < expected_seq else "gap"
         raise StreamError(
@@ -336,12 +334,29 @@ def decode_chunk(
             f"chunk {seq} claims offset {raw_offset} length "
             f"{raw_length}; the stream format gives offset {off} length {length}",
         )
-    if len(frame) > length + _FRAME_SLACK_BYTES:
+    limit = length if fmt.compression == "none" else length + _FRAME_SLACK_BYTES
+    if frame_length > limit:
         raise StreamError(
             "chunk_too_large",
-            f"chunk {seq} frame is {len(frame)} bytes for "
-            f"{length} raw bytes (limit {length + _FRAME_SLACK_BYTES})",
+            f"chunk {seq} frame is {frame_length} bytes for {length} raw bytes (limit {limit})",
         )
+    return length
+
+
+def decode_chunk(
+    fmt: StreamFormat,
+    expected_seq: int,
+    seq: int,
+    raw_offset: int,
+    raw_length: int,
+    frame: bytes | memoryview,
+    raw_xxh3_64: int,
+    out: memoryview | None = None,
+) -> bytes | memoryview:
+    """Validate one received chunk against the stream format and return its raw bytes
+    (in ``out``, a buffer of the chunk's raw length, when given: a byte-shuffled chunk
+    is decoded straight into it). ``out`` may hold garbage when the chunk is refused."""
+    length = check_chunk_header(fmt, expected_seq, seq, raw_offset, raw_length, len(frame))
     raw: bytes | memoryview
     if fmt.compression == "none":
         raw = frame
@@ -356,9 +371,14 @@ def decode_chunk(
                 f"chunk {seq}: zstd frame declares {declared} bytes, the chunk holds {length}",
             )
         try:
-            raw = _decompressor().decompress(frame, max_output_size=length)
+            # One frame per chunk: bytes after it would be data nobody checked.
+            raw = _decompressor().decompress(frame, max_output_size=length, allow_extra_data=False)
         except zstandard.ZstdError as err:
-            raise StreamError("bad_frame", f"chunk {seq}: zstd frame is corrupt ({err})") from None
+            raise StreamError(
+                "bad_frame",
+                f"chunk {seq}: zstd frame is corrupt or followed by other bytes ({err}); "
+                "a chunk is exactly one zstd frame",
+            ) from None
         if fmt.compression == "zstd_byte_shuffle":
             if len(raw) != length:
                 raise StreamError(

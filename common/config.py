@@ -259,6 +259,26 @@ class ServerConfig(_Strict):
     lease_s: float = Field(120.0, gt=0)
     # After the last round: seconds to wait for sites to learn the experiment is done.
     done_grace_s: float = Field(30.0, ge=0)
+    # Transfer streams open at once, all sites together (default 4 x sites + 16).
+    max_streams: int | None = Field(None, ge=2, le=4096)
+    # A stream that sends (or takes) nothing for this long is cut off: its worker thread
+    # is freed for honest sites. Before the first message, and between messages after.
+    stream_first_message_s: float = Field(30.0, gt=0)
+    stream_stall_s: float = Field(120.0, gt=0)
+
+
+class ScopePinConfig(_Strict):
+    """The federated scope, pinned in the experiment file (`decent-vla pin` writes it).
+
+    The server checks every registrant against it, so no site, the first included, can
+    define the scope: a site with another manifest or other initial weights is refused.
+    """
+
+    manifest_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    num_tensors: int = Field(ge=1)
+    num_params: int = Field(ge=1)
+    # The stream digest of the initial float32 scope (transfer.chunk_size_bytes chunks).
+    initial_sha256: str | None = Field(None, pattern=r"^[0-9a-f]{64}$")
 
 
 class ExperimentConfig(_Strict):
@@ -269,6 +289,7 @@ class ExperimentConfig(_Strict):
     eval: EvalConfig = EvalConfig()
     transfer: TransferConfig = TransferConfig()
     server: ServerConfig = ServerConfig()
+    scope_pin: ScopePinConfig | None = None
 
     @property
     def num_clients(self) -> int:

@@ -29,6 +29,39 @@ class TensorSpec:
         return math.prod(self.shape)
 
 
+# Bounds on any manifest, checked before anything is sized from one. The largest scope of
+# the paper is pi0.5 in full, 3.35 B elements in about 800 tensors.
+MAX_TENSORS = 200_000
+MAX_NAME_LENGTH = 512
+MAX_RANK = 8
+MAX_NUMEL = 1 << 36  # 68.7 G elements: 20x the paper's largest scope, 275 GB as float32
+
+
+def _show(s: str, limit: int = 80) -> str:
+    """A peer's string for a message: repr, cut to ``limit`` characters."""
+    return repr(s) if len(s) <= limit else repr(s[:limit]) + f"... ({len(s)} characters)"
+
+
+def _check_name(name: str) -> None:
+    if not 0 < len(name) <= MAX_NAME_LENGTH or not name.isprintable():
+        raise ValueError(
+            f"tensor name {_show(name)} is not valid: 1-{MAX_NAME_LENGTH} printable characters"
+        )
+
+
+def _checked_numel(s: TensorSpec) -> int:
+    if len(s.shape) > MAX_RANK:
+        raise ValueError(f"tensor {_show(s.name)} has rank {len(s.shape)}; at most {MAX_RANK}")
+    n = 1
+    for d in s.shape:
+        if not 0 <= d <= MAX_NUMEL:
+            raise ValueError(f"tensor {_show(s.name)} has dimension {d}; valid: 0..{MAX_NUMEL}")
+        n *= d
+        if n > MAX_NUMEL:
+            raise ValueError(f"tensor {_show(s.name)} holds more than {MAX_NUMEL} elements")
+    return n
+
+
 class ManifestMismatch(ValueError):
     """Two manifests differ; the message names the first differing tensor."""
 
@@ -39,19 +72,30 @@ class Manifest:
 
     @classmethod
     def of(cls, specs: Iterable[TensorSpec]) -> Manifest:
-        specs = tuple(specs)
-        names = [s.name for s in specs]
-        if len(set(names)) != len(names):
-            dup = next(n for n in names if names.count(n) > 1)
-            raise ValueError(f"manifest lists tensor {dup!r} twice")
+        """A checked manifest: linear in its size and bounded in tensor count, name length,
+        rank and total elements, so a manifest from a peer costs nothing to refuse."""
+        out: list[TensorSpec] = []
+        seen: set[str] = set()
+        total = 0
         for s in specs:
+            if len(out) >= MAX_TENSORS:
+                raise ValueError(f"manifest lists more than {MAX_TENSORS} tensors")
+            _check_name(s.name)
+            if s.name in seen:
+                raise ValueError(f"manifest lists tensor {_show(s.name)} twice")
+            seen.add(s.name)
             if s.dtype not in DTYPE_ITEMSIZE:
                 raise ValueError(
-                    f"tensor {s.name!r} has dtype {s.dtype!r}; valid: {sorted(DTYPE_ITEMSIZE)}"
+                    f"tensor {_show(s.name)} has dtype {_show(s.dtype)}; "
+                    f"valid: {sorted(DTYPE_ITEMSIZE)}"
                 )
-            if any(d < 0 for d in s.shape):
-                raise ValueError(f"tensor {s.name!r} has a negative dimension {s.shape}")
-        return cls(specs)
+            total += _checked_numel(s)
+            if total > MAX_NUMEL:
+                raise ValueError(
+                    f"manifest holds more than {MAX_NUMEL} elements (at tensor {_show(s.name)})"
+                )
+            out.append(s)
+        return cls(tuple(out))
 
     def __len__(self) -> int:
         return len(self.tensors)
@@ -79,8 +123,8 @@ class Manifest:
         for i, (a, b) in enumerate(zip(self.tensors, other.tensors, strict=False)):
             if a != b:
                 raise ManifestMismatch(
-                    f"tensor #{i} differs: {ours} has {a.name!r} shape {list(a.shape)} "
-                    f"{a.dtype}, {theirs} has {b.name!r} shape {list(b.shape)} {b.dtype}"
+                    f"tensor #{i} differs: {ours} has {_show(a.name)} shape {list(a.shape)} "
+                    f"{a.dtype}, {theirs} has {_show(b.name)} shape {list(b.shape)} {b.dtype}"
                 )
         if len(self.tensors) != len(other.tensors):
             longer, who = (
@@ -89,7 +133,7 @@ class Manifest:
             first = longer.tensors[min(len(self.tensors), len(other.tensors))]
             raise ManifestMismatch(
                 f"{ours} has {len(self.tensors)} tensors, {theirs} has {len(other.tensors)}; "
-                f"first extra tensor ({who}): {first.name!r}"
+                f"first extra tensor ({who}): {_show(first.name)}"
             )
 
 

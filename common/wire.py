@@ -26,12 +26,22 @@ GRPC_OPTIONS = [
     ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
 ]
 # Sites send keepalive pings every 30 s on long polls; the server must not count them as
-# abuse (gRPC's default refuses pings more often than every 5 minutes).
+# abuse (gRPC's default refuses pings more often than every 5 minutes), but a peer that
+# pings faster than every 10 s is told off twice and then disconnected (GOAWAY). The
+# server pings too, so a peer that vanished frees its streams within a minute and a half.
+# A connection that never finishes its TLS and HTTP/2 handshake is closed after 10 s, and
+# one connection carries at most 100 concurrent calls: an honest site uses 3, but channels
+# of one process share a connection (gRPC's subchannel pool), and a client that opens more
+# streams than the limit before it reads the server's SETTINGS gets them refused.
 SERVER_OPTIONS = [
     *GRPC_OPTIONS,
     ("grpc.keepalive_permit_without_calls", 1),
     ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
-    ("grpc.http2.max_ping_strikes", 0),
+    ("grpc.http2.max_ping_strikes", 2),
+    ("grpc.keepalive_time_ms", 60_000),
+    ("grpc.keepalive_timeout_ms", 20_000),
+    ("grpc.server_handshake_timeout_ms", 10_000),
+    ("grpc.max_concurrent_streams", 100),
 ]
 # A site rides out a server restart: gRPC's default reconnect backoff grows to 120 s,
 # which would leave a site idle long after its server is back.

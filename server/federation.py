@@ -31,7 +31,8 @@ from dvla.server.broadcast import BroadcastImage, build_broadcast
 from dvla.server.checkpoint import CheckpointStore
 from dvla.server.metrics import ServerMetrics
 from dvla.server.roundlog import RoundLog
-from dvla.server.sites import FederationError, SiteRegistry, check_manifest
+from dvla.server.scope import ExpectedScope, expected_scope
+from dvla.server.sites import FederationError, SiteRegistry, check_manifest, check_site_id
 from dvla.server.strategies import build_strategy
 from dvla.server.uploads import UploadRecord, UploadSession, load_records, resume_sessions
 
@@ -76,8 +77,11 @@ class Federation:
         state_dir: Path,
         metrics: ServerMetrics,
         clock: Callable[[], float] = time.monotonic,
+        scope: ExpectedScope | None = None,
     ) -> None:
         self.exp = exp
+        # Known before any site registers (server/scope.py); raises ScopeUnknown.
+        self.scope = scope if scope is not None else expected_scope(exp)
         self.state_dir = state_dir
         self.metrics = metrics
         self.clock = clock
@@ -116,6 +120,7 @@ class Federation:
             return
         if ckpt.meta.get("config_sha256") not in (None, self.exp.config_hash()):
             log.warning("resume.config_changed", checkpoint_round=ckpt.round)
+        self.scope.check_restored(ckpt.manifest, str(ckpt.meta["initial_sha256"]))
         self.manifest, self.master = ckpt.manifest, ckpt.master
         self.initial_sha256 = str(ckpt.meta["initial_sha256"])
         self.completed = int(ckpt.meta["completed_rounds"])
@@ -165,6 +170,7 @@ class Federation:
         supports_proximal: bool,
         num_train_samples: int,
     ) -> dict[str, Any]:
+        check_site_id(site_id)
         now = self.clock()
         with self.cond:
             if self.strategy.proximal_mu() > 0 and not supports_proximal:
@@ -179,7 +185,9 @@ class Federation:
             expected_sha = self.initial_sha256 or (
                 self.bootstrap.initial_sha256 if self.bootstrap else ""
             )
-            if expected is not None:
+            if expected is None:
+                self.scope.check(manifest, initial_sha256, site_id)  # before anyone seeded it
+            else:
                 check_manifest(expected, manifest, site_id)
             if expected_sha and initial_sha256 != expected_sha:
                 raise FederationError(
@@ -190,6 +198,7 @@ class Federation:
                     f"{expected_sha[:16]}...); every site must load the same pretrained "
                     "checkpoint",
                 )
+            # Every check above ran before this line: a refused registration changes nothing.
             site = self.sites.register(
                 site_id,
                 now,
@@ -199,7 +208,7 @@ class Federation:
                 num_train_samples=num_train_samples,
             )
             upload_initial = False
-            if self.master is None and self.bootstrap is None:
+            if self.master is None and self.bootstrap is None and self.scope.may_bootstrap(site_id):
                 self.bootstrap = Bootstrap(manifest, initial_sha256, site_id)
                 upload_initial = True
             self._update_active(now)
@@ -242,8 +251,14 @@ class Federation:
         if self.done:
             return "DONE", None
         if self.master is None:
-            if self.bootstrap is not None and not self.sites.is_live(self.bootstrap.site_id, now):
-                self.bootstrap.site_id = site_id  # the first bootstrap site went away
+            if (
+                self.bootstrap is not None
+                and not self.sites.is_live(self.bootstrap.site_id, now)
+                and self.scope.may_bootstrap(site_id)
+            ):
+                # The bootstrap site went away; with a known scope any site may seed it
+                # (its upload must match the expected digest), else only the named one.
+                self.bootstrap.site_id = site_id
             if self.bootstrap is not None and self.bootstrap.site_id == site_id:
                 return "UPLOAD_INITIAL", None
             return "WAIT", None
@@ -276,6 +291,14 @@ class Federation:
                     "ABORTED",
                     "round_not_open",
                     f"round {round} is not open for download (open round: {cur})",
+                )
+            if site_id not in r.selected:
+                # A site reads only what its round plan offers it.
+                raise FederationError(
+                    "PERMISSION_DENIED",
+                    "not_selected",
+                    f"site {site_id!r} is not sampled for round {round}; its plan offers "
+                    "no download",
                 )
             return r.broadcast
 

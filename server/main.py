@@ -33,6 +33,7 @@ from dvla.server.coordinator import Coordinator
 from dvla.server.federation import Federation
 from dvla.server.health import ServingState, add_health, begin_drain
 from dvla.server.metrics import ServerMetrics
+from dvla.server.scope import ScopeUnknown, expected_scope
 from dvla.server.servicer import FederationServicer
 
 log = structlog.get_logger("dvla.server")
@@ -62,6 +63,12 @@ def build_parser() -> argparse.ArgumentParser:
         peer="serving",
     )
     p.add_argument(
+        "--bootstrap-site",
+        metavar="SITE_ID",
+        help="the site whose manifest and initial weights seed the federation, when the "
+        "experiment does not define its scope (no scope_pin, not the numpy backend)",
+    )
+    p.add_argument(
         "--reflection",
         action="store_true",
         help="serve gRPC server reflection (grpcurl, grpc_cli list the services)",
@@ -88,16 +95,22 @@ def _grpc_server(
     exp: ExperimentConfig, args: argparse.Namespace, fed: Federation, state: ServingState
 ) -> tuple[grpc.Server, str]:
     """The gRPC server with the Federation and health services, bound (not started)."""
-    # Long polls and streams each hold a worker: size the pool for every site at once.
-    workers = max(32, 4 * exp.num_clients + 8)
+    # Long polls and streams each hold a worker: size the pool for every site at once,
+    # with room for peers that hold a stream until the stream guard cuts them off
+    # (server/streams.py). Past maximum_concurrent_rpcs gRPC answers RESOURCE_EXHAUSTED
+    # at once instead of queueing the call behind busy workers.
+    workers = max(256, 8 * exp.num_clients + 64)
     server = grpc.server(
-        ThreadPoolExecutor(workers, thread_name_prefix="dvla-grpc"), options=SERVER_OPTIONS
+        ThreadPoolExecutor(workers, thread_name_prefix="dvla-grpc"),
+        options=SERVER_OPTIONS,
+        maximum_concurrent_rpcs=workers - 8,
     )
     host, port = parse_hostport(args.listen)
     tls = args.tls_dir is not None
     if not tls:
         check_plaintext(host, args.insecure, args.insecure_remote, "dvla-server")
     servicer = FederationServicer(fed, __version__, require_identity=tls)
+    servicer.guard.start()
     add_federation_servicer(servicer, server)
     add_health(state, server, reflection=args.reflection)
     bound = (
@@ -124,7 +137,15 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
     mhost, mport = parse_hostport(args.metrics_listen)
     httpd = start_ops_server(mhost, mport, registry, state.readiness)
     try:
-        fed = Federation(exp, state_dir, metrics)
+        scope = expected_scope(exp, args.bootstrap_site)
+        log.info(
+            "scope.expected",
+            source=scope.source,
+            manifest_sha256=scope.manifest_sha256,
+            num_params=scope.num_params,
+            bootstrap_site=scope.bootstrap_site,
+        )
+        fed = Federation(exp, state_dir, metrics, scope=scope)
         return _run(exp, args, fed, state, httpd.port)
     finally:
         httpd.shutdown()
@@ -193,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         exp = load_config(args.config)
         return serve(exp, args)
-    except (ConfigError, TlsError) as err:
+    except (ConfigError, TlsError, ScopeUnknown) as err:
         print(f"dvla-server: {err}", file=sys.stderr)
         return exitcodes.USAGE
     except CheckpointError as err:

@@ -10,11 +10,12 @@ import structlog
 from dvla.common.chunkwire import ChunkMessage
 from dvla.common.codec import StreamError, StreamFormat
 from dvla.common.pipeline import OrderedWorker
-from dvla.common.tensors import Manifest, TensorSpec
+from dvla.common.tensors import MAX_TENSORS, Manifest, TensorSpec
 from dvla.common.tls import peer_common_name
 from dvla.common.wire import COMPRESSION_FROM_PB, DTYPE_FROM_PB, header_to_pb
 from dvla.server.federation import Federation
-from dvla.server.sites import FederationError
+from dvla.server.sites import FederationError, check_site_id, clip, echo
+from dvla.server.streams import StreamGuard, Ticket
 from dvla.server.upload_rules import check_metrics, check_sample_count
 from dvla.server.uploads import UploadRecord, UploadSession
 from dvla.v1 import federation_pb2 as pb
@@ -34,17 +35,41 @@ _ACTION_TO_PB = {
     "DONE": pb.ROUND_ACTION_DONE,
     "UPLOAD_INITIAL": pb.ROUND_ACTION_UPLOAD_INITIAL,
 }
-_MAX_MANIFEST_TENSORS = 200_000
+# A status message travels in the trailing metadata (gRPC refuses ~8 KB and more there):
+# whatever a peer sent, what is echoed back stays well under that.
+_MAX_STATUS_CHARS = 1024
+_MAX_LABEL_CHARS = 64  # software_version, backend: free text a site declares
+
+
+def _label(value: str, what: str) -> str:
+    if len(value) > _MAX_LABEL_CHARS or not value.isprintable():
+        raise FederationError(
+            "INVALID_ARGUMENT",
+            "bad_metadata",
+            f"{what} {echo(value)} is not valid: at most {_MAX_LABEL_CHARS} printable characters",
+        )
+    return value
 
 
 class FederationServicer(pb_grpc.FederationServicer):
     def __init__(
-        self, fed: Federation, software_version: str, require_identity: bool = False
+        self,
+        fed: Federation,
+        software_version: str,
+        require_identity: bool = False,
+        guard: StreamGuard | None = None,
     ) -> None:
         self.fed = fed
         self.version = software_version
         # With mutual TLS a site acts only under the id its certificate names.
         self.require_identity = require_identity
+        s = fed.exp.server
+        self.guard = guard or StreamGuard(
+            s.max_streams or 4 * fed.exp.num_clients + 16,
+            s.stream_first_message_s,
+            s.stream_stall_s,
+            lambda reason: fed.metrics.updates_rejected.labels(reason=reason).inc(),
+        )
 
     def _reject(
         self,
@@ -55,10 +80,14 @@ class FederationServicer(pb_grpc.FederationServicer):
         **kv: object,
     ) -> None:
         self.fed.metrics.updates_rejected.labels(reason=reason).inc()
+        kv = {k: clip(v) if isinstance(v, str) else v for k, v in kv.items()}
+        message = message[:_MAX_STATUS_CHARS]
         log.warning("request.rejected", reason=reason, code=code.name, error=message, **kv)
         context.abort(code, message)
 
     def _identity(self, context: grpc.ServicerContext, site_id: str) -> None:
+        """Every RPC names its site first: an exact, bounded id, the certificate's own."""
+        check_site_id(site_id)
         if not self.require_identity:
             return
         cn = peer_common_name(context)
@@ -92,8 +121,8 @@ class FederationServicer(pb_grpc.FederationServicer):
                 request.site_id,
                 manifest,
                 request.initial_sha256.hex(),
-                request.software_version,
-                request.backend,
+                _label(request.software_version, "software_version"),
+                _label(request.backend, "backend"),
                 request.supports_proximal,
                 request.num_train_samples,
             )
@@ -115,22 +144,22 @@ class FederationServicer(pb_grpc.FederationServicer):
 
     @staticmethod
     def _manifest(request) -> Manifest:  # type: ignore[no-untyped-def]
-        if not 0 < len(request.manifest) <= _MAX_MANIFEST_TENSORS:
+        """The registrant's manifest, checked in one pass (count, names, ranks, sizes)."""
+        if not 0 < len(request.manifest) <= MAX_TENSORS:
             raise FederationError(
                 "INVALID_ARGUMENT",
                 "bad_manifest",
-                f"manifest lists {len(request.manifest)} tensors; "
-                f"1..{_MAX_MANIFEST_TENSORS} are valid",
+                f"manifest lists {len(request.manifest)} tensors; 1..{MAX_TENSORS} are valid",
             )
-        specs = []
-        for t in request.manifest:
-            if t.dtype not in DTYPE_FROM_PB:
-                raise FederationError(
-                    "INVALID_ARGUMENT", "bad_manifest", f"tensor {t.name!r} has no valid dtype"
-                )
-            specs.append(TensorSpec(t.name, tuple(t.shape), DTYPE_FROM_PB[t.dtype]))
+
+        def specs() -> Iterator[TensorSpec]:
+            for t in request.manifest:
+                if t.dtype not in DTYPE_FROM_PB:
+                    raise ValueError(f"tensor {echo(t.name)} has no valid dtype")
+                yield TensorSpec(t.name, tuple(t.shape), DTYPE_FROM_PB[t.dtype])
+
         try:
-            return Manifest.of(specs)
+            return Manifest.of(specs())
         except ValueError as err:
             raise FederationError("INVALID_ARGUMENT", "bad_manifest", str(err)) from None
 
@@ -167,10 +196,29 @@ class FederationServicer(pb_grpc.FederationServicer):
         return pb.HeartbeatResponse(round_open=is_open)
 
     # ---------------------------------------------------------------- streams
+    def _ticket(self, context: grpc.ServicerContext) -> Ticket:
+        """A place among the open streams, given back when the call ends however it ends."""
+        ticket = self.guard.open(context)
+        context.add_callback(ticket.close)
+        return ticket
+
     def Download(self, request, context) -> Iterator[pb.DownloadResponse]:  # type: ignore[no-untyped-def]
+        try:
+            ticket = self._ticket(context)
+        except FederationError as err:
+            self._fail(context, err)
+            return
+        try:
+            yield from self._download(request, context, ticket)
+        finally:
+            ticket.close()
+
+    def _download(self, request, context, ticket: Ticket) -> Iterator[pb.DownloadResponse]:  # type: ignore[no-untyped-def]
+        ticket.progress()  # the request is the stream's one message from the site
         try:
             self._identity(context, request.site_id)
             image = self.fed.download(request.site_id, request.session_token, request.round)
+            ticket.bind("download", request.site_id)  # after auth: nobody else's to replace
         except FederationError as err:
             self._fail(context, err, site=request.site_id)
             return
@@ -184,6 +232,7 @@ class FederationServicer(pb_grpc.FederationServicer):
         yield pb.DownloadResponse(header=header_to_pb(image.fmt, "bfloat16", image.sha256))
         for ch in image.chunks(request.start_seq):
             yield ChunkMessage(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
+            ticket.progress()  # the site took the chunk (a reader that stalls is cut off)
             self.fed.count_download(image.round, ch.raw_length, len(ch.frame))
             self.fed.touch(request.site_id)
         yield pb.DownloadResponse(
@@ -195,8 +244,18 @@ class FederationServicer(pb_grpc.FederationServicer):
         )
 
     def Upload(self, request_iterator, context):  # type: ignore[no-untyped-def]
-        it = iter(request_iterator)
+        try:
+            ticket = self._ticket(context)
+        except FederationError as err:
+            return self._fail(context, err)
+        try:
+            return self._upload(iter(request_iterator), context, ticket)
+        finally:
+            ticket.close()
+
+    def _upload(self, it, context, ticket: Ticket):  # type: ignore[no-untyped-def]
         first = next(it, None)
+        ticket.progress()
         if first is None or first.WhichOneof("item") != "open":
             return self._reject(
                 context,
@@ -220,6 +279,8 @@ class FederationServicer(pb_grpc.FederationServicer):
                 o.stream.sha256,
                 o.start_seq,
             )
+            if sess is not None:
+                ticket.bind("upload", o.site_id)
         except FederationError as err:
             return self._fail(context, err, site=o.site_id, round=o.round)
         if replay is not None:
@@ -236,12 +297,13 @@ class FederationServicer(pb_grpc.FederationServicer):
                 "another stream of this upload is still active; retry",
             )
         try:
-            return self._consume(it, o, sess, context)
+            return self._consume(it, o, sess, context, ticket)
         except grpc.RpcError:
             # The site went away mid-stream; the session keeps what it committed.
             self._interrupted(o, sess, "cancelled")
             raise
         finally:
+            sess.release_buffer()
             sess.stream_lock.release()
 
     def _open_format(self, o) -> tuple[str, StreamFormat, str]:  # type: ignore[no-untyped-def]
@@ -265,7 +327,7 @@ class FederationServicer(pb_grpc.FederationServicer):
             raise FederationError("INVALID_ARGUMENT", "malformed", str(err)) from None
         return kind, fmt, wire_dtype
 
-    def _consume(self, it, o, sess: UploadSession, context):  # type: ignore[no-untyped-def]
+    def _consume(self, it, o, sess: UploadSession, context, ticket: Ticket):  # type: ignore[no-untyped-def]
         # Chunks are checked and spooled on a worker while this thread reads the next.
         pipe = OrderedWorker(
             lambda c: sess.accept(
@@ -275,6 +337,7 @@ class FederationServicer(pb_grpc.FederationServicer):
         )
         try:
             for msg in it:
+                ticket.progress()
                 item = msg.WhichOneof("item")
                 if sess.kind == "delta" and not self.fed.accepting(sess.round):
                     raise FederationError(

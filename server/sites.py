@@ -8,7 +8,29 @@ from dataclasses import dataclass, field
 
 from dvla.common.tensors import Manifest
 
-SITE_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+# Applied with fullmatch: `$` would also match before a trailing newline.
+SITE_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+MAX_ECHO = 80  # characters of a peer's string that a message or a log line repeats
+
+
+def echo(s: str, limit: int = MAX_ECHO) -> str:
+    """A peer's string for a status message or a log field: repr, cut to ``limit``."""
+    return repr(s) if len(s) <= limit else repr(s[:limit]) + f"... ({len(s)} characters)"
+
+
+def clip(s: str, limit: int = MAX_ECHO) -> str:
+    """A peer's string for a log field (JSON-escaped there): cut to ``limit``."""
+    return s if len(s) <= limit else f"{s[:limit]}... ({len(s)} characters)"
+
+
+def check_site_id(site_id: str) -> None:
+    if not SITE_ID_RE.fullmatch(site_id):
+        raise FederationError(
+            "INVALID_ARGUMENT",
+            "bad_site_id",
+            f"site id {echo(site_id)} is not valid: 1-64 characters of "
+            "letters, digits, '_', '.', '-', starting alphanumeric",
+        )
 
 
 class FederationError(Exception):
@@ -42,13 +64,7 @@ class SiteRegistry:
     sites: dict[str, Site] = field(default_factory=dict)
 
     def register(self, site_id: str, now: float, **info: object) -> Site:
-        if not SITE_ID_RE.match(site_id):
-            raise FederationError(
-                "INVALID_ARGUMENT",
-                "bad_site_id",
-                f"site id {site_id!r} is not valid: 1-64 characters of "
-                "letters, digits, '_', '.', '-', starting alphanumeric",
-            )
+        check_site_id(site_id)
         site = Site(site_id=site_id, token=secrets.token_hex(16), last_seen=now, **info)  # type: ignore[arg-type]
         self.sites[site_id] = site
         return site

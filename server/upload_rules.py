@@ -66,6 +66,13 @@ def check_upload_open(
                 "not_selected",
                 f"site {site_id!r} was not asked for the initial scope",
             )
+        if sha256.hex() != fed.bootstrap.initial_sha256:
+            raise FederationError(
+                "FAILED_PRECONDITION",
+                "initial_mismatch",
+                "the initial upload's stream digest differs from the initial digest the site "
+                "registered with; upload the weights it registered",
+            )
         want_dtype = "float32"
     elif kind == "delta":
         r = fed.round

@@ -41,6 +41,7 @@ from dvla.common.codec import (
     StreamError,
     StreamFormat,
     StreamVerifier,
+    check_chunk_header,
     file_digest,
     spooled_prefix,
 )
@@ -76,17 +77,6 @@ class UploadRecord:
         d = dict(d)
         d["path"] = directory / d["path"]
         return cls(**d)
-
-
-_local = threading.local()
-
-
-def _scratch(length: int) -> memoryview:
-    """This thread's buffer for decoding one chunk (reused: fresh pages are slow here)."""
-    buf: bytearray | None = getattr(_local, "buf", None)
-    if buf is None or len(buf) < length:
-        buf = _local.buf = bytearray(length)
-    return memoryview(buf)[:length]
 
 
 class UploadSession:
@@ -130,6 +120,11 @@ class UploadSession:
         # One gRPC stream at a time feeds a session (a resumed stream may overlap the
         # broken one until the server notices it is gone).
         self.stream_lock = threading.Lock()
+        self._buf: bytearray | None = None  # one chunk's decode buffer while a stream runs
+
+    def release_buffer(self) -> None:
+        """Drop the decode buffer between streams: an idle session holds no memory."""
+        self._buf = None
 
     def _meta(self) -> dict[str, Any]:
         f = self.fmt
@@ -152,8 +147,15 @@ class UploadSession:
     def accept(
         self, seq: int, raw_offset: int, raw_length: int, frame: bytes, raw_xxh3_64: int
     ) -> None:
+        # What the chunk claims is checked against the session's format before anything
+        # is sized from it: the decode buffer is one chunk of this experiment, at most.
+        length = check_chunk_header(
+            self.fmt, self.verifier.next_seq, seq, raw_offset, raw_length, len(frame)
+        )
+        if self._buf is None:
+            self._buf = bytearray(self.fmt.chunk_size)
         raw = self.verifier.check(
-            seq, raw_offset, raw_length, frame, raw_xxh3_64, _scratch(raw_length)
+            seq, raw_offset, raw_length, frame, raw_xxh3_64, memoryview(self._buf)[:length]
         )
         values = np.frombuffer(
             raw, dtype=np.uint16 if self.wire_dtype == "bfloat16" else np.float32
@@ -181,6 +183,7 @@ class UploadSession:
             )
         os.close(self._fd)
         self._fd = -1
+        self._buf = None
         return self.path
 
     def abort(self) -> None:
@@ -188,6 +191,7 @@ class UploadSession:
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1
+        self._buf = None
         self.forget()
 
     def forget(self) -> None:

@@ -15,6 +15,7 @@ import numpy as np
 
 from dvla.client.backend import TrainPlan, TrainResult
 from dvla.common.config import NumpyBackendConfig
+from dvla.common.numpy_scope import initial_scope, tensor_name
 from dvla.common.tensors import Manifest, TensorSpec
 
 
@@ -22,19 +23,10 @@ def _site_seed(seed: int, site_id: str) -> int:
     return int.from_bytes(hashlib.sha256(f"{seed}:{site_id}".encode()).digest()[:8], "little")
 
 
-def initial_scope(cfg: NumpyBackendConfig) -> dict[str, np.ndarray]:
-    """Every site starts from this (seeded by the config only, not the site)."""
-    rng = np.random.default_rng(cfg.seed)
-    return {
-        f"t{i:03d}": rng.standard_normal(shape, dtype=np.float32)
-        for i, shape in enumerate(cfg.shapes)
-    }
-
-
 def site_targets(cfg: NumpyBackendConfig, site_id: str) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(_site_seed(cfg.seed, site_id))
     return {
-        f"t{i:03d}": rng.standard_normal(shape, dtype=np.float32)
+        tensor_name(i): rng.standard_normal(shape, dtype=np.float32)
         for i, shape in enumerate(cfg.shapes)
     }
 

@@ -22,6 +22,7 @@ from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, DTYPE_TO_PB, SERVER_OPTIONS
 from dvla.server.coordinator import Coordinator
 from dvla.server.federation import Federation
 from dvla.server.metrics import ServerMetrics
+from dvla.server.scope import ExpectedScope
 from dvla.server.servicer import FederationServicer
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
@@ -59,7 +60,9 @@ def make_server(tmp_path: Path) -> Iterator:  # type: ignore[type-arg]
     def make(cfg: dict | None = None) -> Server:  # type: ignore[type-arg]
         exp = parse_config(cfg or base_config())
         registry = CollectorRegistry()
-        fed = Federation(exp, tmp_path / f"state{len(started)}", ServerMetrics(registry))
+        fed = Federation(
+            exp, tmp_path / f"state{len(started)}", ServerMetrics(registry), scope=pinned_scope()
+        )
         server = grpc.server(ThreadPoolExecutor(16), options=SERVER_OPTIONS)
         add_federation_servicer(FederationServicer(fed, "test"), server)
         port = server.add_insecure_port("127.0.0.1:0")
@@ -91,6 +94,14 @@ def manifest_pb(m: Manifest) -> list[pb.TensorSpec]:
 
 def initial() -> np.ndarray:
     return np.linspace(-1, 1, manifest().numel, dtype=np.float32)
+
+
+def pinned_scope() -> ExpectedScope:
+    """The scope these tests' experiment pins: their manifest and initial weights."""
+    m = manifest()
+    return ExpectedScope(
+        "pinned", None, m.digest(), len(m), m.numel, stream_digest(initial(), 4096).hex()
+    )
 
 
 class WireSite:
