@@ -259,8 +259,10 @@ class ServerConfig(_Strict):
     lease_s: float = Field(120.0, gt=0)
     # After the last round: seconds to wait for sites to learn the experiment is done.
     done_grace_s: float = Field(30.0, ge=0)
-    # Transfer streams open at once, all sites together (default 4 x sites + 16).
-    max_streams: int | None = Field(None, ge=2, le=4096)
+    # Transfer streams open at once that have not yet named a site holding a session,
+    # all peers together (identified streams are bounded per site: one upload, one
+    # download). The server's 256 worker threads stay free for sites.
+    max_unidentified_streams: int = Field(128, ge=2, le=1024)
     # A stream that sends (or takes) nothing for this long is cut off: its worker thread
     # is freed for honest sites. Before the first message, and between messages after.
     stream_first_message_s: float = Field(30.0, gt=0)

@@ -281,6 +281,11 @@ class Federation:
             sess.committed_chunks if sess else 0,
         )
 
+    def authenticate(self, site_id: str, token: str) -> None:
+        """Raise unless ``token`` is the live session of ``site_id`` (renews its lease)."""
+        with self.cond:
+            self.sites.auth(site_id, token, self.clock())
+
     def download(self, site_id: str, token: str, round: int) -> BroadcastImage:
         with self.cond:
             self.sites.auth(site_id, token, self.clock())

@@ -65,7 +65,7 @@ class FederationServicer(pb_grpc.FederationServicer):
         self.require_identity = require_identity
         s = fed.exp.server
         self.guard = guard or StreamGuard(
-            s.max_streams or 4 * fed.exp.num_clients + 16,
+            s.max_unidentified_streams,
             s.stream_first_message_s,
             s.stream_stall_s,
             lambda reason: fed.metrics.updates_rejected.labels(reason=reason).inc(),
@@ -198,7 +198,7 @@ class FederationServicer(pb_grpc.FederationServicer):
     # ---------------------------------------------------------------- streams
     def _ticket(self, context: grpc.ServicerContext) -> Ticket:
         """A place among the open streams, given back when the call ends however it ends."""
-        ticket = self.guard.open(context)
+        ticket = self.guard.open(context, context.peer())
         context.add_callback(ticket.close)
         return ticket
 
@@ -255,6 +255,10 @@ class FederationServicer(pb_grpc.FederationServicer):
 
     def _upload(self, it, context, ticket: Ticket):  # type: ignore[no-untyped-def]
         first = next(it, None)
+        if first is None and (ticket.cancelled or not context.is_active()):
+            # Cancelled (by the guard, or by the site) before a message came: nobody reads
+            # this answer.
+            return pb.UploadResponse(committed=False)
         ticket.progress()
         if first is None or first.WhichOneof("item") != "open":
             return self._reject(
@@ -269,6 +273,10 @@ class FederationServicer(pb_grpc.FederationServicer):
             kind, fmt, wire_dtype = self._open_format(o)
             check_sample_count(o.num_samples, o.num_episodes)
             check_metrics(dict(o.metrics))
+            # One upload stream per site: claimed once the caller is known to be the site,
+            # before the stream can touch the site's upload session.
+            self.fed.authenticate(o.site_id, o.session_token)
+            ticket.bind("upload", o.site_id)
             sess, replay = self.fed.open_upload(
                 o.site_id,
                 o.session_token,
@@ -279,8 +287,6 @@ class FederationServicer(pb_grpc.FederationServicer):
                 o.stream.sha256,
                 o.start_seq,
             )
-            if sess is not None:
-                ticket.bind("upload", o.site_id)
         except FederationError as err:
             return self._fail(context, err, site=o.site_id, round=o.round)
         if replay is not None:

@@ -2,10 +2,12 @@
 
 Every Upload and Download holds one of gRPC's worker threads for as long as it runs, so
 a peer that opens streams and then says nothing, or dribbles a byte at a time, would hold
-the pool. The guard bounds the streams open at once, overall and per site (one upload and
-one download per site), and a watchdog thread cancels a stream that has made no progress
-for too long: ``first_message_s`` until its first message, ``stall_s`` between messages
-after that. Cancelling from another thread is what gRPC offers for this: the call ends
+the pool. A stream is unidentified until its first message names a site whose session
+it holds: unidentified streams are bounded overall and per connection (an honest site
+opens at most two at once), identified ones per site (one upload and one download), so a
+peer without a session cannot take a site's place, and no site can take another's. A
+watchdog thread cancels a stream that has made no progress for too long:
+``first_message_s`` until its first message, ``stall_s`` between messages after that. Cancelling from another thread is what gRPC offers for this: the call ends
 for both ends, the handler's blocked read or write returns, and the thread is free.
 
 A site's newer download replaces its older one (a site that lost its link reconnects and
@@ -26,6 +28,9 @@ import structlog
 from dvla.server.sites import FederationError
 
 log = structlog.get_logger("dvla.server")
+# An honest site opens at most one upload and one download at once; a peer that opens
+# more streams without naming its site on one connection is refused the extra ones.
+MAX_UNIDENTIFIED_PER_CONNECTION = 4
 
 
 class Cancellable(Protocol):
@@ -38,6 +43,7 @@ class Ticket:
 
     guard: StreamGuard
     context: Cancellable
+    peer: str  # the connection (gRPC's peer string: address and port)
     opened_at: float
     last_progress: float
     kind: str = ""  # "upload" | "download" once bound to a site
@@ -59,37 +65,54 @@ class Ticket:
 class StreamGuard:
     def __init__(
         self,
-        max_streams: int,
+        max_unidentified: int,
         first_message_s: float,
         stall_s: float,
         on_refuse: Callable[[str], None],
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        self.max_streams = max_streams
+        self.max_unidentified = max_unidentified
         self.first_message_s = first_message_s
         self.stall_s = stall_s
         self.on_refuse = on_refuse  # counts what the watchdog cuts, under its reason
         self.clock = clock
         self._lock = threading.Lock()
         self._open: set[Ticket] = set()
+        self._unidentified: dict[str, int] = {}  # per connection
         self._bound: dict[tuple[str, str], Ticket] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------ streams
-    def open(self, context: Cancellable) -> Ticket:
+    def open(self, context: Cancellable, peer: str) -> Ticket:
         now = self.clock()
         with self._lock:
-            if len(self._open) >= self.max_streams:  # the caller counts the refusal
+            # The caller counts a refusal.
+            if sum(self._unidentified.values()) >= self.max_unidentified:
                 raise FederationError(
                     "RESOURCE_EXHAUSTED",
                     "too_many_streams",
-                    f"the server has {self.max_streams} transfer streams open, its limit; "
-                    "retry shortly",
+                    f"the server has {self.max_unidentified} streams open that have not "
+                    "named their site yet, its limit; retry shortly",
                 )
-            t = Ticket(self, context, now, now)
+            if self._unidentified.get(peer, 0) >= MAX_UNIDENTIFIED_PER_CONNECTION:
+                raise FederationError(
+                    "RESOURCE_EXHAUSTED",
+                    "too_many_streams",
+                    f"this connection has {MAX_UNIDENTIFIED_PER_CONNECTION} streams open "
+                    "that have not named their site yet; retry once one has",
+                )
+            t = Ticket(self, context, peer, now, now)
             self._open.add(t)
+            self._unidentified[peer] = self._unidentified.get(peer, 0) + 1
             return t
+
+    def _identified(self, t: Ticket) -> None:
+        n = self._unidentified.get(t.peer, 0) - 1
+        if n > 0:
+            self._unidentified[t.peer] = n
+        else:
+            self._unidentified.pop(t.peer, None)
 
     def bind(self, t: Ticket, kind: str, site_id: str) -> None:
         key = (kind, site_id)
@@ -106,13 +129,19 @@ class StreamGuard:
                 old.cancelled = True
                 old.context.cancel()  # a resumed download replaces the stale one
                 self.on_refuse("replaced_stream")
+            if not t.kind:
+                self._identified(t)
             t.kind, t.site_id = kind, site_id
             self._bound[key] = t
 
     def close(self, t: Ticket) -> None:
         with self._lock:
+            if t not in self._open:
+                return
             self._open.discard(t)
-            if t.kind and self._bound.get((t.kind, t.site_id)) is t:
+            if not t.kind:
+                self._identified(t)
+            elif self._bound.get((t.kind, t.site_id)) is t:
                 del self._bound[(t.kind, t.site_id)]
 
     @property

@@ -47,6 +47,7 @@ class Server:
     stub: pb_grpc.FederationStub
     registry: CollectorRegistry
     thread: threading.Thread
+    address: str = ""
 
     def rejected(self, reason: str) -> float:
         v = self.registry.get_sample_value("dvla_server_updates_rejected_total", {"reason": reason})
@@ -57,28 +58,34 @@ class Server:
 def make_server(tmp_path: Path) -> Iterator:  # type: ignore[type-arg]
     started: list = []
 
-    def make(cfg: dict | None = None) -> Server:  # type: ignore[type-arg]
+    def make(cfg: dict | None = None, scope: ExpectedScope | None = None) -> Server:  # type: ignore[type-arg]
         exp = parse_config(cfg or base_config())
         registry = CollectorRegistry()
         fed = Federation(
-            exp, tmp_path / f"state{len(started)}", ServerMetrics(registry), scope=pinned_scope()
+            exp,
+            tmp_path / f"state{len(started)}",
+            ServerMetrics(registry),
+            scope=scope or pinned_scope(),
         )
         server = grpc.server(ThreadPoolExecutor(16), options=SERVER_OPTIONS)
-        add_federation_servicer(FederationServicer(fed, "test"), server)
+        servicer = FederationServicer(fed, "test")
+        servicer.guard.start()
+        add_federation_servicer(servicer, server)
         port = server.add_insecure_port("127.0.0.1:0")
         server.start()
         coord = threading.Thread(target=Coordinator(fed).run, daemon=True)
         coord.start()
         channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=CLIENT_CHANNEL_OPTIONS)
-        s = Server(fed, federation_stub(channel), registry, coord)
-        started.append((server, fed, channel))
+        s = Server(fed, federation_stub(channel), registry, coord, f"127.0.0.1:{port}")
+        started.append((server, fed, channel, servicer.guard))
         return s
 
     yield make
-    for server, fed, channel in started:
+    for server, fed, channel, guard in started:
         fed.stop()
         channel.close()
         server.stop(0)
+        guard.stop()
 
 
 def manifest() -> Manifest:

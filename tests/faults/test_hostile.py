@@ -105,7 +105,75 @@ def _wrong_manifest(w: WireSite, v: float) -> object:
     return w.register(manifest=Manifest.of(specs), site_id="hostile-2")
 
 
+def _register_shape(shape: tuple[int, ...], site_id: str) -> Callable[[WireSite, float], object]:
+    # Manifest() skips the client-side bounds of Manifest.of: what a hostile peer sends.
+    return lambda w, v: w.register(
+        manifest=Manifest((TensorSpec("t000", shape, "float32"),)), site_id=site_id
+    )
+
+
+def _register_dup_names(w: WireSite, v: float) -> object:
+    specs = [TensorSpec(f"t{i:05d}", (1,), "float32") for i in range(25_000)]
+    specs.append(specs[-1])
+    return w.register(manifest=Manifest(tuple(specs)), site_id="hostile-6")
+
+
+# Issue 13: allocations bounded before they happen, the experiment defining the scope,
+# exact and bounded identifiers.
+BOUNDS_CASES = [
+    Case(
+        "chunk claiming a 4 GiB raw length (a ~20-byte message)",
+        C.INVALID_ARGUMENT,
+        "chunk_span",
+        "length 4294967295",
+        _chunk(lambda c: (setattr(c, "raw_length_bytes", 2**32 - 1), setattr(c, "frame", b"\0"))),
+    ),
+    Case(
+        "bytes after the chunk's zstd frame",
+        C.INVALID_ARGUMENT,
+        "bad_frame",
+        "followed by other bytes",
+        _chunk(lambda c: setattr(c, "frame", c.frame + b"\0" * 8)),
+    ),
+    Case(
+        "register a [1e6, 1e6] tensor (a 4 TB spool before)",
+        C.INVALID_ARGUMENT,
+        "bad_manifest",
+        "holds more than",
+        _register_shape((10**6, 10**6), "hostile-4"),
+    ),
+    Case(
+        "register a shape whose size overflows 64 bits",
+        C.INVALID_ARGUMENT,
+        "bad_manifest",
+        "has dimension",
+        _register_shape((2**62, 2**62), "hostile-5"),
+    ),
+    Case(
+        "register 25,000 tensors, one name twice",
+        C.INVALID_ARGUMENT,
+        "bad_manifest",
+        "twice",
+        _register_dup_names,
+    ),
+    Case(
+        "site id with a trailing newline",
+        C.INVALID_ARGUMENT,
+        "bad_site_id",
+        "is not valid",
+        lambda w, v: w.register(site_id="hostile-7\n"),
+    ),
+    Case(
+        "site id of 100 kB",
+        C.INVALID_ARGUMENT,
+        "bad_site_id",
+        "(100000 characters)",
+        lambda w, v: w.register(site_id="h" * 100_000),
+    ),
+]
+
 CASES = [
+    *BOUNDS_CASES,
     Case(
         "stream without an open message",
         C.INVALID_ARGUMENT,
