@@ -11,7 +11,7 @@ export MKL_NUM_THREADS ?= 1
 export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: help install lock demo test test-fast lint proto proto-check bench clean
+.PHONY: help install lock demo test test-fast fuzz lint proto proto-check bench clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -46,6 +46,9 @@ test: $(STAMP) ## run the whole test suite (unit, component, loopback)
 
 test-fast: $(STAMP) ## unit and component tests only
 	$(PY) -m pytest -q -p no:cacheprovider -m "not loopback"
+
+fuzz: $(STAMP) ## the fuzz harness at length (5000 cases a target); failures join tests/fuzz/corpus
+	DVLA_FUZZ_PROFILE=fuzz $(PY) -m pytest -q -p no:cacheprovider tests/fuzz
 
 lint: $(STAMP) ## ruff and mypy
 	$(VENV)/bin/ruff check .

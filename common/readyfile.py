@@ -24,9 +24,11 @@ def wait_ready_file(path: Path, timeout_s: float, alive: Any = None) -> dict[str
     delay = 0.01
     while True:
         try:
-            return dict(json.loads(path.read_text()))
+            got = json.loads(path.read_text())
+            if isinstance(got, dict):
+                return got
         except (OSError, ValueError):
-            pass
+            pass  # not there yet, or half-written by a process that is not ours
         if alive is not None and not alive():
             raise RuntimeError(f"process exited before writing its ready file {path}")
         if time.monotonic() > deadline:

@@ -10,6 +10,8 @@ server streams its buffers straight to disk. Files are ordinary safetensors: tor
 from __future__ import annotations
 
 import json
+import math
+import os
 import struct
 from collections.abc import Sequence
 from pathlib import Path
@@ -46,13 +48,43 @@ def write_arrays(
             f.write(memoryview(a.reshape(-1)).cast("B"))
 
 
+_ITEMSIZE = {"F32": 4, "BF16": 2, "F16": 2}
+
+
 def _read_header(f) -> tuple[dict, int]:  # type: ignore[no-untyped-def]
-    (n,) = struct.unpack("<Q", f.read(8))
-    if n > _MAX_HEADER_BYTES:
+    """The tensor entries of a safetensors file and where its data starts, every entry
+    checked against the file's size: a torn or foreign file is a ValueError, and nothing
+    read back is sized from a claim the file cannot back."""
+    size = os.fstat(f.fileno()).st_size
+    head = f.read(8)
+    if len(head) != 8:
+        raise ValueError("not a safetensors file (shorter than its header length)")
+    (n,) = struct.unpack("<Q", head)
+    if n > min(_MAX_HEADER_BYTES, size - 8):
         raise ValueError(f"safetensors header of {n} bytes is not plausible")
     hdr = json.loads(f.read(n))
+    if not isinstance(hdr, dict):
+        raise ValueError("safetensors header is not a JSON object")
     hdr.pop("__metadata__", None)
+    for name, e in hdr.items():
+        _check_entry(name, e, size - 8 - n)
     return hdr, 8 + n
+
+
+def _check_entry(name: str, e: object, data_bytes: int) -> None:
+    if not isinstance(e, dict) or e.get("dtype") not in _ITEMSIZE:
+        raise ValueError(f"tensor {name[:80]!r}: not a float tensor entry")
+    shape, offsets = e.get("shape"), e.get("data_offsets")
+    if not (
+        isinstance(shape, list)
+        and all(type(d) is int and d >= 0 for d in shape)
+        and isinstance(offsets, list)
+        and len(offsets) == 2
+        and all(type(o) is int for o in offsets)
+        and 0 <= offsets[0] <= offsets[1] <= data_bytes
+        and offsets[1] - offsets[0] == math.prod(shape) * _ITEMSIZE[e["dtype"]]
+    ):
+        raise ValueError(f"tensor {name[:80]!r}: shape and offsets do not fit the file")
 
 
 def read_arrays(path: Path) -> dict[str, np.ndarray]:
@@ -85,9 +117,9 @@ def write_flat(
 
 def read_flat(path: Path, manifest: Manifest) -> np.ndarray:
     """Read a file written by write_flat into one float32 buffer (checks the layout)."""
-    flat = aligned_empty(manifest.numel, np.float32)
     with open(path, "rb") as f:
-        hdr, base = _read_header(f)
+        hdr, base = _read_header(f)  # checked against the file: the manifest may not be
+        flat = aligned_empty(manifest.numel, np.float32)
         if set(hdr) != {s.name for s in manifest.tensors}:
             missing = sorted({s.name for s in manifest.tensors} - set(hdr))
             raise ValueError(

@@ -62,7 +62,17 @@ def manifest_to_json(m: Manifest) -> list[dict[str, Any]]:
     return [{"name": s.name, "shape": list(s.shape), "dtype": s.dtype} for s in m.tensors]
 
 
-def manifest_from_json(items: list[dict[str, Any]]) -> Manifest:
+def manifest_from_json(items: Any) -> Manifest:
+    """The manifest a checkpoint's meta.json records (ValueError when it is not one)."""
+    if not isinstance(items, list) or not all(
+        isinstance(i, dict)
+        and isinstance(i.get("name"), str)
+        and isinstance(i.get("dtype"), str)
+        and isinstance(i.get("shape"), list)
+        and all(type(d) is int for d in i["shape"])
+        for i in items
+    ):
+        raise ValueError("meta.json's manifest is not a list of {name, shape, dtype}")
     return Manifest.of(TensorSpec(i["name"], tuple(i["shape"]), i["dtype"]) for i in items)
 
 
@@ -147,6 +157,12 @@ class CheckpointStore:
         d = self._dir(round)
         try:
             meta = json.loads((d / "meta.json").read_text())
+            if (
+                not isinstance(meta, dict)
+                or not isinstance(meta.get("initial_sha256"), str)
+                or type(meta.get("completed_rounds")) is not int
+            ):
+                raise ValueError("meta.json is not a checkpoint's metadata")
             manifest = manifest_from_json(meta["manifest"])
             master = read_flat(d / "master.safetensors", manifest)
             state = read_arrays(d / "strategy.safetensors")

@@ -7,8 +7,9 @@ it holds: unidentified streams are bounded overall and per connection (an honest
 opens at most two at once), identified ones per site (one upload and one download), so a
 peer without a session cannot take a site's place, and no site can take another's. A
 watchdog thread cancels a stream that has made no progress for too long:
-``first_message_s`` until its first message, ``stall_s`` between messages after that. Cancelling from another thread is what gRPC offers for this: the call ends
-for both ends, the handler's blocked read or write returns, and the thread is free.
+``first_message_s`` until its first message, ``stall_s`` between messages after that.
+Cancelling from another thread is what gRPC offers for this: the call ends for both
+ends, the handler's blocked read or write returns, and the thread is free.
 
 A site's newer download replaces its older one (a site that lost its link reconnects and
 resumes before the server notices the old stream is gone); a second concurrent upload of

@@ -52,6 +52,20 @@ _SUM = struct.Struct("<QI")  # per accepted chunk: its raw XXH3-64 and frame len
 log = structlog.get_logger("dvla.server")
 
 
+_RECORD_FIELDS = {
+    "site_id",
+    "round",
+    "kind",
+    "sha256",
+    "num_samples",
+    "num_episodes",
+    "metrics",
+    "raw_bytes",
+    "wire_bytes",
+    "path",
+}
+
+
 @dataclass
 class UploadRecord:
     """A committed upload, as recorded next to its spool file."""
@@ -73,10 +87,25 @@ class UploadRecord:
         return d
 
     @classmethod
-    def from_json(cls, d: dict[str, Any], directory: Path) -> UploadRecord:
-        d = dict(d)
-        d["path"] = directory / d["path"]
-        return cls(**d)
+    def from_json(cls, d: Any, directory: Path) -> UploadRecord:
+        """A record read back from disk; ValueError for one that is not a record of this
+        round (a torn or foreign file): its spool must be inside the uploads directory."""
+        if not isinstance(d, dict) or set(d) != _RECORD_FIELDS:
+            raise ValueError("not an upload record")
+        path = (directory / str(d["path"])).resolve()
+        if not path.is_relative_to(directory.parent.resolve()):
+            raise ValueError(f"upload record points outside {directory.parent}")
+        ints = ("round", "num_samples", "num_episodes", "raw_bytes", "wire_bytes")
+        if not all(type(d[k]) is int for k in ints) or not all(
+            isinstance(d[k], str) for k in ("site_id", "kind", "sha256")
+        ):
+            raise ValueError("upload record fields have the wrong types")
+        metrics = d["metrics"]
+        if not isinstance(metrics, dict) or not all(
+            isinstance(k, str) and isinstance(v, int | float) for k, v in metrics.items()
+        ):
+            raise ValueError("upload record metrics are not a name -> number map")
+        return cls(**{**d, "metrics": {k: float(v) for k, v in metrics.items()}, "path": path})
 
 
 class UploadSession:
@@ -257,7 +286,12 @@ def load_records(directory: Path, kind: str, chunk_size: int) -> dict[str, Uploa
     if not directory.exists():
         return out
     for p in sorted(directory.glob(f"*.{kind}.json")):
-        rec = UploadRecord.from_json(json.loads(p.read_text()), directory)
+        try:
+            rec = UploadRecord.from_json(json.loads(p.read_text()), directory)
+        except (OSError, ValueError) as err:
+            log.warning("upload.record_dropped", path=p.name, error=str(err)[:200])
+            p.unlink(missing_ok=True)
+            continue
         if not rec.path.exists():
             continue
         if file_digest(rec.path, chunk_size).hex() != rec.sha256:
