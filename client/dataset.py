@@ -13,13 +13,20 @@ policy can learn something measurable from a few hundred frames.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+import importlib
+import importlib.util
+import re
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import structlog
 
 from dvla.common.partition import EpisodeInfo
+
+log = structlog.get_logger("dvla.dataset")
 
 FPS = 10
 STATE_DIM = 8
@@ -98,6 +105,51 @@ def _episode_arrays(
     return actions, state, images[0], images[1]
 
 
+@functools.cache
+def video_backend() -> str:
+    """lerobot's video decoder for this machine, chosen once and logged in one line.
+
+    Left to itself, lerobot (``get_safe_default_video_backend``) imports torchcodec for
+    every dataset it opens and, where torchcodec's FFmpeg libraries are absent, logs a
+    warning holding one traceback per FFmpeg version it tried, then falls back to PyAV
+    (which works: FACTS.md, "Installing"). Passing the backend explicitly skips that probe;
+    the fallback is recorded here once, at info level, with the libraries that were
+    missing, and the full loader text at debug.
+    """
+    if importlib.util.find_spec("torchcodec") is None:
+        log.info("dataset.video_backend", backend="pyav", reason="torchcodec is not installed")
+        return "pyav"
+    try:
+        importlib.import_module("torchcodec")
+    except (ImportError, OSError, RuntimeError) as err:
+        text = str(err)
+        missing = sorted(set(re.findall(r"(\S+\.so[.\d]*): cannot open shared object", text)))
+        log.info(
+            "dataset.video_backend",
+            backend="pyav",
+            reason="torchcodec cannot load (no FFmpeg 4-8 libraries)" if missing else text[:200],
+            missing=missing,
+        )
+        log.debug("dataset.torchcodec_load_error", error=text)
+        return "pyav"
+    return "torchcodec"
+
+
+def _add_episode(ds: Any, arrays: tuple[np.ndarray, ...], instruction: str) -> None:
+    actions, state, cam0, cam1 = arrays
+    for f in range(len(actions)):
+        ds.add_frame(
+            {
+                CAMERA_KEYS[0]: cam0[f],
+                CAMERA_KEYS[1]: cam1[f],
+                "observation.state": state[f],
+                "action": actions[f],
+                "task": instruction,
+            }
+        )
+    ds.save_episode()
+
+
 def make_synthetic_libero(
     out_dir: Path,
     *,
@@ -107,10 +159,12 @@ def make_synthetic_libero(
     image_size: int = 64,
     seed: int = 0,
     repo_id: str = "dvla/synthetic-libero",
+    on_episode: Callable[[int, int], None] | None = None,
 ) -> Path:
     """Write a LIBERO-like LeRobotDataset at ``out_dir`` (which must not exist) offline.
 
     Episodes are ordered task by task (episode e has task e // episodes_per_task).
+    ``on_episode(saved, total)`` is called after each saved episode (progress).
     Returns the dataset root.
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -134,6 +188,7 @@ def make_synthetic_libero(
         root=out_dir,
         robot_type="panda",
         use_videos=False,
+        video_backend=video_backend(),
     )
     for task in range(num_tasks):
         instruction = TASK_INSTRUCTIONS[task % len(TASK_INSTRUCTIONS)]
@@ -143,18 +198,9 @@ def make_synthetic_libero(
             arrays = _episode_arrays(
                 task, seed * 100_003 + task * 1_009 + ep, frames_per_episode, image_size
             )
-            actions, state, cam0, cam1 = arrays
-            for f in range(frames_per_episode):
-                ds.add_frame(
-                    {
-                        CAMERA_KEYS[0]: cam0[f],
-                        CAMERA_KEYS[1]: cam1[f],
-                        "observation.state": state[f],
-                        "action": actions[f],
-                        "task": instruction,
-                    }
-                )
-            ds.save_episode()
+            _add_episode(ds, arrays, instruction)
+            if on_episode is not None:
+                on_episode(task * episodes_per_task + ep + 1, num_tasks * episodes_per_task)
     ds.finalize()
     return out_dir
 
@@ -218,4 +264,5 @@ def load_shard(
         episodes=eps,
         delta_timestamps=delta_timestamps,
         image_transforms=image_transforms,
+        video_backend=video_backend(),
     )

@@ -97,6 +97,7 @@ def train_bpe_tokenizer(
         vocab_size=vocab_size,
         special_tokens=specials,
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+        show_progress=False,  # four bars for a sub-second training, drawn on a terminal
     )
     tok.train_from_iterator(_corpus(tasks), trainer)
     fast = PreTrainedTokenizerFast(
@@ -135,8 +136,11 @@ def _make_and_save(cfg, meta, out_dir: Path, **processor_kwargs: Any) -> Path:
     import torch
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
+    from dvla.common.logs import prints_to_log
+
     torch.manual_seed(0)  # the tiny weights are a function of the recipe only
-    policy = make_policy(cfg, ds_meta=meta)
+    with prints_to_log("lerobot"):  # "Reducing the number of VLM layers to 4 ..."
+        policy = make_policy(cfg, ds_meta=meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats, **processor_kwargs)
     return save_pretrained_dir(policy, pre, post, out_dir)
 

@@ -130,25 +130,30 @@ def _eval(args: argparse.Namespace) -> int:
 def ensure_demo_assets(root: Path = DEMO_ASSETS) -> None:
     """The demo's tiny SmolVLA and synthetic dataset, built once (offline, seconds)."""
     from dvla.client.dataset import make_synthetic_libero
+    from dvla.client.experiment.progress import StepLine
     from dvla.client.tiny import build_tiny_policy
 
     data = root / "libero-synth"
     if not (data / "meta" / "info.json").exists():
         shutil.rmtree(data, ignore_errors=True)
-        print(f"building the synthetic LIBERO-like dataset in {data} ...", flush=True)
-        make_synthetic_libero(data, num_tasks=4, episodes_per_task=4, frames_per_episode=24)
+        with StepLine(f"building the synthetic LIBERO-like dataset in {data}", "episodes") as s:
+            make_synthetic_libero(
+                data, num_tasks=4, episodes_per_task=4, frames_per_episode=24, on_episode=s.update
+            )
     policy = root / "tiny-smolvla"
     if not (policy / "config.json").exists():
         shutil.rmtree(policy, ignore_errors=True)
-        print(f"building a tiny SmolVLA in {policy} ...", flush=True)
-        build_tiny_policy("smolvla", policy, data)
+        with StepLine(f"building a tiny SmolVLA in {policy}"):
+            build_tiny_policy("smolvla", policy, data)
 
 
 def _demo(out: str) -> int:
-    from dvla.client.experiment.launcher import run_command
+    from dvla.client.experiment.launcher import run_command, tool_log
 
-    ensure_demo_assets()
     shutil.rmtree(out, ignore_errors=True)
+    # The tool's own log (the assets' build included) goes where the run's logs go.
+    configure_logging("info", log_file=tool_log(Path(out)))
+    ensure_demo_assets()
     return run_command(str(DEMO_CONFIG), out, False, False, "127.0.0.1:0")
 
 

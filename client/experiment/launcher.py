@@ -27,6 +27,7 @@ from dvla.client.experiment.progress import Progress
 from dvla.common import exitcodes
 from dvla.common.atomic import write_bytes_atomic, write_json_atomic
 from dvla.common.config import ConfigError, ExperimentConfig, LerobotBackendConfig, load_config
+from dvla.common.logs import configure_logging
 from dvla.common.partition import PartitionManifest
 from dvla.common.readyfile import wait_ready_file
 
@@ -35,6 +36,11 @@ log = structlog.get_logger("dvla.run")
 
 class RunError(RuntimeError):
     pass
+
+
+def tool_log(out: Path) -> Path:
+    """The ``decent-vla`` process's own log in a run directory, beside the daemons' logs."""
+    return out / "logs" / "decent-vla.log"
 
 
 def _bin(name: str) -> str:
@@ -285,6 +291,9 @@ def run_experiment(
         print(format_plan(make_plan(exp, dataset_optional=True)))
         return exitcodes.OK
     prepare_run_dir(exp, config_path, out, resume)
+    # From here the terminal shows the plan, the rounds and dvla's warnings; what the
+    # libraries log in this process (the export loads lerobot and peft) goes to the file.
+    configure_logging("info", log_file=tool_log(out))
     part = _load_or_make_partition(exp, out)
     plan = make_plan(exp, part, with_payload=False)
     print(format_plan(plan), flush=True)
@@ -334,7 +343,7 @@ def run_experiment(
             summary["final_policy"] = str(path)
             progress.note(f"final global policy: {path} (lerobot from_pretrained loads it)")
     write_json_atomic(out / "summary.json", summary)
-    progress.note(f"run directory: {out}  (decent-vla report {out})")
+    progress.note(f"run directory: {out}  (decent-vla report {out}; logs in {out / 'logs'})")
     return exitcodes.OK if rc == 0 else rc
 
 

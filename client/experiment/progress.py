@@ -92,3 +92,35 @@ class Progress:
             f"  {' '.join(states)}{eta}"
         )
         self.stream.flush()
+
+
+class StepLine:
+    """One line for a long step: its counter redrawn in place on a terminal, then its time.
+
+    Off a terminal only the opening and the closing line are written (a log, not a
+    redraw). ``with StepLine("building X", "episodes") as step: ... step.update(3, 16)``.
+    """
+
+    def __init__(self, what: str, unit: str = "", stream: Any = None) -> None:
+        self.what, self.unit = what, unit
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self.t0 = time.monotonic()
+        self.count = ""
+
+    def __enter__(self) -> StepLine:
+        self.stream.write(f"{self.what} ..." + ("" if self.tty else "\n"))
+        self.stream.flush()
+        return self
+
+    def update(self, done: int, total: int) -> None:
+        self.count = f" {done}/{total} {self.unit}".rstrip()
+        if self.tty:
+            self.stream.write(f"\r\x1b[2K{self.what} ...{self.count}")
+            self.stream.flush()
+
+    def __exit__(self, exc_type: object, *_: object) -> None:
+        outcome = "failed" if exc_type is not None else "done"
+        head = f"\r\x1b[2K{self.what} ...{self.count} " if self.tty else f"{self.what}: "
+        self.stream.write(f"{head}{outcome} in {time.monotonic() - self.t0:.1f} s\n")
+        self.stream.flush()
