@@ -27,6 +27,7 @@ $(STAMP): pyproject.toml requirements.lock
 	$(PY) -m pip install --quiet --disable-pip-version-check --require-hashes --no-deps \
 	    -r requirements.lock
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+	$(VENV)/bin/decent-vla setup
 	touch $(STAMP)
 
 install: $(STAMP) ## create .venv from requirements.lock (first use: a few minutes)

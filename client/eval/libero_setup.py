@@ -161,3 +161,74 @@ def libero_available() -> str | None:
     except LiberoUnavailable as err:
         return str(err)
     return None
+
+
+# ------------------------------------------------------------------------- decent-vla setup
+def libero_default_config_dir() -> Path:
+    """Where hf-libero itself looks: ``$LIBERO_CONFIG_PATH``, else ``~/.libero``."""
+    return Path(os.environ.get("LIBERO_CONFIG_PATH") or Path.home() / ".libero").expanduser()
+
+
+def _config_usable(path: Path) -> bool:
+    try:
+        values = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return False
+    return all(Path(str(values.get(k, ""))).is_dir() for k in ("bddl_files", "init_states"))
+
+
+def link_package_assets(root: Path) -> str:
+    """Make ``libero/libero/assets`` hold the scene assets, for every process of this venv.
+
+    LIBERO's ``get_assets_path()`` ignores config.yaml's ``assets`` key: it tries that
+    package directory, then the hub download (``~/.cache/libero/assets``), then the hub.
+    A relative symlink to the asset packages' directory (same venv) is what makes
+    ``lerobot-eval`` and any other process find them offline.
+    """
+    link = root / "assets"
+    if _complete(link):
+        return "present"
+    target = package_assets()
+    if target is None:
+        if _complete(HUB_ASSETS):
+            return "hub-cache"  # LIBERO's own download check finds it
+        raise LiberoUnavailable(
+            f"no LIBERO scene assets: neither the {ASSET_PACKAGE} packages nor {HUB_ASSETS} "
+            f"(the hub download); install them with {INSTALL_HINT}"
+        )
+    if link.is_symlink():  # ours, left dangling by a reinstalled asset package
+        link.unlink()
+    elif link.exists():
+        raise LiberoUnavailable(
+            f"{link} exists but lacks one of {', '.join(ASSET_SUBDIRS)}; remove it (or "
+            f"complete it) and run decent-vla setup again"
+        )
+    tmp = link.with_name(f".assets.{os.getpid()}.tmp")
+    tmp.unlink(missing_ok=True)
+    tmp.symlink_to(os.path.relpath(target, root))
+    os.replace(tmp, link)  # a concurrent setup sees the old state or the link, never none
+    return "linked"
+
+
+def setup_libero() -> dict[str, str]:
+    """LIBERO usable offline by any process: assets where it looks, a config.yaml there.
+
+    Idempotent: a usable config.yaml (the user's own included) is kept.
+    """
+    root = benchmark_root()
+    assets_state = link_package_assets(root)
+    assets, _source = resolve_assets(root)
+    config_dir = libero_default_config_dir()
+    config = config_dir / "config.yaml"
+    if _config_usable(config):
+        config_state = "kept"
+    else:
+        write_config(config_dir, root, assets)
+        config_state = "written"
+    log.info("libero.setup", assets=str(assets), assets_state=assets_state, config=str(config))
+    return {
+        "assets": str(assets),
+        "assets_state": assets_state,
+        "config": str(config),
+        "config_state": config_state,
+    }

@@ -7,6 +7,7 @@ decent-vla report RUN [RUN ...] [--out DIR]
 decent-vla make-dataset OUT     a synthetic LIBERO-like LeRobotDataset
 decent-vla make-tiny POLICY OUT --dataset DIR   a tiny real lerobot policy
 decent-vla eval PRETRAINED|RUN [--round N] [--site site-K] [--tasks ...]   LIBERO
+decent-vla setup                LIBERO offline for any process (make install runs it)
 """
 
 from __future__ import annotations
@@ -64,7 +65,28 @@ def build_parser() -> argparse.ArgumentParser:
     mt.add_argument("out", help="output pretrained directory")
     mt.add_argument("--dataset", required=True, help="dataset whose features/stats to use")
     add_eval_parser(sub)
+    sub.add_parser("setup", help="make LIBERO usable offline by any process (lerobot-eval too)")
     return p
+
+
+def _setup() -> int:
+    """LIBERO's config.yaml and assets where LIBERO itself looks, for every process."""
+    from dvla.client.eval.libero_setup import LiberoUnavailable, libero_available, setup_libero
+
+    why = libero_available()
+    if why is not None:
+        print(f"LIBERO: not set up ({why})")
+        return exitcodes.OK  # LIBERO is optional: training and the demo run without it
+    try:
+        done = setup_libero()
+    except LiberoUnavailable as err:
+        print(f"decent-vla setup: {err}", file=sys.stderr)
+        return exitcodes.FAILURE
+    print(
+        f"LIBERO: assets {done['assets']} ({done['assets_state']}); "
+        f"config {done['config']} ({done['config_state']})"
+    )
+    return exitcodes.OK
 
 
 def add_eval_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -202,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
             return exitcodes.OK
         if args.command == "eval":
             return _eval(args)
+        if args.command == "setup":
+            return _setup()
     except ConfigError as err:
         print(f"decent-vla {args.command}: {err}", file=sys.stderr)
         return exitcodes.USAGE

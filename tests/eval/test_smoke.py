@@ -68,12 +68,14 @@ def test_hub_assets_are_preferred_when_present(
     from dvla.client.eval import libero_setup
 
     root = libero_setup.benchmark_root()
-    assert libero_setup.resolve_assets(root)[1] in ("asset-packages", "hub-cache")
+    # After `decent-vla setup` the package directory links the asset packages.
+    assert libero_setup.resolve_assets(root)[1] in ("libero-package", "asset-packages", "hub-cache")
     hub = tmp_path / "assets"
     for d in libero_setup.ASSET_SUBDIRS:
         (hub / d).mkdir(parents=True)
     monkeypatch.setattr(libero_setup, "HUB_ASSETS", hub)
-    assert libero_setup.resolve_assets(root) == (hub, "hub-cache")
+    bare = tmp_path / "libero"  # a LIBERO package directory without assets
+    assert libero_setup.resolve_assets(bare) == (hub, "hub-cache")
 
 
 def test_fresh_home_imports_libero_without_a_prompt(libero_ready, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
