@@ -6,7 +6,9 @@ into it, LoRA adapters are merged into their base weights, and lerobot's own
 ``save_pretrained`` writes the policy and its pre/post-processors. The result loads with
 ``<Policy>.from_pretrained(out_dir)`` and ``make_pre_post_processors(cfg,
 pretrained_path=out_dir)``, with no dvla code involved (tiny pi0.5 aside: its sizes live
-in code, see ``dvla.client.tiny.build_context``).
+in code, see ``dvla.client.tiny.build_context``). A tiny SmolVLA's local VLM files are
+copied into ``out_dir/vlm`` and named by a repo id in the offline hub cache, so the export
+can move (``dvla.client.vlm_bundle``).
 """
 
 from __future__ import annotations
@@ -70,6 +72,7 @@ def export_pretrained(
     from dvla.client.backends.lerobot_backend import PERSONAL_FILE, build_site_policy
     from dvla.client.backends.lerobot_scopes import merge_lora
     from dvla.client.tiny import TINY_SIDECAR
+    from dvla.client.vlm_bundle import bundle_into_export
 
     cfg = exp.backend
     if not isinstance(cfg, LerobotBackendConfig):
@@ -94,6 +97,11 @@ def export_pretrained(
         merge_lora(policy)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    # A local VLM directory travels with the export (vlm/), named by a hub-style id; the
+    # source's path on this machine (lerobot's provenance field) means nothing elsewhere,
+    # and lerobot sets it from --policy.path when it loads the export.
+    bundle_into_export(policy.config, pre, out_dir)
+    policy.config.pretrained_path = None
     policy.save_pretrained(out_dir)
     pre.save_pretrained(out_dir)
     post.save_pretrained(out_dir)

@@ -128,6 +128,9 @@ def load_policy_config(
     import lerobot.policies.factory  # noqa: F401  (registers the policy config classes)
     from lerobot.configs.policies import PreTrainedConfig
 
+    from dvla.client.vlm_bundle import register_bundled
+
+    register_bundled(pretrained)  # an export moved here: its vlm/ into this hub cache
     cfg = PreTrainedConfig.from_pretrained(pretrained)
     if cfg.type != policy:
         raise ValueError(

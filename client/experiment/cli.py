@@ -7,7 +7,7 @@ decent-vla report RUN [RUN ...] [--out DIR]
 decent-vla make-dataset OUT     a synthetic LIBERO-like LeRobotDataset
 decent-vla make-tiny POLICY OUT --dataset DIR   a tiny real lerobot policy
 decent-vla eval PRETRAINED|RUN [--round N] [--site site-K] [--tasks ...]   LIBERO
-decent-vla setup                LIBERO offline for any process (make install runs it)
+decent-vla setup [--policy DIR ...]   LIBERO offline for any process (make install runs it)
 """
 
 from __future__ import annotations
@@ -65,14 +65,26 @@ def build_parser() -> argparse.ArgumentParser:
     mt.add_argument("out", help="output pretrained directory")
     mt.add_argument("--dataset", required=True, help="dataset whose features/stats to use")
     add_eval_parser(sub)
-    sub.add_parser("setup", help="make LIBERO usable offline by any process (lerobot-eval too)")
+    st = sub.add_parser(
+        "setup", help="make LIBERO usable offline by any process (lerobot-eval included)"
+    )
+    st.add_argument(
+        "--policy",
+        action="append",
+        default=[],
+        help="an export moved to this machine: register its vlm/ in the hub cache (repeatable)",
+    )
     return p
 
 
-def _setup() -> int:
-    """LIBERO's config.yaml and assets where LIBERO itself looks, for every process."""
+def _setup(policies: list[str]) -> int:
+    """LIBERO's config.yaml and assets where LIBERO looks; exports' VLMs in the hub cache."""
     from dvla.client.eval.libero_setup import LiberoUnavailable, libero_available, setup_libero
+    from dvla.client.vlm_bundle import register_bundled
 
+    for policy in policies:
+        repo_id = register_bundled(policy)
+        print(f"{policy}: " + (f"vlm/ registered as {repo_id}" if repo_id else "no vlm/ bundle"))
     why = libero_available()
     if why is not None:
         print(f"LIBERO: not set up ({why})")
@@ -225,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "eval":
             return _eval(args)
         if args.command == "setup":
-            return _setup()
+            return _setup(args.policy)
     except ConfigError as err:
         print(f"decent-vla {args.command}: {err}", file=sys.stderr)
         return exitcodes.USAGE
