@@ -25,6 +25,8 @@ import structlog
 from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamFormat
 from dvla.common.config import ExperimentConfig
+from dvla.common.partition import PartitionManifest
+from dvla.common.shard import ShardDeclaration, ShardMismatch, check_shard
 from dvla.common.direct_io import aligned_empty, aligned_zeros
 from dvla.common.tensors import Manifest
 from dvla.server.broadcast import BroadcastImage, build_broadcast
@@ -78,8 +80,13 @@ class Federation:
         metrics: ServerMetrics,
         clock: Callable[[], float] = time.monotonic,
         scope: ExpectedScope | None = None,
+        partition: PartitionManifest | None = None,
     ) -> None:
         self.exp = exp
+        # The split the experiment gives each site (served by GetExperiment, checked at
+        # registration); None without a dataset split (numpy backend, scheme site_owned).
+        self.partition = partition
+        self.shards: dict[str, ShardDeclaration] = {}  # as each site declared it
         # Known before any site registers (server/scope.py); raises ScopeUnknown.
         self.scope = scope if scope is not None else expected_scope(exp)
         self.state_dir = state_dir
@@ -169,9 +176,14 @@ class Federation:
         backend: str,
         supports_proximal: bool,
         num_train_samples: int,
+        shard: ShardDeclaration | None = None,
     ) -> dict[str, Any]:
         check_site_id(site_id)
         now = self.clock()
+        try:
+            check_shard(self.exp, self.partition, site_id, shard)
+        except ShardMismatch as err:
+            raise FederationError("FAILED_PRECONDITION", err.reason, str(err)) from None
         with self.cond:
             if self.strategy.proximal_mu() > 0 and not supports_proximal:
                 raise FederationError(
@@ -207,6 +219,8 @@ class Federation:
                 supports_proximal=supports_proximal,
                 num_train_samples=num_train_samples,
             )
+            if shard is not None:
+                self.shards[site_id] = shard
             upload_initial = False
             if self.master is None and self.bootstrap is None and self.scope.may_bootstrap(site_id):
                 self.bootstrap = Bootstrap(manifest, initial_sha256, site_id)
@@ -280,6 +294,15 @@ class Federation:
             r.broadcast.sha256,
             sess.committed_chunks if sess else 0,
         )
+
+    @property
+    def expected_tensors(self) -> int | None:
+        """How many tensors a registrant's manifest must list, when that is known: a
+        manifest of another length is refused before it is parsed (read without the lock:
+        set once)."""
+        if self.manifest is not None:
+            return len(self.manifest)
+        return self.scope.num_tensors
 
     def authenticate(self, site_id: str, token: str) -> None:
         """Raise unless ``token`` is the live session of ``site_id`` (renews its lease)."""

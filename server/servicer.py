@@ -12,7 +12,8 @@ from dvla.common.codec import StreamError, StreamFormat
 from dvla.common.pipeline import OrderedWorker
 from dvla.common.tensors import MAX_TENSORS, Manifest, TensorSpec
 from dvla.common.tls import peer_common_name
-from dvla.common.wire import COMPRESSION_FROM_PB, DTYPE_FROM_PB, header_to_pb
+from dvla.common.shard import ShardDeclaration
+from dvla.common.wire import COMPRESSION_FROM_PB, DTYPE_FROM_PB, header_to_pb, shard_from_pb
 from dvla.server.federation import Federation
 from dvla.server.sites import FederationError, check_site_id, clip, echo
 from dvla.server.streams import StreamGuard, Ticket
@@ -109,13 +110,25 @@ class FederationServicer(pb_grpc.FederationServicer):
         except FederationError as err:
             return self._fail(context, err, site=request.site_id)
         exp = self.fed.exp
+        part = self.fed.partition
         return pb.GetExperimentResponse(
-            experiment=exp.name, config_json=exp.canonical_json(), config_sha256=exp.config_hash()
+            experiment=exp.name,
+            config_json=exp.canonical_json(),
+            config_sha256=exp.config_hash(),
+            partition_json=part.to_json() if part is not None else "",
         )
 
     def Register(self, request, context):  # type: ignore[no-untyped-def]
         try:
             self._identity(context, request.site_id)
+            want = self.fed.expected_tensors
+            if want is not None and len(request.manifest) != want:
+                raise FederationError(
+                    "FAILED_PRECONDITION",
+                    "manifest_mismatch",
+                    f"site {request.site_id!r} is refused: its scope manifest lists "
+                    f"{len(request.manifest)} tensors, the experiment's {want}",
+                )
             manifest = self._manifest(request)
             info = self.fed.register(
                 request.site_id,
@@ -125,6 +138,7 @@ class FederationServicer(pb_grpc.FederationServicer):
                 _label(request.backend, "backend"),
                 request.supports_proximal,
                 request.num_train_samples,
+                self._shard(request),
             )
         except FederationError as err:
             return self._fail(context, err, site=request.site_id)
@@ -141,6 +155,16 @@ class FederationServicer(pb_grpc.FederationServicer):
             upload_format=header,
             heartbeat_interval_s=self.fed.exp.server.lease_s / 4,
         )
+
+    @staticmethod
+    def _shard(request) -> ShardDeclaration | None:  # type: ignore[no-untyped-def]
+        """The registrant's declared training shard (None from a site that sends none)."""
+        if not request.HasField("shard"):
+            return None
+        try:
+            return shard_from_pb(request.shard)
+        except ValueError as err:
+            raise FederationError("INVALID_ARGUMENT", "bad_shard", str(err)) from None
 
     @staticmethod
     def _manifest(request) -> Manifest:  # type: ignore[no-untyped-def]

@@ -34,19 +34,22 @@ def test_the_first_registrant_cannot_define_the_scope(make_server) -> None:  # t
     specs = list(manifest().tensors)
     specs[1] = TensorSpec("t001", (65,), "float32")
     for shape in [(10**6, 10**6), (2**62, 2**62), (-1,)]:  # Manifest() skips the client's check
-        bad = Manifest((TensorSpec("w", shape, "float32"),))
+        bad = Manifest((TensorSpec("t000", shape, "float32"), manifest().tensors[1]))
         code, msg = _refusal(lambda bad=bad: evil.register(m=bad))
         assert code == C.INVALID_ARGUMENT, msg
     code, msg = _refusal(
         lambda: evil.register(m=Manifest.of([TensorSpec("w", (10**5,) * 2, "float32")]))
     )
+    assert code == C.FAILED_PRECONDITION and "lists 1 tensors, the experiment's 2" in msg
+    m = Manifest.of([TensorSpec("t000", (10**5,) * 2, "float32"), manifest().tensors[1]])
+    code, msg = _refusal(lambda: evil.register(m=m))
     assert code == C.FAILED_PRECONDITION and "is not the experiment's" in msg
     code, _ = _refusal(lambda: evil.register(m=Manifest.of(specs)))
     assert code == C.FAILED_PRECONDITION
     code, msg = _refusal(lambda: evil.register(init=np.zeros(manifest().numel, np.float32)))
     assert code == C.FAILED_PRECONDITION and "different initial weights" in msg
     assert s.rejected("bad_manifest") == 3
-    assert s.rejected("manifest_mismatch") == 2 and s.rejected("initial_mismatch") == 1
+    assert s.rejected("manifest_mismatch") == 3 and s.rejected("initial_mismatch") == 1
     # Refused registrations changed nothing: an honest site seeds the federation.
     assert not s.fed.sites.sites and s.fed.bootstrap is None
     assert WireSite(s, "site-a").register().upload_initial

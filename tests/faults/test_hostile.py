@@ -107,15 +107,23 @@ def _wrong_manifest(w: WireSite, v: float) -> object:
 
 def _register_shape(shape: tuple[int, ...], site_id: str) -> Callable[[WireSite, float], object]:
     # Manifest() skips the client-side bounds of Manifest.of: what a hostile peer sends.
-    return lambda w, v: w.register(
-        manifest=Manifest((TensorSpec("t000", shape, "float32"),)), site_id=site_id
-    )
+    def send(w: WireSite, v: float) -> object:
+        specs = list(w.x.manifest.tensors)
+        specs[0] = TensorSpec(specs[0].name, shape, "float32")
+        return w.register(manifest=Manifest(tuple(specs)), site_id=site_id)
+
+    return send
 
 
 def _register_dup_names(w: WireSite, v: float) -> object:
-    specs = [TensorSpec(f"t{i:05d}", (1,), "float32") for i in range(25_000)]
-    specs.append(specs[-1])
+    specs = list(w.x.manifest.tensors)
+    specs[-1] = specs[0]
     return w.register(manifest=Manifest(tuple(specs)), site_id="hostile-6")
+
+
+def _register_many(w: WireSite, v: float) -> object:
+    specs = tuple(TensorSpec(f"t{i:06d}", (1,), "float32") for i in range(200_000))
+    return w.register(manifest=Manifest(specs), site_id="hostile-8")
 
 
 # Issue 13: allocations bounded before they happen, the experiment defining the scope,
@@ -150,11 +158,18 @@ BOUNDS_CASES = [
         _register_shape((2**62, 2**62), "hostile-5"),
     ),
     Case(
-        "register 25,000 tensors, one name twice",
+        "register a manifest that names a tensor twice",
         C.INVALID_ARGUMENT,
         "bad_manifest",
         "twice",
         _register_dup_names,
+    ),
+    Case(
+        "register 200,000 tensors (refused before they are parsed)",
+        C.FAILED_PRECONDITION,
+        "manifest_mismatch",
+        "lists 200000 tensors, the experiment's 3",
+        _register_many,
     ),
     Case(
         "site id with a trailing newline",
