@@ -13,6 +13,7 @@ The run directory layout read here:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -192,8 +193,23 @@ def read_run(run_dir: Path) -> RunData:
         name=run_dir.resolve().name,
         run_dir=run_dir,
         config=config,
-        rounds=read_rounds(run_dir / ROUNDS_FILE),
+        rounds=_with_success(read_rounds(run_dir / ROUNDS_FILE), run_dir),
         summary=summary,
+    )
+
+
+def _with_success(rounds: tuple[RoundRecord, ...], run_dir: Path) -> tuple[RoundRecord, ...]:
+    """The rounds with the success rate of each evaluated round (RUN/eval/round-N/), beside
+    the losses: the server's round log knows nothing of the LIBERO evaluations."""
+    from dvla.client.experiment.evalscores import read_scores, successes_by_round
+
+    try:
+        scores = successes_by_round(read_scores(run_dir))
+    except (OSError, ValueError, TypeError) as err:
+        raise ReportError(f"{run_dir / 'eval'}: unreadable evaluation results ({err})") from None
+    return tuple(
+        dataclasses.replace(r, success_rate=scores[r.round]) if r.round in scores else r
+        for r in rounds
     )
 
 
@@ -393,9 +409,15 @@ def build_report(run_dirs: list[Path], out: Path | None = None) -> Report:
     return Report(runs=tuple(runs), text=text, files=tuple(files))
 
 
-def report_command(run_dirs: list[str], out: str | None) -> int:
-    """``decent-vla report RUN [RUN ...] [--out DIR]``: print the table; 0 on success."""
+def report_command(run_dirs: list[str], out: str | None, paper_table: str | None = None) -> int:
+    """``decent-vla report RUN [RUN ...] [--out DIR] [--paper-table I..V]``: print the
+    table; 0 on success."""
     try:
+        if paper_table is not None:
+            from dvla.client.experiment.paper_tables import table
+
+            print(table(paper_table, [Path(d) for d in run_dirs]))
+            return 0
         report = build_report([Path(d) for d in run_dirs], Path(out) if out else None)
     except (ReportError, OSError) as err:
         print(f"decent-vla report: {err}", file=sys.stderr)

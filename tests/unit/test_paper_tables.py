@@ -1,0 +1,101 @@
+"""`decent-vla report` from the LIBERO evaluations a run holds: success per evaluated
+round beside the losses, and the paper's Tables I-V with their own arithmetic (the best
+round; Table III pooled over every site's personalized episodes; Table V the mean of the
+four LIBERO-PRO axes, Base apart)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.numpy import save_file
+
+from dvla.client.eval.results import EpisodeResult, results_document, write_results
+from dvla.client.experiment.paper_tables import table
+from dvla.client.experiment.report import ReportError, build_report
+from tests.unit.test_report import LEROBOT_CONFIG, make_run, round_line
+
+SUITES = ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
+
+
+def _eps(rate_by_suite: dict[str, float], n: int = 10) -> list[EpisodeResult]:
+    out = []
+    for suite, rate in rate_by_suite.items():
+        wins = round(rate * n)
+        out += [
+            EpisodeResult(suite, 0, i, i < wins, 10, 0.1, "do it", variant="base") for i in range(n)
+        ]
+    return out
+
+
+def _write(d: Path, eps: list[EpisodeResult], **meta: object) -> None:
+    d.mkdir(parents=True, exist_ok=True)
+    write_results(d, results_document(eps, {"round": 0, **meta}))
+
+
+@pytest.fixture
+def run(tmp_path: Path) -> Path:
+    r = make_run(
+        tmp_path,
+        "fed",
+        [round_line(i, 1.0 / i) for i in (1, 2, 3)],
+        config=LEROBOT_CONFIG,
+    )
+    ev = r / "eval"
+    _write(ev / "round-1", _eps(dict.fromkeys(SUITES, 0.5)))
+    _write(ev / "round-3", _eps({"libero_spatial": 0.9, "libero_object": 1.0,
+                                 "libero_goal": 0.8, "libero_10": 0.7}))  # fmt: skip
+    # Personalized: unequal episode counts, so pooling differs from a mean of rates.
+    _write(ev / "round-3" / "site-0", _eps({"libero_spatial": 1.0}, n=30))
+    _write(ev / "round-3" / "site-1", _eps({"libero_goal": 0.0}, n=10))
+    for axis, rate in zip(["language", "object", "position", "task"], [0.9, 0.8, 0.4, 0.1]):
+        _write(ev / "round-3" / f"robust-{axis}", _eps({"libero_spatial": rate}))
+    ckpt = r / "server" / "checkpoints" / "round-000003"
+    ckpt.mkdir(parents=True)
+    manifest = [{"name": "a", "shape": [1000, 1000], "dtype": "float32"},
+                {"name": "b", "shape": [500], "dtype": "float32"}]  # fmt: skip
+    (ckpt / "meta.json").write_text(json.dumps({"manifest": manifest}))
+    personal = r / "sites" / "site-0" / "personal"
+    personal.mkdir(parents=True)
+    save_file({"p": np.zeros((300, 1000), np.float32)}, str(personal / "personal.safetensors"))
+    return r
+
+
+def _rows(text: str) -> dict[str, list[str]]:
+    out = {}
+    for line in text.splitlines()[2:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        out[cells[0]] = cells[1:]
+    return out
+
+
+def test_rounds_table_shows_success_of_evaluated_rounds(run: Path) -> None:
+    rows = _rows(build_report([run]).text.split("\n\n")[1])
+    assert rows["1"][1] == "50.00%" and rows["2"][1] == "-" and rows["3"][1] == "85.00%"
+
+
+def test_table_i_and_iv_score_the_best_round(run: Path) -> None:
+    rows = _rows(table("I", [run]))
+    assert rows["Federated (fed)"] == ["90.00", "100.00", "80.00", "70.00", "85.00"]
+    assert _rows(table("IV", [run]))["fedavg (fed)"][-1] == "85.00"
+
+
+def test_table_ii_and_iii_count_parameters_and_pool_personal_episodes(run: Path) -> None:
+    assert _rows(table("II", [run]))["lora r64 (fed)"] == ["1.00 M", "2.00 MB", "85.00"]
+    row = _rows(table("III", [run]))["lora r64 (fed)"]
+    assert row[:3] == ["1.00 M", "0.30 M", "2.00 MB"]
+    assert row[3] == "75.00"  # 30 of 40 episodes; the mean of the two sites would be 50
+
+
+def test_table_v_overall_is_the_mean_of_the_four_axes(run: Path) -> None:
+    row = _rows(table("V", [run]))["Federated (fed)"]
+    assert row == ["85.00", "90.00", "80.00", "40.00", "10.00", "55.00"]
+
+
+def test_unknown_table_and_missing_scores(run: Path, tmp_path: Path) -> None:
+    with pytest.raises(ReportError, match="valid: I, II, III, IV, V"):
+        table("VI", [run])
+    bare = make_run(tmp_path, "bare", [round_line(1, 1.0)], config=LEROBOT_CONFIG)
+    assert _rows(table("V", [bare]))["Federated (bare)"] == ["-"] * 6
