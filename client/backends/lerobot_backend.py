@@ -42,7 +42,6 @@ from dvla.client.backends.lerobot_scopes import (
 )
 from dvla.client.dataset import load_metadata, load_shard
 from dvla.common.config import ExperimentConfig, LerobotBackendConfig, LoraConfig
-from dvla.common.logs import prints_to_log
 from dvla.common.tensors import Manifest
 
 PERSONAL_FILE = "personal.safetensors"
@@ -87,8 +86,7 @@ def build_site_policy(
         # recipe's bf16 is a CUDA recipe, and CPU bf16 matmuls are slow and lossy.
         overrides["use_bf16"] = False
     pcfg = load_policy_config(cfg.pretrained, policy=cfg.policy, device=device, overrides=overrides)
-    with prints_to_log("lerobot"):  # "Loading weights from local directory" and the like
-        policy = load_policy(cfg.pretrained, pcfg)
+    policy = load_policy(cfg.pretrained, pcfg)
     freeze_unused(policy, spec)
     if cfg.scope == "lora":
         inject_lora(policy, spec, cfg.lora or LoraConfig(), seed=_seed(cfg.seed, "lora"))

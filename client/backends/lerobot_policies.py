@@ -148,8 +148,11 @@ def load_policy(pretrained: str, cfg):  # -> PreTrainedPolicy
     """``<Policy>.from_pretrained`` with ``cfg`` (its weights, the given config)."""
     from lerobot.policies.factory import get_policy_class
 
+    from dvla.common.logs import prints_to_log
+
     policy_cls = get_policy_class(cfg.type)
-    with build_context(pretrained):
+    # lerobot prints "Loading weights from local directory" and the like: log lines.
+    with build_context(pretrained), prints_to_log("lerobot"):
         policy = policy_cls.from_pretrained(pretrained, config=cfg)
     check_weights_match(policy, pretrained)
     return policy
