@@ -18,7 +18,8 @@ Recipe, per policy (the traps are measured facts of lerobot 0.6.1 / transformers
   (fake image token, image token, global image token, end of utterance, row/col tokens),
   and a ``SmolVLMProcessor``. ``load_vlm_weights=False`` (random VLM) and
   ``resize_imgs_with_padding`` equal to the tiny vision tower's image size. The checkpoint
-  stores ``vlm_model_name`` as an absolute path: keep ``out_dir/vlm`` where it is.
+  stores ``vlm_model_name`` as an absolute path: keep ``out_dir/vlm`` where it is (an
+  export of it carries the files and can move: ``dvla.client.vlm_bundle``).
   Built with ``train_expert_only=False`` and ``freeze_vision_encoder=False``: the paper
   fine-tunes the whole model (Table II counts 0.40 B of 0.45 B).
 - **pi05**: ``get_gemma_config`` knows only ``gemma_300m`` and ``gemma_2b`` and the vision
