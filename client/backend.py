@@ -14,6 +14,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import Manifest
 
 
@@ -30,7 +31,9 @@ class TrainResult:
     # delta = local - global over the scope, float32, keyed by manifest name. The daemon
     # casts it to bfloat16 for the wire (the difference is taken in float32 first).
     delta: dict[str, np.ndarray]
-    num_samples: int  # frames seen in this round's local steps (the aggregation weight)
+    # The site's FedAvg weight n_k: frames of its training shard (paper Sec. III), and
+    # its episodes (the weight with data.weighting: episodes).
+    num_samples: int
     num_episodes: int = 0
     metrics: dict[str, float] = field(default_factory=dict)
 
@@ -65,6 +68,10 @@ class PolicyBackend(Protocol):
 
     def num_train_samples(self) -> int:
         """Frames in the site's training shard."""
+        ...
+
+    def shard(self) -> ShardDeclaration:
+        """The training shard as loaded: declared at registration, checked by the server."""
         ...
 
     def save_personal(self, directory: Path) -> None:

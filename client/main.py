@@ -20,6 +20,7 @@ from dvla.common.config import ConfigError, ExperimentConfig, parse_config
 from dvla.common.httpd import start_ops_server
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
+from dvla.common.partition import ClientPartition, PartitionManifest
 from dvla.common.readyfile import parse_hostport, write_ready_file
 from dvla.common.tls import (
     TlsError,
@@ -55,8 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--partition",
-        help="partition manifest JSON (from decent-vla run): "
-        "restricts --data to this site's episodes",
+        help="partition manifest JSON; by default the one the server serves with the "
+        "experiment. Given here, it must agree with the server's entry for this site",
     )
     p.add_argument(
         "--metrics-listen",
@@ -85,6 +86,13 @@ def fetch_experiment(
     stub: pb_grpc.FederationStub, site_id: str, budget_s: float
 ) -> ExperimentConfig:
     """Ask the server what the experiment is, waiting for it to come up."""
+    return fetch_served(stub, site_id, budget_s)[0]
+
+
+def fetch_served(
+    stub: pb_grpc.FederationStub, site_id: str, budget_s: float
+) -> tuple[ExperimentConfig, PartitionManifest | None]:
+    """The experiment and its partition manifest, as the server serves them."""
     deadline = time.monotonic() + budget_s
     while True:
         try:
@@ -97,28 +105,47 @@ def fetch_experiment(
         except grpc.RpcError as err:
             if err.code() != grpc.StatusCode.DEADLINE_EXCEEDED or time.monotonic() > deadline:
                 raise
-    return parse_config(json.loads(resp.config_json), f"experiment from server ({resp.experiment})")
+    exp = parse_config(json.loads(resp.config_json), f"experiment from server ({resp.experiment})")
+    if not resp.partition_json:
+        return exp, None
+    try:
+        return exp, PartitionManifest.from_json(resp.partition_json)
+    except ValueError as err:
+        raise ConfigError(f"the server's partition manifest cannot be used: {err}") from None
 
 
-def site_data(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def _own_entry(manifest: PartitionManifest, site_id: str, where: str) -> ClientPartition:
+    try:
+        return manifest.client(site_id)
+    except KeyError as err:
+        raise ConfigError(f"{where}: {err.args[0]}") from None
+
+
+def site_data(args: argparse.Namespace, served: PartitionManifest | None = None):  # type: ignore[no-untyped-def]
+    """This site's share: its entry of the served partition (or of --partition)."""
     from dvla.client.backends import SiteData
 
-    episodes = val = None
+    entry = None if served is None else _own_entry(served, args.site_id, "the server's partition")
     if args.partition:
         try:
-            manifest = json.loads(Path(args.partition).read_text())
-            entry = next(c for c in manifest["clients"] if c["site_id"] == args.site_id)
-        except (OSError, ValueError, KeyError) as err:
+            local = PartitionManifest.from_json(Path(args.partition).read_text())
+        except (OSError, ValueError) as err:
             raise ConfigError(f"cannot read partition manifest {args.partition}: {err}") from None
-        except StopIteration:
-            ids = [c.get("site_id") for c in manifest.get("clients", [])]
+        mine = _own_entry(local, args.site_id, f"partition manifest {args.partition}")
+        if entry is not None and mine.sha256 != entry.sha256:
             raise ConfigError(
-                f"partition manifest {args.partition} has no entry for site "
-                f"{args.site_id!r}; sites in it: {ids}"
-            ) from None
-        episodes = entry.get("train_episodes", entry.get("episodes"))
-        val = entry.get("val_episodes") or None
-    return SiteData(source=args.data, episodes=episodes, val_episodes=val)
+                f"partition manifest {args.partition} gives {args.site_id} another share "
+                f"(entry {mine.sha256[:16]}) than the server's (entry {entry.sha256[:16]}); "
+                "drop --partition to use the server's"
+            )
+        entry = mine
+    if entry is None:
+        return SiteData(source=args.data)
+    return SiteData(
+        source=args.data,
+        episodes=list(entry.train_episodes),
+        val_episodes=list(entry.val_episodes) or None,
+    )
 
 
 class SiteReadiness:
@@ -182,10 +209,16 @@ def _serve(
         check_plaintext(host, args.insecure, args.insecure_remote, "dvla-client")
         channel = grpc.insecure_channel(args.server, options=CLIENT_CHANNEL_OPTIONS)
     stub = federation_stub(channel)
-    exp = fetch_experiment(stub, args.site_id, args.retry_budget_s)
+    exp, served = fetch_served(stub, args.site_id, args.retry_budget_s)
     structlog.contextvars.bind_contextvars(experiment=exp.name)
-    log.info("site.starting", server=args.server, backend=exp.backend.name)
-    backend = build_backend(exp, site_id=args.site_id, data=site_data(args), state_dir=state_dir)
+    log.info(
+        "site.starting",
+        server=args.server,
+        backend=exp.backend.name,
+        partition=served.sha256 if served is not None else None,
+    )
+    data = site_data(args, served)
+    backend = build_backend(exp, site_id=args.site_id, data=data, state_dir=state_dir)
     backend.load_personal(state_dir / "personal")
     daemon = SiteDaemon(
         stub, exp, args.site_id, backend, state_dir, metrics, retry_budget_s=args.retry_budget_s

@@ -29,7 +29,7 @@ from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamError, StreamFormat, stream_digest
 from dvla.common.config import ExperimentConfig
 from dvla.common.tensors import bf16_bits_to_f32, f32_to_bf16_bits, flatten_f32, unflatten
-from dvla.common.wire import DTYPE_TO_PB
+from dvla.common.wire import DTYPE_TO_PB, shard_to_pb
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
 
@@ -162,6 +162,7 @@ class SiteDaemon:
             backend=self.backend.name,
             supports_proximal=self.backend.supports_proximal,
             num_train_samples=self.backend.num_train_samples(),
+            shard=shard_to_pb(self.backend.shard()),
         )
         resp = self.stub.Register(req, timeout=30)
         self.session = Session(resp.session_token, resp.heartbeat_interval_s, resp.upload_initial)

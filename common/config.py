@@ -37,6 +37,27 @@ class LoraConfig(_Strict):
     target_modules: list[str] | None = None
 
 
+class OptimizerConfig(_Strict):
+    """Overrides of the policy's published AdamW preset (``get_optimizer_preset``); each
+    knob left unset (None) keeps the preset's value. The learning rate is ``backend.lr``."""
+
+    betas: tuple[float, float] | None = None
+    eps: float | None = Field(None, gt=0)
+    weight_decay: float | None = Field(None, ge=0)
+    # 0 turns clipping off.
+    grad_clip_norm: float | None = Field(None, ge=0)
+
+
+class SchedulerConfig(_Strict):
+    """Overrides of the policy's LR scheduler preset (``get_scheduler_preset``); unset
+    knobs keep the preset. SmolVLA and pi0.5 use cosine decay with warmup (all three
+    knobs); GR00T a cosine schedule with warmup only (warmup_steps)."""
+
+    warmup_steps: int | None = Field(None, ge=0)
+    decay_steps: int | None = Field(None, ge=1)
+    decay_lr: float | None = Field(None, ge=0)
+
+
 class LerobotBackendConfig(_Strict):
     """A real lerobot VLA policy at each site."""
 
@@ -52,13 +73,28 @@ class LerobotBackendConfig(_Strict):
     outside_scope: Literal["frozen", "personal"] = "frozen"
     lora: LoraConfig | None = None
     device: Literal["auto", "cpu", "cuda"] = "auto"
-    batch_size: int = Field(8, ge=1)
+    # The recipe: each knob left unset (None) is the policy's published preset, resolved
+    # at the site and printed by `decent-vla run --dry-run` (client/backends/
+    # lerobot_recipe.py). Batch size per optimizer step (None: lerobot's training default,
+    # TrainPipelineConfig.batch_size; no policy config of lerobot 0.6.1 sets its own).
+    batch_size: int | None = Field(None, ge=1)
     num_workers: int = Field(0, ge=0)
-    # Override the preset's learning rate (None: the policy's published preset).
+    # Peak learning rate of the optimizer and of the scheduler (None: the preset's).
     lr: float | None = Field(None, gt=0)
+    optimizer: OptimizerConfig = OptimizerConfig()
+    scheduler: SchedulerConfig = SchedulerConfig()
     # Torch intra-op threads per site process (1 keeps shared cores stable).
     torch_threads: int = Field(1, ge=1)
     seed: int = 0
+    # Dataset (and LIBERO env) observation key -> the key the checkpoint reads, applied by
+    # lerobot's RenameObservationsProcessorStep in training, validation, evaluation and
+    # the exported pre-processor (lerobot's --rename_map), e.g. lerobot/smolvla_base:
+    # {observation.images.image: observation.images.camera1, ...}.
+    rename_map: dict[str, str] = Field(default_factory=dict)
+    # Extra camera views the policy pads with a masked blank image (lerobot's
+    # --policy.empty_cameras; SmolVLA and pi0.5) when the data has fewer views than the
+    # checkpoint was pretrained with.
+    empty_cameras: int = Field(0, ge=0, le=8)
 
     @model_validator(mode="after")
     def _lora_needs_scope(self) -> LerobotBackendConfig:
@@ -96,7 +132,11 @@ BackendConfig = Annotated[LerobotBackendConfig | NumpyBackendConfig, Field(discr
 
 # ---------------------------------------------------------------------------- data
 class PartitionConfig(_Strict):
-    scheme: Literal["task_round_robin", "iid", "dirichlet", "explicit"] = "task_round_robin"
+    # site_owned: no split; every site brings its own dataset (the real multi-lab case)
+    # and declares its shard, checked against data.features.
+    scheme: Literal["task_round_robin", "iid", "dirichlet", "explicit", "site_owned"] = (
+        "task_round_robin"
+    )
     num_clients: int = Field(1, ge=1, le=1024)
     seed: int = 0
     # dirichlet: concentration over tasks.
@@ -129,8 +169,22 @@ class DataConfig(_Strict):
     # Local root of the dataset (lerobot's `root`), when it is not in the HF cache.
     root: str | None = None
     partitioning: PartitionConfig = PartitionConfig()
-    # What a site's sample count is: frames (default) or episodes.
+    # What a site's FedAvg weight n_k is: its training shard's frames (default) or episodes.
     weighting: Literal["frames", "episodes"] = "frames"
+    # Feature name -> shape every site's dataset must have (e.g. observation.state: [8]).
+    # Required by scheme site_owned, where each site brings its own data: the experiment
+    # states the features, never the first site to register.
+    features: dict[str, list[int]] | None = None
+
+    @model_validator(mode="after")
+    def _site_owned_features(self) -> DataConfig:
+        if self.partitioning.scheme == "site_owned" and not self.features:
+            raise ValueError(
+                "data.features (feature name -> shape, e.g. {observation.state: [8], "
+                "action: [7]}) is required for partitioning scheme 'site_owned': every "
+                "site brings its own dataset and is checked against these"
+            )
+        return self
 
 
 # ---------------------------------------------------------------------------- strategies

@@ -18,6 +18,8 @@ Schemes (``PartitionConfig.scheme``):
   Dirichlet(alpha) proportions; small alpha gives each task to few clients.
 - ``explicit``: ``clients`` lists the task indices of each client; episodes of tasks no
   client lists are left out of the federation.
+- ``site_owned``: no split and no manifest; every site brings its own dataset (the
+  multi-lab case) and the server checks its declared features (``common/shard.py``).
 
 An episode belongs to its first task (every LIBERO episode has exactly one).
 """
@@ -379,6 +381,11 @@ def partition(
         raise ValueError(
             f"task_names has {len(task_names)} names for num_tasks={num_tasks}; "
             "give one name per task index, or none"
+        )
+    if cfg.scheme == "site_owned":
+        raise ValueError(
+            "partitioning scheme site_owned splits nothing: every site brings its own "
+            "dataset and declares it when it registers (common/shard.py)"
         )
     by_task = _episodes_by_task(episodes, num_tasks)
     tasks, groups = _client_groups(by_task, num_tasks, cfg)

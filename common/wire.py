@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 from dvla.common.codec import Compression, StreamFormat
+from dvla.common.shard import (
+    MAX_FEATURE_NAME_CHARS,
+    MAX_FEATURE_RANK,
+    MAX_FEATURES,
+    ShardDeclaration,
+)
 from dvla.v1 import federation_pb2 as pb
 
 DTYPE_TO_PB = {
@@ -78,3 +84,34 @@ def format_from_pb(h: pb.StreamHeader) -> tuple[StreamFormat, str]:
         h.total_raw_bytes,
     )
     return fmt, dtype
+
+
+def shard_to_pb(shard: ShardDeclaration) -> pb.ShardSpec:
+    return pb.ShardSpec(
+        episodes_sha256=shard.episodes_sha256,
+        num_episodes=shard.num_episodes,
+        num_frames=shard.num_frames,
+        features=[pb.FeatureSpec(name=k, shape=list(v)) for k, v in shard.features.items()],
+    )
+
+
+def shard_from_pb(spec: pb.ShardSpec) -> ShardDeclaration:
+    """A peer's declared shard, bounded (ValueError names what is out of bounds)."""
+    if len(spec.features) > MAX_FEATURES:
+        raise ValueError(f"shard declares {len(spec.features)} features; at most {MAX_FEATURES}")
+    features: dict[str, tuple[int, ...]] = {}
+    for f in spec.features:
+        if not 0 < len(f.name) <= MAX_FEATURE_NAME_CHARS or not f.name.isprintable():
+            raise ValueError(
+                f"feature name {f.name[:80]!r} is not 1-{MAX_FEATURE_NAME_CHARS} printable "
+                "characters"
+            )
+        if len(f.shape) > MAX_FEATURE_RANK or any(d < 0 for d in f.shape):
+            raise ValueError(
+                f"feature {f.name!r} has shape {list(f.shape)[:16]}; at most "
+                f"{MAX_FEATURE_RANK} non-negative dimensions"
+            )
+        features[f.name] = tuple(f.shape)
+    if len(spec.episodes_sha256) != 64:
+        raise ValueError("shard episodes_sha256 is not a 64-character hex SHA-256")
+    return ShardDeclaration(spec.episodes_sha256, spec.num_episodes, spec.num_frames, features)

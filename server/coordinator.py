@@ -153,10 +153,10 @@ class Coordinator:
     def _close(self, r: OpenRound, updates: list, t_open: float) -> None:  # type: ignore[type-arg]
         fed = self.fed
         assert fed.master is not None
+        # FedAvg's n_k: each site's training shard, in frames or episodes (data.weighting).
         weight = "num_episodes" if fed.exp.data.weighting == "episodes" else "num_samples"
-        spooled = [
-            SpooledUpdate(u.site_id, u.path, float(getattr(u, weight) or 1)) for u in updates
-        ]
+        weights = {u.site_id: float(getattr(u, weight) or 1) for u in updates}
+        spooled = [SpooledUpdate(u.site_id, u.path, weights[u.site_id]) for u in updates]
         stats = aggregate(
             fed.master,
             spooled,
@@ -184,7 +184,16 @@ class Coordinator:
             "aggregation_s": round(stats.seconds, 6),
             "broadcast_s": round(r.broadcast_s, 6),
             "num_samples": total,
-            "sites": {u.site_id: dict(u.metrics, num_samples=u.num_samples) for u in updates},
+            "weighting": fed.exp.data.weighting,
+            "sites": {
+                u.site_id: dict(
+                    u.metrics,
+                    num_samples=u.num_samples,
+                    num_episodes=u.num_episodes,
+                    weight=weights[u.site_id],
+                )
+                for u in updates
+            },
         }
         if r.number < fed.total_rounds:
             t_bc = time.perf_counter()

@@ -25,9 +25,9 @@ import structlog
 from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamFormat
 from dvla.common.config import ExperimentConfig
+from dvla.common.direct_io import aligned_empty, aligned_zeros
 from dvla.common.partition import PartitionManifest
 from dvla.common.shard import ShardDeclaration, ShardMismatch, check_shard
-from dvla.common.direct_io import aligned_empty, aligned_zeros
 from dvla.common.tensors import Manifest
 from dvla.server.broadcast import BroadcastImage, build_broadcast
 from dvla.server.checkpoint import CheckpointStore

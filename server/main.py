@@ -19,7 +19,9 @@ from dvla.common.config import ConfigError, ExperimentConfig, load_config
 from dvla.common.httpd import start_ops_server
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
+from dvla.common.partition import PartitionManifest
 from dvla.common.readyfile import parse_hostport, write_ready_file
+from dvla.common.shard import check_partition_matches
 from dvla.common.tls import (
     TlsError,
     add_transport_args,
@@ -69,6 +71,13 @@ def build_parser() -> argparse.ArgumentParser:
         "experiment does not define its scope (no scope_pin, not the numpy backend)",
     )
     p.add_argument(
+        "--partition",
+        metavar="PARTITION_JSON",
+        help="the experiment's partition manifest (decent-vla run writes RUN/partition.json): "
+        "served to the sites, each of which trains on its own entry; required when the "
+        "experiment splits a dataset (data.repo_id, any scheme but site_owned)",
+    )
+    p.add_argument(
         "--reflection",
         action="store_true",
         help="serve gRPC server reflection (grpcurl, grpc_cli list the services)",
@@ -89,6 +98,33 @@ class _StateLock:
             raise RuntimeError(
                 f"another dvla-server holds the state directory {state_dir}"
             ) from None
+
+
+def _partition(exp: ExperimentConfig, args: argparse.Namespace) -> PartitionManifest | None:
+    """The manifest the server hands out and holds sites to, checked against ``exp``."""
+    scheme = exp.data.partitioning.scheme
+    splits = exp.data.repo_id is not None and scheme != "site_owned"
+    if args.partition is None:
+        if splits:
+            raise ConfigError(
+                f"data.partitioning.scheme is {scheme!r}: each site trains on its share of "
+                f"{exp.data.repo_id}, so the server needs the partition manifest: pass "
+                "--partition PARTITION_JSON (decent-vla run writes RUN/partition.json), or "
+                "use scheme site_owned when every site brings its own dataset"
+            )
+        return None
+    if not splits:
+        why = "scheme site_owned has no split" if scheme == "site_owned" else "no data.repo_id"
+        raise ConfigError(f"--partition given, but the experiment splits no dataset ({why})")
+    try:
+        manifest = PartitionManifest.from_json(Path(args.partition).read_text())
+        check_partition_matches(manifest, exp)
+    except OSError as err:
+        raise ConfigError(f"cannot read --partition {args.partition}: {err.strerror}") from None
+    except ValueError as err:
+        raise ConfigError(f"--partition {args.partition}: {err}") from None
+    log.info("partition.loaded", sha256=manifest.sha256, scheme=scheme, sites=manifest.num_clients)
+    return manifest
 
 
 def _grpc_server(
@@ -145,7 +181,7 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
             num_params=scope.num_params,
             bootstrap_site=scope.bootstrap_site,
         )
-        fed = Federation(exp, state_dir, metrics, scope=scope)
+        fed = Federation(exp, state_dir, metrics, scope=scope, partition=_partition(exp, args))
         return _run(exp, args, fed, state, httpd.port)
     finally:
         httpd.shutdown()

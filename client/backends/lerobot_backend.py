@@ -35,6 +35,7 @@ from dvla.client.backends.lerobot_policies import (
     spec_for,
     uses_bf16_autocast,
 )
+from dvla.client.backends.lerobot_recipe import resolve_recipe
 from dvla.client.backends.lerobot_scopes import (
     freeze_unused,
     inject_lora,
@@ -42,6 +43,7 @@ from dvla.client.backends.lerobot_scopes import (
 )
 from dvla.client.dataset import load_metadata, load_shard
 from dvla.common.config import ExperimentConfig, LerobotBackendConfig, LoraConfig
+from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import Manifest
 
 PERSONAL_FILE = "personal.safetensors"
@@ -131,23 +133,20 @@ class LerobotBackend:
             else None
         )
         self._episodes = data.episodes
+        self._features = {
+            k: tuple(int(d) for d in v["shape"]) for k, v in meta.features.items() if "shape" in v
+        }
         self._rounds_trained = 0
         self._build_optimizer()
 
     # ------------------------------------------------------------------ optimizer
     def _build_optimizer(self) -> None:
         total_steps = max(1, self.exp.fl.rounds * self.exp.fl.local_steps)
-        if hasattr(self.pcfg, "max_steps"):  # GR00T's warmup is a ratio of its max_steps
-            self.pcfg.max_steps = total_steps
-        opt_cfg = self.pcfg.get_optimizer_preset()
-        sched_cfg = self.pcfg.get_scheduler_preset()
-        if self.cfg.lr is not None:
-            opt_cfg.lr = self.cfg.lr
-            if hasattr(sched_cfg, "peak_lr"):
-                sched_cfg.peak_lr = self.cfg.lr
-                sched_cfg.decay_lr = min(sched_cfg.decay_lr, self.cfg.lr)
-        self.grad_clip_norm = float(opt_cfg.grad_clip_norm)
-        self.optimizer = opt_cfg.build(self._optim_params())
+        self.recipe = resolve_recipe(self.cfg, self.pcfg, total_steps)
+        self.batch_size = self.recipe.batch_size
+        self.grad_clip_norm = self.recipe.grad_clip_norm
+        self.optimizer = self.recipe.optimizer.build(self._optim_params())
+        sched_cfg = self.recipe.scheduler
         self.scheduler = sched_cfg.build(self.optimizer, total_steps) if sched_cfg else None
 
     def _optim_params(self) -> list[Any]:
@@ -195,6 +194,14 @@ class LerobotBackend:
     def num_train_samples(self) -> int:
         return len(self.dataset)
 
+    def train_episodes(self) -> list[int]:
+        eps = self.dataset.episodes
+        return list(range(self.dataset.meta.total_episodes)) if eps is None else list(eps)
+
+    def shard(self) -> ShardDeclaration:
+        """The shard as loaded here: its train episodes, frames and the data's features."""
+        return ShardDeclaration.of(self.train_episodes(), len(self.dataset), self._features)
+
     # ------------------------------------------------------------------ training
     def _batches(self, round_seed: int):
         import torch
@@ -213,7 +220,7 @@ class LerobotBackend:
         )
         loader = torch.utils.data.DataLoader(
             self.dataset,
-            batch_size=self.cfg.batch_size,
+            batch_size=self.batch_size,
             sampler=sampler,
             num_workers=self.cfg.num_workers,
             collate_fn=lerobot_collate_fn,
@@ -229,8 +236,8 @@ class LerobotBackend:
                 yield batch
             if not yielded:
                 raise ValueError(
-                    f"the shard has {len(self.dataset)} frames, fewer than "
-                    f"backend.batch_size ({self.cfg.batch_size})"
+                    f"the shard has {len(self.dataset)} frames, fewer than the batch "
+                    f"size ({self.batch_size}); set a smaller backend.batch_size"
                 )
             epoch += 1
 
@@ -294,11 +301,13 @@ class LerobotBackend:
             "lr": float(self.optimizer.param_groups[0]["lr"]),
             **self.validate(),
         }
+        # The FedAvg weight n_k is the size of the site's training shard (paper Sec. III),
+        # not the frames this round drew: every site draws local_steps x batch of them.
         return TrainResult(
             delta=self._delta(),
-            num_samples=plan.local_steps * self.cfg.batch_size,
-            num_episodes=len(episodes),
-            metrics=metrics,
+            num_samples=self.num_train_samples(),
+            num_episodes=len(self.train_episodes()),
+            metrics={**metrics, "episodes_seen": float(len(episodes))},
         )
 
     def validate(self) -> dict[str, float]:
@@ -311,7 +320,7 @@ class LerobotBackend:
             self.policy,
             self.preprocessor,
             self.val_dataset,
-            batch_size=self.cfg.batch_size,
+            batch_size=self.batch_size,
             device=self.device,
             autocast=self._autocast,
         )

@@ -16,7 +16,10 @@ import numpy as np
 from dvla.client.backend import TrainPlan, TrainResult
 from dvla.common.config import NumpyBackendConfig
 from dvla.common.numpy_scope import initial_scope, tensor_name
+from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import Manifest, TensorSpec
+
+NUM_EPISODES = 10  # notional: the weight under data.weighting: episodes
 
 
 def _site_seed(seed: int, site_id: str) -> int:
@@ -75,6 +78,10 @@ class NumpyBackend:
     def num_train_samples(self) -> int:
         return 100 + (_site_seed(self.cfg.seed, self.site_id) % 100)
 
+    def shard(self) -> ShardDeclaration:
+        """No dataset: NUM_EPISODES notional episodes of num_train_samples() frames."""
+        return ShardDeclaration.of(range(NUM_EPISODES), self.num_train_samples())
+
     def train(self, plan: TrainPlan) -> TrainResult:
         t0 = time.perf_counter()
         if self.cfg.step_time_s:
@@ -88,7 +95,7 @@ class NumpyBackend:
         return TrainResult(
             delta=delta,
             num_samples=self.num_train_samples(),
-            num_episodes=10,
+            num_episodes=NUM_EPISODES,
             metrics={"train_loss": loss, "steps_per_s": plan.local_steps / dt},
         )
 

@@ -162,6 +162,7 @@ class Launcher:
                 "--ready-file",
                 str(ready),
                 *self.transport,
+                *self._partition_args(),
             ],
             self.out / "logs",
             ready,
@@ -169,6 +170,12 @@ class Launcher:
         d.ready = wait_ready_file(ready, 120, alive=d.alive)
         self.server = d
         return d
+
+    def _partition_args(self) -> list[str]:
+        """The server serves the split: each site, local or remote, trains on its entry."""
+        if self.plan.partition is None:
+            return []
+        return ["--partition", str(self.out / "partition.json")]
 
     def start_site(self, sid: str) -> Daemon:
         assert self.server is not None
@@ -188,8 +195,6 @@ class Launcher:
         ]
         if self.exp.data.repo_id:
             argv += ["--data", self.exp.data.repo_id]
-        if self.plan.partition is not None:
-            argv += ["--partition", str(self.out / "partition.json")]
         d = _spawn(sid, argv, self.out / "logs", ready)
         d.ready = wait_ready_file(ready, 300, alive=d.alive)
         self.sites.append(d)

@@ -18,6 +18,7 @@ class Plan:
     personal_params: int | None
     payload_bytes: int | None  # bf16 bytes per direction per site per round
     payload_note: str = ""
+    recipe: str = ""  # the resolved training recipe, one knob per line (lerobot backend)
 
     @property
     def site_ids(self) -> list[str]:
@@ -32,7 +33,8 @@ class Plan:
 
 
 def make_partition(exp: ExperimentConfig) -> PartitionManifest | None:
-    if exp.data.repo_id is None:
+    """The split of data.repo_id; None without one (no dataset, or scheme site_owned)."""
+    if exp.data.repo_id is None or exp.data.partitioning.scheme == "site_owned":
         return None
     from dvla.client.dataset import episode_table
 
@@ -91,10 +93,24 @@ def make_plan(
             if not dataset_optional:
                 raise
             note = f"partition not shown: dataset {exp.data.repo_id} unreadable here ({err})"
+    recipe = plan_recipe_text(exp)
     if not with_payload:
-        return Plan(exp, part, None, None, None, note)
+        return Plan(exp, part, None, None, None, note, recipe)
     scope, personal, nbytes, pnote = payload(exp)
-    return Plan(exp, part, scope, personal, nbytes, "; ".join(x for x in (pnote, note) if x))
+    joined = "; ".join(x for x in (pnote, note) if x)
+    return Plan(exp, part, scope, personal, nbytes, joined, recipe)
+
+
+def plan_recipe_text(exp: ExperimentConfig) -> str:
+    """The sites' recipe (preset + YAML overrides, with each value's origin)."""
+    if not isinstance(exp.backend, LerobotBackendConfig):
+        return ""
+    from dvla.client.backends.lerobot_recipe import plan_recipe, steps_note
+
+    total = exp.fl.rounds * exp.fl.local_steps
+    recipe, note = plan_recipe(exp.backend, total)
+    extra = steps_note(total, recipe)
+    return "\n".join(x for x in (f"  ({note})", recipe.describe(), extra and f"  ({extra})") if x)
 
 
 def human_bytes(n: float) -> str:
@@ -134,6 +150,14 @@ def format_plan(plan: Plan) -> str:
         ]
     if plan.payload_note:
         lines.append(f"note         {plan.payload_note}")
+    if plan.recipe:
+        lines.append(f"recipe       {'knob':<15} {'value':<40} origin")
+        lines.append(plan.recipe)
+    if exp.data.partitioning.scheme == "site_owned":
+        feats = ", ".join(f"{k} {v}" for k, v in (exp.data.features or {}).items())
+        lines.append(
+            f"partition    site_owned: every site brings its own dataset; features checked: {feats}"
+        )
     if plan.partition is not None:
         p = plan.partition
         lines.append(

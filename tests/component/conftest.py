@@ -17,8 +17,10 @@ from dvla.client.transfer import upload_messages
 from dvla.common.chunkwire import add_federation_servicer, federation_stub
 from dvla.common.codec import StreamFormat, stream_digest
 from dvla.common.config import parse_config
+from dvla.common.partition import PartitionManifest
+from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import Manifest, TensorSpec, f32_to_bf16_bits
-from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, DTYPE_TO_PB, SERVER_OPTIONS
+from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, DTYPE_TO_PB, SERVER_OPTIONS, shard_to_pb
 from dvla.server.coordinator import Coordinator
 from dvla.server.federation import Federation
 from dvla.server.metrics import ServerMetrics
@@ -58,7 +60,11 @@ class Server:
 def make_server(tmp_path: Path) -> Iterator:  # type: ignore[type-arg]
     started: list = []
 
-    def make(cfg: dict | None = None, scope: ExpectedScope | None = None) -> Server:  # type: ignore[type-arg]
+    def make(
+        cfg: dict | None = None,  # type: ignore[type-arg]
+        scope: ExpectedScope | None = None,
+        partition: PartitionManifest | None = None,
+    ) -> Server:
         exp = parse_config(cfg or base_config())
         registry = CollectorRegistry()
         fed = Federation(
@@ -66,6 +72,7 @@ def make_server(tmp_path: Path) -> Iterator:  # type: ignore[type-arg]
             tmp_path / f"state{len(started)}",
             ServerMetrics(registry),
             scope=scope or pinned_scope(),
+            partition=partition,
         )
         server = grpc.server(ThreadPoolExecutor(16), options=SERVER_OPTIONS)
         servicer = FederationServicer(fed, "test")
@@ -120,21 +127,25 @@ class WireSite:
         self.token = ""
 
     def register(
-        self, m: Manifest | None = None, init: np.ndarray | None = None, proximal: bool = True
+        self,
+        m: Manifest | None = None,
+        init: np.ndarray | None = None,
+        proximal: bool = True,
+        shard: ShardDeclaration | None = None,
     ) -> pb.RegisterResponse:
         init = initial() if init is None else init
-        resp = self.s.stub.Register(
-            pb.RegisterRequest(
-                site_id=self.site_id,
-                software_version="test",
-                manifest=manifest_pb(m or manifest()),
-                initial_sha256=stream_digest(init, 4096),
-                backend="wire",
-                supports_proximal=proximal,
-                num_train_samples=10,
-            ),
-            timeout=10,
+        req = pb.RegisterRequest(
+            site_id=self.site_id,
+            software_version="test",
+            manifest=manifest_pb(m or manifest()),
+            initial_sha256=stream_digest(init, 4096),
+            backend="wire",
+            supports_proximal=proximal,
+            num_train_samples=10,
         )
+        if shard is not None:
+            req.shard.CopyFrom(shard_to_pb(shard))
+        resp = self.s.stub.Register(req, timeout=10)
         self.token = resp.session_token
         return resp
 
@@ -157,6 +168,7 @@ class WireSite:
         kind: int,
         itemsize: int,
         samples: int = 10,
+        episodes: int = 0,
         metrics: dict | None = None,  # type: ignore[type-arg]
         sha: bytes | None = None,
         start_seq: int = 0,
@@ -174,7 +186,7 @@ class WireSite:
                 level=None,
                 start_seq=start_seq,
                 num_samples=samples,
-                num_episodes=0,
+                num_episodes=episodes,
                 metrics=metrics or {"train_loss": 1.0},
                 threads=1,
             )

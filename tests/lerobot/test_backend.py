@@ -43,10 +43,13 @@ def test_delta_holds_exactly_the_scope(tiny_policies, synthetic_dataset, tmp_pat
         assert res.delta[spec.name].shape == spec.shape
     moved = sum(bool(np.any(d != 0)) for d in res.delta.values())
     assert moved > 0.5 * len(manifest)  # most scope tensors train
-    assert res.num_samples == 2 * b.cfg.batch_size
-    assert 1 <= res.num_episodes <= 6
+    # The FedAvg weight n_k is the shard (6 episodes of 20 frames), not the frames drawn.
+    assert (res.num_samples, res.num_episodes) == (6 * 20, 6) == (b.num_train_samples(), 6)
+    assert 1 <= res.metrics["episodes_seen"] <= 6
     assert set(res.metrics) >= {"train_loss", "steps_per_s", "grad_norm"}
-    assert b.num_train_samples() == 6 * 20
+    shard = b.shard()
+    assert (shard.num_episodes, shard.num_frames) == (6, 120)
+    assert shard.features["observation.state"] == (8,) and shard.features["action"] == (7,)
 
 
 def _held_out_loss(backend) -> float:

@@ -54,6 +54,11 @@ def test_two_sites_federate_the_full_scope(assets, tmp_path: Path, policy: str) 
     rows = [json.loads(x) for x in (out / "server" / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [1, 2]
     assert all(r["num_sites"] == 2 and np.isfinite(r["train_loss"]) for r in rows)
+    # The sites got their share from the server (decent-vla run gives them no --partition),
+    # and each one's FedAvg weight is its shard: its partition entry's train frames.
+    part = json.loads((out / "partition.json").read_text())
+    frames = {c["site_id"]: c["num_train_frames"] for c in part["clients"]}
+    assert all({s: v["weight"] for s, v in r["sites"].items()} == frames for r in rows)
     master = read_arrays(out / "server" / "checkpoints" / "round-000002" / "master.safetensors")
     init = read_arrays(out / "server" / "checkpoints" / "round-000000" / "master.safetensors")
     assert master.keys() == init.keys() == _site_manifest(out).keys()

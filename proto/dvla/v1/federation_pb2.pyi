@@ -110,17 +110,39 @@ class GetExperimentRequest(_message.Message):
     def __init__(self, site_id: _Optional[str] = ..., software_version: _Optional[str] = ...) -> None: ...
 
 class GetExperimentResponse(_message.Message):
-    __slots__ = ("experiment", "config_json", "config_sha256")
+    __slots__ = ("experiment", "config_json", "config_sha256", "partition_json")
     EXPERIMENT_FIELD_NUMBER: _ClassVar[int]
     CONFIG_JSON_FIELD_NUMBER: _ClassVar[int]
     CONFIG_SHA256_FIELD_NUMBER: _ClassVar[int]
+    PARTITION_JSON_FIELD_NUMBER: _ClassVar[int]
     experiment: str
     config_json: str
     config_sha256: str
-    def __init__(self, experiment: _Optional[str] = ..., config_json: _Optional[str] = ..., config_sha256: _Optional[str] = ...) -> None: ...
+    partition_json: str
+    def __init__(self, experiment: _Optional[str] = ..., config_json: _Optional[str] = ..., config_sha256: _Optional[str] = ..., partition_json: _Optional[str] = ...) -> None: ...
+
+class FeatureSpec(_message.Message):
+    __slots__ = ("name", "shape")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    SHAPE_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    shape: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, name: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ...) -> None: ...
+
+class ShardSpec(_message.Message):
+    __slots__ = ("episodes_sha256", "num_episodes", "num_frames", "features")
+    EPISODES_SHA256_FIELD_NUMBER: _ClassVar[int]
+    NUM_EPISODES_FIELD_NUMBER: _ClassVar[int]
+    NUM_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    FEATURES_FIELD_NUMBER: _ClassVar[int]
+    episodes_sha256: str
+    num_episodes: int
+    num_frames: int
+    features: _containers.RepeatedCompositeFieldContainer[FeatureSpec]
+    def __init__(self, episodes_sha256: _Optional[str] = ..., num_episodes: _Optional[int] = ..., num_frames: _Optional[int] = ..., features: _Optional[_Iterable[_Union[FeatureSpec, _Mapping]]] = ...) -> None: ...
 
 class RegisterRequest(_message.Message):
-    __slots__ = ("site_id", "software_version", "manifest", "initial_sha256", "backend", "supports_proximal", "num_train_samples")
+    __slots__ = ("site_id", "software_version", "manifest", "initial_sha256", "backend", "supports_proximal", "num_train_samples", "shard")
     SITE_ID_FIELD_NUMBER: _ClassVar[int]
     SOFTWARE_VERSION_FIELD_NUMBER: _ClassVar[int]
     MANIFEST_FIELD_NUMBER: _ClassVar[int]
@@ -128,6 +150,7 @@ class RegisterRequest(_message.Message):
     BACKEND_FIELD_NUMBER: _ClassVar[int]
     SUPPORTS_PROXIMAL_FIELD_NUMBER: _ClassVar[int]
     NUM_TRAIN_SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    SHARD_FIELD_NUMBER: _ClassVar[int]
     site_id: str
     software_version: str
     manifest: _containers.RepeatedCompositeFieldContainer[TensorSpec]
@@ -135,7 +158,8 @@ class RegisterRequest(_message.Message):
     backend: str
     supports_proximal: bool
     num_train_samples: int
-    def __init__(self, site_id: _Optional[str] = ..., software_version: _Optional[str] = ..., manifest: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., initial_sha256: _Optional[bytes] = ..., backend: _Optional[str] = ..., supports_proximal: _Optional[bool] = ..., num_train_samples: _Optional[int] = ...) -> None: ...
+    shard: ShardSpec
+    def __init__(self, site_id: _Optional[str] = ..., software_version: _Optional[str] = ..., manifest: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., initial_sha256: _Optional[bytes] = ..., backend: _Optional[str] = ..., supports_proximal: _Optional[bool] = ..., num_train_samples: _Optional[int] = ..., shard: _Optional[_Union[ShardSpec, _Mapping]] = ...) -> None: ...
 
 class RegisterResponse(_message.Message):
     __slots__ = ("experiment", "session_token", "upload_initial", "completed_rounds", "total_rounds", "upload_format", "heartbeat_interval_s")
