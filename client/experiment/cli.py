@@ -3,7 +3,8 @@
 decent-vla run EXPERIMENT.yaml [--out runs/NAME] [--resume] [--dry-run]
 decent-vla demo                 a real federation on loopback (tiny SmolVLA)
 decent-vla payload EXPERIMENT.yaml
-decent-vla report RUN [RUN ...] [--out DIR]
+decent-vla pin EXPERIMENT.yaml  write the federated scope into the file (scope_pin)
+decent-vla report RUN [RUN ...] [--out DIR] [--paper-table I|II|III|IV|V]
 decent-vla make-dataset OUT     a synthetic LIBERO-like LeRobotDataset
 decent-vla make-tiny POLICY OUT --dataset DIR   a tiny real lerobot policy
 decent-vla eval PRETRAINED|RUN [--round N] [--site site-K] [--tasks ...]   LIBERO
@@ -48,11 +49,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     d = sub.add_parser("demo", help="build tiny offline assets and run configs/demo.yaml")
     d.add_argument("--out", default="runs/demo", help="run directory (replaced)")
+    pn = sub.add_parser(
+        "pin", help="write the federated scope (scope_pin) into the experiment file"
+    )
+    pn.add_argument("config", help="experiment YAML file (rewritten in place)")
+    pn.add_argument("--data", help="dataset to build the policy with (default data.repo_id)")
     pl = sub.add_parser("payload", help="parameters and bytes per round, full-size model")
     pl.add_argument("config", help="experiment YAML file")
     rp = sub.add_parser("report", help="tables and plots of one or more runs")
     rp.add_argument("runs", nargs="+", help="run directories")
     rp.add_argument("--out", help="where to write the report (default RUN/report)")
+    rp.add_argument(
+        "--paper-table",
+        choices=["I", "II", "III", "IV", "V"],
+        help="print that table of the paper (Sec. V) from the runs instead",
+    )
     md = sub.add_parser("make-dataset", help="write a synthetic LIBERO-like LeRobotDataset")
     md.add_argument("out", help="output directory (must not exist)")
     md.add_argument("--tasks", type=int, default=4)
@@ -198,6 +209,23 @@ def _payload(config: str) -> int:
     return exitcodes.OK
 
 
+def _pin(config: str, data: str | None) -> int:
+    from dvla.client.experiment.pin import compute_pin, write_pin
+    from dvla.common.config import NumpyBackendConfig
+
+    exp = load_config(config)
+    if isinstance(exp.backend, NumpyBackendConfig):
+        print(f"{config}: the numpy backend's scope follows from the file; nothing to pin")
+        return exitcodes.OK
+    pin = compute_pin(exp, data)
+    write_pin(Path(config), pin)
+    print(
+        f"{config}: scope_pin written ({pin.num_tensors} tensors, {pin.num_params} parameters, "
+        f"manifest {pin.manifest_sha256[:16]}...)"
+    )
+    return exitcodes.OK
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging("warning")
@@ -212,10 +240,12 @@ def main(argv: list[str] | None = None) -> int:
             return _demo(args.out)
         if args.command == "payload":
             return _payload(args.config)
+        if args.command == "pin":
+            return _pin(args.config, args.data)
         if args.command == "report":
             from dvla.client.experiment.report import report_command
 
-            return report_command(args.runs, args.out)
+            return report_command(args.runs, args.out, args.paper_table)
         if args.command == "make-dataset":
             from dvla.client.dataset import make_synthetic_libero
 

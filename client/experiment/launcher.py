@@ -26,7 +26,13 @@ from dvla.client.experiment.plan import Plan, format_plan, make_plan
 from dvla.client.experiment.progress import Progress
 from dvla.common import exitcodes
 from dvla.common.atomic import write_bytes_atomic, write_json_atomic
-from dvla.common.config import ConfigError, ExperimentConfig, LerobotBackendConfig, load_config
+from dvla.common.config import (
+    ConfigError,
+    ExperimentConfig,
+    LerobotBackendConfig,
+    NumpyBackendConfig,
+    load_config,
+)
 from dvla.common.logs import configure_logging
 from dvla.common.partition import PartitionManifest
 from dvla.common.readyfile import wait_ready_file
@@ -162,6 +168,7 @@ class Launcher:
                 "--ready-file",
                 str(ready),
                 *self.transport,
+                *self._scope_args(),
                 *self._partition_args(),
             ],
             self.out / "logs",
@@ -170,6 +177,15 @@ class Launcher:
         d.ready = wait_ready_file(ready, 120, alive=d.alive)
         self.server = d
         return d
+
+    def _scope_args(self) -> list[str]:
+        """Local sites are this launcher's own processes: the first seeds the scope unless
+        the experiment defines it (server/scope.py). A grpc run pins it first (pin_run)."""
+        if self.exp.fl.execution != "local" or self.exp.scope_pin is not None:
+            return []
+        if isinstance(self.exp.backend, NumpyBackendConfig):
+            return []
+        return ["--bootstrap-site", self.plan.site_ids[0]]
 
     def _partition_args(self) -> list[str]:
         """The server serves the split: each site, local or remote, trains on its entry."""
@@ -281,6 +297,28 @@ def export_final(exp: ExperimentConfig, out: Path) -> Path | None:
     return export_pretrained(exp, values, out / "final_policy")
 
 
+def pin_run(exp: ExperimentConfig, out: Path) -> ExperimentConfig:
+    """Remote sites are nobody's own processes: a grpc run pins the scope in its config
+    (computed here like a site's registration) before the server starts."""
+    if (
+        exp.fl.execution != "grpc"
+        or exp.scope_pin is not None
+        or isinstance(exp.backend, NumpyBackendConfig)
+    ):
+        return exp
+    from dvla.client.experiment.pin import compute_pin
+
+    stored = load_config(out / "config.yaml").scope_pin  # a resumed run keeps its pin
+    if stored is None:
+        print("pinning the federated scope (building the policy once) ...", flush=True)
+        stored = compute_pin(exp)
+    exp = exp.model_copy(update={"scope_pin": stored})
+    write_bytes_atomic(
+        out / "config.yaml", yaml.safe_dump(exp.model_dump(mode="json"), sort_keys=False).encode()
+    )
+    return exp
+
+
 def run_experiment(
     config_path: Path,
     out: Path | None,
@@ -307,6 +345,7 @@ def run_experiment(
             "--tls-dir is for execution grpc (remote sites); local sites talk "
             "to the server over loopback"
         )
+    exp = pin_run(exp, out)
     launcher = Launcher(exp, out, plan, listen, tls_dir)
     progress = Progress(exp, out)
     t0 = time.monotonic()
