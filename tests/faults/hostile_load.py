@@ -104,40 +104,31 @@ class HostileLoad:
             return None
 
     def _half_open(self) -> None:
-        while not self._stop.is_set():
-            s = self._connect()
-            if s is None:
-                continue
-            with s:
-                s.settimeout(0.5)
-                while not self._stop.is_set():
-                    try:
-                        if s.recv(4096) == b"":
-                            self._count("half-open")  # the server closed it
-                            break
-                    except TimeoutError:
-                        continue
-                    except OSError:
-                        self._count("half-open")
-                        break
+        self._raw("half-open", dribble=False)
 
     def _dribble(self) -> None:
+        self._raw("dribbling", dribble=True)
+
+    def _raw(self, kind: str, dribble: bool) -> None:
+        """A TCP connection that never starts HTTP/2, or sends its preface a byte every
+        half second; re-opened whenever the server closes it."""
         while not self._stop.is_set():
             s = self._connect()
             if s is None:
                 continue
             with s:
                 s.settimeout(0.5)
-                for i in range(10**6):
-                    if self._stop.is_set():
-                        return
+                i = 0
+                while not self._stop.is_set():
                     try:
-                        s.send(_PREFACE[i % len(_PREFACE) : i % len(_PREFACE) + 1])
+                        if dribble:
+                            s.send(_PREFACE[i % len(_PREFACE) : i % len(_PREFACE) + 1])
+                            i += 1
                         if s.recv(4096) == b"":
-                            self._count("dribbling")
+                            self._count(kind)  # the server closed it
                             break
                     except TimeoutError:
                         continue
                     except OSError:
-                        self._count("dribbling")
+                        self._count(kind)
                         break

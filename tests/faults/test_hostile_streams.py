@@ -44,8 +44,7 @@ def test_hostile_connections_do_not_starve_honest_sites(
     assert not metrics.get('dvla_server_updates_rejected_total{reason="malformed"}')
     fault_report.figure(
         f"hostile connections: {load.connections} held open through {ROUNDS} rounds; the "
-        f"server ended {load.cut['idle']} idle streams ({timeouts:.0f} at the first-message "
-        f"deadline), closed "
+        f"server cut {timeouts:.0f} idle streams at the first-message deadline and closed "
         f"{load.cut['half-open']} half-open and {load.cut['dribbling']} dribbling connections"
     )
     row.survived = True
