@@ -4,10 +4,18 @@ A backend owns the site's policy, its optimizer and its data shard. The daemon n
 torch: scope tensors cross this boundary as float32 numpy arrays keyed by the manifest's
 names. Implementations live in ``backends/`` (one file each) and are built from the
 experiment's ``backend`` section by ``backends.build_backend``.
+
+The daemon moves the scope through the block methods (``read_scope``, ``write_scope``,
+``scope_received``, ``read_delta``): a block is a range of one tensor's flattened
+elements, at most one stream chunk long, so the daemon holds a few chunks of the scope
+and never a copy of it (issue 15: whole-scope copies cost the site 18 bytes/param and
+OOM-killed it at 1 B parameters). ``get_scope``/``set_scope`` and ``TrainResult.delta``
+are whole-tensor conveniences for tests and tools.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -28,9 +36,11 @@ class TrainPlan:
 
 @dataclass
 class TrainResult:
-    # delta = local - global over the scope, float32, keyed by manifest name. The daemon
-    # casts it to bfloat16 for the wire (the difference is taken in float32 first).
-    delta: dict[str, np.ndarray]
+    # delta = local - global over the scope, float32, keyed by manifest name, for tests
+    # and tools (it may be computed lazily, tensor by tensor, or be None). The daemon reads
+    # the delta through PolicyBackend.read_delta instead, block by block, and casts it to
+    # bfloat16 for the wire (the difference is taken in float32 first).
+    delta: Mapping[str, np.ndarray] | None
     # The site's FedAvg weight n_k: frames of its training shard (paper Sec. III), and
     # its episodes (the weight with data.weighting: episodes).
     num_samples: int
@@ -62,8 +72,28 @@ class PolicyBackend(Protocol):
         """
         ...
 
+    def read_scope(self, name: str, start: int, stop: int) -> np.ndarray:
+        """Float32 elements ``start:stop`` of scope tensor ``name``, flattened (the initial
+        global before round 1). A view or a copy: the daemon is done with it before its
+        next call."""
+        ...
+
+    def write_scope(self, name: str, start: int, values: np.ndarray) -> None:
+        """Set elements ``start:start + values.size`` of tensor ``name`` (flattened) from
+        the global being received (float32; a buffer the daemon reuses: copy it)."""
+        ...
+
+    def scope_received(self) -> None:
+        """Every element of this round's global has been written; train starts from it."""
+        ...
+
     def train(self, plan: TrainPlan) -> TrainResult:
         """Run plan.local_steps optimizer steps from the scope last set; return the delta."""
+        ...
+
+    def read_delta(self, name: str, start: int, stop: int) -> np.ndarray:
+        """Float32 ``local - global`` elements ``start:stop`` of tensor ``name``
+        (flattened) after ``train``; a view or a copy, as for read_scope."""
         ...
 
     def num_train_samples(self) -> int:

@@ -17,18 +17,23 @@ from pathlib import Path
 from typing import TypeVar
 
 import grpc
-import numpy as np
 import structlog
 
 from dvla.client.backend import PolicyBackend, TrainPlan
 from dvla.client.metrics import ClientMetrics
+from dvla.client.scope_stream import ScopeStream
 from dvla.client.spool import DownloadSpool, Spool, SpooledDelta
-from dvla.client.transfer import GlobalDownload, TransferStats, is_transient, upload
+from dvla.client.transfer import (
+    ENCODE_THREADS,
+    GlobalDownload,
+    TransferStats,
+    is_transient,
+    upload,
+)
 from dvla.common import __version__
 from dvla.common.atomic import write_json_atomic
-from dvla.common.codec import StreamError, StreamFormat, stream_digest
+from dvla.common.codec import StreamError
 from dvla.common.config import ExperimentConfig
-from dvla.common.tensors import bf16_bits_to_f32, f32_to_bf16_bits, flatten_f32, unflatten
 from dvla.common.wire import DTYPE_TO_PB, shard_to_pb
 from dvla.v1 import federation_pb2 as pb
 from dvla.v1 import federation_pb2_grpc as pb_grpc
@@ -76,16 +81,11 @@ class SiteDaemon:
         self.retry_budget_s = retry_budget_s
         self.spool = Spool(state_dir, exp.transfer.chunk_size_bytes)
         self.manifest = backend.manifest()
-        self.initial = flatten_f32(self.manifest, backend.get_scope())
-        self.initial_sha256 = stream_digest(self.initial, exp.transfer.chunk_size_bytes).hex()
+        # The scope moves between the backend and the wire chunk by chunk: the daemon
+        # holds no copy of it (issue 15).
+        self.stream = ScopeStream(self.manifest, backend, exp.transfer.chunk_size_bytes)
+        self.initial_sha256 = self.stream.f32_digest(threads=ENCODE_THREADS).hex()
         self.session: Session | None = None
-        # Model-sized buffers reused every round: allocating (and page-faulting) several
-        # copies of the scope per round costs more than the transfer on some machines.
-        self._down_buf: bytearray | None = None
-        self._glob = np.empty(self.manifest.numel, dtype=np.float32)
-        self._delta = np.empty(self.manifest.numel, dtype=np.float32)
-        self._dbits = np.empty(self.manifest.numel, dtype=np.uint16)
-        self._spool_writer: threading.Thread | None = None
         self.last_round = self._load_progress()
         self._stop = threading.Event()
         self._wakers: set[threading.Event] = set()
@@ -216,9 +216,8 @@ class SiteDaemon:
 
     def _upload_initial(self) -> None:
         t = self.exp.transfer
-        fmt = StreamFormat(t.compression, t.chunk_size_bytes, 4, self.initial.nbytes)
+        fmt = self.stream.f32_format(t.compression)
         stats = TransferStats()
-        raw = memoryview(self.initial).cast("B")
         self._call(
             "upload_initial",
             lambda: upload(
@@ -227,7 +226,7 @@ class SiteDaemon:
                 token=self.token,
                 round=0,
                 kind="initial",
-                raw=raw,
+                raw=self.stream.f32_chunk,  # read from the backend as it is encoded
                 sha256=bytes.fromhex(self.initial_sha256),
                 fmt=fmt,
                 level=t.zstd_level,
@@ -265,17 +264,14 @@ class SiteDaemon:
                 reason="delta found in the spool",
             )
         accepted = self._upload_delta(spooled, plan.upload_committed_chunks)
-        if self._spool_writer is not None:
-            self._spool_writer.join()  # the next round reuses the buffer it writes from
-            self._spool_writer = None
         self.last_round = plan.round
         self._save_progress()
         if accepted:
             self.metrics.rounds_completed.inc()
 
-    def _train(self, plan: pb.RoundPlan) -> SpooledDelta:
-        t = self.exp.transfer
-        fmt = StreamFormat(t.compression, t.chunk_size_bytes, 2, self.manifest.numel * 2)
+    def _download(self, plan: pb.RoundPlan) -> None:
+        """Receive the round's global straight into the backend's tensors."""
+        fmt = self.stream.bf16_format(self.exp.transfer.compression)
         try:  # received chunks go to disk too, so a restarted process resumes the download
             spool: DownloadSpool | None = DownloadSpool(
                 self.state_dir / "download", plan.round, plan.global_sha256
@@ -283,7 +279,7 @@ class SiteDaemon:
         except OSError as err:
             log.warning("download.spool_failed", error=str(err))
             spool = None
-        dl = GlobalDownload(plan.round, plan.global_sha256, self._down_buf, spool, fmt)
+        dl = GlobalDownload(plan.round, plan.global_sha256, self.stream.write_global, spool, fmt)
         if dl.resumed_from:
             log.info(
                 "download.resumed",
@@ -292,7 +288,7 @@ class SiteDaemon:
                 reason="chunks found in the spool",
             )
         t0 = time.perf_counter()
-        bits = self._call(
+        self._call(
             "download", lambda: dl.run(self.stub, self.site_id, self.token), aborted_moves=True
         )
         self._count("down", dl.stats)
@@ -301,9 +297,10 @@ class SiteDaemon:
             wire_bytes=dl.stats.wire_bytes,
             seconds=round(time.perf_counter() - t0, 3),
         )
-        self._down_buf = dl.buf
-        glob = bf16_bits_to_f32(bits, out=self._glob)
-        self.backend.set_scope(unflatten(self.manifest, glob))
+        self.backend.scope_received()
+
+    def _train(self, plan: pb.RoundPlan) -> SpooledDelta:
+        self._download(plan)
         hb = threading.Thread(target=self._heartbeats, args=(plan.round,), daemon=True)
         stop_hb = threading.Event()
         self._hb_stop = stop_hb
@@ -314,8 +311,6 @@ class SiteDaemon:
         finally:
             stop_hb.set()
         train_s = time.perf_counter() - t1
-        delta = flatten_f32(self.manifest, result.delta, out=self._delta)
-        dbits = f32_to_bf16_bits(delta, out=self._dbits)
         metrics = {k: float(v) for k, v in result.metrics.items()}
         self.metrics.train_seconds.set(train_s)
         if "train_loss" in metrics:
@@ -331,24 +326,21 @@ class SiteDaemon:
             seconds=round(train_s, 3),
             **{k: round(v, 6) for k, v in metrics.items()},
         )
-        info = dict(
+        # The delta is cast and spooled chunk by chunk (its digest, which the upload's
+        # header carries, is taken on the way); the upload then reads the spool.
+        t2 = time.perf_counter()
+        spooled = self.spool.put(
+            plan.round,
+            self.stream.bf16_format(self.exp.transfer.compression),
+            self.stream.delta_chunk,
             global_sha256=plan.global_sha256.hex(),
-            sha256=stream_digest(dbits, self.exp.transfer.chunk_size_bytes).hex(),
             num_samples=result.num_samples,
             num_episodes=result.num_episodes,
             metrics=metrics,
+            threads=ENCODE_THREADS,
         )
-        # The spool (for resuming after a restart) is written while the upload runs.
-        writer = threading.Thread(
-            target=self.spool.put,
-            args=(plan.round, dbits),
-            kwargs=info,
-            name="dvla-spool",
-            daemon=True,
-        )
-        writer.start()
-        self._spool_writer = writer
-        return SpooledDelta(round=plan.round, path=Path(), in_memory=dbits, **info)
+        log.info("delta.spooled", seconds=round(time.perf_counter() - t2, 3))
+        return spooled
 
     def _heartbeats(self, round: int) -> None:
         interval = max(0.5, self.session.heartbeat_s if self.session else 10.0)
@@ -369,9 +361,7 @@ class SiteDaemon:
     def _upload_delta(self, sp: SpooledDelta, start_seq: int) -> bool:
         """Upload (the rest of) a delta; True when the server counted it."""
         t = self.exp.transfer
-        bits = sp.bits()
-        fmt = StreamFormat(t.compression, t.chunk_size_bytes, 2, bits.nbytes)
-        raw = memoryview(bits).cast("B")
+        fmt = self.stream.bf16_format(t.compression)
         stats = TransferStats()
         tries = {"n": 0}
 
@@ -394,7 +384,7 @@ class SiteDaemon:
                 token=self.token,
                 round=sp.round,
                 kind="delta",
-                raw=raw,
+                raw=lambda seq: sp.read_chunk(fmt, seq),
                 sha256=bytes.fromhex(sp.sha256),
                 fmt=fmt,
                 level=t.zstd_level,

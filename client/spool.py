@@ -15,14 +15,13 @@ from __future__ import annotations
 import json
 import os
 import struct
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from dvla.common.atomic import open_in_place, pwrite_all, write_json_atomic
-from dvla.common.codec import StreamFormat, file_digest, spooled_prefix
+from dvla.common.codec import StreamDigest, StreamFormat, file_digest, ordered_map, spooled_prefix
 
 
 @dataclass
@@ -35,26 +34,25 @@ class SpooledDelta:
     metrics: dict[str, float]
     path: Path
 
-    # The bits when they are still in memory (just trained); else read from the file.
-    in_memory: np.ndarray | None = None
-
-    def bits(self) -> np.ndarray:
-        if self.in_memory is not None:
-            return self.in_memory
-        return np.fromfile(self.path, dtype=np.uint16)
-
-
-def write_in_place(path: Path, data: memoryview) -> None:
-    """Overwrite ``path`` with ``data`` keeping its pages (cut or grown to fit)."""
-    fd = open_in_place(path, len(data))
-    try:
-        pwrite_all(fd, data, 0)
-    finally:
-        os.close(fd)
+    def read_chunk(self, fmt: StreamFormat, seq: int) -> bytes:
+        """Raw bytes of chunk ``seq``, read from the spool (its page cache, just written):
+        the upload never holds more of the delta than the chunks it is encoding."""
+        off, length = fmt.chunk_span(seq)
+        fd = os.open(self.path, os.O_RDONLY)
+        try:
+            data = os.pread(fd, length, off)
+        finally:
+            os.close(fd)
+        if len(data) != length:
+            raise OSError(f"{self.path}: chunk {seq} is cut short ({len(data)} of {length} B)")
+        return data
 
 
 class Spool:
-    def __init__(self, state_dir: Path, chunk_size: int, keep: int = 2) -> None:
+    # One slot: a restart only resumes the round it was in, and the previous round's
+    # upload has ended before the next delta is written. A second slot cost 2 bytes/param
+    # of disk (6.7 GB per site at 3.35 B parameters) for nothing.
+    def __init__(self, state_dir: Path, chunk_size: int, keep: int = 1) -> None:
         self.chunk_size = chunk_size  # the stream digest's chunking
         self.dir = state_dir / "spool"
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -70,23 +68,33 @@ class Spool:
     def put(
         self,
         round: int,
-        bits: np.ndarray,
+        fmt: StreamFormat,
+        chunk: Callable[[int], memoryview],
         *,
         global_sha256: str,
-        sha256: str,
         num_samples: int,
         num_episodes: int,
         metrics: dict[str, float],
+        threads: int = 2,
     ) -> SpooledDelta:
+        """Write the stream whose chunk ``seq`` is ``chunk(seq)`` (produced ahead on
+        ``threads`` threads), and its meta with the stream digest taken on the way."""
         data, meta = self._paths(round)
         for m in self.dir.glob("round-*.delta.json"):  # metas naming this slot's data
             if self._paths(int(m.name[6:12]))[0] == data:
                 m.unlink(missing_ok=True)
-        write_in_place(data, memoryview(np.ascontiguousarray(bits)).cast("B"))
+        digest = StreamDigest()
+        fd = open_in_place(data, fmt.total_raw_bytes)
+        try:
+            for seq, raw in enumerate(ordered_map(chunk, range(fmt.num_chunks), threads)):
+                digest.update(raw)  # an empty stream is one empty chunk
+                pwrite_all(fd, raw, fmt.chunk_span(seq)[0])
+        finally:
+            os.close(fd)
         info: dict[str, Any] = {
             "round": round,
             "global_sha256": global_sha256,
-            "sha256": sha256,
+            "sha256": digest.hexdigest(),
             "num_samples": num_samples,
             "num_episodes": num_episodes,
             "metrics": metrics,
@@ -135,14 +143,15 @@ class DownloadSpool:
         self._fd = -1
         self._sums_fd = -1
 
-    def load(self, fmt: StreamFormat, buf: bytearray) -> int:
-        """Copy the whole chunks spooled so far into ``buf``; return how many there are."""
+    def load(self, fmt: StreamFormat) -> Iterator[memoryview]:
+        """The whole chunks spooled so far, in order (each in one reused buffer, valid
+        until the next is read)."""
         try:
             sums = self.sums.read_bytes()
         except OSError:
-            return 0
+            return iter(())
         wanted = (w for (w,) in struct.iter_unpack("<Q", sums[: len(sums) // 8 * 8]))
-        return sum(1 for _ in spooled_prefix(self.data, fmt, wanted, memoryview(buf)))
+        return spooled_prefix(self.data, fmt, wanted)
 
     def open(self, fmt: StreamFormat, chunks: int) -> None:
         """Append from chunk ``chunks`` on (the spooled prefix is kept)."""

@@ -8,22 +8,21 @@ retry client-streaming calls by itself.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import grpc
-import numpy as np
 import structlog
 
 from dvla.client.spool import DownloadSpool
 from dvla.common.chunkwire import ChunkMessage
 from dvla.common.codec import (
     ChunkEncoder,
+    StreamDigest,
     StreamError,
     StreamFormat,
     StreamVerifier,
-    digest_chunks,
 )
 from dvla.common.pipeline import OrderedWorker
 from dvla.common.wire import format_from_pb, header_to_pb
@@ -32,6 +31,11 @@ from dvla.v1 import federation_pb2_grpc as pb_grpc
 
 ENCODE_THREADS = 2
 log = structlog.get_logger("dvla.client")
+# Where a download's verified chunks go: (raw offset in bytes, raw bytes, valid only
+# during the call).
+Sink = Callable[[int, memoryview | bytes], None]
+# The raw stream an upload sends: the whole buffer, or chunk ``seq``'s bytes on demand.
+RawStream = memoryview | Callable[[int], memoryview | bytes]
 
 
 @dataclass
@@ -47,40 +51,40 @@ class TransferError(RuntimeError):
 class GlobalDownload:
     """The global scope of one round, received chunk by chunk and resumable.
 
-    With a ``spool`` and the stream format the experiment implies, the chunks a killed
-    process had received are taken from disk and the download asks only for the rest.
+    Each verified chunk goes to ``sink(raw_offset, raw)`` (the site writes it into its
+    backend's tensors) and to the spool; nothing holds the whole stream. With a ``spool``
+    and the stream format the experiment implies, the chunks a killed process had
+    received are fed to the sink from disk and the download asks only for the rest.
     """
 
     def __init__(
         self,
         round: int,
         expected_sha256: bytes,
-        buffer: bytearray | None = None,
+        sink: Sink,
         spool: DownloadSpool | None = None,
         fmt: StreamFormat | None = None,
     ) -> None:
         self.round = round
         self.expected = expected_sha256
-        self._reuse = buffer  # a buffer from an earlier round, reused when the size fits
-        self.buf: bytearray | None = None
+        self.sink = sink
         self.verifier: StreamVerifier | None = None
         self.stats = TransferStats()
         self.spool = spool
         self.resumed_from = 0  # chunks taken from the spool of an earlier process
+        self._buf = bytearray()  # one chunk, reused by the decode worker
         if spool is not None and fmt is not None:
-            self._start(fmt, spool.load(fmt, self._alloc(fmt)))
+            self._start(fmt, spool.load(fmt))
 
-    def _alloc(self, fmt: StreamFormat) -> bytearray:
-        fits = self._reuse is not None and len(self._reuse) == fmt.total_raw_bytes
-        self.buf = (
-            self._reuse if fits and self._reuse is not None else bytearray(fmt.total_raw_bytes)
-        )
-        return self.buf
-
-    def _start(self, fmt: StreamFormat, chunks: int) -> None:
-        assert self.buf is not None
-        have = min(chunks * fmt.chunk_size, fmt.total_raw_bytes)
-        digest = digest_chunks(memoryview(self.buf)[:have], fmt.chunk_size)
+    def _start(self, fmt: StreamFormat, spooled: Iterable[memoryview] = ()) -> None:
+        if len(self._buf) != fmt.chunk_size:
+            self._buf = bytearray(fmt.chunk_size)
+        digest = StreamDigest()
+        chunks = 0
+        for raw in spooled:
+            self.sink(chunks * fmt.chunk_size, raw)
+            digest.update(raw)
+            chunks += 1
         self.verifier = StreamVerifier(fmt, chunks, digest)
         self.resumed_from = chunks
         if self.spool is not None:
@@ -105,8 +109,8 @@ class GlobalDownload:
 
     def run(
         self, stub: pb_grpc.FederationStub, site_id: str, token: str, timeout_s: float | None = None
-    ) -> np.ndarray:
-        """Receive (the rest of) the stream; return the bf16 bits as a flat uint16 array."""
+    ) -> None:
+        """Receive (the rest of) the stream into the sink."""
         start = self.verifier.next_seq if self.verifier else 0
         req = pb.DownloadRequest(
             site_id=site_id, session_token=token, round=self.round, start_seq=start
@@ -124,7 +128,7 @@ class GlobalDownload:
                     worker.put(msg.chunk)
                 elif item == "trailer":
                     worker.finish()
-                    assert self.verifier is not None and self.buf is not None
+                    assert self.verifier is not None
                     t = msg.trailer
                     try:
                         self.verifier.finish(t.num_chunks, t.total_raw_bytes, t.sha256)
@@ -133,25 +137,28 @@ class GlobalDownload:
                         raise
                     if self.spool is not None:
                         self.spool.discard()  # the round's delta is spooled from here on
-                    return np.frombuffer(self.buf, dtype=np.uint16)
+                    return
             worker.finish()
         finally:
             worker.close()
         raise StreamError("stream_incomplete", "download stream ended without a trailer")
 
     def _chunk(self, c: Any) -> None:
-        assert self.verifier is not None and self.buf is not None
+        assert self.verifier is not None
         fmt = self.verifier.fmt
-        off, length = fmt.chunk_span(min(c.seq, fmt.num_chunks - 1))
-        # Decoded straight into the global's buffer (a refused chunk is re-sent).
+        _, length = fmt.chunk_span(min(c.seq, fmt.num_chunks - 1))
+        # Decoded into one reused chunk buffer (a refused chunk is re-sent), then handed
+        # on: the sink's writes are final only once the stream digest matches, and a
+        # stream that fails it is received again from chunk 0, overwriting them.
         raw = self.verifier.accept(
             c.seq,
             c.raw_offset_bytes,
             c.raw_length_bytes,
             c.frame,
             c.raw_xxh3_64,
-            out=memoryview(self.buf)[off : off + length],
+            out=memoryview(self._buf)[:length],
         )
+        self.sink(c.raw_offset_bytes, raw)
         if self.spool is not None:
             self._spool_append(c.raw_offset_bytes, raw, c.raw_xxh3_64)
         self.stats.raw_bytes += len(raw)
@@ -169,8 +176,7 @@ class GlobalDownload:
         if self.expected and h.sha256 != self.expected:
             raise TransferError("the broadcast digest differs from the round plan's")
         if self.verifier is None:
-            self._alloc(fmt)
-            self._start(fmt, 0)
+            self._start(fmt)
         elif fmt != self.verifier.fmt:
             raise TransferError("the broadcast changed format between resumed streams")
 
@@ -181,7 +187,7 @@ def upload_messages(
     token: str,
     round: int,
     kind: str,
-    raw: memoryview,
+    raw: RawStream,
     sha256: bytes,
     fmt: StreamFormat,
     level: int | None,
@@ -208,7 +214,13 @@ def upload_messages(
             metrics=metrics,
         )
     )
-    for ch in ChunkEncoder(fmt, level).encode_buffer(raw, start_seq, threads=threads):
+    enc = ChunkEncoder(fmt, level)
+    chunks = (
+        enc.encode_buffer(raw, start_seq, threads=threads)
+        if isinstance(raw, memoryview)
+        else enc.encode_lazy(raw, start_seq, threads=threads)
+    )
+    for ch in chunks:
         yield ChunkMessage(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
         if stats is not None:
             stats.raw_bytes += ch.raw_length

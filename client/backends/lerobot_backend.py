@@ -6,11 +6,12 @@ an optimizer and LR scheduler built from the policy's published fine-tuning pres
 scheduler live across rounds, as in one long lerobot training run that the federation
 interrupts to exchange the scope.
 
-Per round the only whole-scope copies are the snapshot of the global taken by
-``set_scope`` (needed for the delta and FedProx) and the delta itself: nothing is copied
-per step. FedProx adds mu * (theta - theta_global) to the scope's gradients after
-backward, which is the gradient of mu/2 ||theta - theta_global||^2 added to the loss,
-without a second pass over the parameters in autograd.
+Per round the only whole-scope copy is the snapshot of the global taken once it is
+received (needed for the delta and FedProx); the daemon reads the delta block by block
+(``torch_scope.py``), and nothing is copied per step. FedProx adds
+mu * (theta - theta_global) to the scope's gradients after backward, which is the
+gradient of mu/2 ||theta - theta_global||^2 added to the loss, without a second pass over
+the parameters in autograd.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from dvla.client.backends.lerobot_scopes import (
     inject_lora,
     resolve_scope,
 )
+from dvla.client.backends.torch_scope import LazyDelta, TorchScopeBlocks
 from dvla.client.dataset import load_metadata, load_shard
 from dvla.common.config import ExperimentConfig, LerobotBackendConfig, LoraConfig
 from dvla.common.shard import ShardDeclaration
@@ -98,7 +100,7 @@ def build_site_policy(
     return policy, pcfg, pre, post, layout
 
 
-class LerobotBackend:
+class LerobotBackend(TorchScopeBlocks):
     supports_proximal = True
 
     def __init__(
@@ -304,7 +306,7 @@ class LerobotBackend:
         # The FedAvg weight n_k is the size of the site's training shard (paper Sec. III),
         # not the frames this round drew: every site draws local_steps x batch of them.
         return TrainResult(
-            delta=self._delta(),
+            delta=LazyDelta(self, {s.name: s.shape for s in self.layout.manifest.tensors}),
             num_samples=self.num_train_samples(),
             num_episodes=len(self.train_episodes()),
             metrics={**metrics, "episodes_seen": float(len(episodes))},
@@ -324,12 +326,6 @@ class LerobotBackend:
             device=self.device,
             autocast=self._autocast,
         )
-
-    def _delta(self) -> dict[str, np.ndarray]:
-        return {
-            n: (p.detach().float() - g.float()).cpu().numpy()
-            for n, p, g in zip(self._scope_names, self._scope, self._global, strict=True)
-        }
 
     # ------------------------------------------------------------------ personal state
     def save_personal(self, directory: Path) -> None:

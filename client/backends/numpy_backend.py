@@ -62,6 +62,7 @@ class NumpyBackend:
         self.site_id = site_id
         self._values = initial_scope(cfg)
         self._targets = site_targets(cfg, site_id)
+        self._local: dict[str, np.ndarray] = {}  # after train: the trained scope
         self._manifest = Manifest.of(
             TensorSpec(n, tuple(a.shape), "float32") for n, a in self._values.items()
         )
@@ -74,6 +75,22 @@ class NumpyBackend:
 
     def set_scope(self, values: dict[str, np.ndarray]) -> None:
         self._values = {k: np.asarray(values[k], dtype=np.float32).copy() for k in self._values}
+
+    def read_scope(self, name: str, start: int, stop: int) -> np.ndarray:
+        return self._values[name].reshape(-1)[start:stop]
+
+    def write_scope(self, name: str, start: int, values: np.ndarray) -> None:
+        flat = self._values[name].reshape(-1)  # a view: the arrays are this backend's own
+        flat[start : start + values.size] = values
+
+    def scope_received(self) -> None:
+        self._local = {}
+
+    def read_delta(self, name: str, start: int, stop: int) -> np.ndarray:
+        # Element-wise, so block by block equals the whole-tensor delta train returns.
+        return (
+            self._local[name].reshape(-1)[start:stop] - self._values[name].reshape(-1)[start:stop]
+        )
 
     def num_train_samples(self) -> int:
         return 100 + (_site_seed(self.cfg.seed, self.site_id) % 100)
@@ -89,6 +106,7 @@ class NumpyBackend:
         local = local_update(
             self._values, self._targets, self.cfg.lr, plan.local_steps, plan.proximal_mu
         )
+        self._local = local
         delta = {k: local[k] - self._values[k] for k in local}
         loss = float(sum(0.5 * np.sum((local[k] - self._targets[k]) ** 2) for k in local))
         dt = max(time.perf_counter() - t0, 1e-9)

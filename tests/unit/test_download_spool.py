@@ -54,8 +54,18 @@ class Stub:
         )
 
 
-def _download(tmp: Path) -> GlobalDownload:
-    return GlobalDownload(3, SHA, None, DownloadSpool(tmp, 3, SHA), FMT)
+class Sink:
+    """Where the site's backend would take the chunks: here one buffer."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray(FMT.total_raw_bytes)
+
+    def __call__(self, raw_offset: int, raw: memoryview | bytes) -> None:
+        self.buf[raw_offset : raw_offset + len(raw)] = raw
+
+
+def _download(tmp: Path, sink: Sink | None = None) -> GlobalDownload:
+    return GlobalDownload(3, SHA, sink or Sink(), DownloadSpool(tmp, 3, SHA), FMT)
 
 
 def test_a_new_process_resumes_from_the_spooled_chunks(tmp_path: Path) -> None:
@@ -64,10 +74,11 @@ def test_a_new_process_resumes_from_the_spooled_chunks(tmp_path: Path) -> None:
         first.run(Stub(stop_after=4), "s", "t")  # type: ignore[arg-type]
     # The process dies here; a new one finds four whole chunks on disk.
     stub = Stub()
-    again = _download(tmp_path)
+    sink = Sink()
+    again = _download(tmp_path, sink)
     assert again.resumed_from == 4
-    bits = again.run(stub, "s", "t")  # type: ignore[arg-type]
-    assert stub.starts == [4] and bits.tobytes() == RAW
+    again.run(stub, "s", "t")  # type: ignore[arg-type]
+    assert stub.starts == [4] and bytes(sink.buf) == RAW
     assert again.stats.raw_bytes == FMT.total_raw_bytes - 4 * 4096
     # Once complete, only the data file stays (reused by the next round), and no
     # checksum file vouches for it any more.
@@ -84,9 +95,9 @@ def test_a_torn_or_corrupt_spool_keeps_only_whole_chunks(tmp_path: Path) -> None
     with open(spool.data, "r+b") as f:
         f.seek(2 * 4096 + 10)
         f.write(b"\xff\xff")  # chunk 2 damaged: chunks 0 and 1 are still good
-    buf = bytearray(FMT.total_raw_bytes)
-    assert spool.load(FMT, buf) == 2
-    assert buf[: 2 * 4096] == RAW[: 2 * 4096]
+    chunks = [bytes(c) for c in spool.load(FMT)]
+    assert len(chunks) == 2
+    assert b"".join(chunks) == RAW[: 2 * 4096]
 
 
 def test_another_round_or_broadcast_starts_afresh(tmp_path: Path) -> None:
@@ -94,5 +105,5 @@ def test_another_round_or_broadcast_starts_afresh(tmp_path: Path) -> None:
     with pytest.raises(StreamError):
         first.run(Stub(stop_after=3), "s", "t")  # type: ignore[arg-type]
     other = DownloadSpool(tmp_path, 4, SHA)  # round 4: round 3's checksums go
-    assert other.load(FMT, bytearray(FMT.total_raw_bytes)) == 0
+    assert list(other.load(FMT)) == []
     assert [p.name for p in tmp_path.iterdir()] == ["global.bf16"]  # data kept for reuse
