@@ -1,13 +1,17 @@
 """A transport-bench site: the real SiteDaemon with a backend that trains instantly.
 
 Its "training" returns a fixed small random delta, so the figures the bench prints are
-those of the wire, the codec and the aggregation, not of a model.
+those of the wire, the codec and the aggregation, not of a model. It holds what a real
+site's backend would and no more (issue 15): its "model", the float32 scope, lives in a
+file mapped into memory in the site's state dir (np.memmap, so the kernel may page it
+out where two sites and a server do not fit in RAM together, as at 3.35 B parameters),
+and its delta is one small pattern repeated, cast chunk by chunk by the daemon.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+import hashlib
 import sys
 from pathlib import Path
 
@@ -20,48 +24,82 @@ from dvla.client.main import fetch_experiment
 from dvla.client.metrics import ClientMetrics
 from dvla.client.site import SiteDaemon
 from dvla.common.chunkwire import federation_stub
+from dvla.common.config import NumpyBackendConfig
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
-from dvla.common.tensors import Manifest, TensorSpec
+from dvla.common.numpy_scope import _initial_blocks, scope_manifest
+from dvla.common.shard import ShardDeclaration
+from dvla.common.tensors import Manifest
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS
+
+# Elements of the delta pattern (16 MB): longer than a chunk (2 Mi bf16 elements at
+# 4 MiB), so no chunk repeats itself and each compresses like a real delta's.
+PATTERN = 1 << 22
 
 
 class InstantBackend:
     name = "bench"
     supports_proximal = True
 
-    def __init__(self, shapes: list[list[int]], site_id: str) -> None:
-        self._m = Manifest.of(
-            TensorSpec(f"t{i:03d}", tuple(s), "float32") for i, s in enumerate(shapes)
+    def __init__(self, cfg: NumpyBackendConfig, site_id: str, state_dir: Path) -> None:
+        self._m: Manifest = scope_manifest(cfg)
+        self._pos = {spec.name: start for spec, start, _ in self._m.offsets()}
+        state_dir.mkdir(parents=True, exist_ok=True)
+        # The experiment's own initial weights (the server checks their digest), drawn
+        # into the mapped file one block at a time as the server draws them.
+        self._model = np.memmap(
+            state_dir / "bench-model.f32", np.float32, "w+", shape=(max(1, self._m.numel),)
         )
-        rng = np.random.default_rng(abs(hash(site_id)) % 2**32)
-        n = sum(math.prod(s) for s in shapes)
+        pos = 0
+        for block in _initial_blocks(cfg):
+            self._model[pos : pos + block.size] = block
+            pos += block.size
+        seed = int.from_bytes(hashlib.sha256(site_id.encode()).digest()[:4], "little")
+        rng = np.random.default_rng(seed)
         # A delta the size of one small AdamW step: bf16 of it compresses like a real one.
-        self._delta = rng.standard_normal(n, dtype=np.float32) * 1e-4
+        self._pattern = rng.standard_normal(PATTERN, dtype=np.float32) * np.float32(1e-4)
 
     def manifest(self) -> Manifest:
         return self._m
 
+    def _flat(self, name: str, start: int, stop: int) -> np.ndarray:
+        at = self._pos[name]
+        return self._model[at + start : at + stop]
+
+    def read_scope(self, name: str, start: int, stop: int) -> np.ndarray:
+        return self._flat(name, start, stop)
+
+    def write_scope(self, name: str, start: int, values: np.ndarray) -> None:
+        self._flat(name, start, start + values.size)[:] = values
+
+    def scope_received(self) -> None:
+        return None
+
+    def read_delta(self, name: str, start: int, stop: int) -> np.ndarray:
+        a = (self._pos[name] + start) % PATTERN
+        n = stop - start
+        if a + n <= PATTERN:
+            return self._pattern[a : a + n]
+        return np.concatenate([self._pattern[a:], self._pattern[: a + n - PATTERN]])
+
     def get_scope(self) -> dict[str, np.ndarray]:
-        # Weights like a trained network's (std 0.02), identical at every site.
-        rng = np.random.default_rng(0)
         return {
-            s.name: rng.standard_normal(s.shape, dtype=np.float32) * np.float32(0.02)
+            s.name: np.array(self._flat(s.name, 0, s.numel)).reshape(s.shape)
             for s in self._m.tensors
         }
 
     def set_scope(self, values: dict[str, np.ndarray]) -> None:
-        return None
+        for s in self._m.tensors:
+            self.write_scope(s.name, 0, np.asarray(values[s.name], np.float32).reshape(-1))
 
     def num_train_samples(self) -> int:
         return 1000
 
+    def shard(self) -> ShardDeclaration:
+        return ShardDeclaration.of(range(10), self.num_train_samples())
+
     def train(self, plan: TrainPlan) -> TrainResult:
-        out, pos = {}, 0
-        for s in self._m.tensors:
-            out[s.name] = self._delta[pos : pos + s.numel].reshape(s.shape)
-            pos += s.numel
-        return TrainResult(out, 1000, 10, {"train_loss": 1.0})
+        return TrainResult(None, 1000, 10, {"train_loss": 1.0})
 
     def save_personal(self, directory: Path) -> None:
         return None
@@ -81,7 +119,9 @@ def main() -> int:
     channel = grpc.insecure_channel(a.server, options=CLIENT_CHANNEL_OPTIONS)
     stub = federation_stub(channel)
     exp = fetch_experiment(stub, a.site_id, 120)
-    backend = InstantBackend(exp.backend.shapes, a.site_id)  # type: ignore[union-attr]
+    if not isinstance(exp.backend, NumpyBackendConfig):
+        raise SystemExit(f"bench/site.py runs numpy-backend experiments, not {exp.backend.name!r}")
+    backend = InstantBackend(exp.backend, a.site_id, Path(a.state_dir))
     SiteDaemon(
         stub,
         exp,

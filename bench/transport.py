@@ -21,7 +21,9 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
+from datetime import datetime
 from pathlib import Path
 
 import grpc
@@ -76,14 +78,46 @@ def raw_grpc_ceiling(total_bytes: int = 1 << 30, streams: int = 1) -> float:
     return streams * n * MSG / dt / 1e9
 
 
-def _rss_peak_kib(pid: int) -> int:
+def _mean(xs: Iterable[float]) -> float:
+    got = list(xs)
+    return sum(got) / len(got) if got else float("nan")
+
+
+def _status_kib(pid: int) -> dict[str, int]:
+    """VmHWM (the kernel's peak RSS), RssAnon and RssFile of a live process, in KiB."""
+    out = {}
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1])
+            key, _, rest = line.partition(":")
+            if key in ("VmHWM", "RssAnon", "RssFile"):
+                out[key] = int(rest.split()[0])
     except OSError:
         pass
-    return 0
+    return out
+
+
+class PeakWatch:
+    """Peak RSS of each process while it lives: the kernel's VmHWM (anonymous and mapped
+    file pages together), and the largest anonymous RSS seen, sampled every 0.1 s (a
+    bench site's model is a mapped file: its pages are RssFile, the rest RssAnon)."""
+
+    def __init__(self, procs: dict[str, subprocess.Popen[bytes]]) -> None:
+        self.procs = procs
+        self.hwm = dict.fromkeys(procs, 0)
+        self.anon = dict.fromkeys(procs, 0)
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        while any(p.poll() is None for p in self.procs.values()):
+            for name, p in self.procs.items():
+                st = _status_kib(p.pid) if p.poll() is None else {}
+                self.hwm[name] = max(self.hwm[name], st.get("VmHWM", 0))
+                self.anon[name] = max(self.anon[name], st.get("RssAnon", 0))
+            time.sleep(0.1)  # sampling counters, not synchronising
+
+    def join(self) -> None:
+        self._t.join()
 
 
 def federation_round(
@@ -104,6 +138,7 @@ def federation_round(
     (work / "exp.yaml").write_text(yaml.safe_dump(cfg))
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     ready = work / "ready.json"
+    t_launch = time.time()
     srv_log = open(work / "server.log", "wb")  # noqa: SIM115
     srv = subprocess.Popen(
         [
@@ -122,7 +157,11 @@ def federation_round(
         stderr=subprocess.STDOUT,
         env=env,
     )
-    addr = wait_ready_file(ready, 60, alive=lambda: srv.poll() is None)["grpc_address"]
+    # The server digests the numpy scope's initial weights before it is ready: seconds
+    # per billion parameters, printed as its start time.
+    addr = wait_ready_file(ready, 900, alive=lambda: srv.poll() is None)["grpc_address"]
+    server_start_s = time.time() - t_launch
+    t_sites = time.time()
     sites = []
     names = [f"site-{i}" for i in range(num_sites)]
     for s in names:
@@ -144,22 +183,12 @@ def federation_round(
                 env=env,
             )
         )
-    peak = {"kib": 0}
-
-    def watch() -> None:
-        while srv.poll() is None:
-            peak["kib"] = max(peak["kib"], _rss_peak_kib(srv.pid))
-            time.sleep(0.1)  # sampling a counter, not synchronising
-
-    t = threading.Thread(target=watch, daemon=True)
-    t.start()
+    watch = PeakWatch({"server": srv, **dict(zip(names, sites, strict=True))})
     for p in sites:
-        p.wait(timeout=1800)
+        p.wait(timeout=3600)
     srv.wait(timeout=600)
-    t.join()
+    watch.join()
     rows = [json.loads(x) for x in (work / "server" / "rounds.jsonl").read_text().splitlines()]
-    from datetime import datetime
-
     stamps = {}
     for e in read_json_events(work / "server.log"):
         if e.get("event") in ("round.opened", "checkpoint.written") and e.get("round"):
@@ -174,6 +203,12 @@ def federation_round(
         (stamps[("checkpoint.written", rounds)] - stamps[("round.opened", rounds)]).total_seconds()
     )
     evs = [e for s in names for e in read_json_events(work / f"{s}.log")]
+    # A site's start: launch to registered (it digests its initial weights first).
+    registered = [
+        datetime.fromisoformat(e["timestamp"]).timestamp() - t_sites
+        for e in evs
+        if e.get("event") == "site.registered"
+    ]
     raw_delta = params * 2
 
     def gbps(event: str, steady: bool) -> float:
@@ -199,8 +234,13 @@ def federation_round(
         / 1e9,
         "broadcast_s": sum(r["broadcast_s"] for r in last) / len(last),
         "round_s": sum(cycles) / len(cycles),
-        "peak_rss_mb": peak["kib"] / 1024,
+        "peak_rss_mb": watch.hwm["server"] / 1024,
         "master_mb": params * 4 / 2**20,
+        "site_rss_mb": max(watch.hwm[s] for s in names) / 1024,
+        "site_anon_mb": max(watch.anon[s] for s in names) / 1024,
+        "server_start_s": server_start_s,
+        "site_start_s": min(registered) if registered else float("nan"),
+        "delta_spool_s": _mean(e["seconds"] for e in evs if e.get("event") == "delta.spooled"),
     }
 
 
@@ -251,6 +291,15 @@ def main() -> int:
                     f"{'':>31} rounds 1-2 (cold page cache): up/strm {r['up_cold_gbps']:.2f} "
                     f"{100 * r['up_cold_gbps'] / ceiling:.0f}%, dn/strm "
                     f"{r['down_cold_gbps']:.2f} {100 * r['down_cold_gbps'] / ceiling:.0f}%",
+                    flush=True,
+                )
+                # A bench site's own tensors are its float32 model (a mapped file).
+                print(
+                    f"{'':>31} site peak RSS {r['site_rss_mb']:.0f} MB (model "
+                    f"{r['master_mb']:.0f} MB, over it {r['site_rss_mb'] - r['master_mb']:.0f}; "
+                    f"anonymous {r['site_anon_mb']:.0f}); start: server "
+                    f"{r['server_start_s']:.1f} s, sites {r['site_start_s']:.1f} s more; "
+                    f"delta cast+spool {r['delta_spool_s']:.2f} s",
                     flush=True,
                 )
     return 0
