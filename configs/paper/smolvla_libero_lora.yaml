@@ -3,8 +3,13 @@
 # Convergence figure (Sec. V-B): evaluated every 20 rounds up to round 160 (dashed).
 # Reference benchmark (paper Sec. IV-B): LIBERO, 40 tasks, 1,693 episodes, 273,465 frames;
 # K=8 clients by deterministic task round-robin (5 disjoint tasks each); 250 local steps
-# per round with AdamW at the policy's published preset (backend.lr unset); every score is
+# per round with AdamW at the policy's published fine-tuning preset; every score is
 # all 40 tasks x 10 episodes = 400 episodes, reported as the best over evaluated rounds.
+# Recipe: the paper states AdamW and 250 local steps and leaves every other knob to the
+# policy's preset, so backend.batch_size, backend.lr, backend.optimizer and
+# backend.scheduler stay unset: batch size (the paper states none: lerobot-train's
+# default, 8), learning rate, betas, eps, weight decay, grad-clip norm and the LR
+# schedule are the preset's (`decent-vla run --dry-run` prints the resolved values).
 
 name: smolvla_libero_lora
 backend:
