@@ -37,7 +37,9 @@ class EvalRequest:
     episodes: int | None = None
     replan_steps: int | None = None
     out: Path | None = None
-    device: str = "cpu"
+    # None: the device the run trains on (its backend.device), else auto; auto: CUDA
+    # when torch sees it, else CPU.
+    device: str | None = None
     quiet: bool = False
 
 
@@ -122,6 +124,31 @@ class ResolvedEval:
     episodes: int  # per task
     image_size: int
     replan_steps: int | None  # None: the policy's default
+    device: str = "cpu"  # resolved: cpu or cuda
+
+
+def eval_device(requested: str | None, exp: ExperimentConfig | None) -> str:
+    """cpu or cuda: the request's, else the run's training device (backend.device)."""
+    from dvla.common.config import LerobotBackendConfig
+
+    device = requested
+    if device is None:
+        trained = (
+            exp.backend.device
+            if exp is not None and isinstance(exp.backend, LerobotBackendConfig)
+            else None
+        )
+        device = trained or "auto"
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            "evaluation device is 'cuda' (from --device or the run's backend.device) but "
+            "torch sees no CUDA device; valid here: auto, cpu"
+        )
+    return device
 
 
 def resolve(req: EvalRequest) -> ResolvedEval:
@@ -156,6 +183,7 @@ def resolve(req: EvalRequest) -> ResolvedEval:
         episodes=req.episodes or ecfg.n_episodes_per_task,
         image_size=req.image_size or ecfg.image_size,
         replan_steps=req.replan_steps or ecfg.replan_steps,
+        device=eval_device(req.device, exp),
     )
 
 
@@ -170,7 +198,7 @@ def run_eval(req: EvalRequest, on_batch: Any = None) -> dict[str, Any]:
 
     r = resolve(req)
     prepare_libero()
-    loaded = load_pretrained(r.policy, req.device)
+    loaded = load_pretrained(r.policy, r.device)
     replan = r.replan_steps or default_replan(loaded.type)
     specs = apply_variant(episode_specs(r.selection, r.episodes, req.max_steps), req.variant)
     meta = {
@@ -184,6 +212,7 @@ def run_eval(req: EvalRequest, on_batch: Any = None) -> dict[str, Any]:
         "n_envs": req.n_envs,
         "episodes_per_task": r.episodes,
         "max_steps": req.max_steps,
+        "device": r.device,
     }
     log.info(
         "eval.started", episodes=len(specs), **{k: v for k, v in meta.items() if k != "policy"}

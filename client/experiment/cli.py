@@ -135,7 +135,11 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
         help="actions executed per predicted chunk (default eval.replan_steps, else 10; GR00T 16)",
     )
     ev.add_argument("--n-envs", type=int, default=1, help="parallel environment processes")
-    ev.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ev.add_argument(
+        "--device",
+        choices=["auto", "cpu", "cuda"],
+        help="default: a run's training device (backend.device); auto: CUDA when present",
+    )
     ev.add_argument("--out", help="results directory (default RUN/eval/round-N[/site-K])")
     ev.add_argument("--quiet", action="store_true", help="no progress lines")
 
