@@ -45,6 +45,35 @@ def _wait_until(fed: Federation, ready, timeout_s: float | None = None) -> bool:
     return False
 
 
+def _weights(fed: Federation, updates: list) -> dict[str, float]:  # type: ignore[type-arg]
+    """FedAvg's n_k: each site's training shard, in frames or episodes (data.weighting).
+
+    The shard a site declared when it registered (checked against the partition) wins
+    over what an upload claims; an upload from a site not registered since a server
+    restart is weighted by its own count.
+    """
+    episodes = fed.exp.data.weighting == "episodes"
+    with fed.cond:
+        shards = dict(fed.shards)
+    out = {}
+    for u in updates:
+        claimed = float((u.num_episodes if episodes else u.num_samples) or 1)
+        shard = shards.get(u.site_id)
+        if shard is None:
+            out[u.site_id] = claimed
+            continue
+        out[u.site_id] = float((shard.num_episodes if episodes else shard.num_frames) or 1)
+        if out[u.site_id] != claimed:
+            log.warning(
+                "round.weight_differs",
+                site=u.site_id,
+                claimed=claimed,
+                registered=out[u.site_id],
+                weighting=fed.exp.data.weighting,
+            )
+    return out
+
+
 class Coordinator:
     def __init__(self, fed: Federation) -> None:
         self.fed = fed
@@ -153,9 +182,7 @@ class Coordinator:
     def _close(self, r: OpenRound, updates: list, t_open: float) -> None:  # type: ignore[type-arg]
         fed = self.fed
         assert fed.master is not None
-        # FedAvg's n_k: each site's training shard, in frames or episodes (data.weighting).
-        weight = "num_episodes" if fed.exp.data.weighting == "episodes" else "num_samples"
-        weights = {u.site_id: float(getattr(u, weight) or 1) for u in updates}
+        weights = _weights(fed, updates)
         spooled = [SpooledUpdate(u.site_id, u.path, weights[u.site_id]) for u in updates]
         stats = aggregate(
             fed.master,

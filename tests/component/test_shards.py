@@ -101,13 +101,16 @@ def test_fedavg_weights_each_site_by_its_shard(make_server, weighting: str) -> N
         assert site.wait().action == pb.ROUND_ACTION_TRAIN
         sh = shards[sid]
         bits = f32_to_bf16_bits(deltas[sid]).tobytes()
+        # site-1 claims another count in its upload: the shard it registered (checked
+        # against the partition) is its weight.
+        claim = (sh.num_frames, sh.num_episodes) if sid == "site-0" else (1, 1)
         msgs = site.messages(
             bits,
             round=1,
             kind=pb.PAYLOAD_KIND_DELTA,
             itemsize=2,
-            samples=sh.num_frames,
-            episodes=sh.num_episodes,
+            samples=claim[0],
+            episodes=claim[1],
         )
         assert site.upload(msgs).committed
     assert sites["site-0"].wait(after=1).action == pb.ROUND_ACTION_DONE
@@ -127,4 +130,4 @@ def test_fedavg_weights_each_site_by_its_shard(make_server, weighting: str) -> N
     row = json.loads((s.fed.state_dir / "rounds.jsonl").read_text().splitlines()[-1])
     assert row["weighting"] == weighting
     assert {sid: v["weight"] for sid, v in row["sites"].items()} == n
-    assert row["sites"]["site-1"]["num_episodes"] == shards["site-1"].num_episodes
+    assert row["sites"]["site-0"]["num_episodes"] == shards["site-0"].num_episodes
