@@ -4,6 +4,7 @@ decent-vla run EXPERIMENT.yaml [--out runs/NAME] [--resume] [--dry-run]
 decent-vla demo                 a real federation on loopback (tiny SmolVLA)
 decent-vla payload EXPERIMENT.yaml
 decent-vla pin EXPERIMENT.yaml  write the federated scope into the file (scope_pin)
+decent-vla partition EXPERIMENT.yaml OUT.json   the split, for dvla-server --partition
 decent-vla report RUN [RUN ...] [--out DIR] [--paper-table I|II|III|IV|V]
 decent-vla make-dataset OUT     a synthetic LIBERO-like LeRobotDataset
 decent-vla make-tiny POLICY OUT --dataset DIR   a tiny real lerobot policy
@@ -54,6 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pn.add_argument("config", help="experiment YAML file (rewritten in place)")
     pn.add_argument("--data", help="dataset to build the policy with (default data.repo_id)")
+    pt = sub.add_parser(
+        "partition", help="write the experiment's partition manifest (dvla-server --partition)"
+    )
+    pt.add_argument("config", help="experiment YAML file")
+    pt.add_argument("out", help="manifest JSON file to write")
     pl = sub.add_parser("payload", help="parameters and bytes per round, full-size model")
     pl.add_argument("config", help="experiment YAML file")
     rp = sub.add_parser("report", help="tables and plots of one or more runs")
@@ -213,6 +219,22 @@ def _payload(config: str) -> int:
     return exitcodes.OK
 
 
+def _partition(config: str, out: str) -> int:
+    """The manifest an operator hands dvla-server (decent-vla run writes its own)."""
+    from dvla.client.experiment.plan import make_partition
+    from dvla.common.atomic import write_bytes_atomic
+
+    part = make_partition(load_config(config))
+    if part is None:
+        raise ConfigError(
+            f"{config} splits no dataset (no data.repo_id, or scheme site_owned): "
+            "dvla-server needs no --partition"
+        )
+    write_bytes_atomic(Path(out), part.to_json().encode())
+    print(f"{out}: {part.scheme}, {part.num_clients} sites, sha256 {part.sha256}")
+    return exitcodes.OK
+
+
 def _pin(config: str, data: str | None) -> int:
     from dvla.client.experiment.pin import compute_pin, write_pin
     from dvla.common.config import NumpyBackendConfig
@@ -246,6 +268,8 @@ def main(argv: list[str] | None = None) -> int:
             return _payload(args.config)
         if args.command == "pin":
             return _pin(args.config, args.data)
+        if args.command == "partition":
+            return _partition(args.config, args.out)
         if args.command == "report":
             from dvla.client.experiment.report import report_command
 
