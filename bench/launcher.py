@@ -76,6 +76,12 @@ def by_hand(config: Path, work: Path) -> tuple[float, float, list[float]]:
             "--ready-file",
             str(ready),
             "--insecure",
+            # What `decent-vla run` passes too: the split the server serves, and the site
+            # that seeds the scope (the demo config pins none).
+            "--partition",
+            str(work / "partition.json"),
+            "--bootstrap-site",
+            "site-0",
         ],
         stdout=log,
         stderr=subprocess.STDOUT,
