@@ -21,19 +21,19 @@ import numpy as np
 from dvla.common.config import ExperimentConfig, LerobotBackendConfig
 
 
-def _dataset_stats(exp: ExperimentConfig) -> dict | None:
-    """The experiment dataset's statistics when the dataset is readable here, else None.
+def _dataset_meta(exp: ExperimentConfig):  # -> LeRobotDatasetMetadata | None
+    """The experiment dataset's metadata when the dataset is readable here, else None.
 
-    Sites normalize with the dataset's statistics; the export must carry the same ones.
-    Without the dataset (e.g. an export on a machine without it) the pretrained
-    directory's processor statistics are kept.
+    Sites take their action feature and normalization statistics from the dataset; the
+    export must carry the same ones. Without the dataset (e.g. an export on a machine
+    without it) the pretrained directory's features and processor statistics are kept.
     """
     from dvla.client.dataset import load_metadata
 
     if exp.data.repo_id is None:
         return None
     try:
-        return load_metadata(exp.data.repo_id, exp.data.root).stats
+        return load_metadata(exp.data.repo_id, exp.data.root)
     except (OSError, ValueError) as err:  # not on disk and no hub: keep the pretrained stats
         import logging
 
@@ -77,7 +77,7 @@ def export_pretrained(
     cfg = exp.backend
     if not isinstance(cfg, LerobotBackendConfig):
         raise ValueError(f"export_pretrained needs a lerobot backend, got {cfg.name!r}")
-    policy, _pcfg, pre, post, layout = build_site_policy(cfg, "cpu", _dataset_stats(exp))
+    policy, _pcfg, pre, post, layout = build_site_policy(cfg, "cpu", _dataset_meta(exp))
     _load_values(layout.scope, scope_values, "global scope")
     if layout.personal:
         if personal_dir is None:

@@ -28,23 +28,11 @@ import numpy as np
 
 from dvla.client.backend import TrainPlan, TrainResult
 from dvla.client.backends import SiteData
-from dvla.client.backends.lerobot_policies import (
-    load_policy,
-    load_policy_config,
-    load_processors,
-    scope_config_overrides,
-    spec_for,
-    uses_bf16_autocast,
-)
+from dvla.client.backends.lerobot_policies import uses_bf16_autocast
 from dvla.client.backends.lerobot_recipe import resolve_recipe
-from dvla.client.backends.lerobot_scopes import (
-    freeze_unused,
-    inject_lora,
-    resolve_scope,
-)
 from dvla.client.backends.torch_scope import LazyDelta, TorchScopeBlocks
 from dvla.client.dataset import load_metadata, load_shard
-from dvla.common.config import ExperimentConfig, LerobotBackendConfig, LoraConfig
+from dvla.common.config import ExperimentConfig, LerobotBackendConfig
 from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import Manifest
 
@@ -80,24 +68,13 @@ def site_source(exp: ExperimentConfig, data: SiteData) -> tuple[str, str | None]
 
 
 def build_site_policy(
-    cfg: LerobotBackendConfig, device: str, dataset_stats: dict | None
+    cfg: LerobotBackendConfig, device: str, meta: Any = None
 ):  # -> (policy, pcfg, pre, post, layout)
-    """Load the pretrained policy for ``cfg.scope``, with adapters when the scope is LoRA."""
-    spec = spec_for(cfg.policy)
-    overrides = scope_config_overrides(cfg.policy, cfg.scope, cfg.outside_scope)
-    if cfg.policy == "groot" and device != "cuda":
-        # GrootPolicy.forward autocasts to bf16 on any device when use_bf16 is set; the
-        # recipe's bf16 is a CUDA recipe, and CPU bf16 matmuls are slow and lossy.
-        overrides["use_bf16"] = False
-    pcfg = load_policy_config(cfg.pretrained, policy=cfg.policy, device=device, overrides=overrides)
-    policy = load_policy(cfg.pretrained, pcfg)
-    freeze_unused(policy, spec)
-    if cfg.scope == "lora":
-        inject_lora(policy, spec, cfg.lora or LoraConfig(), seed=_seed(cfg.seed, "lora"))
-        policy.to(device)
-    layout = resolve_scope(policy, spec, cfg.scope, cfg.outside_scope)
-    pre, post = load_processors(pcfg, cfg.pretrained, dataset_stats)
-    return policy, pcfg, pre, post, layout
+    """The pretrained policy for ``cfg.scope`` fed by the dataset ``meta`` (its features,
+    statistics and ``backend.rename_map``: lerobot_build), with adapters for LoRA."""
+    from dvla.client.backends.lerobot_build import build_site_policy as build
+
+    return build(cfg, device, meta, seed=_seed(cfg.seed, "lora"))
 
 
 class LerobotBackend(TorchScopeBlocks):
@@ -118,7 +95,7 @@ class LerobotBackend(TorchScopeBlocks):
         self.device = resolve_device(cfg.device)
         source, root = site_source(exp, data)
         meta = load_metadata(source, root)
-        built = build_site_policy(cfg, self.device, meta.stats)
+        built = build_site_policy(cfg, self.device, meta)
         self.policy, self.pcfg, self.preprocessor, self.postprocessor, layout = built
         self.layout = layout
         self._scope_names = list(layout.scope)
