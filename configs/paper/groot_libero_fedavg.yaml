@@ -20,6 +20,10 @@ backend:
   name: lerobot
   policy: groot
   pretrained: nvidia/GR00T-N1.7-3B
+  # GR00T takes its camera, state and action features from the dataset (LIBERO is a
+  # new embodiment to the base checkpoint, whose sidecars name no LIBERO cameras):
+  # nothing to rename. The raw NVIDIA checkpoint loads through GrootConfig.base_model_path.
+  rename_map: {}
   scope: action_head
 data:
   repo_id: HuggingFaceVLA/libero

@@ -20,6 +20,10 @@ backend:
   name: lerobot
   policy: groot
   pretrained: nvidia/GR00T-N1.7-3B
+  # GR00T takes its camera, state and action features from the dataset (LIBERO is a
+  # new embodiment to the base checkpoint, whose sidecars name no LIBERO cameras):
+  # nothing to rename. The raw NVIDIA checkpoint loads through GrootConfig.base_model_path.
+  rename_map: {}
   scope: lora
   lora: {r: 64, alpha: 128}  # paper Sec. IV-B LoRA controls
 data:

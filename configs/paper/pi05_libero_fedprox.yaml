@@ -16,6 +16,13 @@ backend:
   name: lerobot
   policy: pi05
   pretrained: lerobot/pi05_base
+  # pi0.5 checkpoints read observation.images.base_0_rgb / left_wrist_0_rgb /
+  # right_wrist_0_rgb: LIBERO's agent view and wrist camera become the first two; pi0.5
+  # itself pads the absent right wrist with a masked image (openpi's LIBERO layout), so
+  # empty_cameras stays 0. State and action are padded to max dims (32).
+  rename_map:
+    observation.images.image: observation.images.base_0_rgb
+    observation.images.image2: observation.images.left_wrist_0_rgb
   scope: full
 data:
   repo_id: HuggingFaceVLA/libero

@@ -16,6 +16,14 @@ backend:
   name: lerobot
   policy: smolvla
   pretrained: lerobot/smolvla_base
+  # lerobot/smolvla_base reads observation.images.camera1..3 (SO-100 names): LIBERO's
+  # agent view and wrist camera become camera1 and camera2, and camera3, which LIBERO
+  # lacks, is a padded, masked view (empty_cameras), as in lerobot's SmolVLA LIBERO recipe.
+  # State (8-d) and action (7-d) come from the dataset and are padded to max dims (32).
+  rename_map:
+    observation.images.image: observation.images.camera1
+    observation.images.image2: observation.images.camera2
+  empty_cameras: 1
   scope: lora
   lora: {r: 64, alpha: 128}  # paper Sec. IV-B LoRA controls
 data:
