@@ -1,0 +1,113 @@
+"""The paper configs' path on stand-ins of the real base checkpoints, end to end.
+
+Each stand-in (``tests/standins.py``) names its inputs as the public checkpoint does
+(SmolVLA base, pi0.5 base, GR00T N1.7 in NVIDIA's raw layout). It is fine-tuned on
+LIBERO-named data through ``decent-vla run`` (one dvla-server, two dvla-clients) with the
+scope, rename map and empty cameras of its ``configs/paper/*_libero_fedavg.yaml``; the
+exported policy carries the map in its pre-processor and is scored in LIBERO, whose env
+gives the dataset's own keys (1 episode, 4 steps: LIBERO on CPU is slow).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from dvla.common.config import load_config
+from tests.procs import BIN, child_env, run_tiny_federation
+
+pytestmark = [pytest.mark.loopback, pytest.mark.lerobot]
+PAPER = Path(__file__).resolve().parents[2] / "configs" / "paper"
+
+
+@pytest.fixture(scope="module")
+def libero_data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[str]]:
+    pytest.importorskip("lerobot")
+    from dvla.client.dataset import make_synthetic_libero
+    from dvla.client.tiny import _task_strings, dataset_meta
+
+    data = make_synthetic_libero(
+        tmp_path_factory.mktemp("libero") / "data",
+        num_tasks=4,
+        episodes_per_task=2,
+        frames_per_episode=12,
+    )
+    return data, _task_strings(dataset_meta(data))
+
+
+@pytest.fixture(scope="module")
+def libero_ready() -> None:
+    from dvla.client.eval.libero_setup import libero_available, prepare_libero
+
+    why = libero_available()
+    if why is not None:
+        pytest.skip(f"LIBERO cannot run here: {why}")
+    prepare_libero()
+
+
+def _paper_backend(policy: str) -> dict[str, Any]:
+    """The backend knobs of the policy's FedAvg paper config that concern its inputs."""
+    b = load_config(PAPER / f"{policy}_libero_fedavg.yaml").backend
+    assert b.name == "lerobot"
+    return {
+        "scope": b.scope,
+        "outside_scope": b.outside_scope,
+        "rename_map": dict(b.rename_map),
+        "empty_cameras": b.empty_cameras,
+    }
+
+
+def _smoke_eval(policy_dir: Path, out: Path) -> dict[str, Any]:
+    argv = [str(BIN / "decent-vla"), "eval", str(policy_dir), "--tasks", "libero_spatial:0"]
+    argv += ["--episodes", "1", "--max-steps", "4", "--image-size", "128", "--out", str(out)]
+    argv += ["--device", "cpu", "--quiet"]
+    env = child_env() | {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    r = subprocess.run(
+        argv, capture_output=True, text=True, env=env, timeout=600, stdin=subprocess.DEVNULL
+    )
+    assert r.returncode == 0, r.stderr[-4000:]
+    return json.loads((out / "results.json").read_text())
+
+
+def _rename_step(policy_dir: Path) -> dict[str, Any]:
+    pre = json.loads((policy_dir / "policy_preprocessor.json").read_text())
+    steps = [s for s in pre["steps"] if s.get("registry_name") == "rename_observations_processor"]
+    assert len(steps) == 1, pre["steps"]
+    return steps[0]["config"]
+
+
+@pytest.mark.parametrize("policy", ["smolvla", "pi05", "groot"])
+def test_standin_federates_exports_and_scores_in_libero(
+    libero_ready, libero_data, tmp_path: Path, policy: str
+) -> None:  # type: ignore[no-untyped-def]
+    from tests.standins import STANDINS
+
+    data, tasks = libero_data
+    standin = STANDINS[policy](tmp_path / "standin", tasks)
+    knobs = _paper_backend(policy)
+    scope = knobs.pop("scope")
+    out = run_tiny_federation(standin, data, tmp_path, policy, scope, knobs)
+    rows = [json.loads(x) for x in (out / "server" / "rounds.jsonl").read_text().splitlines()]
+    assert [r["num_sites"] for r in rows] == [2, 2]
+
+    final = out / "final_policy"
+    config = json.loads((final / "config.json").read_text())
+    assert config["type"] == policy
+    assert config["output_features"]["action"]["shape"] == [7]  # the dataset's, not the base's
+    assert _rename_step(final)["rename_map"] == knobs["rename_map"]
+    if policy == "groot":  # a lerobot checkpoint now, built on the raw base it names
+        assert not (standin / "policy_preprocessor.json").exists()
+        assert Path(config["base_model_path"]) == standin
+    else:
+        named = {k for k, v in config["input_features"].items() if v["type"] == "VISUAL"}
+        assert set(knobs["rename_map"].values()) <= named
+
+    doc = _smoke_eval(final, tmp_path / "eval")
+    assert doc["num_episodes"] == 1 and doc["policy_type"] == policy
+    (episode,) = doc["episodes"]
+    assert episode["steps"] == 4 or episode["success"]
