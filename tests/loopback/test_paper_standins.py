@@ -111,3 +111,32 @@ def test_standin_federates_exports_and_scores_in_libero(
     assert doc["num_episodes"] == 1 and doc["policy_type"] == policy
     (episode,) = doc["episodes"]
     assert episode["steps"] == 4 or episode["success"]
+
+
+def test_a_site_without_the_map_is_refused_before_training(libero_data, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    import yaml
+
+    from tests.standins import build_smolvla_base
+
+    data, tasks = libero_data
+    standin = build_smolvla_base(tmp_path / "standin", tasks)
+    backend = {"name": "lerobot", "policy": "smolvla", "pretrained": str(standin)}
+    cfg = {
+        "name": "no-map",
+        "backend": {**backend, "device": "cpu", "batch_size": 2},
+        "data": {"repo_id": str(data), "partitioning": {"num_clients": 2}},
+        "fl": {"rounds": 1, "local_steps": 1},
+    }
+    (tmp_path / "exp.yaml").write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "run"
+    argv = [str(BIN / "decent-vla"), "run", str(tmp_path / "exp.yaml"), "--out", str(out)]
+    r = subprocess.run(argv, capture_output=True, text=True, env=child_env(), timeout=300)
+    assert r.returncode != 0
+    site = (out / "logs" / "site-0.log").read_text()
+    assert "observation.images.camera3" in site and "suggested backend.rename_map" in site
+    assert "Traceback" not in site  # a refusal (exit 2), not a crash at step 1
+    assert "site-0 exited with code 2" in r.stdout + r.stderr
+    assert (
+        not (out / "server" / "rounds.jsonl").exists()
+        or not (out / "server" / "rounds.jsonl").read_text()
+    )
