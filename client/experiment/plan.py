@@ -135,6 +135,9 @@ def format_plan(plan: Plan) -> str:
         f"execution    {exp.fl.execution}: {exp.num_clients} site(s), {exp.fl.rounds} rounds "
         f"x {exp.fl.local_steps} local steps, strategy {exp.fl.strategy.name}",
     ]
+    if isinstance(b, LerobotBackendConfig):  # what the checkpoint's inputs are fed from
+        renames = ", ".join(f"{k} -> {v}" for k, v in b.rename_map.items()) or "none"
+        lines.append(f"inputs       rename_map: {renames}; empty_cameras: {b.empty_cameras}")
     if plan.payload_bytes is None or plan.total_bytes is None:
         lines.append(
             "payload      measured by the sites; shown per round below "

@@ -50,3 +50,5 @@ def test_paper_config_dry_run_plan(path: Path) -> None:
     assert plan.payload_bytes == 2 * plan.scope_params
     text = format_plan(plan)
     assert f"{exp.num_clients} site(s)" in text and "bf16 per direction" in text
+    renames = ", ".join(f"{k} -> {v}" for k, v in exp.backend.rename_map.items()) or "none"
+    assert f"inputs       rename_map: {renames}; empty_cameras: {exp.backend.empty_cameras}" in text
