@@ -22,6 +22,7 @@ from typing import Any
 
 from dvla.common.atomic import open_in_place, pwrite_all, write_json_atomic
 from dvla.common.codec import StreamDigest, StreamFormat, file_digest, ordered_map, spooled_prefix
+from dvla.common.pipeline import OrderedWorker
 
 
 @dataclass
@@ -85,11 +86,17 @@ class Spool:
                 m.unlink(missing_ok=True)
         digest = StreamDigest()
         fd = open_in_place(data, fmt.total_raw_bytes)
+        # The writes go on their own thread, beside the casts and the digest: at 390 M
+        # parameters here this pass took 1.24 s with them inline, 0.85-1.16 s so (the
+        # casts and digest alone: 0.7 s; a busy machine).
+        writer = OrderedWorker(lambda item: pwrite_all(fd, *item), name="dvla-spool")
         try:
             for seq, raw in enumerate(ordered_map(chunk, range(fmt.num_chunks), threads)):
                 digest.update(raw)  # an empty stream is one empty chunk
-                pwrite_all(fd, raw, fmt.chunk_span(seq)[0])
+                writer.put((raw, fmt.chunk_span(seq)[0]))
+            writer.finish()
         finally:
+            writer.close()
             os.close(fd)
         info: dict[str, Any] = {
             "round": round,
