@@ -41,14 +41,19 @@ class InstantBackend:
     name = "bench"
     supports_proximal = True
 
-    def __init__(self, cfg: NumpyBackendConfig, site_id: str, state_dir: Path) -> None:
+    def __init__(
+        self, cfg: NumpyBackendConfig, site_id: str, state_dir: Path, model: str = "file"
+    ) -> None:
         self._m: Manifest = scope_manifest(cfg)
         self._pos = {spec.name: start for spec, start, _ in self._m.offsets()}
         state_dir.mkdir(parents=True, exist_ok=True)
         # The experiment's own initial weights (the server checks their digest), drawn
         # into the mapped file one block at a time as the server draws them.
-        self._model = np.memmap(
-            state_dir / "bench-model.f32", np.float32, "w+", shape=(max(1, self._m.numel),)
+        n = max(1, self._m.numel)
+        self._model = (
+            np.memmap(state_dir / "bench-model.f32", np.float32, "w+", shape=(n,))
+            if model == "file"
+            else np.empty(n, dtype=np.float32)  # anonymous memory, as a torch model's
         )
         pos = 0
         for block in _initial_blocks(cfg):
@@ -113,6 +118,12 @@ def main() -> int:
     p.add_argument("--server", required=True)
     p.add_argument("--site-id", required=True)
     p.add_argument("--state-dir", required=True)
+    p.add_argument(
+        "--model",
+        choices=["file", "memory"],
+        default="file",
+        help="the backend's model: a mapped file in the state dir, or anonymous memory",
+    )
     a = p.parse_args()
     configure_logging("info", json_logs=True)
     tune_malloc()
@@ -121,7 +132,7 @@ def main() -> int:
     exp = fetch_experiment(stub, a.site_id, 120)
     if not isinstance(exp.backend, NumpyBackendConfig):
         raise SystemExit(f"bench/site.py runs numpy-backend experiments, not {exp.backend.name!r}")
-    backend = InstantBackend(exp.backend, a.site_id, Path(a.state_dir))
+    backend = InstantBackend(exp.backend, a.site_id, Path(a.state_dir), a.model)
     SiteDaemon(
         stub,
         exp,

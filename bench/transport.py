@@ -25,6 +25,7 @@ from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 from pathlib import Path
+from typing import Any
 
 import grpc
 import yaml
@@ -120,12 +121,60 @@ class PeakWatch:
         self._t.join()
 
 
+def _start_server(work: Path, env: dict[str, str]) -> tuple[subprocess.Popen[bytes], str, float]:
+    """The server, its gRPC address and its start time (the numpy scope's initial digest is
+    computed before it is ready: seconds per billion parameters)."""
+    ready = work / "ready.json"
+    t0 = time.time()
+    srv = subprocess.Popen(
+        [str(BIN / "dvla-server"), "--config", str(work / "exp.yaml"), "--listen",
+         "127.0.0.1:0", "--state-dir", str(work / "server"), "--ready-file", str(ready),
+         "--insecure"],
+        stdout=open(work / "server.log", "wb"),  # noqa: SIM115
+        stderr=subprocess.STDOUT,
+        env=env,
+    )  # fmt: skip
+    addr = wait_ready_file(ready, 900, alive=lambda: srv.poll() is None)["grpc_address"]
+    return srv, addr, time.time() - t0
+
+
+def _start_site(
+    work: Path, env: dict[str, str], addr: str, name: str, model: str
+) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, str(Path(__file__).parent / "site.py"), "--server", addr,
+         "--site-id", name, "--state-dir", str(work / name), "--model", model],
+        stdout=open(work / f"{name}.log", "wb"),
+        stderr=subprocess.STDOUT,
+        env=env,
+    )  # fmt: skip
+
+
+def _cycles(work: Path, rounds: int) -> dict[int, float]:
+    """Each round's cycle from the server's log: its opening to the next round's opening
+    (broadcast included); the last one to its checkpoint."""
+    stamps = {}
+    for e in read_json_events(work / "server.log"):
+        if e.get("event") in ("round.opened", "checkpoint.written") and e.get("round"):
+            stamps[(e["event"], e["round"])] = datetime.fromisoformat(e["timestamp"])
+    every = {
+        r: (stamps[("round.opened", r + 1)] - stamps[("round.opened", r)]).total_seconds()
+        for r in range(1, rounds)
+        if ("round.opened", r + 1) in stamps and ("round.opened", r) in stamps
+    }
+    every[rounds] = (
+        stamps[("checkpoint.written", rounds)] - stamps[("round.opened", rounds)]
+    ).total_seconds()
+    return every
+
+
 def federation_round(
     params: int,
     rounds: int,
     work: Path,
     num_sites: int = 2,
     compression: str = "zstd_byte_shuffle",
+    site_model: str = "file",
 ) -> dict[str, float]:
     cfg = {
         "name": f"bench-{params}",
@@ -137,71 +186,17 @@ def federation_round(
     }
     (work / "exp.yaml").write_text(yaml.safe_dump(cfg))
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    ready = work / "ready.json"
-    t_launch = time.time()
-    srv_log = open(work / "server.log", "wb")  # noqa: SIM115
-    srv = subprocess.Popen(
-        [
-            str(BIN / "dvla-server"),
-            "--config",
-            str(work / "exp.yaml"),
-            "--listen",
-            "127.0.0.1:0",
-            "--state-dir",
-            str(work / "server"),
-            "--ready-file",
-            str(ready),
-            "--insecure",
-        ],
-        stdout=srv_log,
-        stderr=subprocess.STDOUT,
-        env=env,
-    )
-    # The server digests the numpy scope's initial weights before it is ready: seconds
-    # per billion parameters, printed as its start time.
-    addr = wait_ready_file(ready, 900, alive=lambda: srv.poll() is None)["grpc_address"]
-    server_start_s = time.time() - t_launch
+    srv, addr, server_start_s = _start_server(work, env)
     t_sites = time.time()
-    sites = []
     names = [f"site-{i}" for i in range(num_sites)]
-    for s in names:
-        f = open(work / f"{s}.log", "wb")  # noqa: SIM115
-        sites.append(
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    str(Path(__file__).parent / "site.py"),
-                    "--server",
-                    addr,
-                    "--site-id",
-                    s,
-                    "--state-dir",
-                    str(work / s),
-                ],
-                stdout=f,
-                stderr=subprocess.STDOUT,
-                env=env,
-            )
-        )
+    sites = [_start_site(work, env, addr, s, site_model) for s in names]
     watch = PeakWatch({"server": srv, **dict(zip(names, sites, strict=True))})
     for p in sites:
         p.wait(timeout=3600)
     srv.wait(timeout=600)
     watch.join()
     rows = [json.loads(x) for x in (work / "server" / "rounds.jsonl").read_text().splitlines()]
-    stamps = {}
-    for e in read_json_events(work / "server.log"):
-        if e.get("event") in ("round.opened", "checkpoint.written") and e.get("round"):
-            stamps[(e["event"], e["round"])] = datetime.fromisoformat(e["timestamp"])
-    # A round's cycle: from its opening to the next round's opening (broadcast included).
-    cycles = [
-        (stamps[("round.opened", r + 1)] - stamps[("round.opened", r)]).total_seconds()
-        for r in range(min(STEADY_ROUND, rounds), rounds)
-        if ("round.opened", r + 1) in stamps
-    ]
-    cycles.append(
-        (stamps[("checkpoint.written", rounds)] - stamps[("round.opened", rounds)]).total_seconds()
-    )
+    every = _cycles(work, rounds)
     evs = [e for s in names for e in read_json_events(work / f"{s}.log")]
     # A site's start: launch to registered (it digests its initial weights first).
     registered = [
@@ -209,15 +204,31 @@ def federation_round(
         for e in evs
         if e.get("event") == "site.registered"
     ]
+    return {
+        **_transfer_figures(evs, rows, params, num_sites),
+        "round_s": _mean(c for r, c in every.items() if r >= min(STEADY_ROUND, rounds)),
+        "round_all_s": _mean(every.values()),
+        "peak_rss_mb": watch.hwm["server"] / 1024,
+        "master_mb": params * 4 / 2**20,
+        "site_rss_mb": max(watch.hwm[s] for s in names) / 1024,
+        "site_anon_mb": max(watch.anon[s] for s in names) / 1024,
+        "server_start_s": server_start_s,
+        "site_start_s": min(registered) if registered else float("nan"),
+        "delta_spool_s": _mean(e["seconds"] for e in evs if e.get("event") == "delta.spooled"),
+    }
+
+
+def _transfer_figures(
+    evs: list[dict[str, Any]], rows: list[dict[str, Any]], params: int, num_sites: int
+) -> dict[str, float]:
     raw_delta = params * 2
 
     def gbps(event: str, steady: bool) -> float:
-        got = [
-            raw_delta / e["seconds"]
+        return _mean(
+            raw_delta / e["seconds"] / 1e9
             for e in evs
             if e.get("event") == event and (e["round"] >= STEADY_ROUND) == steady
-        ]
-        return sum(got) / len(got) / 1e9 if got else float("nan")
+        )
 
     last = rows[1:] or rows
     return {
@@ -229,18 +240,9 @@ def federation_round(
         / sum(r["bytes_up_raw"] for r in rows),
         "wire_ratio_down": sum(r["bytes_down_wire"] for r in rows)
         / max(1, sum(r["bytes_down_raw"] for r in rows)),
-        "agg_gparam_s": sum(num_sites * params / r["aggregation_s"] for r in last)
-        / len(last)
-        / 1e9,
-        "broadcast_s": sum(r["broadcast_s"] for r in last) / len(last),
-        "round_s": sum(cycles) / len(cycles),
-        "peak_rss_mb": watch.hwm["server"] / 1024,
-        "master_mb": params * 4 / 2**20,
-        "site_rss_mb": max(watch.hwm[s] for s in names) / 1024,
-        "site_anon_mb": max(watch.anon[s] for s in names) / 1024,
-        "server_start_s": server_start_s,
-        "site_start_s": min(registered) if registered else float("nan"),
-        "delta_spool_s": _mean(e["seconds"] for e in evs if e.get("event") == "delta.spooled"),
+        "agg_gparam_s": _mean(num_sites * params / r["aggregation_s"] / 1e9 for r in last),
+        "broadcast_s": _mean(r["broadcast_s"] for r in last),
+        "wire_bytes_round": _mean(r["bytes_up_wire"] + r["bytes_down_wire"] for r in rows),
     }
 
 
@@ -250,6 +252,12 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--sites", nargs="+", type=int, default=[2])
     ap.add_argument("--compression", nargs="+", default=["zstd_byte_shuffle"])
+    ap.add_argument(
+        "--site-model",
+        choices=["file", "memory"],
+        default="file",
+        help="a bench site's model: a mapped file in its state dir, or anonymous memory",
+    )
     a = ap.parse_args()
     ceiling = raw_grpc_ceiling()
     ceilings = {k: raw_grpc_ceiling(streams=k) for k in sorted(set(a.sites)) if k > 1}
@@ -274,7 +282,7 @@ def main() -> int:
             for comp in a.compression:
                 params = int(n)
                 with tempfile.TemporaryDirectory(prefix="dvla-bench-") as d:
-                    r = federation_round(params, a.rounds, Path(d), sites, comp)
+                    r = federation_round(params, a.rounds, Path(d), sites, comp, a.site_model)
                 print(
                     f"{params / 1e6:>6.0f}M {sites:>5} {comp:>17} {r['up_gbps']:>7.2f} "
                     f"{100 * r['up_gbps'] / ceiling:>4.0f}% {sites * r['up_gbps']:>6.2f} "
@@ -299,7 +307,8 @@ def main() -> int:
                     f"{r['master_mb']:.0f} MB, over it {r['site_rss_mb'] - r['master_mb']:.0f}; "
                     f"anonymous {r['site_anon_mb']:.0f}); start: server "
                     f"{r['server_start_s']:.1f} s, sites {r['site_start_s']:.1f} s more; "
-                    f"delta cast+spool {r['delta_spool_s']:.2f} s",
+                    f"delta cast+spool {r['delta_spool_s']:.2f} s; all rounds "
+                    f"{r['round_all_s']:.2f} s/round",
                     flush=True,
                 )
     return 0
