@@ -42,10 +42,16 @@ def _config_json(pretrained: str) -> dict[str, Any] | None:
 
 def is_raw_groot(pretrained: str) -> bool:
     """Whether ``pretrained`` is a raw GR00T N1.7 checkpoint (config without lerobot type)."""
+    from lerobot.policies.groot.configuration_groot import (
+        GROOT_N1_7,
+        _infer_groot_model_version_from_config,
+        infer_groot_model_version,
+    )
+
     config = _config_json(pretrained)
-    if config is None:
-        return "gr00t-n1" in pretrained.lower()  # lerobot's own name-based inference
-    return "type" not in config and str(config.get("model_type", "")).lower() == "gr00tn1d7"
+    if config is None:  # lerobot's own inference from the name (e.g. nvidia/GR00T-N1.7-3B)
+        return infer_groot_model_version(pretrained) == GROOT_N1_7
+    return "type" not in config and _infer_groot_model_version_from_config(config) == GROOT_N1_7
 
 
 def raw_groot_config(pretrained: str, overrides: dict[str, Any], device: str):  # -> GrootConfig
