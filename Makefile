@@ -11,7 +11,7 @@ export MKL_NUM_THREADS ?= 1
 export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: help install lock demo test test-fast fuzz lint proto proto-check bench clean
+.PHONY: help install lock demo test test-fast fuzz lint proto proto-check bench gpu-smoke clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -65,6 +65,9 @@ bench: $(STAMP) ## benchmarks: transport, strategies, launcher, backend (print f
 	$(PY) bench/strategies.py
 	$(PY) bench/launcher.py
 	$(PY) bench/backend_overhead.py
+
+gpu-smoke: $(STAMP) ## on a CUDA machine: one loopback round per policy stand-in, step time and GPU memory
+	$(PY) bench/gpu_smoke.py
 
 clean: ## remove build outputs (keeps .venv)
 	rm -rf build *.egg-info .pytest_cache .mypy_cache .ruff_cache

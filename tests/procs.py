@@ -166,8 +166,11 @@ def run_tiny_federation(
     policy: str,
     scope: str = "full",
     extra: dict[str, Any] | None = None,
+    rounds: int = 2,
+    local_steps: int = 2,
 ) -> Path:
-    """`decent-vla run` of a tiny lerobot policy at 2 sites, 2 rounds; the run directory."""
+    """`decent-vla run` of a tiny lerobot policy at 2 sites (2 rounds of 2 steps unless
+    told otherwise); the run directory."""
     import yaml
 
     backend = {
@@ -183,7 +186,7 @@ def run_tiny_federation(
         "name": f"{policy}-{scope}",
         "backend": backend,
         "data": {"repo_id": str(dataset), "partitioning": {"num_clients": 2, "val_fraction": 0.25}},
-        "fl": {"rounds": 2, "local_steps": 2},
+        "fl": {"rounds": rounds, "local_steps": local_steps},
         "transfer": {"chunk_size_bytes": 65536},
         "server": {"done_grace_s": 10},
     }

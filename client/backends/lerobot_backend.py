@@ -280,6 +280,8 @@ class LerobotBackend(TorchScopeBlocks):
             "lr": float(self.optimizer.param_groups[0]["lr"]),
             **self.validate(),
         }
+        if self.device == "cuda":  # what a GPU site needs to size its batch (make gpu-smoke)
+            metrics["gpu_peak_mem_bytes"] = float(torch.cuda.max_memory_allocated())
         # The FedAvg weight n_k is the size of the site's training shard (paper Sec. III),
         # not the frames this round drew: every site draws local_steps x batch of them.
         return TrainResult(
