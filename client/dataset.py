@@ -220,6 +220,19 @@ def load_metadata(source: str, root: str | None = None):  # -> LeRobotDatasetMet
     return LeRobotDatasetMetadata(repo_id, root=root)
 
 
+def readable_metadata(repo_id: str | None, root: str | None = None):  # -> metadata | None
+    """The dataset's metadata when it is readable here (on disk or in the hub cache), else
+    None: an export or a dry run on a machine without the data keeps the checkpoint's
+    features and statistics."""
+    if repo_id is None:
+        return None
+    try:
+        return load_metadata(repo_id, root)
+    except (OSError, ValueError) as err:  # not on disk and no hub
+        log.warning("dataset.unreadable", source=repo_id, error=str(err)[:300])
+        return None
+
+
 def episode_table(source: str, root: str | None = None) -> tuple[list[str], list[EpisodeInfo]]:
     """Task strings (by task index) and one EpisodeInfo per episode, for partitioning."""
     meta = load_metadata(source, root)

@@ -21,26 +21,6 @@ import numpy as np
 from dvla.common.config import ExperimentConfig, LerobotBackendConfig
 
 
-def _dataset_meta(exp: ExperimentConfig):  # -> LeRobotDatasetMetadata | None
-    """The experiment dataset's metadata when the dataset is readable here, else None.
-
-    Sites take their action feature and normalization statistics from the dataset; the
-    export must carry the same ones. Without the dataset (e.g. an export on a machine
-    without it) the pretrained directory's features and processor statistics are kept.
-    """
-    from dvla.client.dataset import load_metadata
-
-    if exp.data.repo_id is None:
-        return None
-    try:
-        return load_metadata(exp.data.repo_id, exp.data.root)
-    except (OSError, ValueError) as err:  # not on disk and no hub: keep the pretrained stats
-        import logging
-
-        logging.getLogger(__name__).warning("export.no_dataset_stats: %s", err)
-        return None
-
-
 def _load_values(params: dict, values: dict[str, np.ndarray], what: str) -> None:
     import torch
 
@@ -71,13 +51,17 @@ def export_pretrained(
 
     from dvla.client.backends.lerobot_backend import PERSONAL_FILE, build_site_policy
     from dvla.client.backends.lerobot_scopes import merge_lora
+    from dvla.client.dataset import readable_metadata
     from dvla.client.tiny import TINY_SIDECAR
     from dvla.client.vlm_bundle import bundle_into_export
 
     cfg = exp.backend
     if not isinstance(cfg, LerobotBackendConfig):
         raise ValueError(f"export_pretrained needs a lerobot backend, got {cfg.name!r}")
-    policy, _pcfg, pre, post, layout = build_site_policy(cfg, "cpu", _dataset_meta(exp))
+    # The dataset's action feature and statistics, as the sites had them (None: the
+    # dataset is not readable here; the pretrained directory's are kept).
+    meta = readable_metadata(exp.data.repo_id, exp.data.root)
+    policy, _pcfg, pre, post, layout = build_site_policy(cfg, "cpu", meta)
     _load_values(layout.scope, scope_values, "global scope")
     if layout.personal:
         if personal_dir is None:

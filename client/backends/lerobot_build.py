@@ -102,6 +102,12 @@ def build_site_policy(cfg: LerobotBackendConfig, device: str, meta: Any = None, 
         check_site_features(
             pcfg, meta.features, cfg.rename_map, cfg.empty_cameras, source=f"dataset {meta.root}"
         )
+    if meta is None and pcfg.pretrained_path is None:
+        raise ValueError(
+            f"{cfg.pretrained} is a raw GR00T checkpoint, whose cameras, state and action "
+            "come from the dataset (make_policy(cfg, ds_meta=...)); the dataset "
+            "(data.repo_id / data.root) must be readable here"
+        )
     policy = _make_policy(cfg, pcfg, meta)
     freeze_unused(policy, spec)
     if cfg.scope == "lora":

@@ -59,8 +59,10 @@ def payload(exp: ExperimentConfig) -> tuple[int, int, int, str]:
 
     if Path(exp.backend.pretrained).is_dir():
         from dvla.client.backends.lerobot_backend import build_site_policy
+        from dvla.client.dataset import readable_metadata
 
-        *_, layout = build_site_policy(exp.backend, "cpu", None)
+        meta = readable_metadata(exp.data.repo_id, exp.data.root)  # features, as a site has
+        *_, layout = build_site_policy(exp.backend, "cpu", meta)
         scope = layout.manifest.numel
         personal = sum(int(p.numel()) for p in layout.personal.values())
         return scope, personal, 2 * scope, f"measured on {exp.backend.pretrained}"
