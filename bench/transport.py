@@ -246,6 +246,40 @@ def _transfer_figures(
     }
 
 
+def _print_row(
+    r: dict[str, float], params: int, sites: int, comp: str, ceiling: float, ceiling_k: float
+) -> None:
+    """One case's figures: the table row, its cold rounds, its sites and start."""
+    print(
+        f"{params / 1e6:>6.0f}M {sites:>5} {comp:>17} {r['up_gbps']:>7.2f} "
+        f"{100 * r['up_gbps'] / ceiling:>4.0f}% {sites * r['up_gbps']:>6.2f} "
+        f"{100 * sites * r['up_gbps'] / ceiling_k:>4.0f}% "
+        f"{r['down_gbps']:>7.2f} {100 * r['down_gbps'] / ceiling:>4.0f}% "
+        f"{sites * r['down_gbps']:>6.2f} "
+        f"{100 * sites * r['down_gbps'] / ceiling_k:>4.0f}% "
+        f"{r['wire_ratio_up']:>8.3f} "
+        f"{r['agg_gparam_s']:>8.2f} {r['round_s']:>7.2f} {r['peak_rss_mb']:>7.0f} "
+        f"{r['master_mb']:>6.0f} {r['peak_rss_mb'] - r['master_mb']:>7.0f}",
+        flush=True,
+    )
+    print(
+        f"{'':>31} rounds 1-2 (cold page cache): up/strm {r['up_cold_gbps']:.2f} "
+        f"{100 * r['up_cold_gbps'] / ceiling:.0f}%, dn/strm "
+        f"{r['down_cold_gbps']:.2f} {100 * r['down_cold_gbps'] / ceiling:.0f}%",
+        flush=True,
+    )
+    # A bench site's own tensors are its float32 model (a mapped file).
+    print(
+        f"{'':>31} site peak RSS {r['site_rss_mb']:.0f} MB (model "
+        f"{r['master_mb']:.0f} MB, over it {r['site_rss_mb'] - r['master_mb']:.0f}; "
+        f"anonymous {r['site_anon_mb']:.0f}); start: server "
+        f"{r['server_start_s']:.1f} s, sites {r['site_start_s']:.1f} s more; "
+        f"delta cast+spool {r['delta_spool_s']:.2f} s; all rounds "
+        f"{r['round_all_s']:.2f} s/round",
+        flush=True,
+    )
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--params", nargs="+", type=float, default=[100e6, 400e6])
@@ -283,34 +317,7 @@ def main() -> int:
                 params = int(n)
                 with tempfile.TemporaryDirectory(prefix="dvla-bench-") as d:
                     r = federation_round(params, a.rounds, Path(d), sites, comp, a.site_model)
-                print(
-                    f"{params / 1e6:>6.0f}M {sites:>5} {comp:>17} {r['up_gbps']:>7.2f} "
-                    f"{100 * r['up_gbps'] / ceiling:>4.0f}% {sites * r['up_gbps']:>6.2f} "
-                    f"{100 * sites * r['up_gbps'] / ceilings[sites]:>4.0f}% "
-                    f"{r['down_gbps']:>7.2f} {100 * r['down_gbps'] / ceiling:>4.0f}% "
-                    f"{sites * r['down_gbps']:>6.2f} "
-                    f"{100 * sites * r['down_gbps'] / ceilings[sites]:>4.0f}% "
-                    f"{r['wire_ratio_up']:>8.3f} "
-                    f"{r['agg_gparam_s']:>8.2f} {r['round_s']:>7.2f} {r['peak_rss_mb']:>7.0f} "
-                    f"{r['master_mb']:>6.0f} {r['peak_rss_mb'] - r['master_mb']:>7.0f}",
-                    flush=True,
-                )
-                print(
-                    f"{'':>31} rounds 1-2 (cold page cache): up/strm {r['up_cold_gbps']:.2f} "
-                    f"{100 * r['up_cold_gbps'] / ceiling:.0f}%, dn/strm "
-                    f"{r['down_cold_gbps']:.2f} {100 * r['down_cold_gbps'] / ceiling:.0f}%",
-                    flush=True,
-                )
-                # A bench site's own tensors are its float32 model (a mapped file).
-                print(
-                    f"{'':>31} site peak RSS {r['site_rss_mb']:.0f} MB (model "
-                    f"{r['master_mb']:.0f} MB, over it {r['site_rss_mb'] - r['master_mb']:.0f}; "
-                    f"anonymous {r['site_anon_mb']:.0f}); start: server "
-                    f"{r['server_start_s']:.1f} s, sites {r['site_start_s']:.1f} s more; "
-                    f"delta cast+spool {r['delta_spool_s']:.2f} s; all rounds "
-                    f"{r['round_all_s']:.2f} s/round",
-                    flush=True,
-                )
+                _print_row(r, params, sites, comp, ceiling, ceilings[sites])
     return 0
 
 
