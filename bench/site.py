@@ -27,7 +27,7 @@ from dvla.common.chunkwire import federation_stub
 from dvla.common.config import NumpyBackendConfig
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
-from dvla.common.numpy_scope import _initial_blocks, scope_manifest
+from dvla.common.numpy_scope import initial_blocks, scope_manifest
 from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import Manifest
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS
@@ -56,7 +56,7 @@ class InstantBackend:
             else np.empty(n, dtype=np.float32)  # anonymous memory, as a torch model's
         )
         pos = 0
-        for block in _initial_blocks(cfg):
+        for block in initial_blocks(cfg):
             self._model[pos : pos + block.size] = block
             pos += block.size
         seed = int.from_bytes(hashlib.sha256(site_id.encode()).digest()[:4], "little")

@@ -40,7 +40,8 @@ def initial_scope(cfg: NumpyBackendConfig) -> dict[str, np.ndarray]:
     }
 
 
-def _initial_blocks(cfg: NumpyBackendConfig) -> Iterator[np.ndarray]:
+def initial_blocks(cfg: NumpyBackendConfig) -> Iterator[np.ndarray]:
+    """The flat float32 initial scope, drawn one block (at most 1 Mi elements) at a time."""
     rng = np.random.default_rng(cfg.seed)
     for spec in scope_manifest(cfg).tensors:
         left = spec.numel
@@ -56,7 +57,7 @@ def initial_digest(cfg: NumpyBackendConfig, chunk_size: int) -> str:
     chunk = bytearray(chunk_size)
     fill = 0
     total = 0
-    for block in _initial_blocks(cfg):
+    for block in initial_blocks(cfg):
         data = memoryview(block).cast("B")
         total += len(data)
         while len(data):

@@ -50,7 +50,9 @@ def run(tmp_path: Path) -> Path:
     # Personalized: unequal episode counts, so pooling differs from a mean of rates.
     _write(ev / "round-3" / "site-0", _eps({"libero_spatial": 1.0}, n=30))
     _write(ev / "round-3" / "site-1", _eps({"libero_goal": 0.0}, n=10))
-    for axis, rate in zip(["language", "object", "position", "task"], [0.9, 0.8, 0.4, 0.1]):
+    for axis, rate in zip(
+        ["language", "object", "position", "task"], [0.9, 0.8, 0.4, 0.1], strict=True
+    ):
         _write(ev / "round-3" / f"robust-{axis}", _eps({"libero_spatial": rate}))
     ckpt = r / "server" / "checkpoints" / "round-000003"
     ckpt.mkdir(parents=True)
