@@ -95,6 +95,7 @@ class Coordinator:
                 return Outcome(False, "stopped before the initial global model arrived")
             if fed.completed == 0 and fed.store.latest() is None:
                 self._checkpoint(round_metrics=None)  # round 0: the initial global
+                fed.drop_initial_uploads()
         while not fed.done:
             if not self._run_round(fed.completed + 1):
                 return Outcome(False, "stopped")

@@ -451,6 +451,14 @@ class Federation:
         self.strategy_state = self._fresh_state({})
         self.bootstrap = None
 
+    def drop_initial_uploads(self) -> None:
+        """Once checkpoint 0 holds the initial global, its fp32 spool (13.4 GB for pi0.5 in
+        full) and record are only disk: a restart resumes from the checkpoint."""
+        uploads = self.state_dir / "uploads"
+        for slot in (uploads / "slots").glob("*.initial.*.bin"):
+            slot.unlink(missing_ok=True)
+        shutil.rmtree(uploads / "round-000000", ignore_errors=True)
+
     def drop_session(self, sess: UploadSession) -> None:
         with self.cond:
             sess.abort()

@@ -115,6 +115,8 @@ def test_two_sites_fedavg_matches_independent_computation(tmp_path: Path, procs:
     cfg = load_config(config).backend
     for spec, a, b in manifest.offsets():
         assert np.array_equal(init[a:b].reshape(spec.shape), initial_scope(cfg)[spec.name])
+    # ... and once it does, the initial upload's fp32 spool is gone (only disk by then).
+    assert not list((tmp_path / "server" / "uploads").glob("slots/*.initial.*"))
 
     # Byte counters: what the server counted is what the sites sent and received.
     srv = _prom(tmp_path / "server" / "metrics.prom")
