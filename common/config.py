@@ -296,6 +296,14 @@ class EvalConfig(_Strict):
     # Score each site's own model (the shared scope plus its personal remainder) on the
     # tasks the site owns, instead of the server's model on every task (paper Table III).
     personalized: bool = False
+    # An evaluation-only experiment: `decent-vla run` scores backend.pretrained as it is,
+    # with no federation (paper Table I's pi0.5 centralized row is the released LIBERO
+    # checkpoint at 50 episodes per task). Its results are the run's round 0.
+    only: bool = False
+    # Which tasks (SUITE[:ID[-ID]], comma-separated; default: every task of the benchmark)
+    # and the steps an episode may take (default: the suite's own limit).
+    tasks: str | None = None
+    max_steps: int | None = Field(None, ge=1)
 
 
 # ---------------------------------------------------------------------------- transfer

@@ -29,9 +29,11 @@ import structlog
 from dvla.server.sites import FederationError
 
 log = structlog.get_logger("dvla.server")
-# An honest site opens at most one upload and one download at once; a peer that opens
-# more streams without naming its site on one connection is refused the extra ones.
-MAX_UNIDENTIFIED_PER_CONNECTION = 4
+# An honest site opens at most one upload and one download at once, but the channels of
+# one process share a connection (gRPC's subchannel pool: 32 sites of one test process,
+# or sites behind one HTTP/2 proxy); past this many streams that have not named their
+# site, one connection is refused more (RESOURCE_EXHAUSTED, which sites retry).
+MAX_UNIDENTIFIED_PER_CONNECTION = 64
 
 
 class Cancellable(Protocol):

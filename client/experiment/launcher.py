@@ -22,6 +22,7 @@ from typing import IO, Any
 import structlog
 import yaml
 
+from dvla.client.experiment.pin import pin_run
 from dvla.client.experiment.plan import Plan, format_plan, make_plan
 from dvla.client.experiment.progress import Progress
 from dvla.common import exitcodes
@@ -297,28 +298,6 @@ def export_final(exp: ExperimentConfig, out: Path) -> Path | None:
     return export_pretrained(exp, values, out / "final_policy")
 
 
-def pin_run(exp: ExperimentConfig, out: Path) -> ExperimentConfig:
-    """Remote sites are nobody's own processes: a grpc run pins the scope in its config
-    (computed here like a site's registration) before the server starts."""
-    if (
-        exp.fl.execution != "grpc"
-        or exp.scope_pin is not None
-        or isinstance(exp.backend, NumpyBackendConfig)
-    ):
-        return exp
-    from dvla.client.experiment.pin import compute_pin
-
-    stored = load_config(out / "config.yaml").scope_pin  # a resumed run keeps its pin
-    if stored is None:
-        print("pinning the federated scope (building the policy once) ...", flush=True)
-        stored = compute_pin(exp)
-    exp = exp.model_copy(update={"scope_pin": stored})
-    write_bytes_atomic(
-        out / "config.yaml", yaml.safe_dump(exp.model_dump(mode="json"), sort_keys=False).encode()
-    )
-    return exp
-
-
 def run_experiment(
     config_path: Path,
     out: Path | None,
@@ -330,10 +309,19 @@ def run_experiment(
 ) -> int:
     exp = load_config(config_path)
     out = out or Path("runs") / exp.name
+    if dry_run and exp.eval.only:
+        from dvla.client.experiment.evalonly import describe
+
+        print(describe(exp))
+        return exitcodes.OK
     if dry_run:
         print(format_plan(make_plan(exp, dataset_optional=True)))
         return exitcodes.OK
     prepare_run_dir(exp, config_path, out, resume)
+    if exp.eval.only:
+        from dvla.client.experiment.evalonly import evaluate_only
+
+        return evaluate_only(exp, out)
     # From here the terminal shows the plan, the rounds and dvla's warnings; what the
     # libraries log in this process (the export loads lerobot and peft) goes to the file.
     configure_logging("info", log_file=tool_log(out))
@@ -345,7 +333,7 @@ def run_experiment(
             "--tls-dir is for execution grpc (remote sites); local sites talk "
             "to the server over loopback"
         )
-    exp = pin_run(exp, out)
+    exp = pin_run(exp, out)  # a grpc run's scope, pinned before its server starts
     launcher = Launcher(exp, out, plan, listen, tls_dir)
     progress = Progress(exp, out)
     t0 = time.monotonic()

@@ -40,6 +40,8 @@ def _policy(run: RunData) -> str:
 
 
 def _training(run: RunData) -> str:
+    if run.config.eval.only:
+        return "Centralized (released checkpoint)"
     return "Centralized" if run.config.num_clients == 1 else "Federated"
 
 

@@ -17,7 +17,7 @@ import yaml
 
 from dvla.common.atomic import write_bytes_atomic
 from dvla.common.codec import stream_digest
-from dvla.common.config import ExperimentConfig, ScopePinConfig
+from dvla.common.config import ExperimentConfig, NumpyBackendConfig, ScopePinConfig, load_config
 from dvla.common.tensors import flatten_f32
 
 log = structlog.get_logger("dvla.run")
@@ -77,3 +77,23 @@ def write_pin(path: Path, pin: ScopePinConfig) -> None:
     if text and not text.endswith("\n"):
         text += "\n"
     write_bytes_atomic(path, (text + pin_text(pin)).encode())
+
+
+def pin_run(exp: ExperimentConfig, out: Path) -> ExperimentConfig:
+    """Remote sites are nobody's own processes: a grpc run pins the scope in its config
+    (computed here like a site's registration) before the server starts."""
+    if (
+        exp.fl.execution != "grpc"
+        or exp.scope_pin is not None
+        or isinstance(exp.backend, NumpyBackendConfig)
+    ):
+        return exp
+    stored = load_config(out / "config.yaml").scope_pin  # a resumed run keeps its pin
+    if stored is None:
+        print("pinning the federated scope (building the policy once) ...", flush=True)
+        stored = compute_pin(exp)
+    exp = exp.model_copy(update={"scope_pin": stored})
+    write_bytes_atomic(
+        out / "config.yaml", yaml.safe_dump(exp.model_dump(mode="json"), sort_keys=False).encode()
+    )
+    return exp

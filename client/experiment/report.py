@@ -189,11 +189,13 @@ def read_run(run_dir: Path) -> RunData:
             raise ReportError(
                 f"{summary_path}: expected a JSON object, got {type(summary).__name__}"
             )
+    # An evaluation-only run (eval.only) federated nothing: it has no round log.
+    rounds = () if config.eval.only else read_rounds(run_dir / ROUNDS_FILE)
     return RunData(
         name=run_dir.resolve().name,
         run_dir=run_dir,
         config=config,
-        rounds=_with_success(read_rounds(run_dir / ROUNDS_FILE), run_dir),
+        rounds=_with_success(rounds, run_dir),
         summary=summary,
     )
 

@@ -222,3 +222,17 @@ def test_loaded_paper_config_round_trips() -> None:
     cfg = load_config(PAPER / "groot_libero_personal_backbone.yaml")
     again = ExperimentConfig.model_validate(cfg.model_dump(mode="json"))
     assert again.config_hash() == cfg.config_hash()
+
+
+def test_paper_reference_row_is_an_evaluation_only_experiment() -> None:
+    """Table I's pi0.5 centralized row: the released LIBERO checkpoint at 50 episodes
+    per task, scored as it is (configs/paper/reference/)."""
+    from dvla.client.experiment.evalonly import describe
+
+    cfg = load_config(PAPER / "reference" / "pi05_libero_released.yaml")
+    b, ev = cfg.backend, cfg.eval
+    assert isinstance(b, LerobotBackendConfig) and b.pretrained == "lerobot/pi05_libero"
+    assert ev.only and ev.n_episodes_per_task == 50 and ev.benchmark is not None
+    assert ev.benchmark.suites == ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
+    assert "lerobot/pi05_libero scored as it is" in describe(cfg)
+    assert "50 episodes per task" in describe(cfg)

@@ -1,0 +1,64 @@
+"""An evaluation-only experiment (eval.only; paper Table I's released pi0.5 row):
+`decent-vla run` scores the checkpoint as it is, federates nothing, and the report's
+paper tables show it as a run's round 0."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tests.procs import BIN, child_env
+
+pytestmark = [pytest.mark.lerobot, pytest.mark.loopback]
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    env = child_env() | {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    return subprocess.run(
+        [str(BIN / "decent-vla"), *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+        stdin=subprocess.DEVNULL,
+    )
+
+
+def test_a_released_checkpoint_is_scored_without_a_federation(
+    eval_assets, libero_ready, tmp_path: Path
+) -> None:  # type: ignore[no-untyped-def]
+    cfg = {
+        "name": "released",
+        "backend": {
+            "name": "lerobot",
+            "policy": "smolvla",
+            "pretrained": str(eval_assets["smolvla"]),
+            "device": "cpu",
+        },
+        "data": {"repo_id": str(eval_assets["data"])},
+        "eval": {
+            "only": True,
+            "tasks": "libero_spatial:0",
+            "n_episodes_per_task": 1,
+            "max_steps": 4,
+            "image_size": 128,
+        },
+    }
+    config = tmp_path / "released.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    dry = _cli("run", str(config), "--dry-run")
+    assert dry.returncode == 0 and "evaluation only" in dry.stdout, dry.stderr
+    run = tmp_path / "run"
+    r = _cli("run", str(config), "--out", str(run))
+    assert r.returncode == 0, r.stderr[-3000:]
+    doc = json.loads((run / "eval" / "round-0" / "results.json").read_text())
+    assert doc["num_episodes"] == 1 and doc["episodes"][0]["steps"] <= 4
+    assert not (run / "server").exists()  # nothing federated
+    table = _cli("report", str(run), "--paper-table", "I")
+    assert table.returncode == 0, table.stderr
+    assert "Centralized (released checkpoint) (run)" in table.stdout
