@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from dvla.common.direct_io import ALIGN, DirectWriter, aligned_empty
+from dvla.common.peer_text import echo
 from dvla.common.tensors import Manifest
 
 _MAX_HEADER_BYTES = 100 * 1024 * 1024
@@ -73,7 +74,7 @@ def _read_header(f) -> tuple[dict, int]:  # type: ignore[no-untyped-def]
 
 def _check_entry(name: str, e: object, data_bytes: int) -> None:
     if not isinstance(e, dict) or e.get("dtype") not in _ITEMSIZE:
-        raise ValueError(f"tensor {name[:80]!r}: not a float tensor entry")
+        raise ValueError(f"tensor {echo(name)}: not a float tensor entry")
     shape, offsets = e.get("shape"), e.get("data_offsets")
     if not (
         isinstance(shape, list)
@@ -84,7 +85,7 @@ def _check_entry(name: str, e: object, data_bytes: int) -> None:
         and 0 <= offsets[0] <= offsets[1] <= data_bytes
         and offsets[1] - offsets[0] == math.prod(shape) * _ITEMSIZE[e["dtype"]]
     ):
-        raise ValueError(f"tensor {name[:80]!r}: shape and offsets do not fit the file")
+        raise ValueError(f"tensor {echo(name)}: shape and offsets do not fit the file")
 
 
 def read_arrays(path: Path) -> dict[str, np.ndarray]:

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dvla.common.peer_text import echo
+
 DTYPE_ITEMSIZE = {"float32": 4, "bfloat16": 2, "float16": 2}
 
 
@@ -37,28 +39,23 @@ MAX_RANK = 8
 MAX_NUMEL = 1 << 36  # 68.7 G elements: 20x the paper's largest scope, 275 GB as float32
 
 
-def _show(s: str, limit: int = 80) -> str:
-    """A peer's string for a message: repr, cut to ``limit`` characters."""
-    return repr(s) if len(s) <= limit else repr(s[:limit]) + f"... ({len(s)} characters)"
-
-
 def _check_name(name: str) -> None:
     if not 0 < len(name) <= MAX_NAME_LENGTH or not name.isprintable():
         raise ValueError(
-            f"tensor name {_show(name)} is not valid: 1-{MAX_NAME_LENGTH} printable characters"
+            f"tensor name {echo(name)} is not valid: 1-{MAX_NAME_LENGTH} printable characters"
         )
 
 
 def _checked_numel(s: TensorSpec) -> int:
     if len(s.shape) > MAX_RANK:
-        raise ValueError(f"tensor {_show(s.name)} has rank {len(s.shape)}; at most {MAX_RANK}")
+        raise ValueError(f"tensor {echo(s.name)} has rank {len(s.shape)}; at most {MAX_RANK}")
     n = 1
     for d in s.shape:
         if not 0 <= d <= MAX_NUMEL:
-            raise ValueError(f"tensor {_show(s.name)} has dimension {d}; valid: 0..{MAX_NUMEL}")
+            raise ValueError(f"tensor {echo(s.name)} has dimension {d}; valid: 0..{MAX_NUMEL}")
         n *= d
         if n > MAX_NUMEL:
-            raise ValueError(f"tensor {_show(s.name)} holds more than {MAX_NUMEL} elements")
+            raise ValueError(f"tensor {echo(s.name)} holds more than {MAX_NUMEL} elements")
     return n
 
 
@@ -82,17 +79,17 @@ class Manifest:
                 raise ValueError(f"manifest lists more than {MAX_TENSORS} tensors")
             _check_name(s.name)
             if s.name in seen:
-                raise ValueError(f"manifest lists tensor {_show(s.name)} twice")
+                raise ValueError(f"manifest lists tensor {echo(s.name)} twice")
             seen.add(s.name)
             if s.dtype not in DTYPE_ITEMSIZE:
                 raise ValueError(
-                    f"tensor {_show(s.name)} has dtype {_show(s.dtype)}; "
+                    f"tensor {echo(s.name)} has dtype {echo(s.dtype)}; "
                     f"valid: {sorted(DTYPE_ITEMSIZE)}"
                 )
             total += _checked_numel(s)
             if total > MAX_NUMEL:
                 raise ValueError(
-                    f"manifest holds more than {MAX_NUMEL} elements (at tensor {_show(s.name)})"
+                    f"manifest holds more than {MAX_NUMEL} elements (at tensor {echo(s.name)})"
                 )
             out.append(s)
         return cls(tuple(out))
@@ -123,8 +120,8 @@ class Manifest:
         for i, (a, b) in enumerate(zip(self.tensors, other.tensors, strict=False)):
             if a != b:
                 raise ManifestMismatch(
-                    f"tensor #{i} differs: {ours} has {_show(a.name)} shape {list(a.shape)} "
-                    f"{a.dtype}, {theirs} has {_show(b.name)} shape {list(b.shape)} {b.dtype}"
+                    f"tensor #{i} differs: {ours} has {echo(a.name)} shape {list(a.shape)} "
+                    f"{a.dtype}, {theirs} has {echo(b.name)} shape {list(b.shape)} {b.dtype}"
                 )
         if len(self.tensors) != len(other.tensors):
             longer, who = (
@@ -133,7 +130,7 @@ class Manifest:
             first = longer.tensors[min(len(self.tensors), len(other.tensors))]
             raise ManifestMismatch(
                 f"{ours} has {len(self.tensors)} tensors, {theirs} has {len(other.tensors)}; "
-                f"first extra tensor ({who}): {_show(first.name)}"
+                f"first extra tensor ({who}): {echo(first.name)}"
             )
 
 

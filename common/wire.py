@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dvla.common.codec import Compression, StreamFormat
+from dvla.common.peer_text import echo
 from dvla.common.shard import (
     MAX_FEATURE_NAME_CHARS,
     MAX_FEATURE_RANK,
@@ -103,7 +104,7 @@ def shard_from_pb(spec: pb.ShardSpec) -> ShardDeclaration:
     for f in spec.features:
         if not 0 < len(f.name) <= MAX_FEATURE_NAME_CHARS or not f.name.isprintable():
             raise ValueError(
-                f"feature name {f.name[:80]!r} is not 1-{MAX_FEATURE_NAME_CHARS} printable "
+                f"feature name {echo(f.name)} is not 1-{MAX_FEATURE_NAME_CHARS} printable "
                 "characters"
             )
         if len(f.shape) > MAX_FEATURE_RANK or any(d < 0 for d in f.shape):

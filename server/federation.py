@@ -34,7 +34,7 @@ from dvla.server.checkpoint import CheckpointStore
 from dvla.server.metrics import ServerMetrics
 from dvla.server.roundlog import RoundLog
 from dvla.server.scope import ExpectedScope, expected_scope
-from dvla.server.sites import FederationError, SiteRegistry, check_manifest, check_site_id
+from dvla.server.sites import FederationError, SiteRegistry, check_manifest
 from dvla.server.strategies import build_strategy
 from dvla.server.uploads import UploadRecord, UploadSession, load_records, resume_sessions
 
@@ -178,7 +178,6 @@ class Federation:
         num_train_samples: int,
         shard: ShardDeclaration | None = None,
     ) -> dict[str, Any]:
-        check_site_id(site_id)
         now = self.clock()
         try:
             check_shard(self.exp, self.partition, site_id, shard)

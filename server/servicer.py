@@ -9,13 +9,14 @@ import structlog
 
 from dvla.common.chunkwire import ChunkMessage
 from dvla.common.codec import StreamError, StreamFormat
+from dvla.common.peer_text import clip, echo
 from dvla.common.pipeline import OrderedWorker
 from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import MAX_TENSORS, Manifest, TensorSpec
 from dvla.common.tls import peer_common_name
 from dvla.common.wire import COMPRESSION_FROM_PB, DTYPE_FROM_PB, header_to_pb, shard_from_pb
 from dvla.server.federation import Federation
-from dvla.server.sites import FederationError, check_site_id, clip, echo
+from dvla.server.sites import FederationError, check_site_id
 from dvla.server.streams import StreamGuard, Ticket
 from dvla.server.upload_rules import check_metrics, check_sample_count
 from dvla.server.uploads import UploadRecord, UploadSession

@@ -6,21 +6,11 @@ import re
 import secrets
 from dataclasses import dataclass, field
 
+from dvla.common.peer_text import echo
 from dvla.common.tensors import Manifest
 
 # Applied with fullmatch: `$` would also match before a trailing newline.
 SITE_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
-MAX_ECHO = 80  # characters of a peer's string that a message or a log line repeats
-
-
-def echo(s: str, limit: int = MAX_ECHO) -> str:
-    """A peer's string for a status message or a log field: repr, cut to ``limit``."""
-    return repr(s) if len(s) <= limit else repr(s[:limit]) + f"... ({len(s)} characters)"
-
-
-def clip(s: str, limit: int = MAX_ECHO) -> str:
-    """A peer's string for a log field (JSON-escaped there): cut to ``limit``."""
-    return s if len(s) <= limit else f"{s[:limit]}... ({len(s)} characters)"
 
 
 def check_site_id(site_id: str) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from dvla.common.codec import StreamFormat
+from dvla.common.peer_text import echo
 from dvla.server.sites import FederationError
 from dvla.server.uploads import UploadRecord
 
@@ -36,7 +37,7 @@ def check_metrics(metrics: dict[str, float]) -> None:
         if not k or len(k) > MAX_METRIC_NAME or not k.replace("_", "").isalnum():
             raise _bad(
                 "bad_metadata",
-                f"metric name {k[:80]!r} is not 1-{MAX_METRIC_NAME} "
+                f"metric name {echo(k)} is not 1-{MAX_METRIC_NAME} "
                 "characters of letters, digits and '_'",
             )
         if not math.isfinite(v):

@@ -15,8 +15,9 @@ import pytest
 import zstandard
 
 from dvla.common.codec import ChunkEncoder, StreamError, StreamFormat, stream_digest
+from dvla.common.peer_text import echo
 from dvla.common.tensors import MAX_NUMEL, MAX_TENSORS, Manifest, TensorSpec, f32_to_bf16_bits
-from dvla.server.sites import FederationError, SiteRegistry, check_site_id, echo
+from dvla.server.sites import FederationError, SiteRegistry, check_site_id
 from dvla.server.uploads import UploadSession
 
 CHUNK = 4096
