@@ -145,6 +145,18 @@ def start_client(
     return proc
 
 
+def decent_vla(*args: str, timeout_s: float = 600) -> subprocess.CompletedProcess[str]:
+    """`decent-vla ARGS...` in a child with the test environment, output captured."""
+    return subprocess.run(
+        [str(BIN / "decent-vla"), *args],
+        capture_output=True,
+        text=True,
+        env=child_env(),
+        timeout=timeout_s,
+        stdin=subprocess.DEVNULL,
+    )
+
+
 def scrape(address: str) -> dict[str, float]:
     """Prometheus text from a daemon, as {'name{labels}': value}."""
     import urllib.request

@@ -5,28 +5,14 @@ paper tables show it as a run's round 0."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 from pathlib import Path
 
 import pytest
 import yaml
 
-from tests.procs import BIN, child_env
+from tests.procs import decent_vla
 
 pytestmark = [pytest.mark.lerobot, pytest.mark.loopback]
-
-
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    env = child_env() | {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    return subprocess.run(
-        [str(BIN / "decent-vla"), *args],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=600,
-        stdin=subprocess.DEVNULL,
-    )
 
 
 def test_a_released_checkpoint_is_scored_without_a_federation(
@@ -51,14 +37,14 @@ def test_a_released_checkpoint_is_scored_without_a_federation(
     }
     config = tmp_path / "released.yaml"
     config.write_text(yaml.safe_dump(cfg))
-    dry = _cli("run", str(config), "--dry-run")
+    dry = decent_vla("run", str(config), "--dry-run")
     assert dry.returncode == 0 and "evaluation only" in dry.stdout, dry.stderr
     run = tmp_path / "run"
-    r = _cli("run", str(config), "--out", str(run))
+    r = decent_vla("run", str(config), "--out", str(run))
     assert r.returncode == 0, r.stderr[-3000:]
     doc = json.loads((run / "eval" / "round-0" / "results.json").read_text())
     assert doc["num_episodes"] == 1 and doc["episodes"][0]["steps"] <= 4
     assert not (run / "server").exists()  # nothing federated
-    table = _cli("report", str(run), "--paper-table", "I")
+    table = decent_vla("report", str(run), "--paper-table", "I")
     assert table.returncode == 0, table.stderr
     assert "Centralized (released checkpoint) (run)" in table.stdout

@@ -3,27 +3,15 @@
 from __future__ import annotations
 
 import json
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
-from tests.procs import BIN, child_env
+from tests.procs import decent_vla
 
 pytestmark = [pytest.mark.lerobot, pytest.mark.loopback]
-
-
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [str(BIN / "decent-vla"), *args],
-        capture_output=True,
-        text=True,
-        env=child_env(),
-        timeout=600,
-        stdin=subprocess.DEVNULL,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +38,7 @@ def run_dir(eval_assets, tmp_path_factory: pytest.TempPathFactory) -> Path:  # t
         "server": {"done_grace_s": 5},
     }
     (tmp / "exp.yaml").write_text(yaml.safe_dump(cfg))
-    r = _cli("run", str(tmp / "exp.yaml"), "--out", str(tmp / "run"))
+    r = decent_vla("run", str(tmp / "exp.yaml"), "--out", str(tmp / "run"))
     assert r.returncode == 0, r.stderr[-3000:]
     return tmp / "run"
 
@@ -69,7 +57,7 @@ def test_global_and_personalized_round_eval(libero_ready, run_dir: Path) -> None
         "3",
         "--quiet",
     ]
-    r = _cli("eval", str(run_dir), *common)
+    r = decent_vla("eval", str(run_dir), *common)
     assert r.returncode == 0, r.stderr[-3000:]
     out = run_dir / "eval" / "round-1"
     doc = json.loads((out / "results.json").read_text())
@@ -78,7 +66,7 @@ def test_global_and_personalized_round_eval(libero_ready, run_dir: Path) -> None
     best = json.loads((run_dir / "eval" / "best.json").read_text())
     assert best["best_round"] == 1 and best["rounds"] == {"1": doc["success_overall"]}
 
-    r = _cli("eval", str(run_dir), "--site", "site-0", *common)
+    r = decent_vla("eval", str(run_dir), "--site", "site-0", *common)
     assert r.returncode == 0, r.stderr[-3000:]
     site = json.loads((out / "site-0" / "results.json").read_text())
     assert site["site"] == "site-0" and site["round"] == 1
@@ -90,7 +78,7 @@ def test_global_and_personalized_round_eval(libero_ready, run_dir: Path) -> None
     assert not np.array_equal(g[k], s[k])
     np.testing.assert_allclose(s[k], personal[k], rtol=0, atol=1e-6)
 
-    r = _cli("eval", str(run_dir), "--round", "7", "--quiet")
+    r = decent_vla("eval", str(run_dir), "--round", "7", "--quiet")
     assert r.returncode != 0 and "available: [0, 1]" in r.stderr
 
 
