@@ -10,6 +10,7 @@ cannot fill shows "-" (e.g. an axis of LIBERO-PRO never evaluated).
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -51,13 +52,7 @@ def scope_params(run: RunData) -> int | None:
     if not metas:
         return None
     manifest = json.loads(metas[-1].read_text()).get("manifest", [])
-    total = 0
-    for t in manifest:
-        n = 1
-        for d in t["shape"]:
-            n *= int(d)
-        total += n
-    return total
+    return sum(math.prod(t["shape"]) for t in manifest)
 
 
 def personal_params(run: RunData) -> int | None:
@@ -67,14 +62,9 @@ def personal_params(run: RunData) -> int | None:
     files = sorted((run.run_dir / "sites").glob("site-*/personal/*.safetensors"))
     if not files:
         return None
-    total = 0
     with safe_open(str(files[0]), framework="np") as f:
-        for name in f.keys():  # noqa: SIM118 (safe_open is not a mapping)
-            n = 1
-            for d in f.get_slice(name).get_shape():
-                n *= int(d)
-            total += n
-    return total
+        names = f.keys()
+        return sum(math.prod(f.get_slice(name).get_shape()) for name in names)
 
 
 def _billions(n: int | None) -> str:
