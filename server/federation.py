@@ -34,7 +34,7 @@ from dvla.server.checkpoint import CheckpointStore
 from dvla.server.metrics import ServerMetrics
 from dvla.server.roundlog import RoundLog
 from dvla.server.scope import ExpectedScope, expected_scope
-from dvla.server.sites import FederationError, SiteRegistry, check_manifest
+from dvla.server.sites import FederationError, SiteRegistry, check_initial, check_manifest
 from dvla.server.strategies import build_strategy
 from dvla.server.uploads import UploadRecord, UploadSession, load_records, resume_sessions
 
@@ -200,15 +200,8 @@ class Federation:
                 self.scope.check(manifest, initial_sha256, site_id)  # before anyone seeded it
             else:
                 check_manifest(expected, manifest, site_id)
-            if expected_sha and initial_sha256 != expected_sha:
-                raise FederationError(
-                    "FAILED_PRECONDITION",
-                    "initial_mismatch",
-                    f"site {site_id!r} is refused: it starts from different initial weights "
-                    f"(scope digest {initial_sha256[:16]}... vs the federation's "
-                    f"{expected_sha[:16]}...); every site must load the same pretrained "
-                    "checkpoint",
-                )
+            if expected_sha:
+                check_initial(expected_sha, initial_sha256, site_id, "the federation's")
             # Every check above ran before this line: a refused registration changes nothing.
             site = self.sites.register(
                 site_id,

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from dvla.common.config import ExperimentConfig, NumpyBackendConfig
 from dvla.common.numpy_scope import initial_digest, scope_manifest
 from dvla.common.tensors import Manifest
-from dvla.server.sites import FederationError, check_manifest
+from dvla.server.sites import FederationError, check_initial, check_manifest
 
 
 class ScopeUnknown(ValueError):
@@ -60,28 +60,27 @@ class ExpectedScope:
                 )
             return
         if self.manifest is not None:
+            # Tensor by tensor, naming the first that differs (equal ones share the digest).
             check_manifest(self.manifest, manifest, site_id)
-        if (
-            manifest.digest() != self.manifest_sha256
-            or len(manifest) != self.num_tensors
-            or manifest.numel != self.num_params
+        else:
+            self._check_pinned(manifest, site_id)
+        if self.initial_sha256 is not None:
+            check_initial(self.initial_sha256, initial_sha256, site_id, "the experiment's")
+
+    def _check_pinned(self, manifest: Manifest, site_id: str) -> None:
+        got = manifest.digest()
+        if (got, len(manifest), manifest.numel) != (
+            self.manifest_sha256,
+            self.num_tensors,
+            self.num_params,
         ):
             raise FederationError(
                 "FAILED_PRECONDITION",
                 "manifest_mismatch",
                 f"site {site_id!r} is refused: its scope manifest ({len(manifest)} tensors, "
-                f"{manifest.numel} parameters, digest {manifest.digest()[:16]}...) is not the "
+                f"{manifest.numel} parameters, digest {got[:16]}...) is not the "
                 f"experiment's ({self.num_tensors} tensors, {self.num_params} parameters, "
                 f"digest {str(self.manifest_sha256)[:16]}..., {self.source})",
-            )
-        if self.initial_sha256 is not None and initial_sha256 != self.initial_sha256:
-            raise FederationError(
-                "FAILED_PRECONDITION",
-                "initial_mismatch",
-                f"site {site_id!r} is refused: it starts from different initial weights "
-                f"(scope digest {initial_sha256[:16]}... vs the experiment's "
-                f"{self.initial_sha256[:16]}...); every site must load the same pretrained "
-                "checkpoint",
             )
 
     def check_restored(self, manifest: Manifest, initial_sha256: str) -> None:

@@ -91,3 +91,16 @@ def check_manifest(expected: Manifest, got: Manifest, site_id: str) -> None:
             "manifest_mismatch",
             f"site {site_id!r} is refused: its scope manifest differs from the round's: {err}",
         ) from None
+
+
+def check_initial(expected: str, got: str, site_id: str, whose: str) -> None:
+    """Refuse a site whose initial scope digest is not ``expected`` (``whose``: the
+    federation's, once seeded, or the experiment's)."""
+    if got != expected:
+        raise FederationError(
+            "FAILED_PRECONDITION",
+            "initial_mismatch",
+            f"site {site_id!r} is refused: it starts from different initial weights "
+            f"(scope digest {got[:16]}... vs {whose} {expected[:16]}...); every site must "
+            "load the same pretrained checkpoint",
+        )
