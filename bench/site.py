@@ -23,7 +23,7 @@ from dvla.client.backend import TrainPlan, TrainResult
 from dvla.client.main import fetch_experiment
 from dvla.client.metrics import ClientMetrics
 from dvla.client.site import SiteDaemon
-from dvla.common.chunkwire import federation_stub
+from dvla.client.transport import GrpcTransport
 from dvla.common.config import NumpyBackendConfig
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
@@ -128,13 +128,13 @@ def main() -> int:
     configure_logging("info", json_logs=True)
     tune_malloc()
     channel = grpc.insecure_channel(a.server, options=CLIENT_CHANNEL_OPTIONS)
-    stub = federation_stub(channel)
-    exp = fetch_experiment(stub, a.site_id, 120)
+    transport = GrpcTransport(channel)
+    exp = fetch_experiment(transport, a.site_id, 120)
     if not isinstance(exp.backend, NumpyBackendConfig):
         raise SystemExit(f"bench/site.py runs numpy-backend experiments, not {exp.backend.name!r}")
     backend = InstantBackend(exp.backend, a.site_id, Path(a.state_dir), a.model)
     SiteDaemon(
-        stub,
+        transport,
         exp,
         a.site_id,
         backend,

@@ -15,7 +15,6 @@ import structlog
 from prometheus_client import CollectorRegistry, write_to_textfile
 
 from dvla.common import __version__, exitcodes
-from dvla.common.chunkwire import federation_stub
 from dvla.common.config import ConfigError, ExperimentConfig, parse_config
 from dvla.common.httpd import start_ops_server
 from dvla.common.logs import configure_logging
@@ -31,11 +30,11 @@ from dvla.common.tls import (
 )
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS
 from dvla.v1 import federation_pb2 as pb
-from dvla.v1 import federation_pb2_grpc as pb_grpc
 
 if TYPE_CHECKING:  # heavy at run time (the backends); imported where they are used
     from dvla.client.metrics import ClientMetrics
     from dvla.client.site import SiteDaemon
+    from dvla.client.transport import SiteTransport
 
 log = structlog.get_logger("dvla.client")
 
@@ -82,29 +81,35 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def fetch_experiment(
-    stub: pb_grpc.FederationStub, site_id: str, budget_s: float
-) -> ExperimentConfig:
+def fetch_experiment(transport: SiteTransport, site_id: str, budget_s: float) -> ExperimentConfig:
     """Ask the server what the experiment is, waiting for it to come up."""
-    return fetch_served(stub, site_id, budget_s)[0]
+    return fetch_served(transport, site_id, budget_s)[0]
 
 
 def fetch_served(
-    stub: pb_grpc.FederationStub, site_id: str, budget_s: float
+    transport: SiteTransport, site_id: str, budget_s: float
 ) -> tuple[ExperimentConfig, PartitionManifest | None]:
     """The experiment and its partition manifest, as the server serves them."""
+    from dvla.client.transport import TransportError
+
     deadline = time.monotonic() + budget_s
     while True:
         try:
-            resp = stub.GetExperiment(
+            resp = transport.get_experiment(
                 pb.GetExperimentRequest(site_id=site_id, software_version=__version__),
-                timeout=max(1.0, deadline - time.monotonic()),
-                wait_for_ready=True,
+                deadline - time.monotonic(),
             )
             break
-        except grpc.RpcError as err:
-            if err.code() != grpc.StatusCode.DEADLINE_EXCEEDED or time.monotonic() > deadline:
+        except TransportError as err:
+            if err.code != "DEADLINE_EXCEEDED" or time.monotonic() > deadline:
                 raise
+    return served_experiment(resp)
+
+
+def served_experiment(
+    resp: pb.GetExperimentResponse,
+) -> tuple[ExperimentConfig, PartitionManifest | None]:
+    """The experiment and partition of a GetExperiment answer, checked."""
     exp = parse_config(json.loads(resp.config_json), f"experiment from server ({resp.experiment})")
     if not resp.partition_json:
         return exp, None
@@ -199,6 +204,7 @@ def _serve(
 ) -> int:
     from dvla.client.backends import build_backend
     from dvla.client.site import SiteDaemon
+    from dvla.client.transport import GrpcTransport
 
     host, _ = parse_hostport(args.server)
     if args.tls_dir:
@@ -208,8 +214,8 @@ def _serve(
     else:
         check_plaintext(host, args.insecure, args.insecure_remote, "dvla-client")
         channel = grpc.insecure_channel(args.server, options=CLIENT_CHANNEL_OPTIONS)
-    stub = federation_stub(channel)
-    exp, served = fetch_served(stub, args.site_id, args.retry_budget_s)
+    transport = GrpcTransport(channel)
+    exp, served = fetch_served(transport, args.site_id, args.retry_budget_s)
     structlog.contextvars.bind_contextvars(experiment=exp.name)
     log.info(
         "site.starting",
@@ -221,7 +227,13 @@ def _serve(
     backend = build_backend(exp, site_id=args.site_id, data=data, state_dir=state_dir)
     backend.load_personal(state_dir / "personal")
     daemon = SiteDaemon(
-        stub, exp, args.site_id, backend, state_dir, metrics, retry_budget_s=args.retry_budget_s
+        transport,
+        exp,
+        args.site_id,
+        backend,
+        state_dir,
+        metrics,
+        retry_budget_s=args.retry_budget_s,
     )
     readiness.daemon = daemon
 
@@ -235,12 +247,13 @@ def _serve(
     try:
         daemon.run()
     finally:
-        channel.close()
+        transport.close()
     return exitcodes.OK
 
 
 def main(argv: list[str] | None = None) -> int:
     from dvla.client.site import ServerUnreachable, SiteRefused
+    from dvla.client.transport import TransportError
 
     args = build_parser().parse_args(argv)
     configure_logging(args.log_level)
@@ -259,15 +272,10 @@ def main(argv: list[str] | None = None) -> int:
     except InterruptedError:
         print("dvla-client: interrupted", file=sys.stderr)
         return exitcodes.INTERRUPTED
-    except grpc.RpcError as err:
-        refused = err.code() in (
-            grpc.StatusCode.PERMISSION_DENIED,
-            grpc.StatusCode.UNAUTHENTICATED,
-            grpc.StatusCode.FAILED_PRECONDITION,
-            grpc.StatusCode.INVALID_ARGUMENT,
-        )
-        what = "refused by the server" if refused else f"server error {err.code().name}"
-        print(f"dvla-client: {what}: {err.details()}", file=sys.stderr)
+    except TransportError as err:
+        refused = err.refusal or err.code == "UNAUTHENTICATED"
+        what = "refused by the server" if refused else f"server error {err.code}"
+        print(f"dvla-client: {what}: {err.details}", file=sys.stderr)
         return exitcodes.REFUSED if refused else exitcodes.FAILURE
 
 

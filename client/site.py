@@ -16,27 +16,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
 
-import grpc
 import structlog
 
 from dvla.client.backend import PolicyBackend, TrainPlan
 from dvla.client.metrics import ClientMetrics
 from dvla.client.scope_stream import ScopeStream
 from dvla.client.spool import DownloadSpool, Spool, SpooledDelta
-from dvla.client.transfer import (
-    ENCODE_THREADS,
-    GlobalDownload,
-    TransferStats,
-    is_transient,
-    upload,
-)
+from dvla.client.transfer import ENCODE_THREADS, GlobalDownload, TransferStats, upload
+from dvla.client.transport import SiteTransport, TransportError
 from dvla.common import __version__
 from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamError
 from dvla.common.config import ExperimentConfig
 from dvla.common.wire import DTYPE_TO_PB, shard_to_pb
 from dvla.v1 import federation_pb2 as pb
-from dvla.v1 import federation_pb2_grpc as pb_grpc
 
 log = structlog.get_logger("dvla.client")
 T = TypeVar("T")
@@ -44,6 +37,10 @@ T = TypeVar("T")
 
 class SiteRefused(RuntimeError):
     """The server refused this site for a reason retrying cannot fix."""
+
+    def __init__(self, message: str, reason: str = "") -> None:
+        super().__init__(message)
+        self.reason = reason  # the server's stable label ("round_closed", ...)
 
 
 class ServerUnreachable(RuntimeError):
@@ -64,7 +61,7 @@ class Session:
 class SiteDaemon:
     def __init__(
         self,
-        stub: pb_grpc.FederationStub,
+        transport: SiteTransport,
         exp: ExperimentConfig,
         site_id: str,
         backend: PolicyBackend,
@@ -72,7 +69,7 @@ class SiteDaemon:
         metrics: ClientMetrics,
         retry_budget_s: float = 600.0,
     ) -> None:
-        self.stub = stub
+        self.transport = transport
         self.exp = exp
         self.site_id = site_id
         self.backend = backend
@@ -122,22 +119,17 @@ class SiteDaemon:
                 if self.session is None:
                     self._register()
                 return fn()
-            except grpc.RpcError as err:
-                code = err.code()
-                if aborted_moves and code == grpc.StatusCode.ABORTED:
-                    raise RoundMoved(err.details()) from None
-                if code == grpc.StatusCode.UNAUTHENTICATED:
+            except TransportError as err:
+                if aborted_moves and err.code == "ABORTED":
+                    raise RoundMoved(err.details) from None
+                if err.code == "UNAUTHENTICATED":
                     log.info("site.reregister", during=what)
                     self.session = None
-                elif is_transient(err):
-                    log.info("server.retry", during=what, code=code.name, detail=err.details())
-                    self.session = None if code == grpc.StatusCode.UNAVAILABLE else self.session
-                elif code in (
-                    grpc.StatusCode.FAILED_PRECONDITION,
-                    grpc.StatusCode.PERMISSION_DENIED,
-                    grpc.StatusCode.INVALID_ARGUMENT,
-                ):
-                    raise SiteRefused(f"{what}: {err.details()}") from None
+                elif err.transient:
+                    log.info("server.retry", during=what, code=err.code, detail=err.details)
+                    self.session = None if err.code == "UNAVAILABLE" else self.session
+                elif err.refusal:
+                    raise SiteRefused(f"{what}: {err.details}", err.reason) from None
                 else:
                     raise
             except StreamError as err:
@@ -150,8 +142,8 @@ class SiteDaemon:
             self._stop.wait(delay * (1 + random.random()))
             delay = min(delay * 2, 5.0)
 
-    def _register(self) -> None:
-        req = pb.RegisterRequest(
+    def register_request(self) -> pb.RegisterRequest:
+        return pb.RegisterRequest(
             site_id=self.site_id,
             software_version=__version__,
             manifest=[
@@ -164,7 +156,9 @@ class SiteDaemon:
             num_train_samples=self.backend.num_train_samples(),
             shard=shard_to_pb(self.backend.shard()),
         )
-        resp = self.stub.Register(req, timeout=30)
+
+    def _register(self) -> None:
+        resp = self.transport.register(self.register_request())
         self.session = Session(resp.session_token, resp.heartbeat_interval_s, resp.upload_initial)
         log.info(
             "site.registered",
@@ -180,26 +174,22 @@ class SiteDaemon:
 
     def _wait_round(self, after_round: int, max_wait_s: float) -> pb.WaitRoundResponse:
         """The long poll, cancelled at once when the daemon is asked to stop."""
-        fut = self.stub.WaitRound.future(
-            pb.WaitRoundRequest(
-                site_id=self.site_id,
-                session_token=self.token,
-                after_round=after_round,
-                max_wait_s=max_wait_s,
-            ),
-            timeout=max_wait_s + 20,
+        req = pb.WaitRoundRequest(
+            site_id=self.site_id,
+            session_token=self.token,
+            after_round=after_round,
+            max_wait_s=max_wait_s,
         )
-        done = threading.Event()
-        fut.add_done_callback(lambda _f: done.set())
-        self._wakers.add(done)
+        waker = threading.Event()
+        self._wakers.add(waker)
         try:
-            done.wait()
+            if self._stop.is_set():
+                raise InterruptedError("stopped")
+            resp = self.transport.wait_round(req, waker)
         finally:
-            self._wakers.discard(done)
-        if self._stop.is_set() and not fut.done():
-            fut.cancel()
+            self._wakers.discard(waker)
+        if resp is None:
             raise InterruptedError("stopped")
-        resp: pb.WaitRoundResponse = fut.result()
         return resp
 
     # ------------------------------------------------------------------ loop
@@ -221,7 +211,7 @@ class SiteDaemon:
         self._call(
             "upload_initial",
             lambda: upload(
-                self.stub,
+                self.transport,
                 site_id=self.site_id,
                 token=self.token,
                 round=0,
@@ -289,7 +279,7 @@ class SiteDaemon:
             )
         t0 = time.perf_counter()
         self._call(
-            "download", lambda: dl.run(self.stub, self.site_id, self.token), aborted_moves=True
+            "download", lambda: dl.run(self.transport, self.site_id, self.token), aborted_moves=True
         )
         self._count("down", dl.stats)
         log.info(
@@ -346,17 +336,16 @@ class SiteDaemon:
         interval = max(0.5, self.session.heartbeat_s if self.session else 10.0)
         while not self._hb_stop.wait(interval):
             try:
-                self.stub.Heartbeat(
+                self.transport.heartbeat(
                     pb.HeartbeatRequest(
                         site_id=self.site_id,
                         session_token=self.token,
                         round=round,
                         state="training",
-                    ),
-                    timeout=10,
+                    )
                 )
-            except grpc.RpcError as err:
-                log.debug("heartbeat.failed", code=err.code().name)
+            except TransportError as err:
+                log.debug("heartbeat.failed", code=err.code)
 
     def _upload_delta(self, sp: SpooledDelta, start_seq: int) -> bool:
         """Upload (the rest of) a delta; True when the server counted it."""
@@ -379,7 +368,7 @@ class SiteDaemon:
                 log.info("upload.resume", from_chunk=seq, reason="retry")
             tries["n"] += 1
             resp = upload(
-                self.stub,
+                self.transport,
                 site_id=self.site_id,
                 token=self.token,
                 round=sp.round,
@@ -402,7 +391,7 @@ class SiteDaemon:
         try:
             resp = self._call("upload", attempt)
         except SiteRefused as err:
-            if "closed" in str(err):  # a straggler: the round went on without us
+            if err.reason == "round_closed":  # a straggler: the round went on without us
                 self._count("up", stats)
                 log.warning("upload.late", error=str(err))
                 return False

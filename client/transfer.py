@@ -3,16 +3,16 @@
 Both directions resume: a broken download continues at the next chunk it lacks (the
 received bytes and the running digest are kept, and spooled to disk so a restarted process
 resumes too), and an upload restarts at the chunk the server says it holds. gRPC does not
-retry client-streaming calls by itself.
+retry client-streaming calls by itself. Both run over the site's transport
+(``client/transport.py``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import grpc
 import structlog
 
 from dvla.client.spool import DownloadSpool
@@ -27,7 +27,9 @@ from dvla.common.codec import (
 from dvla.common.pipeline import OrderedWorker
 from dvla.common.wire import format_from_pb, header_to_pb
 from dvla.v1 import federation_pb2 as pb
-from dvla.v1 import federation_pb2_grpc as pb_grpc
+
+if TYPE_CHECKING:
+    from dvla.client.transport import SiteTransport
 
 ENCODE_THREADS = 2
 log = structlog.get_logger("dvla.client")
@@ -107,9 +109,7 @@ class GlobalDownload:
             self.spool.close()
         self.spool = None
 
-    def run(
-        self, stub: pb_grpc.FederationStub, site_id: str, token: str, timeout_s: float | None = None
-    ) -> None:
+    def run(self, transport: SiteTransport, site_id: str, token: str) -> None:
         """Receive (the rest of) the stream into the sink."""
         start = self.verifier.next_seq if self.verifier else 0
         req = pb.DownloadRequest(
@@ -118,7 +118,7 @@ class GlobalDownload:
         # Chunks are decoded on a worker while this thread receives the next one.
         worker = OrderedWorker(self._chunk, name="dvla-download")
         try:
-            for msg in stub.Download(req, timeout=timeout_s):
+            for msg in transport.download(req):
                 item = msg.WhichOneof("item")
                 if item == "header":
                     self._header(msg.header)
@@ -233,25 +233,12 @@ def upload_messages(
 
 
 def upload(
-    stub: pb_grpc.FederationStub,
+    transport: SiteTransport,
     *,
     stats: TransferStats,
     timeout_s: float | None = None,
     **stream: Any,
 ) -> pb.UploadResponse:
     """Send one upload stream (see upload_messages); return the server's answer."""
-    resp: pb.UploadResponse = stub.Upload(upload_messages(stats=stats, **stream), timeout=timeout_s)
+    resp: pb.UploadResponse = transport.upload(upload_messages(stats=stats, **stream), timeout_s)
     return resp
-
-
-def is_transient(err: grpc.RpcError) -> bool:
-    """Errors a site rides out by reconnecting (server restart, network blip)."""
-    return err.code() in (
-        grpc.StatusCode.UNAVAILABLE,
-        # The server's stream limits (server/streams.py) or gRPC's concurrency cap: busy,
-        # so back off and retry.
-        grpc.StatusCode.RESOURCE_EXHAUSTED,
-        grpc.StatusCode.DEADLINE_EXCEEDED,
-        grpc.StatusCode.ABORTED,
-        grpc.StatusCode.CANCELLED,
-    )

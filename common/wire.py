@@ -28,6 +28,8 @@ COMPRESSION_FROM_PB: dict[int, Compression] = {v: k for k, v in COMPRESSION_TO_P
 # Chunks stay under the contract's 8 MiB message bound; the limit leaves room for the
 # message envelope around a frame of the largest allowed chunk.
 MAX_MESSAGE_BYTES = 8 * 1024 * 1024
+# Trailing-metadata key of a refusal's stable reason label ("round_closed", ...).
+REASON_KEY = "dvla-reason"
 GRPC_OPTIONS = [
     ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
     ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),

@@ -14,7 +14,13 @@ from dvla.common.pipeline import OrderedWorker
 from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import MAX_TENSORS, Manifest, TensorSpec
 from dvla.common.tls import peer_common_name
-from dvla.common.wire import COMPRESSION_FROM_PB, DTYPE_FROM_PB, header_to_pb, shard_from_pb
+from dvla.common.wire import (
+    COMPRESSION_FROM_PB,
+    DTYPE_FROM_PB,
+    REASON_KEY,
+    header_to_pb,
+    shard_from_pb,
+)
 from dvla.server.federation import Federation
 from dvla.server.sites import FederationError, check_site_id
 from dvla.server.streams import StreamGuard, Ticket
@@ -85,6 +91,8 @@ class FederationServicer(pb_grpc.FederationServicer):
         kv = {k: clip(v) if isinstance(v, str) else v for k, v in kv.items()}
         message = message[:_MAX_STATUS_CHARS]
         log.warning("request.rejected", reason=reason, code=code.name, error=message, **kv)
+        # The reason label travels in the trailers: sites decide on it, not on the text.
+        context.set_trailing_metadata(((REASON_KEY, reason),))
         context.abort(code, message)
 
     def _identity(self, context: grpc.ServicerContext, site_id: str) -> None:

@@ -24,15 +24,14 @@ SHA = stream_digest(RAW, FMT.chunk_size)
 
 
 class Stub:
-    """Download of RAW from ``start_seq``; ``stop_after`` chunks, then the stream ends."""
+    """A site transport downloading RAW from ``start_seq``: ``stop_after`` chunks, then
+    the stream ends."""
 
     def __init__(self, stop_after: int | None = None) -> None:
         self.stop_after = stop_after
         self.starts: list[int] = []
 
-    def Download(
-        self, req: pb.DownloadRequest, timeout: float | None = None
-    ) -> Iterator[pb.DownloadResponse]:
+    def download(self, req: pb.DownloadRequest) -> Iterator[pb.DownloadResponse]:
         self.starts.append(req.start_seq)
         yield pb.DownloadResponse(header=header_to_pb(FMT, "bfloat16", SHA))
         for n, c in enumerate(ChunkEncoder(FMT).encode_buffer(memoryview(RAW), req.start_seq)):

@@ -1,0 +1,132 @@
+"""The site's side under runtimes that push tasks (Flower, NVFlare): one task, one answer.
+
+The site daemon (``client/site.py``) runs unchanged: its transport here is a
+:class:`TaskTransport`, which answers the daemon's calls from what the task brought (the
+experiment, the session, the round plan, the broadcast's chunks) and records what the
+daemon sends (its registration, its upload stream) as the reply. The daemon's long poll
+gets the task's plan once, then "done": one task is one round trip of the protocol.
+
+A :class:`TaskSite` keeps the built policy backend between tasks when the runtime reuses
+its process (Flower's simulation engine, NVFlare's client), and rebuilds it from the
+site's state directory (personal parameters, spool) when the runtime starts a process per
+task; either way the scope itself arrives with every round's broadcast.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import structlog
+from prometheus_client import CollectorRegistry
+
+from dvla.client.metrics import ClientMetrics
+from dvla.client.transport import TransportError
+from dvla.common import tasks as T
+from dvla.common.chunkwire import decode_download_response
+from dvla.common.partition import PartitionManifest
+from dvla.v1 import federation_pb2 as pb
+
+log = structlog.get_logger("dvla.client")
+
+
+class TaskTransport:
+    """A site transport that replays one task and records the site's answer."""
+
+    def __init__(self, task: T.Task) -> None:
+        self.task = task
+        self.waits = 0
+        self.sent: list[bytes] = []
+        self.registration: pb.RegisterRequest | None = None
+
+    def get_experiment(self, req: pb.GetExperimentRequest, wait_s: float) -> Any:
+        return pb.GetExperimentResponse.FromString(T.one(self.task, "experiment"))
+
+    def register(self, req: pb.RegisterRequest) -> pb.RegisterResponse:
+        self.registration = req
+        if "session" not in self.task:
+            raise TransportError("UNAVAILABLE", "no session yet: this task only joins")
+        return pb.RegisterResponse.FromString(T.one(self.task, "session"))
+
+    def wait_round(
+        self, req: pb.WaitRoundRequest, waker: threading.Event
+    ) -> pb.WaitRoundResponse | None:
+        self.waits += 1
+        if self.waits == 1 and "wait" in self.task:
+            return pb.WaitRoundResponse.FromString(T.one(self.task, "wait"))
+        # The task's work is done; the next one comes with the runtime's next message.
+        return pb.WaitRoundResponse(action=pb.ROUND_ACTION_DONE)
+
+    def heartbeat(self, req: pb.HeartbeatRequest) -> pb.HeartbeatResponse:
+        return pb.HeartbeatResponse(round_open=True)  # the server's driver keeps the lease
+
+    def download(self, req: pb.DownloadRequest) -> Iterator[Any]:
+        messages = T.many(self.task, "download")
+        if not messages:
+            raise TransportError("FAILED_PRECONDITION", "this task carries no broadcast")
+        for data in messages:
+            msg = decode_download_response(data)
+            if msg.WhichOneof("item") == "chunk" and msg.chunk.seq < req.start_seq:
+                continue  # the daemon resumed part of it from its download spool
+            yield msg
+
+    def upload(self, messages: Iterator[Any], timeout_s: float | None = None) -> Any:
+        self.sent = [m.SerializeToString() for m in messages]
+        # The server's verdict comes when the driver feeds these to its servicer; for the
+        # daemon the stream is out, which is all a gRPC site knows before the answer too.
+        return pb.UploadResponse(committed=True, committed_chunks=max(0, len(self.sent) - 2))
+
+    def close(self) -> None:
+        return None
+
+
+class TaskSite:
+    """One site of a push runtime: builds its backend once, answers tasks."""
+
+    def __init__(self, site_id: str, state_dir: Path, data: str | None = None) -> None:
+        self.site_id = site_id
+        self.state_dir = Path(state_dir)
+        self.data = data
+        self.metrics = ClientMetrics(CollectorRegistry())
+        self._backend: Any = None
+        self._built_for: str | None = None  # the experiment hash the backend was built for
+
+    def _build(self, exp: Any, served: PartitionManifest | None) -> Any:
+        from argparse import Namespace
+
+        from dvla.client.backends import build_backend
+        from dvla.client.main import site_data
+
+        if self._backend is not None and self._built_for == exp.config_hash():
+            return self._backend
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        args = Namespace(site_id=self.site_id, data=self.data, partition=None)
+        backend = build_backend(
+            exp, site_id=self.site_id, data=site_data(args, served), state_dir=self.state_dir
+        )
+        backend.load_personal(self.state_dir / "personal")
+        self._backend, self._built_for = backend, exp.config_hash()
+        return backend
+
+    def handle(self, task: T.Task) -> T.Task:
+        """The reply to one task (see common/tasks.py)."""
+        from dvla.client.main import served_experiment
+        from dvla.client.site import SiteDaemon
+
+        kind = T.one(task, "kind")
+        if kind not in (T.JOIN, T.WORK):
+            raise ValueError(f"unknown task kind {kind[:16]!r}; valid: join, work")
+        exp, served = served_experiment(
+            pb.GetExperimentResponse.FromString(T.one(task, "experiment"))
+        )
+        with structlog.contextvars.bound_contextvars(site=self.site_id, experiment=exp.name):
+            transport = TaskTransport(task)
+            daemon = SiteDaemon(
+                transport, exp, self.site_id, self._build(exp, served), self.state_dir, self.metrics
+            )
+            if kind == T.JOIN:
+                return {"register": daemon.register_request().SerializeToString()}
+            daemon.run()
+            return {"upload": transport.sent}
