@@ -22,8 +22,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 LOCK = ROOT / "requirements.lock"
-# The extras `make install` puts in .venv: sites' policies, LIBERO and the dev tools.
-EXTRAS = ("lerobot", "libero", "dev")
+# The extras `make install` puts in .venv: sites' policies, LIBERO, the Flower and NVFlare
+# peers, and the dev tools. One resolution holds them all, so each must fit the others.
+EXTRAS = ("lerobot", "libero", "flower", "nvflare", "dev")
 PYTHON_VERSION = "3.12"
 PLATFORM = "x86_64-manylinux_2_28"
 DIGEST_PREFIX = "# pyproject-dependencies-sha256: "

@@ -1,8 +1,11 @@
 """requirements.lock, pyproject.toml and the generated protobuf code agree.
 
-The lock is what `make install` installs (deploy/lock.py). These tests fail when a
-requirement is edited without `make lock`, when a pin falls outside a requirement, and
-when the floors of pyproject.toml fall below what the generated code refuses at import.
+The lock is what `make install` installs (deploy/lock.py): the core dependencies and every
+extra in lock.EXTRAS (lerobot, libero, the flower and nvflare peers, dev) in one
+resolution. These tests fail when a requirement is edited without `make lock`, when a pin
+falls outside a requirement, and when the floors of pyproject.toml fall below what the
+generated code refuses at import (grpcio >= GRPC_GENERATED_VERSION, protobuf >= the
+gencode version) or grpcio-tools is not the version that generated it.
 """
 
 from __future__ import annotations
@@ -81,6 +84,8 @@ def test_floors_match_what_the_generated_code_demands() -> None:
         f"federation_pb2_grpc.py refuses grpcio < {generated}; raise pyproject's floor"
     )
     assert _floor("grpcio-tools") == generated, "make proto must reproduce the committed code"
+    # protobuf's ceiling (<7) is flwr's, not the gencode's: a newer runtime loads older
+    # gencode, so only the floor is checked here and `make lock` enforces the ceiling.
     pb_code = (ROOT / "proto/dvla/v1/federation_pb2.py").read_text()
     m = re.search(r"Domain\.PUBLIC,\s*(\d+),\s*(\d+),\s*(\d+),", pb_code)
     gencode = Version(".".join(m.groups()))

@@ -5,7 +5,7 @@ import warnings
 
 from dvla.v1 import federation_pb2 as dvla_dot_v1_dot_federation__pb2
 
-GRPC_GENERATED_VERSION = '1.85.4'
+GRPC_GENERATED_VERSION = '1.81.1'
 GRPC_VERSION = grpc.__version__
 _version_not_supported = False
 
