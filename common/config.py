@@ -2,7 +2,8 @@
 
 Strict pydantic models (``extra="forbid"``): an unknown key or a wrong type fails with the
 field's path and the valid choices. Discriminated unions on ``name`` select the policy
-backend and the aggregation strategy. This module imports no torch and no lerobot.
+backend and the aggregation strategy. The paper's shorter spelling (its Fig. 3 file) is
+normalised by config_aliases.py (docs/experiments.md). No torch and no lerobot here.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from typing import Annotated, Any, Literal, get_args
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from dvla.common.config_aliases import base_checkpoint, normalize_backend, normalize_experiment
 
 MiB = 1024 * 1024
 # gRPC's default receive limit is 4 MiB; chunks stay well below the 8 MiB message bound
@@ -62,9 +65,13 @@ class LerobotBackendConfig(_Strict):
     """A real lerobot VLA policy at each site."""
 
     name: Literal["lerobot"] = "lerobot"
-    policy: Literal["smolvla", "pi05", "groot"]
-    # Hub repo id (e.g. lerobot/smolvla_base) or a local pretrained directory.
-    pretrained: str
+    # Left out: SmolVLA, the paper's Fig. 3 policy.
+    policy: Literal["smolvla", "pi05", "groot"] = "smolvla"
+    # Hub repo id (e.g. lerobot/smolvla_base) or a local pretrained directory. Left out:
+    # the policy's base checkpoint (config_aliases.BASE_CHECKPOINTS), and on LIBERO its
+    # rename_map and empty_cameras too.
+    pretrained: str = Field(default_factory=base_checkpoint)
+    # Left out with lora set: lora.
     scope: Literal["full", "action_head", "backbone", "lora"] = "full"
     # What happens to the parameters outside the scope. "frozen": only the scope trains
     # (GR00T's published recipe trains its DiT action head alone, paper Table I).
@@ -96,12 +103,18 @@ class LerobotBackendConfig(_Strict):
     # checkpoint was pretrained with.
     empty_cameras: int = Field(0, ge=0, le=8)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _aliases(cls, data: Any) -> Any:
+        return normalize_backend(data)
+
     @model_validator(mode="after")
     def _lora_needs_scope(self) -> LerobotBackendConfig:
         if self.lora is not None and self.scope != "lora":
             raise ValueError(
-                f"backend.lora is set but backend.scope is {self.scope!r}; "
-                "set scope: lora to federate the adapters, or drop lora"
+                f"backend.lora is set but backend.scope is {self.scope!r}; the adapters "
+                "are federated with scope: lora (or leave scope out: lora implies it); "
+                f"to federate scope {self.scope!r}, drop lora"
             )
         if self.outside_scope == "personal" and self.scope == "full":
             raise ValueError(
@@ -255,8 +268,25 @@ StrategyConfig = Annotated[
 ]
 
 
+# Who runs the rounds (common/runtimes.py): decent-vla's own server and sites, on this
+# machine (local) or remote (grpc), or Flower or NVIDIA FLARE (optional extras).
+Execution = Literal["local", "grpc", "flower", "nvflare"]
+OWN_EXECUTIONS = ("local", "grpc")
+
+
 class FLConfig(_Strict):
-    execution: Literal["local", "grpc"] = "local"
+    execution: Execution = "local"
+    # Flower and NVFlare run one app two ways, chosen at launch. simulation: every site on
+    # this machine (Flower's simulation runtime, NVFlare's simulator), both frameworks'
+    # default and ours. deployment: the job goes to a running federation whose sites run
+    # elsewhere (a Flower SuperLink, an NVFlare POC or production system). None with local
+    # and grpc, which say it themselves, and then left out of the dump: their hashes stay.
+    runtime_mode: Literal["simulation", "deployment"] | None = Field(
+        default_factory=lambda seen: (
+            None if seen.get("execution") in OWN_EXECUTIONS else "simulation"
+        ),
+        exclude_if=lambda v: v is None,
+    )
     strategy: StrategyConfig = FedAvgConfig()
     rounds: int = Field(1, ge=1)
     local_steps: int = Field(1, ge=1)
@@ -268,6 +298,16 @@ class FLConfig(_Strict):
     fraction_fit: float = Field(1.0, gt=0, le=1)
     # Norm clip per update (None: off).
     clip_update_norm: float | None = Field(None, gt=0)
+
+    @model_validator(mode="after")
+    def _runtime_mode(self) -> FLConfig:
+        if (self.execution in OWN_EXECUTIONS) != (self.runtime_mode is None):
+            raise ValueError(
+                f"fl.runtime_mode is {self.runtime_mode!r} with execution {self.execution!r}: "
+                "flower and nvflare take simulation (the default) or deployment; "
+                "local and grpc take none (leave it out)"
+            )
+        return self
 
 
 # ---------------------------------------------------------------------------- eval
@@ -354,6 +394,11 @@ class ExperimentConfig(_Strict):
     transfer: TransferConfig = TransferConfig()
     server: ServerConfig = ServerConfig()
     scope_pin: ScopePinConfig | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _aliases(cls, data: Any) -> Any:
+        return normalize_experiment(data)
 
     @property
     def num_clients(self) -> int:
@@ -452,8 +497,11 @@ def _describe(e: Any, where: _Where) -> str:
 
 
 def _format_validation_error(source: str, err: ValidationError) -> str:
-    lines = [f"{source}: invalid experiment config ({err.error_count()} error(s))"]
-    for e in err.errors():
+    # A default computed from another key (backend.pretrained from backend.policy) is not
+    # tried once that key failed, which is reported on its own.
+    errors = [e for e in err.errors() if e["type"] != "default_factory_not_called"]
+    lines = [f"{source}: invalid experiment config ({len(errors)} error(s))"]
+    for e in errors:
         where = _locate(tuple(e["loc"]))
         msg = _describe(e, where)
         # Cross-field checks of a whole section name their fields in the message already.

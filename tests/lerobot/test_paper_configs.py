@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from dvla.client.experiment.cli import main
 from dvla.client.experiment.plan import format_plan, make_plan
 from dvla.common.config import load_config
 
@@ -33,6 +34,8 @@ EXPECTED = {
     "smolvla_libero_lora": (0.04, 0.0),
     "smolvla_libero_personal_action_head": (0.10, 0.29),
     "smolvla_libero_personal_backbone": (0.29, 0.10),
+    # Paper Fig. 3, verbatim: SmolVLA with LoRA r=64 (the adapters of smolvla_libero_lora).
+    "fig3_smolvla_libero_fl": (0.04, 0.0),
 }
 
 
@@ -52,3 +55,18 @@ def test_paper_config_dry_run_plan(path: Path) -> None:
     assert f"{exp.num_clients} site(s)" in text and "bf16 per direction" in text
     renames = ", ".join(f"{k} -> {v}" for k, v in exp.backend.rename_map.items()) or "none"
     assert f"inputs       rename_map: {renames}; empty_cameras: {exp.backend.empty_cameras}" in text
+
+
+def test_fig3_file_plans_from_the_command_line(capsys: pytest.CaptureFixture[str]) -> None:
+    """`decent-vla run configs/paper/fig3_smolvla_libero_fl.yaml --dry-run`, the file as the
+    paper prints it: planned without Flower, which only running it needs."""
+    path = next(p for p in PAPER if p.stem == "fig3_smolvla_libero_fl")
+    assert main(["run", str(path), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "experiment   smolvla_libero_fl" in out
+    assert "policy       lerobot/smolvla (lerobot/smolvla_base, scope lora)" in out
+    assert "execution    flower: 8 site(s), 100 rounds x 250 local steps, strategy fedavg" in out
+    assert (
+        "inputs       rename_map: observation.images.image -> observation.images.camera1, "
+        "observation.images.image2 -> observation.images.camera2; empty_cameras: 1"
+    ) in out

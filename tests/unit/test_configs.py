@@ -42,10 +42,13 @@ for _p, _r in ROUNDS.items():
         EXPECTED[f"{_p}_libero_personal_{_s}"] = ("Table III", _s, "personal", "fedavg", 8, 100)
 EXPECTED["pi05_libero_fedadam"] = ("Table IV", "full", "frozen", "fedadam", 8, 100)
 EXPECTED["pi05_libero_fedprox"] = ("Table IV", "full", "frozen", "fedprox", 8, 100)
+# The paper's printed files, kept verbatim (tests/unit/test_config_aliases.py): file stem
+# -> the experiment name the paper gives it.
+FIGURES = {"fig3_smolvla_libero_fl": "smolvla_libero_fl"}
 
 
 def test_configs_exist() -> None:
-    assert sorted(p.stem for p in PAPER.glob("*.yaml")) == sorted(EXPECTED)
+    assert sorted(p.stem for p in PAPER.glob("*.yaml")) == sorted([*EXPECTED, *FIGURES])
     assert (CONFIGS / "tests" / "numpy_2sites.yaml").is_file()
 
 
@@ -53,7 +56,8 @@ def test_configs_exist() -> None:
 def test_every_config_loads(path: Path) -> None:
     cfg = load_config(path)
     if path.parent in (PAPER, CONFIGS / "tests"):
-        assert cfg.name == path.stem  # one name per experiment, file and run alike
+        # One name per experiment, file and run alike; a figure keeps the paper's name.
+        assert cfg.name == FIGURES.get(path.stem, path.stem)
 
 
 @pytest.mark.parametrize("stem", sorted(EXPECTED))
@@ -157,7 +161,25 @@ def _set(data: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
         (
             "backend.lora",
             {"r": 8},
-            ["backend: backend.lora is set but backend.scope is 'full'", "set scope: lora"],
+            [
+                "backend: backend.lora is set but backend.scope is 'full'",
+                "federated with scope: lora (or leave scope out: lora implies it)",
+                "to federate scope 'full', drop lora",
+            ],
+        ),
+        (
+            "fl.runtime_mode",
+            "simulation",
+            [
+                "fl.runtime_mode is 'simulation' with execution 'grpc'",
+                "flower and nvflare take simulation (the default) or deployment",
+                "local and grpc take none (leave it out)",
+            ],
+        ),
+        (
+            "fl.execution",
+            "ray",
+            ["fl.execution: Input should be 'local', 'grpc', 'flower' or 'nvflare' (got 'ray')"],
         ),
         ("backend.outside_scope", "personal", ["'personal' but backend.scope is 'full'"]),
         (

@@ -18,6 +18,8 @@ def test_paper_config_leaves_the_recipe_to_the_preset_and_says_so(path: Path) ->
     cfg = yaml.safe_load(text)
     assert cfg["fl"]["local_steps"] == 250  # "clients run 250 local steps per round"
     assert not set(PRESET_KNOBS) & set(cfg["backend"])  # the paper leaves them to the preset
+    if path.stem.startswith("fig"):
+        return  # the paper's own printed file, verbatim: it carries the paper's comments
     comment = " ".join(line.lstrip("# ") for line in text.splitlines() if line.startswith("#"))
     assert "leaves every other knob to the policy's preset" in comment
     for knob in ("batch size", "learning rate", "weight decay", "grad-clip norm"):
