@@ -37,6 +37,7 @@ from dvla.common.config import (
 from dvla.common.logs import configure_logging
 from dvla.common.partition import PartitionManifest
 from dvla.common.readyfile import wait_ready_file
+from dvla.common.runtimes import require_runtime
 
 log = structlog.get_logger("dvla.run")
 
@@ -83,6 +84,10 @@ class Daemon:
             return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
         except OSError:
             return ""
+
+
+# Runtimes that push tasks to sites: one child process runs them (client/experiment/*_run.py).
+PUSH_RUNTIMES = ("flower", "nvflare")
 
 
 def _spawn(name: str, argv: list[str], logs: Path, ready: Path) -> Daemon:
@@ -182,11 +187,28 @@ class Launcher:
     def _scope_args(self) -> list[str]:
         """Local sites are this launcher's own processes: the first seeds the scope unless
         the experiment defines it (server/scope.py). A grpc run pins it first (pin_run)."""
-        if self.exp.fl.execution != "local" or self.exp.scope_pin is not None:
+        if self.exp.fl.execution == "grpc" or self.exp.scope_pin is not None:
             return []
         if isinstance(self.exp.backend, NumpyBackendConfig):
             return []
         return ["--bootstrap-site", self.plan.site_ids[0]]
+
+    def start_runtime(self) -> Daemon:
+        """Flower or NVFlare carries the rounds: one child process runs the runtime (and
+        stops what it starts); RUN/server and RUN/sites fill as under local."""
+        runtime = self.exp.fl.execution
+        mode = self.exp.fl.runtime_mode or "simulation"
+        module = {"flower": "flower_run", "nvflare": "nvflare_run"}[runtime]
+        argv = [sys.executable, "-m", f"dvla.client.experiment.{module}", mode]
+        argv += ["--out", str(self.out)]
+        for sid in self.plan.site_ids:
+            argv += ["--site", sid]
+        argv += self._scope_args()
+        if self.exp.data.repo_id:
+            argv += ["--data", self.exp.data.repo_id]
+        d = _spawn(runtime, argv, self.out / "logs", self.out / f"{runtime}.ready.json")
+        self.server = d
+        return d
 
     def _partition_args(self) -> list[str]:
         """The server serves the split: each site, local or remote, trains on its entry."""
@@ -246,7 +268,7 @@ class Launcher:
                 if rc not in (None, 0) and s.name not in failed:
                     failed.add(s.name)
                     progress.note(f"{s.name} exited with code {rc}:\n{s.tail(5)}")
-            if len(failed) == len(self.sites):
+            if self.sites and len(failed) == len(self.sites):
                 progress.note("every site has failed; stopping the server")
                 self.server.popen.send_signal(signal.SIGTERM)
             # A display refresh interval, not synchronisation: state comes from the daemons.
@@ -317,6 +339,7 @@ def run_experiment(
     if dry_run:
         print(format_plan(make_plan(exp, dataset_optional=True)))
         return exitcodes.OK
+    require_runtime(exp.fl.execution)  # before the run directory: refused, nothing written
     prepare_run_dir(exp, config_path, out, resume)
     if exp.eval.only:
         from dvla.client.experiment.evalonly import evaluate_only
@@ -328,7 +351,7 @@ def run_experiment(
     part = _load_or_make_partition(exp, out)
     plan = make_plan(exp, part, with_payload=False)
     print(format_plan(plan), flush=True)
-    if tls_dir and exp.fl.execution == "local":
+    if tls_dir and exp.fl.execution != "grpc":
         raise RunError(
             "--tls-dir is for execution grpc (remote sites); local sites talk "
             "to the server over loopback"
@@ -343,11 +366,19 @@ def run_experiment(
 
     signal.signal(signal.SIGTERM, on_term)
     try:
-        server = launcher.start_server(out / "config.yaml")
-        progress.note(
-            f"server on {server.ready['grpc_address']} (metrics {server.ready['metrics_address']})"
-        )
-        if exp.fl.execution == "grpc":
+        if exp.fl.execution in PUSH_RUNTIMES:
+            server = launcher.start_runtime()
+            mode = exp.fl.runtime_mode or "simulation"
+            progress.note(f"{exp.fl.execution} {mode}: pid {server.popen.pid}, logs in {out}/logs")
+        else:
+            server = launcher.start_server(out / "config.yaml")
+            progress.note(
+                f"server on {server.ready['grpc_address']} "
+                f"(metrics {server.ready['metrics_address']})"
+            )
+        if exp.fl.execution in PUSH_RUNTIMES:
+            pass  # its one process runs the server and the sites
+        elif exp.fl.execution == "grpc":
             port = server.ready["grpc_address"].rsplit(":", 1)[1]
             progress.note(
                 f"waiting for {exp.num_clients} site(s): run on each site\n  "

@@ -1,0 +1,1 @@
+"""Site halves of the runtime adapters: Flower ClientApp, NVFlare client script."""

@@ -1,0 +1,1 @@
+"""Server halves of the runtime adapters: Flower ServerApp, NVFlare controller."""
