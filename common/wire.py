@@ -10,6 +10,7 @@ from dvla.common.shard import (
     MAX_FEATURES,
     ShardDeclaration,
 )
+from dvla.common.streams import wire_itemsize
 from dvla.v1 import federation_pb2 as pb
 
 DTYPE_TO_PB = {
@@ -83,7 +84,7 @@ def format_from_pb(h: pb.StreamHeader) -> tuple[StreamFormat, str]:
     fmt = StreamFormat(
         COMPRESSION_FROM_PB[h.compression],
         h.chunk_size_bytes,
-        4 if dtype == "float32" else 2,
+        wire_itemsize(dtype),
         h.total_raw_bytes,
     )
     return fmt, dtype

@@ -17,7 +17,6 @@ import numpy as np
 
 from dvla.common.codec import (
     ChunkEncoder,
-    Compression,
     EncodedChunk,
     StreamDigest,
     StreamFormat,
@@ -50,15 +49,20 @@ def build_broadcast(
     master: np.ndarray,
     round: int,
     directory: Path,
+    fmt: StreamFormat,
     *,
-    chunk_size: int,
-    compression: Compression,
     level: int | None,
     threads: int = 2,
 ) -> BroadcastImage:
+    """Encode ``master`` as round ``round``'s broadcast stream of ``fmt`` (the scope's
+    ``broadcast`` format: bfloat16, so two bytes per element)."""
+    if fmt.itemsize != 2 or fmt.total_raw_bytes != master.size * 2:
+        raise ValueError(
+            f"a broadcast of {master.size} parameters is {master.size * 2} bytes of "
+            f"bfloat16; the format says {fmt.total_raw_bytes} bytes of {fmt.itemsize}-byte items"
+        )
     directory.mkdir(parents=True, exist_ok=True)
-    fmt = StreamFormat(compression, chunk_size, 2, master.size * 2)
-    per_chunk = chunk_size // 2
+    per_chunk = fmt.chunk_size // 2
     sha = StreamDigest()
 
     def raw(seq: int) -> bytes:

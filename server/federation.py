@@ -28,6 +28,7 @@ from dvla.common.config import ExperimentConfig
 from dvla.common.direct_io import aligned_empty, aligned_zeros
 from dvla.common.partition import PartitionManifest
 from dvla.common.shard import ShardDeclaration, ShardMismatch, check_shard
+from dvla.common.streams import StreamKind, scope_format
 from dvla.common.tensors import Manifest
 from dvla.server.broadcast import BroadcastImage, build_broadcast
 from dvla.server.checkpoint import CheckpointStore
@@ -158,13 +159,12 @@ class Federation:
             out[name] = a
         return out
 
-    def upload_format(self, kind: str) -> StreamFormat:
-        assert self.manifest is not None or self.bootstrap is not None
+    def stream_format(self, kind: StreamKind) -> StreamFormat:
+        """The format of the scope's ``kind`` stream (the scope is known: seeded, or being
+        seeded by the bootstrap site)."""
         m = self.manifest or (self.bootstrap.manifest if self.bootstrap else None)
-        assert m is not None
-        itemsize = 4 if kind == "initial" else 2
-        t = self.exp.transfer
-        return StreamFormat(t.compression, t.chunk_size_bytes, itemsize, m.numel * itemsize)
+        assert m is not None, "no scope yet: nobody has registered"
+        return scope_format(self.exp.transfer, m, kind)
 
     # ------------------------------------------------------------------ site API
     def register(
@@ -507,7 +507,7 @@ class Federation:
         found = resume_sessions(
             self.state_dir / "uploads" / f"round-{number:06d}",
             "delta",
-            self.upload_format("delta"),
+            self.stream_format("delta"),
             set(carried),
         )
         with self.cond:
@@ -516,12 +516,10 @@ class Federation:
 
     def make_broadcast(self, number: int) -> BroadcastImage:
         assert self.master is not None
-        t = self.exp.transfer
         return build_broadcast(
             self.master,
             number,
             self.state_dir / "broadcast",
-            chunk_size=t.chunk_size_bytes,
-            compression=t.compression,
-            level=t.zstd_level,
+            self.stream_format("broadcast"),
+            level=self.exp.transfer.zstd_level,
         )

@@ -12,12 +12,13 @@ from dvla.common.codec import StreamError, StreamFormat
 from dvla.common.peer_text import clip, echo
 from dvla.common.pipeline import OrderedWorker
 from dvla.common.shard import ShardDeclaration
+from dvla.common.streams import WIRE_DTYPES
 from dvla.common.tensors import MAX_TENSORS, Manifest, TensorSpec
 from dvla.common.tls import peer_common_name
 from dvla.common.wire import (
-    COMPRESSION_FROM_PB,
     DTYPE_FROM_PB,
     REASON_KEY,
+    format_from_pb,
     header_to_pb,
     shard_from_pb,
 )
@@ -151,17 +152,14 @@ class FederationServicer(pb_grpc.FederationServicer):
             )
         except FederationError as err:
             return self._fail(context, err, site=request.site_id)
-        t = self.fed.exp.transfer
-        fmt = self.fed.upload_format("delta")
-        header = header_to_pb(fmt, "bfloat16", b"")
-        header.chunk_size_bytes = t.chunk_size_bytes
+        fmt = self.fed.stream_format("delta")
         return pb.RegisterResponse(
             experiment=self.fed.exp.name,
             session_token=info["token"],
             upload_initial=info["upload_initial"],
             completed_rounds=info["completed_rounds"],
             total_rounds=self.fed.total_rounds,
-            upload_format=header,
+            upload_format=header_to_pb(fmt, WIRE_DTYPES["delta"], b""),
             heartbeat_interval_s=self.fed.exp.server.lease_s / 4,
         )
 
@@ -262,7 +260,9 @@ class FederationServicer(pb_grpc.FederationServicer):
                 "bad_resume",
                 f"start_seq {request.start_seq} is past the stream's {image.fmt.num_chunks} chunks",
             )
-        yield pb.DownloadResponse(header=header_to_pb(image.fmt, "bfloat16", image.sha256))
+        yield pb.DownloadResponse(
+            header=header_to_pb(image.fmt, WIRE_DTYPES["broadcast"], image.sha256)
+        )
         for ch in image.chunks(request.start_seq):
             yield ChunkMessage(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
             ticket.progress()  # the site took the chunk (a reader that stalls is cut off)
@@ -347,21 +347,12 @@ class FederationServicer(pb_grpc.FederationServicer):
 
     def _open_format(self, o) -> tuple[str, StreamFormat, str]:  # type: ignore[no-untyped-def]
         kind = _KIND_FROM_PB.get(o.kind)
-        wire_dtype = DTYPE_FROM_PB.get(o.stream.wire_dtype)
-        comp = COMPRESSION_FROM_PB.get(o.stream.compression)
-        if kind is None or wire_dtype is None or comp is None:
+        if kind is None:
             raise FederationError(
-                "INVALID_ARGUMENT",
-                "malformed",
-                "upload open needs a valid kind, wire dtype and compression",
+                "INVALID_ARGUMENT", "malformed", "upload open needs a valid payload kind"
             )
         try:
-            fmt = StreamFormat(
-                comp,
-                o.stream.chunk_size_bytes,
-                2 if wire_dtype != "float32" else 4,
-                o.stream.total_raw_bytes,
-            )
+            fmt, wire_dtype = format_from_pb(o.stream)
         except ValueError as err:
             raise FederationError("INVALID_ARGUMENT", "malformed", str(err)) from None
         return kind, fmt, wire_dtype

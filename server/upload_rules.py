@@ -6,6 +6,7 @@ from typing import TYPE_CHECKING
 
 from dvla.common.codec import StreamFormat
 from dvla.common.peer_text import echo
+from dvla.common.streams import WIRE_DTYPES, StreamKind
 from dvla.server.sites import FederationError
 from dvla.server.uploads import UploadRecord
 
@@ -74,7 +75,7 @@ def check_upload_open(
                 "the initial upload's stream digest differs from the initial digest the site "
                 "registered with; upload the weights it registered",
             )
-        want_dtype = "float32"
+        stream: StreamKind = "initial"
     elif kind == "delta":
         r = fed.round
         if r is None or round > r.number:
@@ -107,12 +108,13 @@ def check_upload_open(
                 f"site {site_id!r} already has an accepted update for "
                 f"round {round}; one update per site per round",
             )
-        want_dtype = "bfloat16"
+        stream = "delta"
     else:
         raise _bad("bad_kind", f"payload kind {kind!r}; valid: initial, delta")
+    want_dtype = WIRE_DTYPES[stream]
     if wire_dtype != want_dtype:
         raise _bad("wire_dtype", f"a {kind} upload travels as {want_dtype}, got {wire_dtype}")
-    want = fed.upload_format(kind)
+    want = fed.stream_format(stream)
     if fmt.total_raw_bytes != want.total_raw_bytes:
         raise _bad(
             "size_mismatch",
