@@ -23,8 +23,9 @@ import numpy as np
 from dvla.client.scope_stream import ScopeStream
 from dvla.client.spool import DownloadSpool, Spool
 from dvla.common.codec import ChunkEncoder, ordered_map
-from dvla.common.config import NumpyBackendConfig
+from dvla.common.config import NumpyBackendConfig, TransferConfig
 from dvla.common.memory import tune_malloc
+from dvla.common.streams import scope_format
 
 CHUNK = 4 * 1024 * 1024
 
@@ -70,7 +71,8 @@ def phases(params: int, work: Path) -> list[tuple[str, float]]:
     t = time.perf_counter()
     stream.f32_digest(threads=2)
     out.append(("initial digest", time.perf_counter() - t))
-    fmt = stream.bf16_format("zstd_byte_shuffle")
+    transfer = TransferConfig(chunk_size_bytes=CHUNK, compression="zstd_byte_shuffle")
+    fmt = scope_format(transfer, backend.manifest(), "broadcast")
     spool = DownloadSpool(work / "site" / "download", 1, b"\0" * 32)
     spool.open(fmt, 0)
     chunk = np.arange(CHUNK // 2, dtype=np.uint16)  # some bf16 bits

@@ -20,7 +20,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from dvla.client.backend import PolicyBackend
-from dvla.common.codec import StreamDigest, StreamFormat, ordered_map
+from dvla.common.codec import StreamDigest, ordered_map
 from dvla.common.tensors import Manifest, bf16_bits_to_f32, f32_to_bf16_bits
 
 
@@ -60,9 +60,6 @@ class ScopeStream:
         return out[: stop - start]
 
     # ------------------------------------------------------------- float32 (initial)
-    def f32_format(self, compression: str) -> StreamFormat:
-        return StreamFormat(compression, self.chunk_size, 4, self.numel * 4)  # type: ignore[arg-type]
-
     def f32_chunk(self, seq: int) -> memoryview:
         """Raw bytes of chunk ``seq`` of the float32 scope (a fresh buffer: encoder
         threads call this concurrently)."""
@@ -73,16 +70,13 @@ class ScopeStream:
 
     def f32_digest(self, threads: int = 1) -> bytes:
         """stream_digest of the float32 scope, one chunk in memory at a time."""
-        fmt = self.f32_format("none")
+        chunks = max(1, -(-self.numel // (self.chunk_size // 4)))
         d = StreamDigest()
-        for raw in ordered_map(self.f32_chunk, range(fmt.num_chunks), threads):
+        for raw in ordered_map(self.f32_chunk, range(chunks), threads):
             d.update(raw)  # an empty scope is one empty chunk, as stream_digest has it
         return d.digest()
 
     # ------------------------------------------------------------- bfloat16 (wire)
-    def bf16_format(self, compression: str) -> StreamFormat:
-        return StreamFormat(compression, self.chunk_size, 2, self.numel * 2)  # type: ignore[arg-type]
-
     def write_global(self, raw_offset: int, raw: memoryview | bytes) -> None:
         """Chunk bytes of the bf16 global at ``raw_offset`` into the backend's tensors
         (called from one thread at a time: it reuses one scratch buffer)."""

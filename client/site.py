@@ -28,6 +28,7 @@ from dvla.common import __version__
 from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamError
 from dvla.common.config import ExperimentConfig
+from dvla.common.streams import scope_format
 from dvla.common.wire import DTYPE_TO_PB, shard_to_pb
 from dvla.v1 import federation_pb2 as pb
 
@@ -206,7 +207,7 @@ class SiteDaemon:
 
     def _upload_initial(self) -> None:
         t = self.exp.transfer
-        fmt = self.stream.f32_format(t.compression)
+        fmt = scope_format(t, self.manifest, "initial")
         stats = TransferStats()
         self._call(
             "upload_initial",
@@ -261,7 +262,7 @@ class SiteDaemon:
 
     def _download(self, plan: pb.RoundPlan) -> None:
         """Receive the round's global straight into the backend's tensors."""
-        fmt = self.stream.bf16_format(self.exp.transfer.compression)
+        fmt = scope_format(self.exp.transfer, self.manifest, "broadcast")
         try:  # received chunks go to disk too, so a restarted process resumes the download
             spool: DownloadSpool | None = DownloadSpool(
                 self.state_dir / "download", plan.round, plan.global_sha256
@@ -321,7 +322,7 @@ class SiteDaemon:
         t2 = time.perf_counter()
         spooled = self.spool.put(
             plan.round,
-            self.stream.bf16_format(self.exp.transfer.compression),
+            scope_format(self.exp.transfer, self.manifest, "delta"),
             self.stream.delta_chunk,
             global_sha256=plan.global_sha256.hex(),
             num_samples=result.num_samples,
@@ -350,7 +351,7 @@ class SiteDaemon:
     def _upload_delta(self, sp: SpooledDelta, start_seq: int) -> bool:
         """Upload (the rest of) a delta; True when the server counted it."""
         t = self.exp.transfer
-        fmt = self.stream.bf16_format(t.compression)
+        fmt = scope_format(t, self.manifest, "delta")
         stats = TransferStats()
         tries = {"n": 0}
 

@@ -9,6 +9,8 @@ import pytest
 
 from dvla.client.backend import TrainPlan
 from dvla.client.scope_stream import ScopeStream
+from dvla.common.config import TransferConfig
+from dvla.common.streams import scope_format
 from dvla.common.tensors import f32_to_bf16_bits, flatten_f32
 from tests.lerobot.helpers import make_backend, make_exp, perturbed
 
@@ -38,6 +40,7 @@ def test_streamed_global_and_delta_equal_the_whole_scope(
     assert s.f32_digest() == ScopeStream(manifest, ref, CHUNK).f32_digest()
     res = b.train(TrainPlan(round=0, local_steps=2))
     want = f32_to_bf16_bits(flatten_f32(manifest, {k: res.delta[k] for k in res.delta}))
-    fmt = s.bf16_format("none")
+    transfer = TransferConfig(chunk_size_bytes=CHUNK, compression="none")
+    fmt = scope_format(transfer, manifest, "delta")
     got = b"".join(bytes(s.delta_chunk(q)) for q in range(fmt.num_chunks))
     assert got == want.tobytes() and np.any(want != 0)

@@ -5,6 +5,7 @@ backend, and the bf16 delta spooled chunk by chunk."""
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -15,12 +16,15 @@ from dvla.client.scope_stream import ScopeStream
 from dvla.client.spool import Spool
 from dvla.common.codec import stream_digest
 from dvla.common.config import NumpyBackendConfig
+from dvla.common.streams import scope_format
 from dvla.common.tensors import bf16_bits_to_f32, f32_to_bf16_bits, flatten_f32, unflatten
 
 # Chunks of 40 bytes (10 float32, 20 bf16 elements) cut across tensors, an empty tensor
 # included, and the last chunk is short.
 SHAPES = [[7, 3], [0], [5], [13, 2], [1], [9]]
 CHUNK = 40
+# Under the config's 4 KiB floor on purpose: chunks cut across tensors (StreamSettings).
+TRANSFER = SimpleNamespace(compression="none", chunk_size_bytes=CHUNK)
 
 
 def _backend(site: str = "site-0") -> NumpyBackend:
@@ -45,7 +49,7 @@ def test_initial_stream_and_digest_equal_the_flat_scope() -> None:
     b = _backend()
     s = ScopeStream(b.manifest(), b, CHUNK)
     flat = flatten_f32(b.manifest(), b.get_scope())
-    fmt = s.f32_format("none")
+    fmt = scope_format(TRANSFER, b.manifest(), "initial")
     joined = b"".join(bytes(s.f32_chunk(q)) for q in range(fmt.num_chunks))
     assert joined == flat.tobytes()
     assert s.f32_digest() == s.f32_digest(threads=2) == stream_digest(flat, CHUNK)
@@ -73,7 +77,7 @@ def test_spooled_delta_equals_the_whole_array_cast(tmp_path: Path, threads: int)
     assert res.delta is not None
     want = f32_to_bf16_bits(flatten_f32(b.manifest(), dict(res.delta)))
     s = ScopeStream(b.manifest(), b, CHUNK)
-    fmt = s.bf16_format("none")
+    fmt = scope_format(TRANSFER, b.manifest(), "delta")
     assert b"".join(bytes(s.delta_chunk(q)) for q in range(fmt.num_chunks)) == want.tobytes()
     sp = Spool(tmp_path, CHUNK).put(
         1,
