@@ -1,23 +1,28 @@
 """The coordinator thread: open a round, wait until it can close, aggregate, checkpoint.
 
-It is the only writer of the master. Uploads for a round are refused once the round is
-``closing``, so the master is never read by the aggregation while a handler could add to
-the round; the broadcast of the next round is built before the round is announced.
+It drives the round state through ``Federation``'s coordinator methods and never takes
+the federation's lock itself. It is the only writer of the master: it folds a round
+into it after ``close_round`` (from then on the round accepts no upload) and takes it
+from ``writable_model``, which refuses while a round accepts uploads; the broadcast of
+the next round is built before the round is announced.
 """
 
 from __future__ import annotations
 
-import shutil
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import structlog
 
+from dvla.common.shard import ShardDeclaration
 from dvla.server.aggregate import SpooledUpdate, aggregate
 from dvla.server.broadcast import BroadcastImage
 from dvla.server.checkpoint import Checkpoint, CheckpointError
-from dvla.server.federation import Federation, OpenRound
+from dvla.server.federation import Federation
+from dvla.server.rounds import ClosedRound
+from dvla.server.uploads import UploadRecord
 
 log = structlog.get_logger("dvla.server")
 
@@ -30,31 +35,16 @@ class Outcome:
     reason: str
 
 
-def _wait_until(fed: Federation, ready, timeout_s: float | None = None) -> bool:  # type: ignore[no-untyped-def]
-    """Wait on the federation's condition until ready() or stop; True when ready."""
-    end = None if timeout_s is None else fed.clock() + timeout_s
-    with fed.cond:
-        while not fed.stopping:
-            if ready():
-                return True
-            wait = 1.0 if end is None else min(1.0, end - fed.clock())
-            if wait <= 0:
-                return False
-            # 1 s cap: leases and deadlines advance with the clock, not with notifications.
-            fed.cond.wait(timeout=wait)
-    return False
-
-
-def _weights(fed: Federation, updates: list) -> dict[str, float]:  # type: ignore[type-arg]
+def _weights(
+    updates: list[UploadRecord], shards: dict[str, ShardDeclaration], weighting: str
+) -> dict[str, float]:
     """FedAvg's n_k: each site's training shard, in frames or episodes (data.weighting).
 
     The shard a site declared when it registered (checked against the partition) wins
     over what an upload claims; an upload from a site not registered since a server
     restart is weighted by its own count.
     """
-    episodes = fed.exp.data.weighting == "episodes"
-    with fed.cond:
-        shards = dict(fed.shards)
+    episodes = weighting == "episodes"
     out = {}
     for u in updates:
         claimed = float((u.num_episodes if episodes else u.num_samples) or 1)
@@ -69,9 +59,15 @@ def _weights(fed: Federation, updates: list) -> dict[str, float]:  # type: ignor
                 site=u.site_id,
                 claimed=claimed,
                 registered=out[u.site_id],
-                weighting=fed.exp.data.weighting,
+                weighting=weighting,
             )
     return out
+
+
+def _mean(updates: list[UploadRecord], metric: str) -> float | None:
+    """The sample-weighted mean of a metric over the updates that report it."""
+    vals = [(u.metrics[metric], u.num_samples) for u in updates if metric in u.metrics]
+    return sum(v * n for v, n in vals) / sum(n for _, n in vals) if vals else None
 
 
 class Coordinator:
@@ -82,37 +78,27 @@ class Coordinator:
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="dvla-broadcast")
         # Counted at scrape time: the federation only recounts on a register or heartbeat,
         # so a site that died while the others wait would stay "active" until the next one.
-        fed.metrics.active_sites.set_function(self._live_sites)
-
-    def _live_sites(self) -> int:
-        with self.fed.cond:
-            return len(self.fed.sites.live(self.fed.clock()))
+        fed.metrics.active_sites.set_function(fed.live_sites)
 
     def run(self) -> Outcome:
         fed = self.fed
         if not fed.done:
-            if not _wait_until(fed, lambda: fed.master is not None):
+            if not fed.wait_global():
                 return Outcome(False, "stopped before the initial global model arrived")
             if fed.completed == 0 and fed.store.latest() is None:
-                self._checkpoint(round_metrics=None)  # round 0: the initial global
+                self._checkpoint(0, round_metrics=None)  # round 0: the initial global
                 fed.drop_initial_uploads()
         while not fed.done:
             if not self._run_round(fed.completed + 1):
                 return Outcome(False, "stopped")
         log.info("experiment.done", rounds=fed.completed)
-        _wait_until(fed, fed.all_told_done, fed.exp.server.done_grace_s)
+        fed.wait_told_done(fed.exp.server.done_grace_s)
         return Outcome(True, "experiment complete")
-
-    def _quorum_live(self) -> bool:
-        fed = self.fed
-        return len(fed.sites.live(fed.clock())) >= fed.exp.quorum
 
     def _run_round(self, number: int) -> bool:
         fed = self.fed
-        carried = fed.carried_uploads(number)
-        fed.resume_uploads(number, carried)  # deltas cut short by a restart carry on
-        chosen = fed.load_selection(number)  # the round was open before a restart
-        if not _wait_until(fed, lambda: carried or self._quorum_live()):
+        recovered = fed.recover_round(number)  # deltas cut short by a restart carry on
+        if not fed.wait_sites(carried=bool(recovered.carried)):
             return False
         t_bc = time.perf_counter()
         if self._prebuilt is not None and self._prebuilt[0] == number:
@@ -120,98 +106,48 @@ class Coordinator:
         else:
             broadcast = fed.make_broadcast(number)
         self._prebuilt = None
-        broadcast_s = time.perf_counter() - t_bc
-        with fed.cond:
-            now = fed.clock()
-            selected = set(carried) | (
-                chosen
-                if chosen is not None
-                else fed.select_sites(number, fed.sites.live(now), set(carried))
-            )
-            fed.save_selection(number, selected)
-            r = OpenRound(
-                number,
-                selected,
-                now,
-                now + fed.exp.fl.round_timeout_s,
-                broadcast,
-                uploads={k: v for k, v in carried.items() if k in selected},
-                broadcast_s=broadcast_s,
-            )
-            fed.round = r
-            fed.metrics.round.set(number)
-            fed.metrics.selected_sites.set(len(selected))
-            fed.cond.notify_all()
+        selected = fed.open_round(number, broadcast, time.perf_counter() - t_bc, recovered)
         log.info(
             "round.opened",
             round=number,
             sites=sorted(selected),
-            carried=sorted(carried),
+            carried=sorted(recovered.carried),
             global_wire_bytes=broadcast.wire_bytes,
         )
         t_open = time.perf_counter()
-        if not _wait_until(fed, lambda: self._can_close(r)):
+        if not fed.wait_closable():
             return False
-        with fed.cond:
-            r.closing = True
-            updates = sorted(r.uploads.values(), key=lambda u: u.site_id)
-        # No round waits on a site now: the "selected site gone" alert compares this with
-        # the active sites, and sites may leave once the experiment is done.
-        fed.metrics.selected_sites.set(0)
-        self._close(r, updates, t_open)
+        self._close(fed.close_round(), t_open)
         return True
 
-    def _can_close(self, r: OpenRound) -> bool:
+    def _close(self, r: ClosedRound, t_open: float) -> None:
         fed = self.fed
-        now = fed.clock()
-        got = len(r.uploads)
-        if r.selected <= set(r.uploads):
-            return True
-        if got < fed.exp.quorum:
-            if now >= r.deadline:
-                r.deadline = now + fed.exp.fl.round_timeout_s
-                log.warning(
-                    "round.quorum_missed", round=r.number, uploads=got, quorum=fed.exp.quorum
-                )
-            return False
-        pending = r.selected - set(r.uploads)
-        if all(fed.site_lost(s, now) for s in pending):
-            log.warning("round.sites_lost", round=r.number, sites=sorted(pending))
-            return True
-        return now >= r.deadline
-
-    def _close(self, r: OpenRound, updates: list, t_open: float) -> None:  # type: ignore[type-arg]
-        fed = self.fed
-        assert fed.master is not None
-        weights = _weights(fed, updates)
+        model = fed.writable_model()
+        updates = r.updates
+        weights = _weights(updates, r.shards, fed.exp.data.weighting)
         spooled = [SpooledUpdate(u.site_id, u.path, weights[u.site_id]) for u in updates]
         stats = aggregate(
-            fed.master,
+            model.master,
             spooled,
             fed.strategy,
-            fed.strategy_state,
+            model.strategy_state,
             r.number,
             fed.exp.fl.clip_update_norm,
         )
         fed.metrics.aggregation_seconds.observe(stats.seconds)
-        total = sum(u.num_samples for u in updates)
-        losses = [
-            (u.metrics["train_loss"], u.num_samples) for u in updates if "train_loss" in u.metrics
-        ]
-        train_loss = sum(v * n for v, n in losses) / sum(n for _, n in losses) if losses else None
-        vals = [(u.metrics["val_loss"], u.num_samples) for u in updates if "val_loss" in u.metrics]
+        train_loss = _mean(updates, "train_loss")
         row = {
             "round": r.number,
             "num_sites": len(updates),
             "train_loss": train_loss,
-            "val_loss": (sum(v * n for v, n in vals) / sum(n for _, n in vals)) if vals else None,
+            "val_loss": _mean(updates, "val_loss"),
             "bytes_up_raw": sum(u.raw_bytes for u in updates),
             "bytes_up_wire": sum(u.wire_bytes for u in updates),
             "bytes_down_raw": r.down_raw,
             "bytes_down_wire": r.down_wire,
             "aggregation_s": round(stats.seconds, 6),
             "broadcast_s": round(r.broadcast_s, 6),
-            "num_samples": total,
+            "num_samples": sum(u.num_samples for u in updates),
             "weighting": fed.exp.data.weighting,
             "sites": {
                 u.site_id: dict(
@@ -227,32 +163,30 @@ class Coordinator:
             t_bc = time.perf_counter()
             fut = self._pool.submit(fed.make_broadcast, r.number + 1)
             self._prebuilt = (r.number + 1, fut)
-        self._checkpoint(row, t_open)
+        row["duration_s"] = round(time.perf_counter() - t_open, 6)
+        self._checkpoint(r.number, row)
         if self._prebuilt is not None:
             self._prebuilt[1].result()  # the time the next round waits for it, if any
             seconds = time.perf_counter() - t_bc
             log.debug("broadcast.prebuilt", round=r.number + 1, seconds=round(seconds, 3))
         if train_loss is not None:
             fed.metrics.train_loss.set(train_loss)
-        shutil.rmtree(fed.state_dir / "uploads" / f"round-{r.number:06d}", ignore_errors=True)
+        fed.drop_round_uploads(r.number)
 
-    def _checkpoint(self, round_metrics: dict | None, t_open: float | None = None) -> None:  # type: ignore[type-arg]
+    def _checkpoint(self, number: int, round_metrics: dict[str, Any] | None) -> None:
         fed = self.fed
-        assert fed.master is not None and fed.manifest is not None
-        number = fed.completed + (1 if round_metrics is not None else 0)
-        if round_metrics is not None and t_open is not None:
-            round_metrics["duration_s"] = round(time.perf_counter() - t_open, 6)
+        model = fed.writable_model()
         meta = {
             "experiment": fed.exp.name,
             "config_sha256": fed.exp.config_hash(),
-            "initial_sha256": fed.initial_sha256,
+            "initial_sha256": model.initial_sha256,
             "completed_rounds": number,
             "strategy": fed.strategy.name,
             "strategy_scalars": fed.strategy.scalar_state(),
             "round_metrics": round_metrics,
             "written_unix": time.time(),
         }
-        ckpt = Checkpoint(number, fed.manifest, fed.master, fed.strategy_state, meta)
+        ckpt = Checkpoint(number, model.manifest, model.master, model.strategy_state, meta)
         for attempt in range(1, CHECKPOINT_ATTEMPTS + 1):
             t_save = time.perf_counter()
             try:
@@ -264,12 +198,5 @@ class Coordinator:
                 log.error("checkpoint.failed", round=number, attempt=attempt, error=str(err))
                 if attempt == CHECKPOINT_ATTEMPTS:
                     raise
-        with fed.cond:
-            fed.completed = number
-            fed.round = None
-            if round_metrics is not None:
-                fed.roundlog.append(round_metrics)
-                fed.metrics.rounds_completed.inc()
-                fed.metrics.round_duration.observe(round_metrics.get("duration_s", 0.0))
-            fed.cond.notify_all()
+        fed.complete_round(number, round_metrics)
         log.info("checkpoint.written", round=number, path=str(path))

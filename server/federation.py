@@ -1,21 +1,23 @@
-"""The round state machine of the aggregation server. No gRPC in here.
+"""The federation: its sites, their upload sessions and the round state. No gRPC in here.
 
 Phases: BOOTSTRAP (no global model yet: one site uploads its initial scope, every other
 site's initial digest must match it), TRAINING (rounds open, collect uploads, close,
-aggregate, checkpoint), DONE. Request handlers (called from gRPC threads) and the
-coordinator thread share one condition variable; the coordinator alone mutates the
-master, outside the lock, while no round is accepting uploads.
+aggregate, checkpoint), DONE. Federation owns the round state (``server/rounds.py``) and
+the one condition variable that guards it, the site registry and the sessions: request
+handlers (gRPC threads) and the coordinator thread (``server/coordinator.py``) read and
+change them only through the methods below, which take the condition themselves. The
+coordinator alone mutates the master, outside the lock, while no round is accepting
+uploads: ``writable_model`` is where that is enforced.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
-import math
 import shutil
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,43 +36,28 @@ from dvla.server.broadcast import BroadcastImage, build_broadcast
 from dvla.server.checkpoint import CheckpointStore
 from dvla.server.metrics import ServerMetrics
 from dvla.server.roundlog import RoundLog
+from dvla.server.rounds import (
+    Bootstrap,
+    ClosedRound,
+    GlobalModel,
+    Plan,
+    Recovered,
+    RoundState,
+    select_sites,
+)
 from dvla.server.scope import ExpectedScope, expected_scope
 from dvla.server.sites import FederationError, SiteRegistry, check_initial, check_manifest
 from dvla.server.strategies import build_strategy
-from dvla.server.uploads import UploadRecord, UploadSession, load_records, resume_sessions
+from dvla.server.upload_rules import check_upload_open
+from dvla.server.uploads import (
+    UploadRecord,
+    UploadSession,
+    load_records,
+    resume_sessions,
+    write_record,
+)
 
 log = structlog.get_logger("dvla.server")
-
-
-@dataclass
-class Plan:
-    round: int
-    local_steps: int
-    proximal_mu: float
-    deadline_s: float
-    global_sha256: bytes
-    upload_committed_chunks: int
-
-
-@dataclass
-class OpenRound:
-    number: int
-    selected: set[str]
-    opened_at: float
-    deadline: float
-    broadcast: BroadcastImage
-    uploads: dict[str, UploadRecord] = field(default_factory=dict)
-    closing: bool = False
-    down_raw: int = 0  # broadcast bytes streamed to sites this round
-    down_wire: int = 0
-    broadcast_s: float = 0.0  # time to encode the broadcast before the round opened
-
-
-@dataclass
-class Bootstrap:
-    manifest: Manifest
-    initial_sha256: str
-    site_id: str  # the site asked to upload the initial scope
 
 
 class Federation:
@@ -87,27 +74,22 @@ class Federation:
         # The split the experiment gives each site (served by GetExperiment, checked at
         # registration); None without a dataset split (numpy backend, scheme site_owned).
         self.partition = partition
-        self.shards: dict[str, ShardDeclaration] = {}  # as each site declared it
         # Known before any site registers (server/scope.py); raises ScopeUnknown.
         self.scope = scope if scope is not None else expected_scope(exp)
         self.state_dir = state_dir
         self.metrics = metrics
         self.clock = clock
-        self.cond = threading.Condition()
         self.sites = SiteRegistry(exp.server.lease_s)
         self.store = CheckpointStore(state_dir / "checkpoints", exp.server.keep_checkpoints)
         self.store.drop_partial()
         self.strategy = build_strategy(exp.fl.strategy)
         self.roundlog = RoundLog(state_dir)
-        self.sessions: dict[tuple[str, int, str], UploadSession] = {}
-        self.manifest: Manifest | None = None
-        self.master: np.ndarray | None = None
-        self.strategy_state: dict[str, np.ndarray] = {}
-        self.initial_sha256 = ""
-        self.completed = 0
-        self.bootstrap: Bootstrap | None = None
-        self.round: OpenRound | None = None
-        self.stopping = False
+        # Everything below is guarded by _cond.
+        self._cond = threading.Condition()
+        self._state = RoundState()
+        self._shards: dict[str, ShardDeclaration] = {}  # as each site declared it
+        self._sessions: dict[tuple[str, int, str], UploadSession] = {}
+        self._stopping = False
         # A restarted server knows no leases: every site gets lease_s from the start to
         # come back before a round counts it as lost.
         self.started_at = clock()
@@ -119,8 +101,27 @@ class Federation:
         return self.exp.fl.rounds
 
     @property
+    def completed(self) -> int:
+        """Rounds folded and checkpointed (read without the lock: one int)."""
+        return self._state.completed
+
+    @property
     def done(self) -> bool:
-        return self.completed >= self.total_rounds
+        return self._state.completed >= self.total_rounds
+
+    @property
+    def master(self) -> np.ndarray | None:
+        """The float32 master as of now, for tests and tools (None before the initial
+        scope arrives); only the coordinator changes it."""
+        model = self._state.model
+        return model.master if model is not None else None
+
+    @property
+    def bootstrap_site(self) -> str | None:
+        """The site asked for the initial scope while the federation has none."""
+        with self._cond:
+            b = self._state.bootstrap
+            return b.site_id if b is not None else None
 
     def _restore(self) -> None:
         ckpt = self.store.load()
@@ -128,16 +129,16 @@ class Federation:
             return
         if ckpt.meta.get("config_sha256") not in (None, self.exp.config_hash()):
             log.warning("resume.config_changed", checkpoint_round=ckpt.round)
-        self.scope.check_restored(ckpt.manifest, str(ckpt.meta["initial_sha256"]))
-        self.manifest, self.master = ckpt.manifest, ckpt.master
-        self.initial_sha256 = str(ckpt.meta["initial_sha256"])
-        self.completed = int(ckpt.meta["completed_rounds"])
-        self.strategy_state = self._fresh_state(ckpt.strategy_state)
+        initial = str(ckpt.meta["initial_sha256"])
+        self.scope.check_restored(ckpt.manifest, initial)
+        state = self._fresh_state(ckpt.master, ckpt.strategy_state)
+        self._state.model = GlobalModel(ckpt.manifest, ckpt.master, state, initial)
+        self._state.completed = int(ckpt.meta["completed_rounds"])
         self.strategy.load_scalar_state(ckpt.meta.get("strategy_scalars", {}))
         self.roundlog.reconcile(self.completed, ckpt.meta.get("round_metrics"))
         self.metrics.round.set(self.completed)
         self._drop_stale_uploads()
-        log.info("resume.loaded", completed_rounds=self.completed, num_params=self.manifest.numel)
+        log.info("resume.loaded", completed_rounds=self.completed, num_params=ckpt.manifest.numel)
 
     def _drop_stale_uploads(self) -> None:
         """Spools of rounds already checkpointed (a crash between checkpoint and clean-up)."""
@@ -149,22 +150,24 @@ class Federation:
             if number <= self.completed:
                 shutil.rmtree(d, ignore_errors=True)
 
-    def _fresh_state(self, loaded: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        assert self.master is not None
+    def _fresh_state(
+        self, master: np.ndarray, loaded: dict[str, np.ndarray]
+    ) -> dict[str, np.ndarray]:
         out = {}
         for name in self.strategy.state_names:
             a = loaded.get(name)
-            if a is None or a.shape != self.master.shape:
-                a = aligned_zeros(self.master.shape, np.float32)
+            if a is None or a.shape != master.shape:
+                a = aligned_zeros(master.shape, np.float32)
             out[name] = a
         return out
 
     def stream_format(self, kind: StreamKind) -> StreamFormat:
         """The format of the scope's ``kind`` stream (the scope is known: seeded, or being
         seeded by the bootstrap site)."""
-        m = self.manifest or (self.bootstrap.manifest if self.bootstrap else None)
-        assert m is not None, "no scope yet: nobody has registered"
-        return scope_format(self.exp.transfer, m, kind)
+        with self._cond:
+            manifest, _ = self._state.scope()
+        assert manifest is not None, "no scope yet: nobody has registered"
+        return scope_format(self.exp.transfer, manifest, kind)
 
     # ------------------------------------------------------------------ site API
     def register(
@@ -183,7 +186,8 @@ class Federation:
             check_shard(self.exp, self.partition, site_id, shard)
         except ShardMismatch as err:
             raise FederationError("FAILED_PRECONDITION", err.reason, str(err)) from None
-        with self.cond:
+        with self._cond:
+            st = self._state
             if self.strategy.proximal_mu() > 0 and not supports_proximal:
                 raise FederationError(
                     "FAILED_PRECONDITION",
@@ -192,10 +196,7 @@ class Federation:
                     f"(mu={self.strategy.proximal_mu()}) and backend {backend!r} cannot add "
                     "the proximal term to its local loss",
                 )
-            expected = self.manifest or (self.bootstrap.manifest if self.bootstrap else None)
-            expected_sha = self.initial_sha256 or (
-                self.bootstrap.initial_sha256 if self.bootstrap else ""
-            )
+            expected, expected_sha = st.scope()
             if expected is None:
                 self.scope.check(manifest, initial_sha256, site_id)  # before anyone seeded it
             else:
@@ -212,13 +213,13 @@ class Federation:
                 num_train_samples=num_train_samples,
             )
             if shard is not None:
-                self.shards[site_id] = shard
+                self._shards[site_id] = shard
             upload_initial = False
-            if self.master is None and self.bootstrap is None and self.scope.may_bootstrap(site_id):
-                self.bootstrap = Bootstrap(manifest, initial_sha256, site_id)
+            if st.model is None and st.bootstrap is None and self.scope.may_bootstrap(site_id):
+                st.bootstrap = Bootstrap(manifest, initial_sha256, site_id)
                 upload_initial = True
             self._update_active(now)
-            self.cond.notify_all()
+            self._cond.notify_all()
             log.info(
                 "site.registered",
                 site=site_id,
@@ -229,7 +230,7 @@ class Federation:
             return {
                 "token": site.token,
                 "upload_initial": upload_initial,
-                "completed_rounds": self.completed,
+                "completed_rounds": st.completed,
             }
 
     def _update_active(self, now: float) -> None:
@@ -239,36 +240,38 @@ class Federation:
         self, site_id: str, token: str, after_round: int, max_wait_s: float
     ) -> tuple[str, Plan | None]:
         deadline = self.clock() + max(0.0, min(max_wait_s, 60.0))
-        with self.cond:
+        with self._cond:
             while True:
                 now = self.clock()
                 site = self.sites.auth(site_id, token, now)
                 action, plan = self._next_action(site_id, after_round, now)
                 if action == "DONE":
                     site.told_done = True
-                    self.cond.notify_all()
-                if action != "WAIT" or now >= deadline or self.stopping:
+                    self._cond.notify_all()
+                if action != "WAIT" or now >= deadline or self._stopping:
                     return action, plan
                 # Wake within the lease: a site held in a long poll is alive, and the
                 # auth() above renews its lease.
-                self.cond.wait(timeout=min(deadline - now, self.sites.lease_s / 4))
+                self._cond.wait(timeout=min(deadline - now, self.sites.lease_s / 4))
 
     def _next_action(self, site_id: str, after_round: int, now: float) -> tuple[str, Plan | None]:
+        st = self._state
         if self.done:
             return "DONE", None
-        if self.master is None:
+        if st.model is None:
+            b = st.bootstrap
             if (
-                self.bootstrap is not None
-                and not self.sites.is_live(self.bootstrap.site_id, now)
+                b is not None
+                and not self.sites.is_live(b.site_id, now)
                 and self.scope.may_bootstrap(site_id)
             ):
                 # The bootstrap site went away; with a known scope any site may seed it
                 # (its upload must match the expected digest), else only the named one.
-                self.bootstrap.site_id = site_id
-            if self.bootstrap is not None and self.bootstrap.site_id == site_id:
+                b.site_id = site_id
+            if b is not None and b.site_id == site_id:
                 return "UPLOAD_INITIAL", None
             return "WAIT", None
-        r = self.round
+        r = st.open
         if (
             r is None
             or r.closing
@@ -277,7 +280,7 @@ class Federation:
             or after_round >= r.number
         ):
             return "WAIT", None
-        sess = self.sessions.get((site_id, r.number, "delta"))
+        sess = self._sessions.get((site_id, r.number, "delta"))
         return "TRAIN", Plan(
             r.number,
             self.exp.fl.local_steps,
@@ -292,43 +295,26 @@ class Federation:
         """How many tensors a registrant's manifest must list, when that is known: a
         manifest of another length is refused before it is parsed (read without the lock:
         set once)."""
-        if self.manifest is not None:
-            return len(self.manifest)
+        model = self._state.model
+        if model is not None:
+            return len(model.manifest)
         return self.scope.num_tensors
 
     def authenticate(self, site_id: str, token: str) -> None:
         """Raise unless ``token`` is the live session of ``site_id`` (renews its lease)."""
-        with self.cond:
+        with self._cond:
             self.sites.auth(site_id, token, self.clock())
 
     def download(self, site_id: str, token: str, round: int) -> BroadcastImage:
-        with self.cond:
+        with self._cond:
             self.sites.auth(site_id, token, self.clock())
-            r = self.round
-            if r is None or r.number != round:
-                cur = r.number if r else None
-                raise FederationError(
-                    "ABORTED",
-                    "round_not_open",
-                    f"round {round} is not open for download (open round: {cur})",
-                )
-            if site_id not in r.selected:
-                # A site reads only what its round plan offers it.
-                raise FederationError(
-                    "PERMISSION_DENIED",
-                    "not_selected",
-                    f"site {site_id!r} is not sampled for round {round}; its plan offers "
-                    "no download",
-                )
-            return r.broadcast
+            return self._state.broadcast_for(site_id, round)
 
     def count_download(self, round: int, raw: int, wire: int) -> None:
-        with self.cond:
+        with self._cond:
             self.metrics.transfer_bytes.labels(direction="down", encoding="raw").inc(raw)
             self.metrics.transfer_bytes.labels(direction="down", encoding="wire").inc(wire)
-            if self.round is not None and self.round.number == round:
-                self.round.down_raw += raw
-                self.round.down_wire += wire
+            self._state.count_download(round, raw, wire)
 
     def touch(self, site_id: str) -> None:
         """Renew a site's lease while its transfer makes progress (no lock: one float)."""
@@ -336,24 +322,23 @@ class Federation:
         if site is not None:
             site.last_seen = self.clock()
 
-    def site_lost(self, site_id: str, now: float) -> bool:
-        """A round stops waiting for a site once its lease ran out (and the server has run
-        a lease's length: after a restart, sites need that long to reconnect)."""
-        return not self.sites.is_live(site_id, now) and now - self.started_at > self.sites.lease_s
-
     def accepting(self, round: int) -> bool:
         """Whether uploads for ``round`` can still count (read without the lock: a hint;
         commit_upload decides under it)."""
-        r = self.round
-        return r is not None and r.number == round and not r.closing
+        return self._state.accepting(round)
 
     def heartbeat(self, site_id: str, token: str, round: int) -> bool:
-        with self.cond:
+        with self._cond:
             now = self.clock()
             self.sites.auth(site_id, token, now)
             self._update_active(now)
-            r = self.round
-            return r is not None and r.number == round and not r.closing
+            return self._state.accepting(round)
+
+    def uploaded(self, round: int) -> set[str]:
+        """Sites whose upload the open round ``round`` counts (empty for another round)."""
+        with self._cond:
+            r = self._state.open
+            return set(r.uploads) if r is not None and r.number == round else set()
 
     # ------------------------------------------------------------------ uploads
     def open_upload(
@@ -368,15 +353,15 @@ class Federation:
         start_seq: int,
     ) -> tuple[UploadSession | None, UploadRecord | None]:
         """The session to feed chunks to, or (None, record) for a replay of a committed one."""
-        from dvla.server.upload_rules import check_upload_open
-
-        with self.cond:
+        with self._cond:
             self.sites.auth(site_id, token, self.clock())
-            committed = check_upload_open(self, site_id, round, kind, fmt, wire_dtype, sha256)
+            committed = check_upload_open(
+                self._state, self.exp.transfer, site_id, round, kind, fmt, wire_dtype, sha256
+            )
             if committed is not None:
                 return None, committed
             key = (site_id, round, kind)
-            sess = self.sessions.get(key)
+            sess = self._sessions.get(key)
             if sess is not None and sess.sha256 != sha256 and start_seq == 0:
                 sess.abort()  # a new update replaces an unfinished one
                 sess = None
@@ -389,7 +374,7 @@ class Federation:
                     )
                 directory = self.state_dir / "uploads" / f"round-{round:06d}"
                 sess = UploadSession(directory, site_id, round, kind, fmt, sha256, wire_dtype)
-                self.sessions[key] = sess
+                self._sessions[key] = sess
             elif start_seq != sess.committed_chunks:
                 raise FederationError(
                     "ABORTED",
@@ -400,12 +385,10 @@ class Federation:
             return sess, None
 
     def commit_upload(self, sess: UploadSession, record: UploadRecord) -> None:
-        from dvla.server.uploads import write_record
-
-        with self.cond:
-            self.sessions.pop((sess.site_id, sess.round, sess.kind), None)
+        with self._cond:
+            self._sessions.pop((sess.site_id, sess.round, sess.kind), None)
             sess.forget()
-            if record.kind == "delta" and not self.accepting(record.round):
+            if record.kind == "delta" and not self._state.accepting(record.round):
                 record.path.unlink(missing_ok=True)
                 raise FederationError(
                     "FAILED_PRECONDITION",
@@ -420,8 +403,8 @@ class Federation:
             )
             if record.kind == "initial":
                 self._adopt_initial(record)
-            elif self.round is not None and self.round.number == record.round:
-                self.round.uploads[record.site_id] = record
+            else:
+                self._state.add_upload(record)
             log.info(
                 "upload.committed",
                 site=record.site_id,
@@ -430,48 +413,71 @@ class Federation:
                 num_samples=record.num_samples,
                 wire_bytes=record.wire_bytes,
             )
-            self.cond.notify_all()
+            self._cond.notify_all()
 
     def _adopt_initial(self, record: UploadRecord) -> None:
-        assert self.bootstrap is not None
-        self.manifest = self.bootstrap.manifest
-        self.initial_sha256 = record.sha256
         master = aligned_empty(record.raw_bytes // 4, np.float32)  # O_DIRECT checkpoints
         with open(record.path, "rb", buffering=0) as f:
             f.readinto(memoryview(master).cast("B"))
-        self.master = master
-        self.strategy_state = self._fresh_state({})
-        self.bootstrap = None
-
-    def drop_initial_uploads(self) -> None:
-        """Once checkpoint 0 holds the initial global, its fp32 spool (13.4 GB for pi0.5 in
-        full) and record are only disk: a restart resumes from the checkpoint."""
-        uploads = self.state_dir / "uploads"
-        for slot in (uploads / "slots").glob("*.initial.*.bin"):
-            slot.unlink(missing_ok=True)
-        shutil.rmtree(uploads / "round-000000", ignore_errors=True)
+        self._state.adopt_initial(master, self._fresh_state(master, {}), record.sha256)
 
     def drop_session(self, sess: UploadSession) -> None:
-        with self.cond:
+        with self._cond:
             sess.abort()
-            self.sessions.pop((sess.site_id, sess.round, sess.kind), None)
-
-    # ------------------------------------------------------------------ coordinator
-    def select_sites(self, number: int, live: list[str], carried: set[str]) -> set[str]:
-        pool = sorted(set(live) | carried)
-        frac = self.exp.fl.fraction_fit
-        if frac >= 1.0:
-            return set(pool)
-        k = min(len(pool), max(self.exp.quorum, math.ceil(frac * len(pool))))
-        rng = np.random.default_rng([self.exp.data.partitioning.seed, number])
-        return set(rng.choice(pool, size=k, replace=False).tolist()) | carried
+            self._sessions.pop((sess.site_id, sess.round, sess.kind), None)
 
     def stop(self) -> None:
-        with self.cond:
-            self.stopping = True
-            self.cond.notify_all()
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
 
-    def all_told_done(self) -> bool:
+    # ------------------------------------------------------------------ coordinator API
+    # The coordinator drives the rounds through these; it never takes the condition.
+    def _wait(self, ready: Callable[[], bool], timeout_s: float | None = None) -> bool:
+        """Wait on the condition until ready() (called under it) or stop; True when ready."""
+        end = None if timeout_s is None else self.clock() + timeout_s
+        with self._cond:
+            while not self._stopping:
+                if ready():
+                    return True
+                wait = 1.0 if end is None else min(1.0, end - self.clock())
+                if wait <= 0:
+                    return False
+                # 1 s cap: leases and deadlines advance with the clock, not notifications.
+                self._cond.wait(timeout=wait)
+        return False
+
+    def wait_global(self) -> bool:
+        """Until the federation has its global model (False: stopped first)."""
+        return self._wait(lambda: self._state.model is not None)
+
+    def wait_sites(self, carried: bool) -> bool:
+        """Until a quorum of sites is live, or at once when a round has carried uploads."""
+        return self._wait(lambda: carried or len(self.sites.live(self.clock())) >= self.exp.quorum)
+
+    def wait_closable(self) -> bool:
+        """Until the open round may close (False: stopped first)."""
+        return self._wait(
+            lambda: self._state.closable(
+                self.clock(), self.exp.quorum, self.exp.fl.round_timeout_s, self._site_lost
+            )
+        )
+
+    def wait_told_done(self, timeout_s: float) -> bool:
+        """Until every live site has been told the experiment is done, or ``timeout_s``."""
+        return self._wait(self._all_told_done, timeout_s)
+
+    def live_sites(self) -> int:
+        with self._cond:
+            return len(self.sites.live(self.clock()))
+
+    def _site_lost(self, site_id: str) -> bool:
+        """A round stops waiting for a site once its lease ran out (and the server has run
+        a lease's length: after a restart, sites need that long to reconnect)."""
+        now = self.clock()
+        return not self.sites.is_live(site_id, now) and now - self.started_at > self.sites.lease_s
+
+    def _all_told_done(self) -> bool:
         now = self.clock()
         return all(
             s.told_done
@@ -479,47 +485,100 @@ class Federation:
             if now - s.last_seen <= self.sites.lease_s
         )
 
-    def _selection_path(self, number: int) -> Path:
-        return self.state_dir / "uploads" / f"round-{number:06d}" / "selected.json"
+    def _round_dir(self, number: int) -> Path:
+        return self.state_dir / "uploads" / f"round-{number:06d}"
 
-    def save_selection(self, number: int, selected: set[str]) -> None:
-        """Persist a round's sites when it opens: a restarted server reopens the round
-        with the same sites instead of those that happen to have reconnected."""
-        write_json_atomic(self._selection_path(number), sorted(selected))
-
-    def load_selection(self, number: int) -> set[str] | None:
-        try:
-            return set(json.loads(self._selection_path(number).read_text()))
-        except (OSError, ValueError):
-            return None
-
-    def carried_uploads(self, number: int) -> dict[str, UploadRecord]:
-        """Uploads committed for this round before a server restart."""
-        return load_records(
-            self.state_dir / "uploads" / f"round-{number:06d}",
-            "delta",
-            self.exp.transfer.chunk_size_bytes,
-        )
-
-    def resume_uploads(self, number: int, carried: dict[str, UploadRecord]) -> None:
-        """Unfinished deltas of this round from before a server restart: their sites carry
-        on from the next chunk the spool holds (the round plan says which)."""
-        found = resume_sessions(
-            self.state_dir / "uploads" / f"round-{number:06d}",
-            "delta",
-            self.stream_format("delta"),
-            set(carried),
-        )
-        with self.cond:
+    def recover_round(self, number: int) -> Recovered:
+        """What round ``number`` left before a server restart: its committed uploads, the
+        sites it was opened with, and its unfinished deltas, whose sites carry on from
+        the next chunk the spool holds (the round plan says which)."""
+        d = self._round_dir(number)
+        carried = load_records(d, "delta", self.exp.transfer.chunk_size_bytes)
+        found = resume_sessions(d, "delta", self.stream_format("delta"), set(carried))
+        selected = None
+        with contextlib.suppress(OSError, ValueError):  # the round never opened
+            selected = set(json.loads((d / "selected.json").read_text()))
+        with self._cond:
             for site_id, sess in found.items():
-                self.sessions.setdefault((site_id, number, "delta"), sess)
+                self._sessions.setdefault((site_id, number, "delta"), sess)
+        return Recovered(carried, selected)
+
+    def open_round(
+        self, number: int, broadcast: BroadcastImage, broadcast_s: float, rec: Recovered
+    ) -> set[str]:
+        """Open round ``number`` on ``broadcast``; return the sites it trains on.
+
+        A round reopened after a restart keeps the sites it was opened with; its
+        selection is persisted when it opens for that reason."""
+        with self._cond:
+            now = self.clock()
+            selected = set(rec.carried) | (
+                rec.selected
+                if rec.selected is not None
+                else select_sites(self.exp, number, self.sites.live(now), set(rec.carried))
+            )
+            write_json_atomic(self._round_dir(number) / "selected.json", sorted(selected))
+            self._state.open_round(
+                number,
+                selected,
+                now,
+                self.exp.fl.round_timeout_s,
+                broadcast,
+                rec.carried,
+                broadcast_s,
+            )
+            self.metrics.round.set(number)
+            self.metrics.selected_sites.set(len(selected))
+            self._cond.notify_all()
+        return selected
+
+    def close_round(self) -> ClosedRound:
+        """Stop the open round accepting uploads; what it collected, in site order."""
+        with self._cond:
+            closed = self._state.close(self._shards)
+        # No round waits on a site now: the "selected site gone" alert compares this with
+        # the active sites, and sites may leave once the experiment is done.
+        self.metrics.selected_sites.set(0)
+        return closed
+
+    def writable_model(self) -> GlobalModel:
+        """The global model, for the coordinator to fold a closed round into and to
+        checkpoint outside the lock. Refused while a round accepts uploads: the one
+        place the master's invariant is enforced (RoundState.writable_model)."""
+        with self._cond:
+            return self._state.writable_model()
+
+    def complete_round(self, number: int, round_metrics: dict[str, Any] | None) -> None:
+        """Round ``number`` is checkpointed (0: the initial global): record it, close it."""
+        with self._cond:
+            self._state.complete(number)
+            if round_metrics is not None:
+                self.roundlog.append(round_metrics)
+                self.metrics.rounds_completed.inc()
+                self.metrics.round_duration.observe(round_metrics.get("duration_s", 0.0))
+            self._cond.notify_all()
 
     def make_broadcast(self, number: int) -> BroadcastImage:
-        assert self.master is not None
+        """Round ``number``'s broadcast of the master (read outside the lock: only the
+        coordinator, which calls this, changes the master)."""
+        model = self._state.model
+        assert model is not None
         return build_broadcast(
-            self.master,
+            model.master,
             number,
             self.state_dir / "broadcast",
             self.stream_format("broadcast"),
             level=self.exp.transfer.zstd_level,
         )
+
+    def drop_round_uploads(self, number: int) -> None:
+        """A checkpointed round's spool records and session files."""
+        shutil.rmtree(self._round_dir(number), ignore_errors=True)
+
+    def drop_initial_uploads(self) -> None:
+        """Once checkpoint 0 holds the initial global, its fp32 spool (13.4 GB for pi0.5 in
+        full) and record are only disk: a restart resumes from the checkpoint."""
+        uploads = self.state_dir / "uploads"
+        for slot in (uploads / "slots").glob("*.initial.*.bin"):
+            slot.unlink(missing_ok=True)
+        self.drop_round_uploads(0)

@@ -1,17 +1,19 @@
-"""What an upload must satisfy before its first chunk is read."""
+"""What an upload must satisfy before its first chunk is read.
+
+The rules read the round state (``server/rounds.py``), which the federation holds and
+passes in under its lock; this module does not import the federation.
+"""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import math
 
 from dvla.common.codec import StreamFormat
 from dvla.common.peer_text import echo
-from dvla.common.streams import WIRE_DTYPES, StreamKind
+from dvla.common.streams import WIRE_DTYPES, StreamKind, StreamSettings, scope_format
+from dvla.server.rounds import RoundState
 from dvla.server.sites import FederationError
 from dvla.server.uploads import UploadRecord
-
-if TYPE_CHECKING:
-    from dvla.server.federation import Federation
 
 MAX_SAMPLES = 10**12  # more frames than any robot dataset holds: a bogus weight
 MAX_METRICS = 32
@@ -30,8 +32,6 @@ def check_sample_count(num_samples: int, num_episodes: int) -> None:
 
 
 def check_metrics(metrics: dict[str, float]) -> None:
-    import math
-
     if len(metrics) > MAX_METRICS:
         raise _bad("bad_metadata", f"{len(metrics)} metrics sent; at most {MAX_METRICS}")
     for k, v in metrics.items():
@@ -46,7 +46,8 @@ def check_metrics(metrics: dict[str, float]) -> None:
 
 
 def check_upload_open(
-    fed: Federation,
+    state: RoundState,
+    transfer: StreamSettings,
     site_id: str,
     round: int,
     kind: str,
@@ -54,21 +55,22 @@ def check_upload_open(
     wire_dtype: str,
     sha256: bytes,
 ) -> UploadRecord | None:
-    """Raise FederationError for a refused upload; return the record of a replayed one."""
+    """Raise FederationError for a refused upload; return the record of a replayed one
+    (called under the federation's lock)."""
     if kind == "initial":
-        if fed.master is not None:
+        if state.model is not None:
             raise FederationError(
                 "FAILED_PRECONDITION",
                 "initial_not_expected",
                 "the federation already has its initial global model",
             )
-        if fed.bootstrap is None or fed.bootstrap.site_id != site_id:
+        if state.bootstrap is None or state.bootstrap.site_id != site_id:
             raise FederationError(
                 "PERMISSION_DENIED",
                 "not_selected",
                 f"site {site_id!r} was not asked for the initial scope",
             )
-        if sha256.hex() != fed.bootstrap.initial_sha256:
+        if sha256.hex() != state.bootstrap.initial_sha256:
             raise FederationError(
                 "FAILED_PRECONDITION",
                 "initial_mismatch",
@@ -77,7 +79,7 @@ def check_upload_open(
             )
         stream: StreamKind = "initial"
     elif kind == "delta":
-        r = fed.round
+        r = state.open
         if r is None or round > r.number:
             raise FederationError(
                 "ABORTED",
@@ -114,7 +116,9 @@ def check_upload_open(
     want_dtype = WIRE_DTYPES[stream]
     if wire_dtype != want_dtype:
         raise _bad("wire_dtype", f"a {kind} upload travels as {want_dtype}, got {wire_dtype}")
-    want = fed.stream_format(stream)
+    manifest, _ = state.scope()
+    assert manifest is not None  # a site that may upload registered against a scope
+    want = scope_format(transfer, manifest, stream)
     if fmt.total_raw_bytes != want.total_raw_bytes:
         raise _bad(
             "size_mismatch",

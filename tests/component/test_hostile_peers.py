@@ -51,7 +51,7 @@ def test_the_first_registrant_cannot_define_the_scope(make_server) -> None:  # t
     assert s.rejected("bad_manifest") == 3
     assert s.rejected("manifest_mismatch") == 3 and s.rejected("initial_mismatch") == 1
     # Refused registrations changed nothing: an honest site seeds the federation.
-    assert not s.fed.sites.sites and s.fed.bootstrap is None
+    assert not s.fed.sites.sites and s.fed.bootstrap_site is None
     assert WireSite(s, "site-a").register().upload_initial
 
 

@@ -6,7 +6,9 @@ import grpc
 import numpy as np
 import pytest
 
+from dvla.common.config import parse_config
 from dvla.common.tensors import Manifest, TensorSpec
+from dvla.server.rounds import select_sites
 from dvla.v1 import federation_pb2 as pb
 from tests.component.conftest import WireSite, base_config, initial, manifest, two_sites_in_round
 
@@ -145,7 +147,7 @@ def test_hostile_uploads_are_refused_and_change_nothing(
     assert got == code
     assert s.rejected(reason) == 1
     assert np.array_equal(s.fed.master, before)
-    assert "site-a" not in s.fed.round.uploads
+    assert "site-a" not in s.fed.uploaded(1)
     # The server keeps serving: the other site and a clean retry both go through.
     assert b.upload_delta(1).committed
     if case != "bad_token":
@@ -168,15 +170,15 @@ def test_interrupted_upload_resumes_from_the_next_chunk(make_server) -> None:  #
     assert len(rest) - 2 == len(msgs) - 2 - 3  # only the missing chunks were re-sent
 
 
-def test_client_sampling_is_seeded_and_respects_the_minimum(make_server) -> None:  # type: ignore[no-untyped-def]
+def test_client_sampling_is_seeded_and_respects_the_minimum() -> None:
     cfg = base_config(fraction_fit=0.5, min_sites=2)
     cfg["data"]["partitioning"]["num_clients"] = 6
-    s = make_server(cfg)
+    exp = parse_config(cfg)
     live = [f"site-{i}" for i in range(6)]
-    picks = [s.fed.select_sites(r, live, set()) for r in range(1, 6)]
+    picks = [select_sites(exp, r, live, set()) for r in range(1, 6)]
     assert all(len(p) == 3 for p in picks)
-    assert picks == [s.fed.select_sites(r, live, set()) for r in range(1, 6)]
+    assert picks == [select_sites(exp, r, live, set()) for r in range(1, 6)]
     assert len({frozenset(p) for p in picks}) > 1
     cfg2 = base_config(fraction_fit=0.1, min_sites=2)
     cfg2["data"]["partitioning"]["num_clients"] = 6
-    assert len(make_server(cfg2).fed.select_sites(1, live, set())) == 2
+    assert len(select_sites(parse_config(cfg2), 1, live, set())) == 2

@@ -1,0 +1,243 @@
+"""The round state of the federation: one object, owned by ``Federation``.
+
+``RoundState`` holds what the rounds are about: the global model (``None`` until the
+initial scope arrives), the bootstrap in progress, the open round and how many rounds are
+done. It has no lock of its own and knows no sites' sessions: ``Federation`` holds it
+beside the site registry and the upload sessions, under its one condition variable, and
+every reader and writer goes through Federation's methods (the request handlers' and the
+coordinator's alike).
+
+The one thing changed outside that lock is the model's arrays: the coordinator folds a
+round into the master and the strategy's buffers, and checkpoints them, without holding
+the lock (seconds to minutes for a large scope). That is safe because it happens only
+while no round accepts uploads: ``Federation.writable_model`` hands the model out only
+when the open round is ``closing`` (or no round is open), and a closing round refuses
+every upload (``check_upload_open``, ``Federation.commit_upload``) until
+``Federation.complete_round`` ends it.
+
+This module imports neither ``federation`` nor ``upload_rules``: both import it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import structlog
+
+from dvla.common.config import ExperimentConfig
+from dvla.common.shard import ShardDeclaration
+from dvla.common.tensors import Manifest
+from dvla.server.broadcast import BroadcastImage
+from dvla.server.sites import FederationError
+from dvla.server.uploads import UploadRecord
+
+log = structlog.get_logger("dvla.server")
+
+
+@dataclass(frozen=True)
+class GlobalModel:
+    """The global scope: its manifest, the float32 master and the strategy's buffers
+    (arrays the coordinator updates in place)."""
+
+    manifest: Manifest
+    master: np.ndarray
+    strategy_state: dict[str, np.ndarray]
+    initial_sha256: str  # the stream digest of the initial scope the master started from
+
+
+@dataclass
+class Bootstrap:
+    manifest: Manifest
+    initial_sha256: str
+    site_id: str  # the site asked to upload the initial scope
+
+
+@dataclass
+class OpenRound:
+    number: int
+    selected: set[str]
+    opened_at: float
+    deadline: float
+    broadcast: BroadcastImage
+    uploads: dict[str, UploadRecord] = field(default_factory=dict)
+    closing: bool = False
+    down_raw: int = 0  # broadcast bytes streamed to sites this round
+    down_wire: int = 0
+    broadcast_s: float = 0.0  # time to encode the broadcast before the round opened
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What a selected site is told to do for the open round."""
+
+    round: int
+    local_steps: int
+    proximal_mu: float
+    deadline_s: float
+    global_sha256: bytes
+    upload_committed_chunks: int
+
+
+@dataclass(frozen=True)
+class Recovered:
+    """What a round left on disk before a server restart."""
+
+    carried: dict[str, UploadRecord]  # uploads committed for it, by site
+    selected: set[str] | None  # the sites it was opened with (None: it never opened)
+
+
+@dataclass(frozen=True)
+class ClosedRound:
+    """A round that accepts nothing more: what the coordinator folds and records."""
+
+    number: int
+    updates: list[UploadRecord]  # in site-id order
+    shards: dict[str, ShardDeclaration]  # as the sites declared them, for the weights
+    down_raw: int
+    down_wire: int
+    broadcast_s: float
+
+
+@dataclass
+class RoundState:
+    model: GlobalModel | None = None
+    bootstrap: Bootstrap | None = None
+    open: OpenRound | None = None
+    completed: int = 0
+
+    def scope(self) -> tuple[Manifest | None, str]:
+        """The manifest and initial digest a registrant must match, once some site's
+        scope is adopted or being uploaded ((None, "") before)."""
+        if self.model is not None:
+            return self.model.manifest, self.model.initial_sha256
+        if self.bootstrap is not None:
+            return self.bootstrap.manifest, self.bootstrap.initial_sha256
+        return None, ""
+
+    def accepting(self, round: int) -> bool:
+        r = self.open
+        return r is not None and r.number == round and not r.closing
+
+    def broadcast_for(self, site_id: str, round: int) -> BroadcastImage:
+        """The broadcast ``site_id`` may download for ``round``."""
+        r = self.open
+        if r is None or r.number != round:
+            cur = r.number if r else None
+            raise FederationError(
+                "ABORTED",
+                "round_not_open",
+                f"round {round} is not open for download (open round: {cur})",
+            )
+        if site_id not in r.selected:
+            # A site reads only what its round plan offers it.
+            raise FederationError(
+                "PERMISSION_DENIED",
+                "not_selected",
+                f"site {site_id!r} is not sampled for round {round}; its plan offers no download",
+            )
+        return r.broadcast
+
+    def count_download(self, round: int, raw: int, wire: int) -> None:
+        r = self.open
+        if r is not None and r.number == round:
+            r.down_raw += raw
+            r.down_wire += wire
+
+    def add_upload(self, record: UploadRecord) -> None:
+        """A committed delta counts for its round (commit_upload checked it accepts)."""
+        r = self.open
+        if r is not None and r.number == record.round:
+            r.uploads[record.site_id] = record
+
+    def adopt_initial(self, master: np.ndarray, state: dict[str, np.ndarray], sha: str) -> None:
+        """The bootstrap site's initial scope is the global model from now on."""
+        assert self.bootstrap is not None and self.model is None
+        self.model = GlobalModel(self.bootstrap.manifest, master, state, sha)
+        self.bootstrap = None
+
+    def open_round(
+        self,
+        number: int,
+        selected: set[str],
+        now: float,
+        timeout_s: float,
+        broadcast: BroadcastImage,
+        carried: dict[str, UploadRecord],
+        broadcast_s: float,
+    ) -> None:
+        assert self.model is not None and self.open is None, "a round is open already"
+        self.open = OpenRound(
+            number,
+            selected,
+            now,
+            now + timeout_s,
+            broadcast,
+            uploads={k: v for k, v in carried.items() if k in selected},
+            broadcast_s=broadcast_s,
+        )
+
+    def close(self, shards: dict[str, ShardDeclaration]) -> ClosedRound:
+        """From here on the open round accepts no upload (see the module's docstring)."""
+        r = self.open
+        assert r is not None and not r.closing, "no round is open"
+        r.closing = True
+        updates = sorted(r.uploads.values(), key=lambda u: u.site_id)
+        return ClosedRound(r.number, updates, dict(shards), r.down_raw, r.down_wire, r.broadcast_s)
+
+    def writable_model(self) -> GlobalModel:
+        """The model, for the coordinator to change outside the lock: refused while a
+        round accepts uploads (the invariant the module's docstring states)."""
+        if self.model is None or (self.open is not None and not self.open.closing):
+            raise RuntimeError(
+                "the master is written only while no round accepts uploads "
+                f"(open round: {self.open.number if self.open else None}, "
+                f"global model: {self.model is not None})"
+            )
+        return self.model
+
+    def complete(self, number: int) -> None:
+        """Round ``number`` is checkpointed (0: the initial global)."""
+        assert self.open is None or (self.open.closing and self.open.number == number)
+        self.completed = number
+        self.open = None
+
+    def closable(
+        self, now: float, quorum: int, timeout_s: float, lost: Callable[[str], bool]
+    ) -> bool:
+        """Whether the open round may close now: every selected site uploaded, or a
+        quorum did and the others are lost or the deadline passed. A round short of its
+        quorum at its deadline gets another ``timeout_s``."""
+        r = self.open
+        if r is None or r.closing:
+            return False
+        got = len(r.uploads)
+        if r.selected <= set(r.uploads):
+            return True
+        if got < quorum:
+            if now >= r.deadline:
+                r.deadline = now + timeout_s
+                log.warning("round.quorum_missed", round=r.number, uploads=got, quorum=quorum)
+            return False
+        pending = r.selected - set(r.uploads)
+        if all(lost(s) for s in pending):
+            log.warning("round.sites_lost", round=r.number, sites=sorted(pending))
+            return True
+        return now >= r.deadline
+
+
+def select_sites(
+    exp: ExperimentConfig, number: int, live: list[str], carried: set[str]
+) -> set[str]:
+    """The sites round ``number`` trains on: fl.fraction_fit of the live ones (at least
+    the quorum), drawn from a generator seeded by the experiment and the round, so a
+    restarted server draws the same; sites with a carried upload are always in."""
+    pool = sorted(set(live) | carried)
+    frac = exp.fl.fraction_fit
+    if frac >= 1.0:
+        return set(pool)
+    k = min(len(pool), max(exp.quorum, math.ceil(frac * len(pool))))
+    rng = np.random.default_rng([exp.data.partitioning.seed, number])
+    return set(rng.choice(pool, size=k, replace=False).tolist()) | carried
