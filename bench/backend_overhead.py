@@ -30,7 +30,7 @@ def plain_lerobot(pretrained: Path, dataset: Path, steps: int, batch: int):  # t
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    from dvla.client.tiny import build_context
+    from dvla.client.backends.lerobot_sidecar import build_context
 
     with build_context(pretrained):
         cfg = PreTrainedConfig.from_pretrained(str(pretrained))

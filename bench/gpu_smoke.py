@@ -49,7 +49,8 @@ def _train_events(run_dir: Path) -> list[dict]:  # type: ignore[type-arg]
 
 def smoke(policy: str, work: Path, steps: int, device: str = "cuda") -> dict[str, float]:
     from dvla.client.dataset import make_synthetic_libero
-    from dvla.client.tiny import _task_strings, dataset_meta
+    from dvla.client.tiny_parts import dataset_meta
+    from dvla.client.tiny_parts import task_strings as _task_strings
     from dvla.common.config import load_config
     from tests import standins
     from tests.procs import run_tiny_federation

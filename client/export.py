@@ -6,14 +6,13 @@ into it, LoRA adapters are merged into their base weights, and lerobot's own
 ``save_pretrained`` writes the policy and its pre/post-processors. The result loads with
 ``<Policy>.from_pretrained(out_dir)`` and ``make_pre_post_processors(cfg,
 pretrained_path=out_dir)``, with no dvla code involved (tiny pi0.5 aside: its sizes live
-in code, see ``dvla.client.tiny.build_context``). A tiny SmolVLA's local VLM files are
+in code, see ``dvla.client.backends.lerobot_sidecar``). A tiny SmolVLA's local VLM files are
 copied into ``out_dir/vlm`` and named by a repo id in the offline hub cache, so the export
 can move (``dvla.client.vlm_bundle``).
 """
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -51,8 +50,8 @@ def export_pretrained(
 
     from dvla.client.backends.lerobot_backend import PERSONAL_FILE, build_site_policy
     from dvla.client.backends.lerobot_scopes import merge_lora
+    from dvla.client.backends.lerobot_sidecar import copy_sidecar
     from dvla.client.dataset import readable_metadata
-    from dvla.client.tiny import TINY_SIDECAR
     from dvla.client.vlm_bundle import bundle_into_export
 
     cfg = exp.backend
@@ -89,7 +88,5 @@ def export_pretrained(
     policy.save_pretrained(out_dir)
     pre.save_pretrained(out_dir)
     post.save_pretrained(out_dir)
-    sidecar = Path(cfg.pretrained) / TINY_SIDECAR
-    if sidecar.is_file():
-        shutil.copy2(sidecar, out_dir / TINY_SIDECAR)
+    copy_sidecar(cfg.pretrained, out_dir)
     return out_dir

@@ -100,9 +100,10 @@ def _write_smolvlm_stub(directory: Path) -> str:
 
     config_cls: Any = _SmolVLMConfig  # its generated __init__ signature confuses mypy
 
-    from dvla.client.tiny import _SMOLVLM_SPECIAL, train_bpe_tokenizer, write_smolvlm_processor
+    from dvla.client.tiny_parts import train_bpe_tokenizer
+    from dvla.client.tiny_smolvla import SMOLVLM_SPECIAL, write_smolvlm_processor
 
-    tok = train_bpe_tokenizer(directory, ["stand-in"], vocab_size=300, special=_SMOLVLM_SPECIAL)
+    tok = train_bpe_tokenizer(directory, ["stand-in"], vocab_size=300, special=SMOLVLM_SPECIAL)
     config_cls(**SMOLVLM2_500M).save_pretrained(directory)
     write_smolvlm_processor(directory, tok, 512, 64)  # 512 px, 64 tokens per image
     return str(directory)

@@ -20,12 +20,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from dvla.client.tiny import (
+from dvla.client.tiny_parts import (
     TINY_CHUNK_SIZE,
     TINY_IMAGE_SIZE,
-    _task_strings,
     dataset_meta,
     save_pretrained_dir,
+    task_strings,
     train_bpe_tokenizer,
 )
 
@@ -173,7 +173,7 @@ def build_tiny_groot(out_dir: Path, dataset: Path) -> Path:
     from lerobot.policies.groot.configuration_groot import GrootConfig
 
     meta = dataset_meta(dataset)
-    vlm_dir = write_tiny_qwen3_vl((out_dir / "vlm").resolve(), _task_strings(meta))
+    vlm_dir = write_tiny_qwen3_vl((out_dir / "vlm").resolve(), task_strings(meta))
     base_dir = write_tiny_gr00t_base((out_dir / "base").resolve(), vlm_dir)
     cfg = GrootConfig(
         base_model_path=str(base_dir),

@@ -1,10 +1,10 @@
 """Tiny stand-ins for the public base checkpoints, with their feature names and shapes.
 
-The demo's tiny policies (``dvla.client.tiny``) are built from the dataset, so their
-inputs are named as the data names them. The checkpoints the paper fine-tunes are not
-(FACTS.md, "Real checkpoints"); these stand-ins carry what each one's ``config.json``
-declares, with tiny model sizes, so that the paper configs' rename maps, empty cameras
-and padded dims are exercised offline:
+The tiny policies of ``decent-vla make-tiny`` (``dvla.client.tiny``) are built from the
+dataset, so their inputs are named as the data names them. The checkpoints the paper
+fine-tunes are not (FACTS.md, "Real checkpoints"); these stand-ins carry what each one's
+``config.json`` declares, with tiny model sizes, so that the paper configs' rename maps,
+empty cameras and padded dims are exercised offline:
 
 - ``lerobot/smolvla_base``: cameras ``observation.images.camera1..3`` (3x256x256), a 6-d
   ``observation.state`` and 6-d ``action`` (SO-100), MEAN_STD state and action, IDENTITY
@@ -69,7 +69,7 @@ def _pretraining_stats(dims: dict[str, int], seed: int) -> dict[str, dict[str, A
 def _save(policy, cfg, stats: dict, out_dir: Path, **processor_kwargs: Any) -> Path:
     from lerobot.policies.factory import make_pre_post_processors
 
-    from dvla.client.tiny import save_pretrained_dir
+    from dvla.client.tiny_parts import save_pretrained_dir
 
     pre, post = make_pre_post_processors(cfg, dataset_stats=stats, **processor_kwargs)
     return save_pretrained_dir(policy, pre, post, out_dir)
@@ -81,7 +81,8 @@ def build_smolvla_base(out_dir: Path, tasks: list[str]) -> Path:
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-    from dvla.client.tiny import TINY_IMAGE_SIZE, write_tiny_smolvlm
+    from dvla.client.tiny_parts import TINY_IMAGE_SIZE
+    from dvla.client.tiny_smolvla import write_tiny_smolvlm
 
     vlm = write_tiny_smolvlm(out_dir / "vlm", tasks).resolve()
     inputs, outputs = _features(SMOLVLA_CAMERAS, 256, 6, 6)
@@ -109,19 +110,11 @@ def build_pi05_base(out_dir: Path, tasks: list[str]) -> Path:
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-    from dvla.client.tiny import TINY_IMAGE_SIZE, TINY_SIDECAR, train_bpe_tokenizer
-    from dvla.client.tiny_pi05 import (
-        TINY_GEMMAS,
-        TINY_VISION,
-        _local_tokenizer,
-        tiny_pi05_sizes,
-    )
+    from dvla.client.backends.lerobot_sidecar import pi05_sizes
+    from dvla.client.tiny_parts import TINY_IMAGE_SIZE
+    from dvla.client.tiny_pi05 import local_tokenizer, write_tiny_sizes
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tok_dir = (out_dir / "tokenizer").resolve()
-    tok = train_bpe_tokenizer(tok_dir, tasks, bos="<bos>")
-    spec = {"policy": "pi05", "gemmas": TINY_GEMMAS, "vision": TINY_VISION, "vocab_size": len(tok)}
-    (out_dir / TINY_SIDECAR).write_text(json.dumps(spec, indent=1))
+    spec, tok_dir = write_tiny_sizes(out_dir, tasks)
     inputs, outputs = _features(PI05_CAMERAS, 224, 32, 32)
     cfg = PI05Config(
         chunk_size=10,
@@ -135,14 +128,14 @@ def build_pi05_base(out_dir: Path, tasks: list[str]) -> Path:
     )
     stats = _pretraining_stats({"observation.state": 32, "action": 32}, seed=2)
     torch.manual_seed(0)
-    with tiny_pi05_sizes(spec), _local_tokenizer(tok_dir):
+    with pi05_sizes(spec), local_tokenizer(tok_dir):
         policy = PI05Policy(cfg)
         return _save(policy, cfg, stats, out_dir)
 
 
 def _groot_sidecars(base: Path, state_dim: int, action_dim: int, horizon: int) -> None:
     """Isaac-GR00T's processor_config.json, statistics.json and embodiment_id.json."""
-    from dvla.client.tiny import TINY_IMAGE_SIZE
+    from dvla.client.tiny_parts import TINY_IMAGE_SIZE
 
     tag = GROOT_PRETRAIN_EMBODIMENT
 

@@ -27,7 +27,7 @@ from dvla.client.backends.lerobot_policies import (
     spec_for,
 )
 from dvla.client.backends.lerobot_scopes import freeze_unused, inject_lora, resolve_scope
-from dvla.client.tiny import build_context
+from dvla.client.backends.lerobot_sidecar import build_context
 from dvla.common.config import LerobotBackendConfig, LoraConfig
 from dvla.common.logs import prints_to_log
 

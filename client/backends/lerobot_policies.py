@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dvla.client.tiny import POLICIES, build_context
+from dvla.client.backends.lerobot_sidecar import build_context
 
 SCOPES = ("full", "action_head", "backbone", "lora")
 # The paper's LoRA: "attention and MLP projections", r=64. Its Table II counts are
@@ -85,6 +85,7 @@ POLICY_SPECS: dict[str, PolicySpec] = {
         ),
     ),
 }
+POLICIES: tuple[str, ...] = tuple(POLICY_SPECS)
 
 
 def spec_for(policy: str) -> PolicySpec:
@@ -179,7 +180,7 @@ def check_weights_match(policy, pretrained: str) -> None:
                 raise ValueError(
                     f"{weights}: tensor {key!r} {list(shape)} does not fit the "
                     f"built {policy.name} policy ({got}); a tiny checkpoint "
-                    "must be loaded inside dvla.client.tiny.build_context"
+                    "must be loaded inside dvla.client.backends.lerobot_sidecar.build_context"
                 )
 
 

@@ -59,7 +59,7 @@ def test_tiny_policy_reloads_with_lerobot(tiny_policies, policy):
     from lerobot.policies.factory import get_policy_class
     from safetensors.torch import load_file
 
-    from dvla.client.tiny import build_context
+    from dvla.client.backends.lerobot_sidecar import build_context
 
     path = tiny_policies(policy)
     cfg = PreTrainedConfig.from_pretrained(path)

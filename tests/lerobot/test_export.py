@@ -18,7 +18,7 @@ def _predict(policy_dir, dataset, policy_name: str):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    from dvla.client.tiny import build_context
+    from dvla.client.backends.lerobot_sidecar import build_context
 
     cfg = PreTrainedConfig.from_pretrained(policy_dir)
     assert cfg.type == policy_name

@@ -48,7 +48,7 @@ def _site_manifest(out: Path) -> dict[str, list[int]]:
 def test_two_sites_federate_the_full_scope(assets, tmp_path: Path, policy: str) -> None:  # type: ignore[no-untyped-def]
     from lerobot.policies.factory import get_policy_class
 
-    from dvla.client.tiny import build_context
+    from dvla.client.backends.lerobot_sidecar import build_context
 
     out = _run(assets, tmp_path, policy, "full")
     rows = [json.loads(x) for x in (out / "server" / "rounds.jsonl").read_text().splitlines()]

@@ -29,7 +29,7 @@ PAPER = Path(__file__).resolve().parents[2] / "configs" / "paper"
 def libero_data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[str]]:
     pytest.importorskip("lerobot")
     from dvla.client.dataset import make_synthetic_libero
-    from dvla.client.tiny import _task_strings, dataset_meta
+    from dvla.client.tiny_parts import dataset_meta, task_strings
 
     data = make_synthetic_libero(
         tmp_path_factory.mktemp("libero") / "data",
@@ -37,7 +37,7 @@ def libero_data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[st
         episodes_per_task=2,
         frames_per_episode=12,
     )
-    return data, _task_strings(dataset_meta(data))
+    return data, task_strings(dataset_meta(data))
 
 
 @pytest.fixture(scope="module")
