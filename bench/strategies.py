@@ -21,6 +21,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from dvla.common import config as C
 from dvla.common.memory import tune_malloc
+from dvla.common.round_config import ConfigValue
 from dvla.common.tensors import f32_to_bf16_bits
 from dvla.server.aggregate import SpooledUpdate, aggregate
 from dvla.server.strategies import build_strategy
@@ -33,8 +34,8 @@ class MeanOnly:
     name = "mean-only"
     state_names: tuple[str, ...] = ()
 
-    def proximal_mu(self) -> float:
-        return 0.0
+    def configure_round(self, round: int) -> dict[str, ConfigValue]:
+        return {}
 
     def begin_round(self, round: int) -> None:
         return None

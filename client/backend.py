@@ -22,6 +22,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from dvla.common.round_config import ConfigValue, check_round_config
 from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import Manifest
 
@@ -30,8 +31,17 @@ from dvla.common.tensors import Manifest
 class TrainPlan:
     round: int
     local_steps: int
-    # FedProx mu (0: no proximal term). Only sent to a backend with supports_proximal.
-    proximal_mu: float = 0.0
+    # The strategy's configuration of this round (common/round_config.py), checked when
+    # the plan is made: a key this version does not know is refused, not ignored.
+    config: Mapping[str, ConfigValue] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "config", check_round_config(self.config))
+
+    @property
+    def proximal_mu(self) -> float:
+        """FedProx mu (0: no proximal term). Only sent to a backend with supports_proximal."""
+        return float(self.config.get("proximal_mu", 0.0))
 
 
 @dataclass

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dvla.common.codec import Compression, StreamFormat
 from dvla.common.peer_text import echo
+from dvla.common.round_config import ConfigValue, check_round_config
 from dvla.common.shard import (
     MAX_FEATURE_NAME_CHARS,
     MAX_FEATURE_RANK,
@@ -88,6 +89,32 @@ def format_from_pb(h: pb.StreamHeader) -> tuple[StreamFormat, str]:
         h.total_raw_bytes,
     )
     return fmt, dtype
+
+
+def round_config_to_pb(config: dict[str, ConfigValue]) -> dict[str, pb.ConfigValue]:
+    out = {}
+    for key, value in config.items():
+        if isinstance(value, str):
+            out[key] = pb.ConfigValue(string_value=value)
+        elif isinstance(value, int):
+            out[key] = pb.ConfigValue(int_value=value)
+        else:
+            out[key] = pb.ConfigValue(double_value=value)
+    return out
+
+
+def round_config_from_pb(plan: pb.RoundPlan) -> dict[str, ConfigValue]:
+    """A plan's round configuration, checked (ValueError for a key this version does not
+    know). A plan of a server of the previous version carries only proximal_mu."""
+    if not plan.config:
+        return {"proximal_mu": plan.proximal_mu} if plan.proximal_mu else {}
+    raw: dict[str, object] = {}
+    for key, v in plan.config.items():
+        which = v.WhichOneof("value")
+        if which is None:
+            raise ValueError(f"round configuration {key!r} has no value")
+        raw[key] = getattr(v, which)
+    return check_round_config(raw)
 
 
 def shard_to_pb(shard: ShardDeclaration) -> pb.ShardSpec:

@@ -29,6 +29,7 @@ from dvla.common.codec import StreamFormat
 from dvla.common.config import ExperimentConfig
 from dvla.common.direct_io import aligned_empty, aligned_zeros
 from dvla.common.partition import PartitionManifest
+from dvla.common.round_config import check_round_config
 from dvla.common.shard import ShardDeclaration, ShardMismatch, check_shard
 from dvla.common.streams import StreamKind, scope_format
 from dvla.common.tensors import Manifest
@@ -188,12 +189,14 @@ class Federation:
             raise FederationError("FAILED_PRECONDITION", err.reason, str(err)) from None
         with self._cond:
             st = self._state
-            if self.strategy.proximal_mu() > 0 and not supports_proximal:
+            # FedProx's mu is the same every round: the next round's tells.
+            mu = self.strategy.configure_round(st.completed + 1).get("proximal_mu", 0.0)
+            if float(mu) > 0 and not supports_proximal:
                 raise FederationError(
                     "FAILED_PRECONDITION",
                     "proximal_unsupported",
                     f"site {site_id!r} is refused: the experiment uses {self.strategy.name} "
-                    f"(mu={self.strategy.proximal_mu()}) and backend {backend!r} cannot add "
+                    f"(mu={mu}) and backend {backend!r} cannot add "
                     "the proximal term to its local loss",
                 )
             expected, expected_sha = st.scope()
@@ -284,7 +287,7 @@ class Federation:
         return "TRAIN", Plan(
             r.number,
             self.exp.fl.local_steps,
-            self.strategy.proximal_mu(),
+            r.config,
             max(0.0, r.deadline - now),
             r.broadcast.sha256,
             sess.committed_chunks if sess else 0,
@@ -509,7 +512,10 @@ class Federation:
         """Open round ``number`` on ``broadcast``; return the sites it trains on.
 
         A round reopened after a restart keeps the sites it was opened with; its
-        selection is persisted when it opens for that reason."""
+        selection is persisted when it opens for that reason. The strategy's
+        configuration of the round is checked here: a key no site knows stops the
+        server instead of being ignored by every site."""
+        config = check_round_config(self.strategy.configure_round(number))
         with self._cond:
             now = self.clock()
             selected = set(rec.carried) | (
@@ -524,6 +530,7 @@ class Federation:
                 now,
                 self.exp.fl.round_timeout_s,
                 broadcast,
+                config,
                 rec.carried,
                 broadcast_s,
             )

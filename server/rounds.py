@@ -28,6 +28,7 @@ import numpy as np
 import structlog
 
 from dvla.common.config import ExperimentConfig
+from dvla.common.round_config import ConfigValue
 from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import Manifest
 from dvla.server.broadcast import BroadcastImage
@@ -62,6 +63,9 @@ class OpenRound:
     opened_at: float
     deadline: float
     broadcast: BroadcastImage
+    # The strategy's configuration of the sites' training (Strategy.configure_round),
+    # checked against common/round_config.py: the same for every site of the round.
+    config: dict[str, ConfigValue] = field(default_factory=dict)
     uploads: dict[str, UploadRecord] = field(default_factory=dict)
     closing: bool = False
     down_raw: int = 0  # broadcast bytes streamed to sites this round
@@ -75,7 +79,7 @@ class Plan:
 
     round: int
     local_steps: int
-    proximal_mu: float
+    config: dict[str, ConfigValue]  # the round's (OpenRound.config)
     deadline_s: float
     global_sha256: bytes
     upload_committed_chunks: int
@@ -165,6 +169,7 @@ class RoundState:
         now: float,
         timeout_s: float,
         broadcast: BroadcastImage,
+        config: dict[str, ConfigValue],
         carried: dict[str, UploadRecord],
         broadcast_s: float,
     ) -> None:
@@ -175,6 +180,7 @@ class RoundState:
             now,
             now + timeout_s,
             broadcast,
+            config,
             uploads={k: v for k, v in carried.items() if k in selected},
             broadcast_s=broadcast_s,
         )

@@ -20,6 +20,7 @@ from dvla.common.wire import (
     REASON_KEY,
     format_from_pb,
     header_to_pb,
+    round_config_to_pb,
     shard_from_pb,
 )
 from dvla.server.federation import Federation
@@ -210,10 +211,12 @@ class FederationServicer(pb_grpc.FederationServicer):
                 pb.RoundPlan(
                     round=plan.round,
                     local_steps=plan.local_steps,
-                    proximal_mu=plan.proximal_mu,
+                    # For sites of the previous version, which read only this field.
+                    proximal_mu=float(plan.config.get("proximal_mu", 0.0)),
                     deadline_s=plan.deadline_s,
                     global_sha256=plan.global_sha256,
                     upload_committed_chunks=plan.upload_committed_chunks,
+                    config=round_config_to_pb(plan.config),
                 )
             )
         return resp

@@ -13,6 +13,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from dvla.common.round_config import ConfigValue
+
 
 @runtime_checkable
 class BlockUpdates(Protocol):
@@ -36,8 +38,10 @@ class Strategy(Protocol):
     # Names of the float32 state buffers, each the size of the master (checkpointed).
     state_names: tuple[str, ...]
 
-    def proximal_mu(self) -> float:
-        """FedProx coefficient sent to the sites (0 for every other strategy)."""
+    def configure_round(self, round: int) -> dict[str, ConfigValue]:
+        """The sites' configuration for round ``round``'s local training, like Flower's
+        ``configure_fit``: keys of ``common/round_config.SITE_CONFIG_KEYS``. Most
+        strategies ask nothing ({}); FedProx asks for its proximal term."""
         ...
 
     def begin_round(self, round: int) -> None:

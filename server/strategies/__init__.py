@@ -17,7 +17,7 @@ from dvla.common.config import (
     StrategyConfig,
     TrimmedMeanConfig,
 )
-from dvla.server.strategies.fedavg import FedAvg, FedAvgM
+from dvla.server.strategies.fedavg import FedAvg, FedAvgM, FedProx
 from dvla.server.strategy import Strategy
 
 
@@ -26,8 +26,7 @@ def build_strategy(cfg: StrategyConfig) -> Strategy:
         case FedAvgConfig():
             return FedAvg(server_lr=cfg.server_lr)
         case FedProxConfig():
-            # FedProx is FedAvg on the server; the proximal term lives in the site's loss.
-            return FedAvg(server_lr=1.0, mu=cfg.mu, name="fedprox")
+            return FedProx(mu=cfg.mu)
         case FedAvgMConfig():
             return FedAvgM(server_lr=cfg.server_lr, momentum=cfg.momentum)
         case FedAdamConfig() | FedYogiConfig() | FedAdagradConfig():

@@ -1,4 +1,5 @@
-"""FedAvg (McMahan et al. 2017) and FedAvgM (server momentum, Hsu et al. 2019)."""
+"""FedAvg (McMahan et al. 2017), FedProx (Li et al. 2020) and FedAvgM (server momentum,
+Hsu et al. 2019)."""
 
 from __future__ import annotations
 
@@ -6,19 +7,19 @@ from typing import Any
 
 import numpy as np
 
+from dvla.common.round_config import ConfigValue
 from dvla.server.strategy import BlockUpdates
 
 
 class FedAvg:
+    name = "fedavg"
     state_names: tuple[str, ...] = ()
 
-    def __init__(self, server_lr: float = 1.0, mu: float = 0.0, name: str = "fedavg") -> None:
-        self.name = name
+    def __init__(self, server_lr: float = 1.0) -> None:
         self.server_lr = np.float32(server_lr)
-        self._mu = mu
 
-    def proximal_mu(self) -> float:
-        return self._mu
+    def configure_round(self, round: int) -> dict[str, ConfigValue]:
+        return {}
 
     def begin_round(self, round: int) -> None:
         return None
@@ -38,6 +39,20 @@ class FedAvg:
         return None
 
 
+class FedProx(FedAvg):
+    """FedAvg on the server; the proximal term lives in each site's local loss, which
+    the round configuration switches on."""
+
+    name = "fedprox"
+
+    def __init__(self, mu: float) -> None:
+        super().__init__(server_lr=1.0)
+        self.mu = mu
+
+    def configure_round(self, round: int) -> dict[str, ConfigValue]:
+        return {"proximal_mu": self.mu}
+
+
 class FedAvgM:
     name = "fedavgm"
     state_names = ("momentum",)
@@ -50,8 +65,8 @@ class FedAvgM:
         self.momentum = np.float32(momentum)
         self._step = fedavgm_step
 
-    def proximal_mu(self) -> float:
-        return 0.0
+    def configure_round(self, round: int) -> dict[str, ConfigValue]:
+        return {}
 
     def begin_round(self, round: int) -> None:
         return None

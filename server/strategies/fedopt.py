@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from dvla.common.round_config import ConfigValue
 from dvla.server.strategies import kernels
 from dvla.server.strategy import BlockUpdates
 
@@ -35,8 +36,8 @@ class FedOpt:
         self.rounds = 0
         self._variant = kernels.FEDOPT_VARIANTS.index(variant)
 
-    def proximal_mu(self) -> float:
-        return 0.0
+    def configure_round(self, round: int) -> dict[str, ConfigValue]:
+        return {}
 
     def begin_round(self, round: int) -> None:
         self.rounds += 1

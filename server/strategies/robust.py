@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from dvla.common.round_config import ConfigValue
 from dvla.server.strategies import kernels
 from dvla.server.strategy import BlockUpdates
 
@@ -24,8 +25,8 @@ class _Robust:
     def __init__(self, server_lr: float) -> None:
         self.server_lr = np.float32(server_lr)
 
-    def proximal_mu(self) -> float:
-        return 0.0
+    def configure_round(self, round: int) -> dict[str, ConfigValue]:
+        return {}
 
     def begin_round(self, round: int) -> None:
         return None

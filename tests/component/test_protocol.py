@@ -6,8 +6,10 @@ import grpc
 import numpy as np
 import pytest
 
+from dvla.client.backend import TrainPlan
 from dvla.common.config import parse_config
 from dvla.common.tensors import Manifest, TensorSpec
+from dvla.common.wire import round_config_from_pb
 from dvla.server.rounds import select_sites
 from dvla.v1 import federation_pb2 as pb
 from tests.component.conftest import WireSite, base_config, initial, manifest, two_sites_in_round
@@ -55,7 +57,19 @@ def test_round_plan_carries_mu_for_fedprox(make_server) -> None:  # type: ignore
     assert a.wait().action == pb.ROUND_ACTION_UPLOAD_INITIAL
     a.upload_initial()
     w = a.wait()
-    assert w.action == pb.ROUND_ACTION_TRAIN and w.plan.proximal_mu == 0.25
+    assert w.action == pb.ROUND_ACTION_TRAIN
+    assert round_config_from_pb(w.plan) == {"proximal_mu": 0.25}
+    assert w.plan.proximal_mu == 0.25  # the deprecated field, for sites of the last version
+    # A plan of a server of the previous version: mu in the old field alone.
+    assert round_config_from_pb(pb.RoundPlan(round=1, proximal_mu=0.25)) == {"proximal_mu": 0.25}
+
+
+def test_a_site_refuses_a_configuration_key_it_does_not_know() -> None:
+    plan = pb.RoundPlan(round=1, config={"server_momentum": pb.ConfigValue(double_value=0.9)})
+    with pytest.raises(ValueError, match=r"'server_momentum' is unknown.*\['proximal_mu'\]"):
+        round_config_from_pb(plan)
+    with pytest.raises(ValueError, match="want a float"):
+        TrainPlan(1, 1, {"proximal_mu": "0.1"})
 
 
 def test_round_aggregates_uploads_and_replays_count_once(make_server) -> None:  # type: ignore[no-untyped-def]

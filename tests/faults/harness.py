@@ -268,7 +268,9 @@ def reference_master(config_path: Path, members: list[list[str]]) -> np.ndarray:
             for s in sites:
                 b = backends.setdefault(s, NumpyBackend(cfg, site_id=s))
                 b.set_scope(unflatten(manifest, glob))
-                res = b.train(TrainPlan(number, exp.fl.local_steps, strategy.proximal_mu()))
+                res = b.train(
+                    TrainPlan(number, exp.fl.local_steps, strategy.configure_round(number))
+                )
                 bits = f32_to_bf16_bits(flatten_f32(manifest, res.delta))
                 path = Path(d) / f"{s}.{number}.bin"
                 bits.tofile(path)

@@ -43,7 +43,7 @@ def test_proximal_term_adds_its_gradient(tiny_policies, synthetic_dataset, tmp_p
         # together, as if the term were in the loss; lifted here to compare them additively.
         b.grad_clip_norm = float("inf")
         b.set_scope(g)
-        res = b.train(TrainPlan(round=0, local_steps=2, proximal_mu=mu))
+        res = b.train(TrainPlan(round=0, local_steps=2, config={"proximal_mu": mu}))
         runs[mu] = (_first_moments(b), res.delta)
     beta1 = b.optimizer.param_groups[0]["betas"][0]
     m0, mmu = runs[0.0][0], runs[MU][0]
@@ -63,7 +63,7 @@ def test_zero_mu_is_plain_training(tiny_policies, synthetic_dataset, tmp_path):
     a = make_backend(exp, tmp_path / "a").train(TrainPlan(round=0, local_steps=2)).delta
     b = (
         make_backend(exp, tmp_path / "b")
-        .train(TrainPlan(round=0, local_steps=2, proximal_mu=0.0))
+        .train(TrainPlan(round=0, local_steps=2, config={"proximal_mu": 0.0}))
         .delta
     )
     assert all(np.array_equal(a[k], b[k]) for k in a)  # and runs are deterministic

@@ -17,6 +17,7 @@ from dvla.common.config import (
     MedianConfig,
     TrimmedMeanConfig,
 )
+from dvla.common.round_config import check_round_config
 from dvla.common.tensors import f32_to_bf16_bits
 from dvla.server import aggregate as agg_mod
 from dvla.server.aggregate import SpooledUpdate, aggregate
@@ -204,9 +205,17 @@ def test_norm_clipping_bounds_each_update(tmp_path: Path) -> None:
     assert abs(float(np.linalg.norm(m)) - 1.0) < 1e-3
 
 
-def test_fedprox_sends_mu_and_others_do_not() -> None:
-    assert build_strategy(FedProxConfig(mu=0.01)).proximal_mu() == 0.01
-    assert all(build_strategy(c).proximal_mu() == 0 for c in CONFIGS if c.name != "fedprox")
+def test_fedprox_configures_mu_and_others_configure_nothing() -> None:
+    assert build_strategy(FedProxConfig(mu=0.01)).configure_round(1) == {"proximal_mu": 0.01}
+    assert all(build_strategy(c).configure_round(1) == {} for c in CONFIGS if c.name != "fedprox")
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=lambda c: c.name)
+def test_every_round_configuration_is_one_a_site_knows(cfg) -> None:  # type: ignore[no-untyped-def]
+    s = build_strategy(cfg)
+    for r in (1, 2, 50):
+        config = s.configure_round(r)
+        assert check_round_config(config) == config
 
 
 def test_robust_aggregators_ignore_an_outlier_site(tmp_path: Path) -> None:

@@ -24,23 +24,25 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18\x64vla/v1/federation.proto\x12\x07\x64vla.v1\"H\n\nTensorSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x1d\n\x05\x64type\x18\x03 \x01(\x0e\x32\x0e.dvla.v1.DType\"l\n\x05\x43hunk\x12\x0b\n\x03seq\x18\x01 \x01(\x04\x12\x18\n\x10raw_offset_bytes\x18\x02 \x01(\x04\x12\x18\n\x10raw_length_bytes\x18\x03 \x01(\r\x12\r\n\x05\x66rame\x18\x04 \x01(\x0c\x12\x13\n\x0braw_xxh3_64\x18\x05 \x01(\x06\"L\n\rStreamTrailer\x12\x12\n\nnum_chunks\x18\x01 \x01(\x04\x12\x17\n\x0ftotal_raw_bytes\x18\x02 \x01(\x04\x12\x0e\n\x06sha256\x18\x03 \x01(\x0c\"\xb4\x01\n\x0cStreamHeader\x12\"\n\nwire_dtype\x18\x01 \x01(\x0e\x32\x0e.dvla.v1.DType\x12)\n\x0b\x63ompression\x18\x02 \x01(\x0e\x32\x14.dvla.v1.Compression\x12\x18\n\x10\x63hunk_size_bytes\x18\x03 \x01(\r\x12\x17\n\x0ftotal_raw_bytes\x18\x04 \x01(\x04\x12\x12\n\nnum_chunks\x18\x05 \x01(\x04\x12\x0e\n\x06sha256\x18\x06 \x01(\x0c\"A\n\x14GetExperimentRequest\x12\x0f\n\x07site_id\x18\x01 \x01(\t\x12\x18\n\x10software_version\x18\x02 \x01(\t\"o\n\x15GetExperimentResponse\x12\x12\n\nexperiment\x18\x01 \x01(\t\x12\x13\n\x0b\x63onfig_json\x18\x02 \x01(\t\x12\x15\n\rconfig_sha256\x18\x03 \x01(\t\x12\x16\n\x0epartition_json\x18\x04 \x01(\t\"*\n\x0b\x46\x65\x61tureSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\"v\n\tShardSpec\x12\x17\n\x0f\x65pisodes_sha256\x18\x01 \x01(\t\x12\x14\n\x0cnum_episodes\x18\x02 \x01(\x04\x12\x12\n\nnum_frames\x18\x03 \x01(\x04\x12&\n\x08\x66\x65\x61tures\x18\x04 \x03(\x0b\x32\x14.dvla.v1.FeatureSpec\"\xe5\x01\n\x0fRegisterRequest\x12\x0f\n\x07site_id\x18\x01 \x01(\t\x12\x18\n\x10software_version\x18\x02 \x01(\t\x12%\n\x08manifest\x18\x03 \x03(\x0b\x32\x13.dvla.v1.TensorSpec\x12\x16\n\x0einitial_sha256\x18\x04 \x01(\x0c\x12\x0f\n\x07\x62\x61\x63kend\x18\x05 \x01(\t\x12\x19\n\x11supports_proximal\x18\x06 \x01(\x08\x12\x19\n\x11num_train_samples\x18\x07 \x01(\x04\x12!\n\x05shard\x18\x08 \x01(\x0b\x32\x12.dvla.v1.ShardSpec\"\xd1\x01\n\x10RegisterResponse\x12\x12\n\nexperiment\x18\x01 \x01(\t\x12\x15\n\rsession_token\x18\x02 \x01(\t\x12\x16\n\x0eupload_initial\x18\x03 \x01(\x08\x12\x18\n\x10\x63ompleted_rounds\x18\x04 \x01(\x04\x12\x14\n\x0ctotal_rounds\x18\x05 \x01(\x04\x12,\n\rupload_format\x18\x06 \x01(\x0b\x32\x15.dvla.v1.StreamHeader\x12\x1c\n\x14heartbeat_interval_s\x18\x07 \x01(\x01\"c\n\x10WaitRoundRequest\x12\x0f\n\x07site_id\x18\x01 \x01(\t\x12\x15\n\rsession_token\x18\x02 \x01(\t\x12\x13\n\x0b\x61\x66ter_round\x18\x03 \x01(\x04\x12\x12\n\nmax_wait_s\x18\x04 \x01(\x01\"\x90\x01\n\tRoundPlan\x12\r\n\x05round\x18\x01 \x01(\x04\x12\x13\n\x0blocal_steps\x18\x02 \x01(\r\x12\x13\n\x0bproximal_mu\x18\x03 \x01(\x01\x12\x12\n\ndeadline_s\x18\x04 \x01(\x01\x12\x15\n\rglobal_sha256\x18\x05 \x01(\x0c\x12\x1f\n\x17upload_committed_chunks\x18\x06 \x01(\x04\"u\n\x11WaitRoundResponse\x12$\n\x06\x61\x63tion\x18\x01 \x01(\x0e\x32\x14.dvla.v1.RoundAction\x12 \n\x04plan\x18\x02 \x01(\x0b\x32\x12.dvla.v1.RoundPlan\x12\x18\n\x10\x63ompleted_rounds\x18\x03 \x01(\x04\"[\n\x0f\x44ownloadRequest\x12\x0f\n\x07site_id\x18\x01 \x01(\t\x12\x15\n\rsession_token\x18\x02 \x01(\t\x12\r\n\x05round\x18\x03 \x01(\x04\x12\x11\n\tstart_seq\x18\x04 \x01(\x04\"\x8f\x01\n\x10\x44ownloadResponse\x12\'\n\x06header\x18\x01 \x01(\x0b\x32\x15.dvla.v1.StreamHeaderH\x00\x12\x1f\n\x05\x63hunk\x18\x02 \x01(\x0b\x32\x0e.dvla.v1.ChunkH\x00\x12)\n\x07trailer\x18\x03 \x01(\x0b\x32\x16.dvla.v1.StreamTrailerH\x00\x42\x06\n\x04item\"\xaf\x02\n\nUploadOpen\x12\x0f\n\x07site_id\x18\x01 \x01(\t\x12\x15\n\rsession_token\x18\x02 \x01(\t\x12\r\n\x05round\x18\x03 \x01(\x04\x12\"\n\x04kind\x18\x04 \x01(\x0e\x32\x14.dvla.v1.PayloadKind\x12%\n\x06stream\x18\x05 \x01(\x0b\x32\x15.dvla.v1.StreamHeader\x12\x11\n\tstart_seq\x18\x06 \x01(\x04\x12\x13\n\x0bnum_samples\x18\x07 \x01(\x04\x12\x31\n\x07metrics\x18\x08 \x03(\x0b\x32 .dvla.v1.UploadOpen.MetricsEntry\x12\x14\n\x0cnum_episodes\x18\t \x01(\x04\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\x88\x01\n\rUploadRequest\x12#\n\x04open\x18\x01 \x01(\x0b\x32\x13.dvla.v1.UploadOpenH\x00\x12\x1f\n\x05\x63hunk\x18\x02 \x01(\x0b\x32\x0e.dvla.v1.ChunkH\x00\x12)\n\x07trailer\x18\x03 \x01(\x0b\x32\x16.dvla.v1.StreamTrailerH\x00\x42\x06\n\x04item\"P\n\x0eUploadResponse\x12\x11\n\tcommitted\x18\x01 \x01(\x08\x12\x18\n\x10\x63ommitted_chunks\x18\x02 \x01(\x04\x12\x11\n\tduplicate\x18\x03 \x01(\x08\"X\n\x10HeartbeatRequest\x12\x0f\n\x07site_id\x18\x01 \x01(\t\x12\x15\n\rsession_token\x18\x02 \x01(\t\x12\r\n\x05round\x18\x03 \x01(\x04\x12\r\n\x05state\x18\x04 \x01(\t\"\'\n\x11HeartbeatResponse\x12\x12\n\nround_open\x18\x01 \x01(\x08*X\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x11\n\rDTYPE_FLOAT32\x10\x01\x12\x12\n\x0e\x44TYPE_BFLOAT16\x10\x02\x12\x11\n\rDTYPE_FLOAT16\x10\x03*y\n\x0b\x43ompression\x12\x1b\n\x17\x43OMPRESSION_UNSPECIFIED\x10\x00\x12\x14\n\x10\x43OMPRESSION_NONE\x10\x01\x12\x14\n\x10\x43OMPRESSION_ZSTD\x10\x02\x12!\n\x1d\x43OMPRESSION_ZSTD_BYTE_SHUFFLE\x10\x03*]\n\x0bPayloadKind\x12\x1c\n\x18PAYLOAD_KIND_UNSPECIFIED\x10\x00\x12\x18\n\x14PAYLOAD_KIND_INITIAL\x10\x01\x12\x16\n\x12PAYLOAD_KIND_DELTA\x10\x02*\x92\x01\n\x0bRoundAction\x12\x1c\n\x18ROUND_ACTION_UNSPECIFIED\x10\x00\x12\x15\n\x11ROUND_ACTION_WAIT\x10\x01\x12\x16\n\x12ROUND_ACTION_TRAIN\x10\x02\x12\x15\n\x11ROUND_ACTION_DONE\x10\x03\x12\x1f\n\x1bROUND_ACTION_UPLOAD_INITIAL\x10\x04\x32\xa5\x03\n\nFederation\x12N\n\rGetExperiment\x12\x1d.dvla.v1.GetExperimentRequest\x1a\x1e.dvla.v1.GetExperimentResponse\x12?\n\x08Register\x12\x18.dvla.v1.RegisterRequest\x1a\x19.dvla.v1.RegisterResponse\x12\x42\n\tWaitRound\x12\x19.dvla.v1.WaitRoundRequest\x1a\x1a.dvla.v1.WaitRoundResponse\x12\x41\n\x08\x44ownload\x12\x18.dvla.v1.DownloadRequest\x1a\x19.dvla.v1.DownloadResponse0\x01\x12;\n\x06Upload\x12\x16.dvla.v1.UploadRequest\x1a\x17.dvla.v1.UploadResponse(\x01\x12\x42\n\tHeartbeat\x12\x19.dvla.v1.HeartbeatRequest\x1a\x1a.dvla.v1.HeartbeatResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18\x64vla/v1/federation.proto\x12\x07\x64vla.v1\"H\n\nTensorSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x1d\n\x05\x64type\x18\x03 \x01(\x0e\x32\x0e.dvla.v1.DType\"l\n\x05\x43hunk\x12\x0b\n\x03seq\x18\x01 \x01(\x04\x12\x18\n\x10raw_offset_bytes\x18\x02 \x01(\x04\x12\x18\n\x10raw_length_bytes\x18\x03 \x01(\r\x12\r\n\x05\x66rame\x18\x04 \x01(\x0c\x12\x13\n\x0braw_xxh3_64\x18\x05 \x01(\x06\"L\n\rStreamTrailer\x12\x12\n\nnum_chunks\x18\x01 \x01(\x04\x12\x17\n\x0ftotal_raw_bytes\x18\x02 \x01(\x04\x12\x0e\n\x06sha256\x18\x03 \x01(\x0c\"\xb4\x01\n\x0cStreamHeader\x12\"\n\nwire_dtype\x18\x01 \x01(\x0e\x32\x0e.dvla.v1.DType\x12)\n\x0b\x63ompression\x18\x02 \x01(\x0e\x32\x14.dvla.v1.Compression\x12\x18\n\x10\x63hunk_size_bytes\x18\x03 \x01(\r\x12\x17\n\x0ftotal_raw_bytes\x18\x04 \x01(\x04\x12\x12\n\nnum_chunks\x18\x05 \x01(\x04\x12\x0e\n\x06sha256\x18\x06 \x01(\x0c\"A\n\x14GetExperimentRequest\x12\x0f\n\x07site_id\x18\x01 \x01(\t\x12\x18\n\x10software_version\x18\x02 \x01(\t\"o\n\x15GetExperimentResponse\x12\x12\n\nexperiment\x18\x01 \x01(\t\x12\x13\n\x0b\x63onfig_json\x18\x02 \x01(\t\x12\x15\n\rconfig_sha256\x18\x03 \x01(\t\x12\x16\n\x0epartition_json\x18\x04 \x01(\t\"*\n\x0b\x46\x65\x61tureSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\"v\n\tShardSpec\x12\x17\n\x0f\x65pisodes_sha256\x18\x01 \x01(\t\x12\x14\n\x0cnum_episodes\x18\x02 \x01(\x04\x12\x12\n\nnum_frames\x18\x03 \x01(\x04\x12&\n\x08\x66\x65\x61tures\x18\x04 \x03(\x0b\x32\x14.dvla.v1.FeatureSpec\"\xe5\x01\n\x0fRegisterRequest\x12\x0f\n\x07site_id\x18\x01 \x01(\t\x12\x18\n\x10software_version\x18\x02 \x01(\t\x12%\n\x08manifest\x18\x03 \x03(\x0b\x32\x13.dvla.v1.TensorSpec\x12\x16\n\x0einitial_sha256\x18\x04 \x01(\x0c\x12\x0f\n\x07\x62\x61\x63kend\x18\x05 \x01(\t\x12\x19\n\x11supports_proximal\x18\x06 \x01(\x08\x12\x19\n\x11num_train_samples\x18\x07 \x01(\x04\x12!\n\x05shard\x18\x08 \x01(\x0b\x32\x12.dvla.v1.ShardSpec\"\xd1\x01\n\x10RegisterResponse\x12\x12\n\nexperiment\x18\x01 \x01(\t\x12\x15\n\rsession_token\x18\x02 \x01(\t\x12\x16\n\x0eupload_initial\x18\x03 \x01(\x08\x12\x18\n\x10\x63ompleted_rounds\x18\x04 \x01(\x04\x12\x14\n\x0ctotal_rounds\x18\x05 \x01(\x04\x12,\n\rupload_format\x18\x06 \x01(\x0b\x32\x15.dvla.v1.StreamHeader\x12\x1c\n\x14heartbeat_interval_s\x18\x07 \x01(\x01\"c\n\x10WaitRoundRequest\x12\x0f\n\x07site_id\x18\x01 \x01(\t\x12\x15\n\rsession_token\x18\x02 \x01(\t\x12\x13\n\x0b\x61\x66ter_round\x18\x03 \x01(\x04\x12\x12\n\nmax_wait_s\x18\x04 \x01(\x01\"[\n\x0b\x43onfigValue\x12\x16\n\x0c\x64ouble_value\x18\x01 \x01(\x01H\x00\x12\x13\n\tint_value\x18\x02 \x01(\x12H\x00\x12\x16\n\x0cstring_value\x18\x03 \x01(\tH\x00\x42\x07\n\x05value\"\x85\x02\n\tRoundPlan\x12\r\n\x05round\x18\x01 \x01(\x04\x12\x13\n\x0blocal_steps\x18\x02 \x01(\r\x12\x13\n\x0bproximal_mu\x18\x03 \x01(\x01\x12\x12\n\ndeadline_s\x18\x04 \x01(\x01\x12\x15\n\rglobal_sha256\x18\x05 \x01(\x0c\x12\x1f\n\x17upload_committed_chunks\x18\x06 \x01(\x04\x12.\n\x06\x63onfig\x18\x07 \x03(\x0b\x32\x1e.dvla.v1.RoundPlan.ConfigEntry\x1a\x43\n\x0b\x43onfigEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12#\n\x05value\x18\x02 \x01(\x0b\x32\x14.dvla.v1.ConfigValue:\x02\x38\x01\"u\n\x11WaitRoundResponse\x12$\n\x06\x61\x63tion\x18\x01 \x01(\x0e\x32\x14.dvla.v1.RoundAction\x12 \n\x04plan\x18\x02 \x01(\x0b\x32\x12.dvla.v1.RoundPlan\x12\x18\n\x10\x63ompleted_rounds\x18\x03 \x01(\x04\"[\n\x0f\x44ownloadRequest\x12\x0f\n\x07site_id\x18\x01 \x01(\t\x12\x15\n\rsession_token\x18\x02 \x01(\t\x12\r\n\x05round\x18\x03 \x01(\x04\x12\x11\n\tstart_seq\x18\x04 \x01(\x04\"\x8f\x01\n\x10\x44ownloadResponse\x12\'\n\x06header\x18\x01 \x01(\x0b\x32\x15.dvla.v1.StreamHeaderH\x00\x12\x1f\n\x05\x63hunk\x18\x02 \x01(\x0b\x32\x0e.dvla.v1.ChunkH\x00\x12)\n\x07trailer\x18\x03 \x01(\x0b\x32\x16.dvla.v1.StreamTrailerH\x00\x42\x06\n\x04item\"\xaf\x02\n\nUploadOpen\x12\x0f\n\x07site_id\x18\x01 \x01(\t\x12\x15\n\rsession_token\x18\x02 \x01(\t\x12\r\n\x05round\x18\x03 \x01(\x04\x12\"\n\x04kind\x18\x04 \x01(\x0e\x32\x14.dvla.v1.PayloadKind\x12%\n\x06stream\x18\x05 \x01(\x0b\x32\x15.dvla.v1.StreamHeader\x12\x11\n\tstart_seq\x18\x06 \x01(\x04\x12\x13\n\x0bnum_samples\x18\x07 \x01(\x04\x12\x31\n\x07metrics\x18\x08 \x03(\x0b\x32 .dvla.v1.UploadOpen.MetricsEntry\x12\x14\n\x0cnum_episodes\x18\t \x01(\x04\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\x88\x01\n\rUploadRequest\x12#\n\x04open\x18\x01 \x01(\x0b\x32\x13.dvla.v1.UploadOpenH\x00\x12\x1f\n\x05\x63hunk\x18\x02 \x01(\x0b\x32\x0e.dvla.v1.ChunkH\x00\x12)\n\x07trailer\x18\x03 \x01(\x0b\x32\x16.dvla.v1.StreamTrailerH\x00\x42\x06\n\x04item\"P\n\x0eUploadResponse\x12\x11\n\tcommitted\x18\x01 \x01(\x08\x12\x18\n\x10\x63ommitted_chunks\x18\x02 \x01(\x04\x12\x11\n\tduplicate\x18\x03 \x01(\x08\"X\n\x10HeartbeatRequest\x12\x0f\n\x07site_id\x18\x01 \x01(\t\x12\x15\n\rsession_token\x18\x02 \x01(\t\x12\r\n\x05round\x18\x03 \x01(\x04\x12\r\n\x05state\x18\x04 \x01(\t\"\'\n\x11HeartbeatResponse\x12\x12\n\nround_open\x18\x01 \x01(\x08*X\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x11\n\rDTYPE_FLOAT32\x10\x01\x12\x12\n\x0e\x44TYPE_BFLOAT16\x10\x02\x12\x11\n\rDTYPE_FLOAT16\x10\x03*y\n\x0b\x43ompression\x12\x1b\n\x17\x43OMPRESSION_UNSPECIFIED\x10\x00\x12\x14\n\x10\x43OMPRESSION_NONE\x10\x01\x12\x14\n\x10\x43OMPRESSION_ZSTD\x10\x02\x12!\n\x1d\x43OMPRESSION_ZSTD_BYTE_SHUFFLE\x10\x03*]\n\x0bPayloadKind\x12\x1c\n\x18PAYLOAD_KIND_UNSPECIFIED\x10\x00\x12\x18\n\x14PAYLOAD_KIND_INITIAL\x10\x01\x12\x16\n\x12PAYLOAD_KIND_DELTA\x10\x02*\x92\x01\n\x0bRoundAction\x12\x1c\n\x18ROUND_ACTION_UNSPECIFIED\x10\x00\x12\x15\n\x11ROUND_ACTION_WAIT\x10\x01\x12\x16\n\x12ROUND_ACTION_TRAIN\x10\x02\x12\x15\n\x11ROUND_ACTION_DONE\x10\x03\x12\x1f\n\x1bROUND_ACTION_UPLOAD_INITIAL\x10\x04\x32\xa5\x03\n\nFederation\x12N\n\rGetExperiment\x12\x1d.dvla.v1.GetExperimentRequest\x1a\x1e.dvla.v1.GetExperimentResponse\x12?\n\x08Register\x12\x18.dvla.v1.RegisterRequest\x1a\x19.dvla.v1.RegisterResponse\x12\x42\n\tWaitRound\x12\x19.dvla.v1.WaitRoundRequest\x1a\x1a.dvla.v1.WaitRoundResponse\x12\x41\n\x08\x44ownload\x12\x18.dvla.v1.DownloadRequest\x1a\x19.dvla.v1.DownloadResponse0\x01\x12;\n\x06Upload\x12\x16.dvla.v1.UploadRequest\x1a\x17.dvla.v1.UploadResponse(\x01\x12\x42\n\tHeartbeat\x12\x19.dvla.v1.HeartbeatRequest\x1a\x1a.dvla.v1.HeartbeatResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'dvla.v1.federation_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
+  _globals['_ROUNDPLAN_CONFIGENTRY']._loaded_options = None
+  _globals['_ROUNDPLAN_CONFIGENTRY']._serialized_options = b'8\001'
   _globals['_UPLOADOPEN_METRICSENTRY']._loaded_options = None
   _globals['_UPLOADOPEN_METRICSENTRY']._serialized_options = b'8\001'
-  _globals['_DTYPE']._serialized_start=2534
-  _globals['_DTYPE']._serialized_end=2622
-  _globals['_COMPRESSION']._serialized_start=2624
-  _globals['_COMPRESSION']._serialized_end=2745
-  _globals['_PAYLOADKIND']._serialized_start=2747
-  _globals['_PAYLOADKIND']._serialized_end=2840
-  _globals['_ROUNDACTION']._serialized_start=2843
-  _globals['_ROUNDACTION']._serialized_end=2989
+  _globals['_DTYPE']._serialized_start=2744
+  _globals['_DTYPE']._serialized_end=2832
+  _globals['_COMPRESSION']._serialized_start=2834
+  _globals['_COMPRESSION']._serialized_end=2955
+  _globals['_PAYLOADKIND']._serialized_start=2957
+  _globals['_PAYLOADKIND']._serialized_end=3050
+  _globals['_ROUNDACTION']._serialized_start=3053
+  _globals['_ROUNDACTION']._serialized_end=3199
   _globals['_TENSORSPEC']._serialized_start=37
   _globals['_TENSORSPEC']._serialized_end=109
   _globals['_CHUNK']._serialized_start=111
@@ -63,26 +65,30 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_REGISTERRESPONSE']._serialized_end=1268
   _globals['_WAITROUNDREQUEST']._serialized_start=1270
   _globals['_WAITROUNDREQUEST']._serialized_end=1369
-  _globals['_ROUNDPLAN']._serialized_start=1372
-  _globals['_ROUNDPLAN']._serialized_end=1516
-  _globals['_WAITROUNDRESPONSE']._serialized_start=1518
-  _globals['_WAITROUNDRESPONSE']._serialized_end=1635
-  _globals['_DOWNLOADREQUEST']._serialized_start=1637
-  _globals['_DOWNLOADREQUEST']._serialized_end=1728
-  _globals['_DOWNLOADRESPONSE']._serialized_start=1731
-  _globals['_DOWNLOADRESPONSE']._serialized_end=1874
-  _globals['_UPLOADOPEN']._serialized_start=1877
-  _globals['_UPLOADOPEN']._serialized_end=2180
-  _globals['_UPLOADOPEN_METRICSENTRY']._serialized_start=2134
-  _globals['_UPLOADOPEN_METRICSENTRY']._serialized_end=2180
-  _globals['_UPLOADREQUEST']._serialized_start=2183
-  _globals['_UPLOADREQUEST']._serialized_end=2319
-  _globals['_UPLOADRESPONSE']._serialized_start=2321
-  _globals['_UPLOADRESPONSE']._serialized_end=2401
-  _globals['_HEARTBEATREQUEST']._serialized_start=2403
-  _globals['_HEARTBEATREQUEST']._serialized_end=2491
-  _globals['_HEARTBEATRESPONSE']._serialized_start=2493
-  _globals['_HEARTBEATRESPONSE']._serialized_end=2532
-  _globals['_FEDERATION']._serialized_start=2992
-  _globals['_FEDERATION']._serialized_end=3413
+  _globals['_CONFIGVALUE']._serialized_start=1371
+  _globals['_CONFIGVALUE']._serialized_end=1462
+  _globals['_ROUNDPLAN']._serialized_start=1465
+  _globals['_ROUNDPLAN']._serialized_end=1726
+  _globals['_ROUNDPLAN_CONFIGENTRY']._serialized_start=1659
+  _globals['_ROUNDPLAN_CONFIGENTRY']._serialized_end=1726
+  _globals['_WAITROUNDRESPONSE']._serialized_start=1728
+  _globals['_WAITROUNDRESPONSE']._serialized_end=1845
+  _globals['_DOWNLOADREQUEST']._serialized_start=1847
+  _globals['_DOWNLOADREQUEST']._serialized_end=1938
+  _globals['_DOWNLOADRESPONSE']._serialized_start=1941
+  _globals['_DOWNLOADRESPONSE']._serialized_end=2084
+  _globals['_UPLOADOPEN']._serialized_start=2087
+  _globals['_UPLOADOPEN']._serialized_end=2390
+  _globals['_UPLOADOPEN_METRICSENTRY']._serialized_start=2344
+  _globals['_UPLOADOPEN_METRICSENTRY']._serialized_end=2390
+  _globals['_UPLOADREQUEST']._serialized_start=2393
+  _globals['_UPLOADREQUEST']._serialized_end=2529
+  _globals['_UPLOADRESPONSE']._serialized_start=2531
+  _globals['_UPLOADRESPONSE']._serialized_end=2611
+  _globals['_HEARTBEATREQUEST']._serialized_start=2613
+  _globals['_HEARTBEATREQUEST']._serialized_end=2701
+  _globals['_HEARTBEATRESPONSE']._serialized_start=2703
+  _globals['_HEARTBEATRESPONSE']._serialized_end=2742
+  _globals['_FEDERATION']._serialized_start=3202
+  _globals['_FEDERATION']._serialized_end=3623
 # @@protoc_insertion_point(module_scope)

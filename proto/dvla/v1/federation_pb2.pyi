@@ -191,21 +191,40 @@ class WaitRoundRequest(_message.Message):
     max_wait_s: float
     def __init__(self, site_id: _Optional[str] = ..., session_token: _Optional[str] = ..., after_round: _Optional[int] = ..., max_wait_s: _Optional[float] = ...) -> None: ...
 
+class ConfigValue(_message.Message):
+    __slots__ = ("double_value", "int_value", "string_value")
+    DOUBLE_VALUE_FIELD_NUMBER: _ClassVar[int]
+    INT_VALUE_FIELD_NUMBER: _ClassVar[int]
+    STRING_VALUE_FIELD_NUMBER: _ClassVar[int]
+    double_value: float
+    int_value: int
+    string_value: str
+    def __init__(self, double_value: _Optional[float] = ..., int_value: _Optional[int] = ..., string_value: _Optional[str] = ...) -> None: ...
+
 class RoundPlan(_message.Message):
-    __slots__ = ("round", "local_steps", "proximal_mu", "deadline_s", "global_sha256", "upload_committed_chunks")
+    __slots__ = ("round", "local_steps", "proximal_mu", "deadline_s", "global_sha256", "upload_committed_chunks", "config")
+    class ConfigEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: ConfigValue
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[ConfigValue, _Mapping]] = ...) -> None: ...
     ROUND_FIELD_NUMBER: _ClassVar[int]
     LOCAL_STEPS_FIELD_NUMBER: _ClassVar[int]
     PROXIMAL_MU_FIELD_NUMBER: _ClassVar[int]
     DEADLINE_S_FIELD_NUMBER: _ClassVar[int]
     GLOBAL_SHA256_FIELD_NUMBER: _ClassVar[int]
     UPLOAD_COMMITTED_CHUNKS_FIELD_NUMBER: _ClassVar[int]
+    CONFIG_FIELD_NUMBER: _ClassVar[int]
     round: int
     local_steps: int
     proximal_mu: float
     deadline_s: float
     global_sha256: bytes
     upload_committed_chunks: int
-    def __init__(self, round: _Optional[int] = ..., local_steps: _Optional[int] = ..., proximal_mu: _Optional[float] = ..., deadline_s: _Optional[float] = ..., global_sha256: _Optional[bytes] = ..., upload_committed_chunks: _Optional[int] = ...) -> None: ...
+    config: _containers.MessageMap[str, ConfigValue]
+    def __init__(self, round: _Optional[int] = ..., local_steps: _Optional[int] = ..., proximal_mu: _Optional[float] = ..., deadline_s: _Optional[float] = ..., global_sha256: _Optional[bytes] = ..., upload_committed_chunks: _Optional[int] = ..., config: _Optional[_Mapping[str, ConfigValue]] = ...) -> None: ...
 
 class WaitRoundResponse(_message.Message):
     __slots__ = ("action", "plan", "completed_rounds")
