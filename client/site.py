@@ -29,7 +29,7 @@ from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamError
 from dvla.common.config import ExperimentConfig
 from dvla.common.streams import scope_format
-from dvla.common.wire import DTYPE_TO_PB, shard_to_pb
+from dvla.common.wire import DTYPE_TO_PB, round_config_from_pb, shard_to_pb
 from dvla.v1 import federation_pb2 as pb
 
 log = structlog.get_logger("dvla.client")
@@ -291,6 +291,7 @@ class SiteDaemon:
         self.backend.scope_received()
 
     def _train(self, plan: pb.RoundPlan) -> SpooledDelta:
+        config = round_config_from_pb(plan)  # a key this version does not know: refused
         self._download(plan)
         hb = threading.Thread(target=self._heartbeats, args=(plan.round,), daemon=True)
         stop_hb = threading.Event()
@@ -298,7 +299,7 @@ class SiteDaemon:
         hb.start()
         t1 = time.perf_counter()
         try:
-            result = self.backend.train(TrainPlan(plan.round, plan.local_steps, plan.proximal_mu))
+            result = self.backend.train(TrainPlan(plan.round, plan.local_steps, config))
         finally:
             stop_hb.set()
         train_s = time.perf_counter() - t1
