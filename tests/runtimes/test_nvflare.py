@@ -1,0 +1,175 @@
+"""One experiment file, run by our own runtime and by NVIDIA FLARE, ends in the same master.
+
+Under NVFlare our controller runs the federation (server/push.py) and each NVFlare client
+answers with the unchanged site daemon (client/tasks.py): the deltas are the bytes a site
+sends over gRPC and the fold is ours, so the final fp32 master must be bit-identical and
+rounds.jsonl must hold the same per-round figures (timings aside). The local reference is
+a real `decent-vla run`; NVFlare runs in its simulator (run_nvflare) and as a POC system
+on 127.0.0.1 (the `python -m dvla.client.experiment.nvflare_run` the launcher starts).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from tests.procs import child_env, decent_vla
+
+pytest.importorskip("nvflare", reason="NVIDIA FLARE is the .[nvflare] extra (make install has it)")
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "tests" / "numpy_2sites.yaml"
+# Per-round figures that depend on the clock, not on the federation.
+TIMINGS = {"duration_s", "aggregation_s", "broadcast_s", "steps_per_s"}
+
+
+def experiment(tmp: Path, strategy: dict[str, Any], execution: str, mode: str | None) -> Path:
+    cfg = yaml.safe_load(CONFIG.read_text())
+    cfg["fl"]["strategy"] = strategy
+    cfg["fl"]["execution"] = execution
+    if mode is not None:
+        cfg["fl"]["runtime_mode"] = mode
+    path = tmp / f"{execution}-{mode or 'own'}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def local_run(tmp: Path, strategy: dict[str, Any]) -> Path:
+    out = tmp / "run-local"
+    r = decent_vla("run", str(experiment(tmp, strategy, "local", None)), "--out", str(out))
+    assert r.returncode == 0, r.stdout + r.stderr
+    return out
+
+
+def master(out: Path) -> bytes:
+    return (out / "server" / "checkpoints" / "round-000003" / "master.safetensors").read_bytes()
+
+
+def figures(out: Path) -> list[dict[str, Any]]:
+    def strip(d: dict[str, Any]) -> dict[str, Any]:
+        return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items() if k not in TIMINGS}
+
+    rows = (out / "server" / "rounds.jsonl").read_text().splitlines()
+    return [strip(json.loads(x)) for x in rows]
+
+
+def tails(out: Path, n: int = 30) -> str:
+    parts = []
+    for p in sorted((out / "logs").glob("*.log")):
+        lines = p.read_text(errors="replace").splitlines()[-n:]
+        parts.append(f"--- {p.name} ---\n" + "\n".join(lines))
+    return "\n".join(parts)
+
+
+def test_both_ends_read_the_same_message() -> None:
+    """The server's task blob is what the site script reads, and back (no NVFlare run)."""
+    from nvflare.apis.fl_constant import ReturnCode
+    from nvflare.apis.shareable import make_reply
+    from nvflare.app_common.abstract.fl_model import FLModel, ParamsType
+    from nvflare.app_common.utils.fl_model_utils import FLModelUtils
+
+    from dvla.client.runtimes import nvflare as site
+    from dvla.common import tasks as T
+    from dvla.server.runtimes import nvflare as server
+
+    keys = ("TASK_KEY", "DOWNLOAD_KEY", "REPLY_KEY", "ERROR_KEY")
+    assert [getattr(site, k) for k in keys] == [getattr(server, k) for k in keys]
+    chunks = [b"\x00\xff" * 3000, b""]
+    tasks: dict[str, T.Task] = {
+        "site-0": {"kind": T.WORK, "download": chunks, "session": b"s0", "wait": b"w"},
+        "site-1": {"kind": T.WORK, "download": list(chunks), "session": b"s1", "wait": b"w"},
+        "site-2": {"kind": T.JOIN, "experiment": b"e"},
+    }
+    params = server.task_params(tasks)
+    # The round's broadcast is one array for the sites that get the same bytes.
+    assert params["site-0"][server.DOWNLOAD_KEY] is params["site-1"][server.DOWNLOAD_KEY]
+    assert server.DOWNLOAD_KEY not in params["site-2"]
+    for sid, task in tasks.items():
+        model = FLModel(params_type=ParamsType.FULL, params=params[sid])
+        sent = FLModelUtils.from_shareable(FLModelUtils.to_shareable(model))
+        assert all(a.dtype == np.uint8 for a in sent.params.values())  # raw bytes, no upcast
+        assert site.task_of(sent.params) == task
+
+    reply: T.Task = {"upload": [b"a", b"bc"]}
+    back = FLModelUtils.to_shareable(server.blob_model(server.REPLY_KEY, T.pack(reply)))
+    assert server.reply_of("site-0", back) == reply
+    failed = FLModelUtils.to_shareable(FLModel(params={}, meta={server.ERROR_KEY: "boom"}))
+    err = server.reply_of("site-0", failed)
+    assert isinstance(err, RuntimeError) and "boom" in str(err)
+    assert isinstance(
+        server.reply_of("site-1", make_reply(ReturnCode.EXECUTION_EXCEPTION)), Exception
+    )
+    with pytest.raises(ValueError, match="not a decent-vla task"):
+        site.task_of({"other": np.zeros(3, np.uint8)})
+
+
+@pytest.mark.loopback
+@pytest.mark.parametrize(
+    ("strategy", "via"),
+    [({"name": "fedavg"}, "api"), ({"name": "fedadam", "lr": 0.05}, "decent-vla run")],
+    ids=["fedavg", "fedadam"],
+)
+def test_nvflare_simulator_matches_local(
+    tmp_path: Path, strategy: dict[str, Any], via: str
+) -> None:
+    """FedAvg through run_nvflare itself, FedAdam through `decent-vla run` (the launcher
+    starts nvflare_run as the run's one child process)."""
+    from dvla.client.experiment.nvflare_run import run_nvflare
+
+    local = local_run(tmp_path, strategy)
+    out = tmp_path / "run-nvflare"
+    path = experiment(tmp_path, strategy, "nvflare", "simulation")
+    if via == "api":
+        rc = run_nvflare(path, out, "simulator", timeout_s=300)
+        assert rc == 0, tails(out)
+    else:
+        r = decent_vla("run", str(path), "--out", str(out))
+        assert r.returncode == 0, r.stdout + r.stderr + tails(out)
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["completed"] and summary["rounds_completed"] == 3
+    assert master(out) == master(local)
+    assert figures(out) == figures(local)
+    assert len(figures(local)) == 3
+    assert json.loads((out / "server" / "nvflare_outcome.json").read_text())["done"]
+    assert sorted(p.name for p in (out / "sites").iterdir()) == ["site-0", "site-1"]
+
+
+@pytest.mark.loopback
+def test_nvflare_poc_matches_local(tmp_path: Path) -> None:
+    strategy = {"name": "fedavg"}
+    local = local_run(tmp_path, strategy)
+    out = tmp_path / "run-nvflare-poc"
+    path = experiment(tmp_path, strategy, "nvflare", "deployment")
+    argv = [sys.executable, "-m", "dvla.client.experiment.nvflare_run", "deployment"]
+    argv += ["--out", str(out), "--config", str(path), "--timeout-s", "300"]
+    r = subprocess.run(
+        argv, capture_output=True, text=True, env=child_env(), timeout=500, stdin=subprocess.DEVNULL
+    )
+    assert r.returncode == 0, r.stderr[-4000:] + tails(out)
+    assert master(out) == master(local)
+    assert figures(out) == figures(local)
+    events = [json.loads(x) for x in r.stderr.splitlines() if x.startswith('{"')]
+    started = {e["process"]: e["pid"] for e in events if e.get("event") == "nvflare.started"}
+    stopped = {e["process"]: e["pid"] for e in events if e.get("event") == "nvflare.stopped"}
+    assert started == stopped and sorted(started) == ["server", "site-0", "site-1"]
+    for pid in started.values():  # stopped by PID: none of them is left
+        assert not Path(f"/proc/{pid}").exists() or _zombie(pid)
+    # The POC system listened on a free port of loopback, named in the project it made.
+    project = yaml.safe_load((out / "nvflare" / "project.yml").read_text())
+    port = project["participants"][0]["fed_learn_port"]
+    assert port != 8002 and any(e.get("port") == port for e in events)
+    # NVFlare's startup-kit registry went to the run's own home, not the user's.
+    assert (out / "nvflare" / "home" / ".nvflare" / "config.conf").is_file()
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
