@@ -180,9 +180,11 @@ def run_tiny_federation(
     extra: dict[str, Any] | None = None,
     rounds: int = 2,
     local_steps: int = 2,
+    fl: dict[str, Any] | None = None,
+    out_name: str = "run",
 ) -> Path:
     """`decent-vla run` of a tiny lerobot policy at 2 sites (2 rounds of 2 steps unless
-    told otherwise); the run directory."""
+    told otherwise; ``fl`` adds to the fl section); the run directory."""
     import yaml
 
     backend = {
@@ -198,13 +200,13 @@ def run_tiny_federation(
         "name": f"{policy}-{scope}",
         "backend": backend,
         "data": {"repo_id": str(dataset), "partitioning": {"num_clients": 2, "val_fraction": 0.25}},
-        "fl": {"rounds": rounds, "local_steps": local_steps},
+        "fl": {"rounds": rounds, "local_steps": local_steps, **(fl or {})},
         "transfer": {"chunk_size_bytes": 65536},
         "server": {"done_grace_s": 10},
     }
-    config = tmp / "exp.yaml"
+    config = tmp / f"{out_name}.yaml"
     config.write_text(yaml.safe_dump(cfg))
-    out = tmp / "run"
+    out = tmp / out_name
     r = subprocess.run(
         [str(BIN / "decent-vla"), "run", str(config), "--out", str(out)],
         capture_output=True,
