@@ -27,6 +27,8 @@ from pathlib import Path
 
 import yaml
 
+from dvla.common.state_layout import StateLayout
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from tests.faults.hostile_load import HostileLoad  # noqa: E402
@@ -103,7 +105,9 @@ def federate(work: Path, params: int, rounds: int, hostile: int) -> dict[str, fl
         sampler.stop()
         for p in [*sites, server]:
             p.kill()
-    rows = [json.loads(x) for x in (work / "server" / "rounds.jsonl").read_text().splitlines()]
+    rows = [
+        json.loads(x) for x in StateLayout(work / "server").rounds_jsonl.read_text().splitlines()
+    ]
     times = [r["duration_s"] for r in rows]
     return {
         "round_s": sum(times) / len(times),

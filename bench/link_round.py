@@ -27,6 +27,8 @@ from pathlib import Path
 
 import yaml
 
+from dvla.common.state_layout import StateLayout
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
@@ -71,7 +73,9 @@ def run(work: Path, params: int, rounds: int, rate: float | None, delay: float) 
             p.kill()
         for link in links:
             link.stop()
-    rows = [json.loads(x) for x in (work / "server" / "rounds.jsonl").read_text().splitlines()]
+    rows = [
+        json.loads(x) for x in StateLayout(work / "server").rounds_jsonl.read_text().splitlines()
+    ]
     per_site = [(r["bytes_up_wire"] + r["bytes_down_wire"]) / r["num_sites"] for r in rows]
     return {
         "round_s": sum(r["duration_s"] for r in rows) / len(rows),

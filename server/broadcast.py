@@ -48,20 +48,22 @@ class BroadcastImage:
 def build_broadcast(
     master: np.ndarray,
     round: int,
-    directory: Path,
+    path: Path,
     fmt: StreamFormat,
     *,
     level: int | None,
     threads: int = 2,
 ) -> BroadcastImage:
     """Encode ``master`` as round ``round``'s broadcast stream of ``fmt`` (the scope's
-    ``broadcast`` format: bfloat16, so two bytes per element)."""
+    ``broadcast`` format: bfloat16, so two bytes per element) into ``path``
+    (``StateLayout.broadcast_frames``: one file per parity of the round, rewritten in place:
+    their page cache is reused, where a new file per round paid for fresh pages)."""
     if fmt.itemsize != 2 or fmt.total_raw_bytes != master.size * 2:
         raise ValueError(
             f"a broadcast of {master.size} parameters is {master.size * 2} bytes of "
             f"bfloat16; the format says {fmt.total_raw_bytes} bytes of {fmt.itemsize}-byte items"
         )
-    directory.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
     per_chunk = fmt.chunk_size // 2
     sha = StreamDigest()
 
@@ -69,10 +71,6 @@ def build_broadcast(
         a = seq * per_chunk
         return f32_to_bf16_bits(master[a : a + per_chunk]).tobytes()
 
-    # Two files, by the round's parity, rewritten in place: their page cache is reused
-    # (a new file per round paid for fresh pages), and a download still reading the last
-    # round's frames is not overwritten by the next one.
-    path = directory / f"frames-{round % 2}.bin"
     image = BroadcastImage(round, path, fmt, b"", 0)
     enc = ChunkEncoder(fmt, level)
 

@@ -21,9 +21,15 @@ import numpy as np
 
 from dvla.common.atomic import fsync_dir, write_json_atomic
 from dvla.common.safetensors_flat import read_arrays, read_flat, write_arrays, write_flat
+from dvla.common.state_layout import (
+    MASTER_FILE,
+    META_FILE,
+    STRATEGY_FILE,
+    round_dir_name,
+    round_dirs,
+)
 from dvla.common.tensors import Manifest, TensorSpec
 
-_PREFIX = "round-"
 # Test-only fault injection, read by the store when it is created:
 # DVLA_FAULT_CHECKPOINT_WRITE=ROUND[:ATTEMPTS] makes writing the checkpoint of round ROUND
 # fail with ENOSPC after its master file is written (the first ATTEMPTS tries; every try
@@ -90,17 +96,11 @@ class CheckpointStore:
             shutil.rmtree(tmp, ignore_errors=True)
 
     def _dir(self, round: int) -> Path:
-        return self.root / f"{_PREFIX}{round:06d}"
+        return self.root / round_dir_name(round)
 
     def rounds(self) -> list[int]:
-        out = []
-        for p in self.root.iterdir():
-            if p.name.startswith(_PREFIX) and p.is_dir() and (p / "meta.json").exists():
-                try:
-                    out.append(int(p.name[len(_PREFIX) :]))
-                except ValueError:
-                    continue
-        return sorted(out)
+        """Rounds with a complete checkpoint (its meta.json is written last)."""
+        return [r for r, p in round_dirs(self.root) if (p / META_FILE).exists()]
 
     def latest(self) -> int | None:
         r = self.rounds()
@@ -113,18 +113,18 @@ class CheckpointStore:
         try:
             tmp.mkdir()
             write_flat(
-                tmp / "master.safetensors",
+                tmp / MASTER_FILE,
                 ckpt.manifest,
                 ckpt.master,
                 metadata={"round": str(ckpt.round), "format": "dvla-master-v1"},
             )
             self._injected_fault(ckpt.round)
             write_arrays(
-                tmp / "strategy.safetensors",
+                tmp / STRATEGY_FILE,
                 [(k, v) for k, v in sorted(ckpt.strategy_state.items())],
             )
             meta = dict(ckpt.meta, round=ckpt.round, manifest=manifest_to_json(ckpt.manifest))
-            write_json_atomic(tmp / "meta.json", meta)
+            write_json_atomic(tmp / META_FILE, meta)
             fsync_dir(tmp)
             if final.exists():  # a re-run of the same round after a crash: replace it
                 shutil.rmtree(final)
@@ -156,7 +156,7 @@ class CheckpointStore:
                 return None
         d = self._dir(round)
         try:
-            meta = json.loads((d / "meta.json").read_text())
+            meta = json.loads((d / META_FILE).read_text())
             if (
                 not isinstance(meta, dict)
                 or not isinstance(meta.get("initial_sha256"), str)
@@ -164,8 +164,8 @@ class CheckpointStore:
             ):
                 raise ValueError("meta.json is not a checkpoint's metadata")
             manifest = manifest_from_json(meta["manifest"])
-            master = read_flat(d / "master.safetensors", manifest)
-            state = read_arrays(d / "strategy.safetensors")
+            master = read_flat(d / MASTER_FILE, manifest)
+            state = read_arrays(d / STRATEGY_FILE)
         except (OSError, ValueError, KeyError) as err:
             raise CheckpointError(f"checkpoint {d} is unreadable: {err}") from err
         return Checkpoint(round, manifest, master, state, meta)

@@ -31,6 +31,7 @@ from dvla.common.direct_io import aligned_empty, aligned_zeros
 from dvla.common.partition import PartitionManifest
 from dvla.common.round_config import check_round_config
 from dvla.common.shard import ShardDeclaration, ShardMismatch, check_shard
+from dvla.common.state_layout import StateLayout, round_dirs
 from dvla.common.streams import StreamKind, scope_format
 from dvla.common.tensors import Manifest
 from dvla.server.broadcast import BroadcastImage, build_broadcast
@@ -78,13 +79,14 @@ class Federation:
         # Known before any site registers (server/scope.py); raises ScopeUnknown.
         self.scope = scope if scope is not None else expected_scope(exp)
         self.state_dir = state_dir
+        self.layout = StateLayout(state_dir)
         self.metrics = metrics
         self.clock = clock
         self.sites = SiteRegistry(exp.server.lease_s)
-        self.store = CheckpointStore(state_dir / "checkpoints", exp.server.keep_checkpoints)
+        self.store = CheckpointStore(self.layout.checkpoints, exp.server.keep_checkpoints)
         self.store.drop_partial()
         self.strategy = build_strategy(exp.fl.strategy)
-        self.roundlog = RoundLog(state_dir)
+        self.roundlog = RoundLog(self.layout)
         # Everything below is guarded by _cond.
         self._cond = threading.Condition()
         self._state = RoundState()
@@ -143,11 +145,7 @@ class Federation:
 
     def _drop_stale_uploads(self) -> None:
         """Spools of rounds already checkpointed (a crash between checkpoint and clean-up)."""
-        for d in (self.state_dir / "uploads").glob("round-*"):
-            try:
-                number = int(d.name.removeprefix("round-"))
-            except ValueError:
-                continue
+        for number, d in round_dirs(self.layout.uploads):
             if number <= self.completed:
                 shutil.rmtree(d, ignore_errors=True)
 
@@ -375,7 +373,7 @@ class Federation:
                         "resume_mismatch",
                         f"no unfinished upload to resume at chunk {start_seq}; start at chunk 0",
                     )
-                directory = self.state_dir / "uploads" / f"round-{round:06d}"
+                directory = self.layout.round_uploads(round)
                 sess = UploadSession(directory, site_id, round, kind, fmt, sha256, wire_dtype)
                 self._sessions[key] = sess
             elif start_seq != sess.committed_chunks:
@@ -488,19 +486,16 @@ class Federation:
             if now - s.last_seen <= self.sites.lease_s
         )
 
-    def _round_dir(self, number: int) -> Path:
-        return self.state_dir / "uploads" / f"round-{number:06d}"
-
     def recover_round(self, number: int) -> Recovered:
         """What round ``number`` left before a server restart: its committed uploads, the
         sites it was opened with, and its unfinished deltas, whose sites carry on from
         the next chunk the spool holds (the round plan says which)."""
-        d = self._round_dir(number)
+        d = self.layout.round_uploads(number)
         carried = load_records(d, "delta", self.exp.transfer.chunk_size_bytes)
         found = resume_sessions(d, "delta", self.stream_format("delta"), set(carried))
         selected = None
         with contextlib.suppress(OSError, ValueError):  # the round never opened
-            selected = set(json.loads((d / "selected.json").read_text()))
+            selected = set(json.loads(self.layout.selection(number).read_text()))
         with self._cond:
             for site_id, sess in found.items():
                 self._sessions.setdefault((site_id, number, "delta"), sess)
@@ -523,7 +518,7 @@ class Federation:
                 if rec.selected is not None
                 else select_sites(self.exp, number, self.sites.live(now), set(rec.carried))
             )
-            write_json_atomic(self._round_dir(number) / "selected.json", sorted(selected))
+            write_json_atomic(self.layout.selection(number), sorted(selected))
             self._state.open_round(
                 number,
                 selected,
@@ -573,19 +568,18 @@ class Federation:
         return build_broadcast(
             model.master,
             number,
-            self.state_dir / "broadcast",
+            self.layout.broadcast_frames(number),
             self.stream_format("broadcast"),
             level=self.exp.transfer.zstd_level,
         )
 
     def drop_round_uploads(self, number: int) -> None:
         """A checkpointed round's spool records and session files."""
-        shutil.rmtree(self._round_dir(number), ignore_errors=True)
+        shutil.rmtree(self.layout.round_uploads(number), ignore_errors=True)
 
     def drop_initial_uploads(self) -> None:
         """Once checkpoint 0 holds the initial global, its fp32 spool (13.4 GB for pi0.5 in
         full) and record are only disk: a restart resumes from the checkpoint."""
-        uploads = self.state_dir / "uploads"
-        for slot in (uploads / "slots").glob("*.initial.*.bin"):
+        for slot in self.layout.kind_slots("initial"):
             slot.unlink(missing_ok=True)
         self.drop_round_uploads(0)

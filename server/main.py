@@ -22,6 +22,7 @@ from dvla.common.memory import tune_malloc
 from dvla.common.partition import PartitionManifest
 from dvla.common.readyfile import parse_hostport, write_ready_file
 from dvla.common.shard import check_partition_matches
+from dvla.common.state_layout import StateLayout
 from dvla.common.tls import (
     TlsError,
     add_transport_args,
@@ -91,7 +92,7 @@ class _StateLock:
     """One server per state directory: a second one would corrupt the checkpoints."""
 
     def __init__(self, state_dir: Path) -> None:
-        self.f = open(state_dir / ".server.lock", "w")  # noqa: SIM115 (held for the process)
+        self.f = open(StateLayout(state_dir).lock, "w")  # noqa: SIM115 (held for the process)
         try:
             fcntl.flock(self.f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -187,7 +188,7 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
         httpd.shutdown()
         httpd.server_close()
         # The final counters, for operators and tests, after the scrape endpoint is gone.
-        write_to_textfile(str(state_dir / "metrics.prom"), registry)
+        write_to_textfile(str(StateLayout(state_dir).metrics), registry)
 
 
 def _run(

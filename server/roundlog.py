@@ -5,8 +5,9 @@ from __future__ import annotations
 import csv
 import io
 import json
-from pathlib import Path
 from typing import Any
+
+from dvla.common.state_layout import StateLayout
 
 CSV_FIELDS = (
     "round",
@@ -23,9 +24,9 @@ CSV_FIELDS = (
 
 
 class RoundLog:
-    def __init__(self, state_dir: Path) -> None:
-        self.jsonl = state_dir / "rounds.jsonl"
-        self.csv = state_dir / "rounds.csv"
+    def __init__(self, layout: StateLayout) -> None:
+        self.jsonl = layout.rounds_jsonl
+        self.csv = layout.rounds_csv
 
     def read(self) -> list[dict[str, Any]]:
         if not self.jsonl.exists():

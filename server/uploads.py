@@ -45,6 +45,7 @@ from dvla.common.codec import (
     file_digest,
     spooled_prefix,
 )
+from dvla.common.state_layout import slot_path
 from dvla.common.tensors import bf16_has_nonfinite, f32_has_nonfinite
 
 _SUM = struct.Struct("<QI")  # per accepted chunk: its raw XXH3-64 and frame length
@@ -132,9 +133,8 @@ class UploadSession:
         self.wire_bytes = 0
         self._fd = self._sums_fd = -1
         directory.mkdir(parents=True, exist_ok=True)
-        slots = directory.parent / "slots"
-        slots.mkdir(exist_ok=True)
-        self.path = slots / f"{site_id}.{kind}.{round % 2}.bin"
+        self.path = _slot(directory, site_id, kind, round)
+        self.path.parent.mkdir(exist_ok=True)
         self._fd = open_in_place(self.path, fmt.total_raw_bytes)
         self.meta_path = directory / f"{site_id}.{kind}.open.json"
         self.sums_path = directory / f"{site_id}.{kind}.sums"
@@ -245,7 +245,7 @@ class UploadSession:
         directory = meta_path.parent
         site_id, kind, round = str(meta["site_id"]), str(meta["kind"]), int(meta["round"])
         sums_path = directory / f"{site_id}.{kind}.sums"
-        slot = directory.parent / "slots" / f"{site_id}.{kind}.{round % 2}.bin"
+        slot = _slot(directory, site_id, kind, round)
         sums = sums_path.read_bytes() if sums_path.exists() else b""
         whole = sums[: len(sums) // _SUM.size * _SUM.size]  # a cut-off last entry is dropped
         entries = list(_SUM.iter_unpack(whole))
@@ -266,6 +266,12 @@ class UploadSession:
             str(meta["wire_dtype"]),
             _resume=(StreamVerifier(fmt, seq, hasher), wire),
         )
+
+
+def _slot(directory: Path, site_id: str, kind: str, round: int) -> Path:
+    """The spool slot of an upload whose round directory is ``directory`` (the slots are
+    beside the round directories: StateLayout)."""
+    return slot_path(directory.parent, site_id, kind, round)
 
 
 def record_path(directory: Path, site_id: str, kind: str) -> Path:

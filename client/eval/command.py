@@ -20,6 +20,7 @@ from typing import Any
 import structlog
 
 from dvla.common.config import LIBERO_SUITES, EvalConfig, ExperimentConfig, load_config
+from dvla.common.state_layout import MASTER_FILE, StateLayout
 
 log = structlog.get_logger("dvla.eval")
 
@@ -48,17 +49,14 @@ def is_run_dir(path: Path) -> bool:
 
 
 def checkpoint_dir(run: Path, round_: int | None) -> tuple[int, Path]:
-    root = run / "server" / "checkpoints"
-    have = sorted(
-        int(p.name.split("-")[1])
-        for p in root.glob("round-*")
-        if (p / "master.safetensors").is_file()
-    )
+    layout = StateLayout(run / "server")
+    root = layout.checkpoints
+    have = [r for r, d in layout.checkpoint_dirs() if (d / MASTER_FILE).is_file()]
     if round_ is None:
         if not have:
             raise FileNotFoundError(f"{run} has no checkpoint yet under {root}")
         round_ = have[-1]
-    copy = run / "eval" / f"round-{round_}" / "master.safetensors"  # kept by the eval hook
+    copy = run / "eval" / f"round-{round_}" / MASTER_FILE  # kept by the eval hook
     if copy.is_file():
         return round_, copy.parent
     if round_ not in have:
@@ -66,7 +64,7 @@ def checkpoint_dir(run: Path, round_: int | None) -> tuple[int, Path]:
             f"{run} has no checkpoint of round {round_} (the server keeps "
             f"the last server.keep_checkpoints); available: {have}"
         )
-    return round_, root / f"round-{round_:06d}"
+    return round_, layout.checkpoint(round_)
 
 
 def export_round(exp: ExperimentConfig, run: Path, round_: int, site: str | None) -> Path:

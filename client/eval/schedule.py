@@ -23,6 +23,7 @@ from pathlib import Path
 import structlog
 
 from dvla.common.config import ExperimentConfig, LerobotBackendConfig
+from dvla.common.state_layout import MASTER_FILE, StateLayout
 
 log = structlog.get_logger("dvla.eval")
 PERSONAL_FILE = "personal.safetensors"
@@ -41,7 +42,7 @@ def _pin(src: Path, dst: Path) -> None:
 
 
 def completed_rounds(run: Path) -> list[int]:
-    path = run / "server" / "rounds.jsonl"
+    path = StateLayout(run / "server").rounds_jsonl
     if not path.is_file():
         return []
     rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
@@ -65,8 +66,8 @@ class RoundEvaluator:
         return [r for r in completed_rounds(self.run) if r % self.every == 0 and r not in self.seen]
 
     def _pin_round(self, round_: int) -> None:
-        ckpt = self.run / "server" / "checkpoints" / f"round-{round_:06d}" / "master.safetensors"
-        _pin(ckpt, self.run / "eval" / f"round-{round_}" / "master.safetensors")
+        ckpt = StateLayout(self.run / "server").checkpoint_master(round_)
+        _pin(ckpt, self.run / "eval" / f"round-{round_}" / MASTER_FILE)
         for site in self.sites:
             live = self.run / "sites" / site / "personal"
             pinned = self.run / "eval" / f"round-{round_}" / site / "personal"

@@ -31,6 +31,7 @@ import structlog
 from dvla.common import exitcodes
 from dvla.common.config import load_config
 from dvla.common.logs import configure_logging
+from dvla.common.state_layout import StateLayout
 
 log = structlog.get_logger("dvla.run")
 CONNECTION = "dvla"
@@ -95,7 +96,7 @@ def simulate(out: Path, sites: list[str], bootstrap: str | None) -> int:
 def _outcome(out: Path) -> int:
     """The federation's own verdict: its last checkpoint is the experiment's last round."""
     exp = load_config(out / "config.yaml")
-    done = (out / "server" / "checkpoints" / f"round-{exp.fl.rounds:06d}").is_dir()
+    done = StateLayout(out / "server").checkpoint(exp.fl.rounds).is_dir()
     return exitcodes.OK if done else exitcodes.INTERRUPTED
 
 

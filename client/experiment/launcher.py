@@ -38,6 +38,7 @@ from dvla.common.logs import configure_logging
 from dvla.common.partition import PartitionManifest
 from dvla.common.readyfile import wait_ready_file
 from dvla.common.runtimes import require_runtime
+from dvla.common.state_layout import MASTER_FILE, StateLayout
 
 log = structlog.get_logger("dvla.run")
 
@@ -287,7 +288,7 @@ class Launcher:
 
 def _summary(exp: ExperimentConfig, out: Path, rc: int, wall_s: float) -> dict[str, Any]:
     rows = []
-    p = out / "server" / "rounds.jsonl"
+    p = StateLayout(out / "server").rounds_jsonl
     if p.exists():
         rows = [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
     return {
@@ -313,10 +314,10 @@ def export_final(exp: ExperimentConfig, out: Path) -> Path | None:
     from dvla.client.export import export_pretrained
     from dvla.common.safetensors_flat import read_arrays
 
-    ckpts = sorted((out / "server" / "checkpoints").glob("round-*"))
+    ckpts = StateLayout(out / "server").checkpoint_dirs()
     if not ckpts:
         return None
-    values = read_arrays(ckpts[-1] / "master.safetensors")
+    values = read_arrays(ckpts[-1][1] / MASTER_FILE)
     return export_pretrained(exp, values, out / "final_policy")
 
 

@@ -25,6 +25,7 @@ from dvla.client.experiment.report import (
     read_run,
 )
 from dvla.common.config import LerobotBackendConfig
+from dvla.common.state_layout import META_FILE, StateLayout
 
 SUITES = [("Spatial", "libero_spatial"), ("Object", "libero_object"),
           ("Goal", "libero_goal"), ("Long", "libero_10")]  # fmt: skip
@@ -48,7 +49,8 @@ def _training(run: RunData) -> str:
 
 def scope_params(run: RunData) -> int | None:
     """Parameters the run federated: its last checkpoint's manifest."""
-    metas = sorted((run.run_dir / "server" / "checkpoints").glob("round-*/meta.json"))
+    ckpts = StateLayout(run.run_dir / "server").checkpoint_dirs()
+    metas = [d / META_FILE for _, d in ckpts if (d / META_FILE).is_file()]
     if not metas:
         return None
     manifest = json.loads(metas[-1].read_text()).get("manifest", [])

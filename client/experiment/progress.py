@@ -11,6 +11,7 @@ from typing import Any
 
 from dvla.client.experiment.plan import human_bytes
 from dvla.common.config import ExperimentConfig
+from dvla.common.state_layout import StateLayout
 
 
 def scrape(address: str, timeout_s: float = 1.0) -> dict[str, float]:
@@ -33,7 +34,7 @@ def scrape(address: str, timeout_s: float = 1.0) -> dict[str, float]:
 class Progress:
     def __init__(self, exp: ExperimentConfig, out: Path, stream: Any = None) -> None:
         self.exp = exp
-        self.rounds_path = out / "server" / "rounds.jsonl"
+        self.rounds_path = StateLayout(out / "server").rounds_jsonl
         self.stream = stream or sys.stderr
         self.tty = self.stream.isatty()
         self.t0 = time.monotonic()

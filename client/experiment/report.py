@@ -30,8 +30,9 @@ from dvla.common.config import (
     LerobotBackendConfig,
     load_config,
 )
+from dvla.common.state_layout import StateLayout
 
-ROUNDS_FILE = Path("server") / "rounds.jsonl"
+ROUNDS_FILE = StateLayout(Path("server")).rounds_jsonl
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
