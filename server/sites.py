@@ -7,7 +7,7 @@ import secrets
 from dataclasses import dataclass, field
 
 from dvla.common.peer_text import echo
-from dvla.common.tensors import Manifest
+from dvla.common.tensors import Manifest, ManifestMismatch
 
 # Applied with fullmatch: `$` would also match before a trailing newline.
 SITE_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
@@ -81,8 +81,6 @@ class SiteRegistry:
 
 
 def check_manifest(expected: Manifest, got: Manifest, site_id: str) -> None:
-    from dvla.common.tensors import ManifestMismatch
-
     try:
         expected.check_same(got, ours="the federation", theirs=f"site {site_id!r}")
     except ManifestMismatch as err:
