@@ -1,0 +1,1 @@
+"""A transport-only Flower app: FedAvg over float32 arrays, clients that train instantly."""
