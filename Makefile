@@ -11,7 +11,7 @@ export MKL_NUM_THREADS ?= 1
 export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: help install lock demo test test-fast fuzz lint proto proto-check bench bench-paper gpu-smoke clean
+.PHONY: help install lock demo test test-fast fuzz lint proto proto-check bench bench-paper bench-peer gpu-smoke clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -60,10 +60,11 @@ proto: $(STAMP) ## regenerate the Python code of proto/dvla/v1
 	$(PY) -m grpc_tools.protoc -Iproto --python_out=proto --pyi_out=proto \
 	    --grpc_python_out=proto proto/dvla/v1/federation.proto
 
-bench: $(STAMP) ## benchmarks: transport, strategies, launcher, backend, hostile peers, links (figures only)
+bench: $(STAMP) ## benchmarks: transport, strategies, launcher, runtimes, backend, hostile peers, links (figures only)
 	$(PY) bench/transport.py
 	$(PY) bench/strategies.py
 	$(PY) bench/launcher.py
+	$(PY) bench/runtimes.py
 	$(PY) bench/backend_overhead.py
 	$(PY) bench/hostile.py
 	$(PY) bench/link_round.py
@@ -72,6 +73,9 @@ bench-paper: $(STAMP) ## the paper's payloads (0.39 B, 1.62 B; the site path at 
 	$(PY) bench/transport.py --params 0.39e9 1.62e9 --rounds 3
 	$(PY) bench/site_stream.py --params 3.35e9
 	$(PY) bench/curves.py
+
+bench-peer: $(STAMP) ## Flower 1.42 beside dvla at 100 M and 300 M (makes .dvla/flower-peer; ~20 GB RAM, 10-30 min)
+	$(PY) bench/peer_flower.py
 
 gpu-smoke: $(STAMP) ## on a CUDA machine: one loopback round per policy stand-in, step time and GPU memory
 	$(PY) bench/gpu_smoke.py
