@@ -10,50 +10,16 @@ deployment runtime (a SuperLink and two SuperNodes on 127.0.0.1).
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
-import yaml
 
-from tests.procs import decent_vla
+from tests.runtimes.equivalence import figures, master, run
 
 pytest.importorskip("flwr", reason="Flower is the .[flower] extra (make install has it)")
 pytestmark = pytest.mark.loopback
-
-CONFIG = Path(__file__).resolve().parents[2] / "configs" / "tests" / "numpy_2sites.yaml"
-# Per-round figures that depend on the clock, not on the federation.
-TIMINGS = {"duration_s", "aggregation_s", "broadcast_s", "steps_per_s"}
-
-
-def experiment(tmp: Path, strategy: dict[str, Any], execution: str, mode: str | None) -> Path:
-    cfg = yaml.safe_load(CONFIG.read_text())
-    cfg["fl"]["strategy"] = strategy
-    cfg["fl"]["execution"] = execution
-    if mode is not None:
-        cfg["fl"]["runtime_mode"] = mode
-    path = tmp / f"{execution}-{mode or 'own'}.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    return path
-
-
-def run(tmp: Path, strategy: dict[str, Any], execution: str, mode: str | None = None) -> Path:
-    out = tmp / f"run-{execution}-{mode or 'own'}"
-    r = decent_vla("run", str(experiment(tmp, strategy, execution, mode)), "--out", str(out))
-    assert r.returncode == 0, r.stdout + r.stderr
-    return out
-
-
-def master(out: Path) -> bytes:
-    return (out / "server" / "checkpoints" / "round-000003" / "master.safetensors").read_bytes()
-
-
-def figures(out: Path) -> list[dict[str, Any]]:
-    def strip(d: dict[str, Any]) -> dict[str, Any]:
-        return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items() if k not in TIMINGS}
-
-    rows = (out / "server" / "rounds.jsonl").read_text().splitlines()
-    return [strip(json.loads(x)) for x in rows]
 
 
 @pytest.mark.parametrize(
@@ -61,8 +27,10 @@ def figures(out: Path) -> list[dict[str, Any]]:
     [{"name": "fedavg"}, {"name": "fedadam", "lr": 0.05}],
     ids=["fedavg", "fedadam"],
 )
-def test_flower_simulation_matches_local(tmp_path: Path, strategy: dict[str, Any]) -> None:
-    local = run(tmp_path, strategy, "local")
+def test_flower_simulation_matches_local(
+    tmp_path: Path, strategy: dict[str, Any], local_run: Callable[[dict[str, Any]], Path]
+) -> None:
+    local = local_run(strategy)
     flower = run(tmp_path, strategy, "flower", "simulation")
     assert master(flower) == master(local)
     assert figures(flower) == figures(local)
@@ -71,9 +39,11 @@ def test_flower_simulation_matches_local(tmp_path: Path, strategy: dict[str, Any
     assert summary["completed"] and summary["rounds_completed"] == 3
 
 
-def test_flower_deployment_matches_local(tmp_path: Path) -> None:
+def test_flower_deployment_matches_local(
+    tmp_path: Path, local_run: Callable[[dict[str, Any]], Path]
+) -> None:
     strategy = {"name": "fedavg"}
-    local = run(tmp_path, strategy, "local")
+    local = local_run(strategy)
     flower = run(tmp_path, strategy, "flower", "deployment")
     assert master(flower) == master(local)
     assert figures(flower) == figures(local)

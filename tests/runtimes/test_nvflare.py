@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -21,50 +22,9 @@ import pytest
 import yaml
 
 from tests.procs import child_env, decent_vla
+from tests.runtimes.equivalence import experiment, figures, master, tails
 
 pytest.importorskip("nvflare", reason="NVIDIA FLARE is the .[nvflare] extra (make install has it)")
-
-CONFIG = Path(__file__).resolve().parents[2] / "configs" / "tests" / "numpy_2sites.yaml"
-# Per-round figures that depend on the clock, not on the federation.
-TIMINGS = {"duration_s", "aggregation_s", "broadcast_s", "steps_per_s"}
-
-
-def experiment(tmp: Path, strategy: dict[str, Any], execution: str, mode: str | None) -> Path:
-    cfg = yaml.safe_load(CONFIG.read_text())
-    cfg["fl"]["strategy"] = strategy
-    cfg["fl"]["execution"] = execution
-    if mode is not None:
-        cfg["fl"]["runtime_mode"] = mode
-    path = tmp / f"{execution}-{mode or 'own'}.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    return path
-
-
-def local_run(tmp: Path, strategy: dict[str, Any]) -> Path:
-    out = tmp / "run-local"
-    r = decent_vla("run", str(experiment(tmp, strategy, "local", None)), "--out", str(out))
-    assert r.returncode == 0, r.stdout + r.stderr
-    return out
-
-
-def master(out: Path) -> bytes:
-    return (out / "server" / "checkpoints" / "round-000003" / "master.safetensors").read_bytes()
-
-
-def figures(out: Path) -> list[dict[str, Any]]:
-    def strip(d: dict[str, Any]) -> dict[str, Any]:
-        return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items() if k not in TIMINGS}
-
-    rows = (out / "server" / "rounds.jsonl").read_text().splitlines()
-    return [strip(json.loads(x)) for x in rows]
-
-
-def tails(out: Path, n: int = 30) -> str:
-    parts = []
-    for p in sorted((out / "logs").glob("*.log")):
-        lines = p.read_text(errors="replace").splitlines()[-n:]
-        parts.append(f"--- {p.name} ---\n" + "\n".join(lines))
-    return "\n".join(parts)
 
 
 def test_both_ends_read_the_same_message() -> None:
@@ -116,13 +76,13 @@ def test_both_ends_read_the_same_message() -> None:
     ids=["fedavg", "fedadam"],
 )
 def test_nvflare_simulator_matches_local(
-    tmp_path: Path, strategy: dict[str, Any], via: str
+    tmp_path: Path, strategy: dict[str, Any], via: str, local_run: Callable[[dict[str, Any]], Path]
 ) -> None:
     """FedAvg through run_nvflare itself, FedAdam through `decent-vla run` (the launcher
     starts nvflare_run as the run's one child process)."""
     from dvla.client.experiment.nvflare_run import run_nvflare
 
-    local = local_run(tmp_path, strategy)
+    local = local_run(strategy)
     out = tmp_path / "run-nvflare"
     path = experiment(tmp_path, strategy, "nvflare", "simulation")
     if via == "api":
@@ -141,9 +101,11 @@ def test_nvflare_simulator_matches_local(
 
 
 @pytest.mark.loopback
-def test_nvflare_poc_matches_local(tmp_path: Path) -> None:
+def test_nvflare_poc_matches_local(
+    tmp_path: Path, local_run: Callable[[dict[str, Any]], Path]
+) -> None:
     strategy = {"name": "fedavg"}
-    local = local_run(tmp_path, strategy)
+    local = local_run(strategy)
     out = tmp_path / "run-nvflare-poc"
     path = experiment(tmp_path, strategy, "nvflare", "deployment")
     argv = [sys.executable, "-m", "dvla.client.experiment.nvflare_run", "deployment"]

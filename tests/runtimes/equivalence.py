@@ -1,0 +1,56 @@
+"""What the runtime tests compare: one experiment file under each runtime, and the figures
+that must agree (the final fp32 master's bytes, rounds.jsonl less its timings)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from tests.procs import decent_vla
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "tests" / "numpy_2sites.yaml"
+# Per-round figures that depend on the clock, not on the federation.
+TIMINGS = {"duration_s", "aggregation_s", "broadcast_s", "steps_per_s"}
+
+
+def experiment(tmp: Path, strategy: dict[str, Any], execution: str, mode: str | None) -> Path:
+    """configs/tests/numpy_2sites.yaml with this strategy and runtime."""
+    cfg = yaml.safe_load(CONFIG.read_text())
+    cfg["fl"]["strategy"] = strategy
+    cfg["fl"]["execution"] = execution
+    if mode is not None:
+        cfg["fl"]["runtime_mode"] = mode
+    path = tmp / f"{execution}-{mode or 'own'}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def run(tmp: Path, strategy: dict[str, Any], execution: str, mode: str | None = None) -> Path:
+    """`decent-vla run` of that experiment; its run directory."""
+    out = tmp / f"run-{execution}-{mode or 'own'}"
+    r = decent_vla("run", str(experiment(tmp, strategy, execution, mode)), "--out", str(out))
+    assert r.returncode == 0, r.stdout + r.stderr + tails(out)
+    return out
+
+
+def master(out: Path) -> bytes:
+    return (out / "server" / "checkpoints" / "round-000003" / "master.safetensors").read_bytes()
+
+
+def figures(out: Path) -> list[dict[str, Any]]:
+    def strip(d: dict[str, Any]) -> dict[str, Any]:
+        return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items() if k not in TIMINGS}
+
+    rows = (out / "server" / "rounds.jsonl").read_text().splitlines()
+    return [strip(json.loads(x)) for x in rows]
+
+
+def tails(out: Path, n: int = 30) -> str:
+    parts = []
+    for p in sorted((out / "logs").glob("*.log")):
+        lines = p.read_text(errors="replace").splitlines()[-n:]
+        parts.append(f"--- {p.name} ---\n" + "\n".join(lines))
+    return "\n".join(parts)
