@@ -104,6 +104,7 @@ class PushDriver:
         self.registrations: dict[str, pb.RegisterRequest] = {}
         self.after: dict[str, int] = {}  # the round each site last answered
         self.refused: dict[str, str] = {}  # sites out of the federation, and why
+        self._idle = threading.Event()  # never set: the pause between retries
 
     # --------------------------------------------------------------- servicer calls
     def _call(self, site: str, method: Callable[..., Any], request: Any) -> Any:
@@ -143,21 +144,35 @@ class PushDriver:
     # --------------------------------------------------------------------- phases
     def _join(self) -> None:
         tasks = {s: {"kind": T.JOIN, "experiment": self._experiment(s)} for s in self.sites}
-        for site, reply in self.send(tasks).items():
+        replies = self.send(tasks)
+        for site in self.sites:  # in the federation's order: a bootstrap site goes first
+            reply = replies.get(site, TimeoutError("no reply"))
             if isinstance(reply, BaseException):
                 self._drop(site, f"join failed: {reply}")
                 continue
             try:
                 req = pb.RegisterRequest.FromString(T.one(reply, "register"))
-                if req.site_id != site:
-                    raise Refused(
-                        "PERMISSION_DENIED",
-                        f"site {site!r} registered as {req.site_id[:64]!r}",
-                        "identity_mismatch",
-                    )
+            except ValueError as err:
+                self._drop(site, f"malformed join reply: {err}")
+                continue
+            if req.site_id != site:
+                self._drop(site, f"site {site!r} registered as {req.site_id[:64]!r}")
+                continue
+            self.registrations[site] = req
+        self._register_pending()
+
+    def _register_pending(self) -> None:
+        """Register the sites not registered yet; a site the server asks to retry (the
+        scope's bootstrap site has not uploaded yet) stays pending for the next step."""
+        for site, req in self.registrations.items():
+            if site in self.sessions or site in self.refused:
+                continue
+            try:
                 self.sessions[site] = self._call(site, self.servicer.Register, req)
-                self.registrations[site] = req
-            except (Refused, ValueError) as err:
+            except Refused as err:
+                if err.code in ("UNAVAILABLE", "RESOURCE_EXHAUSTED", "ABORTED"):
+                    log.info("push.register_retry", site=site, reason=err.reason)
+                    continue
                 self._drop(site, str(err))
                 continue
             self.after[site] = self.sessions[site].completed_rounds
@@ -221,11 +236,16 @@ class PushDriver:
 
     def _step(self, pool: ThreadPoolExecutor, experiment: bytes) -> bool:
         """One exchange: ask every site's next action, send the work; False when done."""
+        self._register_pending()
         live = [s for s in self.sites if s in self.sessions and s not in self.refused]
-        if not live:
-            return False
+        pending = [s for s in self.registrations if s not in self.sessions | self.refused.keys()]
+        if not live:  # only sites waiting for the bootstrap site's scope: wait a little
+            self._idle.wait(self.poll_s / 4)
+            return bool(pending)
         answers = dict(zip(live, pool.map(self._wait, live), strict=True))
-        if all(a is not None and a.action == pb.ROUND_ACTION_DONE for a in answers.values()):
+        if not pending and all(
+            a is not None and a.action == pb.ROUND_ACTION_DONE for a in answers.values()
+        ):
             return False
         work = {
             s: a
