@@ -131,10 +131,11 @@ def format_plan(plan: Plan) -> str:
         if isinstance(b, LerobotBackendConfig)
         else "numpy test backend"
     )
+    mode = f" ({exp.fl.runtime_mode})" if exp.fl.runtime_mode else ""
     lines = [
         f"experiment   {exp.name}  (config sha256 {exp.config_hash()[:16]})",
         f"policy       {policy}",
-        f"execution    {exp.fl.execution}: {exp.num_clients} site(s), {exp.fl.rounds} rounds "
+        f"execution    {exp.fl.execution}{mode}: {exp.num_clients} site(s), {exp.fl.rounds} rounds "
         f"x {exp.fl.local_steps} local steps, strategy {exp.fl.strategy.name}",
     ]
     if isinstance(b, LerobotBackendConfig):  # what the checkpoint's inputs are fed from
