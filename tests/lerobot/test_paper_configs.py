@@ -65,7 +65,9 @@ def test_fig3_file_plans_from_the_command_line(capsys: pytest.CaptureFixture[str
     out = capsys.readouterr().out
     assert "experiment   smolvla_libero_fl" in out
     assert "policy       lerobot/smolvla (lerobot/smolvla_base, scope lora)" in out
-    assert "execution    flower: 8 site(s), 100 rounds x 250 local steps, strategy fedavg" in out
+    assert (
+        "execution    flower (simulation): 8 site(s), 100 rounds x 250 local steps, strategy fedavg"
+    ) in out
     assert (
         "inputs       rename_map: observation.images.image -> observation.images.camera1, "
         "observation.images.image2 -> observation.images.camera2; empty_cameras: 1"
