@@ -163,8 +163,8 @@ def main() -> int:
             print(f"running {name} ({a.rounds} rounds) ...", flush=True)
             results.append(one(name, work, assets, a.rounds))
     lines = [
-        f"| runtime | wall s | start-up s | round s | peak RSS MB (all processes) | processes "
-        f"| largest process MB | final master |",
+        "| runtime | wall s | start-up s | round s | peak RSS MB (all processes) | processes "
+        "| largest process MB | final master |",
         "|---|---|---|---|---|---|---|---|",
     ]
     base = next((x for x in results if x["name"] == "local" and "error" not in x), None)
