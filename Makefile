@@ -64,7 +64,7 @@ bench: $(STAMP) ## benchmarks: transport, strategies, launcher, runtimes, backen
 	$(PY) bench/transport.py
 	$(PY) bench/strategies.py
 	$(PY) bench/launcher.py
-	$(PY) bench/runtimes.py
+	$(PY) bench/runtimes.py --out bench/results/runtimes.md
 	$(PY) bench/backend_overhead.py
 	$(PY) bench/hostile.py
 	$(PY) bench/link_round.py
