@@ -363,8 +363,8 @@ class Federation:
                 return None, committed
             key = (site_id, round, kind)
             sess = self._sessions.get(key)
-            if sess is not None and sess.sha256 != sha256 and start_seq == 0:
-                sess.abort()  # a new update replaces an unfinished one
+            if sess is not None and start_seq == 0 and (not sha256 or sess.sha256 != sha256):
+                sess.abort()  # a new update (or one whose digest is not told) replaces it
                 sess = None
             if sess is None:
                 if start_seq != 0:

@@ -129,6 +129,12 @@ def check_upload_open(
         raise _bad(
             "chunk_size", f"chunk size {fmt.chunk_size}; this experiment uses {want.chunk_size}"
         )
-    if len(sha256) != 32:
-        raise _bad("bad_digest", "the stream digest must be 32 bytes (a SHA-256 hash list)")
+    # A delta may open without its digest (the site casts it while it sends it): the
+    # trailer's digest is then the one the stream is checked against.
+    if len(sha256) != 32 and not (kind == "delta" and not sha256):
+        raise _bad(
+            "bad_digest",
+            "the stream digest must be 32 bytes (a SHA-256 hash list), "
+            "or empty in a delta's open (the trailer then carries it)",
+        )
     return None

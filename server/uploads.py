@@ -205,7 +205,7 @@ class UploadSession:
 
     def finish(self, num_chunks: int, total_raw_bytes: int, sha256: bytes) -> Path:
         self.verifier.finish(num_chunks, total_raw_bytes, sha256)
-        if sha256 != self.sha256:
+        if self.sha256 and sha256 != self.sha256:  # an open may leave it to the trailer
             raise StreamError(
                 "bad_digest",
                 "trailer digest differs from the digest announced when the upload opened",
