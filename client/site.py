@@ -21,7 +21,7 @@ import structlog
 from dvla.client.backend import PolicyBackend, TrainPlan
 from dvla.client.metrics import ClientMetrics
 from dvla.client.scope_stream import ScopeStream
-from dvla.client.spool import DownloadSpool, Spool, SpooledDelta
+from dvla.client.spool import DeltaSource, DeltaWriter, DownloadSpool, Spool
 from dvla.client.transfer import ENCODE_THREADS, GlobalDownload, TransferStats, upload
 from dvla.client.transport import SiteTransport, TransportError
 from dvla.common import __version__
@@ -242,19 +242,27 @@ class SiteDaemon:
         structlog.contextvars.bind_contextvars(round=plan.round)
         self.metrics.round.set(plan.round)
         spooled = self.spool.get(plan.round)
+        delta: DeltaSource
         if spooled is None or spooled.global_sha256 != plan.global_sha256.hex():
             try:
-                spooled = self._train(plan)
+                delta = self._train(plan)
             except RoundMoved as err:
                 log.info("round.moved", error=str(err))
                 return
         else:
+            delta = spooled
             log.info(
                 "upload.resume",
                 from_chunk=plan.upload_committed_chunks,
                 reason="delta found in the spool",
             )
-        accepted = self._upload_delta(spooled, plan.upload_committed_chunks)
+        accepted = self._upload_delta(delta, plan.upload_committed_chunks)
+        if isinstance(delta, DeltaWriter):
+            # A late upload may end before the cast does: the next round's global must not
+            # be written into the backend, nor its delta into the slot, under the writer.
+            delta.join()
+            if delta.seconds is not None:  # cast and spooled beside the upload
+                log.info("delta.spooled", seconds=round(delta.seconds, 3))
         self.last_round = plan.round
         self._save_progress()
         if accepted:
@@ -290,7 +298,7 @@ class SiteDaemon:
         )
         self.backend.scope_received()
 
-    def _train(self, plan: pb.RoundPlan) -> SpooledDelta:
+    def _train(self, plan: pb.RoundPlan) -> DeltaSource:
         config = round_config_from_pb(plan)  # a key this version does not know: refused
         self._download(plan)
         hb = threading.Thread(target=self._heartbeats, args=(plan.round,), daemon=True)
@@ -318,10 +326,10 @@ class SiteDaemon:
             seconds=round(train_s, 3),
             **{k: round(v, 6) for k, v in metrics.items()},
         )
-        # The delta is cast and spooled chunk by chunk (its digest, which the upload's
-        # header carries, is taken on the way); the upload then reads the spool.
-        t2 = time.perf_counter()
-        spooled = self.spool.put(
+        # The delta is cast and spooled chunk by chunk in the background (its digest is
+        # taken on the way, for the upload's trailer); the upload reads each chunk from
+        # the spool as soon as it is there.
+        return self.spool.start(
             plan.round,
             scope_format(self.exp.transfer, self.manifest, "delta"),
             self.stream.delta_chunk,
@@ -331,8 +339,6 @@ class SiteDaemon:
             metrics=metrics,
             threads=ENCODE_THREADS,
         )
-        log.info("delta.spooled", seconds=round(time.perf_counter() - t2, 3))
-        return spooled
 
     def _heartbeats(self, round: int) -> None:
         interval = max(0.5, self.session.heartbeat_s if self.session else 10.0)
@@ -349,10 +355,8 @@ class SiteDaemon:
             except TransportError as err:
                 log.debug("heartbeat.failed", code=err.code)
 
-    def _upload_delta(self, sp: SpooledDelta, start_seq: int) -> bool:
+    def _upload_delta(self, sp: DeltaSource, start_seq: int) -> bool:
         """Upload (the rest of) a delta; True when the server counted it."""
-        t = self.exp.transfer
-        fmt = scope_format(t, self.manifest, "delta")
         stats = TransferStats()
         tries = {"n": 0}
 
@@ -369,25 +373,7 @@ class SiteDaemon:
                 seq = w.plan.upload_committed_chunks if w.action == pb.ROUND_ACTION_TRAIN else 0
                 log.info("upload.resume", from_chunk=seq, reason="retry")
             tries["n"] += 1
-            resp = upload(
-                self.transport,
-                site_id=self.site_id,
-                token=self.token,
-                round=sp.round,
-                kind="delta",
-                raw=lambda seq: sp.read_chunk(fmt, seq),
-                sha256=bytes.fromhex(sp.sha256),
-                fmt=fmt,
-                level=t.zstd_level,
-                start_seq=seq,
-                num_samples=sp.num_samples,
-                num_episodes=sp.num_episodes,
-                metrics=sp.metrics,
-                stats=stats,
-            )
-            if not resp.committed:
-                raise StreamError("stream_incomplete", "upload not committed; resuming")
-            return resp
+            return self._send_delta(sp, seq, stats)
 
         t0 = time.perf_counter()
         try:
@@ -408,3 +394,34 @@ class SiteDaemon:
             seconds=round(time.perf_counter() - t0, 3),
         )
         return resp is not None
+
+    def _send_delta(self, sp: DeltaSource, seq: int, stats: TransferStats) -> pb.UploadResponse:
+        """One upload stream of ``sp`` from chunk ``seq``; raises unless it committed."""
+        t = self.exp.transfer
+        fmt = scope_format(t, self.manifest, "delta")
+        # While the delta is still being cast its digest is not known: the open goes
+        # without it and the trailer carries it.
+        known = sp.digest_now()
+        try:
+            resp = upload(
+                self.transport,
+                site_id=self.site_id,
+                token=self.token,
+                round=sp.round,
+                kind="delta",
+                raw=lambda seq: sp.read_chunk(fmt, seq),
+                sha256=known if known is not None else sp.digest,
+                fmt=fmt,
+                level=t.zstd_level,
+                start_seq=seq,
+                num_samples=sp.num_samples,
+                num_episodes=sp.num_episodes,
+                metrics=sp.metrics,
+                stats=stats,
+            )
+        except TransportError:
+            sp.raise_failure()  # the delta's cast failed under the stream: that error
+            raise
+        if not resp.committed:
+            raise StreamError("stream_incomplete", "upload not committed; resuming")
+        return resp

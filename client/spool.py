@@ -5,6 +5,12 @@ was trained from) and resumes the upload instead of training the round again. Th
 scope being downloaded is spooled too, chunk by chunk, so a restart mid-download resumes
 at the first chunk it lacks.
 
+A delta is uploaded while it is cast: ``Spool.start`` casts and spools it on its own
+thread and the upload reads each chunk from the spool (its page cache) once it is there,
+so the cast overlaps the upload instead of preceding it (2.4 s per round at 0.39 B
+parameters with two sites on two cores). The stream digest is known only once the last
+chunk is cast: such an upload opens without one and its trailer carries it.
+
 Nothing bulky is fsynced (fsyncing a 200 MB delta every round cost seconds on the disks
 measured here): the small JSON beside each spool is written atomically and names the
 stream digest of the data, and a spool is only used after its data matches it.
@@ -15,10 +21,12 @@ from __future__ import annotations
 import json
 import os
 import struct
+import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from dvla.common.atomic import open_in_place, pwrite_all, write_json_atomic
 from dvla.common.codec import StreamDigest, StreamFormat, file_digest, ordered_map, spooled_prefix
@@ -38,15 +46,168 @@ class SpooledDelta:
     def read_chunk(self, fmt: StreamFormat, seq: int) -> bytes:
         """Raw bytes of chunk ``seq``, read from the spool (its page cache, just written):
         the upload never holds more of the delta than the chunks it is encoding."""
-        off, length = fmt.chunk_span(seq)
-        fd = os.open(self.path, os.O_RDONLY)
+        return _read_chunk(self.path, fmt, seq)
+
+    def digest_now(self) -> bytes | None:
+        return bytes.fromhex(self.sha256)
+
+    def digest(self) -> bytes:
+        return bytes.fromhex(self.sha256)
+
+    def raise_failure(self) -> None:
+        return None
+
+
+def _read_chunk(path: Path, fmt: StreamFormat, seq: int) -> bytes:
+    off, length = fmt.chunk_span(seq)
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        data = os.pread(fd, length, off)
+    finally:
+        os.close(fd)
+    if len(data) != length:
+        raise OSError(f"{path}: chunk {seq} is cut short ({len(data)} of {length} B)")
+    return data
+
+
+class DeltaSource(Protocol):
+    """What an upload reads a delta from: a finished spool, or one still being written."""
+
+    round: int
+    num_samples: int
+    num_episodes: int
+    metrics: dict[str, float]
+
+    def read_chunk(self, fmt: StreamFormat, seq: int) -> bytes: ...
+
+    def digest_now(self) -> bytes | None:
+        """The stream digest, or None while chunks are still being cast."""
+        ...
+
+    def digest(self) -> bytes:
+        """The stream digest, once every chunk is spooled (waits for it)."""
+        ...
+
+    def raise_failure(self) -> None:
+        """Raise what stopped the delta's cast or spool, if anything did (an upload
+        stream reading it ends with gRPC's own error instead)."""
+        ...
+
+
+class DeltaWriter:
+    """A delta being cast and spooled on its own thread (``Spool.start``).
+
+    ``read_chunk`` waits until the chunk is in the spool file, so an upload follows the
+    cast chunk by chunk; the meta that lets a restarted process resume is written once
+    the last chunk is, with the digest taken on the way. A cast or disk error is raised
+    to whoever reads next.
+    """
+
+    def __init__(
+        self,
+        fmt: StreamFormat,
+        chunk: Callable[[int], memoryview],
+        data: Path,
+        meta: Path,
+        info: dict[str, Any],
+        threads: int,
+        on_done: Callable[[], None],
+    ) -> None:
+        self.fmt = fmt
+        self.path = data
+        self.round = int(info["round"])
+        self.num_samples = int(info["num_samples"])
+        self.num_episodes = int(info["num_episodes"])
+        self.metrics = dict(info["metrics"])
+        self._chunk, self._meta, self._info = chunk, meta, info
+        self._threads, self._on_done = threads, on_done
+        self._cond = threading.Condition()
+        self._written = 0  # chunks whose bytes are in the file, in order
+        self._error: BaseException | None = None
+        self._done: SpooledDelta | None = None
+        self.seconds: float | None = None  # casting and spooling took, once done
+        self._t0 = time.perf_counter()
+        self._thread = threading.Thread(target=self._run, name="dvla-delta", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
         try:
-            data = os.pread(fd, length, off)
+            done = self._write()
+        except BaseException as err:  # raised to the reader
+            with self._cond:
+                self._error = err
+                self._cond.notify_all()
+            return
+        with self._cond:
+            self.seconds = time.perf_counter() - self._t0
+            self._done = done
+            self._cond.notify_all()
+
+    def _written_to(self, seq: int) -> None:
+        with self._cond:
+            self._written = seq + 1
+            self._cond.notify_all()
+
+    def _write(self) -> SpooledDelta:
+        fmt = self.fmt
+        digest = StreamDigest()
+        fd = open_in_place(self.path, fmt.total_raw_bytes)
+
+        # The writes go on their own thread, beside the casts and the digest: at 390 M
+        # parameters here this pass took 1.24 s with them inline, 0.85-1.16 s so (the
+        # casts and digest alone: 0.7 s; a busy machine).
+        def put(item: tuple[int, memoryview]) -> None:
+            seq, raw = item
+            pwrite_all(fd, raw, fmt.chunk_span(seq)[0])
+            self._written_to(seq)
+
+        writer = OrderedWorker(put, name="dvla-spool")
+        try:
+            for seq, raw in enumerate(
+                ordered_map(self._chunk, range(fmt.num_chunks), self._threads)
+            ):
+                digest.update(raw)  # an empty stream is one empty chunk
+                writer.put((seq, raw))
+            writer.finish()
         finally:
+            writer.close()
             os.close(fd)
-        if len(data) != length:
-            raise OSError(f"{self.path}: chunk {seq} is cut short ({len(data)} of {length} B)")
-        return data
+        info = {**self._info, "sha256": digest.hexdigest()}
+        write_json_atomic(self._meta, info)
+        self._on_done()
+        return SpooledDelta(path=self.path, **info)
+
+    def _wait(self, ready: Callable[[], bool]) -> None:
+        with self._cond:
+            self._cond.wait_for(lambda: ready() or self._error is not None)
+            if self._error is not None:
+                raise self._error
+
+    def read_chunk(self, fmt: StreamFormat, seq: int) -> bytes:
+        if seq >= self._written:
+            self._wait(lambda: self._written > seq)
+        return _read_chunk(self.path, fmt, seq)
+
+    def digest_now(self) -> bytes | None:
+        return bytes.fromhex(self._done.sha256) if self._done is not None else None
+
+    def wait(self) -> SpooledDelta:
+        """The finished spool (waits for the last chunk and the meta)."""
+        self._wait(lambda: self._done is not None)
+        assert self._done is not None
+        return self._done
+
+    def digest(self) -> bytes:
+        return bytes.fromhex(self.wait().sha256)
+
+    def raise_failure(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def join(self) -> None:
+        """Wait until the writer stopped, done or failed (it reads the backend's delta
+        and writes the spool slot: the next round must not start under it)."""
+        self._thread.join()
 
 
 class Spool:
@@ -66,7 +227,7 @@ class Spool:
         slot = round % max(1, self.keep)
         return self.dir / f"slot-{slot}.delta.bf16", self.dir / f"round-{round:06d}.delta.json"
 
-    def put(
+    def start(
         self,
         round: int,
         fmt: StreamFormat,
@@ -77,38 +238,31 @@ class Spool:
         num_episodes: int,
         metrics: dict[str, float],
         threads: int = 2,
-    ) -> SpooledDelta:
-        """Write the stream whose chunk ``seq`` is ``chunk(seq)`` (produced ahead on
-        ``threads`` threads), and its meta with the stream digest taken on the way."""
+    ) -> DeltaWriter:
+        """Start writing the stream whose chunk ``seq`` is ``chunk(seq)`` (produced ahead
+        on ``threads`` threads, in the background), and its meta once it is whole."""
         data, meta = self._paths(round)
         for m in self.dir.glob("round-*.delta.json"):  # metas naming this slot's data
             if self._paths(int(m.name[6:12]))[0] == data:
                 m.unlink(missing_ok=True)
-        digest = StreamDigest()
-        fd = open_in_place(data, fmt.total_raw_bytes)
-        # The writes go on their own thread, beside the casts and the digest: at 390 M
-        # parameters here this pass took 1.24 s with them inline, 0.85-1.16 s so (the
-        # casts and digest alone: 0.7 s; a busy machine).
-        writer = OrderedWorker(lambda item: pwrite_all(fd, *item), name="dvla-spool")
-        try:
-            for seq, raw in enumerate(ordered_map(chunk, range(fmt.num_chunks), threads)):
-                digest.update(raw)  # an empty stream is one empty chunk
-                writer.put((raw, fmt.chunk_span(seq)[0]))
-            writer.finish()
-        finally:
-            writer.close()
-            os.close(fd)
         info: dict[str, Any] = {
             "round": round,
             "global_sha256": global_sha256,
-            "sha256": digest.hexdigest(),
             "num_samples": num_samples,
             "num_episodes": num_episodes,
             "metrics": metrics,
         }
-        write_json_atomic(meta, info)
-        self._prune()
-        return SpooledDelta(path=data, **info)
+        return DeltaWriter(fmt, chunk, data, meta, info, threads, self._prune)
+
+    def put(
+        self,
+        round: int,
+        fmt: StreamFormat,
+        chunk: Callable[[int], memoryview],
+        **kw: Any,
+    ) -> SpooledDelta:
+        """``start``, waiting until the stream and its meta are written."""
+        return self.start(round, fmt, chunk, **kw).wait()
 
     def get(self, round: int) -> SpooledDelta | None:
         data, meta = self._paths(round)

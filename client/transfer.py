@@ -188,7 +188,7 @@ def upload_messages(
     round: int,
     kind: str,
     raw: RawStream,
-    sha256: bytes,
+    sha256: bytes | Callable[[], bytes],
     fmt: StreamFormat,
     level: int | None,
     start_seq: int,
@@ -198,7 +198,12 @@ def upload_messages(
     stats: TransferStats | None = None,
     threads: int = ENCODE_THREADS,
 ) -> Iterator[pb.UploadRequest | ChunkMessage]:
-    """The messages of one upload stream: open, chunks ``start_seq..`` of ``raw``, trailer."""
+    """The messages of one upload stream: open, chunks ``start_seq..`` of ``raw``, trailer.
+
+    ``sha256`` is the stream digest, or a callable that gives it once the last chunk is
+    out (a delta uploaded as it is cast): the open then carries none, and the trailer's
+    digest is the one the server checks the stream against.
+    """
     wire_dtype = "float32" if fmt.itemsize == 4 else "bfloat16"
     kind_pb = pb.PAYLOAD_KIND_INITIAL if kind == "initial" else pb.PAYLOAD_KIND_DELTA
     yield pb.UploadRequest(
@@ -207,7 +212,7 @@ def upload_messages(
             session_token=token,
             round=round,
             kind=kind_pb,
-            stream=header_to_pb(fmt, wire_dtype, sha256),
+            stream=header_to_pb(fmt, wire_dtype, sha256 if isinstance(sha256, bytes) else b""),
             start_seq=start_seq,
             num_samples=num_samples,
             num_episodes=num_episodes,
@@ -225,9 +230,10 @@ def upload_messages(
         if stats is not None:
             stats.raw_bytes += ch.raw_length
             stats.wire_bytes += len(ch.frame)
+    digest = sha256 if isinstance(sha256, bytes) else sha256()
     yield pb.UploadRequest(
         trailer=pb.StreamTrailer(
-            num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=sha256
+            num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=digest
         )
     )
 
