@@ -9,6 +9,7 @@ retry client-streaming calls by itself. Both run over the site's transport
 
 from __future__ import annotations
 
+import queue
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -32,6 +33,10 @@ if TYPE_CHECKING:
     from dvla.client.transport import SiteTransport
 
 ENCODE_THREADS = 2
+# Chunk buffers a download holds: one being decoded, the cast stage's queue, one being
+# cast into the backend.
+_CAST_DEPTH = 2
+_BUFFERS = _CAST_DEPTH + 2
 log = structlog.get_logger("dvla.client")
 # Where a download's verified chunks go: (raw offset in bytes, raw bytes, valid only
 # during the call).
@@ -57,6 +62,12 @@ class GlobalDownload:
     backend's tensors) and to the spool; nothing holds the whole stream. With a ``spool``
     and the stream format the experiment implies, the chunks a killed process had
     received are fed to the sink from disk and the download asks only for the rest.
+
+    Three threads share a chunk's work, in order: the gRPC thread receives, a decode
+    stage checks, decompresses and spools it, a cast stage hands it to the sink. Cast
+    and write into a bench site's mapped model took 20-24 ms per 4 MiB chunk here, the
+    decode 13 ms and the spool write 8-10 ms: on one thread they capped a download at
+    about 0.1 GB/s.
     """
 
     def __init__(
@@ -74,13 +85,13 @@ class GlobalDownload:
         self.stats = TransferStats()
         self.spool = spool
         self.resumed_from = 0  # chunks taken from the spool of an earlier process
-        self._buf = bytearray()  # one chunk, reused by the decode worker
+        # Chunk buffers free for the decode stage; the cast stage gives each one back.
+        self._free: queue.SimpleQueue[bytearray] = queue.SimpleQueue()
+        self._cast: OrderedWorker | None = None
         if spool is not None and fmt is not None:
             self._start(fmt, spool.load(fmt))
 
     def _start(self, fmt: StreamFormat, spooled: Iterable[memoryview] = ()) -> None:
-        if len(self._buf) != fmt.chunk_size:
-            self._buf = bytearray(fmt.chunk_size)
         digest = StreamDigest()
         chunks = 0
         for raw in spooled:
@@ -115,7 +126,13 @@ class GlobalDownload:
         req = pb.DownloadRequest(
             site_id=site_id, session_token=token, round=self.round, start_seq=start
         )
-        # Chunks are decoded on a worker while this thread receives the next one.
+        # Chunks are decoded on a worker and cast on another while this thread receives
+        # the next one. The buffers are dealt afresh each time: a failed stream may leave
+        # some with a stage that dropped its queue.
+        self._free = queue.SimpleQueue()
+        for _ in range(_BUFFERS):
+            self._free.put(bytearray())
+        self._cast = OrderedWorker(self._to_sink, depth=_CAST_DEPTH, name="dvla-cast")
         worker = OrderedWorker(self._chunk, name="dvla-download")
         try:
             for msg in transport.download(req):
@@ -128,6 +145,7 @@ class GlobalDownload:
                     worker.put(msg.chunk)
                 elif item == "trailer":
                     worker.finish()
+                    self._cast.finish()
                     assert self.verifier is not None
                     t = msg.trailer
                     try:
@@ -139,30 +157,49 @@ class GlobalDownload:
                         self.spool.discard()  # the round's delta is spooled from here on
                     return
             worker.finish()
+            self._cast.finish()
         finally:
-            worker.close()
+            worker.close()  # first: it feeds the cast stage
+            self._cast.close()
         raise StreamError("stream_incomplete", "download stream ended without a trailer")
 
     def _chunk(self, c: Any) -> None:
-        assert self.verifier is not None
+        """Decode stage: check and decompress chunk ``c``, spool it, pass it on."""
+        assert self.verifier is not None and self._cast is not None
         fmt = self.verifier.fmt
         _, length = fmt.chunk_span(min(c.seq, fmt.num_chunks - 1))
-        # Decoded into one reused chunk buffer (a refused chunk is re-sent), then handed
-        # on: the sink's writes are final only once the stream digest matches, and a
-        # stream that fails it is received again from chunk 0, overwriting them.
-        raw = self.verifier.accept(
-            c.seq,
-            c.raw_offset_bytes,
-            c.raw_length_bytes,
-            c.frame,
-            c.raw_xxh3_64,
-            out=memoryview(self._buf)[:length],
-        )
-        self.sink(c.raw_offset_bytes, raw)
-        if self.spool is not None:
-            self._spool_append(c.raw_offset_bytes, raw, c.raw_xxh3_64)
+        buf = self._free.get()
+        if len(buf) != fmt.chunk_size:
+            buf = bytearray(fmt.chunk_size)
+        # Decoded into a buffer of the pool (a refused chunk is re-sent), then handed on:
+        # the sink's writes are final only once the stream digest matches, and a stream
+        # that fails it is received again from chunk 0, overwriting them.
+        try:
+            raw = self.verifier.accept(
+                c.seq,
+                c.raw_offset_bytes,
+                c.raw_length_bytes,
+                c.frame,
+                c.raw_xxh3_64,
+                out=memoryview(buf)[:length],
+            )
+            if self.spool is not None:
+                self._spool_append(c.raw_offset_bytes, raw, c.raw_xxh3_64)
+        except BaseException:
+            self._free.put(buf)
+            raise
         self.stats.raw_bytes += len(raw)
         self.stats.wire_bytes += len(c.frame)
+        # ``raw`` is ``buf`` or, uncompressed, a view of the frame the item holds.
+        self._cast.put((c.raw_offset_bytes, raw, buf))
+
+    def _to_sink(self, item: tuple[int, memoryview | bytes, bytearray]) -> None:
+        """Cast stage: the chunk into the backend, in stream order; its buffer goes back."""
+        raw_offset, raw, buf = item
+        try:
+            self.sink(raw_offset, raw)
+        finally:
+            self._free.put(buf)
 
     def _reset(self) -> None:
         self.verifier = None

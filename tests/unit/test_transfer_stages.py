@@ -1,20 +1,56 @@
-"""The site's transfers as pipelines: a delta is read for its upload while it is still
-being cast and spooled, and its digest closes the stream."""
+"""The site's transfers as pipelines: a download casts into the backend on its own stage,
+in order, each chunk's buffer untouched until the sink is done with it; a delta is read
+for its upload while it is still being cast and spooled, and its digest closes the
+stream."""
 
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dvla.client.spool import Spool
-from dvla.client.transfer import upload_messages
+from dvla.client.transfer import GlobalDownload, upload_messages
 from dvla.common.codec import StreamFormat, stream_digest
+from tests.unit.test_download_spool import FMT, RAW, SHA, Stub
 
 DELTA = StreamFormat("none", 4096, 2, 5 * 4096 + 1000)
 BITS = np.random.default_rng(1).integers(0, 1 << 16, DELTA.total_raw_bytes // 2, np.uint16)
+
+
+class SlowSink:
+    """Copies each chunk after a pause: a buffer reused too early would show."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray(FMT.total_raw_bytes)
+        self.offsets: list[int] = []
+        self.threads: set[str] = set()
+
+    def __call__(self, raw_offset: int, raw: memoryview | bytes) -> None:
+        self.threads.add(threading.current_thread().name)
+        time.sleep(0.02)
+        self.buf[raw_offset : raw_offset + len(raw)] = raw
+        self.offsets.append(raw_offset)
+
+
+def test_a_download_casts_on_its_own_stage_in_order() -> None:
+    sink = SlowSink()
+    GlobalDownload(3, SHA, sink, None, FMT).run(Stub(), "s", "t")  # type: ignore[arg-type]
+    assert bytes(sink.buf) == RAW
+    assert sink.offsets == [FMT.chunk_span(q)[0] for q in range(FMT.num_chunks)]
+    assert sink.threads == {"dvla-cast"}
+
+
+def test_a_sink_error_ends_the_download() -> None:
+    def sink(raw_offset: int, raw: memoryview | bytes) -> None:
+        if raw_offset:
+            raise OSError("the backend's device is gone")
+
+    with pytest.raises(OSError, match="device is gone"):
+        GlobalDownload(3, SHA, sink, None, FMT).run(Stub(), "s", "t")  # type: ignore[arg-type]
 
 
 def _chunk(gate: threading.Event | None = None, fail_at: int | None = None):  # type: ignore[no-untyped-def]
