@@ -174,17 +174,27 @@ class UploadSession:
         return self.verifier.next_seq
 
     def accept(
-        self, seq: int, raw_offset: int, raw_length: int, frame: bytes, raw_xxh3_64: int
+        self,
+        seq: int,
+        raw_offset: int,
+        raw_length: int,
+        frame: bytes,
+        raw_xxh3_64: int,
+        buf: bytearray | None = None,
     ) -> None:
+        """``buf``: a decode buffer the caller lends (a pool shared by every stream);
+        without one of a chunk's size the session keeps its own while a stream runs."""
         # What the chunk claims is checked against the session's format before anything
         # is sized from it: the decode buffer is one chunk of this experiment, at most.
         length = check_chunk_header(
             self.fmt, self.verifier.next_seq, seq, raw_offset, raw_length, len(frame)
         )
-        if self._buf is None:
-            self._buf = bytearray(self.fmt.chunk_size)
+        if buf is None or len(buf) < length:
+            if self._buf is None:
+                self._buf = bytearray(self.fmt.chunk_size)
+            buf = self._buf
         raw = self.verifier.check(
-            seq, raw_offset, raw_length, frame, raw_xxh3_64, memoryview(self._buf)[:length]
+            seq, raw_offset, raw_length, frame, raw_xxh3_64, memoryview(buf)[:length]
         )
         values = np.frombuffer(
             raw, dtype=np.uint16 if self.wire_dtype == "bfloat16" else np.float32
