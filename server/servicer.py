@@ -10,7 +10,7 @@ import structlog
 from dvla.common.chunkwire import ChunkMessage
 from dvla.common.codec import StreamError, StreamFormat
 from dvla.common.peer_text import clip, echo
-from dvla.common.pipeline import OrderedWorker
+from dvla.common.pipeline import BufferPool, OrderedWorker
 from dvla.common.shard import ShardDeclaration
 from dvla.common.streams import WIRE_DTYPES
 from dvla.common.tensors import MAX_TENSORS, Manifest, TensorSpec
@@ -49,6 +49,13 @@ _ACTION_TO_PB = {
 # whatever a peer sent, what is echoed back stays well under that.
 _MAX_STATUS_CHARS = 1024
 _MAX_LABEL_CHARS = 64  # software_version, backend: free text a site declares
+# Upload chunks the server checks or queues at once, all streams together, each with
+# its decode buffer (a stream still holds the one message it read while it waits). A
+# stream alone uses at most 4 (one checked, two queued, one waiting for the queue), so
+# two sites never wait for each other; with no bound, 32 streams could hold 128 chunks
+# and a decode buffer each (32 sites at 10 M parameters with 8 MiB HTTP/2 windows:
+# server peak RSS 808 MB, 594 MB with the pool).
+UPLOAD_CHUNKS_IN_FLIGHT = 8
 
 
 def _label(value: str, what: str) -> str:
@@ -74,6 +81,7 @@ class FederationServicer(pb_grpc.FederationServicer):
         # With mutual TLS a site acts only under the id its certificate names.
         self.require_identity = require_identity
         s = fed.exp.server
+        self.upload_buffers = BufferPool(UPLOAD_CHUNKS_IN_FLIGHT, fed.exp.transfer.chunk_size_bytes)
         self.guard = guard or StreamGuard(
             s.max_unidentified_streams,
             s.stream_first_message_s,
@@ -361,13 +369,20 @@ class FederationServicer(pb_grpc.FederationServicer):
         return kind, fmt, wire_dtype
 
     def _consume(self, it, o, sess: UploadSession, context, ticket: Ticket):  # type: ignore[no-untyped-def]
-        # Chunks are checked and spooled on a worker while this thread reads the next.
-        pipe = OrderedWorker(
-            lambda c: sess.accept(
-                c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame, c.raw_xxh3_64
-            ),
-            name="dvla-upload",
-        )
+        # Chunks are checked and spooled on a worker while this thread reads the next;
+        # each holds a buffer of the server's pool from here until it is checked.
+        pool = self.upload_buffers
+
+        def check(item: tuple[ChunkMessage, bytearray]) -> None:
+            c, buf = item
+            try:
+                sess.accept(
+                    c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame, c.raw_xxh3_64, buf
+                )
+            finally:
+                pool.give(buf)
+
+        pipe = OrderedWorker(check, name="dvla-upload", drop=lambda item: pool.give(item[1]))
         try:
             for msg in it:
                 ticket.progress()
@@ -379,7 +394,12 @@ class FederationServicer(pb_grpc.FederationServicer):
                         f"round {sess.round} is closed; late uploads are dropped",
                     )
                 if item == "chunk":
-                    pipe.put(msg.chunk)
+                    buf = pool.take()
+                    try:
+                        pipe.put((msg.chunk, buf))
+                    except BaseException:
+                        pool.give(buf)
+                        raise
                     self.fed.touch(o.site_id)
                 elif item == "trailer":
                     pipe.finish()

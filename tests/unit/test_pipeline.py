@@ -6,7 +6,7 @@ import threading
 
 import pytest
 
-from dvla.common.pipeline import OrderedWorker
+from dvla.common.pipeline import BufferPool, OrderedWorker
 
 
 def test_items_are_handled_in_order_and_finish_waits_for_all() -> None:
@@ -57,3 +57,34 @@ def test_at_most_depth_items_wait() -> None:
     blocked.join(5)
     assert not blocked.is_alive()
     w.finish()
+
+
+def test_items_dropped_after_an_error_are_handed_to_drop() -> None:
+    dropped: list[int] = []
+    gate = threading.Event()
+
+    def fn(i: int) -> None:
+        gate.wait(5)
+        raise ValueError("bad")
+
+    w = OrderedWorker(fn, depth=4, drop=dropped.append)
+    for i in range(4):
+        w.put(i)
+    gate.set()
+    with pytest.raises(ValueError):
+        w.finish()
+    assert dropped == [1, 2, 3]
+
+
+def test_a_buffer_pool_lends_at_most_its_count() -> None:
+    pool = BufferPool(2, 16)
+    a, b = pool.take(), pool.take()
+    assert len(a) == len(b) == 16 and a is not b
+    got: list[bytearray] = []
+    waiter = threading.Thread(target=lambda: got.append(pool.take()), daemon=True)
+    waiter.start()
+    waiter.join(0.2)
+    assert waiter.is_alive()  # none free: take waits
+    pool.give(a)
+    waiter.join(5)
+    assert got == [a] and got[0] is a  # the same buffer, reused
