@@ -44,8 +44,17 @@ GRPC_OPTIONS = [
 # one connection carries at most 100 concurrent calls: an honest site uses 3, but channels
 # of one process share a connection (gRPC's subchannel pool), and a client that opens more
 # streams than the limit before it reads the server's SETTINGS gets them refused.
+# Each upload stream may run 4 MiB ahead of what the server has read (its HTTP/2
+# window), fixed instead of grown by gRPC's bandwidth-delay probe: a CPU-bound server
+# reads slower than its sites send, and at 32 sites the probed windows took the server
+# to a peak RSS of 625 MB beside a 38 MB master (fixed windows of 64 KiB: 388 MB, 4 MiB:
+# 478 MB, 8 MiB: 594 MB). 4 MiB nearly covers a 1 Gbit/s link at 40 ms RTT
+# (bench/link_round.py: round 0.64 s, probed 0.76 s, 64 KiB windows 1.27 s).
+UPLOAD_WINDOW_BYTES = 4 << 20
 SERVER_OPTIONS = [
     *GRPC_OPTIONS,
+    ("grpc.http2.bdp_probe", 0),
+    ("grpc.http2.lookahead_bytes", UPLOAD_WINDOW_BYTES),
     ("grpc.keepalive_permit_without_calls", 1),
     ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
     ("grpc.http2.max_ping_strikes", 2),

@@ -27,6 +27,7 @@ from dvla.client.backends.numpy_backend import NumpyBackend, initial_scope
 from dvla.common.config import load_config
 from dvla.common.safetensors_flat import read_flat
 from dvla.common.tensors import bf16_bits_to_f32, f32_to_bf16_bits, flatten_f32, unflatten
+from dvla.common.wire import UPLOAD_WINDOW_BYTES
 from dvla.server.aggregate import SpooledUpdate, aggregate
 from dvla.server.strategies import build_strategy
 from tests.faults.proxy import Proxy
@@ -38,9 +39,11 @@ NUMEL = sum(int(np.prod(s)) for s in SHAPES)
 DELTA_BYTES = NUMEL * 2  # one bf16 delta or one broadcast, raw
 INITIAL_BYTES = NUMEL * 4
 # What a broken upload can have had in flight (sent, not yet processed by the server): the
-# HTTP/2 flow-control window (64 KiB, grown by gRPC's BDP probe) plus socket buffers.
-# Seen here: up to 16 chunks of 16 KiB. A bound for sanity, not a target.
-IN_FLIGHT_MAX_BYTES = 1 << 20
+# server's HTTP/2 flow-control window plus socket buffers. Seen here: up to 16 chunks of
+# 16 KiB with gRPC's probed windows, up to 22 under load with the fixed 4 MiB one (which
+# lets a stalled server hold all of this test's delta in flight). A bound for sanity, not
+# a target.
+IN_FLIGHT_MAX_BYTES = UPLOAD_WINDOW_BYTES + (1 << 20)
 
 
 def config(
