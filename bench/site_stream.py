@@ -2,8 +2,9 @@
 whole federation does not fit on this machine): the bench backend's memory-mapped model,
 the initial digest, a bf16 global written chunk by chunk into the backend through the
 download spool (as GlobalDownload does), the delta cast and spooled, and the upload's
-chunk reads and encoding. Prints each phase's seconds and the process's peak RSS
-against the backend's own tensors; asserts nothing.
+chunk reads and encoding, apart and then overlapped as the daemon runs them. Prints each
+phase's seconds and the process's peak RSS against the backend's own tensors; asserts
+nothing.
 
     python bench/site_stream.py [--params 3.35e9] [--dir /tmp]
 """
@@ -97,6 +98,17 @@ def phases(params: int, work: Path) -> list[tuple[str, float]]:
     ):
         pass
     out.append(("upload chunks read and encoded", time.perf_counter() - t))
+    # The daemon's path since the upload overlaps the cast: the two phases above at once.
+    t = time.perf_counter()
+    w = Spool(work / "site", CHUNK).start(
+        2, fmt, stream.delta_chunk, global_sha256="", num_samples=1, num_episodes=0, metrics={}
+    )
+    for _ in ordered_map(
+        lambda q: enc.encode(q, memoryview(w.read_chunk(fmt, q))), range(fmt.num_chunks), 2
+    ):
+        pass
+    w.wait()
+    out.append(("delta cast, spooled and encoded as one pass", time.perf_counter() - t))
     return out
 
 

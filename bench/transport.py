@@ -97,6 +97,15 @@ def _status_kib(pid: int) -> dict[str, int]:
     return out
 
 
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a live process (0 once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 class PeakWatch:
     """Peak RSS of each process while it lives: the kernel's VmHWM (anonymous and mapped
     file pages together), and the largest anonymous RSS seen, sampled every 0.1 s (a
@@ -106,6 +115,8 @@ class PeakWatch:
         self.procs = procs
         self.hwm = dict.fromkeys(procs, 0)
         self.anon = dict.fromkeys(procs, 0)
+        self.cpu_s = dict.fromkeys(procs, 0.0)  # user + system, last seen
+        self.cpu_series: list[tuple[float, dict[str, float]]] = []  # (wall time, cpu_s)
         self._t = threading.Thread(target=self._run, daemon=True)
         self._t.start()
 
@@ -115,10 +126,19 @@ class PeakWatch:
                 st = _status_kib(p.pid) if p.poll() is None else {}
                 self.hwm[name] = max(self.hwm[name], st.get("VmHWM", 0))
                 self.anon[name] = max(self.anon[name], st.get("RssAnon", 0))
+                self.cpu_s[name] = max(self.cpu_s[name], _cpu_s(p.pid))
+            self.cpu_series.append((time.time(), dict(self.cpu_s)))
             time.sleep(0.1)  # sampling counters, not synchronising
 
     def join(self) -> None:
         self._t.join()
+
+    def cpu_between(self, t0: float, t1: float) -> dict[str, float]:
+        """CPU seconds each process spent between two wall times (sampled every 0.1 s)."""
+        at = [c for t, c in self.cpu_series if t0 <= t <= t1]
+        if len(at) < 2:
+            return dict.fromkeys(self.procs, float("nan"))
+        return {k: at[-1][k] - at[0][k] for k in self.procs}
 
 
 def _start_server(work: Path, env: dict[str, str]) -> tuple[subprocess.Popen[bytes], str, float]:
@@ -150,13 +170,64 @@ def _start_site(
     )  # fmt: skip
 
 
+def _server_stamps(work: Path) -> dict[tuple[str, int], datetime]:
+    """The server's round.opened, checkpoint.written and last upload.committed per round."""
+    stamps: dict[tuple[str, int], datetime] = {}
+    for e in read_json_events(work / "server.log"):
+        kind = e.get("event")
+        if kind in ("round.opened", "checkpoint.written", "upload.committed") and e.get("round"):
+            stamps[(kind, e["round"])] = datetime.fromisoformat(e["timestamp"])
+    return stamps
+
+
+def _phases(work: Path, evs: list[dict[str, Any]], rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Where a steady round goes (means from round STEADY_ROUND on): the slowest site's
+    download and upload (its delta is cast beside the upload), the last commit to the
+    checkpoint (aggregation included), the checkpoint to the next round's opening."""
+    st = _server_stamps(work)
+
+    def site_max(event: str) -> float:
+        per: dict[int, float] = {}
+        for e in evs:
+            if e.get("event") == event and e.get("round", 0) >= STEADY_ROUND:
+                per[e["round"]] = max(per.get(e["round"], 0.0), float(e["seconds"]))
+        return _mean(per.values())
+
+    def gap(a: str, b: str, shift: int = 0) -> float:
+        return _mean(
+            (st[(b, r + shift)] - st[(a, r)]).total_seconds()
+            for (ev, r) in list(st)
+            if ev == a and r >= STEADY_ROUND and (b, r + shift) in st
+        )
+
+    return {
+        "download_s": site_max("download.done"),
+        "upload_s": site_max("upload.done"),
+        "cast_s": site_max("delta.spooled"),
+        "commit_to_ckpt_s": gap("upload.committed", "checkpoint.written"),
+        "aggregation_s": _mean(r["aggregation_s"] for r in rows if r["round"] >= STEADY_ROUND),
+        "ckpt_to_open_s": gap("checkpoint.written", "round.opened", 1),
+    }
+
+
+def _steady_cpu(work: Path, watch: PeakWatch, names: list[str], rounds: int) -> dict[str, float]:
+    """CPU seconds per steady round of the server and of a site (mean): on 2 shared cores
+    a round lasts about as long as the CPU work of all its processes together."""
+    st = _server_stamps(work)
+    first = min(STEADY_ROUND, rounds)
+    if ("round.opened", first) not in st or ("checkpoint.written", rounds) not in st:
+        return {"server_cpu_s": float("nan"), "site_cpu_s": float("nan")}
+    t0 = st[("round.opened", first)].timestamp()
+    t1 = st[("checkpoint.written", rounds)].timestamp()
+    cpu = watch.cpu_between(t0, t1)
+    n = rounds - first + 1
+    return {"server_cpu_s": cpu["server"] / n, "site_cpu_s": _mean(cpu[s] for s in names) / n}
+
+
 def _cycles(work: Path, rounds: int) -> dict[int, float]:
     """Each round's cycle from the server's log: its opening to the next round's opening
     (broadcast included); the last one to its checkpoint."""
-    stamps = {}
-    for e in read_json_events(work / "server.log"):
-        if e.get("event") in ("round.opened", "checkpoint.written") and e.get("round"):
-            stamps[(e["event"], e["round"])] = datetime.fromisoformat(e["timestamp"])
+    stamps = _server_stamps(work)
     every = {
         r: (stamps[("round.opened", r + 1)] - stamps[("round.opened", r)]).total_seconds()
         for r in range(1, rounds)
@@ -206,6 +277,7 @@ def federation_round(
     ]
     return {
         **_transfer_figures(evs, rows, params, num_sites),
+        **_phases(work, evs, rows),
         "round_s": _mean(c for r, c in every.items() if r >= min(STEADY_ROUND, rounds)),
         "round_all_s": _mean(every.values()),
         "peak_rss_mb": watch.hwm["server"] / 1024,
@@ -215,6 +287,7 @@ def federation_round(
         "server_start_s": server_start_s,
         "site_start_s": min(registered) if registered else float("nan"),
         "delta_spool_s": _mean(e["seconds"] for e in evs if e.get("event") == "delta.spooled"),
+        **_steady_cpu(work, watch, names, rounds),
     }
 
 
@@ -278,6 +351,15 @@ def _print_row(
         f"{r['round_all_s']:.2f} s/round",
         flush=True,
     )
+    print(
+        f"{'':>31} a steady round: download {r['download_s']:.2f} s, upload "
+        f"{r['upload_s']:.2f} s (delta cast beside it {r['cast_s']:.2f} s), last commit to "
+        f"checkpoint {r['commit_to_ckpt_s']:.2f} s (aggregation {r['aggregation_s']:.2f} s), "
+        f"checkpoint to next round {r['ckpt_to_open_s']:.2f} s (slowest site each); "
+        f"CPU s per steady round: server {r['server_cpu_s']:.2f}, each site "
+        f"{r['site_cpu_s']:.2f}",
+        flush=True,
+    )
 
 
 def main() -> int:
@@ -291,6 +373,11 @@ def main() -> int:
         choices=["file", "memory"],
         default="file",
         help="a bench site's model: a mapped file in its state dir, or anonymous memory",
+    )
+    ap.add_argument(
+        "--keep",
+        type=Path,
+        help="keep each run's state and logs under this directory (default: a temp dir)",
     )
     a = ap.parse_args()
     ceiling = raw_grpc_ceiling()
@@ -315,8 +402,13 @@ def main() -> int:
         for sites in a.sites:
             for comp in a.compression:
                 params = int(n)
-                with tempfile.TemporaryDirectory(prefix="dvla-bench-") as d:
-                    r = federation_round(params, a.rounds, Path(d), sites, comp, a.site_model)
+                if a.keep is not None:
+                    d = a.keep / f"{params}-{sites}-{comp}"
+                    d.mkdir(parents=True, exist_ok=False)
+                    r = federation_round(params, a.rounds, d, sites, comp, a.site_model)
+                else:
+                    with tempfile.TemporaryDirectory(prefix="dvla-bench-") as t:
+                        r = federation_round(params, a.rounds, Path(t), sites, comp, a.site_model)
                 _print_row(r, params, sites, comp, ceiling, ceilings[sites])
     return 0
 
