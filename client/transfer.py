@@ -64,10 +64,10 @@ class GlobalDownload:
     received are fed to the sink from disk and the download asks only for the rest.
 
     Three threads share a chunk's work, in order: the gRPC thread receives, a decode
-    stage checks, decompresses and spools it, a cast stage hands it to the sink. Cast
-    and write into a bench site's mapped model took 20-24 ms per 4 MiB chunk here, the
-    decode 13 ms and the spool write 8-10 ms: on one thread they capped a download at
-    about 0.1 GB/s.
+    stage checks, decompresses and spools it, a cast stage hands it to the sink. The
+    cast is as heavy as the decode (per 4 MiB chunk on a loaded machine here: cast and
+    write into a bench site's mapped model 20-24 ms, decode 13 ms, spool write 8-10 ms),
+    so with a stage each they can run on two cores where a site has them.
     """
 
     def __init__(
