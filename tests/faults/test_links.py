@@ -44,7 +44,11 @@ def test_connection_cut_mid_upload_and_mid_download(
     cut = h.events(lab.server, "upload.interrupted")
     assert len(cut) == 1 and cut[0]["site"] == "site-1", cut
     committed_at_cut = cut[0]["committed_chunks"]
-    assert 0 < committed_at_cut < cut[0]["num_chunks"], cut
+    # Where the cut lands in what the server had committed depends on how far the server's
+    # reading lags the site: an upload may run 4 MiB (its HTTP/2 window) ahead, more than
+    # this test's whole delta, so a loaded server may have committed nothing yet. Either
+    # way the site must resume exactly at the server's committed chunk (below).
+    assert 0 <= committed_at_cut < cut[0]["num_chunks"], cut
 
     srv = h.prom(lab.state / "metrics.prom")
     c0 = h.prom(tmp_path / "site-0" / "metrics.prom")
