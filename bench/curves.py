@@ -4,7 +4,7 @@ federations on loopback (bench/transport.py's federation_round). Writes tables (
 .csv) and small PNG plots under bench/results/; asserts nothing.
 
     python bench/curves.py [--params 10e6 50e6 100e6 390e6] [--sites 2 4 8 16 32]
-                           [--sites-params 10e6] [--rounds 4]
+                           [--sites-params 10e6] [--rounds 4] [--curves params sites]
 
 Parameter counts from 1 B up take the whole machine (a 3.35 B server alone holds a
 13.4 GB master): pass them explicitly, on a quiet machine.
@@ -105,14 +105,29 @@ def main() -> int:
     ap.add_argument("--sites", nargs="+", type=int, default=[2, 4, 8, 16, 32])
     ap.add_argument("--sites-params", type=float, default=10e6)
     ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument(
+        "--curves",
+        nargs="+",
+        choices=["params", "sites"],
+        default=["params", "sites"],
+        help="which curves to measure (the others' files are left as they are)",
+    )
     a = ap.parse_args()
     RESULTS.mkdir(exist_ok=True)
-    by_params = []
-    for n in a.params:
-        by_params.append(measure(int(n), 2, a.rounds))
-        print({k: round(v, 2) for k, v in by_params[-1].items()}, flush=True)
-    write_table(by_params, "cost_params", "Cost against parameter count (2 sites, FedAvg)")
-    plot(by_params, "params", "cost_params", "parameters (M)")
+    if "params" in a.curves:
+        by_params = []
+        for n in a.params:
+            by_params.append(measure(int(n), 2, a.rounds))
+            print({k: round(v, 2) for k, v in by_params[-1].items()}, flush=True)
+        write_table(by_params, "cost_params", "Cost against parameter count (2 sites, FedAvg)")
+        plot(by_params, "params", "cost_params", "parameters (M)")
+        print(f"wrote {RESULTS}/cost_params.*")
+    if "sites" in a.curves:
+        _sites_curve(a)
+    return 0
+
+
+def _sites_curve(a: argparse.Namespace) -> None:
     by_sites = []
     for k in a.sites:
         by_sites.append(measure(int(a.sites_params), k, a.rounds))
@@ -123,8 +138,7 @@ def main() -> int:
         f"Cost against the number of sites ({a.sites_params / 1e6:.0f} M parameters, FedAvg)",
     )
     plot(by_sites, "sites", "cost_sites", "sites")
-    print(f"wrote {RESULTS}/cost_params.* and cost_sites.*")
-    return 0
+    print(f"wrote {RESULTS}/cost_sites.*")
 
 
 if __name__ == "__main__":
