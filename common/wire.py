@@ -48,7 +48,8 @@ GRPC_OPTIONS = [
 # window), fixed instead of grown by gRPC's bandwidth-delay probe: a CPU-bound server
 # reads slower than its sites send, and at 32 sites the probed windows took the server
 # to a peak RSS of 625 MB beside a 38 MB master (fixed windows of 64 KiB: 388 MB, 4 MiB:
-# 478 MB, 8 MiB: 594 MB). 4 MiB nearly covers a 1 Gbit/s link at 40 ms RTT
+# 478 MB, 8 MiB: 594 MB; one run each; later runs with 4 MiB gave 516-662 MB, with the
+# load of the moment). 4 MiB nearly covers a 1 Gbit/s link at 40 ms RTT
 # (bench/link_round.py: round 0.64 s, probed 0.76 s, 64 KiB windows 1.27 s).
 UPLOAD_WINDOW_BYTES = 4 << 20
 SERVER_OPTIONS = [
