@@ -17,13 +17,13 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from flwr.app import ConfigRecord, Context, Message, RecordDict
+from flwr.app import Context, Message
 from flwr.clientapp import ClientApp
 
 from dvla.client.tasks import TaskSite
 from dvla.common import tasks as T
+from dvla.common.flower_records import RECORD, from_record, to_record
 
-RECORD = "dvla"
 _SITES: dict[tuple[str, str], TaskSite] = {}  # kept while the runtime reuses the process
 
 
@@ -50,14 +50,14 @@ def _site(s: Mapping[str, Any]) -> TaskSite:
 
 
 def _task(msg: Message) -> T.Task:
-    rec = msg.content.config_records.get(RECORD)
-    if rec is None:
+    task = from_record(msg.content)
+    if task is None:
         raise ValueError(f"the message carries no {RECORD!r} record: not a decent-vla task")
-    return {k: v for k, v in rec.items() if isinstance(v, bytes | list)}
+    return task
 
 
 def _answer(msg: Message, reply: T.Task) -> Message:
-    return Message(RecordDict({RECORD: ConfigRecord(dict(reply))}), reply_to=msg)
+    return Message(to_record(reply), reply_to=msg)
 
 
 def make_client_app(settings: Mapping[str, Any] | None = None) -> ClientApp:

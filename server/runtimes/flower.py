@@ -23,15 +23,15 @@ from pathlib import Path
 from typing import Any
 
 import structlog
-from flwr.app import ConfigRecord, Context, Message, MessageType, RecordDict
+from flwr.app import Context, Message, MessageType
 from flwr.serverapp import Grid, ServerApp
 
 from dvla.common import exitcodes
 from dvla.common import tasks as T
 from dvla.common.config import load_config
+from dvla.common.flower_records import RECORD, from_record, to_record
 
 log = structlog.get_logger("dvla.server")
-RECORD = "dvla"  # the ConfigRecord a task or a reply rides in
 HELLO = b"hello"
 
 
@@ -48,18 +48,16 @@ def settings_of(context: Context, given: Mapping[str, Any] | None) -> dict[str, 
 
 
 def _message(node: int, task: T.Task, kind: str) -> Message:
-    return Message(
-        RecordDict({RECORD: ConfigRecord(dict(task))}), dst_node_id=node, message_type=kind
-    )
+    return Message(to_record(task), dst_node_id=node, message_type=kind)
 
 
 def _reply(msg: Message) -> T.Task | BaseException:
     if msg.has_error():
         return RuntimeError(f"the site's ClientApp failed: {msg.error.reason}")
-    rec = msg.content.config_records.get(RECORD)
-    if rec is None:
+    task = from_record(msg.content)
+    if task is None:
         return ValueError(f"the reply carries no {RECORD!r} record")
-    return {k: v for k, v in rec.items() if isinstance(v, bytes | list)}
+    return task
 
 
 def _nodes(grid: Grid, want: int, timeout_s: float) -> list[int]:
