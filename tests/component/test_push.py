@@ -5,8 +5,10 @@ blob codec NVFlare uses."""
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import pytest
 from prometheus_client import CollectorRegistry
 
 from dvla.client.tasks import TaskSite
@@ -30,6 +32,26 @@ def sites_send(root: Path, reverse: bool = False) -> tuple[list[str], Send]:
     return sorted(sites), send
 
 
+@pytest.fixture
+def bootstrap_federation(tmp_path: Path) -> Iterator[Callable[[str], Federation]]:
+    """Makes the federation whose scope comes from the named site's upload; stopped after."""
+    made: list[Federation] = []
+
+    def make(site: str) -> Federation:
+        fed = Federation(
+            load_config(CONFIG),
+            tmp_path / "server",
+            ServerMetrics(CollectorRegistry()),
+            scope=ExpectedScope("bootstrap-site", bootstrap_site=site),
+        )
+        made.append(fed)
+        return fed
+
+    yield make
+    for fed in made:
+        fed.stop()
+
+
 def test_push_runs_the_experiment_to_its_checkpoints(tmp_path: Path) -> None:
     exp = load_config(CONFIG)
     ids, send = sites_send(tmp_path / "sites")
@@ -42,20 +64,13 @@ def test_push_runs_the_experiment_to_its_checkpoints(tmp_path: Path) -> None:
 
 
 def test_a_site_answering_before_the_bootstrap_site_joins_once_the_scope_is_in(
-    tmp_path: Path,
+    tmp_path: Path, bootstrap_federation: Callable[[str], Federation]
 ) -> None:
     """The scope comes from site-1's upload: site-0, registering first, is answered "retry"
     (scope_pending) until then, and the driver registers it on a later step rather than
     counting it out."""
-    exp = load_config(CONFIG)
     ids, send = sites_send(tmp_path / "sites", reverse=True)
-    fed = Federation(
-        exp,
-        tmp_path / "server",
-        ServerMetrics(CollectorRegistry()),
-        scope=ExpectedScope("bootstrap-site", bootstrap_site="site-1"),
-    )
-    driver = PushDriver(fed, ids, send, runtime="test")
+    driver = PushDriver(bootstrap_federation("site-1"), ids, send, runtime="test")
     outcome = driver.run()
     assert outcome.done, outcome.reason
     assert driver.refused == {}
@@ -63,8 +78,9 @@ def test_a_site_answering_before_the_bootstrap_site_joins_once_the_scope_is_in(
     assert [r["num_sites"] for r in rows] == [2, 2, 2]
 
 
-def test_a_site_that_registers_as_another_is_counted_out(tmp_path: Path) -> None:
-    exp = load_config(CONFIG)
+def test_a_site_that_registers_as_another_is_counted_out(
+    tmp_path: Path, bootstrap_federation: Callable[[str], Federation]
+) -> None:
     ids, honest = sites_send(tmp_path / "sites")
 
     def send(tasks: dict[str, T.Task]) -> dict[str, T.Task | BaseException]:
@@ -73,13 +89,6 @@ def test_a_site_that_registers_as_another_is_counted_out(tmp_path: Path) -> None
             out["site-1"] = out["site-0"]  # site-1's node answers with site-0's registration
         return out
 
-    fed = Federation(
-        exp,
-        tmp_path / "server",
-        ServerMetrics(CollectorRegistry()),
-        scope=ExpectedScope("bootstrap-site", bootstrap_site="site-0"),
-    )
-    driver = PushDriver(fed, ids, send, runtime="test")
+    driver = PushDriver(bootstrap_federation("site-0"), ids, send, runtime="test")
     driver._join()
     assert "site-1" in driver.refused and "registered as 'site-0'" in driver.refused["site-1"]
-    fed.stop()
