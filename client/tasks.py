@@ -9,7 +9,9 @@ gets the task's plan once, then "done": one task is one round trip of the protoc
 A :class:`TaskSite` keeps the built policy backend between tasks when the runtime reuses
 its process (Flower's simulation engine, NVFlare's client), and rebuilds it from the
 site's state directory (personal parameters, spool) when the runtime starts a process per
-task; either way the scope itself arrives with every round's broadcast.
+task; either way the scope itself arrives with every round's broadcast. It keeps the site
+daemon with the backend too: a daemon takes the scope's fp32 digest when it is built, a
+full pass over the scope, which one per task made a pass per round at paper scale.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import structlog
 from prometheus_client import CollectorRegistry
@@ -28,6 +30,9 @@ from dvla.common import tasks as T
 from dvla.common.chunkwire import decode_download_response
 from dvla.common.partition import PartitionManifest
 from dvla.v1 import federation_pb2 as pb
+
+if TYPE_CHECKING:
+    from dvla.client.site import SiteDaemon
 
 log = structlog.get_logger("dvla.client")
 
@@ -92,6 +97,10 @@ class TaskSite:
         self.metrics = ClientMetrics(CollectorRegistry())
         self._backend: Any = None
         self._built_for: str | None = None  # the experiment hash the backend was built for
+        self._daemon: SiteDaemon | None = None  # over self._backend, reused by later tasks
+        # A task has run that may have written the scope (a round's global, its training)
+        # since the kept daemon took its digest.
+        self._scope_moved = False
 
     def _build(self, exp: Any, served: PartitionManifest | None) -> Any:
         from argparse import Namespace
@@ -110,10 +119,34 @@ class TaskSite:
         self._backend, self._built_for = backend, exp.config_hash()
         return backend
 
+    def _site_daemon(
+        self, task: T.Task, kind: bytes, exp: Any, served: PartitionManifest | None
+    ) -> tuple[SiteDaemon, TaskTransport]:
+        """The site daemon for ``task`` over its own transport: the kept one where its
+        digest still holds for what the task reads, else a new one (which takes it)."""
+        from dvla.client.site import SiteDaemon
+
+        backend = self._build(exp, served)
+        transport = TaskTransport(task)
+        # Only a join (the registration) and an initial upload send the digest; a round's
+        # task registers too, but that registration stays on this side.
+        reads_digest = kind == T.JOIN or _action(task) == pb.ROUND_ACTION_UPLOAD_INITIAL
+        daemon = self._daemon
+        if daemon is None or daemon.backend is not backend or (reads_digest and self._scope_moved):
+            daemon = SiteDaemon(transport, exp, self.site_id, backend, self.state_dir, self.metrics)
+            self._daemon, self._scope_moved = daemon, False
+        else:
+            # What a new daemon would start from: this task's transport and experiment, no
+            # session (each task brings its own), the progress recorded in site.json.
+            daemon.transport, daemon.exp, daemon.session = transport, exp, None
+            daemon.last_round = daemon._load_progress()
+        if kind == T.WORK and not reads_digest:
+            self._scope_moved = True
+        return daemon, transport
+
     def handle(self, task: T.Task) -> T.Task:
         """The reply to one task (see common/tasks.py)."""
         from dvla.client.main import served_experiment
-        from dvla.client.site import SiteDaemon
 
         kind = T.one(task, "kind")
         if kind not in (T.JOIN, T.WORK):
@@ -122,11 +155,15 @@ class TaskSite:
             pb.GetExperimentResponse.FromString(T.one(task, "experiment"))
         )
         with structlog.contextvars.bound_contextvars(site=self.site_id, experiment=exp.name):
-            transport = TaskTransport(task)
-            daemon = SiteDaemon(
-                transport, exp, self.site_id, self._build(exp, served), self.state_dir, self.metrics
-            )
+            daemon, transport = self._site_daemon(task, kind, exp, served)
             if kind == T.JOIN:
                 return {"register": daemon.register_request().SerializeToString()}
             daemon.run()
             return {"upload": transport.sent}
+
+
+def _action(task: T.Task) -> int | None:
+    """The round action a work task's plan gives (None: it carries none)."""
+    if "wait" not in task:
+        return None
+    return int(pb.WaitRoundResponse.FromString(T.one(task, "wait")).action)

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 from prometheus_client import CollectorRegistry
 
+from dvla.client.scope_stream import ScopeStream
 from dvla.client.tasks import TaskSite
 from dvla.common import tasks as T
 from dvla.common.config import load_config
@@ -18,12 +19,15 @@ from dvla.server.federation import Federation
 from dvla.server.metrics import ServerMetrics
 from dvla.server.push import PushDriver, Send, run_federation
 from dvla.server.scope import ExpectedScope
+from dvla.v1 import federation_pb2 as pb
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "tests" / "numpy_2sites.yaml"
 
 
-def sites_send(root: Path, reverse: bool = False) -> tuple[list[str], Send]:
-    sites = {s: TaskSite(s, root / s) for s in ("site-0", "site-1")}
+def sites_send(
+    root: Path, reverse: bool = False, sites: dict[str, TaskSite] | None = None
+) -> tuple[list[str], Send]:
+    sites = sites if sites is not None else {s: TaskSite(s, root / s) for s in ("site-0", "site-1")}
 
     def send(tasks: dict[str, T.Task]) -> dict[str, T.Task | BaseException]:
         order = sorted(tasks, reverse=reverse)  # the runtime answers in its own order
@@ -92,3 +96,66 @@ def test_a_site_that_registers_as_another_is_counted_out(
     driver = PushDriver(bootstrap_federation("site-0"), ids, send, runtime="test")
     driver._join()
     assert "site-1" in driver.refused and "registered as 'site-0'" in driver.refused["site-1"]
+
+
+class DaemonPerTask(TaskSite):
+    """A site that builds its daemon anew for every task, as TaskSite once did."""
+
+    def handle(self, task: T.Task) -> T.Task:
+        self._daemon = None
+        return super().handle(task)
+
+
+def _masters(server: Path) -> list[bytes]:
+    return [p.read_bytes() for p in sorted(server.glob("checkpoints/round-*/master.safetensors"))]
+
+
+def test_a_site_takes_its_scope_digest_once_and_answers_as_before(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every task of a site reuses its daemon: the scope's fp32 digest (a full pass over
+    the scope) is taken once per site for the whole run, not once per task, and every
+    round's master is byte for byte the one of sites that build a daemon per task."""
+    calls: list[int] = []
+    digest = ScopeStream.f32_digest
+
+    def counted(self: ScopeStream, threads: int = 1) -> bytes:
+        calls.append(1)
+        return digest(self, threads)
+
+    monkeypatch.setattr(ScopeStream, "f32_digest", counted)
+    exp = load_config(CONFIG)
+    sites = {s: TaskSite(s, tmp_path / "kept" / s) for s in ("site-0", "site-1")}
+    joins: dict[str, T.Task] = {}
+    first: dict[str, T.Task | BaseException] = {}
+    ids, answer = sites_send(tmp_path, sites=sites)
+
+    def send(tasks: dict[str, T.Task]) -> dict[str, T.Task | BaseException]:
+        replies = answer(tasks)
+        if not joins:
+            joins.update(tasks)
+            first.update(replies)
+        return replies
+
+    assert run_federation(exp, tmp_path / "kept-server", ids, send, runtime="test").done
+    assert len(calls) == len(ids)  # one per site, for 1 join + 3 rounds of tasks each
+
+    fresh = {s: DaemonPerTask(s, tmp_path / "fresh" / s) for s in ids}
+    _, send_fresh = sites_send(tmp_path, sites=fresh)
+    assert run_federation(exp, tmp_path / "fresh-server", ids, send_fresh, runtime="test").done
+    assert len(calls) > 2 * len(ids)
+    kept, per_task = _masters(tmp_path / "kept-server"), _masters(tmp_path / "fresh-server")
+    assert len(kept) == exp.fl.rounds and kept == per_task
+
+    # The rounds wrote the scope: a join now (a federation started again beside this
+    # process) registers the digest of the scope as it is, as a new daemon would.
+    def registered(reply: T.Task | BaseException) -> bytes:
+        assert not isinstance(reply, BaseException), reply
+        return bytes(pb.RegisterRequest.FromString(T.one(reply, "register")).initial_sha256)
+
+    assert joins["site-0"]["kind"] == T.JOIN
+    before = len(calls)
+    got = registered(sites["site-0"].handle(joins["site-0"]))
+    want = registered(fresh["site-0"].handle(joins["site-0"]))
+    assert len(calls) == before + 2
+    assert got == want != registered(first["site-0"])
