@@ -12,7 +12,6 @@ host and is not counted.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import socket
@@ -26,6 +25,8 @@ from typing import Any
 import psutil
 from link import LinkEmulator
 from transport import STEADY_ROUND, _mean, _status_kib
+
+from dvla.common.procs import stop_tree
 
 FLWR_VERSION = "1.42.0"
 BENCH = Path(__file__).resolve().parent
@@ -135,15 +136,7 @@ def _name(p: psutil.Process) -> str:
 def stop_trees(pids: list[int], grace_s: float = 10.0) -> None:
     """SIGTERM every process of these trees by PID (Flower starts its SuperExec and app
     processes in sessions of their own), then SIGKILL what is left after ``grace_s``."""
-    procs = [p for pid in pids for p in _tree(pid)]
-    for p in procs:
-        with contextlib.suppress(psutil.Error):
-            p.terminate()
-    _, left = psutil.wait_procs(procs, timeout=grace_s)
-    for p in left:
-        with contextlib.suppress(psutil.Error):
-            p.kill()
-    psutil.wait_procs(left, timeout=grace_s)
+    stop_tree(pids, grace_s)
 
 
 def _wait_port(port: int, proc: subprocess.Popen[bytes], log: Path, timeout_s: float) -> None:

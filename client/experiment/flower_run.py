@@ -31,6 +31,7 @@ import structlog
 from dvla.common import exitcodes
 from dvla.common.config import load_config
 from dvla.common.logs import configure_logging
+from dvla.common.procs import stop_tree
 from dvla.common.state_layout import StateLayout
 
 log = structlog.get_logger("dvla.run")
@@ -200,17 +201,15 @@ class _Deployment:
         order = [n for n in self.procs if n != "superlink"] + ["superlink"]
         for name in order:
             p = self.procs.get(name)
-            if p is None or p.poll() is not None:
+            if p is None:
                 continue
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, 15)  # its session: Flower's own app processes too
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, 9)
-                p.wait()
-            log.info("flower.stopped", process=name, pid=p.pid, code=p.returncode)
+            running = p.poll() is None
+            # Its tree and its session: Flower's own app processes too.
+            killed = stop_tree([p], grace_s=20)
+            if killed:
+                log.warning("flower.killed", process=name, pids=[k.pid for k in killed])
+            if running:
+                log.info("flower.stopped", process=name, pid=p.pid, code=p.returncode)
         for f in self._logs:
             f.close()
 

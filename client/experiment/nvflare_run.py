@@ -39,6 +39,7 @@ from dvla.common.atomic import write_bytes_atomic
 from dvla.common.config import ExperimentConfig, load_config
 from dvla.common.logs import configure_logging
 from dvla.common.partition import site_id
+from dvla.common.procs import stop_tree
 
 log = structlog.get_logger("dvla.run")
 
@@ -128,39 +129,6 @@ def _env(home: Path | None = None) -> dict[str, str]:
     return env
 
 
-def _proc_table() -> dict[int, tuple[int, int, str]]:
-    """pid -> (parent pid, process group, start time) of the live processes (Linux /proc)."""
-    out = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        with contextlib.suppress(OSError, ValueError, IndexError):
-            f = stat.read_text().rsplit(")", 1)[1].split()
-            if f[0] != "Z":
-                out[int(stat.parent.name)] = (int(f[1]), int(f[2]), f[19])
-    return out
-
-
-def _tree(root: int) -> dict[int, str]:
-    """The descendants of ``root`` and the members of its process group, by start time
-    (NVFlare's simulator starts each site in a session of its own)."""
-    table = _proc_table()
-    found = {pid: v[2] for pid, v in table.items() if v[1] == root and pid != root}
-    todo = [root]
-    while todo:
-        parent = todo.pop()
-        for pid, (ppid, _, started) in table.items():
-            if ppid == parent and pid not in found:
-                found[pid] = started
-                todo.append(pid)
-    return found
-
-
-def _kill_if_same(pid: int, started: str) -> None:
-    """SIGKILL ``pid`` if it is still the process that started at ``started``."""
-    if _proc_table().get(pid, (0, 0, ""))[2] == started:
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
-
-
 class _Procs:
     """Processes this run started, each in its own session; stopped by PID on exit."""
 
@@ -187,18 +155,11 @@ class _Procs:
 
     def stop(self, name: str, grace_s: float = 20.0) -> None:
         p = self.procs[name]
-        tree = _tree(p.pid)  # before any signal: an orphan is re-parented and lost
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGTERM)  # its session: NVFlare's job processes
-            try:
-                p.wait(timeout=grace_s)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
-        for pid, started in tree.items():  # those that outlived it, or left its session
-            _kill_if_same(pid, started)
+        # Its tree and its session: NVFlare's job processes, and the simulator's sites,
+        # each in a session of its own.
+        killed = stop_tree([p], grace_s)
+        if killed:
+            log.warning("nvflare.killed", process=name, pids=[k.pid for k in killed])
         log.info("nvflare.stopped", process=name, pid=p.pid, code=p.returncode)
 
     def close(self) -> None:
