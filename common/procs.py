@@ -77,7 +77,8 @@ def stop_tree(roots: Iterable[Root], grace_s: float) -> list[psutil.Process]:
     again. The processes that had to be killed; a ``Popen`` root is reaped either way."""
     roots = list(roots)
     popens = [r for r in roots if isinstance(r, subprocess.Popen)]
-    procs = list({p.pid: p for r in roots for p in tree(r)}.values())
+    me = os.getpid()  # a tree taken from an ancestor of ours would hold us too
+    procs = list({p.pid: p for r in roots for p in tree(r) if p.pid != me}.values())
     for p in procs:
         with contextlib.suppress(psutil.Error):
             p.terminate()
@@ -88,7 +89,7 @@ def stop_tree(roots: Iterable[Root], grace_s: float) -> list[psutil.Process]:
     for p in left:
         with contextlib.suppress(psutil.Error):
             late += p.children(recursive=True)
-    killed = list({p.pid: p for p in [*left, *late] if _running(p)}.values())
+    killed = list({p.pid: p for p in [*left, *late] if p.pid != me and _running(p)}.values())
     for p in killed:
         with contextlib.suppress(psutil.Error):
             p.kill()
