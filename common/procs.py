@@ -63,9 +63,9 @@ def _wait(
     """Those of ``procs`` still running after ``grace_s`` (at once when none is)."""
     deadline = time.monotonic() + grace_s
     while True:
-        for p in popens:
-            p.poll()  # reap our own children, which sets their returncode
         left = [p for p in procs if _running(p)]
+        for p in popens:  # after the look: a child that has ended waits as a zombie
+            p.poll()  # reap it, which sets its returncode
         if not left or time.monotonic() >= deadline:
             return left
         time.sleep(_POLL_S)
