@@ -48,9 +48,13 @@ def _group(pgid: int) -> list[psutil.Process]:
 
 
 def _running(p: psutil.Process) -> bool:
-    """False once it has exited (a zombie has: only its parent's reaping is left)."""
+    """False once it has exited: gone, or a zombie with no thread left (only its parent's
+    reaping is left). A process whose main thread ended while others run shows as a
+    zombie too, and is running: NVFlare's POC client is one once its job is over."""
     try:
-        return p.is_running() and p.status() != psutil.STATUS_ZOMBIE
+        if not p.is_running():
+            return False
+        return p.status() != psutil.STATUS_ZOMBIE or p.num_threads() > 1
     except psutil.NoSuchProcess:
         return False
     except psutil.Error:
@@ -61,11 +65,10 @@ def _wait(
     procs: list[psutil.Process], popens: list[subprocess.Popen[Any]], grace_s: float
 ) -> list[psutil.Process]:
     """Those of ``procs`` still running after ``grace_s`` (at once when none is)."""
+    ours = {p.pid: p for p in popens}  # for our own children waitpid says it exactly
     deadline = time.monotonic() + grace_s
     while True:
-        left = [p for p in procs if _running(p)]
-        for p in popens:  # after the look: a child that has ended waits as a zombie
-            p.poll()  # reap it, which sets its returncode
+        left = [p for p in procs if (ours[p.pid].poll() is None if p.pid in ours else _running(p))]
         if not left or time.monotonic() >= deadline:
             return left
         time.sleep(_POLL_S)

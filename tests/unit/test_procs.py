@@ -133,3 +133,25 @@ def test_trees_given_by_pid_outside_a_session_of_their_own(start: Start) -> None
         -signal.SIGKILL,
     ]
     assert psutil.Process().is_running()
+
+
+def test_a_root_whose_main_thread_ended_is_waited_for_and_reaped() -> None:
+    """A process whose main thread has ended while another runs shows as a zombie, yet
+    runs (NVFlare's POC client once its job is over): it is stopped, not taken for gone."""
+    code = (
+        "import ctypes, threading, time\n"
+        "threading.Thread(target=time.sleep, args=(600,)).start()\n"
+        "ctypes.CDLL(None).pthread_exit(None)\n"
+    )
+    root = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
+    try:
+        deadline = time.monotonic() + DEADLINE_S
+        while psutil.Process(root.pid).status() != psutil.STATUS_ZOMBIE:
+            assert time.monotonic() < deadline, "the main thread did not end"
+            time.sleep(0.02)  # polling for the main thread's end
+        assert stop_tree([root], grace_s=30) == []
+        assert root.returncode == -signal.SIGTERM
+    finally:
+        if root.poll() is None:
+            root.kill()
+            root.wait()
