@@ -57,10 +57,10 @@ def _chunk(gate: threading.Event | None = None, fail_at: int | None = None):  # 
     raw = memoryview(BITS).cast("B")
 
     def chunk(seq: int) -> memoryview:
-        if seq == fail_at:
-            raise ValueError(f"chunk {seq} cannot be cast")
         if seq >= 2 and gate is not None:
             gate.wait(10)
+        if seq == fail_at:
+            raise ValueError(f"chunk {seq} cannot be cast")
         off, length = DELTA.chunk_span(seq)
         return raw[off : off + length]
 
@@ -89,8 +89,10 @@ def test_a_delta_is_read_while_it_is_cast_and_its_meta_comes_last(tmp_path: Path
 
 
 def test_a_cast_error_reaches_the_reader(tmp_path: Path) -> None:
-    w = _start(tmp_path, _chunk(fail_at=3))
+    gate = threading.Event()  # chunk 3 fails only once chunk 0 was read (no race)
+    w = _start(tmp_path, _chunk(gate, fail_at=3))
     assert w.read_chunk(DELTA, 0)  # type: ignore[attr-defined]
+    gate.set()
     with pytest.raises(ValueError, match="chunk 3 cannot be cast"):
         w.read_chunk(DELTA, 4)  # type: ignore[attr-defined]
     with pytest.raises(ValueError, match="chunk 3"):
