@@ -29,6 +29,7 @@ from dvla.common.codec import StreamFormat
 from dvla.common.config import ExperimentConfig
 from dvla.common.direct_io import aligned_empty, aligned_zeros
 from dvla.common.partition import PartitionManifest
+from dvla.common.pipeline import Watermark
 from dvla.common.round_config import check_round_config
 from dvla.common.shard import ShardDeclaration, ShardMismatch, check_shard
 from dvla.common.state_layout import StateLayout, round_dirs
@@ -109,6 +110,11 @@ class Federation:
         return self._state.completed
 
     @property
+    def folded(self) -> int:
+        """Rounds folded into the master; the last may still be being checkpointed."""
+        return self._state.folded
+
+    @property
     def done(self) -> bool:
         return self._state.completed >= self.total_rounds
 
@@ -136,7 +142,7 @@ class Federation:
         self.scope.check_restored(ckpt.manifest, initial)
         state = self._fresh_state(ckpt.master, ckpt.strategy_state)
         self._state.model = GlobalModel(ckpt.manifest, ckpt.master, state, initial)
-        self._state.completed = int(ckpt.meta["completed_rounds"])
+        self._state.completed = self._state.folded = int(ckpt.meta["completed_rounds"])
         self.strategy.load_scalar_state(ckpt.meta.get("strategy_scalars", {}))
         self.roundlog.reconcile(self.completed, ckpt.meta.get("round_metrics"))
         self.metrics.round.set(self.completed)
@@ -188,7 +194,7 @@ class Federation:
         with self._cond:
             st = self._state
             # FedProx's mu is the same every round: the next round's tells.
-            mu = self.strategy.configure_round(st.completed + 1).get("proximal_mu", 0.0)
+            mu = self.strategy.configure_round(st.folded + 1).get("proximal_mu", 0.0)
             if float(mu) > 0 and not supports_proximal:
                 raise FederationError(
                     "FAILED_PRECONDITION",
@@ -456,6 +462,11 @@ class Federation:
         """Until a quorum of sites is live, or at once when a round has carried uploads."""
         return self._wait(lambda: carried or len(self.sites.live(self.clock())) >= self.exp.quorum)
 
+    def sites_ready(self, carried: bool) -> bool:
+        """wait_sites without the wait: whether a round could open now."""
+        with self._cond:
+            return carried or len(self.sites.live(self.clock())) >= self.exp.quorum
+
     def wait_closable(self) -> bool:
         """Until the open round may close (False: stopped first)."""
         return self._wait(
@@ -463,6 +474,11 @@ class Federation:
                 self.clock(), self.exp.quorum, self.exp.fl.round_timeout_s, self._site_lost
             )
         )
+
+    def wait_checkpointed(self, number: int, timeout_s: float) -> bool:
+        """Until round ``number`` is checkpointed (it is written while the next round
+        runs), or ``timeout_s``; True when it is."""
+        return self._wait(lambda: self._state.completed >= number, timeout_s)
 
     def wait_told_done(self, timeout_s: float) -> bool:
         """Until every live site has been told the experiment is done, or ``timeout_s``."""
@@ -550,6 +566,13 @@ class Federation:
         with self._cond:
             return self._state.writable_model()
 
+    def fold_round(self, number: int) -> None:
+        """Round ``number`` is folded into the master; the next round may open while its
+        checkpoint is written (``complete_round`` says when it is on disk)."""
+        with self._cond:
+            self._state.fold(number)
+            self._cond.notify_all()
+
     def complete_round(self, number: int, round_metrics: dict[str, Any] | None) -> None:
         """Round ``number`` is checkpointed (0: the initial global): record it, close it."""
         with self._cond:
@@ -560,9 +583,19 @@ class Federation:
                 self.metrics.round_duration.observe(round_metrics.get("duration_s", 0.0))
             self._cond.notify_all()
 
-    def make_broadcast(self, number: int) -> BroadcastImage:
+    def pending_broadcast(self, number: int) -> BroadcastImage:
+        """An empty image of round ``number``'s broadcast, for ``make_broadcast`` to fill
+        (a round may open on it: its downloads follow the encode)."""
+        return BroadcastImage(
+            number, self.layout.broadcast_frames(number), self.stream_format("broadcast"), b"", 0
+        )
+
+    def make_broadcast(
+        self, number: int, final: Watermark | None = None, image: BroadcastImage | None = None
+    ) -> BroadcastImage:
         """Round ``number``'s broadcast of the master (read outside the lock: only the
-        coordinator, which calls this, changes the master)."""
+        coordinator, which calls this, changes the master; with ``final``, behind its
+        fold), into ``image`` when given."""
         model = self._state.model
         assert model is not None
         return build_broadcast(
@@ -571,7 +604,14 @@ class Federation:
             self.layout.broadcast_frames(number),
             self.stream_format("broadcast"),
             level=self.exp.transfer.zstd_level,
+            final=final,
+            image=image,
         )
+
+    def is_open(self, number: int) -> bool:
+        """Whether round ``number`` is open (the coordinator may open it early)."""
+        with self._cond:
+            return self._state.open is not None and self._state.open.number == number
 
     def drop_round_uploads(self, number: int) -> None:
         """A checkpointed round's spool records and session files."""

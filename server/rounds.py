@@ -8,12 +8,17 @@ every reader and writer goes through Federation's methods (the request handlers'
 coordinator's alike).
 
 The one thing changed outside that lock is the model's arrays: the coordinator folds a
-round into the master and the strategy's buffers, and checkpoints them, without holding
-the lock (seconds to minutes for a large scope). That is safe because it happens only
-while no round accepts uploads: ``Federation.writable_model`` hands the model out only
-when the open round is ``closing`` (or no round is open), and a closing round refuses
-every upload (``check_upload_open``, ``Federation.commit_upload``) until
-``Federation.complete_round`` ends it.
+round into the master and the strategy's buffers without holding the lock (seconds to
+minutes for a large scope). That is safe because it happens only while no round accepts
+uploads: ``Federation.writable_model`` hands the model out only when the open round is
+``closing`` (or no round is open), and a closing round refuses every upload
+(``check_upload_open``, ``Federation.commit_upload``) until ``Federation.fold_round``
+ends it. The coordinator then opens the next round while it still folds (its broadcast
+follows the fold; see ``coordinator``): no site holds that round's global before the
+fold is done, and its uploads are only spooled. The folded round's checkpoint is written
+from the master while the next round runs (reading it only), so ``writable_model``
+also refuses until ``Federation.complete_round`` says that checkpoint is on disk:
+``folded`` is at most one round ahead of ``completed``.
 
 This module imports neither ``federation`` nor ``upload_rules``: both import it.
 """
@@ -110,6 +115,9 @@ class RoundState:
     model: GlobalModel | None = None
     bootstrap: Bootstrap | None = None
     open: OpenRound | None = None
+    # Rounds folded into the master, and rounds checkpointed: the checkpoint of round
+    # ``folded`` is written while the next round runs, so completed <= folded <= completed + 1.
+    folded: int = 0
     completed: int = 0
 
     def scope(self) -> tuple[Manifest | None, str]:
@@ -195,20 +203,38 @@ class RoundState:
 
     def writable_model(self) -> GlobalModel:
         """The model, for the coordinator to change outside the lock: refused while a
-        round accepts uploads (the invariant the module's docstring states)."""
-        if self.model is None or (self.open is not None and not self.open.closing):
+        round accepts uploads (the invariant the module's docstring states), and while
+        the round last folded into it is not checkpointed yet (its checkpoint is being
+        written from the master)."""
+        if (
+            self.model is None
+            or (self.open is not None and not self.open.closing)
+            or self.folded > self.completed
+        ):
             raise RuntimeError(
-                "the master is written only while no round accepts uploads "
-                f"(open round: {self.open.number if self.open else None}, "
-                f"global model: {self.model is not None})"
+                "the master is written only while no round accepts uploads and the last "
+                f"folded round is checkpointed (open round: "
+                f"{self.open.number if self.open else None}, folded: {self.folded}, "
+                f"checkpointed: {self.completed}, global model: {self.model is not None})"
             )
         return self.model
 
-    def complete(self, number: int) -> None:
-        """Round ``number`` is checkpointed (0: the initial global)."""
-        assert self.open is None or (self.open.closing and self.open.number == number)
-        self.completed = number
+    def fold(self, number: int) -> None:
+        """Round ``number`` is folded into the master: it is over, the next may open
+        while its checkpoint is written."""
+        assert self.open is not None and self.open.closing and self.open.number == number
+        assert number == self.completed + 1, "a round folds only onto a checkpointed master"
+        self.folded = number
         self.open = None
+
+    def complete(self, number: int) -> None:
+        """Round ``number`` is checkpointed (0: the initial global). A round that was
+        not folded first (a closing round checkpointed at once) is over here."""
+        if self.open is not None and self.open.closing and self.open.number == number:
+            self.open = None
+        assert number in (self.folded, self.folded + 1) or number == 0, (number, self.folded)
+        self.folded = max(self.folded, number)
+        self.completed = number
 
     def closable(
         self, now: float, quorum: int, timeout_s: float, lost: Callable[[str], bool]

@@ -82,7 +82,10 @@ def test_round_aggregates_uploads_and_replays_count_once(make_server) -> None:  
     assert b.upload_delta(1, 0.5).committed
     w = a.wait(after=1)
     assert w.action == pb.ROUND_ACTION_TRAIN and w.plan.round == 2
-    assert s.fed.completed == 1
+    # Round 2 opens on the folded master; round 1's checkpoint is written beside it.
+    assert s.fed.folded == 1
+    assert s.fed.wait_checkpointed(1, 30)
+    assert s.fed.store.rounds()[-1] == 1
     np.testing.assert_allclose(s.fed.master, initial() + 0.5, rtol=0, atol=1e-6)
 
 
