@@ -243,13 +243,7 @@ class SiteDaemon:
         self.metrics.round.set(plan.round)
         spooled = self.spool.get(plan.round)
         delta: DeltaSource
-        # A plan made while the server still encoded the broadcast names no digest: a
-        # spooled delta cannot be matched to it, and the round is trained again.
-        if (
-            spooled is None
-            or not plan.global_sha256
-            or spooled.global_sha256 != plan.global_sha256.hex()
-        ):
+        if spooled is None or spooled.global_sha256 != plan.global_sha256.hex():
             try:
                 delta = self._train(plan)
             except RoundMoved as err:
@@ -274,9 +268,8 @@ class SiteDaemon:
         if accepted:
             self.metrics.rounds_completed.inc()
 
-    def _download(self, plan: pb.RoundPlan) -> bytes:
-        """Receive the round's global straight into the backend's tensors; return its
-        stream digest (the trailer's, checked against the plan's when it names one)."""
+    def _download(self, plan: pb.RoundPlan) -> None:
+        """Receive the round's global straight into the backend's tensors."""
         fmt = scope_format(self.exp.transfer, self.manifest, "broadcast")
         try:  # received chunks go to disk too, so a restarted process resumes the download
             spool: DownloadSpool | None = DownloadSpool(
@@ -304,11 +297,10 @@ class SiteDaemon:
             seconds=round(time.perf_counter() - t0, 3),
         )
         self.backend.scope_received()
-        return dl.sha256
 
     def _train(self, plan: pb.RoundPlan) -> DeltaSource:
         config = round_config_from_pb(plan)  # a key this version does not know: refused
-        global_sha256 = self._download(plan)
+        self._download(plan)
         hb = threading.Thread(target=self._heartbeats, args=(plan.round,), daemon=True)
         stop_hb = threading.Event()
         self._hb_stop = stop_hb
@@ -341,7 +333,7 @@ class SiteDaemon:
             plan.round,
             scope_format(self.exp.transfer, self.manifest, "delta"),
             self.stream.delta_chunk,
-            global_sha256=global_sha256.hex(),
+            global_sha256=plan.global_sha256.hex(),
             num_samples=result.num_samples,
             num_episodes=result.num_episodes,
             metrics=metrics,

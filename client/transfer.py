@@ -79,10 +79,7 @@ class GlobalDownload:
         fmt: StreamFormat | None = None,
     ) -> None:
         self.round = round
-        # The round plan's digest of the broadcast: empty when the plan was made while the
-        # server still encoded it (behind its fold); the trailer's is checked either way.
         self.expected = expected_sha256
-        self.sha256 = b""  # the stream digest, once the whole stream is verified
         self.sink = sink
         self.verifier: StreamVerifier | None = None
         self.stats = TransferStats()
@@ -152,16 +149,10 @@ class GlobalDownload:
                     assert self.verifier is not None
                     t = msg.trailer
                     try:
-                        if self.expected and t.sha256 != self.expected:
-                            raise StreamError(
-                                "bad_digest",
-                                "the broadcast's trailer digest differs from the round plan's",
-                            )
                         self.verifier.finish(t.num_chunks, t.total_raw_bytes, t.sha256)
                     except StreamError:
                         self._reset()  # a bad whole: the retry starts from the first chunk
                         raise
-                    self.sha256 = t.sha256
                     if self.spool is not None:
                         self.spool.discard()  # the round's delta is spooled from here on
                     return
@@ -219,7 +210,7 @@ class GlobalDownload:
         fmt, dtype = format_from_pb(h)
         if dtype != "bfloat16":
             raise TransferError(f"server broadcast dtype {dtype}; this client expects bfloat16")
-        if self.expected and h.sha256 and h.sha256 != self.expected:
+        if self.expected and h.sha256 != self.expected:
             raise TransferError("the broadcast digest differs from the round plan's")
         if self.verifier is None:
             self._start(fmt)

@@ -95,38 +95,3 @@ class BufferPool:
 
     def give(self, buf: bytearray) -> None:
         self._free.put(buf)
-
-
-class Watermark:
-    """How far a producer has got through a buffer that a consumer reads behind it.
-
-    The coordinator folds a round into the master block by block and the next round's
-    broadcast is encoded from the blocks already final, instead of after the whole fold:
-    ``advance(n)`` says elements ``[0, n)`` are final, ``wait(n)`` blocks until they are.
-    ``fail()`` releases every waiter with ``WatermarkFailed`` (the producer stopped)."""
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._at = 0
-        self._failed = False
-
-    def advance(self, n: int) -> None:
-        with self._cond:
-            if n > self._at:
-                self._at = n
-                self._cond.notify_all()
-
-    def fail(self) -> None:
-        with self._cond:
-            self._failed = True
-            self._cond.notify_all()
-
-    def wait(self, n: int) -> None:
-        with self._cond:
-            self._cond.wait_for(lambda: self._at >= n or self._failed)
-            if self._at < n:
-                raise WatermarkFailed(f"the producer stopped at {self._at} of {n} elements")
-
-
-class WatermarkFailed(RuntimeError):
-    """The producer a ``Watermark`` follows stopped before it got this far."""

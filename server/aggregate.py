@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +19,6 @@ import numpy as np
 from dvla.server.strategy import Strategy
 
 BLOCK_ELEMS = 1 << 16  # 64 Ki elements: a block's passes stay in cache (measured fastest)
-PROGRESS_ELEMS = 1 << 20  # a progress callback every 16 blocks: half a 4 MiB bf16 chunk
 
 
 @dataclass(frozen=True)
@@ -143,11 +142,7 @@ def aggregate(
     state: dict[str, np.ndarray],
     round: int,
     clip_norm: float | None = None,
-    progress: Callable[[int], None] | None = None,
 ) -> AggregationStats:
-    """Fold ``updates`` into ``master`` (and the strategy's ``state``) block by block;
-    ``progress(n)``, when given, hears that ``master[:n]`` is final, every
-    ``PROGRESS_ELEMS`` elements and at the end."""
     if not updates:
         raise ValueError("cannot aggregate a round with no updates")
     t0 = time.perf_counter()
@@ -171,8 +166,6 @@ def aggregate(
             stop = min(start + BLOCK_ELEMS, numel)
             block.start, block.stop = start, stop
             strategy.apply(master[start:stop], block, {k: v[start:stop] for k, v in state.items()})
-            if progress is not None and (stop % PROGRESS_ELEMS == 0 or stop == numel):
-                progress(stop)
     finally:
         for r in readers:
             r.close()

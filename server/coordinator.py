@@ -1,13 +1,10 @@
 """The coordinator thread: open a round, wait until it can close, aggregate, checkpoint.
 
 It drives the round state through ``Federation``'s coordinator methods and never takes
-the federation's lock itself. It is the only writer of the master: it takes it from
-``writable_model`` after ``close_round`` (from then on the round accepts no upload) and
-folds the round into it. The next round's broadcast is encoded behind the fold, chunk by
-chunk as the master's blocks become final, and the next round opens on it at once: its
-sites download the chunks already final while the server folds the rest. Its uploads
-(which need the whole broadcast first) are only spooled; the master is read again only
-by the broadcast encode, behind the fold, and by the checkpoint, after it.
+the federation's lock itself. It is the only writer of the master: it folds a round
+into it after ``close_round`` (from then on the round accepts no upload) and takes it
+from ``writable_model``, which refuses while a round accepts uploads; the broadcast of
+the next round is built before the round is announced.
 
 A round's checkpoint is written while the next round runs (torchtitan's asynchronous
 checkpointing, without the copy: the master is only read until the next fold, which
@@ -29,7 +26,6 @@ from typing import Any
 
 import structlog
 
-from dvla.common.pipeline import Watermark
 from dvla.common.shard import ShardDeclaration
 from dvla.server.aggregate import SpooledUpdate, aggregate
 from dvla.server.broadcast import BroadcastImage
@@ -87,9 +83,8 @@ def _mean(updates: list[UploadRecord], metric: str) -> float | None:
 class Coordinator:
     def __init__(self, fed: Federation) -> None:
         self.fed = fed
-        # The next round's broadcast: its image (served while it fills) and its encode.
-        self._prebuilt: tuple[int, BroadcastImage, Future[BroadcastImage]] | None = None
-        self._t_open = time.perf_counter()  # when the open round opened
+        # The next round's broadcast, encoded (CPU) while the checkpoint is written (I/O).
+        self._prebuilt: tuple[int, Future[BroadcastImage]] | None = None
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="dvla-broadcast")
         # The checkpoint of the round last folded, written beside the next round.
         self._writing: Future[None] | None = None
@@ -113,7 +108,6 @@ class Coordinator:
                     self._settle()  # the last round's checkpoint
                 elif not self._run_round(fed.folded + 1):
                     self._settle()  # raises the write's error if that is what stopped us
-                    self._raise_encode_error()
                     return Outcome(False, "stopped")
         finally:
             self._settle(quiet=True)  # never leave a checkpoint half written behind us
@@ -123,52 +117,31 @@ class Coordinator:
 
     def _run_round(self, number: int) -> bool:
         fed = self.fed
-        if not (fed.is_open(number) or self._open(number, wait=True)):
-            return False
-        if not fed.wait_closable():
-            return False
-        self._close(fed.close_round(), self._t_open)
-        return True
-
-    def _open(self, number: int, wait: bool) -> bool:
-        """Open round ``number`` on its broadcast: the one being encoded behind the fold
-        of the round before, if any. Without ``wait``, only if a quorum of sites is live
-        now (the fold then goes on with the round open); False: not opened (stopped, or
-        no quorum yet)."""
-        fed = self.fed
         recovered = fed.recover_round(number)  # deltas cut short by a restart carry on
-        carried = bool(recovered.carried)
-        if not (fed.wait_sites(carried) if wait else fed.sites_ready(carried)):
+        if not fed.wait_sites(carried=bool(recovered.carried)):
             return False
         t_bc = time.perf_counter()
         if self._prebuilt is not None and self._prebuilt[0] == number:
-            broadcast = self._prebuilt[1]  # complete, or still filled behind the fold
+            broadcast = self._prebuilt[1].result()  # encoded beside the checkpoint write
+            log.debug(
+                "broadcast.prebuilt", round=number, waited_s=round(time.perf_counter() - t_bc, 3)
+            )
         else:
             broadcast = fed.make_broadcast(number)
+        self._prebuilt = None
         selected = fed.open_round(number, broadcast, time.perf_counter() - t_bc, recovered)
         log.info(
             "round.opened",
             round=number,
             sites=sorted(selected),
             carried=sorted(recovered.carried),
-            global_wire_bytes=broadcast.wire_bytes if broadcast.complete else None,
-            streamed=not broadcast.complete,
+            global_wire_bytes=broadcast.wire_bytes,
         )
-        self._t_open = time.perf_counter()
+        t_open = time.perf_counter()
+        if not fed.wait_closable():
+            return False
+        self._close(fed.close_round(), t_open)
         return True
-
-    def _raise_encode_error(self) -> None:
-        """A broadcast that failed to build stopped the federation: raise its error."""
-        if self._prebuilt is not None and self._prebuilt[2].done():
-            self._prebuilt[2].result()
-
-    def _encode_done(self, fut: Future[BroadcastImage]) -> None:
-        if fut.exception() is not None:
-            log.error("broadcast.failed", error=str(fut.exception()))
-            self.fed.stop()  # no site can download the round: stop, and raise it (run)
-        else:
-            image = fut.result()
-            log.info("broadcast.built", round=image.round, wire_bytes=image.wire_bytes)
 
     def _close(self, r: ClosedRound, t_open: float) -> None:
         fed = self.fed
@@ -177,30 +150,14 @@ class Coordinator:
         updates = r.updates
         weights = _weights(updates, r.shards, fed.exp.data.weighting)
         spooled = [SpooledUpdate(u.site_id, u.path, weights[u.site_id]) for u in updates]
-        # The next round opens now, on a broadcast encoded behind the fold chunk by chunk
-        # as the master's blocks become final: the sites download while the server folds.
-        final = Watermark()
-        fed.fold_round(r.number)  # over: the master is folded from here, the next may open
-        if r.number < fed.total_rounds:
-            image = fed.pending_broadcast(r.number + 1)
-            fut = self._pool.submit(fed.make_broadcast, r.number + 1, final, image)
-            fut.add_done_callback(self._encode_done)
-            self._prebuilt = (r.number + 1, image, fut)
-            self._open(r.number + 1, wait=False)
-        try:
-            stats = aggregate(
-                model.master,
-                spooled,
-                fed.strategy,
-                model.strategy_state,
-                r.number,
-                fed.exp.fl.clip_update_norm,
-                progress=final.advance,
-            )
-        except BaseException:
-            final.fail()  # the encode stops (its downloads end); this error is raised
-            raise
-        log.info("round.folded", round=r.number, aggregation_s=round(stats.seconds, 3))
+        stats = aggregate(
+            model.master,
+            spooled,
+            fed.strategy,
+            model.strategy_state,
+            r.number,
+            fed.exp.fl.clip_update_norm,
+        )
         fed.metrics.aggregation_seconds.observe(stats.seconds)
         train_loss = _mean(updates, "train_loss")
         row = {
@@ -230,6 +187,12 @@ class Coordinator:
         if train_loss is not None:
             fed.metrics.train_loss.set(train_loss)
         ckpt = self._checkpoint_of(r.number, row, model)
+        fed.fold_round(r.number)
+        log.info("round.folded", round=r.number, aggregation_s=round(stats.seconds, 3))
+        # Both only read the master: the next round's broadcast (CPU) is encoded while the
+        # checkpoint (I/O) is written, and the round opens once its broadcast is ready.
+        if r.number < fed.total_rounds:
+            self._prebuilt = (r.number + 1, self._pool.submit(fed.make_broadcast, r.number + 1))
         self._writing = self._writer.submit(self._write_in_background, ckpt)
 
     def _settle(self, quiet: bool = False) -> None:

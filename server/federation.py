@@ -29,7 +29,6 @@ from dvla.common.codec import StreamFormat
 from dvla.common.config import ExperimentConfig
 from dvla.common.direct_io import aligned_empty, aligned_zeros
 from dvla.common.partition import PartitionManifest
-from dvla.common.pipeline import Watermark
 from dvla.common.round_config import check_round_config
 from dvla.common.shard import ShardDeclaration, ShardMismatch, check_shard
 from dvla.common.state_layout import StateLayout, round_dirs
@@ -462,11 +461,6 @@ class Federation:
         """Until a quorum of sites is live, or at once when a round has carried uploads."""
         return self._wait(lambda: carried or len(self.sites.live(self.clock())) >= self.exp.quorum)
 
-    def sites_ready(self, carried: bool) -> bool:
-        """wait_sites without the wait: whether a round could open now."""
-        with self._cond:
-            return carried or len(self.sites.live(self.clock())) >= self.exp.quorum
-
     def wait_closable(self) -> bool:
         """Until the open round may close (False: stopped first)."""
         return self._wait(
@@ -583,19 +577,9 @@ class Federation:
                 self.metrics.round_duration.observe(round_metrics.get("duration_s", 0.0))
             self._cond.notify_all()
 
-    def pending_broadcast(self, number: int) -> BroadcastImage:
-        """An empty image of round ``number``'s broadcast, for ``make_broadcast`` to fill
-        (a round may open on it: its downloads follow the encode)."""
-        return BroadcastImage(
-            number, self.layout.broadcast_frames(number), self.stream_format("broadcast"), b"", 0
-        )
-
-    def make_broadcast(
-        self, number: int, final: Watermark | None = None, image: BroadcastImage | None = None
-    ) -> BroadcastImage:
+    def make_broadcast(self, number: int) -> BroadcastImage:
         """Round ``number``'s broadcast of the master (read outside the lock: only the
-        coordinator, which calls this, changes the master; with ``final``, behind its
-        fold), into ``image`` when given."""
+        coordinator, which calls this, changes the master)."""
         model = self._state.model
         assert model is not None
         return build_broadcast(
@@ -604,14 +588,7 @@ class Federation:
             self.layout.broadcast_frames(number),
             self.stream_format("broadcast"),
             level=self.exp.transfer.zstd_level,
-            final=final,
-            image=image,
         )
-
-    def is_open(self, number: int) -> bool:
-        """Whether round ``number`` is open (the coordinator may open it early)."""
-        with self._cond:
-            return self._state.open is not None and self._state.open.number == number
 
     def drop_round_uploads(self, number: int) -> None:
         """A checkpointed round's spool records and session files."""

@@ -13,12 +13,10 @@ minutes for a large scope). That is safe because it happens only while no round 
 uploads: ``Federation.writable_model`` hands the model out only when the open round is
 ``closing`` (or no round is open), and a closing round refuses every upload
 (``check_upload_open``, ``Federation.commit_upload``) until ``Federation.fold_round``
-ends it. The coordinator then opens the next round while it still folds (its broadcast
-follows the fold; see ``coordinator``): no site holds that round's global before the
-fold is done, and its uploads are only spooled. The folded round's checkpoint is written
-from the master while the next round runs (reading it only), so ``writable_model``
-also refuses until ``Federation.complete_round`` says that checkpoint is on disk:
-``folded`` is at most one round ahead of ``completed``.
+ends it. The folded round's checkpoint is then written from the master while the next
+round runs (reading it only), so ``writable_model`` also refuses until
+``Federation.complete_round`` says that checkpoint is on disk: ``folded`` is at most one
+round ahead of ``completed``.
 
 This module imports neither ``federation`` nor ``upload_rules``: both import it.
 """

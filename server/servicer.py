@@ -23,7 +23,6 @@ from dvla.common.wire import (
     round_config_to_pb,
     shard_from_pb,
 )
-from dvla.server.broadcast import BroadcastFailed
 from dvla.server.federation import Federation
 from dvla.server.sites import FederationError, check_site_id
 from dvla.server.streams import StreamGuard, Ticket
@@ -272,34 +271,19 @@ class FederationServicer(pb_grpc.FederationServicer):
                 "bad_resume",
                 f"start_seq {request.start_seq} is past the stream's {image.fmt.num_chunks} chunks",
             )
-        # The image may still be being encoded behind the fold: the header names its
-        # digest once it is complete, the trailer always does.
         yield pb.DownloadResponse(
             header=header_to_pb(image.fmt, WIRE_DTYPES["broadcast"], image.sha256)
         )
-
-        def waiting() -> bool:
-            ticket.progress()  # the wait is the server's, not a stall of the reader
-            return bool(context.is_active())
-
-        try:
-            for ch in image.chunks(request.start_seq, alive=waiting):
-                yield ChunkMessage(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
-                ticket.progress()  # the site took the chunk (a reader that stalls is cut off)
-                self.fed.count_download(image.round, ch.raw_length, len(ch.frame))
-                self.fed.touch(request.site_id)
-            sha256 = image.wait_complete(alive=waiting)
-        except BroadcastFailed as err:
-            self._reject(
-                context, grpc.StatusCode.UNAVAILABLE, "broadcast_failed", str(err),
-                site=request.site_id, round=request.round,
-            )  # fmt: skip
-            return
+        for ch in image.chunks(request.start_seq):
+            yield ChunkMessage(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
+            ticket.progress()  # the site took the chunk (a reader that stalls is cut off)
+            self.fed.count_download(image.round, ch.raw_length, len(ch.frame))
+            self.fed.touch(request.site_id)
         yield pb.DownloadResponse(
             trailer=pb.StreamTrailer(
                 num_chunks=image.fmt.num_chunks,
                 total_raw_bytes=image.fmt.total_raw_bytes,
-                sha256=sha256,
+                sha256=image.sha256,
             )
         )
 
