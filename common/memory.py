@@ -40,3 +40,24 @@ def tune_malloc(
     ok = mallopt(_M_MMAP_THRESHOLD, mmap_threshold) == 1
     ok = mallopt(_M_ARENA_MAX, arena_max) == 1 and ok
     return mallopt(_M_TRIM_THRESHOLD, trim_threshold) == 1 and ok
+
+
+_trim: list[object] = []  # glibc's malloc_trim once looked up; [None] without glibc
+
+
+def release_free_heap() -> None:
+    """Give the heap's free pages back to the OS (glibc's ``malloc_trim``; best effort).
+
+    With the thresholds above, chunk buffers freed by many streams at once stay in the
+    heap: a server with 32 sites at 10 M parameters peaked at 650-662 MB beside a 38 MB
+    master, 477 MB when it trimmed after each upload stream (a few ms each here).
+    """
+    if not _trim:
+        name = ctypes.util.find_library("c")
+        try:
+            _trim.append(ctypes.CDLL(name).malloc_trim if name else None)
+        except (OSError, AttributeError):
+            _trim.append(None)
+    fn = _trim[0]
+    if callable(fn):
+        fn(0)
