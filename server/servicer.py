@@ -9,6 +9,7 @@ import structlog
 
 from dvla.common.chunkwire import ChunkMessage
 from dvla.common.codec import StreamError, StreamFormat
+from dvla.common.memory import release_free_heap
 from dvla.common.peer_text import clip, echo
 from dvla.common.pipeline import BufferPool, OrderedWorker
 from dvla.common.shard import ShardDeclaration
@@ -419,6 +420,7 @@ class FederationServicer(pb_grpc.FederationServicer):
             return self._reject(context, code, err.reason, str(err), site=o.site_id, round=o.round)
         finally:
             pipe.close()
+            release_free_heap()  # the chunk buffers its messages took
         # The stream ended without a trailer (the site half-closed, or its link broke and
         # gRPC ended the stream before it marked the call cancelled): keep what arrived.
         self._interrupted(o, sess, "ended")
