@@ -48,7 +48,10 @@ over one float32 tensor; clients train instantly. Flower (bench/flower_peer) sen
 arrays both ways and its ClientApp returns what it got, moved by a per-node step so
 that every 5 MiB chunk differs (Flower uploads only the content-addressed chunks the
 SuperLink lacks). dvla (bench/transport.py) sends bf16 deltas with its default codec
-(zstd after a byte shuffle) and keeps a fp32 master and a checkpoint per round. Flower
+(zstd after a byte shuffle) and keeps a fp32 master and a checkpoint per round, written
+beside the next round. Its bench sites hold their model in memory, as Flower's ClientApp
+and a torch backend do (transport.py's default, a mapped file, is for payloads that do not
+fit in RAM: its dirty pages cost writeback on every round). Flower
 runs with its shipped polling intervals (a SuperNode pulls every 3 s when idle, the
 ServerApp every 3 s while it waits for replies). Its wire bytes are the relay's counts
 between the SuperNodes and the SuperLink, both directions (bench/link.py, no rate
@@ -68,9 +71,13 @@ PHASES = [
     ("sites", "round opened -> last upload committed"),
     ("aggregate", "aggregate into the fp32 master"),
     ("close", "round bookkeeping"),
-    ("checkpoint", "checkpoint write"),
-    ("broadcast", "wait for the next round's broadcast encode (it overlaps the checkpoint)"),
+    (
+        "broadcast",
+        "fold -> next round open: the broadcast encode (beside the checkpoint write; "
+        "none after the last round)",
+    ),
     ("cycle", "round cycle = s/round"),
+    ("checkpoint", "checkpoint write, beside the next round (not in the cycle but the last)"),
     ("broadcast_first", "round 1's broadcast encode (before it opened; not in the cycle)"),
 ]
 
@@ -81,7 +88,9 @@ def dvla_case(params: int, rounds: int) -> dict[str, Any]:
         work = Path(d)
         got: dict[str, Any] = {}
         fed = threading.Thread(
-            target=lambda: got.update(federation_round(params, rounds, work, SITES)),
+            target=lambda: got.update(
+                federation_round(params, rounds, work, SITES, site_model="memory")
+            ),
             daemon=True,
         )
         # All of this process's children: the server and sites federation_round starts.
@@ -147,6 +156,8 @@ def round_phases(work: Path, rounds: int) -> dict[str, list[float]]:
     out: dict[str, list[float]] = {k: [] for k, _ in PHASES}
     for r in range(1, rounds + 1):
         opened, written, row = at[("round.opened", r)], at[("checkpoint.written", r)], rows[r]
+        folded = at[("round.folded", r)]
+        # The last round's cycle ends with its checkpoint: the run is over only then.
         nxt = at.get(("round.opened", r + 1), written)
         sites_s = committed[r] - opened
 
@@ -161,8 +172,8 @@ def round_phases(work: Path, rounds: int) -> dict[str, list[float]]:
             "aggregate": row["aggregation_s"],
             # Log stamps against the server's perf_counter: a residual, floored at 0.
             "close": max(0.0, row["duration_s"] - sites_s - row["aggregation_s"]),
-            "checkpoint": written - opened - row["duration_s"],
-            "broadcast": nxt - written,
+            "checkpoint": written - folded,
+            "broadcast": max(0.0, nxt - folded) if r < rounds else 0.0,
             "cycle": nxt - opened,
         }
         for k, v in got.items():

@@ -141,13 +141,20 @@ class PeakWatch:
         return {k: at[-1][k] - at[0][k] for k in self.procs}
 
 
-def _start_server(work: Path, env: dict[str, str]) -> tuple[subprocess.Popen[bytes], str, float]:
+def _pinned(cpus: str | None) -> list[str]:
+    """A command prefix that keeps a process on ``cpus`` (``taskset -c``), or none."""
+    return ["taskset", "-c", cpus] if cpus else []
+
+
+def _start_server(
+    work: Path, env: dict[str, str], cpus: str | None = None
+) -> tuple[subprocess.Popen[bytes], str, float]:
     """The server, its gRPC address and its start time (the numpy scope's initial digest is
     computed before it is ready: seconds per billion parameters)."""
     ready = work / "ready.json"
     t0 = time.time()
     srv = subprocess.Popen(
-        [str(BIN / "dvla-server"), "--config", str(work / "exp.yaml"), "--listen",
+        [*_pinned(cpus), str(BIN / "dvla-server"), "--config", str(work / "exp.yaml"), "--listen",
          "127.0.0.1:0", "--state-dir", str(work / "server"), "--ready-file", str(ready),
          "--insecure"],
         stdout=open(work / "server.log", "wb"),  # noqa: SIM115
@@ -159,10 +166,10 @@ def _start_server(work: Path, env: dict[str, str]) -> tuple[subprocess.Popen[byt
 
 
 def _start_site(
-    work: Path, env: dict[str, str], addr: str, name: str, model: str
+    work: Path, env: dict[str, str], addr: str, name: str, model: str, cpus: str | None = None
 ) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
-        [sys.executable, str(Path(__file__).parent / "site.py"), "--server", addr,
+        [*_pinned(cpus), sys.executable, str(Path(__file__).parent / "site.py"), "--server", addr,
          "--site-id", name, "--state-dir", str(work / name), "--model", model],
         stdout=open(work / f"{name}.log", "wb"),
         stderr=subprocess.STDOUT,
@@ -171,11 +178,17 @@ def _start_site(
 
 
 def _server_stamps(work: Path) -> dict[tuple[str, int], datetime]:
-    """The server's round.opened, checkpoint.written and last upload.committed per round."""
+    """The server's round.opened, round.folded, checkpoint.written and last
+    upload.committed per round."""
     stamps: dict[tuple[str, int], datetime] = {}
     for e in read_json_events(work / "server.log"):
         kind = e.get("event")
-        if kind in ("round.opened", "checkpoint.written", "upload.committed") and e.get("round"):
+        if kind in (
+            "round.opened",
+            "round.folded",
+            "checkpoint.written",
+            "upload.committed",
+        ) and e.get("round"):
             stamps[(kind, e["round"])] = datetime.fromisoformat(e["timestamp"])
     return stamps
 
@@ -183,7 +196,8 @@ def _server_stamps(work: Path) -> dict[tuple[str, int], datetime]:
 def _phases(work: Path, evs: list[dict[str, Any]], rows: list[dict[str, Any]]) -> dict[str, float]:
     """Where a steady round goes (means from round STEADY_ROUND on): the slowest site's
     download and upload (its delta is cast beside the upload), the last commit to the
-    checkpoint (aggregation included), the checkpoint to the next round's opening."""
+    fold (aggregation included), the fold to the next round's opening (its broadcast
+    encode) and the checkpoint write, which runs beside the next round."""
     st = _server_stamps(work)
 
     def site_max(event: str) -> float:
@@ -204,9 +218,10 @@ def _phases(work: Path, evs: list[dict[str, Any]], rows: list[dict[str, Any]]) -
         "download_s": site_max("download.done"),
         "upload_s": site_max("upload.done"),
         "cast_s": site_max("delta.spooled"),
-        "commit_to_ckpt_s": gap("upload.committed", "checkpoint.written"),
+        "commit_to_fold_s": gap("upload.committed", "round.folded"),
         "aggregation_s": _mean(r["aggregation_s"] for r in rows if r["round"] >= STEADY_ROUND),
-        "ckpt_to_open_s": gap("checkpoint.written", "round.opened", 1),
+        "fold_to_open_s": gap("round.folded", "round.opened", 1),
+        "ckpt_write_s": gap("round.folded", "checkpoint.written"),
     }
 
 
@@ -246,7 +261,11 @@ def federation_round(
     num_sites: int = 2,
     compression: str = "zstd_byte_shuffle",
     site_model: str = "file",
+    pin: bool = False,
 ) -> dict[str, float]:
+    """One federation of bench sites. ``pin``: the server on CPU 0 and the sites on the
+    others (``taskset``), as when the server has a machine of its own; otherwise all
+    share every core."""
     cfg = {
         "name": f"bench-{params}",
         "backend": {"name": "numpy", "shapes": [[params]]},
@@ -257,10 +276,13 @@ def federation_round(
     }
     (work / "exp.yaml").write_text(yaml.safe_dump(cfg))
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    srv, addr, server_start_s = _start_server(work, env)
+    ncpu = os.cpu_count() or 1
+    server_cpus = "0" if pin and ncpu > 1 else None
+    site_cpus = f"1-{ncpu - 1}" if server_cpus else None
+    srv, addr, server_start_s = _start_server(work, env, server_cpus)
     t_sites = time.time()
     names = [f"site-{i}" for i in range(num_sites)]
-    sites = [_start_site(work, env, addr, s, site_model) for s in names]
+    sites = [_start_site(work, env, addr, s, site_model, site_cpus) for s in names]
     watch = PeakWatch({"server": srv, **dict(zip(names, sites, strict=True))})
     for p in sites:
         p.wait(timeout=3600)
@@ -354,8 +376,9 @@ def _print_row(
     print(
         f"{'':>31} a steady round: download {r['download_s']:.2f} s, upload "
         f"{r['upload_s']:.2f} s (delta cast beside it {r['cast_s']:.2f} s), last commit to "
-        f"checkpoint {r['commit_to_ckpt_s']:.2f} s (aggregation {r['aggregation_s']:.2f} s), "
-        f"checkpoint to next round {r['ckpt_to_open_s']:.2f} s (slowest site each); "
+        f"fold {r['commit_to_fold_s']:.2f} s (aggregation {r['aggregation_s']:.2f} s), "
+        f"fold to next round {r['fold_to_open_s']:.2f} s (slowest site each), checkpoint "
+        f"write beside the next round {r['ckpt_write_s']:.2f} s; "
         f"CPU s per steady round: server {r['server_cpu_s']:.2f}, each site "
         f"{r['site_cpu_s']:.2f}",
         flush=True,
@@ -373,6 +396,11 @@ def main() -> int:
         choices=["file", "memory"],
         default="file",
         help="a bench site's model: a mapped file in its state dir, or anonymous memory",
+    )
+    ap.add_argument(
+        "--pin",
+        action="store_true",
+        help="the server on CPU 0, the sites on the other cores (as on machines of their own)",
     )
     ap.add_argument(
         "--keep",
@@ -405,10 +433,12 @@ def main() -> int:
                 if a.keep is not None:
                     d = a.keep / f"{params}-{sites}-{comp}"
                     d.mkdir(parents=True, exist_ok=False)
-                    r = federation_round(params, a.rounds, d, sites, comp, a.site_model)
+                    r = federation_round(params, a.rounds, d, sites, comp, a.site_model, a.pin)
                 else:
                     with tempfile.TemporaryDirectory(prefix="dvla-bench-") as t:
-                        r = federation_round(params, a.rounds, Path(t), sites, comp, a.site_model)
+                        r = federation_round(
+                            params, a.rounds, Path(t), sites, comp, a.site_model, a.pin
+                        )
                 _print_row(r, params, sites, comp, ceiling, ceilings[sites])
     return 0
 
