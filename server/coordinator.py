@@ -8,8 +8,10 @@ the next round is built before the round is announced.
 
 A round's checkpoint is written while the next round runs (torchtitan's asynchronous
 checkpointing, without the copy: the master is only read until the next fold, which
-waits for the write). At 100 M parameters here the write is 0.7 s of a 2.6 s round,
-almost all of it the disk's; at 3.35 B it is a 13.4 GB file. A round counts as
+waits for the write). What it hides is I/O: writing a 100 M master (0.4 GB, O_DIRECT)
+takes 0.6-0.7 s here with next to no CPU, and at 3.35 B it is a 13.4 GB file. (On this
+2-core machine a 100 M round is no faster for it: the next broadcast's encode, 0.4 s of
+CPU that the write used to hide, is now what the next round waits for.) A round counts as
 completed (``rounds.jsonl``, the metrics, the sites' "done") once its checkpoint is on
 disk, and its uploads' spool is kept until then: a server that dies before the write
 ends restarts from the checkpoint before and folds the round again from that spool,
