@@ -226,12 +226,8 @@ class RoundState:
         self.open = None
 
     def complete(self, number: int) -> None:
-        """Round ``number`` is checkpointed (0: the initial global). A round that was
-        not folded first (a closing round checkpointed at once) is over here."""
-        if self.open is not None and self.open.closing and self.open.number == number:
-            self.open = None
-        assert number in (self.folded, self.folded + 1) or number == 0, (number, self.folded)
-        self.folded = max(self.folded, number)
+        """Round ``number``, the one last folded, is checkpointed (0: the initial global)."""
+        assert number == self.folded, f"checkpointed round {number}, folded {self.folded}"
         self.completed = number
 
     def closable(
