@@ -88,6 +88,14 @@ class SiteDaemon:
         self._stop = threading.Event()
         self._wakers: set[threading.Event] = set()
 
+    def rebind(self, transport: SiteTransport, exp: ExperimentConfig) -> None:
+        """Carry on over a new transport (a push runtime's next task) with what a new
+        daemon over the same backend would start from: no session, the progress recorded
+        in site.json; the scope's digest taken when this one was built is kept."""
+        self.transport, self.exp = transport, exp
+        self.session = None
+        self.last_round = self._load_progress()
+
     # ------------------------------------------------------------------ plumbing
     def _progress_path(self) -> Path:
         return self.state_dir / "site.json"

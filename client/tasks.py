@@ -136,10 +136,7 @@ class TaskSite:
             daemon = SiteDaemon(transport, exp, self.site_id, backend, self.state_dir, self.metrics)
             self._daemon, self._scope_moved = daemon, False
         else:
-            # What a new daemon would start from: this task's transport and experiment, no
-            # session (each task brings its own), the progress recorded in site.json.
-            daemon.transport, daemon.exp, daemon.session = transport, exp, None
-            daemon.last_round = daemon._load_progress()
+            daemon.rebind(transport, exp)  # each task brings its own session
         if kind == T.WORK and not reads_digest:
             self._scope_moved = True
         return daemon, transport
