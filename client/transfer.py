@@ -9,7 +9,6 @@ retry client-streaming calls by itself. Both run over the site's transport
 
 from __future__ import annotations
 
-import queue
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -25,7 +24,7 @@ from dvla.common.codec import (
     StreamFormat,
     StreamVerifier,
 )
-from dvla.common.pipeline import OrderedWorker
+from dvla.common.pipeline import BufferPool, OrderedWorker
 from dvla.common.wire import format_from_pb, header_to_pb
 from dvla.v1 import federation_pb2 as pb
 
@@ -85,8 +84,9 @@ class GlobalDownload:
         self.stats = TransferStats()
         self.spool = spool
         self.resumed_from = 0  # chunks taken from the spool of an earlier process
-        # Chunk buffers free for the decode stage; the cast stage gives each one back.
-        self._free: queue.SimpleQueue[bytearray] = queue.SimpleQueue()
+        # Chunk buffers of the decode stage, made with the first chunk of a stream (its
+        # format says their size); the cast stage gives each one back.
+        self._pool: BufferPool | None = None
         self._cast: OrderedWorker | None = None
         if spool is not None and fmt is not None:
             self._start(fmt, spool.load(fmt))
@@ -129,9 +129,7 @@ class GlobalDownload:
         # Chunks are decoded on a worker and cast on another while this thread receives
         # the next one. The buffers are dealt afresh each time: a failed stream may leave
         # some with a stage that dropped its queue.
-        self._free = queue.SimpleQueue()
-        for _ in range(_BUFFERS):
-            self._free.put(bytearray())
+        self._pool = None
         self._cast = OrderedWorker(self._to_sink, depth=_CAST_DEPTH, name="dvla-cast")
         worker = OrderedWorker(self._chunk, name="dvla-download")
         try:
@@ -168,9 +166,10 @@ class GlobalDownload:
         assert self.verifier is not None and self._cast is not None
         fmt = self.verifier.fmt
         _, length = fmt.chunk_span(min(c.seq, fmt.num_chunks - 1))
-        buf = self._free.get()
-        if len(buf) != fmt.chunk_size:
-            buf = bytearray(fmt.chunk_size)
+        if self._pool is None:
+            self._pool = BufferPool(_BUFFERS, fmt.chunk_size)
+        pool = self._pool
+        buf = pool.take()
         # Decoded into a buffer of the pool (a refused chunk is re-sent), then handed on:
         # the sink's writes are final only once the stream digest matches, and a stream
         # that fails it is received again from chunk 0, overwriting them.
@@ -186,7 +185,7 @@ class GlobalDownload:
             if self.spool is not None:
                 self._spool_append(c.raw_offset_bytes, raw, c.raw_xxh3_64)
         except BaseException:
-            self._free.put(buf)
+            pool.give(buf)
             raise
         self.stats.raw_bytes += len(raw)
         self.stats.wire_bytes += len(c.frame)
@@ -196,10 +195,11 @@ class GlobalDownload:
     def _to_sink(self, item: tuple[int, memoryview | bytes, bytearray]) -> None:
         """Cast stage: the chunk into the backend, in stream order; its buffer goes back."""
         raw_offset, raw, buf = item
+        assert self._pool is not None  # made by the decode stage before it passed buf on
         try:
             self.sink(raw_offset, raw)
         finally:
-            self._free.put(buf)
+            self._pool.give(buf)
 
     def _reset(self) -> None:
         self.verifier = None
