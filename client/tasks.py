@@ -12,10 +12,18 @@ site's state directory (personal parameters, spool) when the runtime starts a pr
 task; either way the scope itself arrives with every round's broadcast. It keeps the site
 daemon with the backend too: a daemon takes the scope's fp32 digest when it is built, a
 full pass over the scope, which one per task made a pass per round at paper scale.
+
+A runtime may also hand a site's tasks to whichever of its worker processes is free
+(Flower's simulation engine does, with more workers than sites): a kept backend is then
+stale once another process of the same site has trained and saved its personal state
+(optimizer moments, scheduler step, personal parameters). Before each task the site
+compares the state directory's personal files with those it last loaded or wrote, and
+reloads them when they moved.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -101,6 +109,25 @@ class TaskSite:
         # A task has run that may have written the scope (a round's global, its training)
         # since the kept daemon took its digest.
         self._scope_moved = False
+        # The personal files as the kept backend last loaded or wrote them.
+        self._personal_seen: tuple[tuple[str, int, int, int], ...] = ()
+
+    @property
+    def personal_dir(self) -> Path:
+        return self.state_dir / "personal"
+
+    def _personal_files(self) -> tuple[tuple[str, int, int, int], ...]:
+        """Name, inode, mtime and size of each personal file: a file saved again (written
+        aside and renamed into place) changes its inode."""
+        try:
+            entries = list(os.scandir(self.personal_dir))
+        except FileNotFoundError:
+            return ()
+        out = []
+        for e in entries:
+            st = e.stat()
+            out.append((e.name, st.st_ino, st.st_mtime_ns, st.st_size))
+        return tuple(sorted(out))
 
     def _build(self, exp: Any, served: PartitionManifest | None) -> Any:
         from argparse import Namespace
@@ -109,14 +136,24 @@ class TaskSite:
         from dvla.client.main import site_data
 
         if self._backend is not None and self._built_for == exp.config_hash():
-            return self._backend
+            on_disk = self._personal_files()
+            if on_disk == self._personal_seen:
+                return self._backend
+            # Another process of this site trained since this one last did: carry on from
+            # its personal state, as a process started now would.
+            log.info("site.state_reloaded", reason="personal state saved by another process")
+            self._daemon = None  # the personal part of the scope moved: a new digest
+            if self._backend.load_personal(self.personal_dir):
+                self._personal_seen = on_disk
+                return self._backend
         self.state_dir.mkdir(parents=True, exist_ok=True)
         args = Namespace(site_id=self.site_id, data=self.data, partition=None)
         backend = build_backend(
             exp, site_id=self.site_id, data=site_data(args, served), state_dir=self.state_dir
         )
-        backend.load_personal(self.state_dir / "personal")
-        self._backend, self._built_for = backend, exp.config_hash()
+        self._personal_seen = self._personal_files()
+        backend.load_personal(self.personal_dir)
+        self._backend, self._built_for, self._daemon = backend, exp.config_hash(), None
         return backend
 
     def _site_daemon(
@@ -155,7 +192,10 @@ class TaskSite:
             daemon, transport = self._site_daemon(task, kind, exp, served)
             if kind == T.JOIN:
                 return {"register": daemon.register_request().SerializeToString()}
-            daemon.run()
+            try:
+                daemon.run()
+            finally:  # what this process's backend now holds, saved by its training
+                self._personal_seen = self._personal_files()
             return {"upload": transport.sent}
 
 

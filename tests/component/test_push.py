@@ -7,10 +7,13 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from prometheus_client import CollectorRegistry
 
+from dvla.client.backend import TrainPlan, TrainResult
+from dvla.client.backends.numpy_backend import NumpyBackend
 from dvla.client.scope_stream import ScopeStream
 from dvla.client.tasks import TaskSite
 from dvla.common import tasks as T
@@ -159,3 +162,68 @@ def test_a_site_takes_its_scope_digest_once_and_answers_as_before(
     want = registered(fresh["site-0"].handle(joins["site-0"]))
     assert len(calls) == before + 2
     assert got == want != registered(first["site-0"])
+
+
+class RoundCountingBackend(NumpyBackend):
+    """Numpy steps whose number grows with the rounds this site has trained: state that
+    lives across rounds and is saved as personal, as an optimizer's moments are."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.rounds_trained = 0
+
+    def train(self, plan: TrainPlan) -> TrainResult:
+        self.rounds_trained += 1
+        return super().train(
+            TrainPlan(plan.round, plan.local_steps * self.rounds_trained, plan.config)
+        )
+
+    def save_personal(self, directory: Path) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        (directory / "state.json.tmp").write_text(json.dumps({"rounds": self.rounds_trained}))
+        (directory / "state.json.tmp").replace(directory / "state.json")
+
+    def load_personal(self, directory: Path) -> bool:
+        if not (directory / "state.json").is_file():
+            return False
+        self.rounds_trained = json.loads((directory / "state.json").read_text())["rounds"]
+        return True
+
+
+def test_a_site_moved_between_worker_processes_carries_on_from_its_saved_state(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Flower's simulation engine hands a site's task to whichever worker is free. Here
+    each site's tasks alternate between two workers (two TaskSites over one state
+    directory): the worker that joined holds a backend built before any training, and
+    must take the personal state the other worker saved, not train on from its own. Every
+    round's master is the one of a site served by a single worker."""
+    from dvla.client import backends
+
+    monkeypatch.setattr(
+        backends,
+        "build_backend",
+        lambda exp, *, site_id, data, state_dir: RoundCountingBackend(exp.backend, site_id=site_id),
+    )
+    exp = load_config(CONFIG)
+    ids, send_one = sites_send(tmp_path / "one")
+    assert run_federation(exp, tmp_path / "one-server", ids, send_one, runtime="test").done
+
+    workers = {s: [TaskSite(s, tmp_path / "two" / s) for _ in range(2)] for s in ids}
+    served = dict.fromkeys(ids, 0)
+
+    def send_two(tasks: dict[str, T.Task]) -> dict[str, T.Task | BaseException]:
+        out: dict[str, T.Task | BaseException] = {}
+        for s, task in tasks.items():
+            worker = workers[s][served[s] % 2]
+            served[s] += 1
+            out[s] = T.unpack(T.pack(worker.handle(T.unpack(T.pack(task)))))
+        return out
+
+    assert run_federation(exp, tmp_path / "two-server", ids, send_two, runtime="test").done
+    assert min(served.values()) == 1 + exp.fl.rounds  # a join, then each round on the other
+    one, two = _masters(tmp_path / "one-server"), _masters(tmp_path / "two-server")
+    assert len(one) == exp.fl.rounds and two == one
+    for s in ids:
+        state = json.loads((tmp_path / "two" / s / "personal" / "state.json").read_text())
+        assert state == {"rounds": exp.fl.rounds}

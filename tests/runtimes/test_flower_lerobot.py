@@ -3,6 +3,7 @@ own runtime: the same sites train on the same shards, and the fold is ours."""
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import pytest
@@ -31,6 +32,10 @@ def test_tiny_smolvla_under_flower_exports_the_local_policy(tmp_path: Path) -> N
         out_name="flower",
     )
     for name in ("model.safetensors", "config.json"):
-        assert (flower / "final_policy" / name).read_bytes() == (
-            local / "final_policy" / name
-        ).read_bytes(), name
+        # Digests, not bytes: pytest's diff of two differing 1 MB files outruns the timeout.
+        got, want = (_sha256(run / "final_policy" / name) for run in (flower, local))
+        assert got == want, name
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
