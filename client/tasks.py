@@ -14,7 +14,7 @@ daemon with the backend too: a daemon takes the scope's fp32 digest when it is b
 full pass over the scope, which one per task made a pass per round at paper scale.
 
 A runtime may also hand a site's tasks to whichever of its worker processes is free
-(Flower's simulation engine does, with more workers than sites): a kept backend is then
+(Flower's simulation engine does; each of its workers keeps one site): a kept backend is then
 stale once another process of the same site has trained and saved its personal state
 (optimizer moments, scheduler step, personal parameters). Before each task the site
 compares the state directory's personal files with those it last loaded or wrote, and

@@ -81,7 +81,10 @@ def simulate(out: Path, sites: list[str], bootstrap: str | None) -> int:
     from dvla.client.runtimes.flower import make_client_app
     from dvla.server.runtimes.flower import make_server_app
 
-    cpus = max(1, os.cpu_count() or 1)
+    # One worker per site at most: Flower hands a site's task to any free worker, and
+    # each worker that ran a site holds its backend (a policy, on the device), so more
+    # workers than sites only multiply memory and state reloads.
+    cpus = max(1, min(os.cpu_count() or 1, len(sites)))
     run_simulation(
         make_server_app(server_settings(out, bootstrap)),
         make_client_app({"sites-dir": str(out / "sites")}),

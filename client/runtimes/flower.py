@@ -24,7 +24,11 @@ from dvla.client.tasks import TaskSite
 from dvla.common import tasks as T
 from dvla.common.flower_records import RECORD, from_record, to_record
 
-_SITES: dict[tuple[str, str], TaskSite] = {}  # kept while the runtime reuses the process
+# The site this process last served, kept while the runtime reuses the process. One at
+# most: the simulation engine may hand another site's task to this worker, and each site
+# holds a built policy backend (host and device memory); the site it replaces is dropped
+# and, served here again later, rebuilt from its state directory.
+_SITES: dict[tuple[str, str], TaskSite] = {}
 
 
 def node_settings(context: Context, given: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -45,6 +49,7 @@ def node_settings(context: Context, given: Mapping[str, Any] | None) -> dict[str
 def _site(s: Mapping[str, Any]) -> TaskSite:
     key = (str(s["site-id"]), str(s["state-dir"]))
     if key not in _SITES:
+        _SITES.clear()
         _SITES[key] = TaskSite(key[0], Path(key[1]), data=s.get("data") or None)
     return _SITES[key]
 

@@ -57,3 +57,21 @@ def test_flower_deployment_matches_local(
         if x.startswith("{") and '"flower.stopped"' in x
     ]
     assert sorted(e["process"] for e in stopped) == ["site-0", "site-1", "superlink"]
+
+
+def test_a_worker_process_keeps_one_site(tmp_path: Path) -> None:
+    """A simulation worker that serves another site drops the one it held (its backend,
+    host and device memory); served again, that site is built anew from its state dir."""
+    from dvla.client.runtimes import flower
+
+    flower._SITES.clear()
+    sites_dir = {"sites-dir": str(tmp_path)}
+    first = flower._site({**sites_dir, "site-id": "site-0", "state-dir": str(tmp_path / "0")})
+    assert (
+        flower._site({**sites_dir, "site-id": "site-0", "state-dir": str(tmp_path / "0")}) is first
+    )
+    other = flower._site({**sites_dir, "site-id": "site-1", "state-dir": str(tmp_path / "1")})
+    assert list(flower._SITES.values()) == [other]
+    again = flower._site({**sites_dir, "site-id": "site-0", "state-dir": str(tmp_path / "0")})
+    assert again is not first and again.state_dir == tmp_path / "0"
+    flower._SITES.clear()
