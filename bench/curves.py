@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from transport import federation_round
+from transport import federation_round, fitting_site_model
 
 RESULTS = Path(__file__).resolve().parent / "results"
 COLUMNS = [
@@ -60,11 +60,18 @@ def write_table(rows: list[dict[str, float]], stem: str, title: str) -> None:
         f"`python bench/curves.py`, {time.strftime('%Y-%m-%d')}, load average {load:.1f} on "
         f"{os.cpu_count()} cores at the end (times are rough on a shared machine; RSS in MiB).",
         "",
+        "A bench site holds its model in anonymous memory where every site's float32 model "
+        "and the master fit in half the RAM; a size marked (file) holds it in a mapped file, "
+        "whose dirty pages are written back every round (slower: at 100 M, 2.8 s a round "
+        "against 2.2 s in memory).",
+        "",
         "| " + " | ".join(h for _, h in COLUMNS) + " |",
     ]
     lines.append("|" + "---|" * len(COLUMNS))
     for r in rows:
-        cells = [f"{r['params'] / 1e6:.0f} M", f"{r['sites']:.0f}"]
+        params, sites = int(r["params"]), int(r["sites"])
+        model = " (file)" if fitting_site_model(params, sites) == "file" else ""
+        cells = [f"{r['params'] / 1e6:.0f} M{model}", f"{r['sites']:.0f}"]
         cells += [f"{r[k]:.2f}" if k.endswith("_s") else f"{r[k]:.0f}" for k in keys[2:]]
         lines.append("| " + " | ".join(cells) + " |")
     (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")

@@ -254,18 +254,31 @@ def _cycles(work: Path, rounds: int) -> dict[int, float]:
     return every
 
 
+def fitting_site_model(params: int, num_sites: int) -> str:
+    """"memory" where every site's float32 model and the server's master fit in half the
+    machine's RAM, else "file" (a mapped file: pages the kernel can write back). Below
+    that line a mapped file only costs writeback of its dirty pages every round (at
+    100 M: 2.8 s a round where anonymous memory gave 2.2 s)."""
+    need = (num_sites + 1) * 4 * params
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    return "memory" if need <= total // 2 else "file"
+
+
 def federation_round(
     params: int,
     rounds: int,
     work: Path,
     num_sites: int = 2,
     compression: str = "zstd_byte_shuffle",
-    site_model: str = "file",
+    site_model: str = "auto",
     pin: bool = False,
 ) -> dict[str, float]:
-    """One federation of bench sites. ``pin``: the server on CPU 0 and the sites on the
-    others (``taskset``), as when the server has a machine of its own; otherwise all
-    share every core."""
+    """One federation of bench sites. ``site_model``: "auto" (fitting_site_model),
+    "memory" or "file". ``pin``: the server on CPU 0 and the sites on the others
+    (``taskset``), as when the server has a machine of its own; otherwise all share
+    every core."""
+    if site_model == "auto":
+        site_model = fitting_site_model(params, num_sites)
     cfg = {
         "name": f"bench-{params}",
         "backend": {"name": "numpy", "shapes": [[params]]},
@@ -393,9 +406,10 @@ def main() -> int:
     ap.add_argument("--compression", nargs="+", default=["zstd_byte_shuffle"])
     ap.add_argument(
         "--site-model",
-        choices=["file", "memory"],
-        default="file",
-        help="a bench site's model: a mapped file in its state dir, or anonymous memory",
+        choices=["auto", "file", "memory"],
+        default="auto",
+        help="a bench site's model: a mapped file in its state dir, or anonymous memory "
+        "(auto: memory where all models fit in half the RAM)",
     )
     ap.add_argument(
         "--pin",
