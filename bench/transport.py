@@ -255,8 +255,8 @@ def _cycles(work: Path, rounds: int) -> dict[int, float]:
 
 
 def fitting_site_model(params: int, num_sites: int) -> str:
-    """"memory" where every site's float32 model and the server's master fit in half the
-    machine's RAM, else "file" (a mapped file: pages the kernel can write back). Below
+    """The bench site's model: "memory" where every site's float32 model and the server's
+    master fit in half the machine's RAM, else "file" (a mapped file). Below
     that line a mapped file only costs writeback of its dirty pages every round (at
     100 M: 2.8 s a round where anonymous memory gave 2.2 s)."""
     need = (num_sites + 1) * 4 * params

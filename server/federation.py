@@ -52,6 +52,7 @@ from dvla.server.sites import FederationError, SiteRegistry, check_initial, chec
 from dvla.server.strategies import build_strategy
 from dvla.server.upload_rules import check_upload_open
 from dvla.server.uploads import (
+    OpenUploads,
     UploadRecord,
     UploadSession,
     load_records,
@@ -91,7 +92,7 @@ class Federation:
         self._cond = threading.Condition()
         self._state = RoundState()
         self._shards: dict[str, ShardDeclaration] = {}  # as each site declared it
-        self._sessions: dict[tuple[str, int, str], UploadSession] = {}
+        self._sessions = OpenUploads()
         self._stopping = False
         # A restarted server knows no leases: every site gets lease_s from the start to
         # come back before a round counts it as lost.
@@ -286,7 +287,7 @@ class Federation:
             or after_round >= r.number
         ):
             return "WAIT", None
-        sess = self._sessions.get((site_id, r.number, "delta"))
+        sess = self._sessions.get(site_id, r.number, "delta")
         return "TRAIN", Plan(
             r.number,
             self.exp.fl.local_steps,
@@ -366,33 +367,15 @@ class Federation:
             )
             if committed is not None:
                 return None, committed
-            key = (site_id, round, kind)
-            sess = self._sessions.get(key)
-            if sess is not None and start_seq == 0 and (not sha256 or sess.sha256 != sha256):
-                sess.abort()  # a new update (or one whose digest is not told) replaces it
-                sess = None
-            if sess is None:
-                if start_seq != 0:
-                    raise FederationError(
-                        "ABORTED",
-                        "resume_mismatch",
-                        f"no unfinished upload to resume at chunk {start_seq}; start at chunk 0",
-                    )
-                directory = self.layout.round_uploads(round)
-                sess = UploadSession(directory, site_id, round, kind, fmt, sha256, wire_dtype)
-                self._sessions[key] = sess
-            elif start_seq != sess.committed_chunks:
-                raise FederationError(
-                    "ABORTED",
-                    "resume_mismatch",
-                    f"upload resumes at chunk {start_seq} but the server "
-                    f"holds {sess.committed_chunks}; resume there",
-                )
+            directory = self.layout.round_uploads(round)
+            sess = self._sessions.open(
+                directory, site_id, round, kind, fmt, sha256, wire_dtype, start_seq
+            )
             return sess, None
 
     def commit_upload(self, sess: UploadSession, record: UploadRecord) -> None:
         with self._cond:
-            self._sessions.pop((sess.site_id, sess.round, sess.kind), None)
+            self._sessions.discard(sess)
             sess.forget()
             if record.kind == "delta" and not self._state.accepting(record.round):
                 record.path.unlink(missing_ok=True)
@@ -430,7 +413,7 @@ class Federation:
     def drop_session(self, sess: UploadSession) -> None:
         with self._cond:
             sess.abort()
-            self._sessions.pop((sess.site_id, sess.round, sess.kind), None)
+            self._sessions.discard(sess)
 
     def stop(self) -> None:
         with self._cond:
@@ -507,8 +490,8 @@ class Federation:
         with contextlib.suppress(OSError, ValueError):  # the round never opened
             selected = set(json.loads(self.layout.selection(number).read_text()))
         with self._cond:
-            for site_id, sess in found.items():
-                self._sessions.setdefault((site_id, number, "delta"), sess)
+            for sess in found.values():
+                self._sessions.carry(sess)
         return Recovered(carried, selected)
 
     def open_round(

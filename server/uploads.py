@@ -47,6 +47,7 @@ from dvla.common.codec import (
 )
 from dvla.common.state_layout import slot_path
 from dvla.common.tensors import bf16_has_nonfinite, f32_has_nonfinite
+from dvla.server.sites import FederationError
 
 _SUM = struct.Struct("<QI")  # per accepted chunk: its raw XXH3-64 and frame length
 
@@ -350,3 +351,59 @@ def resume_sessions(
             num_chunks=fmt.num_chunks,
         )
     return out
+
+
+class OpenUploads:
+    """The unfinished upload sessions, one per (site, round, kind) at most. Not locked:
+    the federation's lock guards every call."""
+
+    def __init__(self) -> None:
+        self._by_key: dict[tuple[str, int, str], UploadSession] = {}
+
+    def get(self, site_id: str, round: int, kind: str) -> UploadSession | None:
+        return self._by_key.get((site_id, round, kind))
+
+    def open(
+        self,
+        directory: Path,
+        site_id: str,
+        round: int,
+        kind: str,
+        fmt: StreamFormat,
+        sha256: bytes,
+        wire_dtype: str,
+        start_seq: int,
+    ) -> UploadSession:
+        """The session a stream starting at chunk ``start_seq`` feeds: a new one at chunk
+        0 (replacing an unfinished one of another update), else the unfinished one, which
+        must hold exactly ``start_seq`` chunks."""
+        key = (site_id, round, kind)
+        sess = self._by_key.get(key)
+        if sess is not None and start_seq == 0 and (not sha256 or sess.sha256 != sha256):
+            sess.abort()  # a new update (or one whose digest is not told) replaces it
+            sess = None
+        if sess is None:
+            if start_seq != 0:
+                raise FederationError(
+                    "ABORTED",
+                    "resume_mismatch",
+                    f"no unfinished upload to resume at chunk {start_seq}; start at chunk 0",
+                )
+            sess = UploadSession(directory, site_id, round, kind, fmt, sha256, wire_dtype)
+            self._by_key[key] = sess
+        elif start_seq != sess.committed_chunks:
+            raise FederationError(
+                "ABORTED",
+                "resume_mismatch",
+                f"upload resumes at chunk {start_seq} but the server "
+                f"holds {sess.committed_chunks}; resume there",
+            )
+        return sess
+
+    def carry(self, sess: UploadSession) -> None:
+        """Take a session a restarted server resumed (one already open is kept)."""
+        self._by_key.setdefault((sess.site_id, sess.round, sess.kind), sess)
+
+    def discard(self, sess: UploadSession) -> None:
+        """Forget a session that is committed or given up."""
+        self._by_key.pop((sess.site_id, sess.round, sess.kind), None)
