@@ -25,6 +25,7 @@ from dvla.common.codec import (
     StreamVerifier,
 )
 from dvla.common.pipeline import BufferPool, OrderedWorker
+from dvla.common.streams import WIRE_DTYPES, wire_itemsize
 from dvla.common.wire import format_from_pb, header_to_pb
 from dvla.v1 import federation_pb2 as pb
 
@@ -234,14 +235,22 @@ def upload_messages(
     metrics: dict[str, float],
     stats: TransferStats | None = None,
     threads: int = ENCODE_THREADS,
+    wire_dtype: str | None = None,
 ) -> Iterator[pb.UploadRequest | ChunkMessage]:
     """The messages of one upload stream: open, chunks ``start_seq..`` of ``raw``, trailer.
+
+    ``wire_dtype``: what the open declares (None: the kind's, common/streams.WIRE_DTYPES);
+    tests declare another to see the server refuse it.
 
     ``sha256`` is the stream digest, or a callable that gives it once the last chunk is
     out (a delta uploaded as it is cast): the open then carries none, and the trailer's
     digest is the one the server checks the stream against.
     """
-    wire_dtype = "float32" if fmt.itemsize == 4 else "bfloat16"
+    if kind not in ("initial", "delta"):
+        raise ValueError(f"upload kind {kind!r}; valid: initial, delta")
+    wire_dtype = wire_dtype or WIRE_DTYPES[kind]
+    if wire_itemsize(wire_dtype) != fmt.itemsize:
+        raise ValueError(f"{wire_dtype} is not {fmt.itemsize}-byte elements")
     kind_pb = pb.PAYLOAD_KIND_INITIAL if kind == "initial" else pb.PAYLOAD_KIND_DELTA
     yield pb.UploadRequest(
         open=pb.UploadOpen(

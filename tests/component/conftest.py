@@ -189,6 +189,7 @@ class WireSite:
                 num_episodes=episodes,
                 metrics=metrics or {"train_loss": 1.0},
                 threads=1,
+                wire_dtype="float32" if itemsize == 4 else "bfloat16",
             )
         )
 

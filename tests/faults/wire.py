@@ -166,6 +166,7 @@ class WireSite:
                 num_episodes=episodes,
                 metrics=metrics if metrics is not None else {"train_loss": 1.0},
                 threads=1,
+                wire_dtype="float32" if itemsize == 4 else "bfloat16",
             )
         )
 
