@@ -103,7 +103,9 @@ class PolicyBackend(Protocol):
 
     def read_delta(self, name: str, start: int, stop: int) -> np.ndarray:
         """Float32 ``local - global`` elements ``start:stop`` of tensor ``name``
-        (flattened) after ``train``; a view or a copy, as for read_scope."""
+        (flattened) after ``train``; a view or a copy, as for read_scope. A backend may
+        also offer ``read_delta_bf16(name, start, stop, out)``, the same block rounded to
+        bfloat16 bits (nearest even) into a uint16 ``out``; the daemon then uses it."""
         ...
 
     def num_train_samples(self) -> int:

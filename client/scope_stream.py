@@ -94,6 +94,12 @@ class ScopeStream:
         per = self.chunk_size // 2
         start, stop = seq * per, min(self.numel, (seq + 1) * per)
         out = np.empty(max(0, stop - start), dtype=np.uint16)
+        # A backend that casts its own delta (a torch one: TorchScopeBlocks) saves the
+        # float32 block and numpy's cast.
+        cast = getattr(self.backend, "read_delta_bf16", None)
         for name, a, b, at in self.pieces(start, stop):
-            f32_to_bf16_bits(self.backend.read_delta(name, a, b), out=out[at : at + b - a])
+            if cast is not None:
+                cast(name, a, b, out[at : at + b - a])
+            else:
+                f32_to_bf16_bits(self.backend.read_delta(name, a, b), out=out[at : at + b - a])
         return memoryview(out).cast("B")

@@ -9,10 +9,25 @@ beside them: at pi0.5's 3.35 B parameters each would be 13.4 GB.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
+
+_local = threading.local()
+
+
+def _scratch(device: Any, n: int) -> Any:
+    """This thread's float32 block of ``n`` elements on ``device`` (grown, never shrunk)."""
+    import torch
+
+    held = _local.__dict__.setdefault("scratch", {})
+    key = str(device)
+    buf = held.get(key)
+    if buf is None or buf.numel() < n:
+        buf = held[key] = torch.empty(n, dtype=torch.float32, device=device)
+    return buf[:n]
 
 
 class TorchScopeBlocks:
@@ -59,6 +74,25 @@ class TorchScopeBlocks:
         g = self._global[i].reshape(-1)[start:stop]
         out: np.ndarray = (p.float() - g.float()).cpu().numpy()
         return out
+
+    def read_delta_bf16(self, name: str, start: int, stop: int, out: np.ndarray) -> None:
+        """``read_delta`` rounded to bfloat16 (nearest even, as common/tensors.py's cast
+        for every finite value) into ``out``, a uint16 array of ``stop - start``: torch
+        casts on the parameters' device (1.3-1.4 ms per 4 MiB chunk on this CPU, where the
+        float32 delta and numpy's cast took 4-6 ms), and only bf16 leaves a GPU."""
+        import torch
+
+        i = self._at(name)
+        p = self._scope[i].detach().reshape(-1)[start:stop]
+        g = self._global[i].reshape(-1)[start:stop]
+        # The float32 difference goes to a scratch block of this thread's, reused: fresh
+        # temporaries page-faulted in each time cost more than the cast saves.
+        scratch = _scratch(p.device, stop - start)
+        if p.dtype == g.dtype == torch.float32:
+            torch.sub(p, g, out=scratch)
+        else:
+            torch.sub(p.float(), g.float(), out=scratch)
+        torch.from_numpy(out.view(np.int16)).view(torch.bfloat16).copy_(scratch)
 
 
 class LazyDelta(Mapping[str, np.ndarray]):

@@ -1,0 +1,69 @@
+"""A torch backend's own bfloat16 delta (TorchScopeBlocks.read_delta_bf16) is bit for bit
+numpy's cast of its float32 delta, so the daemon's delta stream is the same bytes either
+way (client/scope_stream.py takes the torch path when a backend offers it)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from dvla.client.backends.torch_scope import TorchScopeBlocks
+from dvla.client.scope_stream import ScopeStream
+from dvla.common.tensors import Manifest, TensorSpec, f32_to_bf16_bits
+
+
+class Blocks(TorchScopeBlocks):
+    def __init__(self, scope: dict[str, torch.Tensor], glob: dict[str, torch.Tensor]) -> None:
+        self._scope_names = list(scope)
+        self._scope = list(scope.values())
+        self._global = [glob[n] for n in scope]
+
+
+class NumpyCastOnly:
+    """The same blocks without the torch cast: the daemon casts with numpy."""
+
+    def __init__(self, inner: Blocks) -> None:
+        self.read_delta = inner.read_delta
+
+    def __getattr__(self, name: str) -> Any:
+        raise AttributeError(name)
+
+
+def _awkward(n: int, seed: int) -> np.ndarray:
+    """Values a rounding must get right: ties, subnormals, near-overflow, signed zeros."""
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal(n).astype(np.float32) * np.float32(1e-3)
+    u = x.view(np.uint32)
+    u[:64] = (u[:64] & 0xFFFF0000) | 0x8000  # exact ties: round to even
+    x[64:72] = np.float32(1e-40) * np.arange(1, 9, dtype=np.float32)  # subnormals
+    x[72:76] = [3.3e38, -3.3e38, 3.4e38, -3.39e38]  # some round to +-Inf
+    x[76:78] = [0.0, -0.0]
+    return x
+
+
+def test_the_torch_cast_is_numpys_cast_bit_for_bit() -> None:
+    local = {"a": torch.from_numpy(_awkward(5000, 0)), "b": torch.from_numpy(_awkward(777, 1))}
+    glob = {n: torch.zeros_like(t) for n, t in local.items()}
+    glob["b"] = torch.from_numpy(_awkward(777, 2)).to(torch.bfloat16)  # a bf16 site
+    blocks = Blocks(local, glob)
+    for name, (start, stop) in (("a", (0, 5000)), ("a", (3, 4099)), ("b", (0, 777))):
+        got = np.empty(stop - start, dtype=np.uint16)
+        blocks.read_delta_bf16(name, start, stop, got)
+        want = f32_to_bf16_bits(blocks.read_delta(name, start, stop))
+        assert np.array_equal(got, want), name
+
+
+def test_the_delta_stream_is_the_same_bytes_through_either_cast() -> None:
+    local = {"a": torch.from_numpy(_awkward(5000, 3)), "b": torch.from_numpy(_awkward(777, 4))}
+    glob = {n: torch.from_numpy(_awkward(t.numel(), 5)) for n, t in local.items()}
+    blocks = Blocks(local, glob)
+    manifest = Manifest.of(TensorSpec(n, tuple(t.shape), "float32") for n, t in local.items())
+    chunk = 4096  # bytes: 2048 bf16 elements, so chunks straddle the two tensors
+    fast = ScopeStream(manifest, blocks, chunk)  # type: ignore[arg-type]
+    slow = ScopeStream(manifest, NumpyCastOnly(blocks), chunk)  # type: ignore[arg-type]
+    chunks = -(-manifest.numel * 2 // chunk)
+    assert chunks == 3
+    for seq in range(chunks):
+        assert bytes(fast.delta_chunk(seq)) == bytes(slow.delta_chunk(seq)), seq
