@@ -78,7 +78,7 @@ class TorchScopeBlocks:
     def read_delta_bf16(self, name: str, start: int, stop: int, out: np.ndarray) -> None:
         """``read_delta`` rounded to bfloat16 (nearest even, as common/tensors.py's cast
         for every finite value) into ``out``, a uint16 array of ``stop - start``: torch
-        casts on the parameters' device (1.3-1.4 ms per 4 MiB chunk on this CPU, where the
+        casts on the parameters' device (1.3-2.2 ms per 4 MiB chunk on this CPU, where the
         float32 delta and numpy's cast took 4-6 ms), and only bf16 leaves a GPU."""
         import torch
 
@@ -88,10 +88,7 @@ class TorchScopeBlocks:
         # The float32 difference goes to a scratch block of this thread's, reused: fresh
         # temporaries page-faulted in each time cost more than the cast saves.
         scratch = _scratch(p.device, stop - start)
-        if p.dtype == g.dtype == torch.float32:
-            torch.sub(p, g, out=scratch)
-        else:
-            torch.sub(p.float(), g.float(), out=scratch)
+        torch.sub(p.float(), g.float(), out=scratch)  # float() of a float32 block is itself
         torch.from_numpy(out.view(np.int16)).view(torch.bfloat16).copy_(scratch)
 
 
