@@ -153,7 +153,7 @@ class TaskSite:
         )
         self._personal_seen = self._personal_files()
         backend.load_personal(self.personal_dir)
-        self._backend, self._built_for, self._daemon = backend, exp.config_hash(), None
+        self._backend, self._built_for = backend, exp.config_hash()
         return backend
 
     def _site_daemon(
