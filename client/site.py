@@ -36,6 +36,12 @@ log = structlog.get_logger("dvla.client")
 T = TypeVar("T")
 
 
+def global_id(plan: pb.RoundPlan) -> bytes:
+    """What names the round's global model in a site's spools: the plan's ``global_id``
+    (a server of the previous version sent only the broadcast's stream digest)."""
+    return plan.global_id or plan.global_sha256
+
+
 class SiteRefused(RuntimeError):
     """The server refused this site for a reason retrying cannot fix."""
 
@@ -251,7 +257,7 @@ class SiteDaemon:
         self.metrics.round.set(plan.round)
         spooled = self.spool.get(plan.round)
         delta: DeltaSource
-        if spooled is None or spooled.global_sha256 != plan.global_sha256.hex():
+        if spooled is None or spooled.global_sha256 != global_id(plan).hex():
             try:
                 delta = self._train(plan)
             except RoundMoved as err:
@@ -281,7 +287,7 @@ class SiteDaemon:
         fmt = scope_format(self.exp.transfer, self.manifest, "broadcast")
         try:  # received chunks go to disk too, so a restarted process resumes the download
             spool: DownloadSpool | None = DownloadSpool(
-                self.state_dir / "download", plan.round, plan.global_sha256
+                self.state_dir / "download", plan.round, global_id(plan)
             )
         except OSError as err:
             log.warning("download.spool_failed", error=str(err))
@@ -341,7 +347,7 @@ class SiteDaemon:
             plan.round,
             scope_format(self.exp.transfer, self.manifest, "delta"),
             self.stream.delta_chunk,
-            global_sha256=plan.global_sha256.hex(),
+            global_sha256=global_id(plan).hex(),
             num_samples=result.num_samples,
             num_episodes=result.num_episodes,
             metrics=metrics,

@@ -39,16 +39,24 @@ def pwrite_all(fd: int, data: memoryview, offset: int) -> None:
         done += os.pwrite(fd, data[done:], offset + done)
 
 
-def write_bytes_atomic(path: Path, data: bytes | memoryview) -> None:
+def write_bytes_atomic(path: Path, data: bytes | memoryview, *, durable: bool = True) -> None:
+    """Replace ``path`` with ``data`` by a rename. ``durable=False`` skips the two fsyncs:
+    the file is still whole or absent, and survives the process, but a machine crash may
+    take it back to what it was; for files on a round's critical path whose loss only
+    costs work (an fsync behind a checkpoint's 0.4-13 GB of writes waits 0.2-0.5 s here)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
     with open(tmp, "wb") as f:
         f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
+        if durable:
+            f.flush()
+            os.fsync(f.fileno())
     os.replace(tmp, path)
-    fsync_dir(path.parent)
+    if durable:
+        fsync_dir(path.parent)
 
 
-def write_json_atomic(path: Path, obj: Any) -> None:
-    write_bytes_atomic(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+def write_json_atomic(path: Path, obj: Any, *, durable: bool = True) -> None:
+    write_bytes_atomic(
+        path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode(), durable=durable
+    )

@@ -3,15 +3,15 @@
 It drives the round state through ``Federation``'s coordinator methods and never takes
 the federation's lock itself. It is the only writer of the master: it folds a round
 into it after ``close_round`` (from then on the round accepts no upload) and takes it
-from ``writable_model``, which refuses while a round accepts uploads; the broadcast of
-the next round is built before the round is announced.
+from ``writable_model``, which refuses while a round accepts uploads, and only once the
+round's broadcast encode is over (``_end_broadcast``). The next round opens as soon as
+its broadcast's encode has started: its downloads follow the encoder
+(``server/broadcast.py``).
 
 A round's checkpoint is written while the next round runs (torchtitan's asynchronous
 checkpointing, without the copy: the master is only read until the next fold, which
 waits for the write). What it hides is I/O: writing a 100 M master (0.4 GB, O_DIRECT)
-takes 0.6-0.7 s here with next to no CPU, and at 3.35 B it is a 13.4 GB file. (On this
-2-core machine a 100 M round is no faster for it: the next broadcast's encode, 0.4 s of
-CPU that the write used to hide, is now what the next round waits for.) A round counts as
+takes 0.6-0.7 s here with next to no CPU, and at 3.35 B it is a 13.4 GB file. A round counts as
 completed (``rounds.jsonl``, the metrics, the sites' "done") once its checkpoint is on
 disk, and its uploads' spool is kept until then: a server that dies before the write
 ends restarts from the checkpoint before and folds the round again from that spool,
@@ -85,9 +85,11 @@ def _mean(updates: list[UploadRecord], metric: str) -> float | None:
 class Coordinator:
     def __init__(self, fed: Federation) -> None:
         self.fed = fed
-        # The next round's broadcast, encoded (CPU) while the checkpoint is written (I/O).
-        self._prebuilt: tuple[int, Future[BroadcastImage]] | None = None
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="dvla-broadcast")
+        # The next round's broadcast, its encode (CPU) started beside the checkpoint
+        # write (I/O) as soon as the round before is folded.
+        self._prebuilt: BroadcastImage | None = None
+        # The open round's: the master is folded into only once its encode is over.
+        self._broadcast: BroadcastImage | None = None
         # The checkpoint of the round last folded, written beside the next round.
         self._writing: Future[None] | None = None
         self._writer = ThreadPoolExecutor(1, thread_name_prefix="dvla-checkpoint")
@@ -110,9 +112,13 @@ class Coordinator:
                     self._settle()  # the last round's checkpoint
                 elif not self._run_round(fed.folded + 1):
                     self._settle()  # raises the write's error if that is what stopped us
+                    self._end_broadcast()  # ... or the broadcast encode's
                     return Outcome(False, "stopped")
         finally:
             self._settle(quiet=True)  # never leave a checkpoint half written behind us
+            for image in (self._broadcast, self._prebuilt):
+                if image is not None:
+                    image.cancel()
         log.info("experiment.done", rounds=fed.completed)
         fed.wait_told_done(fed.exp.server.done_grace_s)
         return Outcome(True, "experiment complete")
@@ -123,21 +129,18 @@ class Coordinator:
         if not fed.wait_sites(carried=bool(recovered.carried)):
             return False
         t_bc = time.perf_counter()
-        if self._prebuilt is not None and self._prebuilt[0] == number:
-            broadcast = self._prebuilt[1].result()  # encoded beside the checkpoint write
-            log.debug(
-                "broadcast.prebuilt", round=number, waited_s=round(time.perf_counter() - t_bc, 3)
-            )
-        else:
+        broadcast, self._prebuilt = self._prebuilt, None
+        if broadcast is None or broadcast.round != number:
             broadcast = fed.make_broadcast(number)
-        self._prebuilt = None
+        # The round opens while its broadcast is encoded: downloads follow the encoder.
+        self._broadcast = broadcast
         selected = fed.open_round(number, broadcast, time.perf_counter() - t_bc, recovered)
         log.info(
             "round.opened",
             round=number,
             sites=sorted(selected),
             carried=sorted(recovered.carried),
-            global_wire_bytes=broadcast.wire_bytes,
+            global_id=broadcast.identity.hex()[:16],
         )
         t_open = time.perf_counter()
         if not fed.wait_closable():
@@ -145,9 +148,23 @@ class Coordinator:
         self._close(fed.close_round(), t_open)
         return True
 
+    def _end_broadcast(self) -> None:
+        """The open round's broadcast encode is over (cancelled if the round closed
+        before it ended): from here on the master may be written. An encode that failed
+        stops the federation (its sites could not download the round)."""
+        broadcast, self._broadcast = self._broadcast, None
+        if broadcast is None:
+            return
+        if not broadcast.done:
+            broadcast.cancel()
+        err = broadcast.error
+        if err is not None and not broadcast.cancelled:
+            raise err
+
     def _close(self, r: ClosedRound, t_open: float) -> None:
         fed = self.fed
         self._settle()  # the master is folded into only once the round before is on disk
+        self._end_broadcast()  # ... and once nothing reads it for this round's broadcast
         model = fed.writable_model()
         updates = r.updates
         weights = _weights(updates, r.shards, fed.exp.data.weighting)
@@ -192,9 +209,10 @@ class Coordinator:
         fed.fold_round(r.number)
         log.info("round.folded", round=r.number, aggregation_s=round(stats.seconds, 3))
         # Both only read the master: the next round's broadcast (CPU) is encoded while the
-        # checkpoint (I/O) is written, and the round opens once its broadcast is ready.
+        # checkpoint (I/O) is written, and the round opens at once, its downloads
+        # following the encode.
         if r.number < fed.total_rounds:
-            self._prebuilt = (r.number + 1, self._pool.submit(fed.make_broadcast, r.number + 1))
+            self._prebuilt = fed.make_broadcast(r.number + 1)
         self._writing = self._writer.submit(self._write_in_background, ckpt)
 
     def _settle(self, quiet: bool = False) -> None:

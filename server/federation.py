@@ -34,7 +34,7 @@ from dvla.common.shard import ShardDeclaration, ShardMismatch, check_shard
 from dvla.common.state_layout import StateLayout, round_dirs
 from dvla.common.streams import StreamKind, scope_format
 from dvla.common.tensors import Manifest
-from dvla.server.broadcast import BroadcastImage, build_broadcast
+from dvla.server.broadcast import BroadcastImage, start_broadcast
 from dvla.server.checkpoint import CheckpointStore
 from dvla.server.metrics import ServerMetrics
 from dvla.server.roundlog import RoundLog
@@ -293,8 +293,9 @@ class Federation:
             self.exp.fl.local_steps,
             r.config,
             max(0.0, r.deadline - now),
-            r.broadcast.sha256,
+            b"",
             sess.committed_chunks if sess else 0,
+            r.broadcast.identity,
         )
 
     @property
@@ -511,7 +512,12 @@ class Federation:
                 if rec.selected is not None
                 else select_sites(self.exp, number, self.sites.live(now), set(rec.carried))
             )
-            write_json_atomic(self.layout.selection(number), sorted(selected))
+            # Not fsynced: this write is under the lock and on the round's critical path,
+            # where an fsync waits behind the checkpoint being written. A process crash
+            # keeps it; a machine crash may lose it or leave it empty, and the restarted
+            # server then selects the round's sites again (recover_round reads an
+            # unreadable selection as none).
+            write_json_atomic(self.layout.selection(number), sorted(selected), durable=False)
             self._state.open_round(
                 number,
                 selected,
@@ -561,16 +567,18 @@ class Federation:
             self._cond.notify_all()
 
     def make_broadcast(self, number: int) -> BroadcastImage:
-        """Round ``number``'s broadcast of the master (read outside the lock: only the
-        coordinator, which calls this, changes the master)."""
+        """Round ``number``'s broadcast of the master, its encode started on a thread of
+        its own (it reads the master outside the lock: only the coordinator, which calls
+        this, changes the master, and it waits for the encode or cancels it first)."""
         model = self._state.model
         assert model is not None
-        return build_broadcast(
+        return start_broadcast(
             model.master,
             number,
             self.layout.broadcast_frames(number),
             self.stream_format("broadcast"),
             level=self.exp.transfer.zstd_level,
+            on_error=lambda _err: self.stop(),  # the coordinator raises it (_end_broadcast)
         )
 
     def drop_round_uploads(self, number: int) -> None:

@@ -84,8 +84,11 @@ class Plan:
     local_steps: int
     config: dict[str, ConfigValue]  # the round's (OpenRound.config)
     deadline_s: float
+    # Empty: the round opens before its broadcast's stream digest is known (the download's
+    # trailer carries it); ``global_id`` names the global model.
     global_sha256: bytes
     upload_committed_chunks: int
+    global_id: bytes
 
 
 @dataclass(frozen=True)

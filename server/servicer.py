@@ -24,6 +24,7 @@ from dvla.common.wire import (
     round_config_to_pb,
     shard_from_pb,
 )
+from dvla.server.broadcast import BroadcastFailed
 from dvla.server.federation import Federation
 from dvla.server.sites import FederationError, check_site_id
 from dvla.server.streams import StreamGuard, Ticket
@@ -224,6 +225,7 @@ class FederationServicer(pb_grpc.FederationServicer):
                     proximal_mu=float(plan.config.get("proximal_mu", 0.0)),
                     deadline_s=plan.deadline_s,
                     global_sha256=plan.global_sha256,
+                    global_id=plan.global_id,
                     upload_committed_chunks=plan.upload_committed_chunks,
                     config=round_config_to_pb(plan.config),
                 )
@@ -272,19 +274,34 @@ class FederationServicer(pb_grpc.FederationServicer):
                 "bad_resume",
                 f"start_seq {request.start_seq} is past the stream's {image.fmt.num_chunks} chunks",
             )
+        # The broadcast may still be being encoded: each chunk goes out once it is, and
+        # the stream's digest (in the header only if the encode is over) in the trailer.
         yield pb.DownloadResponse(
-            header=header_to_pb(image.fmt, WIRE_DTYPES["broadcast"], image.sha256)
+            header=header_to_pb(
+                image.fmt, WIRE_DTYPES["broadcast"], image.sha256 if image.done else b""
+            )
         )
-        for ch in image.chunks(request.start_seq):
-            yield ChunkMessage(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
-            ticket.progress()  # the site took the chunk (a reader that stalls is cut off)
-            self.fed.count_download(image.round, ch.raw_length, len(ch.frame))
-            self.fed.touch(request.site_id)
+        try:
+            for ch in image.chunks(request.start_seq):
+                yield ChunkMessage(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
+                ticket.progress()  # the site took the chunk (a reader that stalls is cut off)
+                self.fed.count_download(image.round, ch.raw_length, len(ch.frame))
+                self.fed.touch(request.site_id)
+            sha256 = image.wait()
+        except BroadcastFailed as err:
+            self._reject(
+                context,
+                grpc.StatusCode.UNAVAILABLE,
+                "broadcast_unavailable",
+                f"{err}; ask for the round plan again",
+                site=request.site_id,
+            )
+            return
         yield pb.DownloadResponse(
             trailer=pb.StreamTrailer(
                 num_chunks=image.fmt.num_chunks,
                 total_raw_bytes=image.fmt.total_raw_bytes,
-                sha256=image.sha256,
+                sha256=sha256,
             )
         )
 

@@ -202,7 +202,7 @@ class ConfigValue(_message.Message):
     def __init__(self, double_value: _Optional[float] = ..., int_value: _Optional[int] = ..., string_value: _Optional[str] = ...) -> None: ...
 
 class RoundPlan(_message.Message):
-    __slots__ = ("round", "local_steps", "proximal_mu", "deadline_s", "global_sha256", "upload_committed_chunks", "config")
+    __slots__ = ("round", "local_steps", "proximal_mu", "deadline_s", "global_sha256", "upload_committed_chunks", "config", "global_id")
     class ConfigEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -217,6 +217,7 @@ class RoundPlan(_message.Message):
     GLOBAL_SHA256_FIELD_NUMBER: _ClassVar[int]
     UPLOAD_COMMITTED_CHUNKS_FIELD_NUMBER: _ClassVar[int]
     CONFIG_FIELD_NUMBER: _ClassVar[int]
+    GLOBAL_ID_FIELD_NUMBER: _ClassVar[int]
     round: int
     local_steps: int
     proximal_mu: float
@@ -224,7 +225,8 @@ class RoundPlan(_message.Message):
     global_sha256: bytes
     upload_committed_chunks: int
     config: _containers.MessageMap[str, ConfigValue]
-    def __init__(self, round: _Optional[int] = ..., local_steps: _Optional[int] = ..., proximal_mu: _Optional[float] = ..., deadline_s: _Optional[float] = ..., global_sha256: _Optional[bytes] = ..., upload_committed_chunks: _Optional[int] = ..., config: _Optional[_Mapping[str, ConfigValue]] = ...) -> None: ...
+    global_id: bytes
+    def __init__(self, round: _Optional[int] = ..., local_steps: _Optional[int] = ..., proximal_mu: _Optional[float] = ..., deadline_s: _Optional[float] = ..., global_sha256: _Optional[bytes] = ..., upload_committed_chunks: _Optional[int] = ..., config: _Optional[_Mapping[str, ConfigValue]] = ..., global_id: _Optional[bytes] = ...) -> None: ...
 
 class WaitRoundResponse(_message.Message):
     __slots__ = ("action", "plan", "completed_rounds")

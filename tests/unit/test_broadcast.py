@@ -1,0 +1,156 @@
+"""The round's broadcast: encoded on a thread of its own, read while it is encoded."""
+
+from __future__ import annotations
+
+import queue
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dvla.common.codec import StreamFormat, StreamVerifier, stream_digest
+from dvla.common.tensors import bf16_bits_to_f32, f32_to_bf16_bits
+from dvla.server import broadcast as bc
+
+CHUNK = 64 * 1024  # bytes of bfloat16: 32 Ki parameters a chunk
+
+
+def _fmt(n: int) -> StreamFormat:
+    return StreamFormat("zstd_byte_shuffle", CHUNK, 2, 2 * n)
+
+
+def _master(n: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).standard_normal(n).astype(np.float32)
+
+
+def _decode(image: bc.BroadcastImage) -> tuple[np.ndarray, bytes]:
+    """What a site gets: every chunk checked and decoded, and the stream's digest."""
+    v = StreamVerifier(image.fmt)
+    out = bytearray()
+    for ch in image.chunks():
+        raw = v.accept(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
+        out += raw
+    return np.frombuffer(bytes(out), dtype=np.uint16), v.hasher.digest()
+
+
+def test_the_broadcast_is_the_bf16_image_of_the_master_and_its_digest(tmp_path: Path) -> None:
+    n = 5 * CHUNK // 2 + 123  # a short last chunk
+    master = _master(n)
+    image = bc.build_broadcast(master, 3, tmp_path / "frames.bin", _fmt(n), level=None)
+    bits, digest = _decode(image)
+    assert np.array_equal(bits, f32_to_bf16_bits(master))
+    assert image.done and image.sha256 == digest == stream_digest(bits, CHUNK)
+    assert image.wire_bytes == (tmp_path / "frames.bin").stat().st_size
+    assert np.allclose(bf16_bits_to_f32(bits), master, rtol=2**-8)
+
+
+def test_the_identity_names_the_master_before_any_chunk_is_encoded(tmp_path: Path) -> None:
+    n = 3 * CHUNK // 2
+    fmt = _fmt(n)
+    a, b = _master(n, 0), _master(n, 1)
+    ident = bc.master_identity(a, fmt)
+    assert ident == stream_digest(a, CHUNK * 2)  # the float32 master in 2x chunks
+    assert ident == bc.master_identity(a.copy(), fmt)  # a restarted server: the same
+    assert ident != bc.master_identity(b, fmt)
+    image = bc.build_broadcast(a, 1, tmp_path / "f.bin", fmt, level=None)
+    assert image.identity == ident
+
+
+def test_a_download_takes_each_chunk_once_it_is_encoded(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    n = 4 * CHUNK // 2
+    master = _master(n)
+    go = threading.Event()
+    cast = bc.f32_to_bf16_bits
+
+    def held(x: np.ndarray) -> np.ndarray:
+        if x.ctypes.data != master.ctypes.data:  # every chunk but the first waits for go
+            assert go.wait(10)
+        return cast(x)
+
+    monkeypatch.setattr(bc, "f32_to_bf16_bits", held)
+    image = bc.start_broadcast(master, 1, tmp_path / "f.bin", _fmt(n), level=None, threads=1)
+    got: queue.Queue[object] = queue.Queue()
+
+    def read() -> None:
+        try:
+            for ch in image.chunks():
+                got.put(ch.seq)
+            got.put(image.wait())
+        except BaseException as err:  # the test fails on what it gets
+            got.put(err)
+
+    threading.Thread(target=read, daemon=True).start()
+    assert got.get(timeout=10) == 0  # the first chunk goes out while the rest is held
+    assert not image.done and got.empty()
+    go.set()
+    assert [got.get(timeout=10) for _ in range(3)] == [1, 2, 3]
+    assert got.get(timeout=10) == image.sha256 == stream_digest(f32_to_bf16_bits(master), CHUNK)
+
+
+def test_a_cancelled_encode_stops_and_its_readers_hear_of_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    n = 6 * CHUNK // 2
+    master = _master(n)
+    go = threading.Event()
+    cast = bc.f32_to_bf16_bits
+
+    def held(x: np.ndarray) -> np.ndarray:
+        if x.ctypes.data != master.ctypes.data:
+            assert go.wait(10)
+        return cast(x)
+
+    monkeypatch.setattr(bc, "f32_to_bf16_bits", held)
+    errors: list[BaseException] = []
+    image = bc.start_broadcast(
+        master, 1, tmp_path / "f.bin", _fmt(n), level=None, threads=1, on_error=errors.append
+    )
+    chunks = image.chunks()
+    assert next(chunks).seq == 0
+    image.cancel(wait=False)  # the round closed: the encode stops at its next chunk
+    go.set()
+    image.cancel()  # returns once the encoder has stopped reading the master
+    assert image.cancelled and not image.done
+    assert isinstance(image.error, bc.BroadcastFailed)
+    assert len(image.index) < image.fmt.num_chunks
+    with pytest.raises(bc.BroadcastFailed):
+        list(chunks)
+    with pytest.raises(bc.BroadcastFailed):
+        image.wait()
+    assert errors == []  # a cancel is no failure
+
+
+def test_a_failed_encode_fails_its_readers_and_is_reported(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    n = 4 * CHUNK // 2
+    master = _master(n)
+    cast = bc.f32_to_bf16_bits
+    third = master[2 * CHUNK // 2 :]
+
+    def failing(x: np.ndarray) -> np.ndarray:
+        if x.ctypes.data == third.ctypes.data:
+            raise OSError(28, "No space left on device")
+        return cast(x)
+
+    monkeypatch.setattr(bc, "f32_to_bf16_bits", failing)
+    errors: list[BaseException] = []
+    image = bc.start_broadcast(
+        master, 1, tmp_path / "f.bin", _fmt(n), level=None, threads=1, on_error=errors.append
+    )
+    seen = []
+    with pytest.raises(bc.BroadcastFailed, match="No space left"):
+        for ch in image.chunks():
+            seen.append(ch.seq)
+    assert seen == [0, 1]
+    image.cancel()  # the encoder's thread has ended
+    assert isinstance(image.error, OSError) and not image.cancelled
+    assert len(errors) == 1 and errors[0] is image.error
+
+
+def test_a_master_of_another_size_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="bytes of bfloat16"):
+        bc.start_broadcast(_master(10), 1, tmp_path / "f.bin", _fmt(11), level=None)
