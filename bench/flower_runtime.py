@@ -153,10 +153,16 @@ def _wait_port(port: int, proc: subprocess.Popen[bytes], log: Path, timeout_s: f
 
 
 class FlowerRuntime:
-    """A SuperLink and SITES SuperNodes in a temporary FLWR_HOME, stopped on exit."""
+    """A SuperLink and SITES SuperNodes in a temporary FLWR_HOME, stopped on exit.
 
-    def __init__(self, bin_dir: Path, home: Path, relay: bool) -> None:
-        self.bin, self.home, self.use_relay = bin_dir, home, relay
+    ``relay``: each SuperNode reaches the SuperLink through a relay of its own
+    (bench/link.py) that counts the bytes; ``link`` (rate in bit/s, one-way delay in s)
+    makes each relay a link of that rate and delay."""
+
+    def __init__(
+        self, bin_dir: Path, home: Path, relay: bool, link: tuple[float, float] | None = None
+    ) -> None:
+        self.bin, self.home, self.use_relay, self.link = bin_dir, home, relay or bool(link), link
         self.env = dict(
             os.environ,
             PATH=f"{bin_dir}{os.pathsep}{os.environ['PATH']}",
@@ -168,7 +174,7 @@ class FlowerRuntime:
         )
         self.env.pop("VIRTUAL_ENV", None)
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
-        self.relay: LinkEmulator | None = None
+        self.relays: list[LinkEmulator] = []
         self.watch: TreeWatch | None = None
 
     def _spawn(self, name: str, *args: str) -> None:
@@ -186,11 +192,13 @@ class FlowerRuntime:
                         "--disable-runtime-dependency-installation")  # fmt: skip
             _wait_port(link_port, self.procs["superlink"], self.home / "superlink.log", 120)
             fleet = f"127.0.0.1:{link_port}"
-            if self.use_relay:
-                self.relay = LinkEmulator(fleet, rate_bps=float("inf"), delay_s=0.0).start()
-                fleet = self.relay.address
+            rate, delay = self.link or (float("inf"), 0.0)
             for i, port in enumerate(node_ports):
-                self._spawn(f"site-{i}", "flower-supernode", "--insecure", "--superlink", fleet,
+                dial = fleet
+                if self.use_relay:
+                    self.relays.append(LinkEmulator(fleet, rate_bps=rate, delay_s=delay).start())
+                    dial = self.relays[-1].address
+                self._spawn(f"site-{i}", "flower-supernode", "--insecure", "--superlink", dial,
                             "--port", str(port), "--node-config", f"partition-id={i}")  # fmt: skip
             self.watch = TreeWatch({n: p.pid for n, p in self.procs.items()})
             (self.home / "config.toml").write_text(
@@ -205,8 +213,8 @@ class FlowerRuntime:
     def __exit__(self, *_: object) -> None:
         # SuperNodes first: a SuperNode that outlives its SuperLink redials it.
         stop_trees([p.pid for n, p in self.procs.items() if n != "superlink"])
-        if self.relay is not None:
-            self.relay.stop()
+        for relay in self.relays:
+            relay.stop()
         stop_trees([p.pid for n, p in self.procs.items() if n == "superlink"])
         if self.watch is not None:
             self.watch.stop()
@@ -220,13 +228,16 @@ class FlowerRuntime:
         return "\n".join(tail(p) for p in sorted(self.home.glob("*.log")))
 
     def wire_bytes(self) -> int:
-        return sum(self.relay.moved()) if self.relay is not None else 0
+        return sum(sum(relay.moved()) for relay in self.relays)
 
 
-def flower_case(bin_dir: Path, params: int, rounds: int, relay: bool) -> dict[str, Any]:
+def flower_case(
+    bin_dir: Path, params: int, rounds: int, relay: bool, link: tuple[float, float] | None = None
+) -> dict[str, Any]:
+    """One Flower run; ``link``: each SuperNode behind a link of (rate bit/s, one-way delay s)."""
     with (
         tempfile.TemporaryDirectory(prefix="dvla-flower-") as d,
-        FlowerRuntime(bin_dir, Path(d), relay) as rt,
+        FlowerRuntime(bin_dir, Path(d), relay, link) as rt,
     ):
         figures = _flower_run(rt, params, rounds)
     assert rt.watch is not None
@@ -288,5 +299,5 @@ def _flower_run(rt: FlowerRuntime, params: int, rounds: int) -> dict[str, float]
         "round_all_s": _mean(every.values()),
         "round_s": _mean(c for r, c in every.items() if r >= min(STEADY_ROUND, rounds)),
         "wall_s": done - t0,
-        "wire_mb_round": (wire[rounds] - wire[0]) / rounds / 1e6 if rt.relay else float("nan"),
+        "wire_mb_round": (wire[rounds] - wire[0]) / rounds / 1e6 if rt.relays else float("nan"),
     }

@@ -1,20 +1,24 @@
-"""dvla rounds over an emulated real link (issue 15, item 4).
+"""dvla and Flower rounds over an emulated real link (issue 15, item 4).
 
-    python bench/link_round.py [--params 10000000] [--rounds 4]
+    python bench/link_round.py [--params 10000000] [--rounds 6] [--flower] [--out FILE]
 
-A real dvla-server and two dvla-client processes (numpy backend, FedAvg); each site
-reaches the server through its own link emulator (bench/link.py: a userspace relay with a
-rate and a one-way delay). Printed per link: the mean round time, the bytes on the wire
-per site and round, and two floors:
+dvla: bench/transport.py's federation (a dvla-server and two bench sites that train
+instantly, its default codec); each site reaches the server through a link emulator of
+its own (bench/link.py: a userspace relay with a rate and a one-way delay). The server's
+upload window (transfer.upload_window_bytes) is sized for the link: the next power of two
+over twice its bandwidth-delay product, 4 MiB at least. ``--flower``: Flower 1.42's
+deployment runtime (bench/flower_runtime.py, its own venv) with each SuperNode behind the
+same link, on the same float32 rounds.
+
+Per link: s/round (each round's opening to the next one's, steady state from round 3
+and over all rounds), the bytes on the wire per site and round, and the link floor:
 
     link floor = (a site's wire bytes down + up) / rate + 3 RTT
-    serial floor = link floor + the loopback round of the same run
 
 (the three round trips are the plan's long poll answering, the download's request and
-the upload's acknowledgement; the loopback round is the compute, encode, aggregation
-and checkpoint a link cannot remove; a round that overlaps them fully would reach the
-link floor). Target: round <= 1.15 x the link floor where the link, not the CPU, is the
-bottleneck. Prints figures, asserts nothing.
+the upload's acknowledgement). Target: round <= 1.15 x the link floor where the link,
+not the CPU, is the bottleneck. Flower's floor uses the same formula with its own bytes
+(its protocol needs more round trips than three). Prints figures, asserts nothing.
 """
 
 from __future__ import annotations
@@ -23,91 +27,128 @@ import argparse
 import json
 import sys
 import tempfile
+from datetime import date
 from pathlib import Path
+from typing import Any
 
-import yaml
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from flower_runtime import flower_case, flower_venv, say
+from transport import STEADY_ROUND, _mean, federation_round
 
 from dvla.common.state_layout import StateLayout
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
-from link import LinkEmulator  # noqa: E402
-
-from tests.procs import Proc, start_client, start_server  # noqa: E402
-
-LINKS = [("loopback", None, 0.0), ("1 Gbit/s, 40 ms RTT", 1e9, 0.020),
-         ("100 Mbit/s, 80 ms RTT", 100e6, 0.040)]  # fmt: skip
+RESULTS = Path(__file__).resolve().parent / "results"
+LINKS = [("loopback", None), ("1 Gbit/s, 40 ms RTT", (1e9, 0.020)),
+         ("100 Mbit/s, 80 ms RTT", (100e6, 0.040))]  # fmt: skip
 ROUND_TRIPS = 3
+MIN_WINDOW = 4 << 20
 
 
-def _config(work: Path, params: int, rounds: int) -> Path:
-    cfg = {
-        "name": "link-bench",
-        "backend": {"name": "numpy", "shapes": [[params]], "seed": 0},
-        "data": {"partitioning": {"num_clients": 2}},
-        "fl": {"rounds": rounds, "local_steps": 1},
-        "server": {"done_grace_s": 5},
-    }
-    p = work / "exp.yaml"
-    p.write_text(yaml.safe_dump(cfg))
-    return p
+def window_for(link: tuple[float, float] | None) -> int:
+    """An upload window over twice the link's bandwidth-delay product (a power of two)."""
+    if link is None:
+        return MIN_WINDOW
+    rate, delay = link
+    bdp = rate / 8 * 2 * delay
+    w = MIN_WINDOW
+    while w < 2 * bdp:
+        w *= 2
+    return w
 
 
-def run(work: Path, params: int, rounds: int, rate: float | None, delay: float) -> dict:  # type: ignore[type-arg]
+def floor_s(site_wire: float, link: tuple[float, float]) -> float:
+    rate, delay = link
+    return site_wire * 8 / rate + ROUND_TRIPS * 2 * delay
+
+
+Link = tuple[float, float] | None  # (rate in bit/s, one-way delay in s); None: loopback
+
+
+def dvla_case(work: Path, params: int, rounds: int, link: Link) -> dict[str, Any]:
     work.mkdir(parents=True)
-    server = start_server(_config(work, params, rounds), work / "server", work, timeout_s=300)
-    links: list[LinkEmulator] = []
-    sites: list[Proc] = []
-    try:
-        for sid in ("site-0", "site-1"):
-            address = server.ready["grpc_address"]
-            if rate is not None:
-                links.append(LinkEmulator(address, rate, delay).start())
-                address = links[-1].address
-            sites.append(start_client(address, sid, work / sid, work, timeout_s=300))
-        for p in [*sites, server]:
-            p.wait(timeout=3600)
-    finally:
-        for p in [*sites, server]:
-            p.kill()
-        for link in links:
-            link.stop()
-    rows = [
-        json.loads(x) for x in StateLayout(work / "server").rounds_jsonl.read_text().splitlines()
-    ]
+    fig = federation_round(
+        params, rounds, work, site_model="memory", link=link, upload_window_bytes=window_for(link)
+    )
+    jsonl = StateLayout(work / "server").rounds_jsonl
+    rows = [json.loads(x) for x in jsonl.read_text().splitlines()]
     per_site = [(r["bytes_up_wire"] + r["bytes_down_wire"]) / r["num_sites"] for r in rows]
     return {
-        "round_s": sum(r["duration_s"] for r in rows) / len(rows),
-        "site_wire": sum(per_site) / len(per_site),
+        "round_s": fig["round_s"],
+        "round_all_s": fig["round_all_s"],
+        "open_to_fold_s": _mean(r["duration_s"] for r in rows if r["round"] >= STEADY_ROUND),
+        "site_wire": _mean(per_site),
+        "download_s": fig["download_s"],
+        "upload_s": fig["upload_s"],
     }
+
+
+def flower_link_case(bin_dir: Path, params: int, rounds: int, link: Link) -> dict[str, Any]:
+    fig = flower_case(bin_dir, params, rounds, relay=True, link=link)
+    return {
+        "round_s": fig["round_s"],
+        "round_all_s": fig["round_all_s"],
+        "site_wire": fig["wire_mb_round"] * 1e6 / 2,  # both sites together, per round
+    }
+
+
+def report(params: int, rounds: int, results: list[tuple[str, Any, dict[str, Any]]]) -> list[str]:
+    out = [
+        f"{params / 1e6:.0f} M params, 2 sites (a link each), {rounds} rounds; s/round from "
+        f"round {STEADY_ROUND} on (all rounds in brackets)",
+        "",
+        "| system | link | upload window | s/round | open -> fold s | download s | upload s "
+        "| wire per site and round | link floor (s) | round / link floor |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, link, r in results:
+        system = r["system"]
+        floor = floor_s(r["site_wire"], link) if link else float("nan")
+        window = f"{window_for(link) >> 20} MiB" if system == "dvla" else "-"
+        extra = (
+            f"{r['open_to_fold_s']:.2f} | {r['download_s']:.2f} | {r['upload_s']:.2f}"
+            if system == "dvla"
+            else "- | - | -"
+        )
+        ratio = f"{r['round_s'] / floor:.2f}x" if link else "-"
+        floor_cell = f"{floor:.2f}" if link else "-"
+        out.append(
+            f"| {system} | {name} | {window} | {r['round_s']:.2f} ({r['round_all_s']:.2f}) | "
+            f"{extra} | {r['site_wire'] / 1e6:.1f} MB | {floor_cell} | {ratio} |"
+        )
+    return out
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--params", type=int, default=10_000_000)
-    p.add_argument("--rounds", type=int, default=4)
+    p.add_argument("--params", type=float, default=10e6)
+    p.add_argument("--rounds", type=int, default=6)
+    p.add_argument("--flower", action="store_true", help="Flower 1.42 over the same links")
+    p.add_argument("--out", type=Path, default=None, help="also write the table here")
     args = p.parse_args()
-    results = []
+    params = int(args.params)
+    bin_dir = flower_venv() if args.flower else None
+    results: list[tuple[str, Any, dict[str, Any]]] = []
     with tempfile.TemporaryDirectory(prefix="dvla-link-") as d:
-        for i, (name, rate, delay) in enumerate(LINKS):
-            results.append(
-                (name, rate, delay, run(Path(d) / str(i), args.params, args.rounds, rate, delay))
-            )
-    base = results[0][3]["round_s"]
-    print(f"\n{args.params / 1e6:.0f} M params, 2 sites (a link each), {args.rounds} rounds")
-    print(
-        "| link | round (s) | wire per site and round | link floor (s) | round / link floor "
-        "| round / serial floor |"
-    )
-    print("|---|---|---|---|---|---|")
-    for name, rate, delay, r in results[1:]:
-        floor = r["site_wire"] * 8 / rate + ROUND_TRIPS * 2 * delay
-        print(
-            f"| {name} | {r['round_s']:.2f} | {r['site_wire'] / 1e6:.1f} MB | {floor:.2f} | "
-            f"{r['round_s'] / floor:.2f}x | {r['round_s'] / (floor + base):.2f}x |"
-        )
-    print(f"loopback round of the same run (compute, no link): {base:.2f} s")
+        for i, (name, link) in enumerate(LINKS):
+            say(f"dvla over {name}")
+            r = dvla_case(Path(d) / f"dvla-{i}", params, args.rounds, link)
+            results.append((name, link, {"system": "dvla", **r}))
+            if bin_dir is not None:
+                say(f"flower over {name}")
+                f = flower_link_case(bin_dir, params, args.rounds, link)
+                results.append((name, link, {"system": "flower", **f}))
+    lines = report(params, args.rounds, results)
+    print("\n" + "\n".join(lines))
+    if args.out is not None:
+        head = [
+            "# dvla and Flower rounds over an emulated link (issue 15, item 4)",
+            "",
+            f"`python bench/link_round.py{' --flower' if args.flower else ''}`, {date.today()}, "
+            "2 cores (a shared machine).",
+            "",
+        ]
+        args.out.write_text("\n".join([*head, *lines, ""]))
+        print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

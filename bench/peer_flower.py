@@ -8,9 +8,10 @@ table and writes it to bench/results/peer_flower.md; asserts nothing.
 Flower 1.42.0 (bench/flower_runtime.py) runs from its own venv, .dvla/flower-peer, made
 on first use with pyenv's Python 3.12.1: one flower-superlink and two flower-supernodes,
 --insecure, on free 127.0.0.1 ports, running the hand-written app in bench/flower_peer
-(its ServerApp stamps each round into a file); its wire bytes are counted by a relay in
-front of the SuperLink. dvla runs bench/transport.py's federation: a dvla-server and 2
-bench sites with its default codec; its wire bytes are the server's own counts.
+(its ServerApp stamps each round into a file); its wire bytes are counted by a relay
+between each SuperNode and the SuperLink. dvla runs bench/transport.py's federation: a
+dvla-server and 2 bench sites with its default codec; its wire bytes are the server's
+own counts.
 
 Memory: the servers' and sites' peak resident sets. A dvla side is one process, its
 VmHWM; a Flower side is several (the SuperLink or SuperNode, the SuperExec and the
@@ -71,14 +72,10 @@ PHASES = [
     ("sites", "round opened -> last upload committed"),
     ("aggregate", "aggregate into the fp32 master"),
     ("close", "round bookkeeping"),
-    (
-        "broadcast",
-        "fold -> next round open: the broadcast encode (beside the checkpoint write; "
-        "none after the last round)",
-    ),
+    ("broadcast", "fold -> next round open (none after the last round)"),
     ("cycle", "round cycle = s/round"),
+    ("encode", "the broadcast's encode, beside the round's downloads and checkpoint write"),
     ("checkpoint", "checkpoint write, beside the next round (not in the cycle but the last)"),
-    ("broadcast_first", "round 1's broadcast encode (before it opened; not in the cycle)"),
 ]
 
 
@@ -149,6 +146,7 @@ def round_phases(work: Path, rounds: int) -> dict[str, list[float]]:
         for r in map(json.loads, (work / "server" / "rounds.jsonl").read_text().splitlines())
     }
     at = {(e["event"], e.get("round")): stamp(e) for e in server}
+    encode = {e["round"]: e["seconds"] for e in server if e.get("event") == "broadcast.encoded"}
     committed: dict[int, float] = {}
     for e in server:
         if e.get("event") == "upload.committed" and e.get("kind") == "delta":
@@ -175,10 +173,10 @@ def round_phases(work: Path, rounds: int) -> dict[str, list[float]]:
             "checkpoint": written - folded,
             "broadcast": max(0.0, nxt - folded) if r < rounds else 0.0,
             "cycle": nxt - opened,
+            "encode": encode.get(r, float("nan")),
         }
         for k, v in got.items():
             out[k].append(v)
-    out["broadcast_first"] = [rows[1]["broadcast_s"]]
     return out
 
 
@@ -238,7 +236,7 @@ def _phase_table(results: dict[int, dict[str, Any]]) -> list[str]:
         for _, ph in runs:
             xs = ph[key]
             tail = xs[STEADY_ROUND - 1 :] or xs[-1:]
-            cells += [f"{_mean(xs):.2f}", f"{_mean(tail):.2f}" if key != "broadcast_first" else ""]
+            cells += [f"{_mean(xs):.2f}", f"{_mean(tail):.2f}"]
         out.append(f"| {label} | " + " | ".join(cells) + " |")
     return out
 

@@ -35,6 +35,9 @@ from dvla.common.logs import read_json_events
 from dvla.common.readyfile import wait_ready_file
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, SERVER_OPTIONS
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from link import LinkEmulator
+
 MSG = 4 * 1024 * 1024
 # Steady state starts at round 3: by then each spool slot that rotates between rounds
 # (server uploads, broadcast frames, site deltas) has been written once. Rounds 1-2 pay
@@ -272,11 +275,15 @@ def federation_round(
     compression: str = "zstd_byte_shuffle",
     site_model: str = "auto",
     pin: bool = False,
+    link: tuple[float, float] | None = None,
+    upload_window_bytes: int | None = None,
 ) -> dict[str, float]:
     """One federation of bench sites. ``site_model``: "auto" (fitting_site_model),
     "memory" or "file". ``pin``: the server on CPU 0 and the sites on the others
     (``taskset``), as when the server has a machine of its own; otherwise all share
-    every core."""
+    every core. ``link``: each site reaches the server through a link emulator of its
+    own (bench/link.py: rate in bit/s, one-way delay in s). ``upload_window_bytes``: the
+    experiment's transfer.upload_window_bytes (default: the schema's)."""
     if site_model == "auto":
         site_model = fitting_site_model(params, num_sites)
     cfg = {
@@ -284,7 +291,11 @@ def federation_round(
         "backend": {"name": "numpy", "shapes": [[params]]},
         "data": {"partitioning": {"num_clients": num_sites}},
         "fl": {"rounds": rounds, "local_steps": 1},
-        "transfer": {"chunk_size_bytes": MSG, "compression": compression},
+        "transfer": {
+            "chunk_size_bytes": MSG,
+            "compression": compression,
+            **({"upload_window_bytes": upload_window_bytes} if upload_window_bytes else {}),
+        },
         "server": {"done_grace_s": 5, "keep_checkpoints": 1},
     }
     (work / "exp.yaml").write_text(yaml.safe_dump(cfg))
@@ -295,12 +306,21 @@ def federation_round(
     srv, addr, server_start_s = _start_server(work, env, server_cpus)
     t_sites = time.time()
     names = [f"site-{i}" for i in range(num_sites)]
-    sites = [_start_site(work, env, addr, s, site_model, site_cpus) for s in names]
-    watch = PeakWatch({"server": srv, **dict(zip(names, sites, strict=True))})
-    for p in sites:
-        p.wait(timeout=3600)
-    srv.wait(timeout=600)
-    watch.join()
+    links = [LinkEmulator(addr, *link).start() for _ in names] if link else []
+    dials = [lk.address for lk in links] or [addr] * num_sites
+    try:
+        sites = [
+            _start_site(work, env, dial, s, site_model, site_cpus)
+            for s, dial in zip(names, dials, strict=True)
+        ]
+        watch = PeakWatch({"server": srv, **dict(zip(names, sites, strict=True))})
+        for p in sites:
+            p.wait(timeout=3600)
+        srv.wait(timeout=600)
+        watch.join()
+    finally:
+        for lk in links:
+            lk.stop()
     rows = [json.loads(x) for x in (work / "server" / "rounds.jsonl").read_text().splitlines()]
     every = _cycles(work, rounds)
     evs = [e for s in names for e in read_json_events(work / f"{s}.log")]

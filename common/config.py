@@ -353,6 +353,12 @@ class TransferConfig(_Strict):
     # None: zstd tuned for float byte planes (fastest, and smallest on bf16 deltas);
     # a number: that standard zstd level (negative levels trade size for speed).
     zstd_level: int | None = Field(None, ge=-7, le=19)
+    # How far each site's upload may run ahead of what the server has read (its HTTP/2
+    # stream window, common/wire.py). A link moves at most this much per round trip, so
+    # size it over the sites' bandwidth-delay product (1 Gbit/s at 40 ms RTT: 5 MB; the
+    # default covers 0.8 Gbit/s there). Each open upload may hold this much in the
+    # server's memory.
+    upload_window_bytes: int = Field(4 * MiB, ge=64 * 1024, le=256 * MiB)
 
 
 class ServerConfig(_Strict):

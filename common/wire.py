@@ -51,19 +51,28 @@ GRPC_OPTIONS = [
 # 478 MB, 8 MiB: 594 MB; one run each; later runs with 4 MiB gave 516-662 MB, with the
 # load of the moment). 4 MiB nearly covers a 1 Gbit/s link at 40 ms RTT
 # (bench/link_round.py: round 0.64 s, probed 0.76 s, 64 KiB windows 1.27 s).
+# The window is the experiment's transfer.upload_window_bytes: a link at a larger
+# bandwidth-delay product needs more (bench/link_round.py: at 1 Gbit/s and 40 ms RTT,
+# 4 MiB windows gave uploads of 0.24 s for 13.4 MB, 8 MiB 0.20 s, 16 MiB 0.19 s).
 UPLOAD_WINDOW_BYTES = 4 << 20
-SERVER_OPTIONS = [
-    *GRPC_OPTIONS,
-    ("grpc.http2.bdp_probe", 0),
-    ("grpc.http2.lookahead_bytes", UPLOAD_WINDOW_BYTES),
-    ("grpc.keepalive_permit_without_calls", 1),
-    ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
-    ("grpc.http2.max_ping_strikes", 2),
-    ("grpc.keepalive_time_ms", 60_000),
-    ("grpc.keepalive_timeout_ms", 20_000),
-    ("grpc.server_handshake_timeout_ms", 10_000),
-    ("grpc.max_concurrent_streams", 100),
-]
+
+
+def server_options(upload_window_bytes: int = UPLOAD_WINDOW_BYTES) -> list[tuple[str, int]]:
+    return [
+        *GRPC_OPTIONS,
+        ("grpc.http2.bdp_probe", 0),
+        ("grpc.http2.lookahead_bytes", upload_window_bytes),
+        ("grpc.keepalive_permit_without_calls", 1),
+        ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
+        ("grpc.http2.max_ping_strikes", 2),
+        ("grpc.keepalive_time_ms", 60_000),
+        ("grpc.keepalive_timeout_ms", 20_000),
+        ("grpc.server_handshake_timeout_ms", 10_000),
+        ("grpc.max_concurrent_streams", 100),
+    ]
+
+
+SERVER_OPTIONS = server_options()
 # A site rides out a server restart: gRPC's default reconnect backoff grows to 120 s,
 # which would leave a site idle long after its server is back.
 CLIENT_CHANNEL_OPTIONS = [

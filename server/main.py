@@ -30,7 +30,7 @@ from dvla.common.tls import (
     record_certificate_expiry,
     server_credentials,
 )
-from dvla.common.wire import SERVER_OPTIONS
+from dvla.common.wire import server_options
 from dvla.server.checkpoint import CheckpointError
 from dvla.server.coordinator import Coordinator
 from dvla.server.federation import Federation
@@ -139,7 +139,7 @@ def _grpc_server(
     workers = max(256, 8 * exp.num_clients + 64)
     server = grpc.server(
         ThreadPoolExecutor(workers, thread_name_prefix="dvla-grpc"),
-        options=SERVER_OPTIONS,
+        options=server_options(exp.transfer.upload_window_bytes),
         maximum_concurrent_rpcs=workers - 8,
     )
     host, port = parse_hostport(args.listen)

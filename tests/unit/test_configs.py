@@ -192,6 +192,11 @@ def _set(data: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
             "dirichlet",
             ["data.partitioning: partitioning.alpha is required for scheme 'dirichlet'"],
         ),
+        (
+            "transfer.upload_window_bytes",
+            1000,
+            ["transfer.upload_window_bytes: Input should be greater than or equal to 65536"],
+        ),
     ],
 )
 def test_schema_errors_name_the_field_and_the_choices(
@@ -258,3 +263,12 @@ def test_paper_reference_row_is_an_evaluation_only_experiment() -> None:
     assert ev.benchmark.suites == ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
     assert "lerobot/pi05_libero scored as it is" in describe(cfg)
     assert "50 episodes per task" in describe(cfg)
+
+
+def test_the_upload_window_reaches_the_servers_http2_options() -> None:
+    from dvla.common.wire import SERVER_OPTIONS, UPLOAD_WINDOW_BYTES, server_options
+
+    assert ("grpc.http2.lookahead_bytes", UPLOAD_WINDOW_BYTES) in SERVER_OPTIONS
+    opts = dict(server_options(16 << 20))
+    assert opts["grpc.http2.lookahead_bytes"] == 16 << 20
+    assert opts["grpc.http2.bdp_probe"] == 0  # fixed, not grown by the probe
