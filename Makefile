@@ -74,8 +74,9 @@ bench-paper: $(STAMP) ## the paper's payloads (0.39 B, 1.62 B; the site path at 
 	$(PY) bench/site_stream.py --params 3.35e9
 	$(PY) bench/curves.py
 
-bench-peer: $(STAMP) ## Flower 1.42 beside dvla at 100 M and 300 M (makes .dvla/flower-peer; ~20 GB RAM, 10-30 min)
+bench-peer: $(STAMP) ## Flower 1.42 beside dvla at 100 M and 300 M, and behind emulated links (makes .dvla/flower-peer; ~20 GB RAM, 15-35 min)
 	$(PY) bench/peer_flower.py
+	$(PY) bench/link_round.py --flower --out bench/results/link_round.md
 
 gpu-smoke: $(STAMP) ## on a CUDA machine: one loopback round per policy stand-in, step time and GPU memory
 	$(PY) bench/gpu_smoke.py

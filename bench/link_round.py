@@ -6,7 +6,8 @@ dvla: bench/transport.py's federation (a dvla-server and two bench sites that tr
 instantly, its default codec); each site reaches the server through a link emulator of
 its own (bench/link.py: a userspace relay with a rate and a one-way delay). The server's
 upload window (transfer.upload_window_bytes) is sized for the link: the next power of two
-over twice its bandwidth-delay product, 4 MiB at least. ``--flower``: Flower 1.42's
+over twice its bandwidth-delay product, 4 MiB at least (where that is more than the
+default 4 MiB, the default runs too). ``--flower``: Flower 1.42's
 deployment runtime (bench/flower_runtime.py, its own venv) with each SuperNode behind the
 same link, on the same float32 rounds.
 
@@ -64,10 +65,10 @@ def floor_s(site_wire: float, link: tuple[float, float]) -> float:
 Link = tuple[float, float] | None  # (rate in bit/s, one-way delay in s); None: loopback
 
 
-def dvla_case(work: Path, params: int, rounds: int, link: Link) -> dict[str, Any]:
+def dvla_case(work: Path, params: int, rounds: int, link: Link, window: int) -> dict[str, Any]:
     work.mkdir(parents=True)
     fig = federation_round(
-        params, rounds, work, site_model="memory", link=link, upload_window_bytes=window_for(link)
+        params, rounds, work, site_model="memory", link=link, upload_window_bytes=window
     )
     jsonl = StateLayout(work / "server").rounds_jsonl
     rows = [json.loads(x) for x in jsonl.read_text().splitlines()]
@@ -79,6 +80,7 @@ def dvla_case(work: Path, params: int, rounds: int, link: Link) -> dict[str, Any
         "site_wire": _mean(per_site),
         "download_s": fig["download_s"],
         "upload_s": fig["upload_s"],
+        "window": window,
     }
 
 
@@ -103,7 +105,7 @@ def report(params: int, rounds: int, results: list[tuple[str, Any, dict[str, Any
     for name, link, r in results:
         system = r["system"]
         floor = floor_s(r["site_wire"], link) if link else float("nan")
-        window = f"{window_for(link) >> 20} MiB" if system == "dvla" else "-"
+        window = f"{r['window'] >> 20} MiB" if system == "dvla" else "-"
         extra = (
             f"{r['open_to_fold_s']:.2f} | {r['download_s']:.2f} | {r['upload_s']:.2f}"
             if system == "dvla"
@@ -130,9 +132,11 @@ def main() -> None:
     results: list[tuple[str, Any, dict[str, Any]]] = []
     with tempfile.TemporaryDirectory(prefix="dvla-link-") as d:
         for i, (name, link) in enumerate(LINKS):
-            say(f"dvla over {name}")
-            r = dvla_case(Path(d) / f"dvla-{i}", params, args.rounds, link)
-            results.append((name, link, {"system": "dvla", **r}))
+            # The default window beside the one sized for the link, where they differ.
+            for window in sorted({MIN_WINDOW, window_for(link)}):
+                say(f"dvla over {name}, upload window {window >> 20} MiB")
+                r = dvla_case(Path(d) / f"dvla-{i}-{window}", params, args.rounds, link, window)
+                results.append((name, link, {"system": "dvla", **r}))
             if bin_dir is not None:
                 say(f"flower over {name}")
                 f = flower_link_case(bin_dir, params, args.rounds, link)
