@@ -13,7 +13,7 @@ from dvla.common.memory import release_free_heap
 from dvla.common.peer_text import clip, echo
 from dvla.common.pipeline import BufferPool, OrderedWorker
 from dvla.common.shard import ShardDeclaration
-from dvla.common.streams import WIRE_DTYPES
+from dvla.common.streams import WIRE_DTYPES, scope_format
 from dvla.common.tensors import MAX_TENSORS, Manifest, TensorSpec
 from dvla.common.tls import peer_common_name
 from dvla.common.wire import (
@@ -163,7 +163,9 @@ class FederationServicer(pb_grpc.FederationServicer):
             )
         except FederationError as err:
             return self._fail(context, err, site=request.site_id)
-        fmt = self.fed.stream_format("delta")
+        # The registrant's manifest is the federation's (checked above), also when no site
+        # has seeded the scope yet and this one may not (another is its bootstrap site).
+        fmt = scope_format(self.fed.exp.transfer, manifest, "delta")
         return pb.RegisterResponse(
             experiment=self.fed.exp.name,
             session_token=info["token"],

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import grpc
 import numpy as np
 import pytest
@@ -12,7 +14,14 @@ from dvla.common.tensors import Manifest, TensorSpec
 from dvla.common.wire import round_config_from_pb
 from dvla.server.rounds import select_sites
 from dvla.v1 import federation_pb2 as pb
-from tests.component.conftest import WireSite, base_config, initial, manifest, two_sites_in_round
+from tests.component.conftest import (
+    WireSite,
+    base_config,
+    initial,
+    manifest,
+    pinned_scope,
+    two_sites_in_round,
+)
 
 
 def _code(fn) -> tuple[grpc.StatusCode, str]:  # type: ignore[no-untyped-def]
@@ -29,6 +38,17 @@ def test_manifest_mismatch_is_refused_naming_the_tensor(make_server) -> None:  #
     assert code == grpc.StatusCode.FAILED_PRECONDITION
     assert "'t001' shape [64]" in msg and "'t001' shape [17]" in msg
     assert s.rejected("manifest_mismatch") == 1
+
+
+def test_a_site_registers_before_the_bootstrap_site_has_seeded_a_known_scope(make_server) -> None:  # type: ignore[no-untyped-def]
+    # The scope is pinned and only site-0 may seed it: site-1, first to register, is let
+    # in and told the upload format (the server asserted here: no scope seeded yet).
+    scope = dataclasses.replace(pinned_scope(), bootstrap_site="site-0")
+    server = make_server(scope=scope)
+    late = WireSite(server, "site-1").register()
+    assert not late.upload_initial
+    assert late.upload_format.num_chunks == -(-2 * manifest().numel // 4096)
+    assert WireSite(server, "site-0").register().upload_initial
 
 
 def test_site_with_other_initial_weights_is_refused(make_server) -> None:  # type: ignore[no-untyped-def]
