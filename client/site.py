@@ -12,6 +12,7 @@ import random
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
@@ -34,6 +35,16 @@ from dvla.v1 import federation_pb2 as pb
 
 log = structlog.get_logger("dvla.client")
 T = TypeVar("T")
+POLL_S = 20.0  # how long one long poll may wait for the next round
+
+
+@dataclass
+class _PollAhead:
+    """The next long poll, sent as an upload's last message went out."""
+
+    after_round: int
+    waker: threading.Event
+    answer: Future[pb.WaitRoundResponse]
 
 
 def global_id(plan: pb.RoundPlan) -> bytes:
@@ -93,6 +104,7 @@ class SiteDaemon:
         self.last_round = self._load_progress()
         self._stop = threading.Event()
         self._wakers: set[threading.Event] = set()
+        self._ahead: _PollAhead | None = None
 
     def rebind(self, transport: SiteTransport, exp: ExperimentConfig) -> None:
         """Carry on over a new transport (a push runtime's next task) with what a new
@@ -187,15 +199,22 @@ class SiteDaemon:
         assert self.session is not None
         return self.session.token
 
-    def _wait_round(self, after_round: int, max_wait_s: float) -> pb.WaitRoundResponse:
-        """The long poll, cancelled at once when the daemon is asked to stop."""
+    def _wait_round(
+        self,
+        after_round: int,
+        max_wait_s: float,
+        waker: threading.Event | None = None,
+        token: str | None = None,
+    ) -> pb.WaitRoundResponse:
+        """The long poll, cancelled at once when the daemon is asked to stop (or when
+        ``waker`` is set)."""
         req = pb.WaitRoundRequest(
             site_id=self.site_id,
-            session_token=self.token,
+            session_token=self.token if token is None else token,
             after_round=after_round,
             max_wait_s=max_wait_s,
         )
-        waker = threading.Event()
+        waker = threading.Event() if waker is None else waker
         self._wakers.add(waker)
         try:
             if self._stop.is_set():
@@ -207,10 +226,50 @@ class SiteDaemon:
             raise InterruptedError("stopped")
         return resp
 
+    def _poll_ahead(self, after_round: int) -> None:
+        """Send the long poll for the round after ``after_round`` now, while the upload's
+        answer is on its way back: the server holds it until that round opens, so a site
+        that uploads last learns of the next round one round trip sooner (over a 40 ms
+        RTT link a round was 0.42 s, of which 18 ms was that wait). Not after the initial
+        upload: until it commits the server answers that poll with UPLOAD_INITIAL again.
+        Only over a transport that multiplexes calls (gRPC); a push runtime's answers come
+        with its tasks."""
+        session = self.session
+        if not getattr(self.transport, "polls_ahead", False) or session is None:
+            return
+        if self._ahead is not None:
+            return  # a retried upload: the poll sent with its first attempt still stands
+        ahead = _PollAhead(after_round, threading.Event(), Future())
+
+        def poll() -> None:
+            try:
+                ahead.answer.set_result(
+                    self._wait_round(after_round, POLL_S, ahead.waker, session.token)
+                )
+            except BaseException as err:  # handed to whoever takes the answer
+                ahead.answer.set_exception(err)
+
+        self._ahead = ahead
+        threading.Thread(target=poll, daemon=True, name="dvla-poll-ahead").start()
+
+    def _next_poll(self) -> pb.WaitRoundResponse:
+        """The answer of the poll sent ahead, where it was sent for this point, else a new
+        long poll. A poll ahead that failed is sent again here, under _call's retries."""
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None:
+            if ahead.after_round == self.last_round:
+                try:
+                    return ahead.answer.result()
+                except TransportError as err:
+                    log.debug("poll_ahead.failed", code=err.code)
+            else:
+                ahead.waker.set()  # asked for another point: cancelled
+        return self._wait_round(self.last_round, POLL_S)
+
     # ------------------------------------------------------------------ loop
     def run(self) -> None:
         while True:
-            resp = self._call("wait_round", lambda: self._wait_round(self.last_round, 20.0))
+            resp = self._call("wait_round", self._next_poll)
             if resp.action == pb.ROUND_ACTION_DONE:
                 log.info("experiment.done", completed_rounds=resp.completed_rounds)
                 return
@@ -432,6 +491,7 @@ class SiteDaemon:
                 num_episodes=sp.num_episodes,
                 metrics=sp.metrics,
                 stats=stats,
+                on_sent=lambda: self._poll_ahead(sp.round),
             )
         except TransportError:
             sp.raise_failure()  # the delta's cast failed under the stream: that error

@@ -236,6 +236,7 @@ def upload_messages(
     stats: TransferStats | None = None,
     threads: int = ENCODE_THREADS,
     wire_dtype: str | None = None,
+    on_sent: Callable[[], None] | None = None,
 ) -> Iterator[pb.UploadRequest | ChunkMessage]:
     """The messages of one upload stream: open, chunks ``start_seq..`` of ``raw``, trailer.
 
@@ -245,6 +246,9 @@ def upload_messages(
     ``sha256`` is the stream digest, or a callable that gives it once the last chunk is
     out (a delta uploaded as it is cast): the open then carries none, and the trailer's
     digest is the one the server checks the stream against.
+
+    ``on_sent`` is called once the transport has taken the trailer, before the server's
+    answer (the site sends its next long poll then).
     """
     if kind not in ("initial", "delta"):
         raise ValueError(f"upload kind {kind!r}; valid: initial, delta")
@@ -282,6 +286,8 @@ def upload_messages(
             num_chunks=fmt.num_chunks, total_raw_bytes=fmt.total_raw_bytes, sha256=digest
         )
     )
+    if on_sent is not None:  # the transport asked for a message past the trailer
+        on_sent()
 
 
 def upload(

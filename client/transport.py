@@ -95,6 +95,8 @@ def from_rpc_error(err: grpc.RpcError) -> TransportError:
 class GrpcTransport:
     """The protocol over a gRPC channel (``common/chunkwire``'s stub: chunks skip protobuf)."""
 
+    polls_ahead = True  # calls share the channel: a long poll may run beside an upload
+
     def __init__(self, channel: grpc.Channel) -> None:
         from dvla.common.chunkwire import federation_stub
 
