@@ -23,7 +23,7 @@ import threading
 import time
 from collections import deque
 
-_PIECE = 64 * 1024  # bytes read at a time: 0.5 ms of wire at 1 Gbit/s
+_PIECE = 256 * 1024  # bytes read at a time: 2 ms of wire at 1 Gbit/s
 
 
 class _Direction:

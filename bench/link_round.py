@@ -7,7 +7,10 @@ instantly, its default codec); each site reaches the server through a link emula
 its own (bench/link.py: a userspace relay with a rate and a one-way delay). The server's
 upload window (transfer.upload_window_bytes) is sized for the link: the next power of two
 over twice its bandwidth-delay product, 4 MiB at least (where that is more than the
-default 4 MiB, the default runs too). ``--flower``: Flower 1.42's
+default 4 MiB, the default runs too); then once more with 1 MiB chunks
+(transfer.chunk_size_bytes: the first chunk is cast and encoded before anything is
+sent, and the last is decoded after it lands, so smaller chunks overlap more of the
+CPU with the link). ``--flower``: Flower 1.42's
 deployment runtime (bench/flower_runtime.py, its own venv) with each SuperNode behind the
 same link, on the same float32 rounds.
 
@@ -43,6 +46,8 @@ LINKS = [("loopback", None), ("1 Gbit/s, 40 ms RTT", (1e9, 0.020)),
          ("100 Mbit/s, 80 ms RTT", (100e6, 0.040))]  # fmt: skip
 ROUND_TRIPS = 3
 MIN_WINDOW = 4 << 20
+DEFAULT_CHUNK = 4 << 20  # transfer.chunk_size_bytes' default
+LINK_CHUNK = 1 << 20
 
 
 def window_for(link: tuple[float, float] | None) -> int:
@@ -65,10 +70,18 @@ def floor_s(site_wire: float, link: tuple[float, float]) -> float:
 Link = tuple[float, float] | None  # (rate in bit/s, one-way delay in s); None: loopback
 
 
-def dvla_case(work: Path, params: int, rounds: int, link: Link, window: int) -> dict[str, Any]:
+def dvla_case(
+    work: Path, params: int, rounds: int, link: Link, window: int, chunk: int
+) -> dict[str, Any]:
     work.mkdir(parents=True)
     fig = federation_round(
-        params, rounds, work, site_model="memory", link=link, upload_window_bytes=window
+        params,
+        rounds,
+        work,
+        site_model="memory",
+        link=link,
+        upload_window_bytes=window,
+        chunk_size_bytes=chunk,
     )
     jsonl = StateLayout(work / "server").rounds_jsonl
     rows = [json.loads(x) for x in jsonl.read_text().splitlines()]
@@ -81,6 +94,7 @@ def dvla_case(work: Path, params: int, rounds: int, link: Link, window: int) -> 
         "download_s": fig["download_s"],
         "upload_s": fig["upload_s"],
         "window": window,
+        "chunk": chunk,
     }
 
 
@@ -98,14 +112,15 @@ def report(params: int, rounds: int, results: list[tuple[str, Any, dict[str, Any
         f"{params / 1e6:.0f} M params, 2 sites (a link each), {rounds} rounds; s/round from "
         f"round {STEADY_ROUND} on (all rounds in brackets)",
         "",
-        "| system | link | upload window | s/round | open -> fold s | download s | upload s "
-        "| wire per site and round | link floor (s) | round / link floor |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| system | link | upload window | chunk | s/round | open -> fold s | download s "
+        "| upload s | wire per site and round | link floor (s) | round / link floor |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, link, r in results:
         system = r["system"]
         floor = floor_s(r["site_wire"], link) if link else float("nan")
         window = f"{r['window'] >> 20} MiB" if system == "dvla" else "-"
+        chunk = f"{r['chunk'] >> 20} MiB" if system == "dvla" else "-"
         extra = (
             f"{r['open_to_fold_s']:.2f} | {r['download_s']:.2f} | {r['upload_s']:.2f}"
             if system == "dvla"
@@ -114,8 +129,9 @@ def report(params: int, rounds: int, results: list[tuple[str, Any, dict[str, Any
         ratio = f"{r['round_s'] / floor:.2f}x" if link else "-"
         floor_cell = f"{floor:.2f}" if link else "-"
         out.append(
-            f"| {system} | {name} | {window} | {r['round_s']:.2f} ({r['round_all_s']:.2f}) | "
-            f"{extra} | {r['site_wire'] / 1e6:.1f} MB | {floor_cell} | {ratio} |"
+            f"| {system} | {name} | {window} | {chunk} | "
+            f"{r['round_s']:.2f} ({r['round_all_s']:.2f}) | {extra} | "
+            f"{r['site_wire'] / 1e6:.1f} MB | {floor_cell} | {ratio} |"
         )
     return out
 
@@ -132,10 +148,15 @@ def main() -> None:
     results: list[tuple[str, Any, dict[str, Any]]] = []
     with tempfile.TemporaryDirectory(prefix="dvla-link-") as d:
         for i, (name, link) in enumerate(LINKS):
-            # The default window beside the one sized for the link, where they differ.
-            for window in sorted({MIN_WINDOW, window_for(link)}):
-                say(f"dvla over {name}, upload window {window >> 20} MiB")
-                r = dvla_case(Path(d) / f"dvla-{i}-{window}", params, args.rounds, link, window)
+            # The defaults, the window sized for the link (where it differs), and that
+            # window with smaller chunks.
+            cases = [(w, DEFAULT_CHUNK) for w in sorted({MIN_WINDOW, window_for(link)})]
+            if link is not None:
+                cases.append((window_for(link), LINK_CHUNK))
+            for window, chunk in cases:
+                say(f"dvla over {name}, upload window {window >> 20} MiB, chunks {chunk >> 20} MiB")
+                work = Path(d) / f"dvla-{i}-{window}-{chunk}"
+                r = dvla_case(work, params, args.rounds, link, window, chunk)
                 results.append((name, link, {"system": "dvla", **r}))
             if bin_dir is not None:
                 say(f"flower over {name}")

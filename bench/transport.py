@@ -277,6 +277,7 @@ def federation_round(
     pin: bool = False,
     link: tuple[float, float] | None = None,
     upload_window_bytes: int | None = None,
+    chunk_size_bytes: int = MSG,
 ) -> dict[str, float]:
     """One federation of bench sites. ``site_model``: "auto" (fitting_site_model),
     "memory" or "file". ``pin``: the server on CPU 0 and the sites on the others
@@ -292,7 +293,7 @@ def federation_round(
         "data": {"partitioning": {"num_clients": num_sites}},
         "fl": {"rounds": rounds, "local_steps": 1},
         "transfer": {
-            "chunk_size_bytes": MSG,
+            "chunk_size_bytes": chunk_size_bytes,
             "compression": compression,
             **({"upload_window_bytes": upload_window_bytes} if upload_window_bytes else {}),
         },
