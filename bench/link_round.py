@@ -172,7 +172,17 @@ def main() -> None:
             "2 cores (a shared machine).",
             "",
         ]
-        args.out.write_text("\n".join([*head, *lines, ""]))
+        foot = [
+            "",
+            f"link floor = a site's wire bytes (down + up) / rate + {ROUND_TRIPS} RTT (the plan's",
+            "long poll answering, the download's request, the upload's acknowledgement).",
+            "Upload window: transfer.upload_window_bytes; chunk: transfer.chunk_size_bytes.",
+            "On loopback a round is CPU (encode, decode, verify on 2 cores shared by three",
+            "processes); behind a link the CPU overlaps the wire, and smaller chunks overlap",
+            "more of it (the first chunk is encoded before anything is sent, the last is",
+            "decoded after it lands).",
+        ]
+        args.out.write_text("\n".join([*head, *lines, *foot, ""]))
         print(f"wrote {args.out}")
 
 
