@@ -223,18 +223,3 @@ def start_broadcast(
     image._thread = threading.Thread(target=run, name="dvla-broadcast", daemon=True)
     image._thread.start()
     return image
-
-
-def build_broadcast(
-    master: np.ndarray,
-    round: int,
-    path: Path,
-    fmt: StreamFormat,
-    *,
-    level: int | None,
-    threads: int = 2,
-) -> BroadcastImage:
-    """``start_broadcast``, waiting for the last chunk (raises what stopped the encode)."""
-    image = start_broadcast(master, round, path, fmt, level=level, threads=threads)
-    image.wait()
-    return image

@@ -24,6 +24,27 @@ def _master(n: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).standard_normal(n).astype(np.float32)
 
 
+def _built(master: np.ndarray, path: Path, fmt: StreamFormat) -> bc.BroadcastImage:
+    """An image encoded to its last chunk."""
+    image = bc.start_broadcast(master, 3, path, fmt, level=None)
+    image.wait()
+    return image
+
+
+def _hold_all_but_the_first(monkeypatch: pytest.MonkeyPatch, master: np.ndarray) -> threading.Event:
+    """The encoder casts the first chunk at once and every later one once the event is set."""
+    go = threading.Event()
+    cast = bc.f32_to_bf16_bits
+
+    def held(x: np.ndarray) -> np.ndarray:
+        if x.ctypes.data != master.ctypes.data:
+            assert go.wait(10)
+        return cast(x)
+
+    monkeypatch.setattr(bc, "f32_to_bf16_bits", held)
+    return go
+
+
 def _decode(image: bc.BroadcastImage) -> tuple[np.ndarray, bytes]:
     """What a site gets: every chunk checked and decoded, and the stream's digest."""
     v = StreamVerifier(image.fmt)
@@ -37,7 +58,7 @@ def _decode(image: bc.BroadcastImage) -> tuple[np.ndarray, bytes]:
 def test_the_broadcast_is_the_bf16_image_of_the_master_and_its_digest(tmp_path: Path) -> None:
     n = 5 * CHUNK // 2 + 123  # a short last chunk
     master = _master(n)
-    image = bc.build_broadcast(master, 3, tmp_path / "frames.bin", _fmt(n), level=None)
+    image = _built(master, tmp_path / "frames.bin", _fmt(n))
     bits, digest = _decode(image)
     assert np.array_equal(bits, f32_to_bf16_bits(master))
     assert image.done and image.sha256 == digest == stream_digest(bits, CHUNK)
@@ -53,7 +74,7 @@ def test_the_identity_names_the_master_before_any_chunk_is_encoded(tmp_path: Pat
     assert ident == stream_digest(a, CHUNK * 2)  # the float32 master in 2x chunks
     assert ident == bc.master_identity(a.copy(), fmt)  # a restarted server: the same
     assert ident != bc.master_identity(b, fmt)
-    image = bc.build_broadcast(a, 1, tmp_path / "f.bin", fmt, level=None)
+    image = _built(a, tmp_path / "f.bin", fmt)
     assert image.identity == ident
 
 
@@ -62,15 +83,7 @@ def test_a_download_takes_each_chunk_once_it_is_encoded(
 ) -> None:
     n = 4 * CHUNK // 2
     master = _master(n)
-    go = threading.Event()
-    cast = bc.f32_to_bf16_bits
-
-    def held(x: np.ndarray) -> np.ndarray:
-        if x.ctypes.data != master.ctypes.data:  # every chunk but the first waits for go
-            assert go.wait(10)
-        return cast(x)
-
-    monkeypatch.setattr(bc, "f32_to_bf16_bits", held)
+    go = _hold_all_but_the_first(monkeypatch, master)
     image = bc.start_broadcast(master, 1, tmp_path / "f.bin", _fmt(n), level=None, threads=1)
     got: queue.Queue[object] = queue.Queue()
 
@@ -95,15 +108,7 @@ def test_a_cancelled_encode_stops_and_its_readers_hear_of_it(
 ) -> None:
     n = 6 * CHUNK // 2
     master = _master(n)
-    go = threading.Event()
-    cast = bc.f32_to_bf16_bits
-
-    def held(x: np.ndarray) -> np.ndarray:
-        if x.ctypes.data != master.ctypes.data:
-            assert go.wait(10)
-        return cast(x)
-
-    monkeypatch.setattr(bc, "f32_to_bf16_bits", held)
+    go = _hold_all_but_the_first(monkeypatch, master)
     errors: list[BaseException] = []
     image = bc.start_broadcast(
         master, 1, tmp_path / "f.bin", _fmt(n), level=None, threads=1, on_error=errors.append
