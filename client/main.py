@@ -28,7 +28,7 @@ from dvla.common.tls import (
     record_certificate_expiry,
     site_credentials,
 )
-from dvla.common.wire import CLIENT_CHANNEL_OPTIONS
+from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, client_channel_options
 from dvla.v1 import federation_pb2 as pb
 
 if TYPE_CHECKING:  # heavy at run time (the backends); imported where they are used
@@ -207,15 +207,22 @@ def _serve(
     from dvla.client.transport import GrpcTransport
 
     host, _ = parse_hostport(args.server)
-    if args.tls_dir:
-        channel = grpc.secure_channel(
-            args.server, site_credentials(Path(args.tls_dir)), options=CLIENT_CHANNEL_OPTIONS
-        )
-    else:
+    if not args.tls_dir:
         check_plaintext(host, args.insecure, args.insecure_remote, "dvla-client")
-        channel = grpc.insecure_channel(args.server, options=CLIENT_CHANNEL_OPTIONS)
-    transport = GrpcTransport(channel)
+
+    def dial(options: list[tuple[str, int]]) -> grpc.Channel:
+        if args.tls_dir:
+            creds = site_credentials(Path(args.tls_dir))
+            return grpc.secure_channel(args.server, creds, options=options)
+        return grpc.insecure_channel(args.server, options=options)
+
+    transport = GrpcTransport(dial(CLIENT_CHANNEL_OPTIONS))
     exp, served = fetch_served(transport, args.site_id, args.retry_budget_s)
+    window = exp.transfer.download_window_bytes
+    if window is not None:  # the experiment fixes the site's download window
+        transport.close()
+        transport = GrpcTransport(dial(client_channel_options(window)))
+        log.info("site.redialed", download_window_bytes=window)
     structlog.contextvars.bind_contextvars(experiment=exp.name)
     log.info(
         "site.starting",

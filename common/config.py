@@ -359,6 +359,13 @@ class TransferConfig(_Strict):
     # default covers 0.8 Gbit/s there). Each open upload may hold this much in the
     # server's memory.
     upload_window_bytes: int = Field(4 * MiB, ge=64 * 1024, le=256 * MiB)
+    # How far the server's download may run ahead of what a site has read (the site's
+    # HTTP/2 window). None: grown by gRPC's bandwidth-delay probe, which takes its time:
+    # at 1 Gbit/s and 40 ms RTT a second site's 13.4 MB download took 0.21 s against
+    # 0.16 s with 16 MiB fixed. A number: fixed there; behind a slow link the server holds
+    # up to this much per download it sends (2 sites at 100 Mbit/s: +13 MB peak RSS for
+    # 16 MiB against the probe).
+    download_window_bytes: int | None = Field(None, ge=64 * 1024, le=256 * MiB)
 
 
 class ServerConfig(_Strict):

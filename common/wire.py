@@ -55,12 +55,6 @@ GRPC_OPTIONS = [
 # bandwidth-delay product needs more (bench/link_round.py: at 1 Gbit/s and 40 ms RTT,
 # 4 MiB windows gave uploads of 0.24 s for 13.4 MB, 8 MiB 0.20 s, 16 MiB 0.19 s).
 UPLOAD_WINDOW_BYTES = 4 << 20
-# A site's downloads may run this far ahead of what it has read: fixed like the server's
-# upload window. gRPC's bandwidth-delay probe grew it too slowly for a round's burst: at
-# 1 Gbit/s and 40 ms RTT the second site's 13.4 MB download took 0.21 s against 0.16 s
-# for the first (bench/link_round.py); fixed at 16 MiB both take 0.16 s. It covers a
-# 1 Gbit/s link up to 130 ms RTT; a site buffers at most this much per download.
-DOWNLOAD_WINDOW_BYTES = 16 << 20
 
 
 def server_options(upload_window_bytes: int = UPLOAD_WINDOW_BYTES) -> list[tuple[str, int]]:
@@ -79,18 +73,30 @@ def server_options(upload_window_bytes: int = UPLOAD_WINDOW_BYTES) -> list[tuple
 
 
 SERVER_OPTIONS = server_options()
+
+
 # A site rides out a server restart: gRPC's default reconnect backoff grows to 120 s,
 # which would leave a site idle long after its server is back.
-CLIENT_CHANNEL_OPTIONS = [
-    *GRPC_OPTIONS,
-    ("grpc.initial_reconnect_backoff_ms", 100),
-    ("grpc.min_reconnect_backoff_ms", 100),
-    ("grpc.max_reconnect_backoff_ms", 2000),
-    ("grpc.keepalive_time_ms", 30_000),
-    ("grpc.keepalive_timeout_ms", 10_000),
-    ("grpc.http2.bdp_probe", 0),
-    ("grpc.http2.lookahead_bytes", DOWNLOAD_WINDOW_BYTES),
-]
+def client_channel_options(download_window_bytes: int | None = None) -> list[tuple[str, int]]:
+    """A site's channel options; ``download_window_bytes``: the experiment's
+    transfer.download_window_bytes (None: gRPC's bandwidth-delay probe sizes the window)."""
+    window = (
+        []
+        if download_window_bytes is None
+        else [("grpc.http2.bdp_probe", 0), ("grpc.http2.lookahead_bytes", download_window_bytes)]
+    )
+    return [
+        *GRPC_OPTIONS,
+        ("grpc.initial_reconnect_backoff_ms", 100),
+        ("grpc.min_reconnect_backoff_ms", 100),
+        ("grpc.max_reconnect_backoff_ms", 2000),
+        ("grpc.keepalive_time_ms", 30_000),
+        ("grpc.keepalive_timeout_ms", 10_000),
+        *window,
+    ]
+
+
+CLIENT_CHANNEL_OPTIONS = client_channel_options()
 
 
 def header_to_pb(fmt: StreamFormat, wire_dtype: str, sha256: bytes) -> pb.StreamHeader:

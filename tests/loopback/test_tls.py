@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 from pathlib import Path
@@ -38,7 +39,8 @@ def _config(tmp: Path) -> Path:
                 "backend": {"name": "numpy", "shapes": [[50, 20]]},
                 "data": {"partitioning": {"num_clients": 2}},
                 "fl": {"rounds": 2, "local_steps": 1},
-                "transfer": {"chunk_size_bytes": 4096},
+                # A fixed download window: the site dials again once it has the experiment.
+                "transfer": {"chunk_size_bytes": 4096, "download_window_bytes": 8 << 20},
                 "server": {"done_grace_s": 5},
             }
         )
@@ -61,6 +63,10 @@ def test_federation_over_mutual_tls(certs: Path, tmp_path: Path, procs: list) ->
     for p in (*sites, server):
         assert p.wait(timeout=120) == 0, p.tail()
     assert "mutual-tls" in server.log.read_text()
+    for s in sites:  # over TLS again, with the experiment's window
+        events = [json.loads(x) for x in s.log.read_text().splitlines() if x.startswith("{")]
+        redialed = [e for e in events if e.get("event") == "site.redialed"]
+        assert [e["download_window_bytes"] for e in redialed] == [8 << 20], s.tail()
     # Each daemon exported its own certificate's notAfter for the expiry alert.
     for who, state, cert in (
         ("server", "server", certs / "server" / "server.crt"),

@@ -197,6 +197,11 @@ def _set(data: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
             1000,
             ["transfer.upload_window_bytes: Input should be greater than or equal to 65536"],
         ),
+        (
+            "transfer.download_window_bytes",
+            1 << 30,
+            ["transfer.download_window_bytes: Input should be less than or equal to 268435456"],
+        ),
     ],
 )
 def test_schema_errors_name_the_field_and_the_choices(
@@ -272,3 +277,14 @@ def test_the_upload_window_reaches_the_servers_http2_options() -> None:
     opts = dict(server_options(16 << 20))
     assert opts["grpc.http2.lookahead_bytes"] == 16 << 20
     assert opts["grpc.http2.bdp_probe"] == 0  # fixed, not grown by the probe
+
+
+def test_the_download_window_reaches_the_sites_http2_options() -> None:
+    from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, client_channel_options
+
+    probed = dict(CLIENT_CHANNEL_OPTIONS)  # unset: gRPC's bandwidth-delay probe
+    assert "grpc.http2.lookahead_bytes" not in probed and "grpc.http2.bdp_probe" not in probed
+    opts = dict(client_channel_options(16 << 20))
+    assert opts["grpc.http2.lookahead_bytes"] == 16 << 20
+    assert opts["grpc.http2.bdp_probe"] == 0
+    assert {k: v for k, v in opts.items() if "lookahead" not in k and "bdp" not in k} == probed
