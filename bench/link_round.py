@@ -4,10 +4,11 @@
 
 dvla: bench/transport.py's federation (a dvla-server and two bench sites that train
 instantly, its default codec); each site reaches the server through a link emulator of
-its own (bench/link.py: a userspace relay with a rate and a one-way delay). The server's
-upload window (transfer.upload_window_bytes) is sized for the link: the next power of two
-over twice its bandwidth-delay product, 4 MiB at least (where that is more than the
-default 4 MiB, the default runs too); then once more with 1 MiB chunks
+its own (bench/link.py: a userspace relay with a rate and a one-way delay). The HTTP/2
+windows (transfer.upload_window_bytes, the server's; transfer.download_window_bytes, the
+sites') are sized for the link: the next power of two over twice its bandwidth-delay
+product, 4 MiB at least (where that is more than the defaults, 4 MiB and gRPC's probe,
+the defaults run too); then once more with 1 MiB chunks
 (transfer.chunk_size_bytes: the first chunk is cast and encoded before anything is
 sent, and the last is decoded after it lands, so smaller chunks overlap more of the
 CPU with the link). ``--flower``: Flower 1.42's
@@ -82,6 +83,7 @@ def dvla_case(
         link=link,
         upload_window_bytes=window,
         chunk_size_bytes=chunk,
+        download_window_bytes=None if window == MIN_WINDOW else window,
     )
     jsonl = StateLayout(work / "server").rounds_jsonl
     rows = [json.loads(x) for x in jsonl.read_text().splitlines()]
@@ -112,14 +114,16 @@ def report(params: int, rounds: int, results: list[tuple[str, Any, dict[str, Any
         f"{params / 1e6:.0f} M params, 2 sites (a link each), {rounds} rounds; s/round from "
         f"round {STEADY_ROUND} on (all rounds in brackets)",
         "",
-        "| system | link | upload window | chunk | s/round | open -> fold s | download s "
+        "| system | link | windows (up / down) | chunk | s/round | open -> fold s | download s "
         "| upload s | wire per site and round | link floor (s) | round / link floor |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, link, r in results:
         system = r["system"]
         floor = floor_s(r["site_wire"], link) if link else float("nan")
-        window = f"{r['window'] >> 20} MiB" if system == "dvla" else "-"
+        w = r.get("window", MIN_WINDOW)
+        down = "probe" if w == MIN_WINDOW else f"{w >> 20} MiB"
+        window = f"{w >> 20} MiB / {down}" if system == "dvla" else "-"
         chunk = f"{r['chunk'] >> 20} MiB" if system == "dvla" else "-"
         extra = (
             f"{r['open_to_fold_s']:.2f} | {r['download_s']:.2f} | {r['upload_s']:.2f}"
@@ -176,7 +180,8 @@ def main() -> None:
             "",
             f"link floor = a site's wire bytes (down + up) / rate + {ROUND_TRIPS} RTT (the plan's",
             "long poll answering, the download's request, the upload's acknowledgement).",
-            "Upload window: transfer.upload_window_bytes; chunk: transfer.chunk_size_bytes.",
+            "Windows: transfer.upload_window_bytes / transfer.download_window_bytes (probe:",
+            "unset, gRPC's bandwidth-delay probe sizes the site's); chunk: chunk_size_bytes.",
             "On loopback a round is CPU (encode, decode, verify on 2 cores shared by three",
             "processes); behind a link the CPU overlaps the wire, and smaller chunks overlap",
             "more of it (the first chunk is encoded before anything is sent, the last is",

@@ -278,13 +278,15 @@ def federation_round(
     link: tuple[float, float] | None = None,
     upload_window_bytes: int | None = None,
     chunk_size_bytes: int = MSG,
+    download_window_bytes: int | None = None,
 ) -> dict[str, float]:
     """One federation of bench sites. ``site_model``: "auto" (fitting_site_model),
     "memory" or "file". ``pin``: the server on CPU 0 and the sites on the others
     (``taskset``), as when the server has a machine of its own; otherwise all share
     every core. ``link``: each site reaches the server through a link emulator of its
     own (bench/link.py: rate in bit/s, one-way delay in s). ``upload_window_bytes``: the
-    experiment's transfer.upload_window_bytes (default: the schema's)."""
+    experiment's transfer.upload_window_bytes (default: the schema's); likewise
+    ``download_window_bytes`` (None: the sites' windows are grown by gRPC's probe)."""
     if site_model == "auto":
         site_model = fitting_site_model(params, num_sites)
     cfg = {
@@ -296,6 +298,7 @@ def federation_round(
             "chunk_size_bytes": chunk_size_bytes,
             "compression": compression,
             **({"upload_window_bytes": upload_window_bytes} if upload_window_bytes else {}),
+            **({"download_window_bytes": download_window_bytes} if download_window_bytes else {}),
         },
         "server": {"done_grace_s": 5, "keep_checkpoints": 1},
     }
