@@ -357,15 +357,21 @@ class TransferConfig(_Strict):
     # stream window, common/wire.py). A link moves at most this much per round trip, so
     # size it over the sites' bandwidth-delay product (1 Gbit/s at 40 ms RTT: 5 MB; the
     # default covers 0.8 Gbit/s there). Each open upload may hold this much in the
-    # server's memory.
-    upload_window_bytes: int = Field(4 * MiB, ge=64 * 1024, le=256 * MiB)
+    # server's memory. Both windows are left out of the dump at their defaults: the hash
+    # of an experiment that does not set them stays what it was, and a site of the
+    # previous version (which refuses keys it does not know) still takes its config.
+    upload_window_bytes: int = Field(
+        4 * MiB, ge=64 * 1024, le=256 * MiB, exclude_if=lambda v: v == 4 * MiB
+    )
     # How far the server's download may run ahead of what a site has read (the site's
     # HTTP/2 window). None: grown by gRPC's bandwidth-delay probe, which takes its time:
     # at 1 Gbit/s and 40 ms RTT a second site's 13.4 MB download took 0.21 s against
     # 0.16 s with 16 MiB fixed. A number: fixed there; behind a slow link the server holds
     # up to this much per download it sends (2 sites at 100 Mbit/s: +13 MB peak RSS for
     # 16 MiB against the probe).
-    download_window_bytes: int | None = Field(None, ge=64 * 1024, le=256 * MiB)
+    download_window_bytes: int | None = Field(
+        None, ge=64 * 1024, le=256 * MiB, exclude_if=lambda v: v is None
+    )
 
 
 class ServerConfig(_Strict):

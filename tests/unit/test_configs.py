@@ -3,6 +3,7 @@ with a message that names the field and the valid choices."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,7 @@ from dvla.common.config import (
     FedProxConfig,
     LerobotBackendConfig,
     load_config,
+    parse_config,
 )
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -288,3 +290,23 @@ def test_the_download_window_reaches_the_sites_http2_options() -> None:
     assert opts["grpc.http2.lookahead_bytes"] == 16 << 20
     assert opts["grpc.http2.bdp_probe"] == 0
     assert {k: v for k, v in opts.items() if "lookahead" not in k and "bdp" not in k} == probed
+
+
+def test_the_windows_stay_out_of_the_dump_at_their_defaults() -> None:
+    # The hash of an experiment that sets neither stays what it was, and a site of the
+    # previous version (strict about keys) still takes the server's config.
+    base = {
+        "name": "w",
+        "backend": {"name": "numpy", "shapes": [[4]]},
+        "data": {"partitioning": {"num_clients": 1}},
+    }
+    plain = json.loads(parse_config(base).canonical_json())["transfer"]
+    assert "upload_window_bytes" not in plain and "download_window_bytes" not in plain
+    same = parse_config({**base, "transfer": {"upload_window_bytes": 4 << 20}})
+    assert same.config_hash() == parse_config(base).config_hash()
+    sized = parse_config(
+        {**base, "transfer": {"upload_window_bytes": 16 << 20, "download_window_bytes": 16 << 20}}
+    )
+    dumped = json.loads(sized.canonical_json())["transfer"]
+    assert dumped["upload_window_bytes"] == dumped["download_window_bytes"] == 16 << 20
+    assert parse_config(json.loads(sized.canonical_json())) == sized  # a site reads it back
