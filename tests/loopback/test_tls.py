@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import shutil
 import subprocess
 from pathlib import Path
@@ -10,6 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from dvla.common.logs import read_json_events
 from dvla.common.tls import certificate_not_after
 from tests.procs import BIN, child_env, start_client, start_server
 
@@ -64,8 +64,7 @@ def test_federation_over_mutual_tls(certs: Path, tmp_path: Path, procs: list) ->
         assert p.wait(timeout=120) == 0, p.tail()
     assert "mutual-tls" in server.log.read_text()
     for s in sites:  # over TLS again, with the experiment's window
-        events = [json.loads(x) for x in s.log.read_text().splitlines() if x.startswith("{")]
-        redialed = [e for e in events if e.get("event") == "site.redialed"]
+        redialed = [e for e in read_json_events(s.log) if e.get("event") == "site.redialed"]
         assert [e["download_window_bytes"] for e in redialed] == [8 << 20], s.tail()
     # Each daemon exported its own certificate's notAfter for the expiry alert.
     for who, state, cert in (
