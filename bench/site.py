@@ -20,7 +20,7 @@ import numpy as np
 from prometheus_client import CollectorRegistry
 
 from dvla.client.backend import TrainPlan, TrainResult
-from dvla.client.main import fetch_experiment
+from dvla.client.main import fetch_experiment, redial_for
 from dvla.client.metrics import ClientMetrics
 from dvla.client.site import SiteDaemon
 from dvla.client.transport import GrpcTransport
@@ -30,7 +30,7 @@ from dvla.common.memory import tune_malloc
 from dvla.common.numpy_scope import initial_blocks, scope_manifest
 from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import Manifest
-from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, client_channel_options
+from dvla.common.wire import CLIENT_CHANNEL_OPTIONS
 
 # Elements of the delta pattern (16 MB): longer than a chunk (2 Mi bf16 elements at
 # 4 MiB), so no chunk repeats itself and each compresses like a real delta's.
@@ -127,13 +127,13 @@ def main() -> int:
     a = p.parse_args()
     configure_logging("info", json_logs=True)
     tune_malloc()
-    transport = GrpcTransport(grpc.insecure_channel(a.server, options=CLIENT_CHANNEL_OPTIONS))
+
+    def dial(options: list[tuple[str, int]]) -> grpc.Channel:
+        return grpc.insecure_channel(a.server, options=options)
+
+    transport = GrpcTransport(dial(CLIENT_CHANNEL_OPTIONS))
     exp = fetch_experiment(transport, a.site_id, 120)
-    window = exp.transfer.download_window_bytes
-    if window is not None:  # as dvla-client does
-        transport.close()
-        options = client_channel_options(window)
-        transport = GrpcTransport(grpc.insecure_channel(a.server, options=options))
+    transport = redial_for(exp, transport, dial)
     if not isinstance(exp.backend, NumpyBackendConfig):
         raise SystemExit(f"bench/site.py runs numpy-backend experiments, not {exp.backend.name!r}")
     backend = InstantBackend(exp.backend, a.site_id, Path(a.state_dir), a.model)

@@ -32,9 +32,11 @@ from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, client_channel_options
 from dvla.v1 import federation_pb2 as pb
 
 if TYPE_CHECKING:  # heavy at run time (the backends); imported where they are used
+    from collections.abc import Callable
+
     from dvla.client.metrics import ClientMetrics
     from dvla.client.site import SiteDaemon
-    from dvla.client.transport import SiteTransport
+    from dvla.client.transport import GrpcTransport, SiteTransport
 
 log = structlog.get_logger("dvla.client")
 
@@ -84,6 +86,24 @@ def build_parser() -> argparse.ArgumentParser:
 def fetch_experiment(transport: SiteTransport, site_id: str, budget_s: float) -> ExperimentConfig:
     """Ask the server what the experiment is, waiting for it to come up."""
     return fetch_served(transport, site_id, budget_s)[0]
+
+
+def redial_for(
+    exp: ExperimentConfig,
+    transport: GrpcTransport,
+    dial: Callable[[list[tuple[str, int]]], grpc.Channel],
+) -> GrpcTransport:
+    """The transport a site carries on with once it knows the experiment: where the
+    experiment fixes the download window (transfer.download_window_bytes), a new channel
+    dialled with it (a channel's options are set when it is made), else ``transport``."""
+    from dvla.client.transport import GrpcTransport
+
+    window = exp.transfer.download_window_bytes
+    if window is None:
+        return transport
+    transport.close()
+    log.info("site.redialed", download_window_bytes=window)
+    return GrpcTransport(dial(client_channel_options(window)))
 
 
 def fetch_served(
@@ -218,11 +238,7 @@ def _serve(
 
     transport = GrpcTransport(dial(CLIENT_CHANNEL_OPTIONS))
     exp, served = fetch_served(transport, args.site_id, args.retry_budget_s)
-    window = exp.transfer.download_window_bytes
-    if window is not None:  # the experiment fixes the site's download window
-        transport.close()
-        transport = GrpcTransport(dial(client_channel_options(window)))
-        log.info("site.redialed", download_window_bytes=window)
+    transport = redial_for(exp, transport, dial)
     structlog.contextvars.bind_contextvars(experiment=exp.name)
     log.info(
         "site.starting",
