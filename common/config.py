@@ -347,6 +347,10 @@ class EvalConfig(_Strict):
 
 
 # ---------------------------------------------------------------------------- transfer
+# transfer.upload_window_bytes' default (common/wire.py says why).
+UPLOAD_WINDOW_BYTES = 4 * MiB
+
+
 class TransferConfig(_Strict):
     chunk_size_bytes: int = Field(4 * MiB, ge=4096, le=MAX_CHUNK_SIZE_BYTES)
     compression: Literal["none", "zstd", "zstd_byte_shuffle"] = "zstd_byte_shuffle"
@@ -361,7 +365,10 @@ class TransferConfig(_Strict):
     # of an experiment that does not set them stays what it was, and a site of the
     # previous version (which refuses keys it does not know) still takes its config.
     upload_window_bytes: int = Field(
-        4 * MiB, ge=64 * 1024, le=256 * MiB, exclude_if=lambda v: v == 4 * MiB
+        UPLOAD_WINDOW_BYTES,
+        ge=64 * 1024,
+        le=256 * MiB,
+        exclude_if=lambda v: v == UPLOAD_WINDOW_BYTES,
     )
     # How far the server's download may run ahead of what a site has read (the site's
     # HTTP/2 window). None: grown by gRPC's bandwidth-delay probe, which takes its time:

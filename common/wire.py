@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dvla.common.codec import Compression, StreamFormat
+from dvla.common.config import UPLOAD_WINDOW_BYTES
 from dvla.common.peer_text import echo
 from dvla.common.round_config import ConfigValue, check_round_config
 from dvla.common.shard import (
@@ -54,7 +55,7 @@ GRPC_OPTIONS = [
 # The window is the experiment's transfer.upload_window_bytes: a link at a larger
 # bandwidth-delay product needs more (bench/link_round.py: at 1 Gbit/s and 40 ms RTT,
 # 4 MiB windows gave uploads of 0.24 s for 13.4 MB, 8 MiB 0.20 s, 16 MiB 0.19 s).
-UPLOAD_WINDOW_BYTES = 4 << 20
+# UPLOAD_WINDOW_BYTES (common/config.py) is its default.
 
 
 def server_options(upload_window_bytes: int = UPLOAD_WINDOW_BYTES) -> list[tuple[str, int]]:
