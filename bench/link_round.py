@@ -72,7 +72,7 @@ Link = tuple[float, float] | None  # (rate in bit/s, one-way delay in s); None: 
 
 
 def dvla_case(
-    work: Path, params: int, rounds: int, link: Link, window: int, chunk: int
+    work: Path, params: int, rounds: int, link: Link, window: int, down: int | None, chunk: int
 ) -> dict[str, Any]:
     work.mkdir(parents=True)
     fig = federation_round(
@@ -83,7 +83,7 @@ def dvla_case(
         link=link,
         upload_window_bytes=window,
         chunk_size_bytes=chunk,
-        download_window_bytes=None if window == MIN_WINDOW else window,
+        download_window_bytes=down,
     )
     jsonl = StateLayout(work / "server").rounds_jsonl
     rows = [json.loads(x) for x in jsonl.read_text().splitlines()]
@@ -96,6 +96,7 @@ def dvla_case(
         "download_s": fig["download_s"],
         "upload_s": fig["upload_s"],
         "window": window,
+        "down_window": down,
         "chunk": chunk,
     }
 
@@ -121,10 +122,11 @@ def report(params: int, rounds: int, results: list[tuple[str, Any, dict[str, Any
     for name, link, r in results:
         system = r["system"]
         floor = floor_s(r["site_wire"], link) if link else float("nan")
-        w = r.get("window", MIN_WINDOW)
-        down = "probe" if w == MIN_WINDOW else f"{w >> 20} MiB"
-        window = f"{w >> 20} MiB / {down}" if system == "dvla" else "-"
-        chunk = f"{r['chunk'] >> 20} MiB" if system == "dvla" else "-"
+        window = chunk = "-"
+        if system == "dvla":
+            down = "probe" if r["down_window"] is None else f"{r['down_window'] >> 20} MiB"
+            window = f"{r['window'] >> 20} MiB / {down}"
+            chunk = f"{r['chunk'] >> 20} MiB"
         extra = (
             f"{r['open_to_fold_s']:.2f} | {r['download_s']:.2f} | {r['upload_s']:.2f}"
             if system == "dvla"
@@ -152,15 +154,18 @@ def main() -> None:
     results: list[tuple[str, Any, dict[str, Any]]] = []
     with tempfile.TemporaryDirectory(prefix="dvla-link-") as d:
         for i, (name, link) in enumerate(LINKS):
-            # The defaults, the window sized for the link (where it differs), and that
-            # window with smaller chunks.
-            cases = [(w, DEFAULT_CHUNK) for w in sorted({MIN_WINDOW, window_for(link)})]
+            # The defaults (4 MiB up, gRPC's probe down), the windows sized for the link
+            # (where that differs), and those windows with smaller chunks.
+            sized = window_for(link)
+            cases: list[tuple[int, int | None, int]] = [(MIN_WINDOW, None, DEFAULT_CHUNK)]
+            if sized != MIN_WINDOW:
+                cases.append((sized, sized, DEFAULT_CHUNK))
             if link is not None:
-                cases.append((window_for(link), LINK_CHUNK))
-            for window, chunk in cases:
-                say(f"dvla over {name}, upload window {window >> 20} MiB, chunks {chunk >> 20} MiB")
-                work = Path(d) / f"dvla-{i}-{window}-{chunk}"
-                r = dvla_case(work, params, args.rounds, link, window, chunk)
+                cases.append((sized, None if sized == MIN_WINDOW else sized, LINK_CHUNK))
+            for window, down, chunk in cases:
+                say(f"dvla over {name}, windows {window} / {down}, chunks {chunk}")
+                work = Path(d) / f"dvla-{i}-{window}-{down}-{chunk}"
+                r = dvla_case(work, params, args.rounds, link, window, down, chunk)
                 results.append((name, link, {"system": "dvla", **r}))
             if bin_dir is not None:
                 say(f"flower over {name}")
