@@ -29,6 +29,8 @@ import numpy as np
 import xxhash
 import zstandard
 
+from dvla.common.tensors import fast_kernels
+
 Compression = Literal["none", "zstd", "zstd_byte_shuffle"]
 COMPRESSIONS: tuple[Compression, ...] = ("none", "zstd", "zstd_byte_shuffle")
 # zstd's worst-case expansion for incompressible input is tiny; this bound also refuses a
@@ -175,6 +177,10 @@ def _shuffle(raw: memoryview, itemsize: int) -> memoryview:
         x = np.frombuffer(raw, dtype=np.uint16)
         n = x.size
         out = np.empty(2 * n, dtype=np.uint8)
+        k = fast_kernels(n)
+        if k is not None:
+            k.split_planes(x, out[:n], out[n:])
+            return out.data.cast("B")
         np.copyto(out[:n], x, casting="unsafe")  # low bytes
         np.copyto(out[n:], x >> 8, casting="unsafe")
         return out.data.cast("B")
@@ -193,6 +199,10 @@ def _unshuffle(data: bytes, itemsize: int, out: memoryview | None = None) -> mem
     planes = np.frombuffer(data, dtype=np.uint8).reshape(itemsize, -1)
     if itemsize == 2 and _LITTLE and dest.ctypes.data % 2 == 0:
         d16 = dest.view(np.uint16)
+        k = fast_kernels(d16.size)
+        if k is not None:
+            k.join_planes(planes[0], planes[1], d16)
+            return dest.data.cast("B")
         np.left_shift(planes[1], 8, out=d16, dtype=np.uint16)
         np.bitwise_or(d16, planes[0], out=d16)
     else:

@@ -12,6 +12,7 @@ import hashlib
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
@@ -138,6 +139,18 @@ class Manifest:
 # Elements per block of the casts: the temporaries stay in L2 (64 Ki: 1.7x faster than
 # 4 Mi blocks for f32 -> bf16 here) and are reused.
 _BLOCK = 1 << 16
+# From this many elements on, the bulk path runs common/bf16_kernels.py's fused loops
+# (numba) instead of the numpy passes here; below it numba is never imported.
+FAST_MIN = 1 << 16
+
+
+def fast_kernels(size: int) -> ModuleType | None:
+    """common/bf16_kernels.py where ``size`` elements are worth its kernels, else None."""
+    if size < FAST_MIN:
+        return None
+    from dvla.common import bf16_kernels
+
+    return bf16_kernels
 
 
 def _bf16_block(u: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
@@ -147,13 +160,11 @@ def _bf16_block(u: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
     r += 0x7FFF
     r += u
     np.right_shift(r, 16, out=out, casting="unsafe")  # the narrowing cast in the same pass
-    # Rounding can carry a NaN's low mantissa bits into an Inf pattern; NaN, Inf and
-    # overflow all land on an all-ones exponent, so only those few need a second look.
-    if int(np.max(out & 0x7FFF, initial=0)) >= 0x7F80:
-        idx = np.flatnonzero((out & 0x7F80) == 0x7F80)
-        src = u[idx]
-        isnan = (src & 0x7FFFFFFF) > 0x7F800000
-        out[idx[isnan]] = ((src[isnan] >> 16) | 0x0040).astype(np.uint16)
+    # Rounding can carry a NaN's mantissa into an Inf pattern, or past the sign bit into
+    # a zero (0x7FFFFFFF rounds to 0x8000), so NaNs are found in the source.
+    if int(np.max(u & 0x7FFFFFFF, initial=0)) > 0x7F800000:
+        idx = np.flatnonzero((u & 0x7FFFFFFF) > 0x7F800000)
+        out[idx] = ((u[idx] >> 16) | 0x0040).astype(np.uint16)
 
 
 def f32_to_bf16_bits(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -165,6 +176,10 @@ def f32_to_bf16_bits(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray
     if out is None:
         out = np.empty(u.size, dtype=np.uint16)
     flat_out = out.reshape(-1)
+    k = fast_kernels(u.size)
+    if k is not None and flat_out.flags.c_contiguous:
+        k.f32_bits_to_bf16(u, flat_out)
+        return out.reshape(np.shape(x))
     tmp = np.empty(min(_BLOCK, u.size), dtype=np.uint32)
     for a in range(0, u.size, _BLOCK):
         _bf16_block(u[a : a + _BLOCK], flat_out[a : a + _BLOCK], tmp)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dvla.common.tensors import fast_kernels
 from dvla.server.strategy import Strategy
 
 BLOCK_ELEMS = 1 << 16  # 64 Ki elements: a block's passes stay in cache (measured fastest)
@@ -99,6 +100,13 @@ class _Block:
 
     def mean(self) -> np.ndarray:
         acc = np.zeros(self.stop - self.start, dtype=np.float32)
+        k = fast_kernels(acc.size)
+        if k is not None:  # the same float32 operations, one pass per update
+            for i, w in enumerate(self.weights):
+                clip = self._clip[i] if self._clip is not None else np.float32(1)
+                bits = self._readers[i].read(self.start, self.stop)
+                k.add_scaled_bf16(acc, bits, clip, w, bool(clip != 1))
+            return acc
         for i, w in enumerate(self.weights):
             f = self._f32(i)
             f *= w

@@ -153,11 +153,11 @@ def _encode(
     enc = ChunkEncoder(fmt, level)
     t0 = time.perf_counter()
 
-    def one(seq: int) -> tuple[bytes, EncodedChunk]:
+    def one(seq: int) -> tuple[memoryview, EncodedChunk]:
         if image.cancelled:
             raise BroadcastFailed("cancelled: the round closed")
         a = seq * per_chunk
-        r = f32_to_bf16_bits(master[a : a + per_chunk]).tobytes()
+        r = memoryview(f32_to_bf16_bits(master[a : a + per_chunk])).cast("B")
         return r, enc.encode(seq, memoryview(r))
 
     try:

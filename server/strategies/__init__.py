@@ -1,7 +1,8 @@
 """Strategy plugins, one file each, and the builder from the experiment's fl.strategy.
 
 FedOpt and the robust aggregators run numba kernels (``kernels.py``); they are imported
-when one is built, so a FedAvg server never loads numba (about 70 MB resident).
+when one is built, so a FedAvg server does not load them (it loads numba for the bulk
+path's kernels only, common/bf16_kernels.py, where a scope is large enough to need them).
 """
 
 from __future__ import annotations

@@ -58,7 +58,7 @@ class FedAvgM:
     state_names = ("momentum",)
 
     def __init__(self, server_lr: float, momentum: float) -> None:
-        # Here, not at the top: a FedAvg server never loads numba (kernels.py).
+        # Here, not at the top: a FedAvg server does not load these kernels (kernels.py).
         from dvla.server.strategies.kernels import fedavgm_step
 
         self.server_lr = np.float32(server_lr)

@@ -11,8 +11,9 @@ Every kernel does the same float32 operations in the same order as the numpy for
 replaces (no fastmath, so no reassociation and no fused multiply-add): the results are
 bit-identical, and ``tests/unit/test_kernels.py`` holds the numpy forms to prove it.
 
-Imported only by the strategies that need it: numba costs about 70 MB of resident memory
-and a FedAvg server does not pay it. Compiled code is cached beside this file (or in
+Imported only by the strategies that need it (numba costs about 70 MB of resident memory;
+a FedAvg server loads it only for the bulk path's kernels, common/bf16_kernels.py, at
+scale). Compiled code is cached beside this file (or in
 numba's user cache), so only the first server on a machine compiles (about 2 s).
 """
 
