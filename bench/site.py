@@ -29,7 +29,7 @@ from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
 from dvla.common.numpy_scope import initial_blocks, scope_manifest
 from dvla.common.shard import ShardDeclaration
-from dvla.common.tensors import Manifest
+from dvla.common.tensors import Manifest, bf16_bits_to_f32
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS
 
 # Elements of the delta pattern (16 MB): longer than a chunk (2 Mi bf16 elements at
@@ -76,6 +76,9 @@ class InstantBackend:
 
     def write_scope(self, name: str, start: int, values: np.ndarray) -> None:
         self._flat(name, start, start + values.size)[:] = values
+
+    def write_scope_bf16(self, name: str, start: int, bits: np.ndarray) -> None:
+        bf16_bits_to_f32(bits, out=self._flat(name, start, start + bits.size))
 
     def scope_received(self) -> None:
         return None

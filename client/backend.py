@@ -90,7 +90,10 @@ class PolicyBackend(Protocol):
 
     def write_scope(self, name: str, start: int, values: np.ndarray) -> None:
         """Set elements ``start:start + values.size`` of tensor ``name`` (flattened) from
-        the global being received (float32; a buffer the daemon reuses: copy it)."""
+        the global being received (float32; a buffer the daemon reuses: copy it). A
+        backend may also offer ``write_scope_bf16(name, start, bits)``, the same elements
+        from their bfloat16 bits (uint16): the daemon then hands it the wire's bits and
+        the backend widens them where its tensors live, in one pass."""
         ...
 
     def scope_received(self) -> None:

@@ -81,10 +81,17 @@ class ScopeStream:
         """Chunk bytes of the bf16 global at ``raw_offset`` into the backend's tensors
         (called from one thread at a time: it reuses one scratch buffer)."""
         bits = np.frombuffer(raw, dtype=np.uint16)
+        start = raw_offset // 2
+        # A backend that widens the bits itself (into its own memory, or on its device:
+        # TorchScopeBlocks) saves the float32 scratch and the copy out of it.
+        widen = getattr(self.backend, "write_scope_bf16", None)
+        if widen is not None:
+            for name, a, b, at in self.pieces(start, start + bits.size):
+                widen(name, a, bits[at : at + b - a])
+            return
         if self._scratch.size < bits.size:
             self._scratch = np.empty(bits.size, dtype=np.float32)
         glob = bf16_bits_to_f32(bits, out=self._scratch[: bits.size])
-        start = raw_offset // 2
         for name, a, b, at in self.pieces(start, start + bits.size):
             self.backend.write_scope(name, a, glob[at : at + b - a])
 

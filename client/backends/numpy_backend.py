@@ -17,7 +17,7 @@ from dvla.client.backend import TrainPlan, TrainResult
 from dvla.common.config import NumpyBackendConfig
 from dvla.common.numpy_scope import initial_scope, tensor_name
 from dvla.common.shard import ShardDeclaration
-from dvla.common.tensors import Manifest, TensorSpec
+from dvla.common.tensors import Manifest, TensorSpec, bf16_bits_to_f32
 
 NUM_EPISODES = 10  # notional: the weight under data.weighting: episodes
 
@@ -82,6 +82,10 @@ class NumpyBackend:
     def write_scope(self, name: str, start: int, values: np.ndarray) -> None:
         flat = self._values[name].reshape(-1)  # a view: the arrays are this backend's own
         flat[start : start + values.size] = values
+
+    def write_scope_bf16(self, name: str, start: int, bits: np.ndarray) -> None:
+        flat = self._values[name].reshape(-1)
+        bf16_bits_to_f32(bits, out=flat[start : start + bits.size])
 
     def scope_received(self) -> None:
         self._local = {}

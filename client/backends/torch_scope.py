@@ -61,6 +61,18 @@ class TorchScopeBlocks:
         with torch.no_grad():
             p[start : start + values.size].copy_(torch.from_numpy(values))
 
+    def write_scope_bf16(self, name: str, start: int, bits: np.ndarray) -> None:
+        """``write_scope`` from bfloat16 bits: torch widens them as it copies, on the
+        parameters' device (so only bf16 crosses to a GPU), in one pass."""
+        import torch
+
+        p = self._scope[self._at(name)].detach().view(-1)
+        if not bits.flags.writeable:  # torch.from_numpy warns on read-only arrays
+            bits = bits.copy()
+        src = torch.from_numpy(bits.view(np.int16)).view(torch.bfloat16)
+        with torch.no_grad():
+            p[start : start + bits.size].copy_(src)
+
     def scope_received(self) -> None:
         import torch
 

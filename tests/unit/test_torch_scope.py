@@ -67,3 +67,38 @@ def test_the_delta_stream_is_the_same_bytes_through_either_cast() -> None:
     assert chunks == 3
     for seq in range(chunks):
         assert bytes(fast.delta_chunk(seq)) == bytes(slow.delta_chunk(seq)), seq
+
+
+def test_a_global_written_from_bf16_bits_is_the_float32_write_bit_for_bit() -> None:
+    """write_scope_bf16 (torch widens the wire's bits) lands the same float32 values as
+    the daemon's numpy widening into write_scope, for float32 and bfloat16 parameters."""
+    manifest = Manifest.of(
+        [TensorSpec("a", (5000,), "float32"), TensorSpec("b", (777,), "float32")]
+    )
+    bits = f32_to_bf16_bits(_awkward(manifest.numel, 6))
+    raw = bits.tobytes()  # read-only, as the bytes off the wire are
+
+    def received(dtype: torch.dtype, widen: bool) -> list[torch.Tensor]:
+        scope = {"a": torch.zeros(5000, dtype=dtype), "b": torch.zeros(777, dtype=dtype)}
+        blocks = Blocks(scope, {n: t.clone() for n, t in scope.items()})
+        target: Any = blocks if widen else NumpyWriteOnly(blocks)
+        stream = ScopeStream(manifest, target, 4096)
+        for off in range(0, len(raw), 4096):  # chunks straddle the two tensors
+            stream.write_global(off, raw[off : off + 4096])
+        return list(scope.values())
+
+    for dtype in (torch.float32, torch.bfloat16):
+        for got, want in zip(received(dtype, True), received(dtype, False), strict=True):
+            assert torch.equal(got.view(-1).float(), want.view(-1).float()), dtype
+    flat = torch.cat([t.view(-1) for t in received(torch.float32, True)])
+    assert np.array_equal(flat.numpy().view(np.uint32), bits.astype(np.uint32) << 16)
+
+
+class NumpyWriteOnly:
+    """The same blocks without write_scope_bf16: the daemon widens with numpy."""
+
+    def __init__(self, inner: Blocks) -> None:
+        self.write_scope = inner.write_scope
+
+    def __getattr__(self, name: str) -> Any:
+        raise AttributeError(name)
