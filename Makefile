@@ -60,7 +60,8 @@ proto: $(STAMP) ## regenerate the Python code of proto/dvla/v1
 	$(PY) -m grpc_tools.protoc -Iproto --python_out=proto --pyi_out=proto \
 	    --grpc_python_out=proto proto/dvla/v1/federation.proto
 
-bench: $(STAMP) ## benchmarks: transport, strategies, launcher, runtimes, backend, hostile peers, links (figures only)
+bench: $(STAMP) ## benchmarks: bf16 kernels, transport, strategies, launcher, runtimes, backend, hostile peers, links (figures only)
+	$(PY) bench/bf16_kernels.py
 	$(PY) bench/transport.py
 	$(PY) bench/strategies.py
 	$(PY) bench/launcher.py

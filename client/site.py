@@ -30,6 +30,7 @@ from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamError
 from dvla.common.config import ExperimentConfig
 from dvla.common.streams import scope_format
+from dvla.common.tensors import preload_fast_kernels
 from dvla.common.wire import DTYPE_TO_PB, round_config_from_pb, shard_to_pb
 from dvla.v1 import federation_pb2 as pb
 
@@ -96,6 +97,7 @@ class SiteDaemon:
         self.retry_budget_s = retry_budget_s
         self.spool = Spool(state_dir, exp.transfer.chunk_size_bytes)
         self.manifest = backend.manifest()
+        preload_fast_kernels(self.manifest.numel)
         # The scope moves between the backend and the wire chunk by chunk: the daemon
         # holds no copy of it (issue 15).
         self.stream = ScopeStream(self.manifest, backend, exp.transfer.chunk_size_bytes)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import hashlib
 import math
+import sys
+import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from types import ModuleType
@@ -151,6 +153,23 @@ def fast_kernels(size: int) -> ModuleType | None:
     from dvla.common import bf16_kernels
 
     return bf16_kernels
+
+
+_preloading: threading.Thread | None = None
+
+
+def preload_fast_kernels(size: int) -> None:
+    """Load the kernels on a thread of their own where ``size`` elements will use them, so
+    a round does not wait for numba to load (0.7 s here, 1.7 s on a machine's first run,
+    when it compiles): the first round of a 100 M federation took 1.7 s longer than the
+    next without. Not a daemon thread: an import cut off at exit could fail loudly."""
+    global _preloading
+    if size < FAST_MIN or _preloading is not None or "dvla.common.bf16_kernels" in sys.modules:
+        return
+    _preloading = threading.Thread(
+        target=fast_kernels, args=(size,), name="dvla-kernels-load", daemon=False
+    )
+    _preloading.start()
 
 
 def _bf16_block(u: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:

@@ -33,7 +33,7 @@ from dvla.common.round_config import check_round_config
 from dvla.common.shard import ShardDeclaration, ShardMismatch, check_shard
 from dvla.common.state_layout import StateLayout, round_dirs
 from dvla.common.streams import StreamKind, scope_format
-from dvla.common.tensors import Manifest
+from dvla.common.tensors import Manifest, preload_fast_kernels
 from dvla.server.broadcast import BroadcastImage, start_broadcast
 from dvla.server.checkpoint import CheckpointStore
 from dvla.server.metrics import ServerMetrics
@@ -142,6 +142,7 @@ class Federation:
         self.scope.check_restored(ckpt.manifest, initial)
         state = self._fresh_state(ckpt.master, ckpt.strategy_state)
         self._state.model = GlobalModel(ckpt.manifest, ckpt.master, state, initial)
+        preload_fast_kernels(ckpt.manifest.numel)
         self._state.completed = self._state.folded = int(ckpt.meta["completed_rounds"])
         self.strategy.load_scalar_state(ckpt.meta.get("strategy_scalars", {}))
         self.roundlog.reconcile(self.completed, ckpt.meta.get("round_metrics"))
@@ -225,6 +226,7 @@ class Federation:
             if st.model is None and st.bootstrap is None and self.scope.may_bootstrap(site_id):
                 st.bootstrap = Bootstrap(manifest, initial_sha256, site_id)
                 upload_initial = True
+                preload_fast_kernels(manifest.numel)  # before the first round's broadcast
             self._update_active(now)
             self._cond.notify_all()
             log.info(

@@ -7,6 +7,8 @@ once as shipped (the kernel) and once with FAST_MIN raised past the input (numpy
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -127,3 +129,25 @@ def test_a_fedavg_fold_gives_the_same_master_as_the_numpy_passes(
     )
     np.testing.assert_array_equal(ours.view(np.uint32), ref.view(np.uint32))
     assert not np.array_equal(ours, start)
+
+
+def test_a_large_scope_loads_the_kernels_before_its_first_round_and_a_small_one_never() -> None:
+    """preload_fast_kernels, as the daemons call it once the scope is known (a fresh
+    interpreter each: the kernels are loaded in this one already)."""
+    code = (
+        "import sys, threading\n"
+        "from dvla.common import tensors\n"
+        "tensors.preload_fast_kernels(int(sys.argv[1]))\n"
+        "for t in threading.enumerate():\n"
+        "    if t.name == 'dvla-kernels-load': t.join()\n"
+        "print('dvla.common.bf16_kernels' in sys.modules, 'numba' in sys.modules)\n"
+    )
+
+    def loaded(size: int) -> str:
+        out = subprocess.run(
+            [sys.executable, "-c", code, str(size)], capture_output=True, text=True, check=True
+        )
+        return out.stdout.strip()
+
+    assert loaded(tensors.FAST_MIN) == "True True"
+    assert loaded(tensors.FAST_MIN - 1) == "False False"
