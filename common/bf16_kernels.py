@@ -7,8 +7,9 @@ block folds. Together they were a fifth of a 100 M round's CPU on this machine (
 processes). Here each is one loop that LLVM vectorises. Per 4 MiB bf16 chunk (2 Mi
 elements) on this 2-core VM, best of 30 (``python bench/bf16_kernels.py`` prints them):
 the cast 2.6 ms -> 0.67, the plane split 0.54 -> 0.15 and join 0.69 -> 0.13, one update's
-term of the fold 1.03 -> 0.24. Over a whole 100 M round (bench/transport.py, 2 sites) that
-took the CPU from 3.41 to 2.83 s and the steady round from 2.19 to 1.92 s.
+term of the fold 1.03 -> 0.24. Over whole 100 M rounds (bench/transport.py, 2 sites, three
+runs each way, interleaved): steady rounds 2.35-2.42 s -> 1.90-2.09, all rounds 2.44-2.54
+-> 1.97-2.13, CPU per round (server and sites) 3.64-3.76 s -> 2.86-3.13.
 
 Every kernel does the same integer and float32 operations as the numpy form it stands in
 for (no fastmath: no reassociation, no fused multiply-add), so the bytes are identical;
