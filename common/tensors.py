@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from types import ModuleType
 
 import numpy as np
+import structlog
 
 from dvla.common.peer_text import echo
 
@@ -146,12 +147,25 @@ _BLOCK = 1 << 16
 FAST_MIN = 1 << 16
 
 
-def fast_kernels(size: int) -> ModuleType | None:
-    """common/bf16_kernels.py where ``size`` elements are worth its kernels, else None."""
-    if size < FAST_MIN:
-        return None
-    from dvla.common import bf16_kernels
+_unavailable: str | None = None  # why the kernels could not load, once they could not
 
+
+def fast_kernels(size: int) -> ModuleType | None:
+    """common/bf16_kernels.py where ``size`` elements are worth its kernels, else None.
+
+    Where numba cannot load (a numpy it does not support yet, a platform LLVM lacks), the
+    numpy forms run instead, the same bytes more slowly, and one warning says why."""
+    global _unavailable
+    if size < FAST_MIN or _unavailable is not None:
+        return None
+    try:
+        from dvla.common import bf16_kernels
+    except Exception as err:  # ImportError, or numba's own errors while it compiles
+        _unavailable = f"{type(err).__name__}: {err}"
+        structlog.get_logger("dvla.kernels").warning(
+            "kernels.unavailable", error=_unavailable, fallback="numpy"
+        )
+        return None
     return bf16_kernels
 
 

@@ -151,3 +151,28 @@ def test_a_large_scope_loads_the_kernels_before_its_first_round_and_a_small_one_
 
     assert loaded(tensors.FAST_MIN) == "True True"
     assert loaded(tensors.FAST_MIN - 1) == "False False"
+
+
+def test_without_numba_the_numpy_forms_give_the_same_bytes() -> None:
+    """A numba that cannot load (say, a numpy newer than it supports) costs speed only."""
+    x = _every_pattern_class()
+    want = tensors.f32_to_bf16_bits(x)
+    code = (
+        "import sys\n"
+        "sys.modules['numba'] = None  # import numba raises ImportError\n"
+        "import numpy as np\n"
+        "from dvla.common import codec, tensors\n"
+        "from dvla.common.logs import configure_logging\n"
+        "configure_logging('info', json_logs=True)  # to stderr\n"
+        "x = np.frombuffer(sys.stdin.buffer.read(), dtype=np.float32)\n"
+        "bits = tensors.f32_to_bf16_bits(x)\n"
+        "planes = codec._shuffle(memoryview(bits).cast('B'), 2)\n"
+        "assert bytes(codec._unshuffle(bytes(planes), 2)) == bits.tobytes()\n"
+        "assert 'dvla.common.bf16_kernels' not in sys.modules\n"
+        "sys.stdout.buffer.write(bits.tobytes())\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], input=x.tobytes(), capture_output=True, check=True
+    )
+    assert out.stdout == want.tobytes()
+    assert out.stderr.count(b'"event": "kernels.unavailable"') == 1, out.stderr[-2000:]
