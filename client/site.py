@@ -30,7 +30,7 @@ from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamError
 from dvla.common.config import ExperimentConfig
 from dvla.common.streams import scope_format
-from dvla.common.tensors import preload_fast_kernels
+from dvla.common.tensors import fast_kernels_loaded, preload_fast_kernels
 from dvla.common.wire import DTYPE_TO_PB, round_config_from_pb, shard_to_pb
 from dvla.v1 import federation_pb2 as pb
 
@@ -102,6 +102,9 @@ class SiteDaemon:
         # holds no copy of it (issue 15).
         self.stream = ScopeStream(self.manifest, backend, exp.transfer.chunk_size_bytes)
         self.initial_sha256 = self.stream.f32_digest(threads=ENCODE_THREADS).hex()
+        # Loaded beside the digest, and before the site joins: a site still loading them
+        # in round 1 slowed that round for every site (32 sites on 2 cores: 10 s a round).
+        fast_kernels_loaded()
         self.session: Session | None = None
         self.last_round = self._load_progress()
         self._stop = threading.Event()

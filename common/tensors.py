@@ -186,6 +186,12 @@ def preload_fast_kernels(size: int) -> None:
     _preloading.start()
 
 
+def fast_kernels_loaded() -> None:
+    """Wait for preload_fast_kernels' thread, if one runs."""
+    if _preloading is not None:
+        _preloading.join()
+
+
 def _bf16_block(u: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
     r = tmp[: u.size]
     np.right_shift(u, 16, out=r)
