@@ -40,14 +40,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from flower_runtime import flower_case, flower_venv, say
 from transport import STEADY_ROUND, _mean, federation_round
 
+from dvla.common.config import UPLOAD_WINDOW_BYTES, TransferConfig
 from dvla.common.state_layout import StateLayout
 
 RESULTS = Path(__file__).resolve().parent / "results"
 LINKS = [("loopback", None), ("1 Gbit/s, 40 ms RTT", (1e9, 0.020)),
          ("100 Mbit/s, 80 ms RTT", (100e6, 0.040))]  # fmt: skip
 ROUND_TRIPS = 3
-MIN_WINDOW = 4 << 20
-DEFAULT_CHUNK = 4 << 20  # transfer.chunk_size_bytes' default
+MIN_WINDOW = UPLOAD_WINDOW_BYTES  # transfer.upload_window_bytes' default
+DEFAULT_CHUNK = TransferConfig().chunk_size_bytes  # transfer.chunk_size_bytes' default
 LINK_CHUNK = 1 << 20
 
 

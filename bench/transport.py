@@ -31,6 +31,7 @@ import grpc
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from dvla.common.config import TransferConfig
 from dvla.common.logs import read_json_events
 from dvla.common.readyfile import wait_ready_file
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, SERVER_OPTIONS
@@ -277,7 +278,7 @@ def federation_round(
     pin: bool = False,
     link: tuple[float, float] | None = None,
     upload_window_bytes: int | None = None,
-    chunk_size_bytes: int = MSG,
+    chunk_size_bytes: int = TransferConfig().chunk_size_bytes,
     download_window_bytes: int | None = None,
 ) -> dict[str, float]:
     """One federation of bench sites. ``site_model``: "auto" (fitting_site_model),

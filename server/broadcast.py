@@ -158,7 +158,7 @@ def _encode(
             raise BroadcastFailed("cancelled: the round closed")
         a = seq * per_chunk
         r = memoryview(f32_to_bf16_bits(master[a : a + per_chunk])).cast("B")
-        return r, enc.encode(seq, memoryview(r))
+        return r, enc.encode(seq, r)
 
     try:
         pos = 0
