@@ -66,7 +66,7 @@ def main() -> int:
         k = tensors.fast_kernels(BLOCK_ELEMS)
         assert k is not None
         for s in range(0, n - BLOCK_ELEMS + 1, BLOCK_ELEMS):
-            k.add_scaled_bf16(acc, bits[s : s + BLOCK_ELEMS], np.float32(1), weight, False)
+            k.add_scaled_bf16(acc, bits[s : s + BLOCK_ELEMS], np.float32(1), weight, False, False)
 
     def fold_numpy() -> None:  # aggregate._Block.mean's passes for one update
         u = np.empty(BLOCK_ELEMS, dtype=np.uint32)

@@ -74,12 +74,18 @@ def join_planes(lo, hi, out):  # type: ignore[no-untyped-def]
         out[i] = np.uint16(lo[i]) | (np.uint16(hi[i]) << np.uint16(8))
 
 
-@_kernel(types.void(_F4, _U2, types.float32, types.float32, types.boolean))
-def add_scaled_bf16(acc, bits, clip, w, clipped):  # type: ignore[no-untyped-def]
+@_kernel(
+    types.void(_F4, _U2, types.float32, types.float32, types.boolean, types.boolean),
+    types.void(_F4, _RO_U2, types.float32, types.float32, types.boolean, types.boolean),
+)
+def add_scaled_bf16(acc, bits, clip, w, clipped, first):  # type: ignore[no-untyped-def]
     """``acc += (bf16 bits as float32) [* clip] * w``, the float32 operations in that
-    order (one update's term of a FedAvg block: numpy's cast, clip, weight, add)."""
+    order (one update's term of a FedAvg block: numpy's cast, clip, weight, add).
+    ``first``: ``acc`` is taken as zeros, whatever it holds (0 + term, as numpy's sum
+    from ``np.zeros`` gives: a -0.0 term comes out +0.0), so a reused buffer needs no
+    clearing pass."""
     for i in range(acc.size):
         f = np.uint32(np.uint32(bits[i]) << np.uint32(16)).view(np.float32)
         if clipped:
             f = f * clip
-        acc[i] = acc[i] + f * w
+        acc[i] = (np.float32(0) if first else acc[i]) + f * w

@@ -8,6 +8,8 @@ the master, the strategy state and a few block buffers, whatever the number of s
 
 from __future__ import annotations
 
+import contextlib
+import mmap
 import os
 import time
 from collections.abc import Sequence
@@ -20,6 +22,7 @@ from dvla.common.tensors import fast_kernels
 from dvla.server.strategy import Strategy
 
 BLOCK_ELEMS = 1 << 16  # 64 Ki elements: a block's passes stay in cache (measured fastest)
+WINDOW_BYTES = 4 << 20  # of each spool mapped at a time (SpoolReader)
 
 
 @dataclass(frozen=True)
@@ -41,31 +44,51 @@ class AggregationStats:
 
 
 class SpoolReader:
-    """Blocks of a spooled bf16 update, read with pread into one reused buffer.
+    """Blocks of a spooled bf16 update, read through a sliding read-only memory map.
 
-    Not a memory map: mapped pages of every site's spool would count in the server's
-    resident memory (measured: +2 bytes x scope per site), and reads here are sequential.
+    A block is a view of the page cache: no copy and no syscall per block (a pread per
+    64 Ki-element block copied every spool once more, into a buffer, 3,000 times per
+    site at 100 M). At most ``WINDOW_BYTES`` of each spool is mapped at a time, so mapped
+    pages add that much per site to the server's resident memory, not the spool's size
+    (a whole mapping counted 2 bytes x scope per site). The views a read returns are
+    valid until the next read. The spool is the server's own file, sized and checked
+    before it is mapped; a disk error under a mapped page ends the process (SIGBUS)
+    where a read would have raised: the round's checkpoint before it is on disk, and a
+    restarted server folds the round again from its spools.
     """
 
     def __init__(self, path: Path, numel: int) -> None:
         self.fd = os.open(path, os.O_RDONLY)
-        size = os.fstat(self.fd).st_size
-        if size != 2 * numel:
+        self.size = os.fstat(self.fd).st_size
+        if self.size != 2 * numel:
             os.close(self.fd)
             raise ValueError(
-                f"spooled update {path} holds {size} bytes, the scope needs {2 * numel}"
+                f"spooled update {path} holds {self.size} bytes, the scope needs {2 * numel}"
             )
-        self._buf = np.empty(min(BLOCK_ELEMS, numel), dtype=np.uint16)
+        self._map: mmap.mmap | None = None
+        self._lo = self._hi = 0  # the mapped window, in bytes
 
     def read(self, start: int, stop: int) -> np.ndarray:
-        out = self._buf[: stop - start]
-        view = memoryview(out).cast("B")
-        got = os.preadv(self.fd, [view], 2 * start)
-        if got != len(view):
-            raise OSError(f"short read from a spooled update ({got} of {len(view)} bytes)")
-        return out
+        lo, hi = 2 * start, 2 * stop
+        if hi <= lo:
+            return np.empty(0, dtype=np.uint16)
+        if self._map is None or lo < self._lo or hi > self._hi:
+            self._release()
+            base = lo - lo % mmap.ALLOCATIONGRANULARITY
+            end = min(self.size, max(hi, base + WINDOW_BYTES))
+            self._map = mmap.mmap(self.fd, end - base, access=mmap.ACCESS_READ, offset=base)
+            self._lo, self._hi = base, end
+        return np.frombuffer(self._map, np.uint16, count=stop - start, offset=lo - self._lo)
+
+    def _release(self) -> None:
+        m, self._map = self._map, None
+        if m is not None:
+            # A caller still holding a view keeps the mapping until the view goes.
+            with contextlib.suppress(BufferError):
+                m.close()
 
     def close(self) -> None:
+        self._release()
         os.close(self.fd)
 
 
@@ -83,6 +106,7 @@ class _Block:
         self.weights = weights
         self._clip = clip  # per-update scale factors (norm clipping), or None
         self._buf = buf32
+        self._acc = np.empty(buf32.size, dtype=np.float32)  # mean()'s, reused across blocks
         self._stack: np.ndarray | None = None  # flat, reused across blocks
         self.start = 0
         self.stop = 0
@@ -99,14 +123,16 @@ class _Block:
         return f
 
     def mean(self) -> np.ndarray:
-        acc = np.zeros(self.stop - self.start, dtype=np.float32)
-        k = fast_kernels(acc.size)
+        n = self.stop - self.start
+        k = fast_kernels(n)
         if k is not None:  # the same float32 operations, one pass per update
+            acc = self._acc[:n]  # the kernel's first pass takes it as zeros
             for i, w in enumerate(self.weights):
                 clip = self._clip[i] if self._clip is not None else np.float32(1)
                 bits = self._readers[i].read(self.start, self.stop)
-                k.add_scaled_bf16(acc, bits, clip, w, bool(clip != 1))
+                k.add_scaled_bf16(acc, bits, clip, w, bool(clip != 1), i == 0)
             return acc
+        acc = np.zeros(n, dtype=np.float32)
         for i, w in enumerate(self.weights):
             f = self._f32(i)
             f *= w

@@ -18,6 +18,7 @@ import pytest
 
 from dvla.common import codec, tensors
 from dvla.common.config import FedAvgConfig, FedProxConfig
+from dvla.server import aggregate as aggregate_mod
 from dvla.server.aggregate import SpooledUpdate, aggregate
 from dvla.server.strategies import build_strategy
 
@@ -107,21 +108,32 @@ def _spooled(tmp: Path, rng: np.random.Generator, k: int, huge: bool) -> list[Sp
         d = rng.standard_normal(N).astype(np.float32) * np.float32(10.0 ** -(i + 2))
         if huge:
             d[:8] = np.float32(3e38)  # near the top of float32's range
+        d[8:16] = np.float32(-0.0)  # a mean of -0.0 terms is +0.0 (0 + term), as numpy's
         tensors.f32_to_bf16_bits(d).tofile(p)
         ups.append(SpooledUpdate(f"site-{i}", p, float(7 + 5 * i)))
     return ups
 
 
+@pytest.mark.parametrize("window", [None, 12288])
 @pytest.mark.parametrize("clip_norm", [None, 0.05])
 @pytest.mark.parametrize(
     "cfg", [FedAvgConfig(), FedAvgConfig(server_lr=0.5), FedProxConfig(mu=0.1)]
 )
 def test_a_fedavg_fold_gives_the_same_master_as_the_numpy_passes(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, cfg: Any, clip_norm: float | None
+    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+    cfg: Any,
+    clip_norm: float | None,
+    window: int | None,
 ) -> None:
+    """Bit for bit, whatever the spools' mapped windows (12 KiB: smaller than a block,
+    so each block is mapped on its own)."""
+    if window is not None:
+        monkeypatch.setattr(aggregate_mod, "WINDOW_BYTES", window)
     rng = np.random.default_rng(3)
     ups = _spooled(tmp_path, rng, 3, huge=clip_norm is None)  # clipping would hide them
     start = rng.standard_normal(N).astype(np.float32)
+    start[8:16] = np.float32(-0.0)  # master -0.0 + mean +0.0 is +0.0
     ours, ref = start.copy(), start.copy()
     aggregate(ours, ups, build_strategy(cfg), {}, 1, clip_norm=clip_norm)
     _numpy_form(

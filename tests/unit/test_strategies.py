@@ -188,8 +188,10 @@ def test_block_boundaries_do_not_matter(tmp_path: Path, monkeypatch: pytest.Monk
     }
     w = {"a": 1.0, "b": 2.0}
     out = []
-    for block in (N, 777):
+    # 777-element blocks straddle the 8 KiB windows the spools are mapped in.
+    for block, window in ((N, agg_mod.WINDOW_BYTES), (777, 8192)):
         monkeypatch.setattr(agg_mod, "BLOCK_ELEMS", block)
+        monkeypatch.setattr(agg_mod, "WINDOW_BYTES", window)
         s = build_strategy(FedAdamConfig())
         m = np.zeros(N, np.float32)
         aggregate(m, _spool(tmp_path, d, w, str(block)), s, _state(s, N), 1)
