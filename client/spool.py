@@ -32,6 +32,9 @@ from dvla.common.atomic import open_in_place, pwrite_all, write_json_atomic
 from dvla.common.codec import StreamDigest, StreamFormat, file_digest, ordered_map, spooled_prefix
 from dvla.common.pipeline import OrderedWorker
 
+# Cast chunks a DeltaWriter keeps for the upload (4 MiB each at the default chunk size).
+RECENT_CHUNKS = 4
+
 
 @dataclass
 class SpooledDelta:
@@ -78,7 +81,7 @@ class DeltaSource(Protocol):
     num_episodes: int
     metrics: dict[str, float]
 
-    def read_chunk(self, fmt: StreamFormat, seq: int) -> bytes: ...
+    def read_chunk(self, fmt: StreamFormat, seq: int) -> bytes | memoryview: ...
 
     def digest_now(self) -> bytes | None:
         """The stream digest, or None while chunks are still being cast."""
@@ -98,9 +101,11 @@ class DeltaWriter:
     """A delta being cast and spooled on its own thread (``Spool.start``).
 
     ``read_chunk`` waits until the chunk is in the spool file, so an upload follows the
-    cast chunk by chunk; the meta that lets a restarted process resume is written once
-    the last chunk is, with the digest taken on the way. A cast or disk error is raised
-    to whoever reads next.
+    cast chunk by chunk, and hands out the cast bytes themselves while they are among the
+    last ``RECENT_CHUNKS`` it has not read (a chunk the cast ran further ahead of is read
+    back from the file, as on a retry); the meta that lets a restarted process resume is
+    written once the last chunk is, with the digest taken on the way. A cast or disk
+    error is raised to whoever reads next.
     """
 
     def __init__(
@@ -123,6 +128,9 @@ class DeltaWriter:
         self._threads, self._on_done = threads, on_done
         self._cond = threading.Condition()
         self._written = 0  # chunks whose bytes are in the file, in order
+        # Written chunks the upload has not read yet, at most RECENT_CHUNKS: reading them
+        # back from the page cache copied the whole delta once more per round.
+        self._recent: dict[int, memoryview] = {}
         self._error: BaseException | None = None
         self._done: SpooledDelta | None = None
         self.seconds: float | None = None  # casting and spooling took, once done
@@ -143,9 +151,11 @@ class DeltaWriter:
             self._done = done
             self._cond.notify_all()
 
-    def _written_to(self, seq: int) -> None:
+    def _written_to(self, seq: int, raw: memoryview) -> None:
         with self._cond:
             self._written = seq + 1
+            if len(self._recent) < RECENT_CHUNKS:
+                self._recent[seq] = raw
             self._cond.notify_all()
 
     def _write(self) -> SpooledDelta:
@@ -159,7 +169,7 @@ class DeltaWriter:
         def put(item: tuple[int, memoryview]) -> None:
             seq, raw = item
             pwrite_all(fd, raw, fmt.chunk_span(seq)[0])
-            self._written_to(seq)
+            self._written_to(seq, raw)
 
         writer = OrderedWorker(put, name="dvla-spool")
         try:
@@ -183,9 +193,15 @@ class DeltaWriter:
             if self._error is not None:
                 raise self._error
 
-    def read_chunk(self, fmt: StreamFormat, seq: int) -> bytes:
+    def read_chunk(self, fmt: StreamFormat, seq: int) -> bytes | memoryview:
         if seq >= self._written:
             self._wait(lambda: self._written > seq)
+        with self._cond:
+            raw = self._recent.pop(seq, None)
+            for old in [q for q in self._recent if q < seq]:  # passed over (a resume)
+                del self._recent[old]
+        if raw is not None and fmt == self.fmt:
+            return raw
         return _read_chunk(self.path, fmt, seq)
 
     def digest_now(self) -> bytes | None:

@@ -88,6 +88,31 @@ def test_a_delta_is_read_while_it_is_cast_and_its_meta_comes_last(tmp_path: Path
     assert again is not None and again.sha256 == want.hex() and again.num_samples == 3
 
 
+def test_an_upload_takes_the_chunks_just_cast_from_memory_and_older_ones_from_the_spool(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The cast ran ahead of the upload: the first RECENT_CHUNKS chunks it has not read
+    are the cast bytes themselves, the rest are read back from the spool file; either way
+    the bytes are the delta's."""
+    import dvla.client.spool as spool_mod
+
+    from_file: list[int] = []
+    real = spool_mod._read_chunk
+
+    def counted(path: Path, fmt: StreamFormat, seq: int) -> bytes:
+        from_file.append(seq)
+        return real(path, fmt, seq)
+
+    monkeypatch.setattr(spool_mod, "_read_chunk", counted)
+    w = _start(tmp_path, _chunk(None))
+    w.wait()  # type: ignore[attr-defined]
+    got = b"".join(w.read_chunk(DELTA, q) for q in range(DELTA.num_chunks))  # type: ignore[attr-defined]
+    assert got == BITS.tobytes()
+    assert from_file == list(range(spool_mod.RECENT_CHUNKS, DELTA.num_chunks))
+    assert w.read_chunk(DELTA, 0) == BITS.tobytes()[:4096]  # type: ignore[attr-defined]
+    assert from_file[-1] == 0  # a retry from chunk 0 reads the spool
+
+
 def test_a_cast_error_reaches_the_reader(tmp_path: Path) -> None:
     gate = threading.Event()  # chunk 3 fails only once chunk 0 was read (no race)
     w = _start(tmp_path, _chunk(gate, fail_at=3))
