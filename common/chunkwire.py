@@ -71,11 +71,11 @@ def _varint(n: int) -> bytes:
     return bytes(out)
 
 
-def encode_chunk(
-    seq: int, raw_offset: int, raw_length: int, frame: bytes | memoryview, raw_xxh3_64: int
-) -> bytes:
-    """The bytes protobuf would write for the message ``{chunk: {...}}`` (proto3: fields
-    in number order, zero scalars left out), with one copy of the frame."""
+def chunk_message_parts(
+    seq: int, raw_offset: int, raw_length: int, frame_length: int, raw_xxh3_64: int
+) -> tuple[bytes, bytes]:
+    """The bytes protobuf would write for the message ``{chunk: {...}}`` around its frame
+    (proto3: fields in number order, zero scalars left out): (before it, after it)."""
     head = bytearray()
     if seq:
         head += b"\x08" + _varint(seq)
@@ -83,11 +83,44 @@ def encode_chunk(
         head += b"\x10" + _varint(raw_offset)
     if raw_length:
         head += b"\x18" + _varint(raw_length)
-    if len(frame):
-        head += b"\x22" + _varint(len(frame))
+    if frame_length:
+        head += b"\x22" + _varint(frame_length)
     tail = b"\x29" + _fixed64.pack(raw_xxh3_64) if raw_xxh3_64 else b""
-    body = len(head) + len(frame) + len(tail)
-    return b"".join((bytes((_OUTER_TAG,)), _varint(body), head, frame, tail))
+    body = len(head) + frame_length + len(tail)
+    return bytes((_OUTER_TAG,)) + _varint(body) + bytes(head), tail
+
+
+def encode_chunk(
+    seq: int, raw_offset: int, raw_length: int, frame: bytes | memoryview, raw_xxh3_64: int
+) -> bytes:
+    """The chunk's message, with one copy of the frame."""
+    head, tail = chunk_message_parts(seq, raw_offset, raw_length, len(frame), raw_xxh3_64)
+    return b"".join((head, frame, tail))
+
+
+class SerializedChunk:
+    """A chunk message kept as its serialized bytes (the broadcast's, written once per
+    round and sent to every site as they are); ``frame`` is a view of them."""
+
+    __slots__ = ("frame", "message", "raw_length", "raw_offset", "raw_xxh3_64", "seq")
+
+    def __init__(
+        self,
+        seq: int,
+        raw_offset: int,
+        raw_length: int,
+        raw_xxh3_64: int,
+        message: bytes,
+        frame_at: int,
+        frame_length: int,
+    ) -> None:
+        self.seq, self.raw_offset, self.raw_length = seq, raw_offset, raw_length
+        self.raw_xxh3_64 = raw_xxh3_64
+        self.message = message
+        self.frame = memoryview(message)[frame_at : frame_at + frame_length]
+
+    def SerializeToString(self) -> bytes:
+        return self.message
 
 
 def _read_varint(mv: memoryview, pos: int) -> tuple[int, int]:

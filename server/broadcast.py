@@ -1,9 +1,11 @@
 """The round's broadcast: the bfloat16 image of the float32 master, encoded once.
 
-Encoding (cast + compression) happens once per round, not once per site: the frames go to
-a spool file with an in-memory index, and every Download stream (and every resumed one)
-reads them from there. Memory stays bounded: the cast is done chunk by chunk. The file is
-not fsynced: a restarted server builds the broadcast again from its checkpoint.
+Encoding (cast + compression) happens once per round, not once per site: the chunk
+messages go to a spool file with an in-memory index, serialized as a Download stream sends
+them (``common/chunkwire``), and every Download stream (and every resumed one) reads them
+from there and sends those bytes as they are. Memory stays bounded: the cast is done
+chunk by chunk. The file is not fsynced: a restarted server builds the broadcast again
+from its checkpoint.
 
 The round opens before the encode ends (``start_broadcast``): a download sends each chunk
 as soon as it is encoded, so the encode runs beside the sites' downloads instead of in
@@ -28,6 +30,8 @@ from pathlib import Path
 import numpy as np
 import structlog
 
+from dvla.common.atomic import pwrite_all
+from dvla.common.chunkwire import SerializedChunk, chunk_message_parts
 from dvla.common.codec import (
     ChunkEncoder,
     EncodedChunk,
@@ -48,8 +52,9 @@ class BroadcastFailed(RuntimeError):
 class BroadcastImage:
     """A round's encoded broadcast, complete or still being encoded.
 
-    ``index`` holds (file offset, frame length, raw xxh3-64) of each chunk encoded so far
-    and ``chunks`` yields them in order, waiting for those still to come. ``sha256``,
+    ``index`` holds (file offset, message length, frame offset in it, frame length, raw
+    xxh3-64) of each chunk encoded so far and ``chunks`` yields them in order, waiting
+    for those still to come. ``sha256``,
     ``wire_bytes`` and ``seconds`` are final once ``done``."""
 
     def __init__(self, round: int, path: Path, fmt: StreamFormat, identity: bytes) -> None:
@@ -60,7 +65,7 @@ class BroadcastImage:
         self.sha256 = b""
         self.wire_bytes = 0
         self.seconds = 0.0
-        self.index: list[tuple[int, int, int]] = []
+        self.index: list[tuple[int, int, int, int, int]] = []
         self._cv = threading.Condition()
         self._done = False
         self._error: BaseException | None = None
@@ -79,7 +84,7 @@ class BroadcastImage:
     def cancelled(self) -> bool:
         return self._cancelled
 
-    def _entry(self, seq: int) -> tuple[int, int, int]:
+    def _entry(self, seq: int) -> tuple[int, int, int, int, int]:
         with self._cv:
             while len(self.index) <= seq and self._error is None:
                 self._cv.wait()
@@ -87,14 +92,20 @@ class BroadcastImage:
                 raise BroadcastFailed(f"round {self.round}'s broadcast: {self._error}")
             return self.index[seq]
 
-    def chunks(self, start_seq: int = 0) -> Iterator[EncodedChunk]:
-        """The frames from ``start_seq`` on, each as soon as it is encoded."""
+    def chunks(self, start_seq: int = 0) -> Iterator[SerializedChunk]:
+        """The chunk messages from ``start_seq`` on, each as soon as it is encoded."""
         with open(self.path, "rb", buffering=0) as f:
             for seq in range(start_seq, self.fmt.num_chunks):
-                off, length, checksum = self._entry(seq)
-                frame = os.pread(f.fileno(), length, off)
+                off, length, frame_at, frame_length, checksum = self._entry(seq)
+                message = os.pread(f.fileno(), length, off)
+                if len(message) != length:
+                    raise BroadcastFailed(
+                        f"round {self.round}'s broadcast file is cut short at chunk {seq}"
+                    )
                 raw_off, raw_len = self.fmt.chunk_span(seq)
-                yield EncodedChunk(seq, raw_off, raw_len, frame, checksum)
+                yield SerializedChunk(
+                    seq, raw_off, raw_len, checksum, message, frame_at, frame_length
+                )
 
     def wait(self) -> bytes:
         """The stream digest, once the last chunk is encoded (raises BroadcastFailed)."""
@@ -115,7 +126,7 @@ class BroadcastImage:
             self._thread.join()
 
     # The encoder's side.
-    def _publish(self, entry: tuple[int, int, int]) -> None:
+    def _publish(self, entry: tuple[int, int, int, int, int]) -> None:
         with self._cv:
             self.index.append(entry)
             self._cv.notify_all()
@@ -161,17 +172,25 @@ def _encode(
         return r, enc.encode(seq, r)
 
     try:
-        pos = 0
+        pos = wire = 0
         for r, ch in ordered_map(one, range(fmt.num_chunks), threads):
             sha.update(r)  # the digest is of the raw stream, in order
-            os.pwrite(fd, ch.frame, pos)
-            image._publish((pos, len(ch.frame), ch.raw_xxh3_64))
-            pos += len(ch.frame)
+            head, tail = chunk_message_parts(
+                ch.seq, ch.raw_offset, ch.raw_length, len(ch.frame), ch.raw_xxh3_64
+            )
+            parts = [head, ch.frame, tail]
+            length = len(head) + len(ch.frame) + len(tail)
+            done = os.pwritev(fd, parts, pos)
+            if done < length:  # a short write: the rest, joined
+                pwrite_all(fd, memoryview(b"".join(parts))[done:], pos + done)
+            image._publish((pos, length, len(head), len(ch.frame), ch.raw_xxh3_64))
+            pos += length
+            wire += len(ch.frame)
         if os.fstat(fd).st_size > pos:
             os.ftruncate(fd, pos)
     finally:
         os.close(fd)
-    image._finish(sha.digest(), pos, time.perf_counter() - t0)
+    image._finish(sha.digest(), wire, time.perf_counter() - t0)
 
 
 def start_broadcast(

@@ -285,7 +285,7 @@ class FederationServicer(pb_grpc.FederationServicer):
         )
         try:
             for ch in image.chunks(request.start_seq):
-                yield ChunkMessage(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
+                yield ch  # serialized once, when the broadcast was encoded
                 ticket.progress()  # the site took the chunk (a reader that stalls is cut off)
                 self.fed.count_download(image.round, ch.raw_length, len(ch.frame))
                 self.fed.touch(request.site_id)

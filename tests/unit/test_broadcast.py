@@ -12,6 +12,7 @@ import pytest
 from dvla.common.codec import StreamFormat, StreamVerifier, stream_digest
 from dvla.common.tensors import bf16_bits_to_f32, f32_to_bf16_bits
 from dvla.server import broadcast as bc
+from dvla.v1 import federation_pb2 as pb
 
 CHUNK = 64 * 1024  # bytes of bfloat16: 32 Ki parameters a chunk
 
@@ -62,7 +63,25 @@ def test_the_broadcast_is_the_bf16_image_of_the_master_and_its_digest(tmp_path: 
     bits, digest = _decode(image)
     assert np.array_equal(bits, f32_to_bf16_bits(master))
     assert image.done and image.sha256 == digest == stream_digest(bits, CHUNK)
-    assert image.wire_bytes == (tmp_path / "frames.bin").stat().st_size
+    chunks = list(image.chunks())
+    assert image.wire_bytes == sum(len(ch.frame) for ch in chunks)
+    # What a download sends is each chunk's message as the encode serialized it, the
+    # bytes protobuf itself reads (and writes) for that chunk.
+    for ch in chunks:
+        msg = pb.DownloadResponse.FromString(ch.SerializeToString())
+        assert msg.WhichOneof("item") == "chunk"
+        c = msg.chunk
+        assert (c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.raw_xxh3_64) == (
+            ch.seq,
+            ch.raw_offset,
+            ch.raw_length,
+            ch.raw_xxh3_64,
+        )
+        assert c.frame == bytes(ch.frame)
+        assert pb.DownloadResponse(chunk=c).SerializeToString() == ch.SerializeToString()
+    assert (tmp_path / "frames.bin").stat().st_size == sum(
+        len(ch.SerializeToString()) for ch in chunks
+    )
     assert np.allclose(bf16_bits_to_f32(bits), master, rtol=2**-8)
 
 
