@@ -130,8 +130,16 @@ class SiteDaemon:
             return 0
 
     def _save_progress(self) -> None:
+        # Not fsynced: it is written between a round's upload and the next round's plan,
+        # where an fsync waited behind the journal commit of the round's spool writes
+        # (40 ms RTT, 10 M: 80-90 ms in some rounds, the site's next download that much
+        # later). A process crash keeps it; a machine crash may take it back a round or
+        # leave it unreadable (read as 0), and the server, which knows what the site
+        # uploaded, answers that site's long poll with the round it is in either way.
         write_json_atomic(
-            self._progress_path(), {"last_round": self.last_round, "site_id": self.site_id}
+            self._progress_path(),
+            {"last_round": self.last_round, "site_id": self.site_id},
+            durable=False,
         )
 
     def stop(self) -> None:
