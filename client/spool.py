@@ -132,6 +132,7 @@ class DeltaWriter:
         # back from the page cache copied the whole delta once more per round.
         self._recent: dict[int, memoryview] = {}
         self._error: BaseException | None = None
+        self._digest: bytes | None = None  # the stream digest, once every chunk is hashed
         self._done: SpooledDelta | None = None
         self.seconds: float | None = None  # casting and spooling took, once done
         self._t0 = time.perf_counter()
@@ -183,6 +184,11 @@ class DeltaWriter:
             writer.close()
             os.close(fd)
         info = {**self._info, "sha256": digest.hexdigest()}
+        # The upload's trailer needs only the digest; it goes while the meta is written
+        # (an fsync: 2-18 ms a round here at 100 M, on the upload's critical path).
+        with self._cond:
+            self._digest = bytes.fromhex(info["sha256"])
+            self._cond.notify_all()
         write_json_atomic(self._meta, info)
         self._on_done()
         return SpooledDelta(path=self.path, **info)
@@ -205,7 +211,7 @@ class DeltaWriter:
         return _read_chunk(self.path, fmt, seq)
 
     def digest_now(self) -> bytes | None:
-        return bytes.fromhex(self._done.sha256) if self._done is not None else None
+        return self._digest
 
     def wait(self) -> SpooledDelta:
         """The finished spool (waits for the last chunk and the meta)."""
@@ -214,7 +220,9 @@ class DeltaWriter:
         return self._done
 
     def digest(self) -> bytes:
-        return bytes.fromhex(self.wait().sha256)
+        self._wait(lambda: self._digest is not None)
+        assert self._digest is not None
+        return self._digest
 
     def raise_failure(self) -> None:
         if self._error is not None:

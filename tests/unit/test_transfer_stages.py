@@ -84,6 +84,7 @@ def test_a_delta_is_read_while_it_is_cast_and_its_meta_comes_last(tmp_path: Path
     assert got == BITS.tobytes()
     want = stream_digest(BITS, DELTA.chunk_size)
     assert w.digest() == want  # type: ignore[attr-defined]
+    w.wait()  # type: ignore[attr-defined]  # the meta follows the digest
     again = Spool(tmp_path, DELTA.chunk_size).get(1)
     assert again is not None and again.sha256 == want.hex() and again.num_samples == 3
 
