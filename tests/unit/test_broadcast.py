@@ -70,13 +70,8 @@ def test_the_broadcast_is_the_bf16_image_of_the_master_and_its_digest(tmp_path: 
     for ch in chunks:
         msg = pb.DownloadResponse.FromString(ch.SerializeToString())
         assert msg.WhichOneof("item") == "chunk"
-        c = msg.chunk
-        assert (c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.raw_xxh3_64) == (
-            ch.seq,
-            ch.raw_offset,
-            ch.raw_length,
-            ch.raw_xxh3_64,
-        )
+        c, want = msg.chunk, (ch.seq, ch.raw_offset, ch.raw_length, ch.raw_xxh3_64)
+        assert (c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.raw_xxh3_64) == want
         assert c.frame == bytes(ch.frame)
         assert pb.DownloadResponse(chunk=c).SerializeToString() == ch.SerializeToString()
     assert (tmp_path / "frames.bin").stat().st_size == sum(
