@@ -21,9 +21,12 @@ and over all rounds), the bytes on the wire per site and round, and the link flo
     link floor = (a site's wire bytes down + up) / rate + 3 RTT
 
 (the three round trips are the plan's long poll answering, the download's request and
-the upload's acknowledgement). Target: round <= 1.15 x the link floor where the link,
-not the CPU, is the bottleneck. Flower's floor uses the same formula with its own bytes
-(its protocol needs more round trips than three). Prints figures, asserts nothing.
+the upload's acknowledgement). A dvla site posts its next long poll and its next round's
+download ahead, so in series only a one-way trip each way is left: the table also gives
+the round against bytes / rate + 1 RTT, a bound no protocol beats. Target: round <= 1.15 x
+the link floor where the link, not the CPU, is the bottleneck. Flower's floor uses the
+same formula with its own bytes (its protocol needs more round trips than three). Prints
+figures, asserts nothing.
 """
 
 from __future__ import annotations
@@ -64,9 +67,9 @@ def window_for(link: tuple[float, float] | None) -> int:
     return w
 
 
-def floor_s(site_wire: float, link: tuple[float, float]) -> float:
+def floor_s(site_wire: float, link: tuple[float, float], round_trips: int = ROUND_TRIPS) -> float:
     rate, delay = link
-    return site_wire * 8 / rate + ROUND_TRIPS * 2 * delay
+    return site_wire * 8 / rate + round_trips * 2 * delay
 
 
 Link = tuple[float, float] | None  # (rate in bit/s, one-way delay in s); None: loopback
@@ -117,8 +120,9 @@ def report(params: int, rounds: int, results: list[tuple[str, Any, dict[str, Any
         f"round {STEADY_ROUND} on (all rounds in brackets)",
         "",
         "| system | link | windows (up / down) | chunk | s/round | open -> fold s | download s "
-        "| upload s | wire per site and round | link floor (s) | round / link floor |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| upload s | wire per site and round | link floor (s) | round / link floor "
+        "| round / (bytes + 1 RTT) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, link, r in results:
         system = r["system"]
@@ -135,10 +139,12 @@ def report(params: int, rounds: int, results: list[tuple[str, Any, dict[str, Any
         )
         ratio = f"{r['round_s'] / floor:.2f}x" if link else "-"
         floor_cell = f"{floor:.2f}" if link else "-"
+        bound = floor_s(r["site_wire"], link, round_trips=1) if link else float("nan")
+        tight = f"{r['round_s'] / bound:.2f}x" if link else "-"
         out.append(
             f"| {system} | {name} | {window} | {chunk} | "
             f"{r['round_s']:.2f} ({r['round_all_s']:.2f}) | {extra} | "
-            f"{r['site_wire'] / 1e6:.1f} MB | {floor_cell} | {ratio} |"
+            f"{r['site_wire'] / 1e6:.1f} MB | {floor_cell} | {ratio} | {tight} |"
         )
     return out
 
@@ -186,6 +192,10 @@ def main() -> None:
             "",
             f"link floor = a site's wire bytes (down + up) / rate + {ROUND_TRIPS} RTT (the plan's",
             "long poll answering, the download's request, the upload's acknowledgement).",
+            "A dvla site sends its next long poll and its next round's download request",
+            "before its upload (the server holds both until that round opens), so only a",
+            "one-way trip each way is left in series: bytes + 1 RTT, the last column, is",
+            "what no protocol can beat.",
             "Windows: transfer.upload_window_bytes / transfer.download_window_bytes (probe:",
             "unset, gRPC's bandwidth-delay probe sizes the site's); chunk: chunk_size_bytes.",
             "On loopback a round is CPU (encode, decode, verify on 2 cores shared by three",

@@ -24,7 +24,7 @@ from dvla.client.metrics import ClientMetrics
 from dvla.client.scope_stream import ScopeStream
 from dvla.client.spool import DeltaSource, DeltaWriter, DownloadSpool, Spool
 from dvla.client.transfer import ENCODE_THREADS, GlobalDownload, TransferStats, upload
-from dvla.client.transport import SiteTransport, TransportError
+from dvla.client.transport import EarlyDownload, SiteTransport, TransportError
 from dvla.common import __version__
 from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamError
@@ -110,6 +110,7 @@ class SiteDaemon:
         self._stop = threading.Event()
         self._wakers: set[threading.Event] = set()
         self._ahead: _PollAhead | None = None
+        self._early: EarlyDownload | None = None  # the next round's download, posted ahead
 
     def rebind(self, transport: SiteTransport, exp: ExperimentConfig) -> None:
         """Carry on over a new transport (a push runtime's next task) with what a new
@@ -144,6 +145,7 @@ class SiteDaemon:
 
     def stop(self) -> None:
         self._stop.set()
+        self._drop_early()
         for w in list(self._wakers):
             w.set()
 
@@ -265,6 +267,32 @@ class SiteDaemon:
         self._ahead = ahead
         threading.Thread(target=poll, daemon=True, name="dvla-poll-ahead").start()
 
+    def _post_download(self, round: int) -> None:
+        """Send round ``round``'s download request now, before that round opens: the
+        server holds it until it does, so the broadcast flows as the plan does, not one
+        round trip after it (the plan's answer, then the download's request: 40 ms of a
+        0.37 s round at 1 Gbit/s and 40 ms RTT, 10 M parameters). ``_download`` uses it
+        if its plan is for that round and starts from the first chunk, else cancels it.
+        Only over a transport that multiplexes calls (gRPC)."""
+        post = getattr(self.transport, "download_ahead", None)
+        if post is None or self.session is None or round > self.exp.fl.rounds:
+            return
+        self._drop_early()
+        self._early = post(
+            pb.DownloadRequest(
+                site_id=self.site_id,
+                session_token=self.token,
+                round=round,
+                start_seq=0,
+                wait_s=POLL_S,
+            )
+        )
+
+    def _drop_early(self) -> None:
+        early, self._early = self._early, None
+        if early is not None:
+            early.cancel()
+
     def _next_poll(self) -> pb.WaitRoundResponse:
         """The answer of the poll sent ahead, where it was sent for this point, else a new
         long poll. A poll ahead that failed is sent again here, under _call's retries."""
@@ -277,6 +305,7 @@ class SiteDaemon:
                     log.debug("poll_ahead.failed", code=err.code)
             else:
                 ahead.waker.set()  # asked for another point: cancelled
+                self._drop_early()
         return self._wait_round(self.last_round, POLL_S)
 
     # ------------------------------------------------------------------ loop
@@ -284,6 +313,7 @@ class SiteDaemon:
         while True:
             resp = self._call("wait_round", self._next_poll)
             if resp.action == pb.ROUND_ACTION_DONE:
+                self._drop_early()
                 log.info("experiment.done", completed_rounds=resp.completed_rounds)
                 return
             if resp.action == pb.ROUND_ACTION_UPLOAD_INITIAL:
@@ -342,6 +372,7 @@ class SiteDaemon:
                 from_chunk=plan.upload_committed_chunks,
                 reason="delta found in the spool",
             )
+        self._post_download(plan.round + 1)
         accepted = self._upload_delta(delta, plan.upload_committed_chunks)
         if isinstance(delta, DeltaWriter):
             # A late upload may end before the cast does: the next round's global must not
@@ -372,15 +403,30 @@ class SiteDaemon:
                 num_chunks=fmt.num_chunks,
                 reason="chunks found in the spool",
             )
+        early, self._early = self._early, None
+        if early is not None and (early.round != plan.round or dl.resumed_from):
+            early.cancel()
+            early = None
         t0 = time.perf_counter()
-        self._call(
-            "download", lambda: dl.run(self.transport, self.site_id, self.token), aborted_moves=True
-        )
+        ahead = False
+        if early is not None:
+            try:
+                dl.run(self.transport, self.site_id, self.token, early.messages())
+                ahead = True
+            except TransportError as err:  # asked for again below, from where it stopped
+                log.info("download.ahead_failed", code=err.code, reason=err.reason)
+        if not ahead:
+            self._call(
+                "download",
+                lambda: dl.run(self.transport, self.site_id, self.token),
+                aborted_moves=True,
+            )
         self._count("down", dl.stats)
         log.info(
             "download.done",
             wire_bytes=dl.stats.wire_bytes,
             seconds=round(time.perf_counter() - t0, 3),
+            posted_ahead=ahead,
         )
         self.backend.scope_received()
 

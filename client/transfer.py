@@ -121,9 +121,18 @@ class GlobalDownload:
             self.spool.close()
         self.spool = None
 
-    def run(self, transport: SiteTransport, site_id: str, token: str) -> None:
-        """Receive (the rest of) the stream into the sink."""
+    def run(
+        self,
+        transport: SiteTransport,
+        site_id: str,
+        token: str,
+        messages: Iterator[Any] | None = None,
+    ) -> None:
+        """Receive (the rest of) the stream into the sink; ``messages``: a stream from
+        its first chunk, already open (posted ahead of the round), instead of a new one."""
         start = self.verifier.next_seq if self.verifier else 0
+        if messages is not None and start:
+            raise ValueError("a download posted ahead streams from chunk 0")
         req = pb.DownloadRequest(
             site_id=site_id, session_token=token, round=self.round, start_seq=start
         )
@@ -134,7 +143,7 @@ class GlobalDownload:
         self._cast = OrderedWorker(self._to_sink, depth=_CAST_DEPTH, name="dvla-cast")
         worker = OrderedWorker(self._chunk, name="dvla-download")
         try:
-            for msg in transport.download(req):
+            for msg in transport.download(req) if messages is None else messages:
                 item = msg.WhichOneof("item")
                 if item == "header":
                     self._header(msg.header)

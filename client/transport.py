@@ -92,6 +92,22 @@ def from_rpc_error(err: grpc.RpcError) -> TransportError:
     return TransportError(name, details or "", reason)
 
 
+class EarlyDownload:
+    """A download stream started ahead of its round (``GrpcTransport.download_ahead``)."""
+
+    def __init__(self, call: Any, round: int) -> None:
+        self.call, self.round = call, round
+
+    def messages(self) -> Iterator[Any]:
+        try:
+            yield from self.call
+        except grpc.RpcError as err:
+            raise from_rpc_error(err) from None
+
+    def cancel(self) -> None:
+        self.call.cancel()
+
+
 class GrpcTransport:
     """The protocol over a gRPC channel (``common/chunkwire``'s stub: chunks skip protobuf)."""
 
@@ -148,6 +164,11 @@ class GrpcTransport:
             yield from self.stub.Download(req)
         except grpc.RpcError as err:
             raise from_rpc_error(err) from None
+
+    def download_ahead(self, req: pb.DownloadRequest) -> EarlyDownload:
+        """Start a download now (``req.wait_s``: the server holds it until its round
+        opens); its messages are read later, or it is cancelled."""
+        return EarlyDownload(self.stub.Download(req), req.round)
 
     def upload(self, messages: Iterator[Any], timeout_s: float | None = None) -> pb.UploadResponse:
         try:

@@ -315,6 +315,30 @@ class Federation:
         with self._cond:
             self.sites.auth(site_id, token, self.clock())
 
+    def wait_open(
+        self,
+        round: int,
+        wait_s: float,
+        alive: Callable[[], bool],
+        waiting: Callable[[], None],
+    ) -> None:
+        """Return once round ``round`` is open, or cannot open for this wait: a later
+        round is, the experiment is done or stopping, ``alive()`` turned false (the stream
+        was cancelled or replaced), or ``wait_s`` (at most 60 s) passed. The download
+        that follows then streams the round or refuses with its reason. ``waiting`` is
+        called about every half second."""
+        deadline = self.clock() + max(0.0, min(wait_s, 60.0))
+        with self._cond:
+            while not (self._stopping or self.done) and alive():
+                r = self._state.open
+                now = self.clock()
+                if (r is not None and r.number >= round) or self.folded >= round:
+                    return
+                if now >= deadline:
+                    return
+                waiting()
+                self._cond.wait(timeout=min(deadline - now, 0.5))
+
     def download(self, site_id: str, token: str, round: int) -> BroadcastImage:
         with self._cond:
             self.sites.auth(site_id, token, self.clock())

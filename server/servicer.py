@@ -70,6 +70,10 @@ def _label(value: str, what: str) -> str:
     return value
 
 
+# What a download posted ahead of its round (DownloadRequest.wait_s) may end with.
+_NO_ROUND_YET = frozenset({"round_not_open", "not_selected"})
+
+
 class FederationServicer(pb_grpc.FederationServicer):
     def __init__(
         self,
@@ -264,9 +268,24 @@ class FederationServicer(pb_grpc.FederationServicer):
         ticket.progress()  # the request is the stream's one message from the site
         try:
             self._identity(context, request.site_id)
+            if request.wait_s > 0:  # posted ahead of its round: held until it opens
+                self.fed.authenticate(request.site_id, request.session_token)
+                ticket.bind("download", request.site_id)  # one per site, held or not
+                self.fed.wait_open(
+                    request.round,
+                    request.wait_s,
+                    lambda: not ticket.cancelled and context.is_active(),
+                    ticket.progress,  # waiting is not stalling
+                )
             image = self.fed.download(request.site_id, request.session_token, request.round)
             ticket.bind("download", request.site_id)  # after auth: nobody else's to replace
         except FederationError as err:
+            if request.wait_s > 0 and err.reason in _NO_ROUND_YET:
+                # Posted ahead, it found no round for its site (the round did not open in
+                # time, or sampled others): the site asks again with its plan. An answer,
+                # not a refusal: nothing is counted or logged.
+                context.set_trailing_metadata(((REASON_KEY, err.reason),))
+                context.abort(grpc.StatusCode[err.code], str(err)[:_MAX_STATUS_CHARS])
             self._fail(context, err, site=request.site_id)
             return
         if request.start_seq > image.fmt.num_chunks:

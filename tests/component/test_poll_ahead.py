@@ -25,7 +25,9 @@ from .conftest import base_config
 
 class RecordingTransport(GrpcTransport):
     """gRPC, with the order of a site's calls written down: ("poll", after_round) when a
-    long poll goes out, ("uploaded", round) when an upload's answer is back."""
+    long poll goes out, ("posted", round) when a download is posted ahead of its round,
+    ("download", round) when one is asked for, ("uploaded", round) when an upload's
+    answer is back."""
 
     def __init__(self, channel, log: list[tuple[str, int]], lock: threading.Lock) -> None:  # type: ignore[no-untyped-def]
         super().__init__(channel)
@@ -35,6 +37,16 @@ class RecordingTransport(GrpcTransport):
         with self.lock:
             self.log.append(("poll", req.after_round))
         return super().wait_round(req, waker)
+
+    def download_ahead(self, req):  # type: ignore[no-untyped-def]
+        with self.lock:
+            self.log.append(("posted", req.round))
+        return super().download_ahead(req)
+
+    def download(self, req):  # type: ignore[no-untyped-def]
+        with self.lock:
+            self.log.append(("download", req.round))
+        return super().download(req)
 
     def upload(self, messages, timeout_s=None):  # type: ignore[no-untyped-def]
         opened: list[int] = []
@@ -109,6 +121,13 @@ def test_the_next_long_poll_goes_out_before_the_upload_is_answered(
             # and only one did: the loop took its answer instead of polling again.
             assert calls.count(("poll", r)) == 1, (site, calls)
             assert calls.index(("poll", r)) < calls.index(("uploaded", r)), (site, calls)
+        # Each round's download was posted before the upload of the round before, and
+        # it was the one used: no download was asked for once the plan was in. Round 1
+        # follows the initial upload; no download is posted past the last round.
+        for r in (2, 3):
+            assert calls.index(("posted", r)) < calls.index(("uploaded", r - 1)), (site, calls)
+            assert ("download", r) not in calls, (site, calls)
+        assert ("download", 1) in calls and ("posted", 4) not in calls, (site, calls)
     # The bootstrap site's initial upload is not polled ahead: until it commits, the
     # server would answer "upload the initial scope" again (and refuse the second one).
     initial = logs["site-0"].index(("uploaded", -1))

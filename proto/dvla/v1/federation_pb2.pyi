@@ -239,16 +239,18 @@ class WaitRoundResponse(_message.Message):
     def __init__(self, action: _Optional[_Union[RoundAction, str]] = ..., plan: _Optional[_Union[RoundPlan, _Mapping]] = ..., completed_rounds: _Optional[int] = ...) -> None: ...
 
 class DownloadRequest(_message.Message):
-    __slots__ = ("site_id", "session_token", "round", "start_seq")
+    __slots__ = ("site_id", "session_token", "round", "start_seq", "wait_s")
     SITE_ID_FIELD_NUMBER: _ClassVar[int]
     SESSION_TOKEN_FIELD_NUMBER: _ClassVar[int]
     ROUND_FIELD_NUMBER: _ClassVar[int]
     START_SEQ_FIELD_NUMBER: _ClassVar[int]
+    WAIT_S_FIELD_NUMBER: _ClassVar[int]
     site_id: str
     session_token: str
     round: int
     start_seq: int
-    def __init__(self, site_id: _Optional[str] = ..., session_token: _Optional[str] = ..., round: _Optional[int] = ..., start_seq: _Optional[int] = ...) -> None: ...
+    wait_s: float
+    def __init__(self, site_id: _Optional[str] = ..., session_token: _Optional[str] = ..., round: _Optional[int] = ..., start_seq: _Optional[int] = ..., wait_s: _Optional[float] = ...) -> None: ...
 
 class DownloadResponse(_message.Message):
     __slots__ = ("header", "chunk", "trailer")
