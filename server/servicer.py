@@ -277,6 +277,8 @@ class FederationServicer(pb_grpc.FederationServicer):
                     lambda: not ticket.cancelled and context.is_active(),
                     ticket.progress,  # waiting is not stalling
                 )
+                if ticket.cancelled or not context.is_active():
+                    return  # the site cancelled it, or its fresh download replaced it
             image = self.fed.download(request.site_id, request.session_token, request.round)
             ticket.bind("download", request.site_id)  # after auth: nobody else's to replace
         except FederationError as err:

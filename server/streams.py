@@ -120,6 +120,10 @@ class StreamGuard:
     def bind(self, t: Ticket, kind: str, site_id: str) -> None:
         key = (kind, site_id)
         with self._lock:
+            if t.cancelled:
+                # Cut off or replaced (a download posted ahead that binds again after its
+                # wait): it must not take its place back from the stream that replaced it.
+                return
             old = self._bound.get(key)
             if old is not None and old is not t:
                 if kind == "upload":

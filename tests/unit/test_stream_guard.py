@@ -88,6 +88,8 @@ def test_one_upload_per_site_and_a_newer_download_replaces_the_older() -> None:
     new = guard.open(Ctx(), "conn-1")
     new.bind("download", "site-a")
     assert old_ctx.cancelled == 1 and refused == ["replaced_stream"]
+    old.bind("download", "site-a")  # binding again (posted ahead, after its wait)
+    assert refused == ["replaced_stream"]  # takes nothing back from the new stream
     old.close()  # the replaced stream ends: the new one keeps its place
     other = guard.open(Ctx(), "conn-1")
     other.bind("upload", "site-b")  # other sites are not affected
