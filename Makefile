@@ -53,7 +53,7 @@ fuzz: $(STAMP) ## the fuzz harness at length (5000 cases a target); failures joi
 
 lint: $(STAMP) ## ruff and mypy
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/ruff format --check common server client tests bench
+	$(VENV)/bin/ruff format --check common server client experiment eval runtimes tiny tests bench
 	$(VENV)/bin/mypy
 
 proto: $(STAMP) ## regenerate the Python code of proto/dvla/v1

@@ -111,7 +111,7 @@ def main() -> int:
 
     torch.set_num_threads(1)
     from dvla.client.dataset import make_synthetic_libero
-    from dvla.client.tiny import build_tiny_policy
+    from dvla.tiny import build_tiny_policy
 
     print(
         f"{'policy':<8} {'plain s':>8} {'backend s':>9} {'overhead':>9}  "

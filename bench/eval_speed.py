@@ -28,7 +28,7 @@ EPISODES_PER_TASK = 10
 
 def _tiny_policy(tmp: Path) -> Path:
     from dvla.client.dataset import make_synthetic_libero
-    from dvla.client.tiny import build_tiny_policy
+    from dvla.tiny import build_tiny_policy
 
     data = make_synthetic_libero(
         tmp / "data", num_tasks=4, episodes_per_task=2, frames_per_episode=12
@@ -37,8 +37,8 @@ def _tiny_policy(tmp: Path) -> Path:
 
 
 def _time_env(image_size: int, steps: int) -> dict[str, float]:
-    from dvla.client.eval.envs import LiberoSimulator
-    from dvla.client.eval.tasks import episode_specs
+    from dvla.eval.envs import LiberoSimulator
+    from dvla.eval.tasks import episode_specs
 
     specs = episode_specs({"libero_spatial": {0}}, 2, steps)
     sim = LiberoSimulator(image_size)
@@ -60,8 +60,8 @@ def _time_env(image_size: int, steps: int) -> dict[str, float]:
 
 def _time_episodes(actor, image_size: int, steps: int, n_envs: int) -> float:  # type: ignore[no-untyped-def]
     """Steady-state wall seconds per episode: the first wave (first resets) is left out."""
-    from dvla.client.eval.rollout import evaluate
-    from dvla.client.eval.tasks import episode_specs
+    from dvla.eval.rollout import evaluate
+    from dvla.eval.tasks import episode_specs
 
     specs = episode_specs({"libero_spatial": {0}}, 3 * n_envs, steps)
     done: list[float] = []
@@ -74,10 +74,10 @@ def _time_episodes(actor, image_size: int, steps: int, n_envs: int) -> float:  #
 def main() -> None:
     import torch
 
-    from dvla.client.eval.actor import ChunkActor, load_pretrained
-    from dvla.client.eval.libero_setup import prepare_libero
-    from dvla.client.eval.tasks import SUITE_MAX_STEPS
     from dvla.common.logs import configure_logging
+    from dvla.eval.actor import ChunkActor, load_pretrained
+    from dvla.eval.libero_setup import prepare_libero
+    from dvla.eval.tasks import SUITE_MAX_STEPS
 
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter

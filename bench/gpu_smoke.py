@@ -49,9 +49,9 @@ def _train_events(run_dir: Path) -> list[dict]:  # type: ignore[type-arg]
 
 def smoke(policy: str, work: Path, steps: int, device: str = "cuda") -> dict[str, float]:
     from dvla.client.dataset import make_synthetic_libero
-    from dvla.client.tiny_parts import dataset_meta
-    from dvla.client.tiny_parts import task_strings as _task_strings
     from dvla.common.config import load_config
+    from dvla.tiny.parts import dataset_meta
+    from dvla.tiny.parts import task_strings as _task_strings
     from tests import standins
     from tests.procs import run_tiny_federation
 

@@ -55,8 +55,8 @@ def _config(work: Path, assets: Path, rounds: int) -> Path:
 
 def by_hand(config: Path, work: Path) -> tuple[float, float, list[float]]:
     """Server + 2 sites started directly (the partition file made beforehand)."""
-    from dvla.client.experiment.plan import make_partition
     from dvla.common.config import load_config
+    from dvla.experiment.plan import make_partition
 
     part = make_partition(load_config(config))
     assert part is not None
@@ -131,7 +131,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rounds", type=int, default=4)
     a = ap.parse_args()
-    from dvla.client.experiment.cli import ensure_demo_assets
+    from dvla.experiment.cli import ensure_demo_assets
 
     with tempfile.TemporaryDirectory(prefix="dvla-bench-") as d:
         work = Path(d)

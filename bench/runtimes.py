@@ -152,7 +152,7 @@ def main() -> int:
     ap.add_argument("--out", help="also write the table to this Markdown file")
     a = ap.parse_args()
     sys.path.insert(0, str(ROOT))
-    from dvla.client.experiment.cli import ensure_demo_assets
+    from dvla.experiment.cli import ensure_demo_assets
 
     results = []
     with tempfile.TemporaryDirectory(prefix="dvla-runtimes-") as d:

@@ -9,7 +9,7 @@ transport maps onto) and the server's stable reason label (``round_closed``,
 ``manifest_mismatch``, ...): the site decides on those, never on an error's text.
 
 Two transports exist: :class:`GrpcTransport` (``dvla-client --server``) and the task
-transport of the push runtimes (``client/tasks.py``: Flower, NVFlare), which replays the
+transport of the push runtimes (``runtimes/push/site.py``: Flower, NVFlare), which replays the
 messages a task brought and records the ones the site sends back.
 """
 

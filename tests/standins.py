@@ -1,6 +1,6 @@
 """Tiny stand-ins for the public base checkpoints, with their feature names and shapes.
 
-The tiny policies of ``decent-vla make-tiny`` (``dvla.client.tiny``) are built from the
+The tiny policies of ``decent-vla make-tiny`` (``dvla.tiny``) are built from the
 dataset, so their inputs are named as the data names them. The checkpoints the paper
 fine-tunes are not (FACTS.md, "Real checkpoints"); these stand-ins carry what each one's
 ``config.json`` declares, with tiny model sizes, so that the paper configs' rename maps,
@@ -69,7 +69,7 @@ def _pretraining_stats(dims: dict[str, int], seed: int) -> dict[str, dict[str, A
 def _save(policy, cfg, stats: dict, out_dir: Path, **processor_kwargs: Any) -> Path:
     from lerobot.policies.factory import make_pre_post_processors
 
-    from dvla.client.tiny_parts import save_pretrained_dir
+    from dvla.tiny.parts import save_pretrained_dir
 
     pre, post = make_pre_post_processors(cfg, dataset_stats=stats, **processor_kwargs)
     return save_pretrained_dir(policy, pre, post, out_dir)
@@ -81,8 +81,8 @@ def build_smolvla_base(out_dir: Path, tasks: list[str]) -> Path:
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-    from dvla.client.tiny_parts import TINY_IMAGE_SIZE
-    from dvla.client.tiny_smolvla import write_tiny_smolvlm
+    from dvla.tiny.parts import TINY_IMAGE_SIZE
+    from dvla.tiny.smolvla import write_tiny_smolvlm
 
     vlm = write_tiny_smolvlm(out_dir / "vlm", tasks).resolve()
     inputs, outputs = _features(SMOLVLA_CAMERAS, 256, 6, 6)
@@ -111,8 +111,8 @@ def build_pi05_base(out_dir: Path, tasks: list[str]) -> Path:
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
     from dvla.client.backends.lerobot_sidecar import pi05_sizes
-    from dvla.client.tiny_parts import TINY_IMAGE_SIZE
-    from dvla.client.tiny_pi05 import local_tokenizer, write_tiny_sizes
+    from dvla.tiny.parts import TINY_IMAGE_SIZE
+    from dvla.tiny.pi05 import local_tokenizer, write_tiny_sizes
 
     spec, tok_dir = write_tiny_sizes(out_dir, tasks)
     inputs, outputs = _features(PI05_CAMERAS, 224, 32, 32)
@@ -135,7 +135,7 @@ def build_pi05_base(out_dir: Path, tasks: list[str]) -> Path:
 
 def _groot_sidecars(base: Path, state_dim: int, action_dim: int, horizon: int) -> None:
     """Isaac-GR00T's processor_config.json, statistics.json and embodiment_id.json."""
-    from dvla.client.tiny_parts import TINY_IMAGE_SIZE
+    from dvla.tiny.parts import TINY_IMAGE_SIZE
 
     tag = GROOT_PRETRAIN_EMBODIMENT
 
@@ -176,8 +176,8 @@ def build_groot_n17_raw(out_dir: Path, tasks: list[str]) -> Path:
     import torch
     from lerobot.policies.groot.groot_n1_7 import GR00TN17, GR00TN17Config
 
-    from dvla.client.tiny_groot import TINY_STATE_ACTION_DIM, write_tiny_gr00t_base
-    from dvla.client.tiny_groot import write_tiny_qwen3_vl as write_vlm
+    from dvla.tiny.groot import TINY_STATE_ACTION_DIM, write_tiny_gr00t_base
+    from dvla.tiny.groot import write_tiny_qwen3_vl as write_vlm
 
     vlm = write_vlm((out_dir / "vlm").resolve(), tasks)
     scratch = write_tiny_gr00t_base((out_dir / "scratch").resolve(), vlm)

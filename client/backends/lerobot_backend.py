@@ -295,7 +295,7 @@ class LerobotBackend(TorchScopeBlocks):
         """val_loss (and val_action_mse) on the held-out episodes; {} without a hold-out."""
         if self.val_dataset is None:
             return {}
-        from dvla.client.eval.validation import validation_metrics
+        from dvla.client.validation import validation_metrics
 
         return validation_metrics(
             self.policy,

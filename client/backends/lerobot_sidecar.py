@@ -3,7 +3,7 @@
 pi0.5's sizes are code, not configuration: ``get_gemma_config`` knows only gemma_300m and
 gemma_2b, the SigLIP vision tower and the 257,152-token vocabulary are set inside
 ``PaliGemmaWithExpertModel.__init__``. A pi0.5 built with other sizes (the tiny one of
-``decent-vla make-tiny``, ``dvla.client.tiny_pi05``) writes them to ``dvla_tiny.json``
+``decent-vla make-tiny``, ``dvla.tiny.pi05``) writes them to ``dvla_tiny.json``
 next to ``config.json``; every loader builds the model inside ``build_context``, which
 substitutes them again, and an export copies the file (``copy_sidecar``). A published
 checkpoint has no sidecar: ``build_context`` is then a no-op.

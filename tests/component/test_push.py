@@ -1,5 +1,5 @@
-"""The push driver (server/push.py) in process: the federation Flower and NVFlare carry,
-with sites answering tasks directly (client/tasks.py), every task and reply through the
+"""The push driver (runtimes/push/server.py) in process: the federation Flower and NVFlare carry,
+with sites answering tasks directly (runtimes/push/site.py), every task and reply through the
 blob codec NVFlare uses."""
 
 from __future__ import annotations
@@ -15,12 +15,12 @@ from prometheus_client import CollectorRegistry
 from dvla.client.backend import TrainPlan, TrainResult
 from dvla.client.backends.numpy_backend import NumpyBackend
 from dvla.client.scope_stream import ScopeStream
-from dvla.client.tasks import TaskSite
-from dvla.common import tasks as T
 from dvla.common.config import load_config
+from dvla.runtimes.push import tasks as T
+from dvla.runtimes.push.server import PushDriver, Send, run_federation
+from dvla.runtimes.push.site import TaskSite
 from dvla.server.federation import Federation
 from dvla.server.metrics import ServerMetrics
-from dvla.server.push import PushDriver, Send, run_federation
 from dvla.server.scope import ExpectedScope
 from dvla.v1 import federation_pb2 as pb
 

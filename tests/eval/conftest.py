@@ -18,7 +18,7 @@ pytest.importorskip("lerobot")
 
 @pytest.fixture(scope="session")
 def libero_ready() -> None:
-    from dvla.client.eval.libero_setup import libero_available, prepare_libero
+    from dvla.eval.libero_setup import libero_available, prepare_libero
 
     why = libero_available()
     if why is not None:
@@ -31,7 +31,7 @@ def eval_assets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     import torch
 
     from dvla.client.dataset import make_synthetic_libero
-    from dvla.client.tiny import build_tiny_policy
+    from dvla.tiny import build_tiny_policy
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("eval-assets")

@@ -63,7 +63,7 @@ def _moved_export(data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -
     from safetensors.numpy import load_file
 
     from dvla.client.export import export_pretrained
-    from dvla.client.tiny import build_tiny_policy
+    from dvla.tiny import build_tiny_policy
     from tests.lerobot.helpers import make_exp
 
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))  # the export registers here
@@ -81,7 +81,7 @@ def _moved_export(data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -
 def test_a_moved_export_runs_under_lerobots_own_tools(
     eval_assets: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from dvla.client.eval.libero_setup import libero_available
+    from dvla.eval.libero_setup import libero_available
 
     moved = _moved_export(eval_assets["data"], tmp_path, monkeypatch)
     # Here (the export's hub cache): lerobot's from_pretrained and processors, nothing else.

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from dvla.client.eval.robustness import AXES, LANGUAGE_AXES, apply_variant
-from dvla.client.eval.tasks import bddl_language, episode_specs, normalize_instruction
 from dvla.common.config import LIBERO_SUITES
+from dvla.eval.robustness import AXES, LANGUAGE_AXES, apply_variant
+from dvla.eval.tasks import bddl_language, episode_specs, normalize_instruction
 
 pytestmark = [pytest.mark.lerobot]
 
@@ -41,7 +41,7 @@ def test_object_axis_registers_the_new_categories(libero_ready) -> None:  # type
 
     from libero.libero.envs.base_object import OBJECTS_DICT
 
-    from dvla.client.eval.robustness import register_appearance_objects
+    from dvla.eval.robustness import register_appearance_objects
 
     register_appearance_objects()
     specs = apply_variant(episode_specs({s: None for s in LIBERO_SUITES}, 1), "object")
@@ -64,7 +64,7 @@ def test_paraphrase_reaches_the_policy_input(
 ) -> None:
     from transformers import AutoTokenizer
 
-    from dvla.client.eval.command import EvalRequest, run_eval
+    from dvla.eval.command import EvalRequest, run_eval
 
     seen: list[dict] = []  # type: ignore[type-arg]
     req = EvalRequest(
@@ -94,7 +94,7 @@ def test_paraphrase_reaches_the_policy_input(
 def test_scene_axes_change_what_the_cameras_see(libero_ready) -> None:  # type: ignore[no-untyped-def]
     import numpy as np
 
-    from dvla.client.eval.envs import LiberoSimulator
+    from dvla.eval.envs import LiberoSimulator
 
     base = episode_specs({"libero_spatial": {0}}, 1, max_steps=1)
     sim = LiberoSimulator(image_size=64)

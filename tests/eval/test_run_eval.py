@@ -83,7 +83,7 @@ def test_global_and_personalized_round_eval(libero_ready, run_dir: Path) -> None
 
 
 def test_site_tasks_map_to_libero_tasks(libero_ready) -> None:  # type: ignore[no-untyped-def]
-    from dvla.client.eval.tasks import selection_for_instructions, suite_tasks
+    from dvla.eval.tasks import selection_for_instructions, suite_tasks
 
     goal = suite_tasks("libero_goal")
     picked = [goal[2][1].upper(), goal[5][1] + "."]  # case and final period do not matter

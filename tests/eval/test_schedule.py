@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from dvla.client.eval.schedule import make_round_evaluator
 from dvla.common.config import parse_config
+from dvla.eval.schedule import make_round_evaluator
 
 pytestmark = [pytest.mark.lerobot]
 

@@ -65,7 +65,7 @@ def test_hub_assets_are_preferred_when_present(
     tmp_path: Path,  # type: ignore[no-untyped-def]
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from dvla.client.eval import libero_setup
+    from dvla.eval import libero_setup
 
     root = libero_setup.benchmark_root()
     # After `decent-vla setup` the package directory links the asset packages.
@@ -83,7 +83,7 @@ def test_fresh_home_imports_libero_without_a_prompt(libero_ready, tmp_path: Path
     env = {**child_env(), "HOME": str(tmp_path), "DVLA_LIBERO_HOME": str(tmp_path / "dvla")}
     env.pop("LIBERO_CONFIG_PATH", None)
     code = (
-        "from dvla.client.eval.libero_setup import prepare_libero; p = prepare_libero(); "
+        "from dvla.eval.libero_setup import prepare_libero; p = prepare_libero(); "
         "from libero.libero import get_libero_path; print(get_libero_path('bddl_files'))"
     )
     r = subprocess.run(

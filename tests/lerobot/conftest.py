@@ -49,7 +49,7 @@ class TinyPolicies:
 
     def __call__(self, policy: str) -> Path:
         if policy not in self._built:
-            from dvla.client.tiny import build_tiny_policy
+            from dvla.tiny import build_tiny_policy
 
             self._built[policy] = build_tiny_policy(
                 policy, self.root / f"tiny-{policy}", self.dataset

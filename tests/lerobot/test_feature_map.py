@@ -90,7 +90,7 @@ def test_other_gaps_are_named() -> None:
 
 @pytest.fixture(scope="module")
 def smolvla_base(lerobot_root: Path, synthetic_dataset: Path) -> Path:
-    from dvla.client.tiny_parts import dataset_meta, task_strings
+    from dvla.tiny.parts import dataset_meta, task_strings
 
     return STANDINS["smolvla"](
         lerobot_root / "smolvla-base", task_strings(dataset_meta(synthetic_dataset))

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from dvla.client.experiment.cli import main
-from dvla.client.experiment.plan import format_plan, make_plan
 from dvla.common.config import load_config
+from dvla.experiment.cli import main
+from dvla.experiment.plan import format_plan, make_plan
 
 pytestmark = pytest.mark.lerobot
 PAPER = sorted((Path(__file__).resolve().parents[2] / "configs" / "paper").glob("*.yaml"))

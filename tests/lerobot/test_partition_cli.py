@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from dvla.client.experiment.cli import main
 from dvla.common.config import load_config
 from dvla.common.partition import PartitionManifest
+from dvla.experiment.cli import main
 
 pytestmark = pytest.mark.lerobot
 

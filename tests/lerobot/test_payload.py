@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from dvla.client.payload import PAPER, PAPER_GB, format_payload, payload_report, scope_report
+from dvla.experiment.payload import PAPER, PAPER_GB, format_payload, payload_report, scope_report
 from tests.lerobot.helpers import make_exp
 
 pytestmark = pytest.mark.lerobot

@@ -97,7 +97,7 @@ def test_the_site_trains_with_the_resolved_recipe(tiny_policies, synthetic_datas
 
 
 def test_the_dry_run_prints_the_recipe() -> None:
-    from dvla.client.experiment.plan import format_plan, make_plan
+    from dvla.experiment.plan import format_plan, make_plan
 
     text = format_plan(
         make_plan(load_config(PAPER / "pi05_libero_fedavg.yaml"), dataset_optional=True)

@@ -17,7 +17,7 @@ pytestmark = [pytest.mark.loopback, pytest.mark.lerobot]
 @pytest.fixture(scope="module")
 def assets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     from dvla.client.dataset import make_synthetic_libero
-    from dvla.client.tiny import build_tiny_policy
+    from dvla.tiny import build_tiny_policy
 
     root = tmp_path_factory.mktemp("assets")
     data = make_synthetic_libero(

@@ -29,7 +29,7 @@ PAPER = Path(__file__).resolve().parents[2] / "configs" / "paper"
 def libero_data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[str]]:
     pytest.importorskip("lerobot")
     from dvla.client.dataset import make_synthetic_libero
-    from dvla.client.tiny_parts import dataset_meta, task_strings
+    from dvla.tiny.parts import dataset_meta, task_strings
 
     data = make_synthetic_libero(
         tmp_path_factory.mktemp("libero") / "data",
@@ -42,7 +42,7 @@ def libero_data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[st
 
 @pytest.fixture(scope="module")
 def libero_ready() -> None:
-    from dvla.client.eval.libero_setup import libero_available, prepare_libero
+    from dvla.eval.libero_setup import libero_available, prepare_libero
 
     why = libero_available()
     if why is not None:

@@ -1,10 +1,10 @@
 """One experiment file, run by our own runtime and by Flower, ends in the same fp32 master.
 
 The deltas a site sends under Flower are the bytes it sends over gRPC (the task carries
-our stream, common/tasks.py) and the fold is ours (server/push.py), so the final master
-must be bit-identical, and rounds.jsonl must hold the same per-round figures (timings
-aside). Each run is a real `decent-vla run`: Flower's simulation runtime (Ray), and its
-deployment runtime (a SuperLink and two SuperNodes on 127.0.0.1).
+our stream, runtimes/push/tasks.py) and the fold is ours (runtimes/push/server.py), so
+the final master must be bit-identical, and rounds.jsonl must hold the same per-round
+figures (timings aside). Each run is a real `decent-vla run`: Flower's simulation
+runtime (Ray), and its deployment runtime (a SuperLink and two SuperNodes on 127.0.0.1).
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def test_flower_deployment_matches_local(
 def test_a_worker_process_keeps_one_site(tmp_path: Path) -> None:
     """A simulation worker that serves another site drops the one it held (its backend,
     host and device memory); served again, that site is built anew from its state dir."""
-    from dvla.client.runtimes import flower
+    from dvla.runtimes.flower import client_app as flower
 
     flower._SITES.clear()
     sites_dir = {"sites-dir": str(tmp_path)}

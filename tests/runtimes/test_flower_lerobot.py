@@ -16,7 +16,7 @@ pytestmark = [pytest.mark.loopback, pytest.mark.lerobot]
 
 def test_tiny_smolvla_under_flower_exports_the_local_policy(tmp_path: Path) -> None:
     from dvla.client.dataset import make_synthetic_libero
-    from dvla.client.tiny import build_tiny_policy
+    from dvla.tiny import build_tiny_policy
 
     data = make_synthetic_libero(
         tmp_path / "data", num_tasks=4, episodes_per_task=2, frames_per_episode=12

@@ -1,11 +1,11 @@
 """One experiment file, run by our own runtime and by NVIDIA FLARE, ends in the same master.
 
-Under NVFlare our controller runs the federation (server/push.py) and each NVFlare client
-answers with the unchanged site daemon (client/tasks.py): the deltas are the bytes a site
+Under NVFlare our controller runs the federation (runtimes/push/server.py) and each NVFlare client
+answers with the unchanged site daemon (runtimes/push/site.py): the deltas are the bytes a site
 sends over gRPC and the fold is ours, so the final fp32 master must be bit-identical and
 rounds.jsonl must hold the same per-round figures (timings aside). The local reference is
 a real `decent-vla run`; NVFlare runs in its simulator (run_nvflare) and as a POC system
-on 127.0.0.1 (the `python -m dvla.client.experiment.nvflare_run` the launcher starts).
+on 127.0.0.1 (the `python -m dvla.runtimes.nvflare.launch` the launcher starts).
 """
 
 from __future__ import annotations
@@ -34,9 +34,9 @@ def test_both_ends_read_the_same_message() -> None:
     from nvflare.app_common.abstract.fl_model import FLModel, ParamsType
     from nvflare.app_common.utils.fl_model_utils import FLModelUtils
 
-    from dvla.client.runtimes import nvflare as site
-    from dvla.common import tasks as T
-    from dvla.server.runtimes import nvflare as server
+    from dvla.runtimes.nvflare import client_script as site
+    from dvla.runtimes.nvflare import controller as server
+    from dvla.runtimes.push import tasks as T
 
     keys = ("TASK_KEY", "DOWNLOAD_KEY", "REPLY_KEY", "ERROR_KEY")
     assert [getattr(site, k) for k in keys] == [getattr(server, k) for k in keys]
@@ -79,8 +79,8 @@ def test_nvflare_simulator_matches_local(
     tmp_path: Path, strategy: dict[str, Any], via: str, local_run: Callable[[dict[str, Any]], Path]
 ) -> None:
     """FedAvg through run_nvflare itself, FedAdam through `decent-vla run` (the launcher
-    starts nvflare_run as the run's one child process)."""
-    from dvla.client.experiment.nvflare_run import run_nvflare
+    starts dvla.runtimes.nvflare.launch as the run's one child process)."""
+    from dvla.runtimes.nvflare.launch import run_nvflare
 
     local = local_run(strategy)
     out = tmp_path / "run-nvflare"
@@ -108,7 +108,7 @@ def test_nvflare_poc_matches_local(
     local = local_run(strategy)
     out = tmp_path / "run-nvflare-poc"
     path = experiment(tmp_path, strategy, "nvflare", "deployment")
-    argv = [sys.executable, "-m", "dvla.client.experiment.nvflare_run", "deployment"]
+    argv = [sys.executable, "-m", "dvla.runtimes.nvflare.launch", "deployment"]
     argv += ["--out", str(out), "--config", str(path), "--timeout-s", "300"]
     r = subprocess.run(
         argv, capture_output=True, text=True, env=child_env(), timeout=500, stdin=subprocess.DEVNULL

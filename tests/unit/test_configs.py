@@ -261,7 +261,7 @@ def test_loaded_paper_config_round_trips() -> None:
 def test_paper_reference_row_is_an_evaluation_only_experiment() -> None:
     """Table I's pi0.5 centralized row: the released LIBERO checkpoint at 50 episodes
     per task, scored as it is (configs/paper/reference/)."""
-    from dvla.client.experiment.evalonly import describe
+    from dvla.experiment.evalonly import describe
 
     cfg = load_config(PAPER / "reference" / "pi05_libero_released.yaml")
     b, ev = cfg.backend, cfg.eval

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from dvla.client.eval.command import eval_device
 from dvla.common.config import parse_config
+from dvla.eval.command import eval_device
 
 torch = pytest.importorskip("torch")
 CUDA = torch.cuda.is_available()
@@ -34,8 +34,8 @@ def test_a_run_is_evaluated_on_its_training_device() -> None:
 
 
 def test_the_in_run_evaluation_leaves_the_device_to_the_run() -> None:
-    from dvla.client.eval.command import EvalRequest
-    from dvla.client.experiment.cli import build_parser
+    from dvla.eval.command import EvalRequest
+    from dvla.experiment.cli import build_parser
 
     args = build_parser().parse_args(["eval", "runs/x", "--round", "3", "--quiet"])
     assert args.device is None and EvalRequest(target=args.target).device is None

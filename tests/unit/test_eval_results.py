@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from dvla.client.eval.results import (
+from dvla.eval.results import (
     EpisodeResult,
     best_over_rounds,
     best_round,
@@ -20,7 +20,7 @@ from dvla.client.eval.results import (
     success_overall,
     write_results,
 )
-from dvla.client.eval.tasks import parse_task_filter
+from dvla.eval.tasks import parse_task_filter
 
 
 def ep(suite: str, task: int, episode: int, success: bool) -> EpisodeResult:

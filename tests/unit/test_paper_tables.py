@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from safetensors.numpy import save_file
 
-from dvla.client.eval.results import EpisodeResult, results_document, write_results
-from dvla.client.experiment.paper_tables import table
-from dvla.client.experiment.report import ReportError, build_report
+from dvla.eval.results import EpisodeResult, results_document, write_results
+from dvla.experiment.paper_tables import table
+from dvla.experiment.report import ReportError, build_report
 from tests.unit.test_report import LEROBOT_CONFIG, make_run, round_line
 
 SUITES = ["libero_spatial", "libero_object", "libero_goal", "libero_10"]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from dvla.client.experiment.report import (
+from dvla.experiment.report import (
     PNG_MAGIC,
     ReportError,
     build_report,

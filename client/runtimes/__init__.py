@@ -1,1 +1,0 @@
-"""Site halves of the runtime adapters: Flower ClientApp, NVFlare client script."""

@@ -1,0 +1,313 @@
+"""decent-vla: run, plan and report experiments; build offline assets.
+
+decent-vla run EXPERIMENT.yaml [--out runs/NAME] [--resume] [--dry-run]
+decent-vla demo                 a real federation on loopback (tiny SmolVLA)
+decent-vla payload EXPERIMENT.yaml
+decent-vla pin EXPERIMENT.yaml  write the federated scope into the file (scope_pin)
+decent-vla partition EXPERIMENT.yaml OUT.json   the split, for dvla-server --partition
+decent-vla report RUN [RUN ...] [--out DIR] [--paper-table I|II|III|IV|V]
+decent-vla make-dataset OUT     a synthetic LIBERO-like LeRobotDataset
+decent-vla make-tiny POLICY OUT --dataset DIR   a tiny real lerobot policy
+decent-vla eval PRETRAINED|RUN [--round N] [--site site-K] [--tasks ...]   LIBERO
+decent-vla setup [--policy DIR ...]   LIBERO offline for any process (make install runs it)
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+from dvla.common import __version__, exitcodes
+from dvla.common.config import ConfigError, load_config
+from dvla.common.logs import configure_logging
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEMO_CONFIG = REPO_ROOT / "configs" / "demo.yaml"
+DEMO_ASSETS = Path(".dvla") / "assets"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="decent-vla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--version", action="version", version=f"decent-vla {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    r = sub.add_parser("run", help="run an experiment: server + sites on this machine")
+    r.add_argument("config", help="experiment YAML file")
+    r.add_argument("--out", help="run directory (default runs/NAME)")
+    r.add_argument("--resume", action="store_true", help="carry on an interrupted run")
+    r.add_argument("--dry-run", action="store_true", help="print the plan and stop")
+    r.add_argument(
+        "--listen",
+        default="127.0.0.1:0",
+        help="server address (execution grpc: where remote sites connect)",
+    )
+    r.add_argument(
+        "--tls-dir",
+        help="execution grpc: the server's mutual-TLS files (deploy/make-certs.sh OUT/server)",
+    )
+    d = sub.add_parser("demo", help="build tiny offline assets and run configs/demo.yaml")
+    d.add_argument("--out", default="runs/demo", help="run directory (replaced)")
+    pn = sub.add_parser(
+        "pin", help="write the federated scope (scope_pin) into the experiment file"
+    )
+    pn.add_argument("config", help="experiment YAML file (rewritten in place)")
+    pn.add_argument("--data", help="dataset to build the policy with (default data.repo_id)")
+    pt = sub.add_parser(
+        "partition", help="write the experiment's partition manifest (dvla-server --partition)"
+    )
+    pt.add_argument("config", help="experiment YAML file")
+    pt.add_argument("out", help="manifest JSON file to write")
+    pl = sub.add_parser("payload", help="parameters and bytes per round, full-size model")
+    pl.add_argument("config", help="experiment YAML file")
+    rp = sub.add_parser("report", help="tables and plots of one or more runs")
+    rp.add_argument("runs", nargs="+", help="run directories")
+    rp.add_argument("--out", help="where to write the report (default RUN/report)")
+    rp.add_argument(
+        "--paper-table",
+        choices=["I", "II", "III", "IV", "V"],
+        help="print that table of the paper (Sec. V) from the runs instead",
+    )
+    md = sub.add_parser("make-dataset", help="write a synthetic LIBERO-like LeRobotDataset")
+    md.add_argument("out", help="output directory (must not exist)")
+    md.add_argument("--tasks", type=int, default=4)
+    md.add_argument("--episodes-per-task", type=int, default=3)
+    md.add_argument("--frames", type=int, default=20, help="frames per episode")
+    md.add_argument("--image-size", type=int, default=64)
+    md.add_argument("--seed", type=int, default=0)
+    mt = sub.add_parser("make-tiny", help="build a tiny real lerobot policy, offline")
+    mt.add_argument("policy", choices=["smolvla", "pi05", "groot"])
+    mt.add_argument("out", help="output pretrained directory")
+    mt.add_argument("--dataset", required=True, help="dataset whose features/stats to use")
+    add_eval_parser(sub)
+    st = sub.add_parser(
+        "setup", help="make LIBERO usable offline by any process (lerobot-eval included)"
+    )
+    st.add_argument(
+        "--policy",
+        action="append",
+        default=[],
+        help="an export moved to this machine: register its vlm/ in the hub cache (repeatable)",
+    )
+    return p
+
+
+def _setup(policies: list[str]) -> int:
+    """LIBERO's config.yaml and assets where LIBERO looks; exports' VLMs in the hub cache."""
+    from dvla.client.vlm_bundle import register_bundled
+    from dvla.eval.libero_setup import LiberoUnavailable, libero_available, setup_libero
+
+    for policy in policies:
+        repo_id = register_bundled(policy)
+        print(f"{policy}: " + (f"vlm/ registered as {repo_id}" if repo_id else "no vlm/ bundle"))
+    why = libero_available()
+    if why is not None:
+        print(f"LIBERO: not set up ({why})")
+        return exitcodes.OK  # LIBERO is optional: training and the demo run without it
+    try:
+        done = setup_libero()
+    except LiberoUnavailable as err:
+        print(f"decent-vla setup: {err}", file=sys.stderr)
+        return exitcodes.FAILURE
+    print(
+        f"LIBERO: assets {done['assets']} ({done['assets_state']}); "
+        f"config {done['config']} ({done['config_state']})"
+    )
+    return exitcodes.OK
+
+
+def add_eval_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    ev = sub.add_parser("eval", help="LIBERO success rates of a policy or of a run's round")
+    ev.add_argument("target", help="lerobot pretrained directory, or a run directory")
+    ev.add_argument("--round", type=int, help="the run's round to score (default: latest)")
+    ev.add_argument("--site", help="personalized: site-K's own model on its own tasks")
+    ev.add_argument(
+        "--variant",
+        default="base",
+        choices=["base", "language", "object", "position", "task"],
+        help="robustness axis (paper Table V); default: the benchmark itself",
+    )
+    ev.add_argument("--tasks", help="restrict, e.g. libero_spatial:0,libero_goal:3-5")
+    ev.add_argument("--max-steps", type=int, help="cap each episode's steps (smoke tests)")
+    ev.add_argument("--image-size", type=int, help="camera pixels (default eval.image_size)")
+    ev.add_argument(
+        "--episodes", type=int, help="episodes per task (default eval.n_episodes_per_task)"
+    )
+    ev.add_argument(
+        "--replan-steps",
+        type=int,
+        help="actions executed per predicted chunk (default eval.replan_steps, else 10; GR00T 16)",
+    )
+    ev.add_argument("--n-envs", type=int, default=1, help="parallel environment processes")
+    ev.add_argument(
+        "--device",
+        choices=["auto", "cpu", "cuda"],
+        help="default: a run's training device (backend.device); auto: CUDA when present",
+    )
+    ev.add_argument("--out", help="results directory (default RUN/eval/round-N[/site-K])")
+    ev.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from dvla.eval.command import EvalRequest, run_eval
+    from dvla.eval.libero_setup import LiberoUnavailable
+
+    configure_logging("info")
+    req = EvalRequest(
+        target=Path(args.target),
+        round=args.round,
+        site=args.site,
+        variant=args.variant,
+        tasks=args.tasks,
+        max_steps=args.max_steps,
+        image_size=args.image_size,
+        n_envs=args.n_envs,
+        episodes=args.episodes,
+        replan_steps=args.replan_steps,
+        out=Path(args.out) if args.out else None,
+        device=args.device,
+        quiet=args.quiet,
+    )
+    try:
+        doc = run_eval(req)
+    except LiberoUnavailable as err:
+        print(f"decent-vla eval: LIBERO cannot run here: {err}", file=sys.stderr)
+        return exitcodes.FAILURE
+    print(
+        f"success {100 * doc['success_overall']:.2f}% over {doc['num_episodes']} episodes; "
+        f"results: {doc['paths']['json']}"
+    )
+    return exitcodes.OK
+
+
+def ensure_demo_assets(root: Path = DEMO_ASSETS) -> None:
+    """The demo's tiny SmolVLA and synthetic dataset, built once (offline, seconds)."""
+    from dvla.client.dataset import make_synthetic_libero
+    from dvla.experiment.progress import StepLine
+    from dvla.tiny import build_tiny_policy
+
+    data = root / "libero-synth"
+    if not (data / "meta" / "info.json").exists():
+        shutil.rmtree(data, ignore_errors=True)
+        with StepLine(f"building the synthetic LIBERO-like dataset in {data}", "episodes") as s:
+            make_synthetic_libero(
+                data, num_tasks=4, episodes_per_task=4, frames_per_episode=24, on_episode=s.update
+            )
+    policy = root / "tiny-smolvla"
+    if not (policy / "config.json").exists():
+        shutil.rmtree(policy, ignore_errors=True)
+        with StepLine(f"building a tiny SmolVLA in {policy}"):
+            build_tiny_policy("smolvla", policy, data)
+
+
+def _demo(out: str) -> int:
+    from dvla.experiment.launcher import run_command, tool_log
+
+    shutil.rmtree(out, ignore_errors=True)
+    # The tool's own log (the assets' build included) goes where the run's logs go.
+    configure_logging("info", log_file=tool_log(Path(out)))
+    ensure_demo_assets()
+    return run_command(str(DEMO_CONFIG), out, False, False, "127.0.0.1:0")
+
+
+def _payload(config: str) -> int:
+    from dvla.experiment.payload import format_payload, payload_report
+
+    print(format_payload(payload_report(load_config(config))))
+    return exitcodes.OK
+
+
+def _partition(config: str, out: str) -> int:
+    """The manifest an operator hands dvla-server (decent-vla run writes its own)."""
+    from dvla.common.atomic import write_bytes_atomic
+    from dvla.experiment.plan import make_partition
+
+    part = make_partition(load_config(config))
+    if part is None:
+        raise ConfigError(
+            f"{config} splits no dataset (no data.repo_id, or scheme site_owned): "
+            "dvla-server needs no --partition"
+        )
+    write_bytes_atomic(Path(out), part.to_json().encode())
+    print(f"{out}: {part.scheme}, {part.num_clients} sites, sha256 {part.sha256}")
+    return exitcodes.OK
+
+
+def _pin(config: str, data: str | None) -> int:
+    from dvla.common.config import NumpyBackendConfig
+    from dvla.experiment.pin import compute_pin, write_pin
+
+    exp = load_config(config)
+    if isinstance(exp.backend, NumpyBackendConfig):
+        print(f"{config}: the numpy backend's scope follows from the file; nothing to pin")
+        return exitcodes.OK
+    pin = compute_pin(exp, data)
+    write_pin(Path(config), pin)
+    print(
+        f"{config}: scope_pin written ({pin.num_tensors} tensors, {pin.num_params} parameters, "
+        f"manifest {pin.manifest_sha256[:16]}...)"
+    )
+    return exitcodes.OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_logging("warning")
+    try:
+        if args.command == "run":
+            from dvla.experiment.launcher import run_command
+
+            return run_command(
+                args.config, args.out, args.resume, args.dry_run, args.listen, args.tls_dir
+            )
+        if args.command == "demo":
+            return _demo(args.out)
+        if args.command == "payload":
+            return _payload(args.config)
+        if args.command == "pin":
+            return _pin(args.config, args.data)
+        if args.command == "partition":
+            return _partition(args.config, args.out)
+        if args.command == "report":
+            if args.paper_table is not None:
+                from dvla.experiment.paper_tables import paper_table_command
+
+                return paper_table_command(args.paper_table, args.runs)
+            from dvla.experiment.report import report_command
+
+            return report_command(args.runs, args.out)
+        if args.command == "make-dataset":
+            from dvla.client.dataset import make_synthetic_libero
+
+            path = make_synthetic_libero(
+                Path(args.out),
+                num_tasks=args.tasks,
+                episodes_per_task=args.episodes_per_task,
+                frames_per_episode=args.frames,
+                image_size=args.image_size,
+                seed=args.seed,
+            )
+            print(path)
+            return exitcodes.OK
+        if args.command == "make-tiny":
+            from dvla.tiny import build_tiny_policy
+
+            print(build_tiny_policy(args.policy, Path(args.out), Path(args.dataset)))
+            return exitcodes.OK
+        if args.command == "eval":
+            return _eval(args)
+        if args.command == "setup":
+            return _setup(args.policy)
+    except ConfigError as err:
+        print(f"decent-vla {args.command}: {err}", file=sys.stderr)
+        return exitcodes.USAGE
+    except (ValueError, FileExistsError, FileNotFoundError) as err:
+        print(f"decent-vla {args.command}: {err}", file=sys.stderr)
+        return exitcodes.USAGE
+    return exitcodes.USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,427 @@
+"""`decent-vla run`: one experiment file, a server and its sites on this machine.
+
+The launcher only starts processes and watches them: the server and each site are the
+same `dvla-server` / `dvla-client` daemons an operator runs by hand, so a local run and a
+multi-site deployment exercise the same code. Everything a run produces lands in its run
+directory; `--resume` restarts the daemons on the same state directories.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import structlog
+import yaml
+
+from dvla.common import exitcodes
+from dvla.common.atomic import write_bytes_atomic, write_json_atomic
+from dvla.common.config import (
+    ConfigError,
+    ExperimentConfig,
+    LerobotBackendConfig,
+    NumpyBackendConfig,
+    load_config,
+)
+from dvla.common.logs import configure_logging
+from dvla.common.partition import PartitionManifest
+from dvla.common.readyfile import wait_ready_file
+from dvla.common.runtimes import require_runtime
+from dvla.common.state_layout import MASTER_FILE, StateLayout
+from dvla.experiment.pin import pin_run
+from dvla.experiment.plan import Plan, format_plan, make_plan
+from dvla.experiment.progress import Progress
+
+log = structlog.get_logger("dvla.run")
+
+
+class RunError(RuntimeError):
+    pass
+
+
+def tool_log(out: Path) -> Path:
+    """The ``decent-vla`` process's own log in a run directory, beside the daemons' logs."""
+    return out / "logs" / "decent-vla.log"
+
+
+def _bin(name: str) -> str:
+    here = Path(sys.executable).parent
+    return shutil.which(name, path=str(here)) or shutil.which(name) or name
+
+
+def child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    # Each process gets one BLAS thread: on few shared cores, more threads per process
+    # make step times swing by 100x (measured: 0.04 s to 5 s).
+    for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(k, "1")
+    env.setdefault("HF_HUB_OFFLINE", "1")
+    env.setdefault("TOKENIZERS_PARALLELISM", "false")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+@dataclass
+class Daemon:
+    name: str
+    popen: subprocess.Popen[bytes]
+    log_path: Path
+    ready: dict[str, Any] = field(default_factory=dict)
+    _log: IO[bytes] | None = None
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+# Runtimes that push tasks to sites: one child process runs them (experiment/*_run.py).
+PUSH_RUNTIMES = ("flower", "nvflare")
+
+
+def _spawn(name: str, argv: list[str], logs: Path, ready: Path) -> Daemon:
+    ready.unlink(missing_ok=True)
+    log_path = logs / f"{name}.log"
+    f = open(log_path, "ab")  # noqa: SIM115 (the child writes it for its whole life)
+    p = subprocess.Popen(
+        argv,
+        stdout=f,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        env=child_env(),
+        start_new_session=True,
+    )
+    return Daemon(name, p, log_path, _log=f)
+
+
+def prepare_run_dir(exp: ExperimentConfig, config_path: Path, out: Path, resume: bool) -> None:
+    stored = out / "config.sha256"
+    if resume:
+        if not stored.exists():
+            raise RunError(
+                f"--resume: {out} holds no run (no config.sha256); start it without --resume"
+            )
+        if stored.read_text().strip() != exp.config_hash():
+            raise RunError(
+                f"--resume: {config_path} differs from the config {out} was "
+                "started with; resume with the same file, or use a new --out"
+            )
+        return
+    if stored.exists():
+        raise RunError(
+            f"{out} already holds a run; pass --resume to carry it on, or choose another --out"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "logs").mkdir(exist_ok=True)
+    write_bytes_atomic(
+        out / "config.yaml", yaml.safe_dump(exp.model_dump(mode="json"), sort_keys=False).encode()
+    )
+    write_bytes_atomic(stored, (exp.config_hash() + "\n").encode())
+
+
+def _load_or_make_partition(exp: ExperimentConfig, out: Path) -> PartitionManifest | None:
+    path = out / "partition.json"
+    if path.exists():
+        return PartitionManifest.from_json(path.read_text())
+    from dvla.experiment.plan import make_partition
+
+    part = make_partition(exp)
+    if part is not None:
+        write_bytes_atomic(path, part.to_json().encode())
+    return part
+
+
+class Launcher:
+    def __init__(
+        self, exp: ExperimentConfig, out: Path, plan: Plan, listen: str, tls_dir: str | None = None
+    ) -> None:
+        self.exp = exp
+        self.out = out
+        self.plan = plan
+        self.listen = listen
+        self.server: Daemon | None = None
+        self.sites: list[Daemon] = []
+        self.t0 = time.monotonic()
+        # Local sites reach the server over loopback in plaintext; a server for remote
+        # sites (execution grpc) takes mutual TLS (--tls-dir).
+        self.transport = ["--tls-dir", tls_dir] if tls_dir else ["--insecure"]
+
+    def start_server(self, config: Path) -> Daemon:
+        ready = self.out / "server.ready.json"
+        d = _spawn(
+            "server",
+            [
+                _bin("dvla-server"),
+                "--config",
+                str(config),
+                "--listen",
+                self.listen,
+                "--metrics-listen",
+                "127.0.0.1:0",
+                "--state-dir",
+                str(self.out / "server"),
+                "--ready-file",
+                str(ready),
+                *self.transport,
+                *self._scope_args(),
+                *self._partition_args(),
+            ],
+            self.out / "logs",
+            ready,
+        )
+        d.ready = wait_ready_file(ready, 120, alive=d.alive)
+        self.server = d
+        return d
+
+    def _scope_args(self) -> list[str]:
+        """Local sites are this launcher's own processes: the first seeds the scope unless
+        the experiment defines it (server/scope.py). A grpc run pins it first (pin_run)."""
+        if self.exp.fl.execution == "grpc" or self.exp.scope_pin is not None:
+            return []
+        if isinstance(self.exp.backend, NumpyBackendConfig):
+            return []
+        return ["--bootstrap-site", self.plan.site_ids[0]]
+
+    def start_runtime(self) -> Daemon:
+        """Flower or NVFlare carries the rounds: one child process runs the runtime (and
+        stops what it starts); RUN/server and RUN/sites fill as under local."""
+        runtime = self.exp.fl.execution
+        mode = self.exp.fl.runtime_mode or "simulation"
+        argv = [sys.executable, "-m", f"dvla.runtimes.{runtime}.launch", mode]
+        argv += ["--out", str(self.out)]
+        for sid in self.plan.site_ids:
+            argv += ["--site", sid]
+        argv += self._scope_args()
+        if self.exp.data.repo_id:
+            argv += ["--data", self.exp.data.repo_id]
+        d = _spawn(runtime, argv, self.out / "logs", self.out / f"{runtime}.ready.json")
+        self.server = d
+        return d
+
+    def _partition_args(self) -> list[str]:
+        """The server serves the split: each site, local or remote, trains on its entry."""
+        if self.plan.partition is None:
+            return []
+        return ["--partition", str(self.out / "partition.json")]
+
+    def start_site(self, sid: str) -> Daemon:
+        assert self.server is not None
+        ready = self.out / "sites" / f"{sid}.ready.json"
+        ready.parent.mkdir(parents=True, exist_ok=True)
+        argv = [
+            _bin("dvla-client"),
+            "--server",
+            self.server.ready["grpc_address"],
+            "--site-id",
+            sid,
+            "--state-dir",
+            str(self.out / "sites" / sid),
+            "--ready-file",
+            str(ready),
+            "--insecure",
+        ]
+        if self.exp.data.repo_id:
+            argv += ["--data", self.exp.data.repo_id]
+        d = _spawn(sid, argv, self.out / "logs", ready)
+        d.ready = wait_ready_file(ready, 300, alive=d.alive)
+        self.sites.append(d)
+        return d
+
+    def stop_all(self, sig: int = signal.SIGTERM) -> None:
+        for d in [*self.sites, *([self.server] if self.server else [])]:
+            if d.alive():
+                d.popen.send_signal(sig)
+        for d in [*self.sites, *([self.server] if self.server else [])]:
+            try:
+                d.popen.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                d.popen.kill()
+
+    def watch(self, progress: Progress) -> int:
+        """Until the server exits: show progress; a site that fails is reported."""
+        assert self.server is not None
+        failed: set[str] = set()
+        # --- eval hook (issue 6): eval.every_n_rounds > 0 scores each due round's
+        # checkpoint in its own process; poll() only pins files and spawns, never waits.
+        from dvla.eval.schedule import make_round_evaluator
+
+        evaluator = make_round_evaluator(self.exp, self.out, self.plan.site_ids)
+        # --- end eval hook
+        while self.server.alive():
+            progress.update(self.server, self.sites)
+            if evaluator is not None:  # eval hook
+                evaluator.poll()
+            for s in self.sites:
+                rc = s.popen.poll()
+                if rc not in (None, 0) and s.name not in failed:
+                    failed.add(s.name)
+                    progress.note(f"{s.name} exited with code {rc}:\n{s.tail(5)}")
+            if self.sites and len(failed) == len(self.sites):
+                progress.note("every site has failed; stopping the server")
+                self.server.popen.send_signal(signal.SIGTERM)
+            # A display refresh interval, not synchronisation: state comes from the daemons.
+            time.sleep(0.5)
+        progress.update(self.server, self.sites, final=True)
+        for s in self.sites:
+            try:
+                s.popen.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                s.popen.terminate()
+        rc = self.server.popen.wait()
+        if evaluator is not None:  # eval hook: the queued evaluations are the run's score
+            evaluator.drain(progress.note)
+        return rc
+
+
+def _summary(exp: ExperimentConfig, out: Path, rc: int, wall_s: float) -> dict[str, Any]:
+    rows = []
+    p = StateLayout(out / "server").rounds_jsonl
+    if p.exists():
+        rows = [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
+    return {
+        "experiment": exp.name,
+        "config_sha256": exp.config_hash(),
+        "server_exit_code": rc,
+        "completed": rc == 0,
+        "rounds_completed": len(rows),
+        "rounds_planned": exp.fl.rounds,
+        "final_train_loss": rows[-1]["train_loss"] if rows else None,
+        "bytes_up_wire": sum(r["bytes_up_wire"] for r in rows),
+        "bytes_down_wire": sum(r["bytes_down_wire"] for r in rows),
+        "bytes_up_raw": sum(r["bytes_up_raw"] for r in rows),
+        "bytes_down_raw": sum(r["bytes_down_raw"] for r in rows),
+        "wall_s": round(wall_s, 3),
+    }
+
+
+def export_final(exp: ExperimentConfig, out: Path) -> Path | None:
+    """Write the final global policy as a lerobot pretrained directory."""
+    if not isinstance(exp.backend, LerobotBackendConfig):
+        return None
+    from dvla.client.export import export_pretrained
+    from dvla.common.safetensors_flat import read_arrays
+
+    ckpts = StateLayout(out / "server").checkpoint_dirs()
+    if not ckpts:
+        return None
+    values = read_arrays(ckpts[-1][1] / MASTER_FILE)
+    return export_pretrained(exp, values, out / "final_policy")
+
+
+def run_experiment(
+    config_path: Path,
+    out: Path | None,
+    resume: bool,
+    dry_run: bool,
+    listen: str = "127.0.0.1:0",
+    export: bool = True,
+    tls_dir: str | None = None,
+) -> int:
+    exp = load_config(config_path)
+    out = out or Path("runs") / exp.name
+    if dry_run and exp.eval.only:
+        from dvla.experiment.evalonly import describe
+
+        print(describe(exp))
+        return exitcodes.OK
+    if dry_run:
+        print(format_plan(make_plan(exp, dataset_optional=True)))
+        return exitcodes.OK
+    require_runtime(exp.fl.execution)  # before the run directory: refused, nothing written
+    prepare_run_dir(exp, config_path, out, resume)
+    if exp.eval.only:
+        from dvla.experiment.evalonly import evaluate_only
+
+        return evaluate_only(exp, out)
+    # From here the terminal shows the plan, the rounds and dvla's warnings; what the
+    # libraries log in this process (the export loads lerobot and peft) goes to the file.
+    configure_logging("info", log_file=tool_log(out))
+    part = _load_or_make_partition(exp, out)
+    plan = make_plan(exp, part, with_payload=False)
+    print(format_plan(plan), flush=True)
+    if tls_dir and exp.fl.execution != "grpc":
+        raise RunError(
+            "--tls-dir is for execution grpc (remote sites); local sites talk "
+            "to the server over loopback"
+        )
+    exp = pin_run(exp, out)  # a grpc run's scope, pinned before its server starts
+    launcher = Launcher(exp, out, plan, listen, tls_dir)
+    progress = Progress(exp, out)
+    t0 = time.monotonic()
+
+    def on_term(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM stops the run like Ctrl-C: daemons first
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        if exp.fl.execution in PUSH_RUNTIMES:
+            server = launcher.start_runtime()
+            mode = exp.fl.runtime_mode or "simulation"
+            progress.note(f"{exp.fl.execution} {mode}: pid {server.popen.pid}, logs in {out}/logs")
+        else:
+            server = launcher.start_server(out / "config.yaml")
+            progress.note(
+                f"server on {server.ready['grpc_address']} "
+                f"(metrics {server.ready['metrics_address']})"
+            )
+        if exp.fl.execution in PUSH_RUNTIMES:
+            pass  # its one process runs the server and the sites
+        elif exp.fl.execution == "grpc":
+            port = server.ready["grpc_address"].rsplit(":", 1)[1]
+            progress.note(
+                f"waiting for {exp.num_clients} site(s): run on each site\n  "
+                f"dvla-client --server HOST:{port} --site-id site-K "
+                "--state-dir DIR --data DATASET"
+            )
+        else:
+            for sid in plan.site_ids:
+                launcher.start_site(sid)
+        rc = launcher.watch(progress)
+    except KeyboardInterrupt:
+        progress.note(
+            f"interrupted: stopping; carry on with `decent-vla run {config_path} "
+            f"--out {out} --resume`"
+        )
+        launcher.stop_all()
+        return exitcodes.INTERRUPTED
+    except (RuntimeError, TimeoutError) as err:
+        launcher.stop_all()
+        raise RunError(f"{err}\n{launcher.server.tail() if launcher.server else ''}") from None
+    summary = _summary(exp, out, rc, time.monotonic() - t0)
+    if rc == 0 and export:
+        path = export_final(exp, out)
+        if path is not None:
+            summary["final_policy"] = str(path)
+            progress.note(f"final global policy: {path} (lerobot from_pretrained loads it)")
+    write_json_atomic(out / "summary.json", summary)
+    progress.note(f"run directory: {out}  (decent-vla report {out}; logs in {out / 'logs'})")
+    return exitcodes.OK if rc == 0 else rc
+
+
+def run_command(
+    config: str,
+    out: str | None,
+    resume: bool,
+    dry_run: bool,
+    listen: str,
+    tls_dir: str | None = None,
+) -> int:
+    try:
+        return run_experiment(
+            Path(config), Path(out) if out else None, resume, dry_run, listen, tls_dir=tls_dir
+        )
+    except (ConfigError, RunError, ValueError) as err:
+        print(f"decent-vla run: {err}", file=sys.stderr)
+        return exitcodes.USAGE if isinstance(err, ConfigError) else exitcodes.FAILURE

@@ -1,0 +1,180 @@
+"""The plan of an experiment: its partition and its payload, before anything runs."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from dvla.common.config import ExperimentConfig, LerobotBackendConfig, NumpyBackendConfig
+from dvla.common.partition import PartitionManifest, partition, site_id
+
+
+@dataclass
+class Plan:
+    exp: ExperimentConfig
+    partition: PartitionManifest | None  # None for the numpy backend (no dataset)
+    # None when not measured (a real run skips it: the sites measure it for real)
+    scope_params: int | None
+    personal_params: int | None
+    payload_bytes: int | None  # bf16 bytes per direction per site per round
+    payload_note: str = ""
+    recipe: str = ""  # the resolved training recipe, one knob per line (lerobot backend)
+
+    @property
+    def site_ids(self) -> list[str]:
+        return [site_id(k) for k in range(self.exp.num_clients)]
+
+    @property
+    def total_bytes(self) -> int | None:
+        """Both directions, every site, every round (before compression)."""
+        if self.payload_bytes is None:
+            return None
+        return 2 * self.payload_bytes * self.exp.num_clients * self.exp.fl.rounds
+
+
+def make_partition(exp: ExperimentConfig) -> PartitionManifest | None:
+    """The split of data.repo_id; None without one (no dataset, or scheme site_owned)."""
+    if exp.data.repo_id is None or exp.data.partitioning.scheme == "site_owned":
+        return None
+    from dvla.client.dataset import episode_table
+
+    tasks, episodes = episode_table(exp.data.repo_id, exp.data.root)
+    return partition(episodes, len(tasks), exp.data.partitioning, task_names=tasks)
+
+
+def payload(exp: ExperimentConfig) -> tuple[int, int, int, str]:
+    """(scope params, personal params, bf16 bytes per direction, note).
+
+    A local pretrained directory is measured as it is (the policy the sites will load);
+    a hub id is measured on the full-size reference architecture built on the meta
+    device, which needs no weights and no network.
+    """
+    if isinstance(exp.backend, NumpyBackendConfig):
+        import math
+
+        n = sum(math.prod(s) for s in exp.backend.shapes)
+        return n, 0, 2 * n, ""
+    assert isinstance(exp.backend, LerobotBackendConfig)
+    from pathlib import Path
+
+    if Path(exp.backend.pretrained).is_dir():
+        from dvla.client.backends.lerobot_backend import build_site_policy
+        from dvla.client.dataset import readable_metadata
+
+        meta = readable_metadata(exp.data.repo_id, exp.data.root)  # features, as a site has
+        *_, layout = build_site_policy(exp.backend, "cpu", meta)
+        scope = layout.manifest.numel
+        personal = sum(int(p.numel()) for p in layout.personal.values())
+        return scope, personal, 2 * scope, f"measured on {exp.backend.pretrained}"
+    from dvla.experiment.payload import payload_report
+
+    rep: dict[str, Any] = payload_report(exp)
+    return (
+        int(rep["scope_params"]),
+        int(rep["personal_params"]),
+        int(rep["bytes_per_direction"]),
+        "full-size reference architecture (meta device). " + str(rep.get("note", "")),
+    )
+
+
+def make_plan(
+    exp: ExperimentConfig,
+    partition_manifest: PartitionManifest | None = None,
+    *,
+    dataset_optional: bool = False,
+    with_payload: bool = True,
+) -> Plan:
+    """The plan; with dataset_optional, a dataset that cannot be read (offline, not yet
+    downloaded) leaves the partition out instead of failing (for --dry-run)."""
+    note = ""
+    part = partition_manifest
+    if part is None:
+        try:
+            part = make_partition(exp)
+        except Exception as err:  # lerobot raises several kinds for an unreachable dataset
+            if not dataset_optional:
+                raise
+            note = f"partition not shown: dataset {exp.data.repo_id} unreadable here ({err})"
+    recipe = plan_recipe_text(exp)
+    if not with_payload:
+        return Plan(exp, part, None, None, None, note, recipe)
+    scope, personal, nbytes, pnote = payload(exp)
+    joined = "; ".join(x for x in (pnote, note) if x)
+    return Plan(exp, part, scope, personal, nbytes, joined, recipe)
+
+
+def plan_recipe_text(exp: ExperimentConfig) -> str:
+    """The sites' recipe (preset + YAML overrides, with each value's origin)."""
+    if not isinstance(exp.backend, LerobotBackendConfig):
+        return ""
+    from dvla.client.backends.lerobot_recipe import plan_recipe, steps_note
+
+    total = exp.fl.rounds * exp.fl.local_steps
+    recipe, note = plan_recipe(exp.backend, total)
+    extra = steps_note(total, recipe)
+    return "\n".join(x for x in (f"  ({note})", recipe.describe(), extra and f"  ({extra})") if x)
+
+
+def human_bytes(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB"):
+        if abs(n) < 1000 or unit == "TB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.2f} {unit}"
+        n /= 1000
+    return f"{n:.2f} TB"
+
+
+def format_plan(plan: Plan) -> str:
+    exp = plan.exp
+    b = exp.backend
+    policy = (
+        f"{b.name}/{b.policy} ({b.pretrained}, scope {b.scope})"
+        if isinstance(b, LerobotBackendConfig)
+        else "numpy test backend"
+    )
+    mode = f" ({exp.fl.runtime_mode})" if exp.fl.runtime_mode else ""
+    lines = [
+        f"experiment   {exp.name}  (config sha256 {exp.config_hash()[:16]})",
+        f"policy       {policy}",
+        f"execution    {exp.fl.execution}{mode}: {exp.num_clients} site(s), {exp.fl.rounds} rounds "
+        f"x {exp.fl.local_steps} local steps, strategy {exp.fl.strategy.name}",
+    ]
+    if isinstance(b, LerobotBackendConfig):  # what the checkpoint's inputs are fed from
+        renames = ", ".join(f"{k} -> {v}" for k, v in b.rename_map.items()) or "none"
+        lines.append(f"inputs       rename_map: {renames}; empty_cameras: {b.empty_cameras}")
+    if plan.payload_bytes is None or plan.total_bytes is None:
+        lines.append(
+            "payload      measured by the sites; shown per round below "
+            "(`--dry-run` or `decent-vla payload` estimate it)"
+        )
+    else:
+        lines += [
+            f"scope        {plan.scope_params:,} parameters federated, "
+            f"{plan.personal_params:,} personal",
+            f"payload      {human_bytes(plan.payload_bytes)} bf16 per direction per site per round",
+            f"total        {human_bytes(plan.total_bytes)} over the run (both directions, "
+            "before compression)",
+        ]
+    if plan.payload_note:
+        lines.append(f"note         {plan.payload_note}")
+    if plan.recipe:
+        lines.append(f"recipe       {'knob':<15} {'value':<40} origin")
+        lines.append(plan.recipe)
+    if exp.data.partitioning.scheme == "site_owned":
+        feats = ", ".join(f"{k} {v}" for k, v in (exp.data.features or {}).items())
+        lines.append(
+            f"partition    site_owned: every site brings its own dataset; features checked: {feats}"
+        )
+    if plan.partition is not None:
+        p = plan.partition
+        lines.append(
+            f"partition    {exp.data.partitioning.scheme}, seed "
+            f"{exp.data.partitioning.seed}, sha256 {p.sha256[:16]}"
+        )
+        lines.append(f"  {'site':<10} {'tasks':<24} {'episodes':>8} {'val':>5} {'frames':>9}")
+        for c in p.clients:
+            tasks = ",".join(map(str, c.tasks))
+            lines.append(
+                f"  {c.site_id:<10} {tasks[:24]:<24} {c.num_episodes:>8} "
+                f"{len(c.val_episodes):>5} {c.num_frames:>9}"
+            )
+    return "\n".join(lines)

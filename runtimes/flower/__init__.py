@@ -1,0 +1,1 @@
+"""``fl.execution: flower``: the ServerApp, the ClientApp, their record, and the launch."""

@@ -1,0 +1,274 @@
+"""``decent-vla run`` under ``fl.execution: flower``: Flower carries the rounds.
+
+``fl.runtime_mode: simulation`` runs our ServerApp and ClientApp in Flower's simulation
+runtime (``flwr.simulation.run_simulation``, Ray), one virtual SuperNode per site.
+``deployment`` runs Flower's deployment runtime on loopback: one ``flower-superlink`` and
+one ``flower-supernode`` per site (``--insecure``, 127.0.0.1, free ports, in the run's own
+``FLWR_HOME``), then ``flwr run`` of the app; everything it started is stopped by PID.
+For sites on other machines the same app runs on a SuperLink of your own with TLS
+(README, "Flower and NVFlare").
+
+Either way this module runs as the run's one child process (``python -m
+dvla.runtimes.flower.launch``), so ``decent-vla run`` watches it like ``dvla-server``:
+``RUN/server`` holds the checkpoints and ``rounds.jsonl``, ``RUN/sites/SITE`` each site's
+state, ``RUN/logs`` the logs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import IO
+
+import structlog
+
+from dvla.common import exitcodes
+from dvla.common.config import load_config
+from dvla.common.logs import configure_logging
+from dvla.common.procs import stop_tree
+from dvla.common.state_layout import StateLayout
+
+log = structlog.get_logger("dvla.run")
+CONNECTION = "dvla"
+APP_TOML = """\
+# The decent-vla Flower app: our ServerApp and ClientApp, from the installed package.
+[project]
+name = "decent-vla-flower"
+version = "1.0.0"
+description = "decent-vla federation carried by Flower"
+license = "Apache-2.0"
+dependencies = []
+
+[tool.flwr.app]
+publisher = "decent-vla"
+
+[tool.flwr.app.components]
+serverapp = "dvla.runtimes.flower.server_app:app"
+clientapp = "dvla.runtimes.flower.client_app:app"
+
+[tool.flwr.app.config]
+experiment = ""
+state-dir = ""
+partition = ""
+bootstrap-site = ""
+num-sites = 0
+"""
+
+
+def _toml_str(value: str) -> str:
+    return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def server_settings(out: Path, bootstrap: str | None) -> dict[str, str]:
+    part = out / "partition.json"
+    return {
+        "experiment": str(out / "config.yaml"),
+        "state-dir": str(out / "server"),
+        "partition": str(part) if part.exists() else "",
+        "bootstrap-site": bootstrap or "",
+    }
+
+
+def simulate(out: Path, sites: list[str], bootstrap: str | None) -> int:
+    from flwr.simulation import run_simulation
+
+    from dvla.runtimes.flower.client_app import make_client_app
+    from dvla.runtimes.flower.server_app import make_server_app
+
+    # One worker per site at most: Flower hands a site's task to any free worker, and
+    # each worker that ran a site holds its backend (a policy, on the device), so more
+    # workers than sites only multiply memory and state reloads.
+    cpus = max(1, min(os.cpu_count() or 1, len(sites)))
+    run_simulation(
+        make_server_app(server_settings(out, bootstrap)),
+        make_client_app({"sites-dir": str(out / "sites")}),
+        num_supernodes=len(sites),
+        backend_config={
+            "client_resources": {"num_cpus": 1, "num_gpus": 0},
+            "init_args": {"num_cpus": cpus, "include_dashboard": False},
+        },
+    )
+    return _outcome(out)
+
+
+def _outcome(out: Path) -> int:
+    """The federation's own verdict: its last checkpoint is the experiment's last round."""
+    exp = load_config(out / "config.yaml")
+    done = StateLayout(out / "server").checkpoint(exp.fl.rounds).is_dir()
+    return exitcodes.OK if done else exitcodes.INTERRUPTED
+
+
+def _free_port() -> int:
+    with socket.create_server(("127.0.0.1", 0)) as s:
+        port: int = s.getsockname()[1]
+        return port
+
+
+class _Deployment:
+    """A SuperLink and a SuperNode per site on loopback, in ``home``; stopped on exit."""
+
+    def __init__(self, out: Path, sites: list[str], data: str | None) -> None:
+        self.out, self.sites, self.data = out, sites, data
+        self.home = out / "flower"
+        self.home.mkdir(parents=True, exist_ok=True)
+        self.bin = Path(sys.executable).parent
+        self.env = dict(
+            os.environ,
+            # The SuperLink and SuperNodes start Flower's own processes from PATH.
+            PATH=f"{self.bin}{os.pathsep}{os.environ.get('PATH', '')}",
+            FLWR_HOME=str(self.home),
+            FLWR_TELEMETRY_ENABLED="0",
+            FLWR_DISABLE_UPDATE_CHECK="1",
+            PYTHONUNBUFFERED="1",
+        )
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._logs: list[IO[bytes]] = []
+        self.port = 0
+
+    def _spawn(self, name: str, *argv: str) -> subprocess.Popen[bytes]:
+        f = open(self.out / "logs" / f"flower-{name}.log", "ab")  # noqa: SIM115 (child's)
+        self._logs.append(f)
+        p = subprocess.Popen(
+            [str(self.bin / argv[0]), *argv[1:]],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=self.env,
+            cwd=self.home,
+            start_new_session=True,
+        )
+        self.procs[name] = p
+        log.info("flower.started", process=name, pid=p.pid)
+        return p
+
+    def _wait_listening(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        link = self.procs["superlink"]
+        while time.monotonic() < deadline:
+            if link.poll() is not None:
+                raise RuntimeError(f"flower-superlink exited with code {link.returncode}")
+            with contextlib.suppress(OSError):
+                socket.create_connection(("127.0.0.1", self.port), timeout=1).close()
+                return
+            time.sleep(0.2)  # the SuperLink binds once its HTTP app is built: poll it
+        raise RuntimeError(f"flower-superlink did not listen on {self.port} in {timeout_s} s")
+
+    def __enter__(self) -> _Deployment:
+        self.port = _free_port()
+        try:
+            self._spawn(
+                "superlink",
+                "flower-superlink",
+                "--insecure",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--disable-runtime-dependency-installation",
+            )
+            self._wait_listening(120)
+            for sid in self.sites:
+                cfg = (
+                    f"site-id={_toml_str(sid)} state-dir={_toml_str(str(self.out / 'sites' / sid))}"
+                )
+                if self.data:
+                    cfg += f" data={_toml_str(self.data)}"
+                self._spawn(
+                    sid,
+                    "flower-supernode",
+                    "--insecure",
+                    "--superlink",
+                    f"127.0.0.1:{self.port}",
+                    "--port",
+                    str(_free_port()),
+                    "--node-config",
+                    cfg,
+                )
+            (self.home / "config.toml").write_text(
+                f'[superlink]\ndefault = "{CONNECTION}"\n\n[superlink.{CONNECTION}]\n'
+                f'address = "127.0.0.1:{self.port}"\ninsecure = true\n'
+            )
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        # SuperNodes first (one that outlives its SuperLink redials it), then the link.
+        order = [n for n in self.procs if n != "superlink"] + ["superlink"]
+        for name in order:
+            p = self.procs.get(name)
+            if p is None:
+                continue
+            running = p.poll() is None
+            # Its tree and its session: Flower's own app processes too.
+            killed = stop_tree([p], grace_s=20)
+            if killed:
+                log.warning("flower.killed", process=name, pids=[k.pid for k in killed])
+            if running:
+                log.info("flower.stopped", process=name, pid=p.pid, code=p.returncode)
+        for f in self._logs:
+            f.close()
+
+    def alive_or_raise(self) -> None:
+        for name, p in self.procs.items():
+            if p.poll() is not None:
+                raise RuntimeError(f"Flower's {name} exited with code {p.returncode}")
+
+
+def deploy(out: Path, sites: list[str], bootstrap: str | None, data: str | None) -> int:
+    app = out / "flower" / "app"
+    app.mkdir(parents=True, exist_ok=True)
+    (app / "pyproject.toml").write_text(APP_TOML)
+    settings = {**server_settings(out, bootstrap), "num-sites": str(len(sites))}
+    with _Deployment(out, sites, data) as dep:
+        argv = [str(dep.bin / "flwr"), "run", str(app), CONNECTION, "--stream"]
+        for k, v in settings.items():
+            argv += ["--run-config", f"{k}={v if k == 'num-sites' else _toml_str(v)}"]
+        with open(out / "logs" / "flower-run.log", "ab") as f:
+            cli = subprocess.Popen(
+                argv, stdout=f, stderr=subprocess.STDOUT, env=dep.env, cwd=dep.home
+            )
+            log.info("flower.run", pid=cli.pid, app=str(app))
+            try:
+                while cli.poll() is None:
+                    dep.alive_or_raise()
+                    if _outcome(out) == exitcodes.OK:
+                        break
+                    time.sleep(0.5)  # `flwr run --stream` ends with the run: watch it
+                # The ServerApp's last checkpoint is on disk: the run is over for us.
+                cli.wait(timeout=120)
+            finally:
+                if cli.poll() is None:
+                    cli.terminate()
+                    cli.wait(timeout=20)
+    return _outcome(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m dvla.runtimes.flower.launch")
+    p.add_argument("mode", choices=["simulation", "deployment"])
+    p.add_argument("--out", required=True, help="the run directory (decent-vla run --out)")
+    p.add_argument("--site", action="append", required=True, help="a site id (repeat)")
+    p.add_argument("--bootstrap-site", default=None)
+    p.add_argument("--data", default=None)
+    a = p.parse_args(argv)
+    configure_logging("info", json_logs=True)
+    out = Path(a.out)
+    try:
+        if a.mode == "simulation":
+            return simulate(out, a.site, a.bootstrap_site)
+        return deploy(out, a.site, a.bootstrap_site, a.data)
+    except (RuntimeError, OSError, ValueError) as err:
+        print(f"flower: {err}", file=sys.stderr)
+        return exitcodes.FAILURE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""``fl.execution: flower``: a Flower ServerApp that carries our federation's tasks.
+
+Every decision stays ours: ``runtimes/push/server.py`` runs the federation (the fp32 master, the
+strategy, sampling, the accept/refuse rules, checkpoints, rounds.jsonl) and hands this
+adapter tasks to deliver; the ServerApp sends each as a Flower ``Message`` to the
+SuperNode of its site and returns the reply. A task's entries ride in one
+``ConfigRecord`` as bytes (the bf16 chunks as they are on our wire), so nothing is
+converted to Flower's float arrays and back.
+
+Sites are found by asking every node its site id (a ``query`` message); a SuperNode
+names its site in ``--node-config 'site-id="site-0"'``, a simulated one by its partition.
+
+Settings come from the run config (``flwr run --run-config``) or, for the simulation
+engine started in process, from :func:`make_server_app`: ``experiment`` (the YAML),
+``state-dir``, ``partition`` and ``bootstrap-site`` (optional), ``num-sites``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import structlog
+from flwr.app import Context, Message, MessageType
+from flwr.serverapp import Grid, ServerApp
+
+from dvla.common import exitcodes
+from dvla.common.config import load_config
+from dvla.runtimes.flower.records import RECORD, from_record, to_record
+from dvla.runtimes.push import tasks as T
+
+log = structlog.get_logger("dvla.server")
+HELLO = b"hello"
+
+
+def settings_of(context: Context, given: Mapping[str, Any] | None) -> dict[str, Any]:
+    s: dict[str, Any] = dict(context.run_config)
+    s.update(given or {})
+    missing = [k for k in ("experiment", "state-dir") if not s.get(k)]
+    if missing:
+        raise ValueError(
+            f"the decent-vla ServerApp needs run config {', '.join(missing)} "
+            '(flwr run APP --run-config \'experiment="EXP.yaml" state-dir="DIR"\')'
+        )
+    return s
+
+
+def _message(node: int, task: T.Task, kind: str) -> Message:
+    return Message(to_record(task), dst_node_id=node, message_type=kind)
+
+
+def _reply(msg: Message) -> T.Task | BaseException:
+    if msg.has_error():
+        return RuntimeError(f"the site's ClientApp failed: {msg.error.reason}")
+    task = from_record(msg.content)
+    if task is None:
+        return ValueError(f"the reply carries no {RECORD!r} record")
+    return task
+
+
+def _nodes(grid: Grid, want: int, timeout_s: float) -> list[int]:
+    """The SuperNodes of this run, once ``want`` of them are connected."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        nodes = sorted(grid.get_node_ids())
+        if len(nodes) >= want:
+            return nodes
+        if time.monotonic() > deadline:
+            raise TimeoutError(
+                f"{len(nodes)} of {want} SuperNodes connected within {timeout_s:.0f} s"
+            )
+        time.sleep(0.5)  # Flower's Grid offers no wait for nodes: poll it
+
+
+def site_map(grid: Grid, nodes: list[int]) -> dict[str, int]:
+    """Ask each node which site it is; one node per site."""
+    hello = [_message(n, {"kind": HELLO}, MessageType.QUERY) for n in nodes]
+    sites: dict[str, int] = {}
+    for reply in grid.send_and_receive(hello, timeout=120):
+        got = _reply(reply)
+        if isinstance(got, BaseException):
+            raise RuntimeError(f"node {reply.metadata.src_node_id}: {got}")
+        sid = T.one(got, "site-id").decode()
+        if sid in sites:
+            raise RuntimeError(f"two SuperNodes say they are site {sid!r}: give each its own")
+        sites[sid] = reply.metadata.src_node_id
+    return sites
+
+
+def serve(grid: Grid, context: Context, given: Mapping[str, Any] | None = None) -> int:
+    from dvla.runtimes.push.server import run_federation
+
+    s = settings_of(context, given)
+    exp = load_config(s["experiment"])
+    sites = site_map(grid, _nodes(grid, int(s.get("num-sites") or exp.num_clients), 300))
+    log.info("flower.sites", sites=sorted(sites))
+
+    def send(tasks: dict[str, T.Task]) -> dict[str, T.Task | BaseException]:
+        msgs = {sid: _message(sites[sid], t, MessageType.TRAIN) for sid, t in tasks.items()}
+        by_node = {sites[sid]: sid for sid in tasks}
+        out: dict[str, T.Task | BaseException] = {
+            sid: TimeoutError("no reply from the site's SuperNode") for sid in tasks
+        }
+        for reply in grid.send_and_receive(list(msgs.values())):
+            out[by_node[reply.metadata.src_node_id]] = _reply(reply)
+        return out
+
+    outcome = run_federation(
+        exp,
+        Path(s["state-dir"]),
+        sorted(sites),
+        send,
+        runtime="flower",
+        partition=Path(s["partition"]) if s.get("partition") else None,
+        bootstrap_site=s.get("bootstrap-site") or None,
+    )
+    return exitcodes.OK if outcome.done else exitcodes.INTERRUPTED
+
+
+def make_server_app(settings: Mapping[str, Any] | None = None) -> ServerApp:
+    server_app = ServerApp()
+
+    @server_app.main()
+    def main(grid: Grid, context: Context) -> None:
+        rc = serve(grid, context, settings)
+        if rc != exitcodes.OK:
+            raise RuntimeError("the federation stopped before its last round")
+
+    return server_app
+
+
+app = make_server_app()  # `flwr run`: [tool.flwr.app.components] serverapp

@@ -1,0 +1,1 @@
+"""``fl.execution: nvflare``: the controller, the Client API script, and the launch."""

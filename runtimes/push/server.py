@@ -1,0 +1,342 @@
+"""The server's side under runtimes that push tasks to sites (Flower, NVFlare).
+
+The federation is the same one ``dvla-server`` runs: ``Federation`` holds the round state,
+the ``Coordinator`` opens, closes, folds and checkpoints rounds, and the
+``FederationServicer`` accepts or refuses every request with its stable reasons. Only the
+carrier differs. Over gRPC each site calls the servicer; here the runtime cannot let a site
+call, so this driver makes a site's calls on its behalf, in process, and ships what the
+site needs in a task (``runtimes/push/tasks.py``): its session, the round plan, the broadcast's
+chunks. The site's reply, its upload stream, goes into the servicer's Upload as if it had
+arrived over gRPC. A runtime adapter gives the driver one function: send these tasks to
+these sites and return their replies.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import structlog
+
+from dvla.common import __version__
+from dvla.common.chunkwire import decode_upload_request
+from dvla.runtimes.push import tasks as T
+from dvla.server.coordinator import Coordinator, Outcome
+from dvla.server.federation import Federation
+from dvla.server.servicer import FederationServicer
+from dvla.v1 import federation_pb2 as pb
+
+log = structlog.get_logger("dvla.server")
+
+# site id -> task in; site id -> reply (or the exception that stood for it) out.
+Send = Callable[[dict[str, T.Task]], dict[str, "T.Task | BaseException"]]
+
+
+class Refused(RuntimeError):
+    """The servicer refused a request it made for a site (code, reason, message)."""
+
+    def __init__(self, code: str, details: str, reason: str) -> None:
+        super().__init__(f"{code} {reason}: {details}")
+        self.code = code
+        self.reason = reason
+
+
+class InProcContext:
+    """What the servicer needs of a gRPC call context, for calls made in this process."""
+
+    def __init__(self, peer: str) -> None:
+        self._peer = peer
+        self._reason = ""
+        self._callbacks: list[Callable[[], None]] = []
+        self.cancelled = False
+
+    def abort(self, code: Any, details: str) -> None:
+        raise Refused(code.name, details, self._reason)
+
+    def set_trailing_metadata(self, md: Any) -> None:
+        self._reason = dict(md).get("dvla-reason", "")
+
+    def peer(self) -> str:
+        return self._peer
+
+    def add_callback(self, cb: Callable[[], None]) -> bool:
+        self._callbacks.append(cb)
+        return True
+
+    def is_active(self) -> bool:
+        return not self.cancelled
+
+    def cancel(self) -> None:
+        self.cancelled = True
+
+    def auth_context(self) -> dict[str, list[bytes]]:
+        return {}  # the runtime authenticated the site; its id is the one it was given
+
+    def end(self) -> None:
+        for cb in self._callbacks:
+            cb()
+
+
+class PushDriver:
+    """Runs one federation to its end over a push runtime's ``send``."""
+
+    def __init__(
+        self,
+        fed: Federation,
+        sites: list[str],
+        send: Send,
+        *,
+        runtime: str,
+        poll_s: float = 2.0,
+    ) -> None:
+        if not sites:
+            raise ValueError("a federation needs at least one site")
+        self.fed = fed
+        self.sites = list(sites)
+        self.send = send
+        self.runtime = runtime
+        self.poll_s = poll_s
+        self.servicer = FederationServicer(fed, __version__)
+        self.sessions: dict[str, pb.RegisterResponse] = {}
+        self.registrations: dict[str, pb.RegisterRequest] = {}
+        self.after: dict[str, int] = {}  # the round each site last answered
+        self.refused: dict[str, str] = {}  # sites out of the federation, and why
+        self._idle = threading.Event()  # never set: the pause between retries
+
+    # --------------------------------------------------------------- servicer calls
+    def _call(self, site: str, method: Callable[..., Any], request: Any) -> Any:
+        ctx = InProcContext(f"{self.runtime}:{site}")
+        try:
+            return method(request, ctx)
+        finally:
+            ctx.end()
+
+    def _experiment(self, site: str) -> bytes:
+        resp = self._call(
+            site,
+            self.servicer.GetExperiment,
+            pb.GetExperimentRequest(site_id=site, software_version=__version__),
+        )
+        out: bytes = resp.SerializeToString()
+        return out
+
+    def _download(self, site: str, plan: pb.RoundPlan) -> list[bytes]:
+        req = pb.DownloadRequest(
+            site_id=site, session_token=self.sessions[site].session_token, round=plan.round
+        )
+        ctx = InProcContext(f"{self.runtime}:{site}")
+        try:
+            return [m.SerializeToString() for m in self.servicer.Download(req, ctx)]
+        finally:
+            ctx.end()
+
+    def _upload(self, site: str, messages: list[bytes]) -> pb.UploadResponse:
+        def stream() -> Iterator[Any]:
+            for data in messages:
+                yield decode_upload_request(data)
+
+        resp: pb.UploadResponse = self._call(site, self.servicer.Upload, stream())
+        return resp
+
+    # --------------------------------------------------------------------- phases
+    def _join(self) -> None:
+        tasks = {s: {"kind": T.JOIN, "experiment": self._experiment(s)} for s in self.sites}
+        replies = self.send(tasks)
+        for site in self.sites:  # in the federation's order: a bootstrap site goes first
+            reply = replies.get(site, TimeoutError("no reply"))
+            if isinstance(reply, BaseException):
+                self._drop(site, f"join failed: {reply}")
+                continue
+            try:
+                req = pb.RegisterRequest.FromString(T.one(reply, "register"))
+            except ValueError as err:
+                self._drop(site, f"malformed join reply: {err}")
+                continue
+            if req.site_id != site:
+                self._drop(site, f"site {site!r} registered as {req.site_id[:64]!r}")
+                continue
+            self.registrations[site] = req
+        self._register_pending()
+
+    def _register_pending(self) -> None:
+        """Register the sites not registered yet; a site the server asks to retry (the
+        scope's bootstrap site has not uploaded yet) stays pending for the next step."""
+        for site, req in self.registrations.items():
+            if site in self.sessions or site in self.refused:
+                continue
+            try:
+                self.sessions[site] = self._call(site, self.servicer.Register, req)
+            except Refused as err:
+                if err.code in ("UNAVAILABLE", "RESOURCE_EXHAUSTED", "ABORTED"):
+                    log.info("push.register_retry", site=site, reason=err.reason)
+                    continue
+                self._drop(site, str(err))
+                continue
+            self.after[site] = self.sessions[site].completed_rounds
+            log.info("push.joined", site=site, runtime=self.runtime)
+
+    def _drop(self, site: str, why: str) -> None:
+        self.refused[site] = why
+        log.warning("push.site_refused", site=site, runtime=self.runtime, error=why)
+
+    def _wait(self, site: str) -> pb.WaitRoundResponse | None:
+        req = pb.WaitRoundRequest(
+            site_id=site,
+            session_token=self.sessions[site].session_token,
+            after_round=self.after[site],
+            max_wait_s=self.poll_s,
+        )
+        try:
+            resp: pb.WaitRoundResponse = self._call(site, self.servicer.WaitRound, req)
+        except Refused as err:
+            if err.code != "UNAUTHENTICATED":
+                self._drop(site, str(err))
+                return None
+            # The session lapsed (the site was out of contact past its lease): register
+            # it again as it registered first; its next task carries the new session.
+            log.info("push.reregister", site=site)
+            try:
+                self.sessions[site] = self._call(
+                    site, self.servicer.Register, self.registrations[site]
+                )
+            except Refused as again:
+                self._drop(site, str(again))
+            return None
+        return resp
+
+    def _task(self, site: str, resp: pb.WaitRoundResponse, experiment: bytes) -> T.Task:
+        task: T.Task = {
+            "kind": T.WORK,
+            "experiment": experiment,
+            "session": self.sessions[site].SerializeToString(),
+            "wait": resp.SerializeToString(),
+        }
+        if resp.action == pb.ROUND_ACTION_TRAIN:
+            task["download"] = self._download(site, resp.plan)
+        return task
+
+    def _heartbeats(self, rounds: dict[str, int], stop: threading.Event) -> None:
+        """Keep the leases of sites whose tasks are out: the runtime says they work."""
+        interval = max(0.5, self.fed.exp.server.lease_s / 4)
+        while not stop.wait(interval):
+            for site, rnd in rounds.items():
+                req = pb.HeartbeatRequest(
+                    site_id=site,
+                    session_token=self.sessions[site].session_token,
+                    round=rnd,
+                    state="training",
+                )
+                try:
+                    self._call(site, self.servicer.Heartbeat, req)
+                except Refused as err:
+                    log.debug("push.heartbeat_refused", site=site, error=str(err))
+
+    def _step(self, pool: ThreadPoolExecutor, experiment: bytes) -> bool:
+        """One exchange: ask every site's next action, send the work; False when done."""
+        self._register_pending()
+        live = [s for s in self.sites if s in self.sessions and s not in self.refused]
+        pending = [s for s in self.registrations if s not in self.sessions | self.refused.keys()]
+        if not live:  # only sites waiting for the bootstrap site's scope: wait a little
+            self._idle.wait(self.poll_s / 4)
+            return bool(pending)
+        answers = dict(zip(live, pool.map(self._wait, live), strict=True))
+        if not pending and all(
+            a is not None and a.action == pb.ROUND_ACTION_DONE for a in answers.values()
+        ):
+            return False
+        work = {
+            s: a
+            for s, a in answers.items()
+            if a is not None and a.action in (pb.ROUND_ACTION_TRAIN, pb.ROUND_ACTION_UPLOAD_INITIAL)
+        }
+        if not work:
+            return True
+        tasks = {s: self._task(s, a, experiment) for s, a in work.items()}
+        rounds = {s: a.plan.round for s, a in work.items()}
+        stop = threading.Event()
+        hb = threading.Thread(target=self._heartbeats, args=(rounds, stop), daemon=True)
+        hb.start()
+        try:
+            replies = self.send(tasks)
+        finally:
+            stop.set()
+            hb.join()
+        for site, reply in replies.items():
+            a = work[site]
+            rnd = a.plan.round if a.action == pb.ROUND_ACTION_TRAIN else 0
+            if isinstance(reply, BaseException):
+                log.warning("push.task_failed", site=site, round=rnd, error=str(reply))
+                continue
+            try:
+                resp = self._upload(site, T.many(reply, "upload"))
+            except Refused as err:
+                log.warning("push.upload_refused", site=site, round=rnd, reason=err.reason)
+                if err.reason != "round_closed":
+                    self._drop(site, str(err))
+                continue
+            except ValueError as err:
+                self._drop(site, f"malformed reply: {err}")
+                continue
+            if resp.committed:
+                self.after[site] = rnd
+        return True
+
+    def run(self) -> Outcome:
+        outcome: dict[str, Outcome] = {}
+
+        def coordinate() -> None:
+            outcome["o"] = Coordinator(self.fed).run()
+
+        coord = threading.Thread(target=coordinate, name="dvla-coordinator", daemon=True)
+        coord.start()
+        try:
+            self._join()
+            experiment = self._experiment(self.sites[0])
+            with ThreadPoolExecutor(len(self.sites), thread_name_prefix="dvla-push") as pool:
+                while coord.is_alive() and self._step(pool, experiment):
+                    pass
+        finally:
+            if not self.fed.done:
+                self.fed.stop()
+            coord.join()
+        return outcome.get("o", Outcome(False, "coordinator ended without an outcome"))
+
+
+def run_federation(
+    exp: Any,
+    state_dir: Path,
+    sites: list[str],
+    send: Send,
+    *,
+    runtime: str,
+    partition: Path | None = None,
+    bootstrap_site: str | None = None,
+) -> Outcome:
+    """The server of one experiment under a push runtime: what ``dvla-server`` does,
+    minus gRPC (same state directory, checkpoints, rounds.jsonl and metrics file)."""
+    from argparse import Namespace
+
+    from prometheus_client import CollectorRegistry, write_to_textfile
+
+    from dvla.server.main import _partition, _StateLock
+    from dvla.server.metrics import ServerMetrics
+    from dvla.server.scope import expected_scope
+
+    state_dir.mkdir(parents=True, exist_ok=True)
+    _lock = _StateLock(state_dir)
+    structlog.contextvars.bind_contextvars(experiment=exp.name)
+    registry = CollectorRegistry()
+    metrics = ServerMetrics(registry)
+    scope = expected_scope(exp, bootstrap_site)
+    manifest = _partition(exp, Namespace(partition=str(partition) if partition else None))
+    fed = Federation(exp, state_dir, metrics, scope=scope, partition=manifest)
+    log.info("push.started", runtime=runtime, sites=len(sites), total_rounds=fed.total_rounds)
+    try:
+        outcome = PushDriver(fed, sites, send, runtime=runtime).run()
+    finally:
+        write_to_textfile(str(state_dir / "metrics.prom"), registry)
+    log.info("push.stopped", runtime=runtime, reason=outcome.reason, completed=fed.completed)
+    return outcome

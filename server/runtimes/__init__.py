@@ -1,1 +1,0 @@
-"""Server halves of the runtime adapters: Flower ServerApp, NVFlare controller."""
