@@ -20,13 +20,18 @@ LOCK_UV := .dvla/lock-tools/bin/uv
 
 # The lock is the whole resolution with hashes; nothing outside it is installed (--no-deps),
 # and the project itself goes in last without a build sandbox (its setuptools is locked).
-$(STAMP): pyproject.toml requirements.lock
+# The worked plugin examples (docs/plugins.md), each its own distribution, which the
+# tests exercise as a user installs them.
+EXAMPLES := $(sort $(dir $(wildcard examples/plugins/*/pyproject.toml)))
+
+$(STAMP): pyproject.toml requirements.lock $(addsuffix pyproject.toml,$(EXAMPLES))
 	@$(SYS_PY) deploy/lock.py --check
 	$(SYS_PY) -m venv $(VENV)
 	@echo "installing the locked environment (first use: about 4 min, 6 GB; torch is a CUDA build)"
 	$(PY) -m pip install --quiet --disable-pip-version-check --require-hashes --no-deps \
 	    -r requirements.lock
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+	$(foreach e,$(EXAMPLES),$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e $(e) &&) true
 	$(VENV)/bin/decent-vla setup
 	touch $(STAMP)
 
@@ -53,7 +58,7 @@ fuzz: $(STAMP) ## the fuzz harness at length (5000 cases a target); failures joi
 
 lint: $(STAMP) ## ruff and mypy
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/ruff format --check common server client experiment eval runtimes tiny tests bench
+	$(VENV)/bin/ruff format --check common server client experiment eval runtimes tiny tests bench examples
 	$(VENV)/bin/mypy
 
 proto: $(STAMP) ## regenerate the Python code of proto/dvla/v1

@@ -25,7 +25,7 @@ from dvla.client.scope_stream import ScopeStream
 from dvla.client.spool import DeltaSource, DeltaWriter, DownloadSpool, Spool
 from dvla.client.transfer import ENCODE_THREADS, GlobalDownload, TransferStats, upload
 from dvla.client.transport import EarlyDownload, SiteTransport, TransportError
-from dvla.common import __version__
+from dvla.common import __version__, plugins
 from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamError
 from dvla.common.config import ExperimentConfig
@@ -197,6 +197,7 @@ class SiteDaemon:
             supports_proximal=self.backend.supports_proximal,
             num_train_samples=self.backend.num_train_samples(),
             shard=shard_to_pb(self.backend.shard()),
+            plugins=[pb.PluginVersion(**p) for p in plugins.used_records(self.exp, runtime=False)],
         )
 
     def _register(self) -> None:
@@ -431,7 +432,8 @@ class SiteDaemon:
         self.backend.scope_received()
 
     def _train(self, plan: pb.RoundPlan) -> DeltaSource:
-        config = round_config_from_pb(plan)  # a key this version does not know: refused
+        # A key the experiment's strategy (as installed here) does not declare: refused.
+        config = round_config_from_pb(plan, self.exp.fl.strategy.name)
         self._download(plan)
         hb = threading.Thread(target=self._heartbeats, args=(plan.round,), daemon=True)
         stop_hb = threading.Event()

@@ -1,23 +1,38 @@
 """The experiment schema: one YAML file is one experiment (paper Fig. 3).
 
 Strict pydantic models (``extra="forbid"``): an unknown key or a wrong type fails with the
-field's path and the valid choices. Discriminated unions on ``name`` select the policy
-backend and the aggregation strategy. The paper's shorter spelling (its Fig. 3 file) is
-normalised by config_aliases.py (docs/experiments.md). No torch and no lerobot here.
+field's path and the valid choices. The policy backend, the aggregation strategy, the
+delta codec and the runtime are plugins (common/plugins.py): ``experiment_model``
+assembles the schema from the ones installed, with discriminated unions on ``name`` for
+the backend and the strategy, so a new one edits nothing here. The paper's shorter
+spelling (its Fig. 3 file) is normalised by config_aliases.py (docs/experiments.md). No
+torch and no lerobot here.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal, get_args
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Union, get_args
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializeAsAny,
+    ValidationError,
+    create_model,
+    model_validator,
+)
 
 from dvla.common.config_aliases import base_checkpoint, normalize_backend, normalize_experiment
+
+if TYPE_CHECKING:
+    from dvla.common.plugins import Registry
 
 MiB = 1024 * 1024
 # gRPC's default receive limit is 4 MiB; chunks stay well below the 8 MiB message bound
@@ -27,6 +42,13 @@ MAX_CHUNK_SIZE_BYTES = 6 * MiB
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PluginConfig(_Strict):
+    """The base of a plugin's section (``backend``, ``fl.strategy``): each plugin's model
+    narrows ``name`` to its YAML spelling, ``name: Literal["krum"] = "krum"``."""
+
+    name: str
 
 
 # ---------------------------------------------------------------------------- backends
@@ -61,7 +83,7 @@ class SchedulerConfig(_Strict):
     decay_lr: float | None = Field(None, ge=0)
 
 
-class LerobotBackendConfig(_Strict):
+class LerobotBackendConfig(PluginConfig):
     """A real lerobot VLA policy at each site."""
 
     name: Literal["lerobot"] = "lerobot"
@@ -125,7 +147,7 @@ class LerobotBackendConfig(_Strict):
         return self
 
 
-class NumpyBackendConfig(_Strict):
+class NumpyBackendConfig(PluginConfig):
     """A small deterministic numpy 'policy' for protocol tests and transport benchmarks.
 
     Not a robot policy: each local step moves the parameters towards a per-site target.
@@ -138,9 +160,6 @@ class NumpyBackendConfig(_Strict):
     seed: int = 0
     # Seconds of simulated compute per local step (0 for protocol tests).
     step_time_s: float = Field(0.0, ge=0)
-
-
-BackendConfig = Annotated[LerobotBackendConfig | NumpyBackendConfig, Field(discriminator="name")]
 
 
 # ---------------------------------------------------------------------------- data
@@ -201,26 +220,26 @@ class DataConfig(_Strict):
 
 
 # ---------------------------------------------------------------------------- strategies
-class FedAvgConfig(_Strict):
+class FedAvgConfig(PluginConfig):
     name: Literal["fedavg"] = "fedavg"
     # Server learning rate applied to the mean delta (1.0 is plain FedAvg).
     server_lr: float = Field(1.0, gt=0)
 
 
-class FedAvgMConfig(_Strict):
+class FedAvgMConfig(PluginConfig):
     name: Literal["fedavgm"] = "fedavgm"
     server_lr: float = Field(1.0, gt=0)
     momentum: float = Field(0.9, ge=0, lt=1)
 
 
-class FedProxConfig(_Strict):
+class FedProxConfig(PluginConfig):
     """FedAvg on the server; mu/2 ||theta - theta_global||^2 in each site's local loss."""
 
     name: Literal["fedprox"] = "fedprox"
     mu: float = Field(0.01, gt=0)  # paper Sec. IV-C
 
 
-class _FedOptConfig(_Strict):
+class _FedOptConfig(PluginConfig):
     # Reddi et al. 2021, "Adaptive Federated Optimization".
     lr: float = Field(1e-3, gt=0)  # paper: FedAdam with server lr 1e-3
     beta1: float = Field(0.9, ge=0, lt=1)
@@ -240,14 +259,14 @@ class FedAdagradConfig(_FedOptConfig):
     name: Literal["fedadagrad"] = "fedadagrad"
 
 
-class MedianConfig(_Strict):
+class MedianConfig(PluginConfig):
     """Coordinate-wise median of the site deltas (robust to a minority of bad sites)."""
 
     name: Literal["median"] = "median"
     server_lr: float = Field(1.0, gt=0)
 
 
-class TrimmedMeanConfig(_Strict):
+class TrimmedMeanConfig(PluginConfig):
     """Coordinate-wise mean after dropping the beta fraction at each end."""
 
     name: Literal["trimmed_mean"] = "trimmed_mean"
@@ -255,39 +274,57 @@ class TrimmedMeanConfig(_Strict):
     beta: float = Field(0.1, ge=0, lt=0.5)
 
 
-StrategyConfig = Annotated[
-    FedAvgConfig
-    | FedAvgMConfig
-    | FedProxConfig
-    | FedAdamConfig
-    | FedYogiConfig
-    | FedAdagradConfig
-    | MedianConfig
-    | TrimmedMeanConfig,
-    Field(discriminator="name"),
-]
+def _runtime_modes(execution: object) -> tuple[str, ...] | None:
+    """The modes of the runtime ``execution`` names (None: no such runtime installed)."""
+    from dvla.common.plugins import registry
+
+    for p in registry().of("runtime"):
+        if p.name == execution:
+            modes: tuple[str, ...] = p.spec.modes
+            return modes
+    return None
 
 
-# Who runs the rounds (common/runtimes.py): decent-vla's own server and sites, on this
-# machine (local) or remote (grpc), or Flower or NVIDIA FLARE (optional extras).
-Execution = Literal["local", "grpc", "flower", "nvflare"]
-OWN_EXECUTIONS = ("local", "grpc")
+def _default_mode(execution: object) -> Any:
+    """fl.runtime_mode left out: the runtime's first mode (None for one that takes none)."""
+    return (_runtime_modes(execution) or (None,))[0]
+
+
+def _runtime_mode_rule() -> str:
+    """Which runtimes take which fl.runtime_mode, from the installed ones."""
+    from dvla.common.plugins import registry
+
+    groups: dict[tuple[str, ...], list[str]] = {}
+    for p in registry().of("runtime"):
+        groups.setdefault(p.spec.modes, []).append(p.name)
+    parts = []
+    for modes, names in sorted(groups.items(), key=lambda g: not g[0]):
+        verb = "takes" if len(names) == 1 else "take"
+        takes = (
+            f"{modes[0]} (the default)" + "".join(f" or {m}" for m in modes[1:])
+            if modes
+            else "none (leave it out)"
+        )
+        parts.append(f"{' and '.join(names)} {verb} {takes}")
+    return "; ".join(parts)
 
 
 class FLConfig(_Strict):
-    execution: Execution = "local"
+    # Who runs the rounds, a runtime plugin (common/plugins.py): decent-vla's own server
+    # and sites, on this machine (local) or remote (grpc), or Flower or NVIDIA FLARE
+    # (optional extras). experiment_model narrows it to the installed names.
+    execution: str = "local"
     # Flower and NVFlare run one app two ways, chosen at launch. simulation: every site on
     # this machine (Flower's simulation runtime, NVFlare's simulator), both frameworks'
     # default and ours. deployment: the job goes to a running federation whose sites run
     # elsewhere (a Flower SuperLink, an NVFlare POC or production system). None with local
     # and grpc, which say it themselves, and then left out of the dump: their hashes stay.
     runtime_mode: Literal["simulation", "deployment"] | None = Field(
-        default_factory=lambda seen: (
-            None if seen.get("execution") in OWN_EXECUTIONS else "simulation"
-        ),
+        default_factory=lambda seen: _default_mode(seen.get("execution")),
         exclude_if=lambda v: v is None,
     )
-    strategy: StrategyConfig = FedAvgConfig()
+    # experiment_model narrows it to the union of the installed strategies' models.
+    strategy: SerializeAsAny[PluginConfig] = FedAvgConfig()
     rounds: int = Field(1, ge=1)
     local_steps: int = Field(1, ge=1)
     # Quorum: a round closes at its deadline only with at least this many uploads.
@@ -301,11 +338,16 @@ class FLConfig(_Strict):
 
     @model_validator(mode="after")
     def _runtime_mode(self) -> FLConfig:
-        if (self.execution in OWN_EXECUTIONS) != (self.runtime_mode is None):
+        modes = _runtime_modes(self.execution) or ()
+        if bool(modes) == (self.runtime_mode is None):
             raise ValueError(
                 f"fl.runtime_mode is {self.runtime_mode!r} with execution {self.execution!r}: "
-                "flower and nvflare take simulation (the default) or deployment; "
-                "local and grpc take none (leave it out)"
+                f"{_runtime_mode_rule()}"
+            )
+        if self.runtime_mode is not None and self.runtime_mode not in modes:
+            raise ValueError(
+                f"fl.runtime_mode is {self.runtime_mode!r} with execution {self.execution!r}, "
+                f"which takes {' or '.join(modes)}"
             )
         return self
 
@@ -379,6 +421,9 @@ class TransferConfig(_Strict):
     download_window_bytes: int | None = Field(
         None, ge=64 * 1024, le=256 * MiB, exclude_if=lambda v: v is None
     )
+    # How a delta becomes wire elements, a codec plugin (common/plugins.py; bf16: today's
+    # lossless one). Left out of the dump at its default, like the windows above.
+    delta_codec: str = Field("bf16", exclude_if=lambda v: v == "bf16")
 
 
 class ServerConfig(_Strict):
@@ -413,9 +458,12 @@ class ScopePinConfig(_Strict):
 
 class ExperimentConfig(_Strict):
     name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
-    backend: BackendConfig
+    # experiment_model narrows it to the union of the installed policies' models.
+    backend: SerializeAsAny[PluginConfig]
     data: DataConfig = DataConfig()
-    fl: FLConfig = FLConfig()
+    # A factory: an FLConfig checks its runtime against the installed plugins, which are
+    # not looked up at import time.
+    fl: FLConfig = Field(default_factory=FLConfig)
     eval: EvalConfig = EvalConfig()
     transfer: TransferConfig = TransferConfig()
     server: ServerConfig = ServerConfig()
@@ -461,6 +509,68 @@ class ConfigError(ValueError):
     """A config file that cannot be used; the message names the field and the valid values."""
 
 
+def _choice(models: list[type[BaseModel]]) -> Any:
+    """The discriminated union of plugin config models (one model needs no union)."""
+    if len(models) == 1:
+        return models[0]
+    return Annotated[Union[tuple(models)], Field(discriminator="name")]  # noqa: UP007
+
+
+def _names(names: tuple[str, ...]) -> Any:
+    return Literal[names]
+
+
+def _assemble(reg: Registry) -> type[ExperimentConfig]:
+    """ExperimentConfig with each plugin field narrowed to what ``reg`` holds."""
+    strategies = [p.spec.config for p in reg.of("strategy")]
+    policies = [p.spec.config for p in reg.of("policy")]
+    codecs, runtimes = reg.names("codec"), reg.names("runtime")
+    for kind, found in (("strategy", strategies), ("policy", policies), ("codec", codecs)):
+        if not found:
+            raise ConfigError(f"no {kind} plugin is installed: reinstall decent-vla")
+    if not runtimes:
+        raise ConfigError("no runtime plugin is installed: reinstall decent-vla")
+    fl = create_model(
+        "FLConfig",
+        __base__=FLConfig,
+        __module__=__name__,
+        execution=(_names(runtimes), "local"),
+        strategy=(_choice(strategies), FedAvgConfig()),
+    )
+    transfer = create_model(
+        "TransferConfig",
+        __base__=TransferConfig,
+        __module__=__name__,
+        delta_codec=(_names(codecs), Field("bf16", exclude_if=lambda v: v == "bf16")),
+    )
+    model: type[ExperimentConfig] = create_model(
+        "ExperimentConfig",
+        __base__=ExperimentConfig,
+        __module__=__name__,
+        backend=(_choice(policies), ...),
+        fl=(fl, fl()),
+        transfer=(transfer, transfer()),
+    )
+    return model
+
+
+_MODELS: dict[tuple[tuple[str, str, str], ...], type[ExperimentConfig]] = {}
+
+
+def experiment_model(reg: Registry | None = None) -> type[ExperimentConfig]:
+    """The experiment schema of the plugins in ``reg`` (default: those installed here).
+    Every experiment file is validated by it; ``ExperimentConfig`` is its base, which
+    every validated experiment is an instance of."""
+    from dvla.common.plugins import registry
+
+    reg = registry() if reg is None else reg
+    key = tuple((p.kind, p.name, p.distribution) for p in reg)
+    model = _MODELS.get(key)
+    if model is None:
+        model = _MODELS[key] = _assemble(reg)
+    return model
+
+
 @dataclass
 class _Where:
     """An error's location as the user's YAML spells it, and the schema around it."""
@@ -480,7 +590,7 @@ def _model_of(annotation: Any) -> type[BaseModel] | None:
 def _locate(loc: tuple[int | str, ...]) -> _Where:
     # pydantic puts the union member's tag in the loc (backend.lerobot.policy); the YAML
     # has no such key, so walk the schema and drop it (backend.policy).
-    where, model = _Where(), _model_of(ExperimentConfig)
+    where, model = _Where(), _model_of(experiment_model())
     for item in loc:
         if where.tags is not None and str(item) in where.tags:
             model, where.tags = where.tags[str(item)], None
@@ -541,7 +651,7 @@ def parse_config(data: Any, source: str = "<config>") -> ExperimentConfig:
             f"{source}: an experiment config is a YAML mapping, got {type(data).__name__}"
         )
     try:
-        return ExperimentConfig.model_validate(data)
+        return experiment_model().model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format_validation_error(source, err)) from None
 
@@ -559,10 +669,23 @@ def load_config(path: str | Path) -> ExperimentConfig:
     return parse_config(data, str(p))
 
 
-def export_json_schema() -> dict[str, Any]:
-    return ExperimentConfig.model_json_schema()
+def export_json_schema(distributions: set[str] | None = None) -> dict[str, Any]:
+    """The JSON schema of the installed plugins' experiments, or of those of
+    ``distributions`` only (``{"decent-vla"}``: configs/schema.json, the built-ins')."""
+    from dvla.common.plugins import Registry, registry
+
+    reg = registry()
+    if distributions is not None:
+        reg = Registry(tuple(p for p in reg if p.distribution in distributions))
+    return experiment_model(reg).model_json_schema()
 
 
 if __name__ == "__main__":
-    # `python -m dvla.common.config > configs/schema.json` regenerates the committed schema.
-    print(json.dumps(export_json_schema(), indent=2, sort_keys=True))
+    # `python -m dvla.common.config > configs/schema.json` regenerates the committed schema
+    # (decent-vla's own plugins); `--installed` prints it with every installed plugin.
+    # Run as __main__, this file is a second copy of the module: the plugins' models are
+    # the installed module's, so its schema is the one exported.
+    from dvla.common.config import export_json_schema as export
+
+    dists = None if "--installed" in sys.argv[1:] else {"decent-vla"}
+    print(json.dumps(export(dists), indent=2, sort_keys=True))

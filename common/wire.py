@@ -137,9 +137,10 @@ def round_config_to_pb(config: dict[str, ConfigValue]) -> dict[str, pb.ConfigVal
     return out
 
 
-def round_config_from_pb(plan: pb.RoundPlan) -> dict[str, ConfigValue]:
-    """A plan's round configuration, checked (ValueError for a key this version does not
-    know). A plan of a server of the previous version carries only proximal_mu."""
+def round_config_from_pb(plan: pb.RoundPlan, strategy: str | None = None) -> dict[str, ConfigValue]:
+    """A plan's round configuration, checked (ValueError for a key that strategy
+    ``strategy``, or with None every installed one, does not declare). A plan of a server
+    of the previous version carries only proximal_mu."""
     if not plan.config:
         return {"proximal_mu": plan.proximal_mu} if plan.proximal_mu else {}
     raw: dict[str, object] = {}
@@ -148,7 +149,7 @@ def round_config_from_pb(plan: pb.RoundPlan) -> dict[str, ConfigValue]:
         if which is None:
             raise ValueError(f"round configuration {key!r} has no value")
         raw[key] = getattr(v, which)
-    return check_round_config(raw)
+    return check_round_config(raw, strategy)
 
 
 def shard_to_pb(shard: ShardDeclaration) -> pb.ShardSpec:

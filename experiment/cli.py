@@ -10,6 +10,7 @@ decent-vla make-dataset OUT     a synthetic LIBERO-like LeRobotDataset
 decent-vla make-tiny POLICY OUT --dataset DIR   a tiny real lerobot policy
 decent-vla eval PRETRAINED|RUN [--round N] [--site site-K] [--tasks ...]   LIBERO
 decent-vla setup [--policy DIR ...]   LIBERO offline for any process (make install runs it)
+decent-vla plugins              the strategies, policies, codecs and runtimes installed
 """
 
 from __future__ import annotations
@@ -82,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     mt.add_argument("out", help="output pretrained directory")
     mt.add_argument("--dataset", required=True, help="dataset whose features/stats to use")
     add_eval_parser(sub)
+    sub.add_parser("plugins", help="list the installed plugins: kind, name, distribution")
     st = sub.add_parser(
         "setup", help="make LIBERO usable offline by any process (lerobot-eval included)"
     )
@@ -92,6 +94,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="an export moved to this machine: register its vlm/ in the hub cache (repeatable)",
     )
     return p
+
+
+def _plugins() -> int:
+    """``decent-vla plugins``: every installed plugin, one row each."""
+    from dvla.common.plugins import PluginError, registry
+
+    try:
+        reg = registry()
+    except PluginError as err:
+        print(f"decent-vla plugins: {err}", file=sys.stderr)
+        return exitcodes.FAILURE
+    rows = [("kind", "name", "distribution", "version")]
+    rows += [(p.kind, p.name, p.distribution, p.version) for p in reg]
+    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+    for r in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+    return exitcodes.OK
 
 
 def _setup(policies: list[str]) -> int:
@@ -264,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         if args.command == "demo":
             return _demo(args.out)
+        if args.command == "plugins":
+            return _plugins()
         if args.command == "payload":
             return _payload(args.config)
         if args.command == "pin":

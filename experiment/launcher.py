@@ -22,7 +22,7 @@ from typing import IO, Any
 import structlog
 import yaml
 
-from dvla.common import exitcodes
+from dvla.common import exitcodes, plugins
 from dvla.common.atomic import write_bytes_atomic, write_json_atomic
 from dvla.common.config import (
     ConfigError,
@@ -45,6 +45,10 @@ log = structlog.get_logger("dvla.run")
 
 class RunError(RuntimeError):
     pass
+
+
+# The plugins a run started with (common/plugins.py Plugin.record), in its directory.
+PLUGINS_FILE = "plugins.json"
 
 
 def tool_log(out: Path) -> Path:
@@ -87,10 +91,6 @@ class Daemon:
             return ""
 
 
-# Runtimes that push tasks to sites: one child process runs them (experiment/*_run.py).
-PUSH_RUNTIMES = ("flower", "nvflare")
-
-
 def _spawn(name: str, argv: list[str], logs: Path, ready: Path) -> Daemon:
     ready.unlink(missing_ok=True)
     log_path = logs / f"{name}.log"
@@ -118,6 +118,7 @@ def prepare_run_dir(exp: ExperimentConfig, config_path: Path, out: Path, resume:
                 f"--resume: {config_path} differs from the config {out} was "
                 "started with; resume with the same file, or use a new --out"
             )
+        _check_plugins(out / PLUGINS_FILE, plugins.used_records(exp))
         return
     if stored.exists():
         raise RunError(
@@ -128,7 +129,26 @@ def prepare_run_dir(exp: ExperimentConfig, config_path: Path, out: Path, resume:
     write_bytes_atomic(
         out / "config.yaml", yaml.safe_dump(exp.model_dump(mode="json"), sort_keys=False).encode()
     )
+    write_json_atomic(out / PLUGINS_FILE, plugins.used_records(exp))
     write_bytes_atomic(stored, (exp.config_hash() + "\n").encode())
+
+
+def _check_plugins(path: Path, installed: list[dict[str, str]]) -> None:
+    """A resumed run goes on with the plugin versions it started with (a run of the
+    previous version, which wrote no plugins.json, records them now)."""
+    if not path.exists():
+        write_json_atomic(path, installed)
+        return
+    started = {(p["kind"], p["name"]): p for p in json.loads(path.read_text())}
+    for p in installed:
+        was = started.get((p["kind"], p["name"]))
+        if was is not None and was != p:
+            raise RunError(
+                f"--resume: the run started with {p['kind']} {p['name']!r} from "
+                f"{was['distribution']} {was['version']}; this environment has "
+                f"{p['distribution']} {p['version']}. Install {was['distribution']}=="
+                f"{was['version']} to carry it on, or start a new --out"
+            )
 
 
 def _load_or_make_partition(exp: ExperimentConfig, out: Path) -> PartitionManifest | None:
@@ -188,18 +208,22 @@ class Launcher:
     def _scope_args(self) -> list[str]:
         """Local sites are this launcher's own processes: the first seeds the scope unless
         the experiment defines it (server/scope.py). A grpc run pins it first (pin_run)."""
-        if self.exp.fl.execution == "grpc" or self.exp.scope_pin is not None:
+        remote = not plugins.runtime(self.exp.fl.execution).sites_local
+        if remote or self.exp.scope_pin is not None:
             return []
         if isinstance(self.exp.backend, NumpyBackendConfig):
             return []
         return ["--bootstrap-site", self.plan.site_ids[0]]
 
     def start_runtime(self) -> Daemon:
-        """Flower or NVFlare carries the rounds: one child process runs the runtime (and
-        stops what it starts); RUN/server and RUN/sites fill as under local."""
+        """A runtime plugin with a launch module (Flower, NVFlare) carries the rounds: one
+        child process runs it (and stops what it starts); RUN/server and RUN/sites fill as
+        under local."""
         runtime = self.exp.fl.execution
-        mode = self.exp.fl.runtime_mode or "simulation"
-        argv = [sys.executable, "-m", f"dvla.runtimes.{runtime}.launch", mode]
+        spec = plugins.runtime(runtime)
+        assert spec.launch is not None, f"runtime {runtime!r} has no launch module"
+        mode = self.exp.fl.runtime_mode or spec.modes[0]
+        argv = [sys.executable, "-m", spec.launch, mode]
         argv += ["--out", str(self.out)]
         for sid in self.plan.site_ids:
             argv += ["--site", sid]
@@ -339,7 +363,7 @@ def run_experiment(
     if dry_run:
         print(format_plan(make_plan(exp, dataset_optional=True)))
         return exitcodes.OK
-    require_runtime(exp.fl.execution)  # before the run directory: refused, nothing written
+    runtime = require_runtime(exp.fl.execution)  # before the run dir: refused, nothing written
     prepare_run_dir(exp, config_path, out, resume)
     if exp.eval.only:
         from dvla.experiment.evalonly import evaluate_only
@@ -351,7 +375,7 @@ def run_experiment(
     part = _load_or_make_partition(exp, out)
     plan = make_plan(exp, part, with_payload=False)
     print(format_plan(plan), flush=True)
-    if tls_dir and exp.fl.execution != "grpc":
+    if tls_dir and runtime.sites_local:
         raise RunError(
             "--tls-dir is for execution grpc (remote sites); local sites talk "
             "to the server over loopback"
@@ -366,9 +390,9 @@ def run_experiment(
 
     signal.signal(signal.SIGTERM, on_term)
     try:
-        if exp.fl.execution in PUSH_RUNTIMES:
+        if runtime.launch is not None:
             server = launcher.start_runtime()
-            mode = exp.fl.runtime_mode or "simulation"
+            mode = exp.fl.runtime_mode or runtime.modes[0]
             progress.note(f"{exp.fl.execution} {mode}: pid {server.popen.pid}, logs in {out}/logs")
         else:
             server = launcher.start_server(out / "config.yaml")
@@ -376,9 +400,9 @@ def run_experiment(
                 f"server on {server.ready['grpc_address']} "
                 f"(metrics {server.ready['metrics_address']})"
             )
-        if exp.fl.execution in PUSH_RUNTIMES:
+        if runtime.launch is not None:
             pass  # its one process runs the server and the sites
-        elif exp.fl.execution == "grpc":
+        elif not runtime.sites_local:
             port = server.ready["grpc_address"].rsplit(":", 1)[1]
             progress.note(
                 f"waiting for {exp.num_clients} site(s): run on each site\n  "

@@ -15,6 +15,7 @@ from pathlib import Path
 import structlog
 import yaml
 
+from dvla.common import plugins
 from dvla.common.atomic import write_bytes_atomic
 from dvla.common.codec import stream_digest
 from dvla.common.config import ExperimentConfig, NumpyBackendConfig, ScopePinConfig, load_config
@@ -83,7 +84,7 @@ def pin_run(exp: ExperimentConfig, out: Path) -> ExperimentConfig:
     """Remote sites are nobody's own processes: a grpc run pins the scope in its config
     (computed here like a site's registration) before the server starts."""
     if (
-        exp.fl.execution != "grpc"
+        plugins.runtime(exp.fl.execution).sites_local
         or exp.scope_pin is not None
         or isinstance(exp.backend, NumpyBackendConfig)
     ):

@@ -21,12 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from dvla.common import plugins
 from dvla.common.config import (
     ConfigError,
     ExperimentConfig,
-    FedAvgConfig,
-    FedAvgMConfig,
-    FedProxConfig,
     LerobotBackendConfig,
     load_config,
 )
@@ -290,13 +288,11 @@ def _scope(cfg: ExperimentConfig) -> str:
 
 
 def _strategy(cfg: ExperimentConfig) -> str:
-    """The name and the one knob the paper varies (FedProx mu, FedOpt server lr)."""
+    """The strategy plugin's label: its name and the knob the paper varies (FedProx mu,
+    FedOpt server lr)."""
     s = cfg.fl.strategy
-    if isinstance(s, FedProxConfig):
-        return f"fedprox mu={s.mu:g}"
-    if isinstance(s, FedAvgConfig | FedAvgMConfig):
-        return s.name if s.server_lr == 1.0 else f"{s.name} lr={s.server_lr:g}"
-    return f"{s.name} lr={s.lr:g}"
+    label = plugins.strategy(s.name).label
+    return s.name if label is None else label(s)
 
 
 SUMMARY_HEADERS = ["run", "policy", "scope", "strategy", "clients", "rounds",

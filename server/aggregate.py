@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from dvla.common.tensors import fast_kernels
-from dvla.server.strategy import Strategy
+from dvla.server.strategy import Strategy, SurveyingStrategy
 
 BLOCK_ELEMS = 1 << 16  # 64 Ki elements: a block's passes stay in cache (measured fastest)
 WINDOW_BYTES = 4 << 20  # of each spool mapped at a time (SpoolReader)
@@ -196,6 +196,10 @@ def aggregate(
     try:
         block = _Block(readers, weights, clip, np.empty(min(BLOCK_ELEMS, numel), np.uint32))
         strategy.begin_round(round)
+        if isinstance(strategy, SurveyingStrategy):
+            for start in range(0, numel, BLOCK_ELEMS):
+                block.start, block.stop = start, min(start + BLOCK_ELEMS, numel)
+                strategy.survey(block)
         for start in range(0, numel, BLOCK_ELEMS):
             stop = min(start + BLOCK_ELEMS, numel)
             block.start, block.stop = start, stop

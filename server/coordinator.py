@@ -192,6 +192,7 @@ class Coordinator:
             "broadcast_s": round(r.broadcast_s, 6),
             "num_samples": sum(u.num_samples for u in updates),
             "weighting": fed.exp.data.weighting,
+            "plugins": fed.plugins,
             "sites": {
                 u.site_id: dict(
                     u.metrics,

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import structlog
 
+from dvla.common import plugins
 from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamFormat
 from dvla.common.config import ExperimentConfig
@@ -48,7 +49,13 @@ from dvla.server.rounds import (
     select_sites,
 )
 from dvla.server.scope import ExpectedScope, expected_scope
-from dvla.server.sites import FederationError, SiteRegistry, check_initial, check_manifest
+from dvla.server.sites import (
+    FederationError,
+    SiteRegistry,
+    check_initial,
+    check_manifest,
+    check_plugins,
+)
 from dvla.server.strategies import build_strategy
 from dvla.server.upload_rules import check_upload_open
 from dvla.server.uploads import (
@@ -87,6 +94,11 @@ class Federation:
         self.store = CheckpointStore(self.layout.checkpoints, exp.server.keep_checkpoints)
         self.store.drop_partial()
         self.strategy = build_strategy(exp.fl.strategy)
+        # What computed each round, in every rounds.jsonl row: the strategy, policy and
+        # codec plugins' distributions and versions. The runtime only carries messages
+        # (the local/Flower/NVFlare rows are identical); the run directory's
+        # plugins.json names it.
+        self.plugins = plugins.used_records(exp, runtime=False)
         self.roundlog = RoundLog(self.layout)
         # Everything below is guarded by _cond.
         self._cond = threading.Condition()
@@ -186,8 +198,10 @@ class Federation:
         supports_proximal: bool,
         num_train_samples: int,
         shard: ShardDeclaration | None = None,
+        plugins: list[dict[str, str]] | None = None,
     ) -> dict[str, Any]:
         now = self.clock()
+        check_plugins(self.plugins, plugins or [], site_id)
         try:
             check_shard(self.exp, self.partition, site_id, shard)
         except ShardMismatch as err:
@@ -530,7 +544,9 @@ class Federation:
         selection is persisted when it opens for that reason. The strategy's
         configuration of the round is checked here: a key no site knows stops the
         server instead of being ignored by every site."""
-        config = check_round_config(self.strategy.configure_round(number))
+        config = check_round_config(
+            self.strategy.configure_round(number), self.exp.fl.strategy.name
+        )
         with self._cond:
             now = self.clock()
             selected = set(rec.carried) | (

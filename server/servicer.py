@@ -70,6 +70,29 @@ def _label(value: str, what: str) -> str:
     return value
 
 
+# A site declares the plugins of one experiment: a few (strategy, policy, codec, runtime).
+_MAX_PLUGINS = 16
+
+
+def _plugins(request: pb.RegisterRequest) -> list[dict[str, str]]:
+    """The plugins a registrant declares, each field a bounded label."""
+    if len(request.plugins) > _MAX_PLUGINS:
+        raise FederationError(
+            "INVALID_ARGUMENT",
+            "bad_metadata",
+            f"{len(request.plugins)} plugins declared; at most {_MAX_PLUGINS}",
+        )
+    return [
+        {
+            "kind": _label(p.kind, "plugin kind"),
+            "name": _label(p.name, "plugin name"),
+            "distribution": _label(p.distribution, "plugin distribution"),
+            "version": _label(p.version, "plugin version"),
+        }
+        for p in request.plugins
+    ]
+
+
 # What a download posted ahead of its round (DownloadRequest.wait_s) may end with.
 _NO_ROUND_YET = frozenset({"round_not_open", "not_selected"})
 
@@ -164,6 +187,7 @@ class FederationServicer(pb_grpc.FederationServicer):
                 request.supports_proximal,
                 request.num_train_samples,
                 self._shard(request),
+                _plugins(request),
             )
         except FederationError as err:
             return self._fail(context, err, site=request.site_id)

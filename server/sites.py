@@ -91,6 +91,36 @@ def check_manifest(expected: Manifest, got: Manifest, site_id: str) -> None:
         ) from None
 
 
+# The distribution whose plugins a site of the previous version (which declares none)
+# has too: its own built-ins.
+_BUILTIN_DISTRIBUTION = "decent-vla"
+
+
+def check_plugins(
+    expected: list[dict[str, str]], declared: list[dict[str, str]], site_id: str
+) -> None:
+    """Refuse a site that runs one of the experiment's plugins (``expected``: strategy,
+    policy and codec, as the server has them) at another distribution or version. A site
+    that declares none of a built-in is of the previous version, which had only those."""
+    have = {(d["kind"], d["name"]): d for d in declared}
+    for want in expected:
+        got = have.get((want["kind"], want["name"]))
+        if got is None and (declared or want["distribution"] != _BUILTIN_DISTRIBUTION):
+            got = {"distribution": "nothing", "version": "installed"}
+        if got is not None and (got["distribution"], got["version"]) != (
+            want["distribution"],
+            want["version"],
+        ):
+            raise FederationError(
+                "FAILED_PRECONDITION",
+                "plugin_version",
+                f"site {site_id!r} is refused: its {want['kind']} {want['name']!r} is "
+                f"{got['distribution']} {got['version']}; the server runs "
+                f"{want['distribution']} {want['version']}. Install "
+                f"{want['distribution']}=={want['version']} at the site",
+            )
+
+
 def check_initial(expected: str, got: str, site_id: str, whose: str) -> None:
     """Refuse a site whose initial scope digest is not ``expected`` (``whose``: the
     federation's, once seeded, or the experiment's)."""

@@ -59,3 +59,18 @@ class Strategy(Protocol):
         ...
 
     def load_scalar_state(self, state: dict[str, Any]) -> None: ...
+
+
+@runtime_checkable
+class SurveyingStrategy(Strategy, Protocol):
+    """A strategy that must see the whole round before it folds any block (Krum scores
+    each update by its distance to the others over the whole scope).
+
+    ``aggregate`` then makes two passes over the spools: ``survey`` sees every block once
+    (the same blocks, in the same order, as ``apply`` will), then ``apply`` sees them
+    again. Memory stays a few block buffers; what the strategy keeps from the survey is
+    its own (a sites x sites matrix for Krum)."""
+
+    def survey(self, updates: BlockUpdates) -> None:
+        """Called for every block, in order, after ``begin_round`` and before any apply."""
+        ...

@@ -1,7 +1,8 @@
 """Policy backends, one file each, and the one builder that maps config to backend.
 
-Heavy imports (torch, lerobot) happen only inside the branch that needs them, so the
-numpy backend and the daemon start without torch.
+Which backend a name means is the plugin registry's (common/plugins.py): a policy plugin
+names its builder ``module:callable``, imported only when a site builds it, so the numpy
+backend and the daemon start without torch.
 """
 
 from __future__ import annotations
@@ -10,7 +11,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dvla.client.backend import PolicyBackend
-from dvla.common.config import ExperimentConfig, LerobotBackendConfig, NumpyBackendConfig
+from dvla.common import plugins
+from dvla.common.config import ExperimentConfig
+from dvla.common.plugins import PluginError, resolve
 
 
 @dataclass(frozen=True)
@@ -28,13 +31,11 @@ class SiteData:
 def build_backend(
     exp: ExperimentConfig, *, site_id: str, data: SiteData, state_dir: Path
 ) -> PolicyBackend:
-    cfg = exp.backend
-    if isinstance(cfg, NumpyBackendConfig):
-        from dvla.client.backends.numpy_backend import NumpyBackend
-
-        return NumpyBackend(cfg, site_id=site_id)
-    if isinstance(cfg, LerobotBackendConfig):
-        from dvla.client.backends.lerobot_backend import build_lerobot_backend
-
-        return build_lerobot_backend(exp, site_id=site_id, data=data, state_dir=state_dir)
-    raise ValueError(f"unknown backend {cfg!r}; valid: lerobot, numpy")
+    spec = plugins.registry().get("policy", exp.backend.name).spec
+    backend = resolve(spec.build)(exp, site_id=site_id, data=data, state_dir=state_dir)
+    if not isinstance(backend, PolicyBackend):
+        raise PluginError(
+            f"policy plugin {exp.backend.name!r} built a {type(backend).__name__}, which is "
+            "not a PolicyBackend (client/backend.py)"
+        )
+    return backend

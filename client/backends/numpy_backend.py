@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from dvla.client.backend import TrainPlan, TrainResult
-from dvla.common.config import NumpyBackendConfig
+from dvla.common.config import ExperimentConfig, NumpyBackendConfig
 from dvla.common.numpy_scope import initial_scope, tensor_name
 from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import Manifest, TensorSpec, bf16_bits_to_f32
@@ -126,3 +126,10 @@ class NumpyBackend:
 
     def load_personal(self, directory: Path) -> bool:
         return False
+
+
+def build(exp: ExperimentConfig, *, site_id: str, data: object, state_dir: Path) -> NumpyBackend:
+    """The policy plugin's builder (common/builtin_plugins.py): no data, no state."""
+    if not isinstance(exp.backend, NumpyBackendConfig):
+        raise TypeError(f"backend {exp.backend.name!r} is not the numpy backend")
+    return NumpyBackend(exp.backend, site_id=site_id)

@@ -1,48 +1,68 @@
-"""Strategy plugins, one file each, and the builder from the experiment's fl.strategy.
+"""The built-in strategies, one file each, and the builder from the experiment's fl.strategy.
 
-FedOpt and the robust aggregators run numba kernels (``kernels.py``); they are imported
-when one is built, so a FedAvg server does not load them (it loads numba for the bulk
-path's kernels only, common/bf16_kernels.py, where a scope is large enough to need them).
+Which strategy a name means is the plugin registry's (common/plugins.py): a strategy
+plugin names its server part ``module:callable``, called here with its config. The
+built-ins' callables are below (common/builtin_plugins.py names them). FedOpt and the
+robust aggregators run numba kernels (``kernels.py``); they are imported when one is
+built, so a FedAvg server does not load them (it loads numba for the bulk path's kernels
+only, common/bf16_kernels.py, where a scope is large enough to need them).
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 from dvla.common.config import (
-    FedAdagradConfig,
-    FedAdamConfig,
     FedAvgConfig,
     FedAvgMConfig,
     FedProxConfig,
-    FedYogiConfig,
     MedianConfig,
-    StrategyConfig,
+    PluginConfig,
     TrimmedMeanConfig,
 )
+from dvla.common.plugins import PluginError, resolve, strategy
 from dvla.server.strategies.fedavg import FedAvg, FedAvgM, FedProx
 from dvla.server.strategy import Strategy
 
 
-def build_strategy(cfg: StrategyConfig) -> Strategy:
-    match cfg:
-        case FedAvgConfig():
-            return FedAvg(server_lr=cfg.server_lr)
-        case FedProxConfig():
-            return FedProx(mu=cfg.mu)
-        case FedAvgMConfig():
-            return FedAvgM(server_lr=cfg.server_lr, momentum=cfg.momentum)
-        case FedAdamConfig() | FedYogiConfig() | FedAdagradConfig():
-            from dvla.server.strategies.fedopt import FedOpt
+def build_strategy(cfg: PluginConfig) -> Strategy:
+    """The Strategy of the installed plugin that ``cfg.name`` names."""
+    built = resolve(strategy(cfg.name).server)(cfg)
+    if not isinstance(built, Strategy):
+        raise PluginError(
+            f"strategy plugin {cfg.name!r} built a {type(built).__name__}, which is not a "
+            "Strategy (server/strategy.py: name, state_names, configure_round, begin_round, "
+            "apply, scalar_state, load_scalar_state)"
+        )
+    return built
 
-            return FedOpt(cfg.name, lr=cfg.lr, beta1=cfg.beta1, beta2=cfg.beta2, tau=cfg.tau)
-        case MedianConfig():
-            from dvla.server.strategies.robust import Median
 
-            return Median(server_lr=cfg.server_lr)
-        case TrimmedMeanConfig():
-            from dvla.server.strategies.robust import TrimmedMean
+def build_fedavg(cfg: FedAvgConfig) -> Strategy:
+    return FedAvg(server_lr=cfg.server_lr)
 
-            return TrimmedMean(server_lr=cfg.server_lr, beta=cfg.beta)
-    raise ValueError(
-        f"unknown strategy {cfg!r}; valid: fedavg, fedavgm, fedprox, fedadam, "
-        "fedyogi, fedadagrad, median, trimmed_mean"
-    )
+
+def build_fedprox(cfg: FedProxConfig) -> Strategy:
+    return FedProx(mu=cfg.mu)
+
+
+def build_fedavgm(cfg: FedAvgMConfig) -> Strategy:
+    return FedAvgM(server_lr=cfg.server_lr, momentum=cfg.momentum)
+
+
+def build_fedopt(cfg: Any) -> Strategy:
+    """FedAdam, FedYogi and FedAdagrad (their configs share the knobs)."""
+    from dvla.server.strategies.fedopt import FedOpt
+
+    return FedOpt(cfg.name, lr=cfg.lr, beta1=cfg.beta1, beta2=cfg.beta2, tau=cfg.tau)
+
+
+def build_median(cfg: MedianConfig) -> Strategy:
+    from dvla.server.strategies.robust import Median
+
+    return Median(server_lr=cfg.server_lr)
+
+
+def build_trimmed_mean(cfg: TrimmedMeanConfig) -> Strategy:
+    from dvla.server.strategies.robust import TrimmedMean
+
+    return TrimmedMean(server_lr=cfg.server_lr, beta=cfg.beta)

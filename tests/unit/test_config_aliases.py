@@ -10,7 +10,12 @@ from typing import Any
 import pytest
 import yaml
 
-from dvla.common.config import ConfigError, ExperimentConfig, load_config, parse_config
+from dvla.common.config import (
+    ConfigError,
+    experiment_model,
+    load_config,
+    parse_config,
+)
 
 PAPER = Path(__file__).resolve().parents[2] / "configs" / "paper"
 FIG3 = PAPER / "fig3_smolvla_libero_fl.yaml"
@@ -94,7 +99,7 @@ def test_fig3_equals_its_canonical_twin() -> None:
     assert fig3.canonical_json() == twin.canonical_json()
     assert fig3.config_hash() == twin.config_hash()
     # The resolved file is a fixed point: loading its dump changes nothing.
-    again = ExperimentConfig.model_validate(fig3.model_dump(mode="json"))
+    again = experiment_model().model_validate(fig3.model_dump(mode="json"))
     assert again.config_hash() == fig3.config_hash()
 
 
@@ -236,7 +241,7 @@ def test_errors_name_the_key_as_the_file_spells_it() -> None:
     message = _error(data)
     assert "backend.lora.r: Input should be greater than or equal to 1 (got 0)" in message
     assert "backend.policy: Input should be 'smolvla', 'pi05' or 'groot' (got 'openvla')" in message
-    assert "fl.execution: Input should be 'local', 'grpc', 'flower' or 'nvflare'" in message
+    assert "fl.execution: Input should be 'flower', 'grpc', 'local' or 'nvflare'" in message
     # No follow-on errors from the defaults computed from a failed key (backend.pretrained,
     # fl.runtime_mode).
     assert "(3 error(s))" in message and "pretrained" not in message

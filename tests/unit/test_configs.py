@@ -12,10 +12,10 @@ import yaml
 
 from dvla.common.config import (
     ConfigError,
-    ExperimentConfig,
     FedAdamConfig,
     FedProxConfig,
     LerobotBackendConfig,
+    experiment_model,
     load_config,
     parse_config,
 )
@@ -132,10 +132,12 @@ def _set(data: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
             {"name": "fedfoo"},
             [
                 "fl.strategy: unknown name 'fedfoo'",
-                "valid names: fedavg, fedavgm, fedprox, fedadam, fedyogi, fedadagrad",
+                # Every installed strategy, by name (the Krum example plugin sits in between).
+                "valid names: fedadagrad, fedadam, fedavg, fedavgm, fedprox, fedyogi, ",
+                "median, trimmed_mean",
             ],
         ),
-        ("fl.strategy", {"mu": 0.1}, ["fl.strategy: no name given; valid names: fedavg"]),
+        ("fl.strategy", {"mu": 0.1}, ["fl.strategy: no name given; valid names: fedadagrad"]),
         (
             "fl.strategy",
             {"name": "fedprox", "mu": -1},
@@ -175,13 +177,13 @@ def _set(data: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
             [
                 "fl.runtime_mode is 'simulation' with execution 'grpc'",
                 "flower and nvflare take simulation (the default) or deployment",
-                "local and grpc take none (leave it out)",
+                "grpc and local take none (leave it out)",
             ],
         ),
         (
             "fl.execution",
             "ray",
-            ["fl.execution: Input should be 'local', 'grpc', 'flower' or 'nvflare' (got 'ray')"],
+            ["fl.execution: Input should be 'flower', 'grpc', 'local' or 'nvflare' (got 'ray')"],
         ),
         ("backend.outside_scope", "personal", ["'personal' but backend.scope is 'full'"]),
         (
@@ -254,7 +256,7 @@ def test_errors_are_all_listed(tmp_path: Path) -> None:
 
 def test_loaded_paper_config_round_trips() -> None:
     cfg = load_config(PAPER / "groot_libero_personal_backbone.yaml")
-    again = ExperimentConfig.model_validate(cfg.model_dump(mode="json"))
+    again = experiment_model().model_validate(cfg.model_dump(mode="json"))
     assert again.config_hash() == cfg.config_hash()
 
 

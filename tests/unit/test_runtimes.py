@@ -11,8 +11,9 @@ from typing import get_args
 import pytest
 
 from dvla.common import runtimes
-from dvla.common.config import ConfigError, Execution, load_config
-from dvla.common.runtimes import RUNTIMES, RuntimeUnavailable, require_runtime
+from dvla.common.config import ConfigError, experiment_model, load_config
+from dvla.common.plugins import registry
+from dvla.common.runtimes import RuntimeUnavailable, require_runtime
 
 FIG3 = Path(__file__).resolve().parents[2] / "configs" / "paper" / "fig3_smolvla_libero_fl.yaml"
 
@@ -28,8 +29,12 @@ def _installed(*modules: str):  # type: ignore[no-untyped-def]
     return find_spec
 
 
-def test_every_execution_has_a_runtime() -> None:
-    assert tuple(RUNTIMES) == get_args(Execution)
+def test_every_execution_is_an_installed_runtime() -> None:
+    fl = experiment_model().model_fields["fl"].annotation
+    assert fl is not None
+    execution = fl.model_fields["execution"].annotation
+    assert get_args(execution) == registry().names("runtime")
+    assert set(registry().names("runtime")) >= {"local", "grpc", "flower", "nvflare"}
 
 
 @pytest.mark.parametrize(
@@ -70,7 +75,9 @@ def test_our_own_runtime_needs_no_extra(monkeypatch: pytest.MonkeyPatch, name: s
 
 
 def test_an_unknown_runtime_names_the_valid_ones() -> None:
-    with pytest.raises(ValueError, match=r"unknown runtime 'ray'; valid runtimes: local, grpc, "):
+    with pytest.raises(
+        ValueError, match=r"unknown runtime 'ray'; valid runtimes: flower, grpc, local, nvflare"
+    ):
         require_runtime("ray")
 
 

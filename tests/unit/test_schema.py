@@ -1,5 +1,6 @@
 """Guard: configs/schema.json is the experiment schema users and editors validate against;
-it must not drift from common/config.py."""
+it must not drift from common/config.py and decent-vla's own plugins (the schema of an
+environment with more plugins installed is ``python -m dvla.common.config --installed``)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ REGENERATE = "python -m dvla.common.config > configs/schema.json"
 
 
 def expected_schema_text() -> str:
-    return json.dumps(export_json_schema(), indent=2, sort_keys=True) + "\n"
+    return json.dumps(export_json_schema({"decent-vla"}), indent=2, sort_keys=True) + "\n"
 
 
 def test_schema_json_matches_the_models() -> None:

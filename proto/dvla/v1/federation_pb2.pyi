@@ -142,7 +142,7 @@ class ShardSpec(_message.Message):
     def __init__(self, episodes_sha256: _Optional[str] = ..., num_episodes: _Optional[int] = ..., num_frames: _Optional[int] = ..., features: _Optional[_Iterable[_Union[FeatureSpec, _Mapping]]] = ...) -> None: ...
 
 class RegisterRequest(_message.Message):
-    __slots__ = ("site_id", "software_version", "manifest", "initial_sha256", "backend", "supports_proximal", "num_train_samples", "shard")
+    __slots__ = ("site_id", "software_version", "manifest", "initial_sha256", "backend", "supports_proximal", "num_train_samples", "shard", "plugins")
     SITE_ID_FIELD_NUMBER: _ClassVar[int]
     SOFTWARE_VERSION_FIELD_NUMBER: _ClassVar[int]
     MANIFEST_FIELD_NUMBER: _ClassVar[int]
@@ -151,6 +151,7 @@ class RegisterRequest(_message.Message):
     SUPPORTS_PROXIMAL_FIELD_NUMBER: _ClassVar[int]
     NUM_TRAIN_SAMPLES_FIELD_NUMBER: _ClassVar[int]
     SHARD_FIELD_NUMBER: _ClassVar[int]
+    PLUGINS_FIELD_NUMBER: _ClassVar[int]
     site_id: str
     software_version: str
     manifest: _containers.RepeatedCompositeFieldContainer[TensorSpec]
@@ -159,7 +160,20 @@ class RegisterRequest(_message.Message):
     supports_proximal: bool
     num_train_samples: int
     shard: ShardSpec
-    def __init__(self, site_id: _Optional[str] = ..., software_version: _Optional[str] = ..., manifest: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., initial_sha256: _Optional[bytes] = ..., backend: _Optional[str] = ..., supports_proximal: _Optional[bool] = ..., num_train_samples: _Optional[int] = ..., shard: _Optional[_Union[ShardSpec, _Mapping]] = ...) -> None: ...
+    plugins: _containers.RepeatedCompositeFieldContainer[PluginVersion]
+    def __init__(self, site_id: _Optional[str] = ..., software_version: _Optional[str] = ..., manifest: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., initial_sha256: _Optional[bytes] = ..., backend: _Optional[str] = ..., supports_proximal: _Optional[bool] = ..., num_train_samples: _Optional[int] = ..., shard: _Optional[_Union[ShardSpec, _Mapping]] = ..., plugins: _Optional[_Iterable[_Union[PluginVersion, _Mapping]]] = ...) -> None: ...
+
+class PluginVersion(_message.Message):
+    __slots__ = ("kind", "name", "distribution", "version")
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    DISTRIBUTION_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    kind: str
+    name: str
+    distribution: str
+    version: str
+    def __init__(self, kind: _Optional[str] = ..., name: _Optional[str] = ..., distribution: _Optional[str] = ..., version: _Optional[str] = ...) -> None: ...
 
 class RegisterResponse(_message.Message):
     __slots__ = ("experiment", "session_token", "upload_initial", "completed_rounds", "total_rounds", "upload_format", "heartbeat_interval_s")
