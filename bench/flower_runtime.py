@@ -26,7 +26,7 @@ import psutil
 from link import LinkEmulator
 from transport import STEADY_ROUND, _mean, _status_kib
 
-from dvla.common.procs import stop_tree
+from dvla.common.supervisor import ChildExited, Supervisor
 
 FLWR_VERSION = "1.42.0"
 BENCH = Path(__file__).resolve().parent
@@ -133,23 +133,16 @@ def _name(p: psutil.Process) -> str:
     return next((a for a in args if a.startswith(("flower-", "flwr-"))), args[0] if args else "?")
 
 
-def stop_trees(pids: list[int], grace_s: float = 10.0) -> None:
-    """SIGTERM every process of these trees by PID (Flower starts its SuperExec and app
-    processes in sessions of their own), then SIGKILL what is left after ``grace_s``."""
-    stop_tree(pids, grace_s)
-
-
-def _wait_port(port: int, proc: subprocess.Popen[bytes], log: Path, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"flower-superlink exited ({proc.returncode})\n{tail(log)}")
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=1).close()
-            return
-        except OSError:
-            time.sleep(0.2)  # uvicorn binds once the app is built
-    raise RuntimeError(f"flower-superlink not listening on {port} in {timeout_s} s\n{tail(log)}")
+def _wait_port(port: int, procs: Supervisor, timeout_s: float) -> None:
+    log = procs["superlink"].log_path
+    try:  # uvicorn binds once the app is built
+        procs.wait_port(port, timeout_s)
+    except ChildExited as err:
+        code = err.child.returncode
+        raise RuntimeError(f"flower-superlink exited ({code})\n{tail(log)}") from None
+    except TimeoutError:
+        msg = f"flower-superlink not listening on {port} in {timeout_s} s\n{tail(log)}"
+        raise RuntimeError(msg) from None
 
 
 class FlowerRuntime:
@@ -173,16 +166,15 @@ class FlowerRuntime:
             PYTHONUNBUFFERED="1",
         )
         self.env.pop("VIRTUAL_ENV", None)
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        # In our own session, stopped by PID with their trees (Flower starts its SuperExec
+        # and app processes in sessions of their own); SIGKILL after 10 s.
+        self.procs = Supervisor(home, append=False, grace_s=10)
         self.relays: list[LinkEmulator] = []
         self.watch: TreeWatch | None = None
 
     def _spawn(self, name: str, *args: str) -> None:
-        log = open(self.home / f"{name}.log", "wb")  # noqa: SIM115 (the child holds it)
-        self.procs[name] = subprocess.Popen(
-            [str(self.bin / args[0]), *args[1:]], stdout=log, stderr=subprocess.STDOUT,
-            env=self.env, cwd=self.home,
-        )  # fmt: skip
+        argv = [str(self.bin / args[0]), *args[1:]]
+        self.procs.spawn(name, argv, env=self.env, cwd=self.home, session=False)
 
     def __enter__(self) -> FlowerRuntime:
         link_port, *node_ports = free_ports(1 + SITES)
@@ -190,7 +182,7 @@ class FlowerRuntime:
             self._spawn("superlink", "flower-superlink", "--insecure", "--host", "127.0.0.1",
                         "--port", str(link_port),
                         "--disable-runtime-dependency-installation")  # fmt: skip
-            _wait_port(link_port, self.procs["superlink"], self.home / "superlink.log", 120)
+            _wait_port(link_port, self.procs, 120)
             fleet = f"127.0.0.1:{link_port}"
             rate, delay = self.link or (float("inf"), 0.0)
             for i, port in enumerate(node_ports):
@@ -200,7 +192,7 @@ class FlowerRuntime:
                     dial = self.relays[-1].address
                 self._spawn(f"site-{i}", "flower-supernode", "--insecure", "--superlink", dial,
                             "--port", str(port), "--node-config", f"partition-id={i}")  # fmt: skip
-            self.watch = TreeWatch({n: p.pid for n, p in self.procs.items()})
+            self.watch = TreeWatch({c.name: c.pid for c in self.procs.children})
             (self.home / "config.toml").write_text(
                 f'[superlink]\ndefault = "bench"\n\n[superlink.bench]\n'
                 f'address = "127.0.0.1:{link_port}"\ninsecure = true\n'
@@ -212,17 +204,18 @@ class FlowerRuntime:
 
     def __exit__(self, *_: object) -> None:
         # SuperNodes first: a SuperNode that outlives its SuperLink redials it.
-        stop_trees([p.pid for n, p in self.procs.items() if n != "superlink"])
+        names = [c.name for c in self.procs.children]
+        self.procs.stop([n for n in names if n != "superlink"], at_once=True)
         for relay in self.relays:
             relay.stop()
-        stop_trees([p.pid for n, p in self.procs.items() if n == "superlink"])
+        self.procs.stop([n for n in names if n == "superlink"])
         if self.watch is not None:
             self.watch.stop()
 
     def check_alive(self) -> None:
-        for name, p in self.procs.items():
-            if p.poll() is not None:
-                raise RuntimeError(f"{name} exited ({p.returncode})\n{self.tails()}")
+        gone = self.procs.exited()
+        if gone is not None:
+            raise RuntimeError(f"{gone.name} exited ({gone.returncode})\n{self.tails()}")
 
     def tails(self) -> str:
         return "\n".join(tail(p) for p in sorted(self.home.glob("*.log")))
@@ -262,12 +255,12 @@ def _flower_run(rt: FlowerRuntime, params: int, rounds: int) -> dict[str, float]
            "-c", f"num-params={params}", "-c", f"num-rounds={rounds}",
            "-c", f'timing-file="{timing}"']  # fmt: skip
     t0 = time.time()
-    cli = subprocess.Popen(cmd, stdout=open(rt.home / "flwr-run.log", "wb"),  # noqa: SIM115
-                           stderr=subprocess.STDOUT, env=rt.env, cwd=rt.home)  # fmt: skip
+    run = Supervisor(rt.home, append=False, grace_s=5)
+    cli = run.spawn("flwr-run", cmd, env=rt.env, cwd=rt.home, session=False)
     stamps: dict[int, float] = {}
     wire: dict[int, int] = {}
     seen = 0
-    try:
+    with run:
         while True:
             lines = timing.read_text().split("\n")[:-1] if timing.exists() else []
             for e in map(json.loads, lines[seen:]):
@@ -287,13 +280,11 @@ def _flower_run(rt: FlowerRuntime, params: int, rounds: int) -> dict[str, float]
                 done = last["t"]
                 break
             rt.check_alive()
-            if cli.poll() is not None and cli.returncode != 0:
+            if cli.returncode not in (None, 0):
                 raise RuntimeError(f"flwr run exited ({cli.returncode})\n{rt.tails()}")
             if time.time() - t0 > RUN_TIMEOUT_S:
                 raise RuntimeError(f"Flower run not done in {RUN_TIMEOUT_S} s\n{rt.tails()}")
             time.sleep(0.5)  # polling the ServerApp's stamp file
-    finally:
-        stop_trees([cli.pid], grace_s=5)
     every = {r: stamps[r] - stamps[r - 1] for r in range(1, rounds + 1)}
     return {
         "round_all_s": _mean(every.values()),

@@ -37,10 +37,11 @@ from typing import Any
 import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from flower_runtime import SITES, TreeWatch, flower_case, flower_venv, say, stop_trees, tail
+from flower_runtime import SITES, TreeWatch, flower_case, flower_venv, say, tail
 from transport import STEADY_ROUND, _mean, federation_round
 
 from dvla.common.logs import read_json_events
+from dvla.common.procs import stop_tree
 
 RESULTS = Path(__file__).resolve().parent / "results"
 NOTES = """\
@@ -98,7 +99,7 @@ def dvla_case(params: int, rounds: int) -> dict[str, Any]:
             _follow_rounds(work / "server" / "rounds.jsonl", params, rounds, fed)
         finally:
             if fed.is_alive():  # interrupted: stop the daemons federation_round started
-                stop_trees([p.pid for p in psutil.Process().children()])
+                stop_tree([p.pid for p in psutil.Process().children()], grace_s=10)
                 fed.join(30)
             watch.stop()
         if not got:

@@ -15,9 +15,8 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import structlog
 import yaml
@@ -33,9 +32,9 @@ from dvla.common.config import (
 )
 from dvla.common.logs import configure_logging
 from dvla.common.partition import PartitionManifest
-from dvla.common.readyfile import wait_ready_file
 from dvla.common.runtimes import require_runtime
 from dvla.common.state_layout import MASTER_FILE, StateLayout
+from dvla.common.supervisor import Child, Supervisor
 from dvla.experiment.pin import pin_run
 from dvla.experiment.plan import Plan, format_plan, make_plan
 from dvla.experiment.progress import Progress
@@ -71,39 +70,6 @@ def child_env() -> dict[str, str]:
     env.setdefault("TOKENIZERS_PARALLELISM", "false")
     env["PYTHONUNBUFFERED"] = "1"
     return env
-
-
-@dataclass
-class Daemon:
-    name: str
-    popen: subprocess.Popen[bytes]
-    log_path: Path
-    ready: dict[str, Any] = field(default_factory=dict)
-    _log: IO[bytes] | None = None
-
-    def alive(self) -> bool:
-        return self.popen.poll() is None
-
-    def tail(self, n: int = 15) -> str:
-        try:
-            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
-        except OSError:
-            return ""
-
-
-def _spawn(name: str, argv: list[str], logs: Path, ready: Path) -> Daemon:
-    ready.unlink(missing_ok=True)
-    log_path = logs / f"{name}.log"
-    f = open(log_path, "ab")  # noqa: SIM115 (the child writes it for its whole life)
-    p = subprocess.Popen(
-        argv,
-        stdout=f,
-        stderr=subprocess.STDOUT,
-        stdin=subprocess.DEVNULL,
-        env=child_env(),
-        start_new_session=True,
-    )
-    return Daemon(name, p, log_path, _log=f)
 
 
 def prepare_run_dir(exp: ExperimentConfig, config_path: Path, out: Path, resume: bool) -> None:
@@ -171,16 +137,19 @@ class Launcher:
         self.out = out
         self.plan = plan
         self.listen = listen
-        self.server: Daemon | None = None
-        self.sites: list[Daemon] = []
+        # Each daemon in a session of its own, stopped with its tree (a runtime's launch
+        # starts Flower's or NVFlare's processes, some in sessions of their own).
+        self.children = Supervisor(out / "logs", grace_s=30)
+        self.server: Child | None = None
+        self.sites: list[Child] = []
         self.t0 = time.monotonic()
         # Local sites reach the server over loopback in plaintext; a server for remote
         # sites (execution grpc) takes mutual TLS (--tls-dir).
         self.transport = ["--tls-dir", tls_dir] if tls_dir else ["--insecure"]
 
-    def start_server(self, config: Path) -> Daemon:
+    def start_server(self, config: Path) -> Child:
         ready = self.out / "server.ready.json"
-        d = _spawn(
+        d = self.children.spawn(
             "server",
             [
                 _bin("dvla-server"),
@@ -198,10 +167,10 @@ class Launcher:
                 *self._scope_args(),
                 *self._partition_args(),
             ],
-            self.out / "logs",
-            ready,
+            env=child_env(),
+            ready_file=ready,
         )
-        d.ready = wait_ready_file(ready, 120, alive=d.alive)
+        d.wait_ready(120)
         self.server = d
         return d
 
@@ -215,7 +184,7 @@ class Launcher:
             return []
         return ["--bootstrap-site", self.plan.site_ids[0]]
 
-    def start_runtime(self) -> Daemon:
+    def start_runtime(self) -> Child:
         """A runtime plugin with a launch module (Flower, NVFlare) carries the rounds: one
         child process runs it (and stops what it starts); RUN/server and RUN/sites fill as
         under local."""
@@ -230,7 +199,8 @@ class Launcher:
         argv += self._scope_args()
         if self.exp.data.repo_id:
             argv += ["--data", self.exp.data.repo_id]
-        d = _spawn(runtime, argv, self.out / "logs", self.out / f"{runtime}.ready.json")
+        ready = self.out / f"{runtime}.ready.json"
+        d = self.children.spawn(runtime, argv, env=child_env(), ready_file=ready)
         self.server = d
         return d
 
@@ -240,7 +210,7 @@ class Launcher:
             return []
         return ["--partition", str(self.out / "partition.json")]
 
-    def start_site(self, sid: str) -> Daemon:
+    def start_site(self, sid: str) -> Child:
         assert self.server is not None
         ready = self.out / "sites" / f"{sid}.ready.json"
         ready.parent.mkdir(parents=True, exist_ok=True)
@@ -258,20 +228,14 @@ class Launcher:
         ]
         if self.exp.data.repo_id:
             argv += ["--data", self.exp.data.repo_id]
-        d = _spawn(sid, argv, self.out / "logs", ready)
-        d.ready = wait_ready_file(ready, 300, alive=d.alive)
+        d = self.children.spawn(sid, argv, env=child_env(), ready_file=ready)
+        d.wait_ready(300)
         self.sites.append(d)
         return d
 
-    def stop_all(self, sig: int = signal.SIGTERM) -> None:
-        for d in [*self.sites, *([self.server] if self.server else [])]:
-            if d.alive():
-                d.popen.send_signal(sig)
-        for d in [*self.sites, *([self.server] if self.server else [])]:
-            try:
-                d.popen.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                d.popen.kill()
+    def stop_all(self) -> None:
+        """Every daemon's tree: SIGTERM to all, sites first, and one grace for all."""
+        self.children.stop(at_once=True)
 
     def watch(self, progress: Progress) -> int:
         """Until the server exits: show progress; a site that fails is reported."""
@@ -288,7 +252,7 @@ class Launcher:
             if evaluator is not None:  # eval hook
                 evaluator.poll()
             for s in self.sites:
-                rc = s.popen.poll()
+                rc = s.returncode
                 if rc not in (None, 0) and s.name not in failed:
                     failed.add(s.name)
                     progress.note(f"{s.name} exited with code {rc}:\n{s.tail(5)}")
@@ -300,10 +264,10 @@ class Launcher:
         progress.update(self.server, self.sites, final=True)
         for s in self.sites:
             try:
-                s.popen.wait(timeout=60)
+                s.wait(timeout=60)
             except subprocess.TimeoutExpired:
                 s.popen.terminate()
-        rc = self.server.popen.wait()
+        rc = self.server.wait()
         if evaluator is not None:  # eval hook: the queued evaluations are the run's score
             evaluator.drain(progress.note)
         return rc
@@ -393,7 +357,7 @@ def run_experiment(
         if runtime.launch is not None:
             server = launcher.start_runtime()
             mode = exp.fl.runtime_mode or runtime.modes[0]
-            progress.note(f"{exp.fl.execution} {mode}: pid {server.popen.pid}, logs in {out}/logs")
+            progress.note(f"{exp.fl.execution} {mode}: pid {server.pid}, logs in {out}/logs")
         else:
             server = launcher.start_server(out / "config.yaml")
             progress.note(

@@ -6,7 +6,7 @@ runtime (``flwr.simulation.run_simulation``, Ray), one virtual SuperNode per sit
 one ``flower-supernode`` per site (``--insecure``, 127.0.0.1, free ports, in the run's own
 ``FLWR_HOME``), then ``flwr run`` of the app; everything it started is stopped by PID.
 For sites on other machines the same app runs on a SuperLink of your own with TLS
-(README, "Flower and NVFlare").
+(docs/howto/flower-and-nvflare.md).
 
 Either way this module runs as the run's one child process (``python -m
 dvla.runtimes.flower.launch``), so ``decent-vla run`` watches it like ``dvla-server``:
@@ -17,22 +17,19 @@ state, ``RUN/logs`` the logs.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import IO
 
 import structlog
 
 from dvla.common import exitcodes
 from dvla.common.config import load_config
 from dvla.common.logs import configure_logging
-from dvla.common.procs import stop_tree
 from dvla.common.state_layout import StateLayout
+from dvla.common.supervisor import ChildExited, Supervisor
 
 log = structlog.get_logger("dvla.run")
 CONNECTION = "dvla"
@@ -127,37 +124,23 @@ class _Deployment:
             FLWR_DISABLE_UPDATE_CHECK="1",
             PYTHONUNBUFFERED="1",
         )
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
-        self._logs: list[IO[bytes]] = []
+        # Each in a session of its own, stopped with its tree and session by PID (Flower's
+        # own app processes too), SuperNodes before the SuperLink they would redial.
+        self.procs = Supervisor(out / "logs", prefix="flower-", label="Flower", events="flower")
         self.port = 0
 
-    def _spawn(self, name: str, *argv: str) -> subprocess.Popen[bytes]:
-        f = open(self.out / "logs" / f"flower-{name}.log", "ab")  # noqa: SIM115 (child's)
-        self._logs.append(f)
-        p = subprocess.Popen(
-            [str(self.bin / argv[0]), *argv[1:]],
-            stdout=f,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=self.env,
-            cwd=self.home,
-            start_new_session=True,
-        )
-        self.procs[name] = p
-        log.info("flower.started", process=name, pid=p.pid)
-        return p
+    def _spawn(self, name: str, *argv: str) -> None:
+        self.procs.spawn(name, [str(self.bin / argv[0]), *argv[1:]], env=self.env, cwd=self.home)
 
     def _wait_listening(self, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
-        link = self.procs["superlink"]
-        while time.monotonic() < deadline:
-            if link.poll() is not None:
-                raise RuntimeError(f"flower-superlink exited with code {link.returncode}")
-            with contextlib.suppress(OSError):
-                socket.create_connection(("127.0.0.1", self.port), timeout=1).close()
-                return
-            time.sleep(0.2)  # the SuperLink binds once its HTTP app is built: poll it
-        raise RuntimeError(f"flower-superlink did not listen on {self.port} in {timeout_s} s")
+        try:  # the SuperLink binds once its HTTP app is built
+            self.procs.wait_port(self.port, timeout_s)
+        except ChildExited as err:
+            code = err.child.returncode
+            raise RuntimeError(f"flower-superlink exited with code {code}") from None
+        except TimeoutError:
+            msg = f"flower-superlink did not listen on {self.port} in {timeout_s} s"
+            raise RuntimeError(msg) from None
 
     def __enter__(self) -> _Deployment:
         self.port = _free_port()
@@ -200,26 +183,7 @@ class _Deployment:
         return self
 
     def __exit__(self, *_: object) -> None:
-        # SuperNodes first (one that outlives its SuperLink redials it), then the link.
-        order = [n for n in self.procs if n != "superlink"] + ["superlink"]
-        for name in order:
-            p = self.procs.get(name)
-            if p is None:
-                continue
-            running = p.poll() is None
-            # Its tree and its session: Flower's own app processes too.
-            killed = stop_tree([p], grace_s=20)
-            if killed:
-                log.warning("flower.killed", process=name, pids=[k.pid for k in killed])
-            if running:
-                log.info("flower.stopped", process=name, pid=p.pid, code=p.returncode)
-        for f in self._logs:
-            f.close()
-
-    def alive_or_raise(self) -> None:
-        for name, p in self.procs.items():
-            if p.poll() is not None:
-                raise RuntimeError(f"Flower's {name} exited with code {p.returncode}")
+        self.procs.stop()
 
 
 def deploy(out: Path, sites: list[str], bootstrap: str | None, data: str | None) -> int:
@@ -231,23 +195,17 @@ def deploy(out: Path, sites: list[str], bootstrap: str | None, data: str | None)
         argv = [str(dep.bin / "flwr"), "run", str(app), CONNECTION, "--stream"]
         for k, v in settings.items():
             argv += ["--run-config", f"{k}={v if k == 'num-sites' else _toml_str(v)}"]
-        with open(out / "logs" / "flower-run.log", "ab") as f:
-            cli = subprocess.Popen(
-                argv, stdout=f, stderr=subprocess.STDOUT, env=dep.env, cwd=dep.home
-            )
+        # The CLI shares our session; stopped (if still running) before the deployment.
+        with Supervisor(out / "logs", prefix="flower-") as run:
+            cli = run.spawn("run", argv, env=dep.env, cwd=dep.home, session=False)
             log.info("flower.run", pid=cli.pid, app=str(app))
-            try:
-                while cli.poll() is None:
-                    dep.alive_or_raise()
-                    if _outcome(out) == exitcodes.OK:
-                        break
-                    time.sleep(0.5)  # `flwr run --stream` ends with the run: watch it
-                # The ServerApp's last checkpoint is on disk: the run is over for us.
-                cli.wait(timeout=120)
-            finally:
-                if cli.poll() is None:
-                    cli.terminate()
-                    cli.wait(timeout=20)
+            while cli.alive():
+                dep.procs.check()
+                if _outcome(out) == exitcodes.OK:
+                    break
+                time.sleep(0.5)  # `flwr run --stream` ends with the run: watch it
+            # The ServerApp's last checkpoint is on disk: the run is over for us.
+            cli.wait(timeout=120)
     return _outcome(out)
 
 

@@ -19,7 +19,6 @@ federation's own verdict, which the controller records in the server's state dir
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import shlex
 import signal
@@ -27,9 +26,8 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import structlog
 import yaml
@@ -39,7 +37,7 @@ from dvla.common.atomic import write_bytes_atomic
 from dvla.common.config import ExperimentConfig, load_config
 from dvla.common.logs import configure_logging
 from dvla.common.partition import site_id
-from dvla.common.procs import stop_tree
+from dvla.common.supervisor import Supervisor, listening
 
 log = structlog.get_logger("dvla.run")
 
@@ -129,63 +127,28 @@ def _env(home: Path | None = None) -> dict[str, str]:
     return env
 
 
-class _Procs:
-    """Processes this run started, each in its own session; stopped by PID on exit."""
-
-    def __init__(self, logs: Path, env: dict[str, str]) -> None:
-        self.logs, self.env = logs, env
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
-        self._files: list[IO[bytes]] = []
-
-    def spawn(self, name: str, argv: list[str], cwd: Path) -> subprocess.Popen[bytes]:
-        f = open(self.logs / f"nvflare-{name}.log", "ab")  # noqa: SIM115 (the child's)
-        self._files.append(f)
-        p = subprocess.Popen(
-            argv,
-            stdout=f,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=self.env,
-            cwd=cwd,
-            start_new_session=True,
-        )
-        self.procs[name] = p
-        log.info("nvflare.started", process=name, pid=p.pid)
-        return p
-
-    def stop(self, name: str, grace_s: float = 20.0) -> None:
-        p = self.procs[name]
-        # Its tree and its session: NVFlare's job processes, and the simulator's sites,
-        # each in a session of its own.
-        killed = stop_tree([p], grace_s)
-        if killed:
-            log.warning("nvflare.killed", process=name, pids=[k.pid for k in killed])
-        log.info("nvflare.stopped", process=name, pid=p.pid, code=p.returncode)
-
-    def close(self) -> None:
-        for name in reversed(self.procs):  # sites before the server they would redial
-            self.stop(name)
-        for f in self._files:
-            f.close()
+def _procs(run_dir: Path) -> Supervisor:
+    """The processes this run starts, each in its own session, stopped on exit with its
+    tree and session by PID (NVFlare's job processes, and the simulator's sites, each sit
+    in a session of their own), sites before the server they would redial."""
+    return Supervisor(run_dir / "logs", prefix="nvflare-", label="NVFlare", events="nvflare")
 
 
 # ---------------------------------------------------------------------------- simulator
 def simulate(run_dir: Path, job: Path, sites: list[str], timeout_s: float | None) -> None:
     """The job in NVFlare's simulator: what ``FedJob.simulator_run`` starts, with our log
     and our PID. One thread per site, so every site keeps its process and trains at once."""
-    procs = _Procs(run_dir / "logs", _env())
+    env = _env()
     workspace = run_dir / "nvflare" / "simulator"
     argv = [sys.executable, "-m", "nvflare.private.fed.app.simulator.simulator", str(job)]
     argv += ["-w", str(workspace), "-c", ",".join(sites), "-t", str(len(sites))]
-    try:
-        p = procs.spawn("simulator", argv, run_dir / "nvflare")
+    with _procs(run_dir) as procs:
+        p = procs.spawn("simulator", argv, env=env, cwd=run_dir / "nvflare")
         try:
             p.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             raise NvflareRunError(f"the NVFlare simulator ran past {timeout_s} s") from None
         log.info("nvflare.simulator_exited", code=p.returncode)
-    finally:
-        procs.close()
 
 
 # ---------------------------------------------------------------------------------- POC
@@ -246,26 +209,6 @@ def allow_controller(resources: Path) -> None:
     write_bytes_atomic(resources, json.dumps(conf, indent=2).encode())
 
 
-def _wait_for(what: str, ready: Callable[[], bool], procs: _Procs, timeout_s: float) -> None:
-    """Poll ``ready`` until it holds (NVFlare offers no ready file); a started process
-    that exits meanwhile, or the deadline, ends the wait with an error."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        for name, p in procs.procs.items():
-            if p.poll() is not None:
-                raise NvflareRunError(f"NVFlare's {name} exited with code {p.returncode}")
-        with contextlib.suppress(OSError):
-            if ready():
-                return
-        time.sleep(0.5)
-    raise NvflareRunError(f"{what} did not happen in {timeout_s} s")
-
-
-def _listening(port: int) -> bool:
-    socket.create_connection(("127.0.0.1", port), timeout=1).close()
-    return True
-
-
 def prepare_poc(run_dir: Path, sites: list[str]) -> tuple[dict[str, str], Path, int]:
     """``nvflare poc prepare`` of our project in the run's own NVFlare home; the
     environment for the POC's processes, the startup kits' folder and the server's port."""
@@ -299,20 +242,22 @@ def poc(run_dir: Path, job: Path, sites: list[str], timeout_s: float | None) -> 
     from nvflare.fuel.flare_api.flare_api import new_secure_session
 
     env, kits, port = prepare_poc(run_dir, sites)
-    procs = _Procs(run_dir / "logs", env)
-    try:
+    # NVFlare offers no ready file: its port and its admin's view are polled, every 0.5 s;
+    # a started process that exits meanwhile, or the deadline, ends the wait.
+    with _procs(run_dir) as procs:
         start = ["bash", "startup/sub_start.sh", "--once"]
-        procs.spawn("server", start, kits / SERVER)
-        _wait_for(f"the NVFlare server listening on {port}", lambda: _listening(port), procs, 120)
+        procs.spawn("server", start, env=env, cwd=kits / SERVER)
+        listen = f"the NVFlare server listening on {port}"
+        procs.wait_for(listen, lambda: listening(port), 120, poll_s=0.5)
         for sid in sites:
-            procs.spawn(sid, start, kits / sid)
+            procs.spawn(sid, start, env=env, cwd=kits / sid)
         sess = new_secure_session(ADMIN, str(kits / ADMIN), timeout=60)
         try:
 
             def joined() -> bool:
                 return set(sites) <= {c.name for c in sess.get_system_info().client_info}
 
-            _wait_for(f"every site ({', '.join(sites)}) joining", joined, procs, 120)
+            procs.wait_for(f"every site ({', '.join(sites)}) joining", joined, 120, poll_s=0.5)
             job_id = sess.submit_job(str(job))
             log.info("nvflare.job_submitted", job_id=job_id, port=port)
             try:
@@ -322,8 +267,6 @@ def poc(run_dir: Path, job: Path, sites: list[str], timeout_s: float | None) -> 
             log.info("nvflare.job_ended", job_id=job_id, status=meta.get("status"))
         finally:
             sess.close()
-    finally:
-        procs.close()
 
 
 # ----------------------------------------------------------------------------- the run

@@ -122,7 +122,7 @@ def test_a_group_member_that_outlived_its_root_is_stopped(start: Start) -> None:
 
 
 def test_trees_given_by_pid_outside_a_session_of_their_own(start: Start) -> None:
-    """bench/flower_runtime.py's case: roots that share the caller's process group, given
+    """bench/peer_flower.py's case: roots that share the caller's process group, given
     as PIDs; the caller's group is left alone and the caller reaps its own child."""
     trees = [start(leader=False), start(leader=False, ignore=True)]
     killed = stop_tree([pid for _, pid, _ in trees], grace_s=0.5)
