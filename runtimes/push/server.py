@@ -1,18 +1,21 @@
 """The server's side under runtimes that push tasks to sites (Flower, NVFlare).
 
 The federation is the same one ``dvla-server`` runs: ``Federation`` holds the round state,
-the ``Coordinator`` opens, closes, folds and checkpoints rounds, and the
-``FederationServicer`` accepts or refuses every request with its stable reasons. Only the
-carrier differs. Over gRPC each site calls the servicer; here the runtime cannot let a site
-call, so this driver makes a site's calls on its behalf, in process, and ships what the
-site needs in a task (``runtimes/push/tasks.py``): its session, the round plan, the broadcast's
-chunks. The site's reply, its upload stream, goes into the servicer's Upload as if it had
-arrived over gRPC. A runtime adapter gives the driver one function: send these tasks to
-these sites and return their replies.
+the ``Coordinator`` opens, closes, folds and checkpoints rounds, and the ``FederationAPI``
+(``server/api.py``) accepts or refuses every request with its stable reasons. Only the
+carrier differs. Over gRPC each site calls the API through the servicer; here the runtime
+cannot let a site call, so this driver makes a site's calls on its behalf, in process,
+with a ``Caller`` of its own, and ships what the site needs in a task
+(``runtimes/push/tasks.py``): its session, the round plan, the broadcast's chunks. The
+site's reply, its upload stream, goes into the API's upload as a gRPC stream's would. A
+refusal comes back as the ``FederationError`` the servicer would have answered with. A
+runtime adapter gives the driver one function: send these tasks to these sites and return
+their replies.
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -24,9 +27,12 @@ import structlog
 from dvla.common import __version__
 from dvla.common.chunkwire import decode_upload_request
 from dvla.runtimes.push import tasks as T
+from dvla.server.api import FederationAPI
+from dvla.server.caller import Caller, LocalCall
 from dvla.server.coordinator import Coordinator, Outcome
 from dvla.server.federation import Federation
-from dvla.server.servicer import FederationServicer
+from dvla.server.refusals import status_message
+from dvla.server.sites import FederationError
 from dvla.v1 import federation_pb2 as pb
 
 log = structlog.get_logger("dvla.server")
@@ -35,49 +41,9 @@ log = structlog.get_logger("dvla.server")
 Send = Callable[[dict[str, T.Task]], dict[str, "T.Task | BaseException"]]
 
 
-class Refused(RuntimeError):
-    """The servicer refused a request it made for a site (code, reason, message)."""
-
-    def __init__(self, code: str, details: str, reason: str) -> None:
-        super().__init__(f"{code} {reason}: {details}")
-        self.code = code
-        self.reason = reason
-
-
-class InProcContext:
-    """What the servicer needs of a gRPC call context, for calls made in this process."""
-
-    def __init__(self, peer: str) -> None:
-        self._peer = peer
-        self._reason = ""
-        self._callbacks: list[Callable[[], None]] = []
-        self.cancelled = False
-
-    def abort(self, code: Any, details: str) -> None:
-        raise Refused(code.name, details, self._reason)
-
-    def set_trailing_metadata(self, md: Any) -> None:
-        self._reason = dict(md).get("dvla-reason", "")
-
-    def peer(self) -> str:
-        return self._peer
-
-    def add_callback(self, cb: Callable[[], None]) -> bool:
-        self._callbacks.append(cb)
-        return True
-
-    def is_active(self) -> bool:
-        return not self.cancelled
-
-    def cancel(self) -> None:
-        self.cancelled = True
-
-    def auth_context(self) -> dict[str, list[bytes]]:
-        return {}  # the runtime authenticated the site; its id is the one it was given
-
-    def end(self) -> None:
-        for cb in self._callbacks:
-            cb()
+def _why(err: FederationError) -> str:
+    """A refusal as a site is counted out with: its code, reason and message."""
+    return f"{err.code} {err.reason}: {status_message(err)}"
 
 
 class PushDriver:
@@ -99,25 +65,32 @@ class PushDriver:
         self.send = send
         self.runtime = runtime
         self.poll_s = poll_s
-        self.servicer = FederationServicer(fed, __version__)
+        self.api = FederationAPI(fed, __version__)
         self.sessions: dict[str, pb.RegisterResponse] = {}
         self.registrations: dict[str, pb.RegisterRequest] = {}
         self.after: dict[str, int] = {}  # the round each site last answered
         self.refused: dict[str, str] = {}  # sites out of the federation, and why
         self._idle = threading.Event()  # never set: the pause between retries
 
-    # --------------------------------------------------------------- servicer calls
-    def _call(self, site: str, method: Callable[..., Any], request: Any) -> Any:
-        ctx = InProcContext(f"{self.runtime}:{site}")
+    # --------------------------------------------------------------------- API calls
+    @contextlib.contextmanager
+    def _caller(self, site: str) -> Iterator[Caller]:
+        """One call made for ``site``, ended (its stream's place given back) on exit. The
+        runtime authenticated the site: its id is the one it was given."""
+        call = LocalCall()
         try:
-            return method(request, ctx)
+            yield Caller(f"{self.runtime}:{site}", identity=site, call=call)
         finally:
-            ctx.end()
+            call.end()
+
+    def _call(self, site: str, method: Callable[[Any, Caller], Any], request: Any) -> Any:
+        with self._caller(site) as caller:
+            return method(request, caller)
 
     def _experiment(self, site: str) -> bytes:
         resp = self._call(
             site,
-            self.servicer.GetExperiment,
+            self.api.get_experiment,
             pb.GetExperimentRequest(site_id=site, software_version=__version__),
         )
         out: bytes = resp.SerializeToString()
@@ -127,18 +100,15 @@ class PushDriver:
         req = pb.DownloadRequest(
             site_id=site, session_token=self.sessions[site].session_token, round=plan.round
         )
-        ctx = InProcContext(f"{self.runtime}:{site}")
-        try:
-            return [m.SerializeToString() for m in self.servicer.Download(req, ctx)]
-        finally:
-            ctx.end()
+        with self._caller(site) as caller:
+            return [m.SerializeToString() for m in self.api.download(req, caller)]
 
     def _upload(self, site: str, messages: list[bytes]) -> pb.UploadResponse:
         def stream() -> Iterator[Any]:
             for data in messages:
                 yield decode_upload_request(data)
 
-        resp: pb.UploadResponse = self._call(site, self.servicer.Upload, stream())
+        resp: pb.UploadResponse = self._call(site, self.api.upload, stream())
         return resp
 
     # --------------------------------------------------------------------- phases
@@ -168,12 +138,12 @@ class PushDriver:
             if site in self.sessions or site in self.refused:
                 continue
             try:
-                self.sessions[site] = self._call(site, self.servicer.Register, req)
-            except Refused as err:
+                self.sessions[site] = self._call(site, self.api.register, req)
+            except FederationError as err:
                 if err.code in ("UNAVAILABLE", "RESOURCE_EXHAUSTED", "ABORTED"):
                     log.info("push.register_retry", site=site, reason=err.reason)
                     continue
-                self._drop(site, str(err))
+                self._drop(site, _why(err))
                 continue
             self.after[site] = self.sessions[site].completed_rounds
             log.info("push.joined", site=site, runtime=self.runtime)
@@ -190,20 +160,18 @@ class PushDriver:
             max_wait_s=self.poll_s,
         )
         try:
-            resp: pb.WaitRoundResponse = self._call(site, self.servicer.WaitRound, req)
-        except Refused as err:
+            resp: pb.WaitRoundResponse = self._call(site, self.api.wait_round, req)
+        except FederationError as err:
             if err.code != "UNAUTHENTICATED":
-                self._drop(site, str(err))
+                self._drop(site, _why(err))
                 return None
             # The session lapsed (the site was out of contact past its lease): register
             # it again as it registered first; its next task carries the new session.
             log.info("push.reregister", site=site)
             try:
-                self.sessions[site] = self._call(
-                    site, self.servicer.Register, self.registrations[site]
-                )
-            except Refused as again:
-                self._drop(site, str(again))
+                self.sessions[site] = self._call(site, self.api.register, self.registrations[site])
+            except FederationError as again:
+                self._drop(site, _why(again))
             return None
         return resp
 
@@ -230,9 +198,9 @@ class PushDriver:
                     state="training",
                 )
                 try:
-                    self._call(site, self.servicer.Heartbeat, req)
-                except Refused as err:
-                    log.debug("push.heartbeat_refused", site=site, error=str(err))
+                    self._call(site, self.api.heartbeat, req)
+                except FederationError as err:
+                    log.debug("push.heartbeat_refused", site=site, error=_why(err))
 
     def _step(self, pool: ThreadPoolExecutor, experiment: bytes) -> bool:
         """One exchange: ask every site's next action, send the work; False when done."""
@@ -272,10 +240,10 @@ class PushDriver:
                 continue
             try:
                 resp = self._upload(site, T.many(reply, "upload"))
-            except Refused as err:
+            except FederationError as err:
                 log.warning("push.upload_refused", site=site, round=rnd, reason=err.reason)
                 if err.reason != "round_closed":
-                    self._drop(site, str(err))
+                    self._drop(site, _why(err))
                 continue
             except ValueError as err:
                 self._drop(site, f"malformed reply: {err}")

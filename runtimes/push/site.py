@@ -87,7 +87,7 @@ class TaskTransport:
 
     def upload(self, messages: Iterator[Any], timeout_s: float | None = None) -> Any:
         self.sent = [m.SerializeToString() for m in messages]
-        # The server's verdict comes when the driver feeds these to its servicer; for the
+        # The server's verdict comes when the driver feeds these to its API; for the
         # daemon the stream is out, which is all a gRPC site knows before the answer too.
         return pb.UploadResponse(committed=True, committed_chunks=max(0, len(self.sent) - 2))
 

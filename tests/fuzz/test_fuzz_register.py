@@ -7,8 +7,8 @@ from hypothesis import example, given
 from hypothesis import strategies as st
 
 from dvla.common.tensors import Manifest, TensorSpec
+from dvla.server.register_rules import registrant_manifest
 from dvla.server.scope import ExpectedScope
-from dvla.server.servicer import FederationServicer
 from dvla.server.sites import FederationError, check_site_id
 from dvla.server.upload_rules import check_metrics, check_sample_count
 from dvla.v1 import federation_pb2 as pb
@@ -35,7 +35,7 @@ def _refused(err: FederationError) -> None:
 @example([pb.TensorSpec(name="w", shape=[1], dtype=1)] * 2)
 def test_manifests_are_validated_or_refused(specs: list[pb.TensorSpec]) -> None:
     try:
-        m = FederationServicer._manifest(pb.RegisterRequest(manifest=specs))
+        m = registrant_manifest(pb.RegisterRequest(manifest=specs))
     except FederationError as err:
         _refused(err)
         return

@@ -53,6 +53,9 @@ CONFINED = {
     "nvflare": ("dvla.runtimes.nvflare",),
 }
 NO_TORCH = ("dvla.common", "dvla.server")
+# The server's rules take a Caller, not a gRPC context (server/api.py): only its gRPC edge
+# (the servicer, the health service, main) imports grpc.
+SERVER_GRPC_EDGE = {"dvla.server.servicer", "dvla.server.health", "dvla.server.main"}
 # The two product commands that build offline stand-ins on purpose: the demo and
 # make-tiny (cli), and the meta-device parameter count's stand-in SmolVLM files (payload).
 TINY_IMPORTERS = {"dvla.experiment.cli", "dvla.experiment.payload"}
@@ -123,6 +126,17 @@ def test_the_server_and_common_never_import_torch_or_lerobot() -> None:
         m
         for m, deps in _graph().items()
         if m.startswith(NO_TORCH) and any(d.split(".")[0] in ("torch", "lerobot") for d in deps)
+    )
+    assert offenders == []
+
+
+def test_only_the_server_s_grpc_edge_imports_grpc() -> None:
+    offenders = sorted(
+        m
+        for m, deps in _graph().items()
+        if _package(m) == "dvla.server"
+        and m not in SERVER_GRPC_EDGE
+        and any(d.split(".")[0] == "grpc" for d in deps)
     )
     assert offenders == []
 
