@@ -1,4 +1,5 @@
-"""Backing up and restoring a server's state, as docs/operators.md tells an operator to.
+"""Backing up and restoring a server's state, as docs/howto/back-up-and-restore.md tells an
+operator to.
 
 Cold: stop the server with SIGTERM (exit 3), copy its state directory with `cp -a`, lose
 the original, restore the copy on another path and start the server there; the sites
