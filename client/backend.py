@@ -34,6 +34,11 @@ class TrainPlan:
     # The strategy's configuration of this round (common/round_config.py), checked when
     # the plan is made: a key this version does not know is refused, not ignored.
     config: Mapping[str, ConfigValue] = field(default_factory=dict)
+    # A strategy's site part may ask for a control-variate correction (SCAFFOLD): after
+    # each optimizer step, every scope tensor moves by -lr * correction[name], lr being
+    # that step's learning rate (NVFlare's PTScaffoldHelper.model_update). Only given to
+    # a backend with ``supports_step_correction``; float32, the tensors' shapes.
+    step_correction: Mapping[str, np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "config", check_round_config(self.config))
@@ -56,6 +61,9 @@ class TrainResult:
     num_samples: int
     num_episodes: int = 0
     metrics: dict[str, float] = field(default_factory=dict)
+    # The sum of the learning rates of the round's steps (the K * lr of SCAFFOLD's
+    # option II); None from a backend that does not report it.
+    lr_sum: float | None = None
 
 
 @runtime_checkable
@@ -66,6 +74,8 @@ class PolicyBackend(Protocol):
     name: str
     # The backend adds mu/2 ||theta - theta_global||^2 to its local loss when asked.
     supports_proximal: bool
+    # Optional (absent: False): the backend applies TrainPlan.step_correction after each
+    # optimizer step and reports TrainResult.lr_sum.
 
     def manifest(self) -> Manifest:
         """The federated scope: names, shapes and site dtypes, in stream order."""

@@ -21,7 +21,13 @@ from dvla.common.config import (
     NumpyBackendConfig,
     TrimmedMeanConfig,
 )
-from dvla.common.plugins import CodecPlugin, PolicyPlugin, RuntimePlugin, StrategyPlugin
+from dvla.common.plugins import (
+    CodecPlugin,
+    LerobotPolicyPlugin,
+    PolicyPlugin,
+    RuntimePlugin,
+    StrategyPlugin,
+)
 
 _BUILD = "dvla.server.strategies"
 
@@ -62,6 +68,88 @@ LEROBOT = PolicyPlugin(
     LerobotBackendConfig, build="dvla.client.backends.lerobot_backend:build_lerobot_backend"
 )
 NUMPY = PolicyPlugin(NumpyBackendConfig, build="dvla.client.backends.numpy_backend:build")
+
+# ------------------------------------------------------------------------- lerobot policies
+# Module prefixes are the real module names of lerobot 0.6.1 (FACTS.md, "Module prefixes").
+# The paper's LoRA: "attention and MLP projections", r=64. Its Table II counts are
+# reproduced by (a) for pi0.5, openpi's Gemma LoRA names (q/k/v/o, gate/up/down; they also
+# match SigLIP's q/k/v): 118 M = 0.12 B; (b) for SmolVLA, every attention and MLP
+# projection, SigLIP's out_proj and fc1/fc2 included: 41.6 M = 0.04 B (without them
+# 34.6 M = 0.03 B).
+_GEMMA_LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+_LM_LORA_TARGETS = (*_GEMMA_LORA_TARGETS, "out_proj", "fc1", "fc2")
+
+
+def _vla_overrides(scope: str, outside_scope: str) -> dict[str, bool]:
+    # SmolVLA and pi0.5 train the whole model, as the paper does.
+    return {"train_expert_only": False, "freeze_vision_encoder": False}
+
+
+def _groot_overrides(scope: str, outside_scope: str) -> dict[str, bool]:
+    # GR00T's recipe trains the action head with its backbone frozen.
+    tune_backbone = scope == "backbone" or (scope == "action_head" and outside_scope == "personal")
+    return {
+        "tune_llm": tune_backbone,
+        "tune_visual": tune_backbone,
+        "tune_projector": True,
+        "tune_diffusion_model": True,
+        "tune_vlln": True,
+    }
+
+
+SMOLVLA = LerobotPolicyPlugin(
+    "smolvla",
+    action_head=(
+        "model.vlm_with_expert.lm_expert.",
+        "model.state_proj.",
+        "model.action_in_proj.",
+        "model.action_out_proj.",
+        "model.action_time_mlp_in.",
+        "model.action_time_mlp_out.",
+    ),
+    backbone=("model.vlm_with_expert.vlm.",),
+    lora_targets=_LM_LORA_TARGETS,
+    config_overrides=_vla_overrides,
+    base_checkpoint="lerobot/smolvla_base",
+    tiny="dvla.tiny.smolvla:build_tiny_smolvla",
+)
+PI05 = LerobotPolicyPlugin(
+    "pi05",
+    action_head=(
+        "model.paligemma_with_expert.gemma_expert.",
+        "model.action_in_proj.",
+        "model.action_out_proj.",
+        "model.time_mlp_in.",
+        "model.time_mlp_out.",
+    ),
+    backbone=("model.paligemma_with_expert.paligemma.",),
+    unused=(
+        "model.paligemma_with_expert.paligemma.lm_head.",
+        "model.paligemma_with_expert.gemma_expert.lm_head.",
+    ),
+    lora_targets=_GEMMA_LORA_TARGETS,
+    config_overrides=_vla_overrides,
+    base_checkpoint="lerobot/pi05_base",
+    tiny="dvla.tiny.pi05:build_tiny_pi05",
+)
+GROOT = LerobotPolicyPlugin(
+    "groot",
+    action_head=("_groot_model.action_head.",),
+    backbone=("_groot_model.backbone.",),
+    # The DiT's diffusers attention (to_q/k/v, to_out.0) and feed-forward (ff.net.*).
+    lora_targets=("to_q", "to_k", "to_v", "to_out.0", "proj", "ff.net.2"),
+    lora_within="_groot_model.action_head.",
+    # The per-embodiment encoders/decoders are CategorySpecificLinear (no nn.Linear to
+    # adapt) and are what a new embodiment must learn: trained full-rank.
+    lora_full_rank=(
+        "_groot_model.action_head.state_encoder.",
+        "_groot_model.action_head.action_encoder.",
+        "_groot_model.action_head.action_decoder.",
+    ),
+    config_overrides=_groot_overrides,
+    base_checkpoint="nvidia/GR00T-N1.7-3B",
+    tiny="dvla.tiny.groot:build_tiny_groot",
+)
 
 # ------------------------------------------------------------------------- codecs
 # Today's delta codec: the float32 delta rounded to bfloat16 (round to nearest even),

@@ -5,7 +5,7 @@ field's path and the valid choices. The policy backend, the aggregation strategy
 delta codec and the runtime are plugins (common/plugins.py): ``experiment_model``
 assembles the schema from the ones installed, with discriminated unions on ``name`` for
 the backend and the strategy, so a new one edits nothing here. The paper's shorter
-spelling (its Fig. 3 file) is normalised by config_aliases.py (docs/experiments.md). No
+spelling (its Fig. 3 file) is normalised by config_aliases.py (docs/reference/aliases.md). No
 torch and no lerobot here.
 """
 
@@ -87,10 +87,11 @@ class LerobotBackendConfig(PluginConfig):
     """A real lerobot VLA policy at each site."""
 
     name: Literal["lerobot"] = "lerobot"
-    # Left out: SmolVLA, the paper's Fig. 3 policy.
-    policy: Literal["smolvla", "pi05", "groot"] = "smolvla"
+    # A lerobot policy plugin (common/plugins.py LerobotPolicyPlugin); experiment_model
+    # narrows it to the installed names. Left out: SmolVLA, the paper's Fig. 3 policy.
+    policy: str = "smolvla"
     # Hub repo id (e.g. lerobot/smolvla_base) or a local pretrained directory. Left out:
-    # the policy's base checkpoint (config_aliases.BASE_CHECKPOINTS), and on LIBERO its
+    # the policy's base checkpoint (its plugin's base_checkpoint), and on LIBERO its
     # rename_map and empty_cameras too.
     pretrained: str = Field(default_factory=base_checkpoint)
     # Left out with lora set: lora.
@@ -143,6 +144,24 @@ class LerobotBackendConfig(PluginConfig):
                 "backend.outside_scope is 'personal' but backend.scope is 'full', "
                 "which leaves nothing outside the scope; use scope action_head "
                 "or backbone, or outside_scope: frozen"
+            )
+        return self._policy_checks()
+
+    def _policy_checks(self) -> LerobotBackendConfig:
+        from dvla.common.plugins import lerobot_policy
+
+        spec = lerobot_policy(self.policy)
+        if spec is None:  # only the base model takes any name; spec_for refuses it
+            return self
+        try:
+            spec.check_scope(self.scope)
+        except ValueError as err:
+            raise ValueError(f"backend.scope: {err}") from None
+        if not self.pretrained and "pretrained" not in self.model_fields_set:
+            raise ValueError(
+                f"backend.pretrained is required: the {self.policy} policy names no base "
+                "checkpoint (give a hub repo id or a local pretrained directory, e.g. one "
+                f"`decent-vla make-tiny {self.policy}` writes)"
             )
         return self
 
@@ -425,6 +444,24 @@ class TransferConfig(_Strict):
     # lossless one). Left out of the dump at its default, like the windows above.
     delta_codec: str = Field("bf16", exclude_if=lambda v: v == "bf16")
 
+    @model_validator(mode="after")
+    def _delta_codec_on_the_wire(self) -> TransferConfig:
+        # The bulk path casts, spools and folds deltas as lossless bfloat16
+        # (common/streams.py); a codec plugin of another wire type waits for that path
+        # to take one, and is refused rather than silently sent as bf16.
+        if self.delta_codec == "bf16":  # the default: no lookup (TransferConfig() at import)
+            return self
+        from dvla.common.plugins import registry
+
+        codec = next((p.spec for p in registry().of("codec") if p.name == self.delta_codec), None)
+        if codec is not None and (codec.wire_dtype, codec.lossless) != ("bfloat16", True):
+            raise ValueError(
+                f"transfer.delta_codec {self.delta_codec!r} sends {codec.wire_dtype}"
+                f"{'' if codec.lossless else ', lossy'}; this version's delta path carries "
+                "lossless bfloat16 only (delta_codec: bf16)"
+            )
+        return self
+
 
 class ServerConfig(_Strict):
     keep_checkpoints: int = Field(3, ge=1)
@@ -520,16 +557,38 @@ def _names(names: tuple[str, ...]) -> Any:
     return Literal[names]
 
 
+def _lerobot_policies(model: type[BaseModel], reg: Registry) -> type[BaseModel]:
+    """The lerobot backend's model with ``policy`` narrowed to the lerobot policies
+    ``reg`` holds; any other backend's model as it is."""
+    from dvla.common.plugins import LerobotPolicyPlugin
+
+    names = tuple(p.name for p in reg.of("policy") if isinstance(p.spec, LerobotPolicyPlugin))
+    if not (issubclass(model, LerobotBackendConfig) and names):
+        return model
+    narrowed: type[BaseModel] = create_model(
+        model.__name__,
+        __base__=model,
+        __module__=__name__,
+        __doc__=model.__doc__,
+        policy=(_names(names), model.model_fields["policy"].default),
+    )
+    return narrowed
+
+
 def _assemble(reg: Registry) -> type[ExperimentConfig]:
     """ExperimentConfig with each plugin field narrowed to what ``reg`` holds."""
+    from dvla.common.plugins import PolicyPlugin
+
     strategies = [p.spec.config for p in reg.of("strategy")]
-    policies = [p.spec.config for p in reg.of("policy")]
+    # The backends (backend.name); the lerobot policies narrow backend.policy instead.
+    policies = [p.spec.config for p in reg.of("policy") if isinstance(p.spec, PolicyPlugin)]
     codecs, runtimes = reg.names("codec"), reg.names("runtime")
     for kind, found in (("strategy", strategies), ("policy", policies), ("codec", codecs)):
         if not found:
             raise ConfigError(f"no {kind} plugin is installed: reinstall decent-vla")
     if not runtimes:
         raise ConfigError("no runtime plugin is installed: reinstall decent-vla")
+    policies = [_lerobot_policies(m, reg) for m in policies]
     fl = create_model(
         "FLConfig",
         __base__=FLConfig,

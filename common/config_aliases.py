@@ -5,7 +5,7 @@ set without a scope, and the checkpoint and its input names are left out. Each r
 only fills a key the file leaves out (or rewrites a value our schema refused before), so a
 file that loaded before means what it meant, and an alias file and its canonical twin
 resolve to one canonical JSON and one config hash. Nothing is renamed, so every error
-still names the key as the user spelled it. docs/experiments.md tables the rules.
+still names the key as the user spelled it. docs/reference/aliases.md tables the rules.
 
 Plain dicts in, plain dicts out: this module knows no pydantic model.
 """
@@ -15,13 +15,7 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-# Each policy's public base checkpoint: the paper's starting point (Sec. IV-B), and what
-# backend.pretrained means when the file leaves it out.
-BASE_CHECKPOINTS: dict[str, str] = {
-    "smolvla": "lerobot/smolvla_base",
-    "pi05": "lerobot/pi05_base",
-    "groot": "nvidia/GR00T-N1.7-3B",
-}
+from dvla.common.plugins import lerobot_policies, lerobot_policy
 
 # The paper's LIBERO dataset and, per base checkpoint, how its views reach the inputs the
 # checkpoint was pretrained on (the maps of configs/paper/*_libero_*.yaml; client/backends/
@@ -50,10 +44,13 @@ DEFAULT_POLICY = "smolvla"
 
 
 def base_checkpoint(validated: dict[str, Any]) -> str:
-    """backend.pretrained left out: the policy's base checkpoint (a pydantic
-    default_factory; ``validated`` holds the fields validated so far)."""
-    # An invalid policy is reported on its own key; "" keeps this from adding a second error.
-    return BASE_CHECKPOINTS.get(str(validated.get("policy", DEFAULT_POLICY)), "")
+    """backend.pretrained left out: the policy's base checkpoint, the paper's starting
+    point (Sec. IV-B), as its plugin names it (a pydantic default_factory; ``validated``
+    holds the fields validated so far)."""
+    # An invalid policy is reported on its own key, a policy without a base checkpoint by
+    # LerobotBackendConfig; "" keeps this from adding a second error.
+    spec = lerobot_policy(str(validated.get("policy", DEFAULT_POLICY)))
+    return (spec.base_checkpoint or "") if spec is not None else ""
 
 
 def normalize_backend(data: Any) -> Any:
@@ -68,7 +65,7 @@ def _backend_name(backend: dict[str, Any]) -> dict[str, Any]:
     # Fig. 3 comments `name: lerobot  # smolvla | pi05 | groot`: a VLA named where the
     # backend goes is the lerobot backend with that policy.
     name = backend.get("name")
-    if not isinstance(name, str) or name not in BASE_CHECKPOINTS:
+    if not isinstance(name, str) or name not in {s.name for s in lerobot_policies()}:
         return backend
     policy = backend.get("policy", name)
     if policy != name:

@@ -10,6 +10,7 @@ scope's size (a 3.35 B-parameter bench scope costs the server one chunk, not 13 
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterator
 
 import numpy as np
@@ -51,13 +52,20 @@ def initial_blocks(cfg: NumpyBackendConfig) -> Iterator[np.ndarray]:
             left -= n
 
 
-def initial_digest(cfg: NumpyBackendConfig, chunk_size: int) -> str:
-    """stream_digest of the flat float32 initial scope, computed one chunk at a time."""
+def _zeros(n: int) -> Iterator[np.ndarray]:
+    while n:
+        yield np.zeros(min(n, _BLOCK), dtype=np.float32)
+        n -= min(n, _BLOCK)
+
+
+def initial_digest(cfg: NumpyBackendConfig, chunk_size: int, zeros: int = 0) -> str:
+    """stream_digest of the flat float32 initial scope, followed by ``zeros`` zero
+    elements (the tensors a strategy adds to the scope), computed one chunk at a time."""
     digest = StreamDigest()
     chunk = bytearray(chunk_size)
     fill = 0
     total = 0
-    for block in initial_blocks(cfg):
+    for block in itertools.chain(initial_blocks(cfg), _zeros(zeros)):
         data = memoryview(block).cast("B")
         total += len(data)
         while len(data):

@@ -62,8 +62,15 @@ class StrategyPlugin:
     # server refuses to open a round with any other, a site refuses a plan with one it
     # does not know (common/round_config.py).
     site_keys: Mapping[str, ConfigKeyType] = field(default_factory=dict)
-    # "module:callable" taking the config and returning the site's part (None: none).
+    # The site's part (None: none): "module:callable" (cfg, backend, *, site_id,
+    # state_dir) -> a PolicyBackend that wraps the site's backend (client/backend.py),
+    # built by the site for every experiment run with this strategy.
     site: str | None = None
+    # Tensors the strategy adds to the federated scope, after the policy's: a callable
+    # (Manifest) -> Manifest (common/tensors.py) of the whole scope. They start at zero
+    # (the server checks a registrant's initial digest with them), are broadcast with the
+    # model and folded by the strategy (SCAFFOLD's control variates). None: none.
+    scope: Callable[[Any], Any] | None = None
     # How `decent-vla report` labels a run (None: the name).
     label: Callable[[Any], str] | None = None
     kind: Kind = "strategy"
@@ -85,6 +92,52 @@ class PolicyPlugin:
     @property
     def name(self) -> str:
         return _config_name(self.config)
+
+
+# The scopes every lerobot policy has; "lora" too for one that names LoRA targets.
+LEROBOT_SCOPES = ("full", "action_head", "backbone")
+
+
+@dataclass(frozen=True)
+class LerobotPolicyPlugin:
+    """A lerobot policy the lerobot backend federates: ``backend.policy`` (registered in
+    ``dvla.policies`` beside the backends, so the two share one namespace)."""
+
+    # lerobot's config ``type`` (``@PreTrainedConfig.register_subclass``).
+    name: str
+    # State-dict prefixes of the action head (expert + action/state/time projections)
+    # and of the backbone: the scopes action_head and backbone.
+    action_head: tuple[str, ...]
+    backbone: tuple[str, ...]
+    # Parameters no loss ever reaches (pi0.5's two LM heads): frozen, never federated.
+    unused: tuple[str, ...] = ()
+    # Default LoRA target module names (peft ``target_modules``); () refuses scope lora.
+    lora_targets: tuple[str, ...] = ()
+    # Only modules under this prefix get adapters (None: the whole policy).
+    lora_within: str | None = None
+    # Modules trained full-rank next to the adapters in the LoRA scope.
+    lora_full_rank: tuple[str, ...] = ()
+    # (scope, outside_scope) -> the PreTrainedConfig fields that make the policy train
+    # what the scope needs (None: none).
+    config_overrides: Callable[[str, str], Mapping[str, Any]] | None = None
+    # Hub id of its public base checkpoint: backend.pretrained left out (None: required).
+    base_checkpoint: str | None = None
+    # "module:callable" (out_dir: Path, dataset: Path) -> Path writing a tiny offline
+    # stand-in for `decent-vla make-tiny` and the tests (None: none).
+    tiny: str | None = None
+    kind: Kind = "policy"
+
+    @property
+    def scopes(self) -> tuple[str, ...]:
+        return (*LEROBOT_SCOPES, "lora") if self.lora_targets else LEROBOT_SCOPES
+
+    def check_scope(self, scope: str) -> None:
+        if scope not in self.scopes:
+            why = " (it names no LoRA targets)" if scope == "lora" else ""
+            raise PluginError(
+                f"the {self.name} policy has no scope {scope!r}{why}; "
+                f"valid: {', '.join(self.scopes)}"
+            )
 
 
 @dataclass(frozen=True)
@@ -122,12 +175,13 @@ class RuntimePlugin:
     kind: Kind = "runtime"
 
 
-Spec = StrategyPlugin | PolicyPlugin | CodecPlugin | RuntimePlugin
-_SPEC_TYPES: dict[Kind, type] = {
-    "strategy": StrategyPlugin,
-    "policy": PolicyPlugin,
-    "codec": CodecPlugin,
-    "runtime": RuntimePlugin,
+Spec = StrategyPlugin | PolicyPlugin | LerobotPolicyPlugin | CodecPlugin | RuntimePlugin
+# Kind -> the spec types its group may hold.
+_SPEC_TYPES: dict[Kind, tuple[type, ...]] = {
+    "strategy": (StrategyPlugin,),
+    "policy": (PolicyPlugin, LerobotPolicyPlugin),
+    "codec": (CodecPlugin,),
+    "runtime": (RuntimePlugin,),
 }
 
 
@@ -163,7 +217,8 @@ def _load(kind: Kind, ep: EntryPoint) -> Plugin:
         raise PluginError(f"{where} does not load: {type(err).__name__}: {err}") from err
     want = _SPEC_TYPES[kind]
     if not isinstance(spec, want):
-        raise PluginError(f"{where} is a {type(spec).__name__}; a {kind} is a {want.__name__}")
+        wanted = " or ".join(t.__name__ for t in want)
+        raise PluginError(f"{where} is a {type(spec).__name__}; a {kind} is a {wanted}")
     name: str = getattr(spec, "name", "")
     if name != ep.name:
         raise PluginError(f"{where} names its plugin {name!r}; the two must agree")
@@ -255,15 +310,29 @@ def runtime(name: str) -> RuntimePlugin:
     return spec
 
 
+def lerobot_policies() -> tuple[LerobotPolicyPlugin, ...]:
+    """The installed lerobot policies (``backend.policy``), by name."""
+    return tuple(p.spec for p in registry().of("policy") if isinstance(p.spec, LerobotPolicyPlugin))
+
+
+def lerobot_policy(name: str) -> LerobotPolicyPlugin | None:
+    """The installed lerobot policy ``name`` (None: none is)."""
+    return next((s for s in lerobot_policies() if s.name == name), None)
+
+
 def used_by(exp: Any, *, runtime: bool = True) -> tuple[Plugin, ...]:
     """The plugins an experiment (a common/config.py ExperimentConfig) runs with: its
-    strategy, policy backend and delta codec, and (``runtime``) what carries its rounds."""
+    strategy, policy backend (and the lerobot policy it federates), delta codec, and
+    (``runtime``) what carries its rounds."""
     reg = registry()
     used = [
         reg.get("strategy", exp.fl.strategy.name),
         reg.get("policy", exp.backend.name),
-        reg.get("codec", exp.transfer.delta_codec),
     ]
+    lerobot_policy = getattr(exp.backend, "policy", None)  # the lerobot backend's
+    if isinstance(lerobot_policy, str):
+        used.append(reg.get("policy", lerobot_policy))
+    used.append(reg.get("codec", exp.transfer.delta_codec))
     if runtime:
         used.append(reg.get("runtime", exp.fl.execution))
     return tuple(used)

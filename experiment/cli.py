@@ -29,6 +29,18 @@ DEMO_CONFIG = REPO_ROOT / "configs" / "demo.yaml"
 DEMO_ASSETS = Path(".dvla") / "assets"
 
 
+def _tiny_choices() -> list[str] | None:
+    """make-tiny's choices: the installed lerobot policies with a tiny builder (None when
+    a plugin does not load: make-tiny then names it)."""
+    from dvla.common.plugins import PluginError
+    from dvla.tiny import tiny_policy_names
+
+    try:
+        return list(tiny_policy_names())
+    except PluginError:
+        return None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="decent-vla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -79,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     md.add_argument("--image-size", type=int, default=64)
     md.add_argument("--seed", type=int, default=0)
     mt = sub.add_parser("make-tiny", help="build a tiny real lerobot policy, offline")
-    mt.add_argument("policy", choices=["smolvla", "pi05", "groot"])
+    mt.add_argument("policy", choices=_tiny_choices())
     mt.add_argument("out", help="output pretrained directory")
     mt.add_argument("--dataset", required=True, help="dataset whose features/stats to use")
     add_eval_parser(sub)

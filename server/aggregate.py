@@ -110,6 +110,7 @@ class _Block:
         self._stack: np.ndarray | None = None  # flat, reused across blocks
         self.start = 0
         self.stop = 0
+        self.scope_numel = 0
 
     def _f32(self, i: int, into: np.ndarray | None = None) -> np.ndarray:
         """Update ``i``'s block as float32, cast into ``into`` (uint32, the block's length)
@@ -195,6 +196,7 @@ def aggregate(
     readers = [SpoolReader(u.path, numel) for u in ordered]
     try:
         block = _Block(readers, weights, clip, np.empty(min(BLOCK_ELEMS, numel), np.uint32))
+        block.scope_numel = numel
         strategy.begin_round(round)
         if isinstance(strategy, SurveyingStrategy):
             for start in range(0, numel, BLOCK_ELEMS):

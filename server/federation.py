@@ -57,6 +57,7 @@ from dvla.server.sites import (
     check_plugins,
 )
 from dvla.server.strategies import build_strategy
+from dvla.server.strategy import StrategyContext
 from dvla.server.upload_rules import check_upload_open
 from dvla.server.uploads import (
     OpenUploads,
@@ -93,7 +94,7 @@ class Federation:
         self.sites = SiteRegistry(exp.server.lease_s)
         self.store = CheckpointStore(self.layout.checkpoints, exp.server.keep_checkpoints)
         self.store.drop_partial()
-        self.strategy = build_strategy(exp.fl.strategy)
+        self.strategy = build_strategy(exp.fl.strategy, StrategyContext(exp.num_clients))
         # What computed each round, in every rounds.jsonl row: the strategy, policy and
         # codec plugins' distributions and versions. The runtime only carries messages
         # (the local/Flower/NVFlare rows are identical); the run directory's

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from dvla.common import plugins
 from dvla.common.config import ExperimentConfig, NumpyBackendConfig
 from dvla.common.numpy_scope import initial_digest, scope_manifest
 from dvla.common.tensors import Manifest
@@ -102,13 +103,15 @@ def expected_scope(exp: ExperimentConfig, bootstrap_site: str | None = None) -> 
     """The scope as the experiment (and the operator's --bootstrap-site) defines it."""
     if isinstance(exp.backend, NumpyBackendConfig):
         m = scope_manifest(exp.backend)
+        extend = plugins.strategy(exp.fl.strategy.name).scope
+        full = extend(m) if extend is not None else m  # a strategy's tensors, at zero
         return ExpectedScope(
             "experiment",
-            m,
-            m.digest(),
-            len(m),
-            m.numel,
-            initial_digest(exp.backend, exp.transfer.chunk_size_bytes),
+            full,
+            full.digest(),
+            len(full),
+            full.numel,
+            initial_digest(exp.backend, exp.transfer.chunk_size_bytes, full.numel - m.numel),
             bootstrap_site,
         )
     pin = exp.scope_pin

@@ -9,6 +9,7 @@ or every site's values for robust aggregators).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -22,6 +23,12 @@ class BlockUpdates(Protocol):
 
     # Normalised aggregation weights, one per site, in site-id order.
     weights: np.ndarray
+    # The block's elements [start, stop) of the flat scope, and the scope's length: a
+    # strategy whose scope has parts of its own (SCAFFOLD's control variates, appended
+    # to the model's) finds them by offset.
+    start: int
+    stop: int
+    scope_numel: int
 
     def mean(self) -> np.ndarray:
         """Weighted mean delta over the block, float32."""
@@ -30,6 +37,14 @@ class BlockUpdates(Protocol):
     def stack(self) -> np.ndarray:
         """Every site's delta over the block, float32, shape (sites, block)."""
         ...
+
+
+@dataclass(frozen=True)
+class StrategyContext:
+    """What a strategy's builder may know of the experiment beyond its own section."""
+
+    # data.partitioning.num_clients: the N of SCAFFOLD's |S| / N.
+    num_sites: int = 1
 
 
 @runtime_checkable

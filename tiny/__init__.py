@@ -36,30 +36,31 @@ Recipe, per policy (the traps are measured facts of lerobot 0.6.1 / transformers
   directory; ``max_state_dim`` / ``max_action_dim`` are not 32 (GrootConfig silently
   remaps 32 to 132). See ``groot.py``.
 
-Layout: this module dispatches to one builder per policy (``smolvla``, ``pi05``,
-``groot``), each of which imports the shared parts (``parts``) and none of the
-others. The loading paths (``backends/``, ``export``) import none of these modules: a
-tiny checkpoint loads like any other, its sizes read from the checkpoint itself.
+Layout: this module dispatches to the builder each policy's plugin names
+(``LerobotPolicyPlugin.tiny``; the built-ins' are ``smolvla``, ``pi05``, ``groot``), each
+of which imports the shared parts (``parts``) and none of the others. The loading paths
+(``backends/``, ``export``) import none of these modules: a tiny checkpoint loads like any
+other, its sizes read from the checkpoint itself.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
 
-from dvla.client.backends.lerobot_policies import POLICIES
-from dvla.tiny.groot import build_tiny_groot
-from dvla.tiny.pi05 import build_tiny_pi05
-from dvla.tiny.smolvla import build_tiny_smolvla
-
-PolicyName = Literal["smolvla", "pi05", "groot"]
+from dvla.common.plugins import lerobot_policies, resolve
 
 
-def build_tiny_policy(policy: PolicyName, out_dir: Path, dataset: Path) -> Path:
+def tiny_policy_names() -> tuple[str, ...]:
+    """The installed lerobot policies that name a tiny builder, by name."""
+    return tuple(s.name for s in lerobot_policies() if s.tiny is not None)
+
+
+def build_tiny_policy(policy: str, out_dir: Path, dataset: Path) -> Path:
     """Write a tiny ``policy`` pretrained directory at ``out_dir`` for ``dataset``."""
-    builders = {"smolvla": build_tiny_smolvla, "pi05": build_tiny_pi05, "groot": build_tiny_groot}
+    builders = {s.name: s.tiny for s in lerobot_policies() if s.tiny is not None}
     if policy not in builders:
-        raise ValueError(f"unknown policy {policy!r}; valid: {', '.join(POLICIES)}")
+        raise ValueError(f"unknown policy {policy!r}; valid: {', '.join(builders)}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    return builders[policy](out_dir, Path(dataset))
+    built: Path = resolve(builders[policy])(out_dir, Path(dataset))
+    return built

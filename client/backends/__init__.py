@@ -38,4 +38,12 @@ def build_backend(
             f"policy plugin {exp.backend.name!r} built a {type(backend).__name__}, which is "
             "not a PolicyBackend (client/backend.py)"
         )
+    site_part = plugins.registry().get("strategy", exp.fl.strategy.name).spec.site
+    if site_part is not None:  # the strategy's site half wraps the policy (SCAFFOLD)
+        backend = resolve(site_part)(exp.fl.strategy, backend, site_id=site_id, state_dir=state_dir)
+        if not isinstance(backend, PolicyBackend):
+            raise PluginError(
+                f"strategy plugin {exp.fl.strategy.name!r}'s site part built a "
+                f"{type(backend).__name__}, which is not a PolicyBackend (client/backend.py)"
+            )
     return backend

@@ -79,6 +79,7 @@ def build_site_policy(
 
 class LerobotBackend(TorchScopeBlocks):
     supports_proximal = True
+    supports_step_correction = True
 
     def __init__(
         self, exp: ExperimentConfig, *, site_id: str, data: SiteData, state_dir: Path
@@ -227,7 +228,10 @@ class LerobotBackend(TorchScopeBlocks):
             return torch.autocast("cuda", dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _step(self, batch: dict[str, Any], mu: float) -> tuple[Any, Any]:
+    def _step(
+        self, batch: dict[str, Any], mu: float, correction: list[Any] | None
+    ) -> tuple[Any, Any, float]:
+        """One optimizer step; the loss, the gradient norm and the step's learning rate."""
         import torch
 
         batch = self.preprocessor(batch)
@@ -246,11 +250,15 @@ class LerobotBackend(TorchScopeBlocks):
         trainable = self.layout.trainable
         clip = self.grad_clip_norm if self.grad_clip_norm > 0 else float("inf")
         grad_norm = torch.nn.utils.clip_grad_norm_(trainable, clip, error_if_nonfinite=False)
+        lr = float(self.optimizer.param_groups[0]["lr"])  # this step's, before the scheduler's
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
+        if correction is not None:  # SCAFFOLD: y <- y - lr (c - c_i), after the step
+            with torch.no_grad():
+                torch._foreach_add_([p.data for p in self._scope], correction, alpha=-lr)
         if self.scheduler is not None:
             self.scheduler.step()
-        return loss.detach(), grad_norm.detach()
+        return loss.detach(), grad_norm.detach(), lr
 
     def train(self, plan: TrainPlan) -> TrainResult:
         import torch
@@ -262,13 +270,21 @@ class LerobotBackend(TorchScopeBlocks):
         batches = self._batches(round_seed)
         self.policy.train()
         losses, norms, episodes = [], [], set[int]()
+        correction = None
+        if plan.step_correction is not None:
+            correction = [
+                torch.as_tensor(plan.step_correction[n], device=p.device).to(p.dtype)
+                for n, p in zip(self._scope_names, self._scope, strict=True)
+            ]
+        lr_sum = 0.0
         t0 = time.perf_counter()
         for _ in range(plan.local_steps):
             batch = next(batches)
             episodes.update(int(e) for e in batch["episode_index"].reshape(-1).tolist())
-            loss, grad_norm = self._step(batch, plan.proximal_mu)
+            loss, grad_norm, lr = self._step(batch, plan.proximal_mu, correction)
             losses.append(loss)
             norms.append(grad_norm)
+            lr_sum += lr
         if self.device == "cuda":
             torch.cuda.synchronize()
         elapsed = max(time.perf_counter() - t0, 1e-9)
@@ -289,6 +305,7 @@ class LerobotBackend(TorchScopeBlocks):
             num_samples=self.num_train_samples(),
             num_episodes=len(self.train_episodes()),
             metrics={**metrics, "episodes_seen": float(len(episodes))},
+            lr_sum=lr_sum,
         )
 
     def validate(self) -> dict[str, float]:

@@ -1,6 +1,7 @@
-"""What differs between the lerobot policies a site can federate, in one table.
+"""What differs between the lerobot policies a site can federate: their plugin specs.
 
-Module prefixes are the real module names of lerobot 0.6.1 (FACTS.md, "Module prefixes").
+Each policy is a ``LerobotPolicyPlugin`` of the registry (common/plugins.py; the
+built-ins' in common/builtin_plugins.py, with the real module names of lerobot 0.6.1).
 Loading goes through lerobot's own ``PreTrainedConfig.from_pretrained`` /
 ``<Policy>.from_pretrained`` and lerobot's own processor pipelines; this module only
 decides the configuration overrides a scope needs and where each scope's tensors live.
@@ -8,96 +9,34 @@ decides the configuration overrides a scope needs and where each scope's tensors
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from dvla.client.backends.lerobot_sidecar import build_context
+from dvla.common.plugins import LerobotPolicyPlugin, lerobot_policies, lerobot_policy
 
 SCOPES = ("full", "action_head", "backbone", "lora")
-# The paper's LoRA: "attention and MLP projections", r=64. Its Table II counts are
-# reproduced by (a) for pi0.5, openpi's Gemma LoRA names (q/k/v/o, gate/up/down; they also
-# match SigLIP's q/k/v): 118 M = 0.12 B; (b) for SmolVLA, every attention and MLP
-# projection, SigLIP's out_proj and fc1/fc2 included: 41.6 M = 0.04 B (without them
-# 34.6 M = 0.03 B).
-_GEMMA_LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
-_LM_LORA_TARGETS = (*_GEMMA_LORA_TARGETS, "out_proj", "fc1", "fc2")
+# What the scope code calls a policy's spec.
+type PolicySpec = LerobotPolicyPlugin
 
 
-@dataclass(frozen=True)
-class PolicySpec:
-    name: str
-    # Prefixes of the action head (expert + action/state/time projections) and backbone.
-    action_head: tuple[str, ...]
-    backbone: tuple[str, ...]
-    # Parameters no loss ever reaches (pi0.5's two LM heads): frozen, never federated.
-    unused: tuple[str, ...] = ()
-    # Default LoRA target module names (peft ``target_modules``).
-    lora_targets: tuple[str, ...] = _LM_LORA_TARGETS
-    # Only modules under this prefix get adapters (None: the whole policy).
-    lora_within: str | None = None
-    # Modules trained full-rank next to the adapters in the LoRA scope.
-    lora_full_rank: tuple[str, ...] = ()
-
-
-POLICY_SPECS: dict[str, PolicySpec] = {
-    "smolvla": PolicySpec(
-        name="smolvla",
-        action_head=(
-            "model.vlm_with_expert.lm_expert.",
-            "model.state_proj.",
-            "model.action_in_proj.",
-            "model.action_out_proj.",
-            "model.action_time_mlp_in.",
-            "model.action_time_mlp_out.",
-        ),
-        backbone=("model.vlm_with_expert.vlm.",),
-    ),
-    "pi05": PolicySpec(
-        name="pi05",
-        action_head=(
-            "model.paligemma_with_expert.gemma_expert.",
-            "model.action_in_proj.",
-            "model.action_out_proj.",
-            "model.time_mlp_in.",
-            "model.time_mlp_out.",
-        ),
-        backbone=("model.paligemma_with_expert.paligemma.",),
-        unused=(
-            "model.paligemma_with_expert.paligemma.lm_head.",
-            "model.paligemma_with_expert.gemma_expert.lm_head.",
-        ),
-        lora_targets=_GEMMA_LORA_TARGETS,
-    ),
-    "groot": PolicySpec(
-        name="groot",
-        action_head=("_groot_model.action_head.",),
-        backbone=("_groot_model.backbone.",),
-        # The DiT's diffusers attention (to_q/k/v, to_out.0) and feed-forward (ff.net.*).
-        lora_targets=("to_q", "to_k", "to_v", "to_out.0", "proj", "ff.net.2"),
-        lora_within="_groot_model.action_head.",
-        # The per-embodiment encoders/decoders are CategorySpecificLinear (no nn.Linear to
-        # adapt) and are what a new embodiment must learn: trained full-rank.
-        lora_full_rank=(
-            "_groot_model.action_head.state_encoder.",
-            "_groot_model.action_head.action_encoder.",
-            "_groot_model.action_head.action_decoder.",
-        ),
-    ),
-}
-POLICIES: tuple[str, ...] = tuple(POLICY_SPECS)
+def policy_names() -> tuple[str, ...]:
+    """The installed lerobot policies (``backend.policy``), by name."""
+    return tuple(s.name for s in lerobot_policies())
 
 
 def spec_for(policy: str) -> PolicySpec:
-    if policy not in POLICY_SPECS:
-        raise ValueError(f"unknown lerobot policy {policy!r}; valid: {', '.join(POLICIES)}")
-    return POLICY_SPECS[policy]
+    spec = lerobot_policy(policy)
+    if spec is None:
+        raise ValueError(f"unknown lerobot policy {policy!r}; valid: {', '.join(policy_names())}")
+    return spec
 
 
 def scope_config_overrides(
     policy: str, scope: str, outside_scope: str = "personal"
 ) -> dict[str, Any]:
-    """Config fields that make the policy train what ``scope`` needs.
+    """Config fields that make the policy train what ``scope`` needs (its plugin's
+    ``config_overrides``).
 
     full: the policy's fine-tuning recipe (SmolVLA and pi0.5 train the whole model, as the
     paper does; GR00T trains the action head with its backbone frozen). action_head and
@@ -107,20 +46,9 @@ def scope_config_overrides(
     """
     if scope not in SCOPES:
         raise ValueError(f"unknown scope {scope!r}; valid: {', '.join(SCOPES)}")
-    if policy in ("smolvla", "pi05"):
-        return {"train_expert_only": False, "freeze_vision_encoder": False}
-    if policy == "groot":
-        tune_backbone = scope == "backbone" or (
-            scope == "action_head" and outside_scope == "personal"
-        )
-        return {
-            "tune_llm": tune_backbone,
-            "tune_visual": tune_backbone,
-            "tune_projector": True,
-            "tune_diffusion_model": True,
-            "tune_vlln": True,
-        }
-    raise ValueError(f"unknown lerobot policy {policy!r}; valid: {', '.join(POLICIES)}")
+    spec = spec_for(policy)
+    spec.check_scope(scope)
+    return dict(spec.config_overrides(scope, outside_scope)) if spec.config_overrides else {}
 
 
 def load_policy_config(

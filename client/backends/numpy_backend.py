@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -40,8 +41,10 @@ def local_update(
     lr: float,
     steps: int,
     proximal_mu: float = 0.0,
+    correction: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
-    """``steps`` gradient steps on 1/2||x - target||^2 (+ mu/2 ||x - x0||^2), in float32."""
+    """``steps`` gradient steps on 1/2||x - target||^2 (+ mu/2 ||x - x0||^2), in float32;
+    with ``correction`` each step also moves by -lr * correction (SCAFFOLD)."""
     out = {}
     for name, x0 in values.items():
         x = x0.astype(np.float32, copy=True)
@@ -49,6 +52,8 @@ def local_update(
         for _ in range(steps):
             grad = (x - t) + np.float32(proximal_mu) * (x - x0)
             x -= np.float32(lr) * grad
+            if correction is not None:
+                x -= np.float32(lr) * correction[name]
         out[name] = x
     return out
 
@@ -56,6 +61,7 @@ def local_update(
 class NumpyBackend:
     name = "numpy"
     supports_proximal = True
+    supports_step_correction = True
 
     def __init__(self, cfg: NumpyBackendConfig, *, site_id: str) -> None:
         self.cfg = cfg
@@ -108,7 +114,12 @@ class NumpyBackend:
         if self.cfg.step_time_s:
             time.sleep(self.cfg.step_time_s * plan.local_steps)  # simulated compute
         local = local_update(
-            self._values, self._targets, self.cfg.lr, plan.local_steps, plan.proximal_mu
+            self._values,
+            self._targets,
+            self.cfg.lr,
+            plan.local_steps,
+            plan.proximal_mu,
+            plan.step_correction,
         )
         self._local = local
         delta = {k: local[k] - self._values[k] for k in local}
@@ -119,6 +130,7 @@ class NumpyBackend:
             num_samples=self.num_train_samples(),
             num_episodes=NUM_EPISODES,
             metrics={"train_loss": loss, "steps_per_s": plan.local_steps / dt},
+            lr_sum=self.cfg.lr * plan.local_steps,
         )
 
     def save_personal(self, directory: Path) -> None:  # nothing stays personal

@@ -22,12 +22,13 @@ from dvla.common.config import (
 )
 from dvla.common.plugins import PluginError, resolve, strategy
 from dvla.server.strategies.fedavg import FedAvg, FedAvgM, FedProx
-from dvla.server.strategy import Strategy
+from dvla.server.strategy import Strategy, StrategyContext
 
 
-def build_strategy(cfg: PluginConfig) -> Strategy:
-    """The Strategy of the installed plugin that ``cfg.name`` names."""
-    built = resolve(strategy(cfg.name).server)(cfg)
+def build_strategy(cfg: PluginConfig, ctx: StrategyContext | None = None) -> Strategy:
+    """The Strategy of the installed plugin that ``cfg.name`` names: its server part,
+    called with the config and the context (default: a one-site experiment's)."""
+    built = resolve(strategy(cfg.name).server)(cfg, ctx or StrategyContext())
     if not isinstance(built, Strategy):
         raise PluginError(
             f"strategy plugin {cfg.name!r} built a {type(built).__name__}, which is not a "
@@ -37,32 +38,32 @@ def build_strategy(cfg: PluginConfig) -> Strategy:
     return built
 
 
-def build_fedavg(cfg: FedAvgConfig) -> Strategy:
+def build_fedavg(cfg: FedAvgConfig, ctx: StrategyContext) -> Strategy:
     return FedAvg(server_lr=cfg.server_lr)
 
 
-def build_fedprox(cfg: FedProxConfig) -> Strategy:
+def build_fedprox(cfg: FedProxConfig, ctx: StrategyContext) -> Strategy:
     return FedProx(mu=cfg.mu)
 
 
-def build_fedavgm(cfg: FedAvgMConfig) -> Strategy:
+def build_fedavgm(cfg: FedAvgMConfig, ctx: StrategyContext) -> Strategy:
     return FedAvgM(server_lr=cfg.server_lr, momentum=cfg.momentum)
 
 
-def build_fedopt(cfg: Any) -> Strategy:
+def build_fedopt(cfg: Any, ctx: StrategyContext) -> Strategy:
     """FedAdam, FedYogi and FedAdagrad (their configs share the knobs)."""
     from dvla.server.strategies.fedopt import FedOpt
 
     return FedOpt(cfg.name, lr=cfg.lr, beta1=cfg.beta1, beta2=cfg.beta2, tau=cfg.tau)
 
 
-def build_median(cfg: MedianConfig) -> Strategy:
+def build_median(cfg: MedianConfig, ctx: StrategyContext) -> Strategy:
     from dvla.server.strategies.robust import Median
 
     return Median(server_lr=cfg.server_lr)
 
 
-def build_trimmed_mean(cfg: TrimmedMeanConfig) -> Strategy:
+def build_trimmed_mean(cfg: TrimmedMeanConfig, ctx: StrategyContext) -> Strategy:
     from dvla.server.strategies.robust import TrimmedMean
 
     return TrimmedMean(server_lr=cfg.server_lr, beta=cfg.beta)

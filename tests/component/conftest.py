@@ -132,6 +132,7 @@ class WireSite:
         init: np.ndarray | None = None,
         proximal: bool = True,
         shard: ShardDeclaration | None = None,
+        plugins: list[pb.PluginVersion] | None = None,
     ) -> pb.RegisterResponse:
         init = initial() if init is None else init
         req = pb.RegisterRequest(
@@ -142,6 +143,7 @@ class WireSite:
             backend="wire",
             supports_proximal=proximal,
             num_train_samples=10,
+            plugins=plugins or [],
         )
         if shard is not None:
             req.shard.CopyFrom(shard_to_pb(shard))

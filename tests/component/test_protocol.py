@@ -60,6 +60,20 @@ def test_site_with_other_initial_weights_is_refused(make_server) -> None:  # typ
     assert s.rejected("initial_mismatch") == 1
 
 
+def test_a_site_with_another_plugin_version_is_refused(make_server) -> None:  # type: ignore[no-untyped-def]
+    s = make_server()
+    ours = [pb.PluginVersion(**p) for p in s.fed.plugins]
+    assert {p.kind for p in ours} == {"strategy", "policy", "codec"}
+    other = [pb.PluginVersion(kind=p.kind, name=p.name, distribution=p.distribution,
+                              version="0.0.1" if p.kind == "strategy" else p.version)
+             for p in ours]  # fmt: skip
+    code, msg = _code(lambda: WireSite(s, "a").register(plugins=other))
+    assert code == grpc.StatusCode.FAILED_PRECONDITION
+    assert "strategy 'fedavg' is decent-vla 0.0.1; the server runs decent-vla" in msg
+    assert s.rejected("plugin_version") == 1
+    assert WireSite(s, "a").register(plugins=ours).session_token  # the same versions: in
+
+
 def test_fedprox_refuses_a_backend_without_the_proximal_term(make_server) -> None:  # type: ignore[no-untyped-def]
     s = make_server(base_config(strategy={"name": "fedprox", "mu": 0.01}))
     code, msg = _code(lambda: WireSite(s, "a").register(proximal=False))

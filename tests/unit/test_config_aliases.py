@@ -1,5 +1,5 @@
 """The paper's Fig. 3 file loads as printed and means the paper's SmolVLA experiment; each
-alias resolves to the canonical JSON of its twin in our spelling (docs/experiments.md)."""
+alias resolves to the canonical JSON of its twin in our spelling (docs/reference/aliases.md)."""
 
 from __future__ import annotations
 
@@ -240,7 +240,8 @@ def test_errors_name_the_key_as_the_file_spells_it() -> None:
     data["fl"]["execution"] = "ray"
     message = _error(data)
     assert "backend.lora.r: Input should be greater than or equal to 1 (got 0)" in message
-    assert "backend.policy: Input should be 'smolvla', 'pi05' or 'groot' (got 'openvla')" in message
+    assert "backend.policy: Input should be '" in message
+    assert "'groot', 'pi05' or 'smolvla' (got 'openvla')" in message
     assert "fl.execution: Input should be 'flower', 'grpc', 'local' or 'nvflare'" in message
     # No follow-on errors from the defaults computed from a failed key (backend.pretrained,
     # fl.runtime_mode).

@@ -132,9 +132,11 @@ def _set(data: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
             {"name": "fedfoo"},
             [
                 "fl.strategy: unknown name 'fedfoo'",
-                # Every installed strategy, by name (the Krum example plugin sits in between).
+                # Every installed strategy, by name (the Krum and SCAFFOLD example plugins
+                # sit in between).
                 "valid names: fedadagrad, fedadam, fedavg, fedavgm, fedprox, fedyogi, ",
-                "median, trimmed_mean",
+                "median, ",
+                "trimmed_mean",
             ],
         ),
         ("fl.strategy", {"mu": 0.1}, ["fl.strategy: no name given; valid names: fedadagrad"]),
@@ -146,7 +148,8 @@ def _set(data: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
         (
             "backend.policy",
             "openvla",
-            ["backend.policy: Input should be 'smolvla', 'pi05' or 'groot' (got 'openvla')"],
+            # Every installed lerobot policy, by name (the ACT example plugin comes first).
+            ["backend.policy: Input should be '", "'groot', 'pi05' or 'smolvla' (got 'openvla')"],
         ),
         (
             "backend.scope",

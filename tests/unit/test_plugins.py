@@ -7,7 +7,9 @@ are read from this environment's real install.
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import pytest
@@ -24,6 +26,8 @@ from dvla.common.config import (
 from dvla.common.plugins import PluginError, Registry, StrategyPlugin, discover
 from dvla.common.round_config import check_round_config, site_config_keys
 from dvla.server.sites import FederationError, check_plugins
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 class CoinConfig(PluginConfig):
@@ -80,9 +84,13 @@ def test_the_built_ins_register_through_entry_points_like_any_plugin() -> None:
     assert set(reg.names("policy")) >= {"lerobot", "numpy"}
     assert "bf16" in reg.names("codec")
     assert set(reg.names("runtime")) >= {"local", "grpc", "flower", "nvflare"}
-    own = [p for p in reg if p.distribution == "decent-vla"]
-    assert len(own) == 15
-    assert all(p.entry_point.startswith("dvla.common.builtin_plugins:") for p in own)
+    own = {(p.kind, p.name): p.entry_point for p in reg if p.distribution == "decent-vla"}
+    # Exactly pyproject.toml's entry-point tables: nothing is registered another way.
+    tables = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]
+    kinds = {group: kind for kind, group in plugins.GROUPS.items()}
+    declared = {(kinds[g], n): v for g, eps in tables.items() for n, v in eps.items()}
+    assert own == declared
+    assert all(v.startswith("dvla.common.builtin_plugins:") for v in own.values())
     for kind in plugins.GROUPS:
         assert list(reg.names(kind)) == sorted(reg.names(kind))
 
@@ -198,3 +206,28 @@ def test_a_site_that_declares_nothing_is_refused_only_for_a_third_party_plugin()
         check_plugins(SERVER, [], "site-a")
     with pytest.raises(FederationError, match=r"policy 'numpy' is nothing installed"):
         check_plugins(SERVER, SERVER[:1], "site-a")  # declares some: must declare all
+
+
+def test_a_codec_the_delta_path_cannot_carry_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = plugins.registry()
+    int8 = plugins.CodecPlugin("int8", wire_dtype="int8", lossless=False)
+    reg = Registry((*real.plugins, plugins.Plugin("codec", "int8", int8, "q", "1", "q:I")))
+    monkeypatch.setattr(plugins, "registry", lambda: reg)
+    exp = {"name": "t", "backend": {"name": "numpy"}, "transfer": {"delta_codec": "int8"}}
+    with pytest.raises(ConfigError, match=r"'int8' sends int8, lossy; .*lossless bfloat16 only"):
+        parse_config(exp)
+    assert parse_config(exp | {"transfer": {}}).transfer.delta_codec == "bf16"
+
+
+def test_a_distribution_on_the_path_is_found_without_touching_this_repository(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The real mechanism: a dist-info with an entry point, as pip installs one."""
+    (tmp_path / "dvla_coin.py").write_text("from tests.unit.test_plugins import COIN as PLUGIN\n")
+    info = tmp_path / "dvla_coin-2.5.0.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: dvla-coin\nVersion: 2.5.0\n")
+    (info / "entry_points.txt").write_text("[dvla.strategies]\ncoin = dvla_coin:PLUGIN\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    coin = discover().get("strategy", "coin")
+    assert (coin.distribution, coin.version, coin.spec) == ("dvla-coin", "2.5.0", COIN)

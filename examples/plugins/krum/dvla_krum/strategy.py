@@ -17,7 +17,7 @@ import numpy as np
 import structlog
 
 from dvla.common.round_config import ConfigValue
-from dvla.server.strategy import BlockUpdates
+from dvla.server.strategy import BlockUpdates, StrategyContext
 from dvla_krum import KrumConfig
 
 log = structlog.get_logger("dvla.krum")
@@ -98,5 +98,5 @@ class Krum:
         return None
 
 
-def build(cfg: KrumConfig) -> Krum:
+def build(cfg: KrumConfig, ctx: StrategyContext) -> Krum:
     return Krum(cfg.num_malicious, cfg.num_selected, cfg.server_lr)
