@@ -76,6 +76,25 @@ class Strategy(Protocol):
     def load_scalar_state(self, state: dict[str, Any]) -> None: ...
 
 
+class StrategyDefaults:
+    """The members most strategies leave as they are, to inherit: no state buffers, no
+    scalars, nothing asked of the sites, nothing to do when a round begins."""
+
+    state_names: tuple[str, ...] = ()
+
+    def configure_round(self, round: int) -> dict[str, ConfigValue]:
+        return {}
+
+    def begin_round(self, round: int) -> None:
+        return None
+
+    def scalar_state(self) -> dict[str, Any]:
+        return {}
+
+    def load_scalar_state(self, state: dict[str, Any]) -> None:
+        return None
+
+
 @runtime_checkable
 class SurveyingStrategy(Strategy, Protocol):
     """A strategy that must see the whole round before it folds any block (Krum scores

@@ -11,13 +11,10 @@ and the fold's block buffers.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 import structlog
 
-from dvla.common.round_config import ConfigValue
-from dvla.server.strategy import BlockUpdates, StrategyContext
+from dvla.server.strategy import BlockUpdates, StrategyContext, StrategyDefaults
 from dvla_krum import KrumConfig
 
 log = structlog.get_logger("dvla.krum")
@@ -43,9 +40,8 @@ def select(sq_dist: np.ndarray, num_malicious: int, num_selected: int) -> list[i
     return [int(i) for i in order[: min(num_selected, len(order))]]
 
 
-class Krum:
+class Krum(StrategyDefaults):
     name = "krum"
-    state_names: tuple[str, ...] = ()
 
     def __init__(self, num_malicious: int, num_selected: int, server_lr: float) -> None:
         self.num_malicious = num_malicious
@@ -54,9 +50,6 @@ class Krum:
         self._gram: np.ndarray | None = None
         self._weights: np.ndarray | None = None  # per update: 0 unless selected
         self._round = 0
-
-    def configure_round(self, round: int) -> dict[str, ConfigValue]:
-        return {}
 
     def begin_round(self, round: int) -> None:
         self._gram, self._weights, self._round = None, None, round
@@ -90,12 +83,6 @@ class Krum:
         if self.server_lr != 1:
             mean *= self.server_lr
         master += mean
-
-    def scalar_state(self) -> dict[str, Any]:
-        return {}
-
-    def load_scalar_state(self, state: dict[str, Any]) -> None:
-        return None
 
 
 def build(cfg: KrumConfig, ctx: StrategyContext) -> Krum:

@@ -9,28 +9,18 @@ Alg. 1, lines 16-17, with the sites' sample weights):
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
-from dvla.common.round_config import ConfigValue
-from dvla.server.strategy import BlockUpdates, StrategyContext
+from dvla.server.strategy import BlockUpdates, StrategyContext, StrategyDefaults
 from dvla_scaffold import ScaffoldConfig
 
 
-class Scaffold:
+class Scaffold(StrategyDefaults):
     name = "scaffold"
-    state_names: tuple[str, ...] = ()
 
     def __init__(self, server_lr: float, num_sites: int) -> None:
         self.server_lr = np.float32(server_lr)
         self.num_sites = num_sites
-
-    def configure_round(self, round: int) -> dict[str, ConfigValue]:
-        return {}
-
-    def begin_round(self, round: int) -> None:
-        return None
 
     def apply(
         self, master: np.ndarray, updates: BlockUpdates, state: dict[str, np.ndarray]
@@ -45,12 +35,6 @@ class Scaffold:
             model *= self.server_lr
         control *= np.float32(len(updates.weights) / self.num_sites)
         master += mean
-
-    def scalar_state(self) -> dict[str, Any]:
-        return {}
-
-    def load_scalar_state(self, state: dict[str, Any]) -> None:
-        return None
 
 
 def build(cfg: ScaffoldConfig, ctx: StrategyContext) -> Scaffold:
