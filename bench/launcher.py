@@ -23,7 +23,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from dvla.common.logs import read_json_events  # noqa: E402
-from dvla.common.readyfile import wait_ready_file  # noqa: E402
+from dvla.common.supervisor import Supervisor  # noqa: E402
 
 BIN = Path(sys.executable).parent
 
@@ -63,8 +63,9 @@ def by_hand(config: Path, work: Path) -> tuple[float, float, list[float]]:
     (work / "partition.json").write_text(part.to_json())
     t0 = time.time()
     ready = work / "ready.json"
-    log = open(work / "server.log", "wb")  # noqa: SIM115 (the child writes it)
-    srv = subprocess.Popen(
+    sup = Supervisor(work, append=False)  # WORK/server.log, WORK/site-K.log
+    srv = sup.spawn(
+        "server",
         [
             str(BIN / "dvla-server"),
             "--config",
@@ -83,32 +84,33 @@ def by_hand(config: Path, work: Path) -> tuple[float, float, list[float]]:
             "--bootstrap-site",
             "site-0",
         ],
-        stdout=log,
-        stderr=subprocess.STDOUT,
+        session=False,
+        ready_file=ready,
     )
-    addr = wait_ready_file(ready, 60, alive=lambda: srv.poll() is None)["grpc_address"]
-    sites = [
-        subprocess.Popen(
-            [
-                str(BIN / "dvla-client"),
-                "--server",
-                addr,
-                "--site-id",
+    with sup:
+        addr = srv.wait_ready(60)["grpc_address"]
+        sites = [
+            sup.spawn(
                 s,
-                "--state-dir",
-                str(work / s),
-                "--partition",
-                str(work / "partition.json"),
-                "--insecure",
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        for s in ("site-0", "site-1")
-    ]
-    for p in (*sites, srv):
-        p.wait(timeout=900)
-    wall = time.time() - t0
+                [
+                    str(BIN / "dvla-client"),
+                    "--server",
+                    addr,
+                    "--site-id",
+                    s,
+                    "--state-dir",
+                    str(work / s),
+                    "--partition",
+                    str(work / "partition.json"),
+                    "--insecure",
+                ],
+                session=False,
+            )
+            for s in ("site-0", "site-1")
+        ]
+        for p in (*sites, srv):
+            p.wait(timeout=900)
+        wall = time.time() - t0  # before the (no-op) stop of the exited trees
     first, cycles, _ = _timeline(work / "server.log", t0)
     return first, wall, cycles
 

@@ -33,7 +33,7 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from dvla.common.config import TransferConfig
 from dvla.common.logs import read_json_events
-from dvla.common.readyfile import wait_ready_file
+from dvla.common.supervisor import Child, Supervisor
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, SERVER_OPTIONS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -151,33 +151,41 @@ def _pinned(cpus: str | None) -> list[str]:
 
 
 def _start_server(
-    work: Path, env: dict[str, str], cpus: str | None = None
-) -> tuple[subprocess.Popen[bytes], str, float]:
-    """The server, its gRPC address and its start time (the numpy scope's initial digest is
-    computed before it is ready: seconds per billion parameters)."""
-    ready = work / "ready.json"
+    sup: Supervisor, work: Path, env: dict[str, str], cpus: str | None = None
+) -> tuple[Child, str, float]:
+    """The server (WORK/server.log), its gRPC address and its start time (the numpy
+    scope's initial digest is computed before it is ready: seconds per billion
+    parameters)."""
     t0 = time.time()
-    srv = subprocess.Popen(
+    srv = sup.spawn(
+        "server",
         [*_pinned(cpus), str(BIN / "dvla-server"), "--config", str(work / "exp.yaml"), "--listen",
-         "127.0.0.1:0", "--state-dir", str(work / "server"), "--ready-file", str(ready),
-         "--insecure"],
-        stdout=open(work / "server.log", "wb"),  # noqa: SIM115
-        stderr=subprocess.STDOUT,
+         "127.0.0.1:0", "--state-dir", str(work / "server"), "--ready-file",
+         str(work / "ready.json"), "--insecure"],
         env=env,
+        session=False,
+        ready_file=work / "ready.json",
     )  # fmt: skip
-    addr = wait_ready_file(ready, 900, alive=lambda: srv.poll() is None)["grpc_address"]
+    addr = srv.wait_ready(900)["grpc_address"]
     return srv, addr, time.time() - t0
 
 
 def _start_site(
-    work: Path, env: dict[str, str], addr: str, name: str, model: str, cpus: str | None = None
-) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
+    sup: Supervisor,
+    work: Path,
+    env: dict[str, str],
+    addr: str,
+    name: str,
+    model: str,
+    cpus: str | None = None,
+) -> Child:
+    """A bench site (bench/site.py), logging to WORK/NAME.log."""
+    return sup.spawn(
+        name,
         [*_pinned(cpus), sys.executable, str(Path(__file__).parent / "site.py"), "--server", addr,
          "--site-id", name, "--state-dir", str(work / name), "--model", model],
-        stdout=open(work / f"{name}.log", "wb"),
-        stderr=subprocess.STDOUT,
         env=env,
+        session=False,
     )  # fmt: skip
 
 
@@ -308,24 +316,28 @@ def federation_round(
     ncpu = os.cpu_count() or 1
     server_cpus = "0" if pin and ncpu > 1 else None
     site_cpus = f"1-{ncpu - 1}" if server_cpus else None
-    srv, addr, server_start_s = _start_server(work, env, server_cpus)
-    t_sites = time.time()
-    names = [f"site-{i}" for i in range(num_sites)]
-    links = [LinkEmulator(addr, *link).start() for _ in names] if link else []
-    dials = [lk.address for lk in links] or [addr] * num_sites
+    # Every process it started is stopped on the way out, however the case ends.
+    sup = Supervisor(work, append=False, grace_s=10)
+    links: list[LinkEmulator] = []
     try:
+        srv, addr, server_start_s = _start_server(sup, work, env, server_cpus)
+        t_sites = time.time()
+        names = [f"site-{i}" for i in range(num_sites)]
+        links = [LinkEmulator(addr, *link).start() for _ in names] if link else []
+        dials = [lk.address for lk in links] or [addr] * num_sites
         sites = [
-            _start_site(work, env, dial, s, site_model, site_cpus)
+            _start_site(sup, work, env, dial, s, site_model, site_cpus)
             for s, dial in zip(names, dials, strict=True)
         ]
-        watch = PeakWatch({"server": srv, **dict(zip(names, sites, strict=True))})
-        for p in sites:
-            p.wait(timeout=3600)
+        watch = PeakWatch({c.name: c.popen for c in (srv, *sites)})
+        for c in sites:
+            c.wait(timeout=3600)
         srv.wait(timeout=600)
         watch.join()
     finally:
         for lk in links:
             lk.stop()
+        sup.stop()
     rows = [json.loads(x) for x in (work / "server" / "rounds.jsonl").read_text().splitlines()]
     every = _cycles(work, rounds)
     evs = [e for s in names for e in read_json_events(work / f"{s}.log")]

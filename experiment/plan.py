@@ -5,8 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from dvla.common import plugins
 from dvla.common.config import ExperimentConfig, LerobotBackendConfig, NumpyBackendConfig
 from dvla.common.partition import PartitionManifest, partition, site_id
+from dvla.common.tensors import Manifest
 
 
 @dataclass
@@ -50,9 +52,9 @@ def payload(exp: ExperimentConfig) -> tuple[int, int, int, str]:
     device, which needs no weights and no network.
     """
     if isinstance(exp.backend, NumpyBackendConfig):
-        import math
+        from dvla.common.numpy_scope import scope_manifest
 
-        n = sum(math.prod(s) for s in exp.backend.shapes)
+        n = _with_strategy_tensors(exp, scope_manifest(exp.backend))
         return n, 0, 2 * n, ""
     assert isinstance(exp.backend, LerobotBackendConfig)
     from pathlib import Path
@@ -63,18 +65,28 @@ def payload(exp: ExperimentConfig) -> tuple[int, int, int, str]:
 
         meta = readable_metadata(exp.data.repo_id, exp.data.root)  # features, as a site has
         *_, layout = build_site_policy(exp.backend, "cpu", meta)
-        scope = layout.manifest.numel
+        scope = _with_strategy_tensors(exp, layout.manifest)
         personal = sum(int(p.numel()) for p in layout.personal.values())
         return scope, personal, 2 * scope, f"measured on {exp.backend.pretrained}"
     from dvla.experiment.payload import payload_report
 
     rep: dict[str, Any] = payload_report(exp)
+    extra = plugins.strategy(exp.fl.strategy.name).scope is not None
     return (
         int(rep["scope_params"]),
         int(rep["personal_params"]),
         int(rep["bytes_per_direction"]),
-        "full-size reference architecture (meta device). " + str(rep.get("note", "")),
+        "full-size reference architecture (meta device). "
+        + str(rep.get("note", ""))
+        + (f" The {exp.fl.strategy.name} strategy's own tensors are not counted." if extra else ""),
     )
+
+
+def _with_strategy_tensors(exp: ExperimentConfig, policy_scope: Manifest) -> int:
+    """Parameters on the wire: the policy's scope and the tensors the strategy adds to it
+    (SCAFFOLD's control variates double it)."""
+    extend = plugins.strategy(exp.fl.strategy.name).scope
+    return (extend(policy_scope) if extend is not None else policy_scope).numel
 
 
 def make_plan(

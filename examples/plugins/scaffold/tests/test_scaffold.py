@@ -113,3 +113,11 @@ def test_the_fold_treats_each_half_by_its_own_rule(tmp_path: Path, half: int) ->
     mean = 0.25 * bf["a"] + 0.75 * bf["b"]
     np.testing.assert_allclose(master[:half], 0.5 * mean[:half], rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(master[half:], 2 / 4 * mean[half:], rtol=1e-5, atol=1e-7)
+
+
+def test_the_plan_counts_the_control_variates_on_the_wire() -> None:
+    from dvla.experiment.plan import make_plan
+
+    plan = make_plan(parse_config(EXP))
+    assert plan.scope_params == 2 * (40 * 8 + 8)
+    assert plan.payload_bytes == 2 * plan.scope_params
