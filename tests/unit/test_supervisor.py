@@ -5,6 +5,7 @@ in reverse start order."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -15,8 +16,10 @@ from pathlib import Path
 
 import psutil
 import pytest
-from structlog.testing import capture_logs
+import structlog
+from structlog.testing import LogCapture
 
+from dvla.common import supervisor
 from dvla.common.supervisor import ChildExited, Supervisor, listening
 
 DEADLINE_S = 60.0  # python's start on a loaded 2-core machine
@@ -46,6 +49,19 @@ subprocess.Popen(args, start_new_session=True)
 ready(name + ".pid")
 time.sleep(600)
 """
+
+
+@contextlib.contextmanager
+def _events(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[dict[str, object]]]:
+    """The supervisor's events at every level, whatever an earlier test configured
+    structlog to (a cached logger filtering at warning ignores structlog's capture_logs)."""
+    cap = LogCapture()
+    logger = structlog.wrap_logger(
+        None, processors=[cap], wrapper_class=structlog.make_filtering_bound_logger(0)
+    )
+    with monkeypatch.context() as m:
+        m.setattr(supervisor, "log", logger)
+        yield cap.entries
 
 
 @pytest.fixture
@@ -192,11 +208,13 @@ def test_a_wait_ends_when_any_child_exits(tmp_path: Path) -> None:
     assert sup["steady"].returncode == -signal.SIGTERM
 
 
-def test_stop_takes_each_tree_in_reverse_start_order(sup: Supervisor, tmp_path: Path) -> None:
+def test_stop_takes_each_tree_in_reverse_start_order(
+    sup: Supervisor, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """One tree at a time, last started first; each grandchild, in a session of its own,
     goes with its parent."""
     pids = _daemons(sup, tmp_path, False, False, False)
-    with capture_logs() as events:
+    with _events(monkeypatch) as events:
         sup.events = "test"
         assert sup.stop() == []
     assert (tmp_path / "order").read_text().split() == ["d2", "d1", "d0"]
@@ -206,12 +224,14 @@ def test_stop_takes_each_tree_in_reverse_start_order(sup: Supervisor, tmp_path: 
     assert stopped == [("test.stopped", f"d{k}", 0) for k in (2, 1, 0)]
 
 
-def test_stop_kills_what_ignores_sigterm_after_the_grace(sup: Supervisor, tmp_path: Path) -> None:
+def test_stop_kills_what_ignores_sigterm_after_the_grace(
+    sup: Supervisor, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """``at_once``: SIGTERM to every tree, one grace for all, then SIGKILL."""
     pids = _daemons(sup, tmp_path, True, True)
     sup.events = "test"
     t0 = time.monotonic()
-    with capture_logs() as events:
+    with _events(monkeypatch) as events:
         killed = sup.stop(at_once=True, grace_s=0.5)
     assert 0.5 <= time.monotonic() - t0 < DEADLINE_S
     assert sorted(p.pid for p in killed) == sorted(pid for tree in pids for pid in tree)
