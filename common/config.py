@@ -55,8 +55,11 @@ class PluginConfig(_Strict):
 class LoraConfig(_Strict):
     """LoRA adapters through peft (paper default: r=64, alpha=128 on attention and MLP)."""
 
+    # Rank of each adapter pair (peft's r).
     r: int = Field(64, ge=1, le=4096)
+    # The adapters' update is scaled by alpha / r (peft's lora_alpha).
     alpha: float = Field(128.0, gt=0)
+    # Dropout on the adapters' input while training (peft's lora_dropout).
     dropout: float = Field(0.0, ge=0.0, lt=1.0)
     # None: the policy's default attention and MLP projections.
     target_modules: list[str] | None = None
@@ -102,12 +105,14 @@ class LerobotBackendConfig(PluginConfig):
     # (the personalization runs of paper Table III).
     outside_scope: Literal["frozen", "personal"] = "frozen"
     lora: LoraConfig | None = None
+    # Where each site trains: auto takes CUDA when torch sees a device, else the CPU.
     device: Literal["auto", "cpu", "cuda"] = "auto"
     # The recipe: each knob left unset (None) is the policy's published preset, resolved
     # at the site and printed by `decent-vla run --dry-run` (client/backends/
     # lerobot_recipe.py). Batch size per optimizer step (None: lerobot's training default,
     # TrainPipelineConfig.batch_size; no policy config of lerobot 0.6.1 sets its own).
     batch_size: int | None = Field(None, ge=1)
+    # DataLoader worker processes per site (0: batches load in the training process).
     num_workers: int = Field(0, ge=0)
     # Peak learning rate of the optimizer and of the scheduler (None: the preset's).
     lr: float | None = Field(None, gt=0)
@@ -115,6 +120,7 @@ class LerobotBackendConfig(PluginConfig):
     scheduler: SchedulerConfig = SchedulerConfig()
     # Torch intra-op threads per site process (1 keeps shared cores stable).
     torch_threads: int = Field(1, ge=1)
+    # Seeds each site's batches and noise draws, mixed with the site id and the round.
     seed: int = 0
     # Dataset (and LIBERO env) observation key -> the key the checkpoint reads, applied by
     # lerobot's RenameObservationsProcessorStep in training, validation, evaluation and
@@ -175,7 +181,9 @@ class NumpyBackendConfig(PluginConfig):
     name: Literal["numpy"] = "numpy"
     # Tensor shapes of the scope; names are t000, t001, ...
     shapes: list[list[int]] = Field(default_factory=lambda: [[64, 32], [32], [7, 64]])
+    # Step size of each local gradient step.
     lr: float = Field(0.1, gt=0)
+    # Seeds the initial scope (every site's) and each site's target.
     seed: int = 0
     # Seconds of simulated compute per local step (0 for protocol tests).
     step_time_s: float = Field(0.0, ge=0)
@@ -188,7 +196,9 @@ class PartitionConfig(_Strict):
     scheme: Literal["task_round_robin", "iid", "dirichlet", "explicit", "site_owned"] = (
         "task_round_robin"
     )
+    # Sites of the federation: the partition makes one shard per site.
     num_clients: int = Field(1, ge=1, le=1024)
+    # Seeds the split (iid, dirichlet) and the sites sampled each round (fl.fraction_fit).
     seed: int = 0
     # dirichlet: concentration over tasks.
     alpha: float | None = Field(None, gt=0)
@@ -344,7 +354,9 @@ class FLConfig(_Strict):
     )
     # experiment_model narrows it to the union of the installed strategies' models.
     strategy: SerializeAsAny[PluginConfig] = FedAvgConfig()
+    # Rounds of the federation: broadcast, local training, fold, checkpoint.
     rounds: int = Field(1, ge=1)
+    # Optimizer steps each selected site takes per round.
     local_steps: int = Field(1, ge=1)
     # Quorum: a round closes at its deadline only with at least this many uploads.
     min_sites: int | None = Field(None, ge=1)
@@ -388,11 +400,13 @@ class LiberoBenchmarkConfig(_Strict):
 
 class EvalConfig(_Strict):
     benchmark: LiberoBenchmarkConfig | None = None
+    # Episodes per task (paper Sec. IV-A: 10; the released pi0.5 checkpoint's row: 50).
     n_episodes_per_task: int = Field(10, ge=1)
     # 0: no evaluation during the experiment.
     every_n_rounds: int = Field(0, ge=0)
     # Actions executed from each predicted chunk before replanning (paper: 10, GR00T 16).
     replan_steps: int | None = Field(None, ge=1)
+    # Square camera images the simulator renders, in pixels (LIBERO's data: 256).
     image_size: int = Field(256, ge=16)
     # Score each site's own model (the shared scope plus its personal remainder) on the
     # tasks the site owns, instead of the server's model on every task (paper Table III).
@@ -413,7 +427,11 @@ UPLOAD_WINDOW_BYTES = 4 * MiB
 
 
 class TransferConfig(_Strict):
+    # Raw bytes per chunk of every stream; each chunk is compressed, checksummed and
+    # committed on its own, and a broken transfer resumes at the chunk it lacks.
     chunk_size_bytes: int = Field(4 * MiB, ge=4096, le=MAX_CHUNK_SIZE_BYTES)
+    # Each chunk's compression: zstd over its byte planes (the smallest on bf16 deltas),
+    # plain zstd, or none.
     compression: Literal["none", "zstd", "zstd_byte_shuffle"] = "zstd_byte_shuffle"
     # None: zstd tuned for float byte planes (fastest, and smallest on bf16 deltas);
     # a number: that standard zstd level (negative levels trade size for speed).
@@ -464,6 +482,7 @@ class TransferConfig(_Strict):
 
 
 class ServerConfig(_Strict):
+    # Round checkpoints kept on disk; older ones go once a newer one is written.
     keep_checkpoints: int = Field(3, ge=1)
     # Seconds a site's lease lasts without a heartbeat or request.
     lease_s: float = Field(120.0, gt=0)
@@ -473,9 +492,10 @@ class ServerConfig(_Strict):
     # all peers together (identified streams are bounded per site: one upload, one
     # download). The server's 256 worker threads stay free for sites.
     max_unidentified_streams: int = Field(128, ge=2, le=1024)
-    # A stream that sends (or takes) nothing for this long is cut off: its worker thread
-    # is freed for honest sites. Before the first message, and between messages after.
+    # A stream that sends (or takes) nothing for this long before its first message is
+    # cut off: its worker thread is freed for honest sites.
     stream_first_message_s: float = Field(30.0, gt=0)
+    # The same between messages, once the first has come.
     stream_stall_s: float = Field(120.0, gt=0)
 
 
@@ -486,7 +506,9 @@ class ScopePinConfig(_Strict):
     define the scope: a site with another manifest or other initial weights is refused.
     """
 
+    # SHA-256 of the scope's manifest (tensor names, shapes and dtypes in stream order).
     manifest_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    # Tensors and parameters in the scope.
     num_tensors: int = Field(ge=1)
     num_params: int = Field(ge=1)
     # The stream digest of the initial float32 scope (transfer.chunk_size_bytes chunks).
@@ -497,12 +519,16 @@ class ExperimentConfig(_Strict):
     name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
     # experiment_model narrows it to the union of the installed policies' models.
     backend: SerializeAsAny[PluginConfig]
+    # The dataset and how it is split across the sites.
     data: DataConfig = DataConfig()
     # A factory: an FLConfig checks its runtime against the installed plugins, which are
     # not looked up at import time.
     fl: FLConfig = Field(default_factory=FLConfig)
+    # LIBERO evaluation during the federation, or instead of it (eval.only).
     eval: EvalConfig = EvalConfig()
+    # How the scope's streams are cut, compressed and paced on the wire.
     transfer: TransferConfig = TransferConfig()
+    # The aggregation server's checkpoints, leases and stream bounds.
     server: ServerConfig = ServerConfig()
     scope_pin: ScopePinConfig | None = None
 
