@@ -307,11 +307,8 @@ def _runtime_modes(execution: object) -> tuple[str, ...] | None:
     """The modes of the runtime ``execution`` names (None: no such runtime installed)."""
     from dvla.common.plugins import registry
 
-    for p in registry().of("runtime"):
-        if p.name == execution:
-            modes: tuple[str, ...] = p.spec.modes
-            return modes
-    return None
+    found = registry().find("runtime", execution)
+    return None if found is None else tuple(found.spec.modes)
 
 
 def _default_mode(execution: object) -> Any:
@@ -471,7 +468,8 @@ class TransferConfig(_Strict):
             return self
         from dvla.common.plugins import registry
 
-        codec = next((p.spec for p in registry().of("codec") if p.name == self.delta_codec), None)
+        found = registry().find("codec", self.delta_codec)
+        codec = None if found is None else found.spec
         if codec is not None and (codec.wire_dtype, codec.lossless) != ("bfloat16", True):
             raise ValueError(
                 f"transfer.delta_codec {self.delta_codec!r} sends {codec.wire_dtype}"

@@ -242,10 +242,14 @@ class Registry:
     def names(self, kind: Kind) -> tuple[str, ...]:
         return tuple(p.name for p in self.of(kind))
 
+    def find(self, kind: Kind, name: object) -> Plugin | None:
+        """The installed ``kind`` named ``name``; None when none is."""
+        return next((p for p in self.of(kind) if p.name == name), None)
+
     def get(self, kind: Kind, name: str) -> Plugin:
-        for p in self.of(kind):
-            if p.name == name:
-                return p
+        found = self.find(kind, name)
+        if found is not None:
+            return found
         raise PluginError(
             f"no {kind} named {name!r} is installed; installed: {', '.join(self.names(kind))}"
         )
