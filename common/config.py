@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -278,6 +279,13 @@ class _FedOptConfig(PluginConfig):
 
 class FedAdamConfig(_FedOptConfig):
     name: Literal["fedadam"] = "fedadam"
+    # false: Reddi et al.'s Algorithm 2 as written, no bias correction (what the paper's
+    # lr 1e-3 ran with). true: Flower's FedAdam (flwr.server.strategy): step t is scaled by
+    # sqrt(1 - beta2^(t+1)) / (1 - beta1^(t+1)), Adam's correction with exponent t + 1;
+    # at beta1 0.9, beta2 0.99 that is 0.74, 0.64, 0.58, 0.54 in rounds 1-4, 0.47 in round
+    # 12, 0.80 in round 100. Left out of the dump when false: existing experiments keep
+    # their hash.
+    bias_correction: bool = Field(False, exclude_if=lambda v: not v)
 
 
 class FedYogiConfig(_FedOptConfig):
@@ -301,6 +309,13 @@ class TrimmedMeanConfig(PluginConfig):
     name: Literal["trimmed_mean"] = "trimmed_mean"
     server_lr: float = Field(1.0, gt=0)
     beta: float = Field(0.1, ge=0, lt=0.5)
+
+
+def fraction_of(fraction: float, count: int) -> int:
+    """``fraction`` of ``count`` sites, rounded up (0.5 of 3 is 2): fl.fraction_fit's
+    draw (server/sampling.py) and fl.min_sites' default."""
+    # round(): 0.3 x 10 is 3.0000000000000004 in floats, which must not make 4.
+    return math.ceil(round(fraction * count, 9))
 
 
 def _runtime_modes(execution: object) -> tuple[str, ...] | None:
@@ -335,6 +350,15 @@ def _runtime_mode_rule() -> str:
     return "; ".join(parts)
 
 
+# fl.max_update_norm_ratio's default (left out of the canonical dump at this value, so
+# the hashes of experiments written before it existed stay).
+MAX_UPDATE_NORM_RATIO = 100.0
+
+
+# A site id, as the server checks it (server/sites.py): 1-64 characters.
+SiteId = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
+
+
 class FLConfig(_Strict):
     # Who runs the rounds, a runtime plugin (common/plugins.py): decent-vla's own server
     # and sites, on this machine (local) or remote (grpc), or Flower or NVIDIA FLARE
@@ -355,14 +379,32 @@ class FLConfig(_Strict):
     rounds: int = Field(1, ge=1)
     # Optimizer steps each selected site takes per round.
     local_steps: int = Field(1, ge=1)
-    # Quorum: a round closes at its deadline only with at least this many uploads.
+    # Live sites a round needs before it opens, the smallest draw, and the quorum (uploads
+    # a round closes with at its deadline: this or the draw, the fewer). None:
+    # ceil(fraction_fit x num_clients), every site at fraction_fit 1.0
+    # (docs/explanation/site-sampling.md).
     min_sites: int | None = Field(None, ge=1)
+    # The site ids allowed to join (one per client, data.partitioning.num_clients of
+    # them), when no partition manifest names them; None: site-0 .. site-K-1 under mutual
+    # TLS. Left out of the dump when unset: existing experiments keep their hashes.
+    sites: list[SiteId] | None = Field(None, exclude_if=lambda v: v is None)
     # Seconds a round stays open for uploads once opened.
     round_timeout_s: float = Field(3600.0, gt=0)
-    # Fraction of registered sites sampled per round (seeded by partitioning.seed).
+    # Fraction of the live sites drawn to train each round, rounded up (at least
+    # min_sites), seeded by partitioning.seed and the round.
     fraction_fit: float = Field(1.0, gt=0, le=1)
     # Norm clip per update (None: off).
     clip_update_norm: float | None = Field(None, gt=0)
+    # Refuse from the fold an update whose L2 norm (as sent, before clipping) exceeds
+    # this many times the median norm of the round's other updates (None: off). Applied
+    # when the round has another update with a norm above 0. Honest non-IID sites of one
+    # round differ by small factors (they train the same steps from the same global);
+    # 100 is far above that and far below a poisoned update (docs/explanation/fault-model.md).
+    max_update_norm_ratio: float | None = Field(
+        MAX_UPDATE_NORM_RATIO, gt=1, exclude_if=lambda v: v == MAX_UPDATE_NORM_RATIO
+    )
+    # Refuse from the fold an update whose L2 norm exceeds this (None: no absolute bound).
+    max_update_norm: float | None = Field(None, gt=0, exclude_if=lambda v: v is None)
 
     @model_validator(mode="after")
     def _runtime_mode(self) -> FLConfig:
@@ -484,7 +526,8 @@ class ServerConfig(_Strict):
     keep_checkpoints: int = Field(3, ge=1)
     # Seconds a site's lease lasts without a heartbeat or request.
     lease_s: float = Field(120.0, gt=0)
-    # After the last round: seconds to wait for sites to learn the experiment is done.
+    # After the last round: seconds to wait for sites to learn the experiment is done
+    # (every site of the round log and of the last round, also after a restart).
     done_grace_s: float = Field(30.0, ge=0)
     # Transfer streams open at once that have not yet named a site holding a session,
     # all peers together (identified streams are bounded per site: one upload, one
@@ -493,7 +536,8 @@ class ServerConfig(_Strict):
     # A stream that sends (or takes) nothing for this long before its first message is
     # cut off: its worker thread is freed for honest sites.
     stream_first_message_s: float = Field(30.0, gt=0)
-    # The same between messages, once the first has come.
+    # The same between messages, once the first has come. A site bounds its own
+    # uploads by it too: one that moves nothing for this long is cancelled and resumed.
     stream_stall_s: float = Field(120.0, gt=0)
 
 
@@ -540,9 +584,12 @@ class ExperimentConfig(_Strict):
         return self.data.partitioning.num_clients
 
     @property
-    def quorum(self) -> int:
-        """Uploads needed to close a round at its deadline."""
-        return self.fl.min_sites if self.fl.min_sites is not None else self.num_clients
+    def min_sites(self) -> int:
+        """fl.min_sites, or its default: the draw of a full federation
+        (server/sampling.py says what it bounds)."""
+        if self.fl.min_sites is not None:
+            return self.fl.min_sites
+        return max(1, fraction_of(self.fl.fraction_fit, self.num_clients))
 
     @model_validator(mode="after")
     def _cross_checks(self) -> ExperimentConfig:
@@ -551,12 +598,28 @@ class ExperimentConfig(_Strict):
                 f"fl.min_sites ({self.fl.min_sites}) exceeds "
                 f"data.partitioning.num_clients ({self.num_clients})"
             )
+        self._check_sites()
         if isinstance(self.backend, LerobotBackendConfig) and self.data.repo_id is None:
             raise ValueError(
                 "data.repo_id is required for the lerobot backend "
                 "(a hub repo id or a local LeRobotDataset path)"
             )
         return self
+
+    def _check_sites(self) -> None:
+        sites = self.fl.sites
+        if sites is None:
+            return
+        if len(set(sites)) != len(sites) or len(sites) != self.num_clients:
+            raise ValueError(
+                f"fl.sites lists {len(sites)} ids ({len(set(sites))} distinct); it must name "
+                f"each of the data.partitioning.num_clients ({self.num_clients}) sites once"
+            )
+        if self.data.repo_id is not None and self.data.partitioning.scheme != "site_owned":
+            raise ValueError(
+                "fl.sites is set, but the partition of data.repo_id names the sites "
+                "(site-0 .. site-K-1): leave fl.sites out, or use scheme site_owned"
+            )
 
     def canonical_json(self) -> str:
         return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
@@ -739,17 +802,62 @@ def parse_config(data: Any, source: str = "<config>") -> ExperimentConfig:
         raise ConfigError(_format_validation_error(source, err)) from None
 
 
-def load_config(path: str | Path) -> ExperimentConfig:
-    p = Path(path)
+# An experiment file is a few KB; past this it is not one (a log or a dataset given by
+# mistake), and parsing 50 MB of YAML takes half a minute before saying so.
+MAX_CONFIG_BYTES = 1 << 20
+
+
+def _config_text(p: Path) -> str:
+    """The file's text; every way of not being a readable UTF-8 file is a ConfigError."""
     try:
-        text = p.read_text()
+        size = p.stat().st_size
+        if p.is_file() and size > MAX_CONFIG_BYTES:
+            raise ConfigError(
+                f"{p}: {size:,} bytes is not an experiment config (at most "
+                f"{MAX_CONFIG_BYTES:,} bytes; they are a few KB of YAML)"
+            )
+        raw = p.read_bytes()
     except OSError as err:
         raise ConfigError(f"cannot read experiment config {p}: {err.strerror}") from None
     try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = raw.count(b"\n", 0, err.start) + 1
+        raise ConfigError(
+            f"{p}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset {err.start}, "
+            f"line {line}); an experiment config is a UTF-8 YAML file"
+        ) from None
+
+
+def _yaml_problem(err: yaml.YAMLError) -> str:
+    """One line: PyYAML's own text spans several and quotes the source."""
+    if isinstance(err, yaml.MarkedYAMLError) and err.problem_mark is not None:
+        mark = err.problem_mark
+        what = " ".join(s for s in (err.context, err.problem) if s)
+        if "python/" in str(err.problem):
+            what += " (!!python tags are not allowed)"
+        return f"{what} at line {mark.line + 1}, column {mark.column + 1}"
+    return " ".join(str(err).split())
+
+
+def load_config(path: str | Path) -> ExperimentConfig:
+    p = Path(path)
+    text = _config_text(p)
+    try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as err:
-        raise ConfigError(f"{p}: not valid YAML: {err}") from None
-    return parse_config(data, str(p))
+        raise ConfigError(f"{p}: not valid YAML: {_yaml_problem(err)}") from None
+    except RecursionError:
+        raise ConfigError(
+            f"{p}: not valid YAML: nested too deeply (PyYAML's limit is a few hundred "
+            "levels; an experiment config is a mapping a few levels deep)"
+        ) from None
+    if data is None:
+        raise ConfigError(f"{p}: empty; an experiment config is a YAML mapping (name, backend...)")
+    try:
+        return parse_config(data, str(p))
+    except RecursionError:
+        raise ConfigError(f"{p}: nested too deeply to validate") from None
 
 
 def export_json_schema(distributions: set[str] | None = None) -> dict[str, Any]:

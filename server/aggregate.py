@@ -2,13 +2,16 @@
 
 Updates are read from their spool files (block by block) in site-id order, so a fixed set
 of updates gives a bit-identical master whatever order they arrived in: floating-point
-addition is not associative, and arrival order must not leak into the result. Memory is
+addition is not associative, and arrival order must not leak into the result. Each
+block of the result is checked as it is folded: a fold that makes the master non-finite
+(or Inf as the bf16 it is broadcast in) raises NonFiniteFold (``server/fold_guard.py``). Memory is
 the master, the strategy state and a few block buffers, whatever the number of sites.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import mmap
 import os
 import time
@@ -101,10 +104,13 @@ class _Block:
         weights: np.ndarray,
         clip: np.ndarray | None,
         buf32: np.ndarray,
+        roots: np.ndarray | None = None,
     ) -> None:
         self._readers = readers
         self.weights = weights
         self._clip = clip  # per-update scale factors (norm clipping), or None
+        # Where a factor is below float32's normal range: its root, applied twice.
+        self._roots = roots if roots is not None and roots.any() else None
         self._buf = buf32
         self._acc = np.empty(buf32.size, dtype=np.float32)  # mean()'s, reused across blocks
         self._stack: np.ndarray | None = None  # flat, reused across blocks
@@ -119,13 +125,16 @@ class _Block:
         u[...] = self._readers[i].read(self.start, self.stop)  # uint16 -> uint32
         u <<= 16
         f = u.view(np.float32)
-        if self._clip is not None and self._clip[i] != 1:
+        if self._roots is not None and self._roots[i] != 0:
+            f *= self._roots[i]
+            f *= self._roots[i]
+        elif self._clip is not None and self._clip[i] != 1:
             f *= self._clip[i]
         return f
 
     def mean(self) -> np.ndarray:
         n = self.stop - self.start
-        k = fast_kernels(n)
+        k = fast_kernels(n) if self._roots is None else None
         if k is not None:  # the same float32 operations, one pass per update
             acc = self._acc[:n]  # the kernel's first pass takes it as zeros
             for i, w in enumerate(self.weights):
@@ -153,7 +162,15 @@ class _Block:
 
 
 def update_norms(updates: Sequence[SpooledUpdate], numel: int) -> list[float]:
-    """L2 norm of each update (one streaming pass), for norm clipping."""
+    """L2 norm of each update (one streaming pass), for norm clipping and the norm bounds.
+
+    Each block's sum of squares is a float32 dot, summed in float64, as it always was (a
+    clipped run keeps its bits); a block whose float32 dot overflows (past 3.4e38: one
+    element of 1.9e19, or a block of them at 7e16) is summed again in float64. Left in
+    float32, an update of 1e20 per element had an infinite norm and a clip factor of 0:
+    dropped, not scaled. In float64 nothing a finite bf16 update holds overflows: the
+    largest square is 1.2e77, and 2^63 of them sum to 1e96, far under 1.8e308.
+    """
     norms = []
     for u in updates:
         r = SpoolReader(u.path, numel)
@@ -163,11 +180,64 @@ def update_norms(updates: Sequence[SpooledUpdate], numel: int) -> list[float]:
                 f = (r.read(s, min(s + BLOCK_ELEMS, numel)).astype(np.uint32) << 16).view(
                     np.float32
                 )
-                total += float(np.dot(f, f))
+                with np.errstate(over="ignore"):
+                    sq = float(np.dot(f, f))
+                if not math.isfinite(sq):
+                    d = f.astype(np.float64)
+                    sq = float(np.dot(d, d))
+                total += sq
         finally:
             r.close()
         norms.append(total**0.5)
     return norms
+
+
+def clip_factors(norms: Sequence[float], clip_norm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-update scale factors min(1, clip_norm / norm), as float32, and the float32
+    square roots of those too small for a normal float32 (0 elsewhere).
+
+    A factor under float32's smallest normal (1.2e-38: an update of 3.4e38 per element
+    clipped to 1) would lose its digits as a subnormal, or round to 0 and drop the update
+    again; such an update is scaled twice by the root instead. Every other factor is
+    applied as before, so clipped honest runs keep their bits.
+    """
+    exact = [min(1.0, clip_norm / n) if n > 0 else 1.0 for n in norms]
+    tiny = float(np.finfo(np.float32).tiny)
+    roots = np.array([math.sqrt(c) if c < tiny else 0.0 for c in exact], dtype=np.float32)
+    return np.array(exact, dtype=np.float32), roots
+
+
+class NonFiniteFold(ArithmeticError):
+    """Folding the round made an element of the master NaN or Inf as float32 or as the
+    bf16 it is broadcast in, or one of the strategy's state NaN or Inf: what was folded
+    so far is not a master to keep (the caller restores it)."""
+
+    def __init__(self, round: int, start: int) -> None:
+        super().__init__(
+            f"folding round {round} made the master or the strategy state non-finite "
+            f"from element {start}"
+        )
+        self.round = round
+        self.start = start
+
+
+# The master is broadcast as bf16: a float32 element from here up rounds to bf16 Inf
+# (0x7F7F8000, halfway past the largest finite bf16, ties to the even Inf).
+BROADCAST_LIMIT = float(np.uint32(0x7F7F8000).view(np.float32))
+
+
+def _finite(master: np.ndarray, state: dict[str, np.ndarray]) -> bool:
+    """The master's block is finite as the sites will get it (bf16), the state's as it
+    is. A finite float32 dot of a block with itself bounds every element (|x| < 1.9e19)
+    and runs at BLAS speed; only a block where it is not is looked at element-wise (a
+    NaN fails both comparisons: max and min propagate it)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        bounded = not master.size or math.isfinite(float(np.dot(master, master)))
+        if not bounded and not (master.max() < BROADCAST_LIMIT and master.min() > -BROADCAST_LIMIT):
+            return False
+        return all(
+            math.isfinite(float(np.dot(a, a))) or bool(np.isfinite(a).all()) for a in state.values()
+        )
 
 
 def aggregate(
@@ -177,6 +247,46 @@ def aggregate(
     state: dict[str, np.ndarray],
     round: int,
     clip_norm: float | None = None,
+    norms: dict[str, float] | None = None,
+) -> AggregationStats:
+    """Fold ``updates`` into ``master`` and ``state`` in place (``norms``: each site's
+    update norm, when the caller has them already).
+
+    Raises NonFiniteFold, part-way, where the fold makes an element non-finite: the
+    master and the state then hold a part-folded round and must be restored."""
+    return _fold(master, updates, strategy, state, round, clip_norm, norms, dry=False)
+
+
+def fold_is_finite(
+    master: np.ndarray,
+    updates: Sequence[SpooledUpdate],
+    strategy: Strategy,
+    state: dict[str, np.ndarray],
+    round: int,
+    clip_norm: float | None = None,
+    norms: dict[str, float] | None = None,
+) -> bool:
+    """Whether folding ``updates`` would leave the master and the state finite; nothing
+    is changed (each block is folded into a copy, the strategy's scalars are put back)."""
+    scalars = strategy.scalar_state()
+    try:
+        _fold(master, updates, strategy, state, round, clip_norm, norms, dry=True)
+    except NonFiniteFold:
+        return False
+    finally:
+        strategy.load_scalar_state(scalars)
+    return True
+
+
+def _fold(
+    master: np.ndarray,
+    updates: Sequence[SpooledUpdate],
+    strategy: Strategy,
+    state: dict[str, np.ndarray],
+    round: int,
+    clip_norm: float | None,
+    norms: dict[str, float] | None,
+    dry: bool,
 ) -> AggregationStats:
     if not updates:
         raise ValueError("cannot aggregate a round with no updates")
@@ -187,15 +297,23 @@ def aggregate(
     if not total > 0:
         raise ValueError(f"aggregation weights sum to {total}; every update needs weight > 0")
     weights = np.array([u.weight / total for u in ordered], dtype=np.float32)
-    clip = None
+    clip = roots = None
     if clip_norm is not None:
-        norms = update_norms(ordered, numel)
-        clip = np.array(
-            [min(1.0, clip_norm / n) if n > 0 else 1.0 for n in norms], dtype=np.float32
-        )
+        known = norms or {}
+        if all(u.site_id in known for u in ordered):
+            got = [known[u.site_id] for u in ordered]
+        else:
+            got = update_norms(ordered, numel)
+        clip, roots = clip_factors(got, clip_norm)
+    n_block = min(BLOCK_ELEMS, numel)
+    scratch = np.empty(n_block if dry else 0, np.float32)
+    scratch_state = {k: np.empty(n_block if dry else 0, np.float32) for k in state}
     readers = [SpoolReader(u.path, numel) for u in ordered]
-    try:
-        block = _Block(readers, weights, clip, np.empty(min(BLOCK_ELEMS, numel), np.uint32))
+    # An overflow is found below, block by block, and refused: not a warning to print.
+    with contextlib.ExitStack() as done, np.errstate(over="ignore", invalid="ignore"):
+        for r in readers:
+            done.callback(r.close)
+        block = _Block(readers, weights, clip, np.empty(n_block, np.uint32), roots)
         block.scope_numel = numel
         strategy.begin_round(round)
         if isinstance(strategy, SurveyingStrategy):
@@ -205,8 +323,17 @@ def aggregate(
         for start in range(0, numel, BLOCK_ELEMS):
             stop = min(start + BLOCK_ELEMS, numel)
             block.start, block.stop = start, stop
-            strategy.apply(master[start:stop], block, {k: v[start:stop] for k, v in state.items()})
-    finally:
-        for r in readers:
-            r.close()
+            m, st = master[start:stop], {k: v[start:stop] for k, v in state.items()}
+            if dry:  # the same arithmetic on copies of the block
+                m = _copy_into(scratch, m)
+                st = {k: _copy_into(scratch_state[k], v) for k, v in st.items()}
+            strategy.apply(m, block, st)
+            if not _finite(m, st):
+                raise NonFiniteFold(round, start)
     return AggregationStats(time.perf_counter() - t0, len(ordered), numel)
+
+
+def _copy_into(buf: np.ndarray, a: np.ndarray) -> np.ndarray:
+    out = buf[: a.size]
+    out[...] = a
+    return out

@@ -26,13 +26,15 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import structlog
 
 from dvla.common.shard import ShardDeclaration
-from dvla.server.aggregate import SpooledUpdate, aggregate
+from dvla.server.aggregate import SpooledUpdate
 from dvla.server.broadcast import BroadcastImage
 from dvla.server.checkpoint import Checkpoint, CheckpointError
 from dvla.server.federation import Federation
+from dvla.server.fold_guard import guarded_fold
 from dvla.server.rounds import ClosedRound
 from dvla.server.uploads import UploadRecord
 
@@ -134,11 +136,13 @@ class Coordinator:
             broadcast = fed.make_broadcast(number)
         # The round opens while its broadcast is encoded: downloads follow the encoder.
         self._broadcast = broadcast
-        selected = fed.open_round(number, broadcast, time.perf_counter() - t_bc, recovered)
+        draw = fed.open_round(number, broadcast, time.perf_counter() - t_bc, recovered)
         log.info(
             "round.opened",
             round=number,
-            sites=sorted(selected),
+            sites=sorted(draw.sites),
+            pool_size=draw.pool_size,
+            quorum=draw.quorum,
             carried=sorted(recovered.carried),
             global_id=broadcast.identity.hex()[:16],
         )
@@ -169,30 +173,37 @@ class Coordinator:
         updates = r.updates
         weights = _weights(updates, r.shards, fed.exp.data.weighting)
         spooled = [SpooledUpdate(u.site_id, u.path, weights[u.site_id]) for u in updates]
-        stats = aggregate(
+        fold = guarded_fold(
             model.master,
             spooled,
             fed.strategy,
             model.strategy_state,
             r.number,
-            fed.exp.fl.clip_update_norm,
+            fed.exp.fl,
+            lambda: self._restore(model),
+            fed.metrics,
         )
-        fed.metrics.aggregation_seconds.observe(stats.seconds)
+        aggregation_s = fold.stats.seconds if fold.stats is not None else 0.0
+        if fold.stats is not None:
+            fed.metrics.aggregation_seconds.observe(aggregation_s)
+        # The row describes what was folded; an update left out is named in "excluded".
+        updates = [u for u in r.updates if u.site_id in fold.folded]
         train_loss = _mean(updates, "train_loss")
         row = {
             "round": r.number,
             "num_sites": len(updates),
             "train_loss": train_loss,
             "val_loss": _mean(updates, "val_loss"),
-            "bytes_up_raw": sum(u.raw_bytes for u in updates),
-            "bytes_up_wire": sum(u.wire_bytes for u in updates),
+            "bytes_up_raw": sum(u.raw_bytes for u in r.updates),
+            "bytes_up_wire": sum(u.wire_bytes for u in r.updates),
             "bytes_down_raw": r.down_raw,
             "bytes_down_wire": r.down_wire,
-            "aggregation_s": round(stats.seconds, 6),
+            "aggregation_s": round(aggregation_s, 6),
             "broadcast_s": round(r.broadcast_s, 6),
             "num_samples": sum(u.num_samples for u in updates),
             "weighting": fed.exp.data.weighting,
             "plugins": fed.plugins,
+            **r.draw.record(),  # drawn, pool_size, quorum
             "sites": {
                 u.site_id: dict(
                     u.metrics,
@@ -203,18 +214,42 @@ class Coordinator:
                 for u in updates
             },
         }
+        if fold.excluded:
+            row["excluded"] = {e.site_id: e.row() for e in fold.excluded}
         row["duration_s"] = round(time.perf_counter() - t_open, 6)
         if train_loss is not None:
             fed.metrics.train_loss.set(train_loss)
         ckpt = self._checkpoint_of(r.number, row, model)
         fed.fold_round(r.number)
-        log.info("round.folded", round=r.number, aggregation_s=round(stats.seconds, 3))
+        log.info("round.folded", round=r.number, aggregation_s=round(aggregation_s, 3))
         # Both only read the master: the next round's broadcast (CPU) is encoded while the
         # checkpoint (I/O) is written, and the round opens at once, its downloads
         # following the encode.
         if r.number < fed.total_rounds:
             self._prebuilt = fed.make_broadcast(r.number + 1)
         self._writing = self._writer.submit(self._write_in_background, ckpt)
+
+    def _restore(self, model: Any) -> None:
+        """Put the master, the strategy's buffers and scalars back as the last checkpoint
+        holds them (a fold refused part-way): the coordinator folds only onto a
+        checkpointed master. The checkpoint is read whole, a second master in memory
+        for as long as the copy takes; this happens only for a refused fold."""
+        fed = self.fed
+        ckpt = fed.store.load(fed.completed)
+        if ckpt is None or ckpt.master.shape != model.master.shape:
+            raise CheckpointError(
+                f"round {fed.completed}'s checkpoint is missing or of another scope: the "
+                "master of a refused fold cannot be put back"
+            )
+        np.copyto(model.master, ckpt.master)
+        for name, buf in model.strategy_state.items():
+            saved = ckpt.strategy_state.get(name)
+            if saved is not None and saved.shape == buf.shape:
+                np.copyto(buf, saved)
+            else:
+                buf.fill(0)  # as a restarted server starts it (Federation._fresh_state)
+        fed.strategy.load_scalar_state(ckpt.meta.get("strategy_scalars", {}))
+        log.warning("round.master_restored", from_round=fed.completed)
 
     def _settle(self, quiet: bool = False) -> None:
         """Wait for the checkpoint being written, if any; raise what made it fail (logged

@@ -49,6 +49,14 @@ class ServerMetrics:
             ["reason"],
             registry=registry,
         )
+        # The site label is bounded by the experiment's sites (data.partitioning).
+        self.updates_excluded = Counter(
+            "dvla_server_updates_excluded",
+            "Committed updates left out of their round's fold, by site and reason "
+            "(update_norm, nonfinite_fold)",
+            ["site", "reason"],
+            registry=registry,
+        )
         self.updates_committed = Counter(
             "dvla_server_updates_committed",
             "Uploads verified and counted",

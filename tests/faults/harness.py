@@ -253,9 +253,14 @@ class Lab:
 
 
 # ---------------------------------------------------------------------- reference
-def reference_master(config_path: Path, members: list[list[str]]) -> np.ndarray:
+def reference_master(
+    config_path: Path,
+    members: list[list[str]],
+    constant: dict[str, tuple[float, float]] | None = None,
+) -> np.ndarray:
     """The master after ``len(members)`` rounds with these sites in each, computed in this
-    process with the sites' own backend and the server's own aggregation."""
+    process with the sites' own backend and the server's own aggregation. A site named in
+    ``constant`` (a wire site) uploads (value, weight): that value in every element."""
     exp = load_config(config_path)
     assert exp.backend.name == "numpy"
     cfg = exp.backend.model_copy(update={"step_time_s": 0.0})  # no simulated compute here
@@ -269,13 +274,18 @@ def reference_master(config_path: Path, members: list[list[str]]) -> np.ndarray:
             glob = bf16_bits_to_f32(f32_to_bf16_bits(master))
             updates = []
             for s in sites:
+                path = Path(d) / f"{s}.{number}.bin"
+                if constant and s in constant:
+                    value, weight = constant[s]
+                    f32_to_bf16_bits(np.full(master.size, value, np.float32)).tofile(path)
+                    updates.append(SpooledUpdate(s, path, weight))
+                    continue
                 b = backends.setdefault(s, NumpyBackend(cfg, site_id=s))
                 b.set_scope(unflatten(manifest, glob))
                 res = b.train(
                     TrainPlan(number, exp.fl.local_steps, strategy.configure_round(number))
                 )
                 bits = f32_to_bf16_bits(flatten_f32(manifest, res.delta))
-                path = Path(d) / f"{s}.{number}.bin"
                 bits.tofile(path)
                 updates.append(SpooledUpdate(s, path, float(res.num_samples)))
             aggregate(master, updates, strategy, state, number, exp.fl.clip_update_norm)
