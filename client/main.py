@@ -12,11 +12,12 @@ from typing import TYPE_CHECKING
 
 import grpc
 import structlog
-from prometheus_client import CollectorRegistry, write_to_textfile
+from prometheus_client import CollectorRegistry
 
 from dvla.common import __version__, exitcodes
 from dvla.common.config import ConfigError, ExperimentConfig, parse_config
-from dvla.common.httpd import start_ops_server
+from dvla.common.diskfull import disk_full, disk_full_message, exit_after_cleanup
+from dvla.common.httpd import start_ops_server, write_final_metrics
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
 from dvla.common.partition import ClientPartition, PartitionManifest
@@ -204,19 +205,21 @@ def run(args: argparse.Namespace) -> int:
     readiness = SiteReadiness()
     mhost, mport = parse_hostport(args.metrics_listen)
     httpd = start_ops_server(mhost, mport, registry, readiness)
-    if args.ready_file:
-        write_ready_file(
-            Path(args.ready_file),
-            metrics_address=f"{mhost}:{httpd.port}",
-            site_id=args.site_id,
-        )
     try:
-        return _serve(args, state_dir, metrics, readiness)
+        if args.ready_file:
+            write_ready_file(
+                Path(args.ready_file),
+                metrics_address=f"{mhost}:{httpd.port}",
+                site_id=args.site_id,
+            )
+        code = _serve(args, state_dir, metrics, readiness)
     finally:
         readiness.stopping = True
         httpd.shutdown()
         httpd.server_close()
-        write_to_textfile(str(state_dir / "metrics.prom"), registry)
+        # Its failure never replaces the error the site stops on (common/diskfull.py).
+        failed = write_final_metrics(str(state_dir / "metrics.prom"), registry)
+    return exit_after_cleanup(code, failed)
 
 
 def _serve(
@@ -239,6 +242,9 @@ def _serve(
     transport = GrpcTransport(dial(CLIENT_CHANNEL_OPTIONS))
     exp, served = fetch_served(transport, args.site_id, args.retry_budget_s)
     transport = redial_for(exp, transport, dial)
+    # An upload that moves nothing this long is cancelled and resumed (a stalled link or
+    # a stream the server cut off without the site hearing of it), never waited on for ever.
+    transport.upload_stall_s = exp.server.stream_stall_s
     structlog.contextvars.bind_contextvars(experiment=exp.name)
     log.info(
         "site.starting",
@@ -300,6 +306,14 @@ def main(argv: list[str] | None = None) -> int:
         what = "refused by the server" if refused else f"server error {err.code}"
         print(f"dvla-client: {what}: {err.details}", file=sys.stderr)
         return exitcodes.REFUSED if refused else exitcodes.FAILURE
+    except Exception as err:
+        # The site's state directory (spool, downloads, progress, personal parameters,
+        # the metrics file) is full: 6, as for the server's; anything else is unexpected.
+        full = disk_full(err)
+        if full is None:
+            raise
+        print(f"dvla-client: {disk_full_message(full, args.state_dir)}", file=sys.stderr)
+        return exitcodes.CHECKPOINT_FAILED
 
 
 if __name__ == "__main__":

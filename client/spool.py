@@ -346,7 +346,7 @@ class DownloadSpool:
         os.lseek(self._sums_fd, chunks * 8, os.SEEK_SET)
 
     def append(self, raw_offset: int, raw: bytes, raw_xxh3_64: int) -> None:
-        os.pwrite(self._fd, raw, raw_offset)
+        pwrite_all(self._fd, memoryview(raw), raw_offset)  # a short write is no hole
         os.write(self._sums_fd, struct.pack("<Q", raw_xxh3_64))
 
     def close(self) -> None:

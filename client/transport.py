@@ -16,10 +16,12 @@ messages a task brought and records the ones the site sends back.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator
 from typing import Any, Protocol
 
 import grpc
+import structlog
 
 from dvla.common.wire import REASON_KEY
 from dvla.v1 import federation_pb2 as pb
@@ -31,6 +33,9 @@ TRANSIENT = frozenset(
 )
 # Codes that mean "the server will not take this": retrying the same request cannot help.
 REFUSALS = frozenset({"FAILED_PRECONDITION", "PERMISSION_DENIED", "INVALID_ARGUMENT"})
+# The reason of an upload the site cancelled because nothing moved (GrpcTransport.upload).
+STALLED = "upload_stalled"
+log = structlog.get_logger("dvla.client")
 
 
 class TransportError(RuntimeError):
@@ -108,10 +113,47 @@ class EarlyDownload:
         self.call.cancel()
 
 
+class _Watched:
+    """An upload's messages, timed as gRPC takes them: how long the stream has waited on
+    the link (not on the site producing its next message, a chunk still being cast)."""
+
+    def __init__(self, messages: Iterator[Any]) -> None:
+        self._it = messages
+        self._lock = threading.Lock()
+        self._producing = False
+        self._since = time.monotonic()  # the last message taken (or the call's start)
+        self.taken = 0
+
+    def __iter__(self) -> _Watched:
+        return self
+
+    def __next__(self) -> Any:
+        with self._lock:
+            self._producing = True
+        try:
+            msg = next(self._it)
+        finally:
+            with self._lock:
+                self._producing = False
+                self._since = time.monotonic()
+        self.taken += 1
+        return msg
+
+    def idle_s(self) -> float:
+        """Seconds the stream has waited on the link: since gRPC last took a message
+        (after the last one: since the trailer went, waiting for the answer)."""
+        with self._lock:
+            return 0.0 if self._producing else time.monotonic() - self._since
+
+
 class GrpcTransport:
     """The protocol over a gRPC channel (``common/chunkwire``'s stub: chunks skip protobuf)."""
 
     polls_ahead = True  # calls share the channel: a long poll may run beside an upload
+    # Seconds an upload may move nothing before it is cancelled and retried; the site
+    # sets the experiment's server.stream_stall_s (the server cuts off a stream idle for
+    # that long too). The default is that key's.
+    upload_stall_s = 120.0
 
     def __init__(self, channel: grpc.Channel) -> None:
         from dvla.common.chunkwire import federation_stub
@@ -171,11 +213,41 @@ class GrpcTransport:
         return EarlyDownload(self.stub.Download(req), req.round)
 
     def upload(self, messages: Iterator[Any], timeout_s: float | None = None) -> pb.UploadResponse:
-        try:
-            resp: pb.UploadResponse = self.stub.Upload(messages, timeout=timeout_s)
-        except grpc.RpcError as err:
-            raise from_rpc_error(err) from None
-        return resp
+        """One upload stream. gRPC takes the messages on a thread of its own; a link or
+        server that stops taking them (flow control that never reopens, a server-side
+        cancel the site never hears of) would hold the call for ever, so a stream that
+        moves nothing for ``upload_stall_s`` is cancelled and answered as a transient
+        error: the site retries and resumes it."""
+        watched = _Watched(messages)
+        call = self.stub.Upload.future(watched, timeout=timeout_s)
+        stall_s = self.upload_stall_s
+        stalled = False
+        while True:
+            try:
+                resp: pb.UploadResponse = call.result(timeout=min(1.0, stall_s / 4))
+                return resp
+            except grpc.FutureTimeoutError:
+                idle_s = watched.idle_s()
+                if idle_s > stall_s:
+                    stalled = True
+                    log.warning(
+                        "upload.stalled",
+                        idle_s=round(idle_s, 3),
+                        messages_sent=watched.taken,
+                        stall_s=stall_s,
+                    )
+                    call.cancel()
+            except (grpc.RpcError, grpc.FutureCancelledError) as err:
+                if stalled:
+                    raise TransportError(
+                        "DEADLINE_EXCEEDED",
+                        f"the upload stalled: nothing moved for {stall_s:g} s "
+                        f"(server.stream_stall_s) after {watched.taken} messages; retrying",
+                        STALLED,
+                    ) from None
+                if isinstance(err, grpc.RpcError):
+                    raise from_rpc_error(err) from None
+                raise TransportError("CANCELLED", "the upload was cancelled") from None
 
     def close(self) -> None:
         self.channel.close()

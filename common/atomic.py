@@ -46,12 +46,18 @@ def write_bytes_atomic(path: Path, data: bytes | memoryview, *, durable: bool = 
     costs work (an fsync behind a checkpoint's 0.4-13 GB of writes waits 0.2-0.5 s here)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        if durable:
-            f.flush()
-            os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            if durable:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        # A full disk fails the write (or the close's flush): the half-written temporary
+        # would hold on to the space that is short, and ``path`` is as it was.
+        tmp.unlink(missing_ok=True)
+        raise
     if durable:
         fsync_dir(path.parent)
 

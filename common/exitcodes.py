@@ -6,4 +6,6 @@ USAGE = 2  # bad command line or config file
 INTERRUPTED = 3  # stopped by a signal before the experiment completed
 REFUSED = 4  # the site was refused by the server (manifest, weights, version, auth)
 UNREACHABLE = 5  # the server could not be reached within the retry budget
-CHECKPOINT_FAILED = 6  # a round checkpoint could not be written; state on disk is intact
+# A round checkpoint could not be written, or the state directory's disk is full
+# (common/diskfull.py; both daemons); what is on disk is intact. Not restarted by systemd.
+CHECKPOINT_FAILED = 6

@@ -2,21 +2,24 @@
 
 prometheus_client's ``start_http_server`` serves only the exposition, and orchestrators
 (Kubernetes probes, load balancers) want liveness and readiness on the same port, so
-this is a small ThreadingHTTPServer of our own. ``/healthz`` answers 200 while the
+this is a small ThreadingHTTPServer of our own; ``/metrics`` negotiates its format and
+compression as prometheus_client's handler does. ``/healthz`` answers 200 while the
 process serves requests at all; ``/readyz`` asks the daemon's readiness callable, which
 returns ``(ready, why)``: 200 with ``ready`` or 503 with the reason, as text.
 """
 
 from __future__ import annotations
 
+import gzip
 import socket
 import threading
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from urllib.parse import parse_qs, urlsplit
 
 import structlog
 from prometheus_client import CollectorRegistry
-from prometheus_client.exposition import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client.exposition import choose_encoder, gzip_accepted
 
 log = structlog.get_logger("dvla.httpd")
 
@@ -49,9 +52,10 @@ class _Handler(BaseHTTPRequestHandler):
     server: OpsServer
 
     def do_GET(self) -> None:
-        path = self.path.split("?", 1)[0]
+        url = urlsplit(self.path)
+        path = url.path
         if path == "/metrics":
-            self._reply(200, generate_latest(self.server.registry), CONTENT_TYPE_LATEST)
+            self._metrics(parse_qs(url.query).get("name[]"))
         elif path == "/healthz":
             self._reply(200, b"ok\n")
         elif path == "/readyz":
@@ -63,9 +67,31 @@ class _Handler(BaseHTTPRequestHandler):
         else:
             self._reply(404, b"not found; try /metrics, /healthz or /readyz\n")
 
-    def _reply(self, code: int, body: bytes, ctype: str = "text/plain; charset=utf-8") -> None:
+    def _metrics(self, names: list[str] | None) -> None:
+        """The exposition as prometheus_client's own handler negotiates it: OpenMetrics
+        when the Accept header asks for it (Prometheus does, for exemplars and created
+        timestamps), else the text format (0.0.4 unless Accept names a later one); gzip
+        when Accept-Encoding allows it; ``name[]`` restricts it to those metrics."""
+        encoder, ctype = choose_encoder(self.headers.get("Accept", ""))
+        registry = self.server.registry
+        body = encoder(registry.restricted_registry(names) if names else registry)
+        headers = {"Vary": "Accept, Accept-Encoding"}
+        if gzip_accepted(self.headers.get("Accept-Encoding", "")):
+            body = gzip.compress(body)
+            headers["Content-Encoding"] = "gzip"
+        self._reply(200, body, ctype, headers)
+
+    def _reply(
+        self,
+        code: int,
+        body: bytes,
+        ctype: str = "text/plain; charset=utf-8",
+        headers: dict[str, str] | None = None,
+    ) -> None:
         self.send_response(code)
         self.send_header("Content-Type", ctype)
+        for name, value in (headers or {}).items():
+            self.send_header(name, value)
         self.send_header("Content-Length", str(len(body)))
         self.end_headers()
         self.wfile.write(body)
@@ -86,3 +112,19 @@ def start_ops_server(
     httpd = OpsServer((host, port), registry, readiness)
     threading.Thread(target=httpd.serve_forever, name="dvla-httpd", daemon=True).start()
     return httpd
+
+
+def write_final_metrics(path: str, registry: CollectorRegistry) -> OSError | None:
+    """Write the final counters to ``path`` once the daemon stops; the error, if the write
+    failed (logged as ``metrics.write_failed``), for ``diskfull.exit_after_cleanup``.
+
+    It runs in the daemon's ``finally``: raising from there would replace the error the
+    daemon is stopping on (a full disk fails a checkpoint, then this write too)."""
+    from prometheus_client import write_to_textfile
+
+    try:
+        write_to_textfile(path, registry)
+    except OSError as err:
+        log.error("metrics.write_failed", path=path, error=str(err))
+        return err
+    return None

@@ -46,8 +46,8 @@ from dvla.server.rounds import (
     Plan,
     Recovered,
     RoundState,
-    select_sites,
 )
+from dvla.server.sampling import Draw, draw_round, reopened_draw
 from dvla.server.scope import ExpectedScope, expected_scope
 from dvla.server.sites import (
     FederationError,
@@ -107,9 +107,17 @@ class Federation:
         self._shards: dict[str, ShardDeclaration] = {}  # as each site declared it
         self._sessions = OpenUploads()
         self._stopping = False
+        # The full disk a request met (``halt``): the server stops on it with exit 6.
+        self.halted: OSError | None = None
         # A restarted server knows no leases: every site gets lease_s from the start to
         # come back before a round counts it as lost.
         self.started_at = clock()
+        # Sites the state directory names (its rounds, the round it recovers): a
+        # restarted server that completes the last round from its spool before any of
+        # them reconnects still waits, server.done_grace_s at most, to tell them it is
+        # done, instead of exiting under them (they would retry until their budget ran
+        # out and exit 5, which systemd restarts for ever).
+        self._known: set[str] = set()
         self._restore()
 
     # ------------------------------------------------------------------ state
@@ -159,6 +167,7 @@ class Federation:
         self._state.completed = self._state.folded = int(ckpt.meta["completed_rounds"])
         self.strategy.load_scalar_state(ckpt.meta.get("strategy_scalars", {}))
         self.roundlog.reconcile(self.completed, ckpt.meta.get("round_metrics"))
+        self._known = _sites_of(self.roundlog.read())
         self.metrics.round.set(self.completed)
         self._drop_stale_uploads()
         log.info("resume.loaded", completed_rounds=self.completed, num_params=ckpt.manifest.numel)
@@ -419,6 +428,10 @@ class Federation:
         with self._cond:
             self._sessions.discard(sess)
             sess.forget()
+            gone = self.sites.revoked.get(record.site_id)
+            if gone is not None:  # revoked while its stream ran: nothing of it counts
+                record.path.unlink(missing_ok=True)
+                raise FederationError(gone.code, gone.reason, str(gone))
             if record.kind == "delta" and not self._state.accepting(record.round):
                 record.path.unlink(missing_ok=True)
                 raise FederationError(
@@ -457,8 +470,29 @@ class Federation:
             sess.abort()
             self._sessions.discard(sess)
 
+    def revoke(self, site_id: str, err: FederationError) -> None:
+        """Put ``site_id`` out of the federation: its session ends, its requests are
+        answered ``err``, and the open round counts it lost, as a site whose lease ran
+        out (``_site_lost``): the round closes by quorum without it."""
+        with self._cond:
+            had_session = self.sites.revoke(site_id, err)
+            self._update_active(self.clock())
+            self._cond.notify_all()  # its long polls answer; the round may close now
+        log.warning("site.revoked", site=site_id, reason=err.reason, had_session=had_session)
+
     def stop(self) -> None:
         with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+
+    def halt(self, err: OSError) -> None:
+        """Stop for good on ``err``, a full disk met while serving a request (the
+        coordinator's own writes raise theirs): the coordinator wakes and returns, and
+        the server exits 6 on the first such error (server/main.py)."""
+        with self._cond:
+            if self.halted is None:
+                self.halted = err
+                log.error("server.disk_full", error=str(err), path=err.filename)
             self._stopping = True
             self._cond.notify_all()
 
@@ -483,15 +517,15 @@ class Federation:
         return self._wait(lambda: self._state.model is not None)
 
     def wait_sites(self, carried: bool) -> bool:
-        """Until a quorum of sites is live, or at once when a round has carried uploads."""
-        return self._wait(lambda: carried or len(self.sites.live(self.clock())) >= self.exp.quorum)
+        """Until fl.min_sites sites are live (server/sampling.py), or at once when a round
+        has carried uploads."""
+        need = self.exp.min_sites
+        return self._wait(lambda: carried or len(self.sites.live(self.clock())) >= need)
 
     def wait_closable(self) -> bool:
         """Until the open round may close (False: stopped first)."""
         return self._wait(
-            lambda: self._state.closable(
-                self.clock(), self.exp.quorum, self.exp.fl.round_timeout_s, self._site_lost
-            )
+            lambda: self._state.closable(self.clock(), self.exp.fl.round_timeout_s, self._site_lost)
         )
 
     def wait_checkpointed(self, number: int, timeout_s: float) -> bool:
@@ -500,8 +534,20 @@ class Federation:
         return self._wait(lambda: self._state.completed >= number, timeout_s)
 
     def wait_told_done(self, timeout_s: float) -> bool:
-        """Until every live site has been told the experiment is done, or ``timeout_s``."""
-        return self._wait(self._all_told_done, timeout_s)
+        """Until every live site, and every site the state directory names, has been
+        told the experiment is done, or ``timeout_s``."""
+        told = self._wait(self._all_told_done, timeout_s)
+        if told or timeout_s <= 0:  # done_grace_s 0: the operator waits for nobody
+            return told
+        with self._cond:
+            untold = sorted(
+                s
+                for s in self._known | self.sites.sites.keys()
+                if s not in self.sites.revoked
+                and not (s in self.sites.sites and self.sites.sites[s].told_done)
+            )
+        log.warning("experiment.done_untold", sites=untold, done_grace_s=timeout_s)
+        return False
 
     def live_sites(self) -> int:
         with self._cond:
@@ -511,10 +557,14 @@ class Federation:
         """A round stops waiting for a site once its lease ran out (and the server has run
         a lease's length: after a restart, sites need that long to reconnect)."""
         now = self.clock()
+        if site_id in self.sites.revoked:
+            return True  # put out (a revoked certificate): it is not coming back
         return not self.sites.is_live(site_id, now) and now - self.started_at > self.sites.lease_s
 
     def _all_told_done(self) -> bool:
         now = self.clock()
+        if any(s not in self.sites.sites for s in self._known - self.sites.revoked.keys()):
+            return False  # named by the state directory, not back since the restart
         return all(
             s.told_done
             for s in self.sites.sites.values()
@@ -528,18 +578,22 @@ class Federation:
         d = self.layout.round_uploads(number)
         carried = load_records(d, "delta", self.exp.transfer.chunk_size_bytes)
         found = resume_sessions(d, "delta", self.stream_format("delta"), set(carried))
-        selected = None
-        with contextlib.suppress(OSError, ValueError):  # the round never opened
-            selected = set(json.loads(self.layout.selection(number).read_text()))
+        draw = None
+        # OSError: the round never opened; the others: a selection a machine crash tore.
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+            saved = json.loads(self.layout.selection(number).read_text())
+            draw = reopened_draw(self.exp, saved, carried)
         with self._cond:
             for sess in found.values():
                 self._sessions.carry(sess)
-        return Recovered(carried, selected)
+            self._known.update(carried, found, draw.sites if draw is not None else ())
+        return Recovered(carried, draw)
 
     def open_round(
         self, number: int, broadcast: BroadcastImage, broadcast_s: float, rec: Recovered
-    ) -> set[str]:
-        """Open round ``number`` on ``broadcast``; return the sites it trains on.
+    ) -> Draw:
+        """Open round ``number`` on ``broadcast``; return its draw: the sites it trains
+        on, drawn from the live ones (server/sampling.py).
 
         A round reopened after a restart keeps the sites it was opened with; its
         selection is persisted when it opens for that reason. The strategy's
@@ -550,20 +604,16 @@ class Federation:
         )
         with self._cond:
             now = self.clock()
-            selected = set(rec.carried) | (
-                rec.selected
-                if rec.selected is not None
-                else select_sites(self.exp, number, self.sites.live(now), set(rec.carried))
-            )
+            draw = rec.draw or draw_round(self.exp, number, self.sites.live(now), rec.carried)
             # Not fsynced: this write is under the lock and on the round's critical path,
             # where an fsync waits behind the checkpoint being written. A process crash
             # keeps it; a machine crash may lose it or leave it empty, and the restarted
             # server then selects the round's sites again (recover_round reads an
             # unreadable selection as none).
-            write_json_atomic(self.layout.selection(number), sorted(selected), durable=False)
+            write_json_atomic(self.layout.selection(number), draw.record(), durable=False)
             self._state.open_round(
                 number,
-                selected,
+                draw,
                 now,
                 self.exp.fl.round_timeout_s,
                 broadcast,
@@ -572,9 +622,9 @@ class Federation:
                 broadcast_s,
             )
             self.metrics.round.set(number)
-            self.metrics.selected_sites.set(len(selected))
+            self.metrics.selected_sites.set(len(draw.sites))
             self._cond.notify_all()
-        return selected
+        return draw
 
     def close_round(self) -> ClosedRound:
         """Stop the open round accepting uploads; what it collected, in site order."""
@@ -634,3 +684,14 @@ class Federation:
         for slot in self.layout.kind_slots("initial"):
             slot.unlink(missing_ok=True)
         self.drop_round_uploads(0)
+
+
+def _sites_of(rows: list[dict[str, Any]]) -> set[str]:
+    """Every site the round log names: those drawn for a round and those folded into it."""
+    out: set[str] = set()
+    for row in rows:
+        drawn = row.get("drawn")
+        sites = row.get("sites")
+        out.update(s for s in (drawn if isinstance(drawn, list) else ()) if isinstance(s, str))
+        out.update(s for s in (sites if isinstance(sites, dict) else ()) if isinstance(s, str))
+    return out

@@ -6,17 +6,19 @@ import argparse
 import fcntl
 import signal
 import sys
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import grpc
 import structlog
-from prometheus_client import CollectorRegistry, write_to_textfile
+from prometheus_client import CollectorRegistry
 
 from dvla.common import __version__, exitcodes
 from dvla.common.chunkwire import add_federation_servicer
 from dvla.common.config import ConfigError, ExperimentConfig, load_config
-from dvla.common.httpd import start_ops_server
+from dvla.common.diskfull import disk_full, disk_full_message, exit_after_cleanup
+from dvla.common.httpd import start_ops_server, write_final_metrics
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
 from dvla.common.partition import PartitionManifest
@@ -24,13 +26,16 @@ from dvla.common.readyfile import parse_hostport, write_ready_file
 from dvla.common.shard import check_partition_matches
 from dvla.common.state_layout import StateLayout
 from dvla.common.tls import (
+    Revocations,
     TlsError,
     add_transport_args,
+    ca_certificate,
     check_plaintext,
     record_certificate_expiry,
     server_credentials,
 )
 from dvla.common.wire import server_options
+from dvla.server.admission import Admission
 from dvla.server.checkpoint import CheckpointError
 from dvla.server.coordinator import Coordinator
 from dvla.server.federation import Federation
@@ -64,6 +69,12 @@ def build_parser() -> argparse.ArgumentParser:
         files="server.crt, server.key",
         identity="sites must present a certificate of this CA",
         peer="serving",
+    )
+    p.add_argument(
+        "--tls-crl",
+        metavar="CRL_PEM",
+        help="with --tls-dir: a certificate revocation list signed by the CA (PEM, "
+        "`openssl ca -gencrl`); revoked sites are refused. Re-read on SIGHUP",
     )
     p.add_argument(
         "--bootstrap-site",
@@ -128,8 +139,21 @@ def _partition(exp: ExperimentConfig, args: argparse.Namespace) -> PartitionMani
     return manifest
 
 
+def _revocations(args: argparse.Namespace) -> Revocations | None:
+    """The CRL of ``--tls-crl``, checked against the CA (TlsError: a usage error)."""
+    if args.tls_crl is None:
+        return None
+    if args.tls_dir is None:
+        raise TlsError("--tls-crl needs --tls-dir: a CRL revokes client certificates")
+    return Revocations(Path(args.tls_crl), ca_certificate(Path(args.tls_dir)))
+
+
 def _grpc_server(
-    exp: ExperimentConfig, args: argparse.Namespace, fed: Federation, state: ServingState
+    exp: ExperimentConfig,
+    args: argparse.Namespace,
+    fed: Federation,
+    state: ServingState,
+    admission: Admission,
 ) -> tuple[grpc.Server, str]:
     """The gRPC server with the Federation and health services, bound (not started)."""
     # Long polls and streams each hold a worker: size the pool for every site at once,
@@ -146,7 +170,7 @@ def _grpc_server(
     tls = args.tls_dir is not None
     if not tls:
         check_plaintext(host, args.insecure, args.insecure_remote, "dvla-server")
-    servicer = FederationServicer(fed, __version__, require_identity=tls)
+    servicer = FederationServicer(fed, __version__, require_identity=tls, admission=admission)
     servicer.guard.start()
     add_federation_servicer(servicer, server)
     add_health(state, server, reflection=args.reflection)
@@ -183,12 +207,14 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
             bootstrap_site=scope.bootstrap_site,
         )
         fed = Federation(exp, state_dir, metrics, scope=scope, partition=_partition(exp, args))
-        return _run(exp, args, fed, state, httpd.port)
+        code = _run(exp, args, fed, state, httpd.port)
     finally:
         httpd.shutdown()
         httpd.server_close()
         # The final counters, for operators and tests, after the scrape endpoint is gone.
-        write_to_textfile(str(StateLayout(state_dir).metrics), registry)
+        # Its failure never replaces the error the server stops on (common/diskfull.py).
+        failed = write_final_metrics(str(StateLayout(state_dir).metrics), registry)
+    return exit_after_cleanup(code, failed)
 
 
 def _run(
@@ -198,7 +224,9 @@ def _run(
     state: ServingState,
     metrics_port: int,
 ) -> int:
-    server, grpc_address = _grpc_server(exp, args, fed, state)
+    tls = args.tls_dir is not None
+    admission = Admission.of(exp, fed.partition, tls, _revocations(args))
+    server, grpc_address = _grpc_server(exp, args, fed, state, admission)
     server.start()
     state.serving()
     mhost, _ = parse_hostport(args.metrics_listen)
@@ -224,14 +252,23 @@ def _run(
         log.info("server.signal", signal=name)
         begin_drain(state, fed.stop, f"stopping on {name}")
 
+    def on_hup(_signum: int, _frame: object) -> None:
+        log.info("server.signal", signal="SIGHUP")
+        # Off the signal handler: the reload takes the federation's lock, which the main
+        # thread may hold where the signal lands.
+        threading.Thread(target=admission.reload, name="dvla-crl-reload", daemon=True).start()
+
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGHUP, on_hup)
     try:
         outcome = Coordinator(fed).run()
     finally:
         state.draining("shutting down")
         fed.stop()  # long polls answer now, not at their deadline (a failed checkpoint)
         server.stop(grace=2.0).wait()
+    if fed.halted is not None:  # a request met a full disk: exit 6 (main)
+        raise fed.halted
     if outcome.done:
         log.info("server.stopped", reason=outcome.reason)
         return exitcodes.OK
@@ -258,6 +295,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dvla-server: {err}", file=sys.stderr)
         return exitcodes.CHECKPOINT_FAILED
     except (RuntimeError, ValueError, OSError) as err:
+        full = disk_full(err)  # anywhere: a spool, a record, the round log, the metrics file
+        if full is not None:
+            print(f"dvla-server: {disk_full_message(full, args.state_dir)}", file=sys.stderr)
+            return exitcodes.CHECKPOINT_FAILED
         print(f"dvla-server: {err}", file=sys.stderr)
         return exitcodes.FAILURE
 

@@ -15,12 +15,15 @@ import structlog
 
 from dvla.common.chunkwire import ChunkMessage
 from dvla.common.codec import StreamError, StreamFormat
+from dvla.common.diskfull import REASON as DISK_FULL
+from dvla.common.diskfull import disk_full
 from dvla.common.memory import release_free_heap
 from dvla.common.pipeline import BufferPool, OrderedWorker
 from dvla.common.streams import WIRE_DTYPES
 from dvla.common.wire import format_from_pb, header_to_pb
+from dvla.server.admission import Admission
 from dvla.server.broadcast import BroadcastFailed
-from dvla.server.caller import Caller, check_caller
+from dvla.server.caller import Caller
 from dvla.server.federation import Federation
 from dvla.server.refusals import count_refusal, refusing
 from dvla.server.sites import FederationError
@@ -44,12 +47,12 @@ _NO_ROUND_YET = frozenset({"round_not_open", "not_selected"})
 
 class Transfers:
     def __init__(
-        self, fed: Federation, guard: StreamGuard, buffers: BufferPool, require_identity: bool
+        self, fed: Federation, guard: StreamGuard, buffers: BufferPool, admission: Admission
     ) -> None:
         self.fed = fed
         self.guard = guard
         self.buffers = buffers  # the upload chunks checked or queued at once, all streams
-        self.require_identity = require_identity
+        self.admission = admission  # who may act as which site
 
     def _ticket(self, caller: Caller) -> Ticket:
         """A place among the open streams, given back when the call ends however it ends."""
@@ -76,7 +79,7 @@ class Transfers:
             return not ticket.cancelled and caller.call.is_active()
 
         try:
-            check_caller(caller, request.site_id, self.require_identity)
+            self.admission.check(caller, request.site_id)
             if request.wait_s > 0:  # posted ahead of its round: held until it opens
                 self.fed.authenticate(request.site_id, request.session_token)
                 ticket.bind("download", request.site_id)  # one per site, held or not
@@ -139,8 +142,29 @@ class Transfers:
         ticket = self._ticket(caller)
         try:
             return self._upload(iter(requests), caller, ticket)
+        except OSError as err:
+            full = disk_full(err)
+            if full is None:
+                raise
+            raise self._disk_full(full) from err
         finally:
             ticket.close()
+
+    def _disk_full(self, err: OSError) -> FederationError:
+        """The refusal of an upload that met a full disk (its spool, session or record),
+        and the federation halted: the server stops with exit 6 instead of leaving the
+        round to wait for an upload that cannot be kept. The session stays on disk, so
+        the site resumes it once the server is back with space."""
+        self.fed.halt(err)
+        return count_refusal(
+            self.fed.metrics,
+            FederationError(
+                "UNAVAILABLE",
+                DISK_FULL,
+                f"the server's disk is full ({err.strerror}); it stops, and resumes from "
+                "its last checkpoint once its operator frees space: retry then",
+            ),
+        )
 
     def _upload(self, it: Iterator[Any], caller: Caller, ticket: Ticket) -> pb.UploadResponse:
         first = next(it, None)
@@ -160,7 +184,7 @@ class Transfers:
             )
         o = first.open
         with refusing(self.fed.metrics, site=o.site_id, round=o.round):
-            check_caller(caller, o.site_id, self.require_identity)
+            self.admission.check(caller, o.site_id)
             kind, fmt, wire_dtype = _open_format(o)
             check_sample_count(o.num_samples, o.num_episodes)
             check_metrics(dict(o.metrics))

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import structlog
 
-from dvla.common.atomic import open_in_place, write_json_atomic
+from dvla.common.atomic import open_in_place, pwrite_all, write_json_atomic
 from dvla.common.codec import (
     StreamDigest,
     StreamError,
@@ -209,7 +209,8 @@ class UploadSession:
             raise StreamError(
                 "nonfinite", f"chunk {seq} holds NaN or Inf values; an update must be finite"
             )
-        os.pwrite(self._fd, raw, raw_offset)
+        # A short write (the disk filling up under it) must not leave a hole in the spool.
+        pwrite_all(self._fd, memoryview(raw), raw_offset)
         os.write(self._sums_fd, _SUM.pack(raw_xxh3_64, len(frame)))  # after its data
         self.verifier.commit(raw)
         self.wire_bytes += len(frame)

@@ -41,6 +41,18 @@ log = structlog.get_logger("dvla.server")
 Send = Callable[[dict[str, T.Task]], dict[str, "T.Task | BaseException"]]
 
 
+class SiteGone(RuntimeError):
+    """What a runtime's ``send`` returns for a site it cannot reach any more: its node
+    stopped (Flower's SuperNode missed its heartbeats, NVFlare's client is dead) or it
+    gave no reply within ``fl.round_timeout_s``. The driver stops sending it tasks, so
+    its lease lapses and open rounds close by quorum without it."""
+
+
+class FederationFailed(RuntimeError):
+    """The federation cannot go on: too few sites are left for its quorum. The message
+    names the sites that left and why."""
+
+
 def _why(err: FederationError) -> str:
     """A refusal as a site is counted out with: its code, reason and message."""
     return f"{err.code} {err.reason}: {status_message(err)}"
@@ -70,6 +82,7 @@ class PushDriver:
         self.registrations: dict[str, pb.RegisterRequest] = {}
         self.after: dict[str, int] = {}  # the round each site last answered
         self.refused: dict[str, str] = {}  # sites out of the federation, and why
+        self.failure: str | None = None  # why the federation cannot go on, once it cannot
         self._idle = threading.Event()  # never set: the pause between retries
 
     # --------------------------------------------------------------------- API calls
@@ -207,6 +220,15 @@ class PushDriver:
         self._register_pending()
         live = [s for s in self.sites if s in self.sessions and s not in self.refused]
         pending = [s for s in self.registrations if s not in self.sessions | self.refused.keys()]
+        need = self.fed.exp.min_sites  # live sites a round needs to open, and its quorum
+        if self.refused and len(live) + len(pending) < need:
+            # Without this a round short of its quorum waits for the dropped sites forever.
+            left = "; ".join(f"{s}: {why}" for s, why in sorted(self.refused.items()))
+            self.failure = (
+                f"{len(live) + len(pending)} of {len(self.sites)} sites left, quorum "
+                f"{need} (fl.min_sites); gone: {left}"
+            )
+            return False
         if not live:  # only sites waiting for the bootstrap site's scope: wait a little
             self._idle.wait(self.poll_s / 4)
             return bool(pending)
@@ -235,6 +257,9 @@ class PushDriver:
         for site, reply in replies.items():
             a = work[site]
             rnd = a.plan.round if a.action == pb.ROUND_ACTION_TRAIN else 0
+            if isinstance(reply, SiteGone):
+                self._drop(site, f"gone in round {rnd}: {reply}")
+                continue
             if isinstance(reply, BaseException):
                 log.warning("push.task_failed", site=site, round=rnd, error=str(reply))
                 continue
@@ -270,6 +295,10 @@ class PushDriver:
             if not self.fed.done:
                 self.fed.stop()
             coord.join()
+        # A full disk (fed.halted, raised by run_federation) is why sites were refused.
+        if self.failure is not None and not self.fed.done and self.fed.halted is None:
+            log.error("push.failed", runtime=self.runtime, reason=self.failure)
+            raise FederationFailed(self.failure)
         return outcome.get("o", Outcome(False, "coordinator ended without an outcome"))
 
 
@@ -287,8 +316,10 @@ def run_federation(
     minus gRPC (same state directory, checkpoints, rounds.jsonl and metrics file)."""
     from argparse import Namespace
 
-    from prometheus_client import CollectorRegistry, write_to_textfile
+    from prometheus_client import CollectorRegistry
 
+    from dvla.common.diskfull import disk_full
+    from dvla.common.httpd import write_final_metrics
     from dvla.server.main import _partition, _StateLock
     from dvla.server.metrics import ServerMetrics
     from dvla.server.scope import expected_scope
@@ -305,6 +336,14 @@ def run_federation(
     try:
         outcome = PushDriver(fed, sites, send, runtime=runtime).run()
     finally:
-        write_to_textfile(str(state_dir / "metrics.prom"), registry)
+        # Its failure never replaces the error the federation stops on (common/diskfull.py).
+        failed = write_final_metrics(str(state_dir / "metrics.prom"), registry)
+    full = fed.halted or disk_full(failed)
+    if full is not None:
+        # A request met a full disk (server/transfers.py halted the federation), or only
+        # the metrics file did: raised as dvla-server's _run raises it, for the runtime
+        # to exit 6 (exitcodes.CHECKPOINT_FAILED: not restarted, what is on disk intact).
+        log.error("push.stopped", runtime=runtime, reason="disk_full", completed=fed.completed)
+        raise full
     log.info("push.stopped", runtime=runtime, reason=outcome.reason, completed=fed.completed)
     return outcome

@@ -227,3 +227,37 @@ def test_a_site_moved_between_worker_processes_carries_on_from_its_saved_state(
     for s in ids:
         state = json.loads((tmp_path / "two" / s / "personal" / "state.json").read_text())
         assert state == {"rounds": exp.fl.rounds}
+
+
+def test_a_full_disk_under_an_upload_stops_the_push_federation_with_exit_6(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """server/transfers.py refuses an upload whose spool write meets a full disk and halts
+    the federation: run_federation raises that ENOSPC (the runtime's exit 6, as
+    dvla-server's), not a "too few sites" failure (exit 5) nor a clean end, and what is
+    on disk (checkpoint 0, no round row) is as it was."""
+    import errno
+    import os
+
+    from dvla.common import exitcodes
+    from dvla.common.diskfull import disk_full, exit_after_cleanup
+    from dvla.server import uploads
+
+    server = tmp_path / "server"
+    write = uploads.pwrite_all
+
+    def full_after_round_0(fd: int, data: memoryview, offset: int) -> None:
+        if (server / "checkpoints" / "round-000000").exists():  # a round's delta spool
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        write(fd, data, offset)
+
+    monkeypatch.setattr(uploads, "pwrite_all", full_after_round_0)
+    ids, send = sites_send(tmp_path / "sites")
+    with pytest.raises(OSError) as raised:
+        run_federation(load_config(CONFIG), server, ids, send, runtime="test")
+    assert disk_full(raised.value) is raised.value and raised.value.errno == errno.ENOSPC
+    assert exit_after_cleanup(exitcodes.OK, raised.value) == exitcodes.CHECKPOINT_FAILED
+    assert (server / "checkpoints" / "round-000000" / "master.safetensors").is_file()
+    assert not (server / "checkpoints" / "round-000001").exists()
+    assert not (server / "rounds.jsonl").exists() or not (server / "rounds.jsonl").read_text()
+    assert (server / "metrics.prom").is_file()

@@ -90,7 +90,7 @@ def test_execstart_parses_with_the_daemon_command_line(unit, env_file, parser) -
 def test_restart_policy_follows_the_exit_codes() -> None:
     for unit, no_restart in [
         (SERVER, {exitcodes.USAGE, exitcodes.CHECKPOINT_FAILED}),
-        (CLIENT, {exitcodes.USAGE, exitcodes.REFUSED}),
+        (CLIENT, {exitcodes.USAGE, exitcodes.REFUSED, exitcodes.CHECKPOINT_FAILED}),
     ]:
         svc = _service(unit)
         assert svc["Restart"] == ["on-failure"], unit
