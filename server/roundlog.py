@@ -20,6 +20,8 @@ CSV_FIELDS = (
     "bytes_down_wire",
     "duration_s",
     "aggregation_s",
+    "pool_size",
+    "quorum",
 )
 
 

@@ -23,18 +23,17 @@ This module imports neither ``federation`` nor ``upload_rules``: both import it.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import structlog
 
-from dvla.common.config import ExperimentConfig
 from dvla.common.round_config import ConfigValue
 from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import Manifest
 from dvla.server.broadcast import BroadcastImage
+from dvla.server.sampling import Draw
 from dvla.server.sites import FederationError
 from dvla.server.uploads import UploadRecord
 
@@ -62,7 +61,7 @@ class Bootstrap:
 @dataclass
 class OpenRound:
     number: int
-    selected: set[str]
+    draw: Draw  # the sites it trains on, its pool and quorum (server/sampling.py)
     opened_at: float
     deadline: float
     broadcast: BroadcastImage
@@ -74,6 +73,10 @@ class OpenRound:
     down_raw: int = 0  # broadcast bytes streamed to sites this round
     down_wire: int = 0
     broadcast_s: float = 0.0  # time to encode the broadcast before the round opened
+
+    @property
+    def selected(self) -> frozenset[str]:
+        return self.draw.sites
 
 
 @dataclass(frozen=True)
@@ -96,7 +99,7 @@ class Recovered:
     """What a round left on disk before a server restart."""
 
     carried: dict[str, UploadRecord]  # uploads committed for it, by site
-    selected: set[str] | None  # the sites it was opened with (None: it never opened)
+    draw: Draw | None  # what it was opened with (None: it never opened)
 
 
 @dataclass(frozen=True)
@@ -109,6 +112,7 @@ class ClosedRound:
     down_raw: int
     down_wire: int
     broadcast_s: float
+    draw: Draw  # the sites it was opened with, its pool and quorum
 
 
 @dataclass
@@ -174,7 +178,7 @@ class RoundState:
     def open_round(
         self,
         number: int,
-        selected: set[str],
+        draw: Draw,
         now: float,
         timeout_s: float,
         broadcast: BroadcastImage,
@@ -185,12 +189,12 @@ class RoundState:
         assert self.model is not None and self.open is None, "a round is open already"
         self.open = OpenRound(
             number,
-            selected,
+            draw,
             now,
             now + timeout_s,
             broadcast,
             config,
-            uploads={k: v for k, v in carried.items() if k in selected},
+            uploads={k: v for k, v in carried.items() if k in draw.sites},
             broadcast_s=broadcast_s,
         )
 
@@ -200,7 +204,9 @@ class RoundState:
         assert r is not None and not r.closing, "no round is open"
         r.closing = True
         updates = sorted(r.uploads.values(), key=lambda u: u.site_id)
-        return ClosedRound(r.number, updates, dict(shards), r.down_raw, r.down_wire, r.broadcast_s)
+        return ClosedRound(
+            r.number, updates, dict(shards), r.down_raw, r.down_wire, r.broadcast_s, r.draw
+        )
 
     def writable_model(self) -> GlobalModel:
         """The model, for the coordinator to change outside the lock: refused while a
@@ -233,16 +239,14 @@ class RoundState:
         assert number == self.folded, f"checkpointed round {number}, folded {self.folded}"
         self.completed = number
 
-    def closable(
-        self, now: float, quorum: int, timeout_s: float, lost: Callable[[str], bool]
-    ) -> bool:
-        """Whether the open round may close now: every selected site uploaded, or a
+    def closable(self, now: float, timeout_s: float, lost: Callable[[str], bool]) -> bool:
+        """Whether the open round may close now: every selected site uploaded, or its
         quorum did and the others are lost or the deadline passed. A round short of its
         quorum at its deadline gets another ``timeout_s``."""
         r = self.open
         if r is None or r.closing:
             return False
-        got = len(r.uploads)
+        got, quorum = len(r.uploads), r.draw.quorum
         if r.selected <= set(r.uploads):
             return True
         if got < quorum:
@@ -255,18 +259,3 @@ class RoundState:
             log.warning("round.sites_lost", round=r.number, sites=sorted(pending))
             return True
         return now >= r.deadline
-
-
-def select_sites(
-    exp: ExperimentConfig, number: int, live: list[str], carried: set[str]
-) -> set[str]:
-    """The sites round ``number`` trains on: fl.fraction_fit of the live ones (at least
-    the quorum), drawn from a generator seeded by the experiment and the round, so a
-    restarted server draws the same; sites with a carried upload are always in."""
-    pool = sorted(set(live) | carried)
-    frac = exp.fl.fraction_fit
-    if frac >= 1.0:
-        return set(pool)
-    k = min(len(pool), max(exp.quorum, math.ceil(frac * len(pool))))
-    rng = np.random.default_rng([exp.data.partitioning.seed, number])
-    return set(rng.choice(pool, size=k, replace=False).tolist()) | carried

@@ -9,10 +9,8 @@ import numpy as np
 import pytest
 
 from dvla.client.backend import TrainPlan
-from dvla.common.config import parse_config
 from dvla.common.tensors import Manifest, TensorSpec
 from dvla.common.wire import round_config_from_pb
-from dvla.server.rounds import select_sites
 from dvla.v1 import federation_pb2 as pb
 from tests.component.conftest import (
     WireSite,
@@ -219,17 +217,3 @@ def test_interrupted_upload_resumes_from_the_next_chunk(make_server) -> None:  #
     done = a.upload(rest)
     assert done.committed
     assert len(rest) - 2 == len(msgs) - 2 - 3  # only the missing chunks were re-sent
-
-
-def test_client_sampling_is_seeded_and_respects_the_minimum() -> None:
-    cfg = base_config(fraction_fit=0.5, min_sites=2)
-    cfg["data"]["partitioning"]["num_clients"] = 6
-    exp = parse_config(cfg)
-    live = [f"site-{i}" for i in range(6)]
-    picks = [select_sites(exp, r, live, set()) for r in range(1, 6)]
-    assert all(len(p) == 3 for p in picks)
-    assert picks == [select_sites(exp, r, live, set()) for r in range(1, 6)]
-    assert len({frozenset(p) for p in picks}) > 1
-    cfg2 = base_config(fraction_fit=0.1, min_sites=2)
-    cfg2["data"]["partitioning"]["num_clients"] = 6
-    assert len(select_sites(parse_config(cfg2), 1, live, set())) == 2

@@ -47,6 +47,30 @@ class Gate:
         self.w.close()
 
 
+class Holder:
+    """A wire site that joins mid-experiment, is drawn in the next round that opens, and
+    holds that round open (live, never uploading) until ``release``: its lease then runs
+    out and the round closes by quorum. A site process that starts slower than the
+    remaining rounds run (seconds on a loaded machine) still finds a round opening after
+    it registered: a round does not wait for sites beyond fl.min_sites."""
+
+    def __init__(self, lab: h.Lab, cfg: Path) -> None:
+        self.w = WireSite(lab.address, "holder", Experiment(cfg))
+        assert not self.w.register().upload_initial
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._keepalive, daemon=True)
+        self._t.start()
+
+    def _keepalive(self) -> None:
+        while not self._stop.wait(0.3):
+            self.w.heartbeat(0)
+
+    def release(self) -> None:
+        self._stop.set()
+        self._t.join(timeout=10)
+        self.w.close()
+
+
 def test_dead_site_and_late_joiner(tmp_path: Path, procs: list, fault_report) -> None:
     dead = fault_report.row("site SIGKILL mid-round, never restarted (quorum 2)")
     join = fault_report.row("site joins mid-experiment")
@@ -79,8 +103,13 @@ def test_dead_site_and_late_joiner(tmp_path: Path, procs: list, fault_report) ->
         live = [sites[0], sites[1], lab.server]
         h.wait_for(h.ckpt_dir(lab.state, 1).exists, 60, "round 1 without site-2", live)
         t_close = time.monotonic() - t_kill
-        joiner = lab.start_site("site-3")  # joins while round 2 or 3 runs
-        join.injected = 1
+        holder = Holder(lab, cfg)
+        try:
+            joiner = lab.start_site("site-3")  # joins while round 2, 3 or 4 runs
+            join.injected = 1
+            h.wait_for(lambda: h.events(joiner, "site.registered"), 60, "site-3", [*live, joiner])
+        finally:
+            holder.release()
         h.finish([sites[0], sites[1], joiner, lab.server])
     finally:
         lab.close()

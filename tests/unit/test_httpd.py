@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import gzip
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
 
 import pytest
 from prometheus_client import CollectorRegistry, Counter
-from prometheus_client.exposition import CONTENT_TYPE_LATEST
+from prometheus_client.exposition import CONTENT_TYPE_PLAIN_0_0_4
 
 from dvla.common.httpd import OpsServer, start_ops_server
 
@@ -20,6 +21,13 @@ def get(port: int, path: str) -> tuple[int, str, str]:
             return r.status, r.headers["Content-Type"], r.read().decode()
     except urllib.error.HTTPError as err:
         return err.code, err.headers["Content-Type"], err.read().decode()
+
+
+def scrape(port: int, **headers: str) -> tuple[str, str | None, bytes]:
+    """(content type, content encoding, raw body) of GET /metrics with ``headers``."""
+    req = urllib.request.Request(f"http://127.0.0.1:{port}/metrics", headers=headers)
+    with urllib.request.urlopen(req, timeout=10) as r:
+        return r.headers["Content-Type"], r.headers["Content-Encoding"], r.read()
 
 
 class Flag:
@@ -48,8 +56,34 @@ def test_metrics_are_the_registry_in_prometheus_text(served) -> None:  # type: i
     Counter("dvla_test_things", "things", registry=registry).inc(3)
     assert httpd.port > 0
     code, ctype, body = get(httpd.port, "/metrics")
-    assert code == 200 and ctype == CONTENT_TYPE_LATEST
+    assert code == 200 and ctype == CONTENT_TYPE_PLAIN_0_0_4
     assert "dvla_test_things_total 3.0" in body.splitlines()
+
+
+def test_metrics_negotiate_openmetrics_and_gzip(served) -> None:  # type: ignore[no-untyped-def]
+    httpd, _, registry = served
+    Counter("dvla_test_things", "things", registry=registry).inc(3)
+    om = "application/openmetrics-text; version=1.0.0"
+    ctype, enc, body = scrape(httpd.port, Accept=om)
+    assert ctype.startswith(om + ";") and enc is None
+    lines = body.decode().splitlines()
+    assert lines[-1] == "# EOF" and "dvla_test_things_total 3.0" in lines
+    assert "dvla_test_things_created" in body.decode()  # OpenMetrics-only sample
+
+    ctype, enc, zipped = scrape(httpd.port, **{"Accept-Encoding": "gzip"})
+    plain = scrape(httpd.port)
+    assert ctype == CONTENT_TYPE_PLAIN_0_0_4 and enc == "gzip"
+    assert zipped[:2] == b"\x1f\x8b" and gzip.decompress(zipped) == plain[2]
+    assert plain[:2] == (CONTENT_TYPE_PLAIN_0_0_4, None) and b"# EOF" not in plain[2]
+    # Prometheus's own scrape: both at once.
+    _, enc, zipped = scrape(
+        httpd.port, Accept=om + ";q=0.6,text/plain;q=0.5", **{"Accept-Encoding": "gzip"}
+    )
+    assert enc == "gzip" and gzip.decompress(zipped).endswith(b"# EOF\n")
+    # name[] restricts the exposition, as prometheus_client's handler does.
+    Counter("dvla_test_other", "other", registry=registry).inc()
+    only = get(httpd.port, "/metrics?name[]=dvla_test_other_total")[2]
+    assert "dvla_test_other_total 1.0" in only and "dvla_test_things" not in only
 
 
 def test_readyz_follows_the_readiness_callable_and_healthz_does_not(served) -> None:  # type: ignore[no-untyped-def]
