@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from dvla.common.config import PartitionConfig
+from dvla.common.config import ExperimentConfig, PartitionConfig
 
 MANIFEST_FORMAT = "dvla.partition/v1"
 
@@ -50,6 +50,12 @@ class EpisodeInfo:
 def site_id(k: int) -> str:
     """The site id of client k (0-based), the name the manifest and the daemons share."""
     return f"site-{k}"
+
+
+def experiment_sites(exp: ExperimentConfig) -> list[str]:
+    """The experiment's site ids: ``fl.sites`` where it names them, else site-0 .. site-K-1
+    (the partition's names)."""
+    return list(exp.fl.sites) if exp.fl.sites else [site_id(k) for k in range(exp.num_clients)]
 
 
 def _canonical(obj: Any) -> str:

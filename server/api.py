@@ -18,7 +18,8 @@ from typing import Any
 from dvla.common.pipeline import BufferPool
 from dvla.common.streams import WIRE_DTYPES, scope_format
 from dvla.common.wire import header_to_pb, round_config_to_pb
-from dvla.server.caller import Caller, check_caller
+from dvla.server.admission import Admission
+from dvla.server.caller import Caller
 from dvla.server.federation import Federation
 from dvla.server.refusals import refusing
 from dvla.server.register_rules import (
@@ -54,11 +55,14 @@ class FederationAPI:
         software_version: str,
         require_identity: bool = False,
         guard: StreamGuard | None = None,
+        admission: Admission | None = None,
     ) -> None:
         self.fed = fed
         self.version = software_version
-        # With mutual TLS a site acts only under the id its certificate names.
-        self.require_identity = require_identity
+        # Who may act as which site (server/admission.py). The default holds a site only
+        # to its certificate's id: under a push runtime the runtime admits the sites.
+        self.admission = admission or Admission(require_identity)
+        self.admission.on_revoke = self._put_out
         s = fed.exp.server
         # Started by whoever runs the server (its watchdog is a thread).
         self.guard = guard or StreamGuard(
@@ -68,14 +72,19 @@ class FederationAPI:
             lambda reason: fed.metrics.updates_rejected.labels(reason=reason).inc(),
         )
         buffers = BufferPool(UPLOAD_CHUNKS_IN_FLIGHT, fed.exp.transfer.chunk_size_bytes)
-        self.transfers = Transfers(fed, self.guard, buffers, require_identity)
+        self.transfers = Transfers(fed, self.guard, buffers, self.admission)
+
+    def _put_out(self, site_id: str, err: FederationError) -> None:
+        """A site the CRL now revokes: out of the federation, its streams cut."""
+        self.fed.revoke(site_id, err)
+        self.guard.cut(site_id, err.reason)
 
     # ---------------------------------------------------------------- unary
     def get_experiment(
         self, request: pb.GetExperimentRequest, caller: Caller
     ) -> pb.GetExperimentResponse:
         with refusing(self.fed.metrics, site=request.site_id):
-            check_caller(caller, request.site_id, self.require_identity)
+            self.admission.check(caller, request.site_id)
         exp = self.fed.exp
         part = self.fed.partition
         return pb.GetExperimentResponse(
@@ -87,7 +96,7 @@ class FederationAPI:
 
     def register(self, request: pb.RegisterRequest, caller: Caller) -> pb.RegisterResponse:
         with refusing(self.fed.metrics, site=request.site_id):
-            check_caller(caller, request.site_id, self.require_identity)
+            self.admission.check(caller, request.site_id)
             want = self.fed.expected_tensors
             if want is not None and len(request.manifest) != want:
                 raise FederationError(
@@ -123,7 +132,7 @@ class FederationAPI:
 
     def wait_round(self, request: pb.WaitRoundRequest, caller: Caller) -> pb.WaitRoundResponse:
         with refusing(self.fed.metrics, site=request.site_id):
-            check_caller(caller, request.site_id, self.require_identity)
+            self.admission.check(caller, request.site_id)
             action, plan = self.fed.wait_round(
                 request.site_id, request.session_token, request.after_round, request.max_wait_s
             )
@@ -148,7 +157,7 @@ class FederationAPI:
 
     def heartbeat(self, request: pb.HeartbeatRequest, caller: Caller) -> pb.HeartbeatResponse:
         with refusing(self.fed.metrics, site=request.site_id):
-            check_caller(caller, request.site_id, self.require_identity)
+            self.admission.check(caller, request.site_id)
             is_open = self.fed.heartbeat(request.site_id, request.session_token, request.round)
         return pb.HeartbeatResponse(round_open=is_open)
 

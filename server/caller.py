@@ -74,6 +74,8 @@ class Caller:
     # What reading a request stream raises once the peer went away mid-stream (over gRPC,
     # grpc.RpcError): the upload keeps what it committed, and the error goes on up.
     gone: tuple[type[BaseException], ...] = ()
+    # The client certificate (PEM) the carrier verified, for the CRL; None on plaintext.
+    certificate: bytes | None = None
 
 
 def check_caller(caller: Caller, site_id: str, require_identity: bool) -> None:

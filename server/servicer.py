@@ -14,8 +14,9 @@ from typing import Any
 
 import grpc
 
-from dvla.common.tls import peer_common_name
+from dvla.common.tls import peer_certificate, peer_common_name
 from dvla.common.wire import REASON_KEY
+from dvla.server.admission import Admission
 from dvla.server.api import FederationAPI
 from dvla.server.caller import Caller
 from dvla.server.federation import Federation
@@ -27,7 +28,13 @@ from dvla.v1 import federation_pb2_grpc as pb_grpc
 
 def _caller(context: grpc.ServicerContext) -> Caller:
     # A request stream raises grpc.RpcError once its site went away mid-stream.
-    return Caller(context.peer(), peer_common_name(context), context, gone=(grpc.RpcError,))
+    return Caller(
+        context.peer(),
+        peer_common_name(context),
+        context,
+        gone=(grpc.RpcError,),
+        certificate=peer_certificate(context),
+    )
 
 
 def _abort(context: grpc.ServicerContext, err: FederationError) -> None:
@@ -44,8 +51,9 @@ class FederationServicer(pb_grpc.FederationServicer):
         software_version: str,
         require_identity: bool = False,
         guard: StreamGuard | None = None,
+        admission: Admission | None = None,
     ) -> None:
-        self.api = FederationAPI(fed, software_version, require_identity, guard)
+        self.api = FederationAPI(fed, software_version, require_identity, guard, admission)
         self.guard = self.api.guard  # its watchdog is started by whoever serves
 
     def GetExperiment(self, request, context):  # type: ignore[no-untyped-def]

@@ -52,14 +52,27 @@ class Site:
 class SiteRegistry:
     lease_s: float
     sites: dict[str, Site] = field(default_factory=dict)
+    # Sites put out of the federation (a revoked certificate), with what they are told:
+    # lost to the round at once, as a dead site is once its lease runs out.
+    revoked: dict[str, FederationError] = field(default_factory=dict)
 
     def register(self, site_id: str, now: float, **info: object) -> Site:
         check_site_id(site_id)
+        self.revoked.pop(site_id, None)  # admitted again (its certificate is good again)
         site = Site(site_id=site_id, token=secrets.token_hex(16), last_seen=now, **info)  # type: ignore[arg-type]
         self.sites[site_id] = site
         return site
 
+    def revoke(self, site_id: str, err: FederationError) -> bool:
+        """End ``site_id``'s session; its next request is answered ``err``. False when it
+        had none."""
+        self.revoked[site_id] = err
+        return self.sites.pop(site_id, None) is not None
+
     def auth(self, site_id: str, token: str, now: float) -> Site:
+        gone = self.revoked.get(site_id)
+        if gone is not None:  # a fresh exception: requests of many threads raise it
+            raise FederationError(gone.code, gone.reason, str(gone))
         site = self.sites.get(site_id)
         if site is None or not secrets.compare_digest(site.token, token):
             raise FederationError(

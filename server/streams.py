@@ -151,6 +151,21 @@ class StreamGuard:
             elif self._bound.get((t.kind, t.site_id)) is t:
                 del self._bound[(t.kind, t.site_id)]
 
+    def cut(self, site_id: str, reason: str) -> int:
+        """Cancel every stream bound to ``site_id`` (put out of the federation: a revoked
+        certificate), counted under ``reason``; how many there were."""
+        with self._lock:
+            cut = [t for t in self._open if t.site_id == site_id and not t.cancelled]
+            for t in cut:
+                t.cancelled = True
+        for t in cut:
+            t.context.cancel()
+            self.on_refuse(reason)
+            log.warning(
+                "stream.cancelled", reason=reason, kind=t.kind, site=site_id, messages=t.messages
+            )
+        return len(cut)
+
     @property
     def open_streams(self) -> int:
         with self._lock:
