@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import structlog
 
+from dvla.client.hub import hub_access, lerobot_dataset_cache, offline_dataset_root
 from dvla.common.partition import EpisodeInfo
 
 log = structlog.get_logger("dvla.dataset")
@@ -210,14 +211,23 @@ def resolve_source(source: str, root: str | None) -> tuple[str, str | None]:
     """(repo_id, root) for lerobot: an existing local directory is its own root."""
     if root is None and Path(source).is_dir():
         return f"local/{Path(source).name}", str(Path(source))
+    if root is None:
+        cached = offline_dataset_root(source)
+        if cached is not None:
+            return source, str(cached)
     return source, root
+
+
+# What a dataset that cannot be loaded names as the setting to change.
+_SET_DATA = "set data.repo_id (or dvla-client --data) to a LeRobotDataset directory or hub id"
 
 
 def load_metadata(source: str, root: str | None = None):  # -> LeRobotDatasetMetadata
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
     repo_id, root = resolve_source(source, root)
-    return LeRobotDatasetMetadata(repo_id, root=root)
+    with hub_access("the dataset", source, _SET_DATA, lerobot_dataset_cache()[0]):
+        return LeRobotDatasetMetadata(repo_id, root=root)
 
 
 def readable_metadata(repo_id: str | None, root: str | None = None):  # -> metadata | None
@@ -271,11 +281,12 @@ def load_shard(
             f"the shard of {source} has no episodes; pass None for all episodes "
             "or a non-empty list of episode indices"
         )
-    return LeRobotDataset(
-        repo_id,
-        root=root,
-        episodes=eps,
-        delta_timestamps=delta_timestamps,
-        image_transforms=image_transforms,
-        video_backend=video_backend(),
-    )
+    with hub_access("the dataset", source, _SET_DATA, lerobot_dataset_cache()[0]):
+        return LeRobotDataset(
+            repo_id,
+            root=root,
+            episodes=eps,
+            delta_timestamps=delta_timestamps,
+            image_transforms=image_transforms,
+            video_backend=video_backend(),
+        )

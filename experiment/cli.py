@@ -5,6 +5,7 @@ decent-vla demo                 a real federation on loopback (tiny SmolVLA)
 decent-vla payload EXPERIMENT.yaml
 decent-vla pin EXPERIMENT.yaml  write the federated scope into the file (scope_pin)
 decent-vla partition EXPERIMENT.yaml OUT.json   the split, for dvla-server --partition
+decent-vla fetch EXPERIMENT.yaml [--dry-run]   checkpoints, tokenizers, datasets into the cache
 decent-vla report RUN [RUN ...] [--out DIR] [--paper-table I|II|III|IV|V]
 decent-vla make-dataset OUT     a synthetic LIBERO-like LeRobotDataset
 decent-vla make-tiny POLICY OUT --dataset DIR   a tiny real lerobot policy
@@ -23,10 +24,16 @@ from pathlib import Path
 from dvla.common import __version__, exitcodes
 from dvla.common.config import ConfigError, load_config
 from dvla.common.logs import configure_logging
+from dvla.experiment.evalcommand import add_eval_parser, eval_command
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPO_ROOT / "configs" / "demo.yaml"
 DEMO_ASSETS = Path(".dvla") / "assets"
+# Where the library warnings and logs of the commands that load an experiment go (peft's
+# FutureWarning, the hub's retries) before a run directory exists: the terminal shows
+# dvla's own lines and one line per error.
+TOOL_LOG = Path(".dvla") / "logs" / "decent-vla.log"
+_TOOL_LOG_COMMANDS = ("run", "payload", "pin", "partition", "fetch", "make-tiny", "make-dataset")
 
 
 def _tiny_choices() -> list[str] | None:
@@ -75,6 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("out", help="manifest JSON file to write")
     pl = sub.add_parser("payload", help="parameters and bytes per round, full-size model")
     pl.add_argument("config", help="experiment YAML file")
+    fe = sub.add_parser(
+        "fetch", help="download what the experiment loads from the hub (for offline nodes)"
+    )
+    fe.add_argument("config", help="experiment YAML file")
+    fe.add_argument("--dry-run", action="store_true", help="list what it needs and stop")
     rp = sub.add_parser("report", help="tables and plots of one or more runs")
     rp.add_argument("runs", nargs="+", help="run directories")
     rp.add_argument("--out", help="where to write the report (default RUN/report)")
@@ -149,70 +161,6 @@ def _setup(policies: list[str]) -> int:
     return exitcodes.OK
 
 
-def add_eval_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    ev = sub.add_parser("eval", help="LIBERO success rates of a policy or of a run's round")
-    ev.add_argument("target", help="lerobot pretrained directory, or a run directory")
-    ev.add_argument("--round", type=int, help="the run's round to score (default: latest)")
-    ev.add_argument("--site", help="personalized: site-K's own model on its own tasks")
-    ev.add_argument(
-        "--variant",
-        default="base",
-        choices=["base", "language", "object", "position", "task"],
-        help="robustness axis (paper Table V); default: the benchmark itself",
-    )
-    ev.add_argument("--tasks", help="restrict, e.g. libero_spatial:0,libero_goal:3-5")
-    ev.add_argument("--max-steps", type=int, help="cap each episode's steps (smoke tests)")
-    ev.add_argument("--image-size", type=int, help="camera pixels (default eval.image_size)")
-    ev.add_argument(
-        "--episodes", type=int, help="episodes per task (default eval.n_episodes_per_task)"
-    )
-    ev.add_argument(
-        "--replan-steps",
-        type=int,
-        help="actions executed per predicted chunk (default eval.replan_steps, else 10; GR00T 16)",
-    )
-    ev.add_argument("--n-envs", type=int, default=1, help="parallel environment processes")
-    ev.add_argument(
-        "--device",
-        choices=["auto", "cpu", "cuda"],
-        help="default: a run's training device (backend.device); auto: CUDA when present",
-    )
-    ev.add_argument("--out", help="results directory (default RUN/eval/round-N[/site-K])")
-    ev.add_argument("--quiet", action="store_true", help="no progress lines")
-
-
-def _eval(args: argparse.Namespace) -> int:
-    from dvla.eval.command import EvalRequest, run_eval
-    from dvla.eval.libero_setup import LiberoUnavailable
-
-    configure_logging("info")
-    req = EvalRequest(
-        target=Path(args.target),
-        round=args.round,
-        site=args.site,
-        variant=args.variant,
-        tasks=args.tasks,
-        max_steps=args.max_steps,
-        image_size=args.image_size,
-        n_envs=args.n_envs,
-        episodes=args.episodes,
-        replan_steps=args.replan_steps,
-        out=Path(args.out) if args.out else None,
-        device=args.device,
-        quiet=args.quiet,
-    )
-    try:
-        doc = run_eval(req)
-    except LiberoUnavailable as err:
-        print(f"decent-vla eval: LIBERO cannot run here: {err}", file=sys.stderr)
-        return exitcodes.FAILURE
-    print(
-        f"success {100 * doc['success_overall']:.2f}% over {doc['num_episodes']} episodes; "
-        f"results: {doc['paths']['json']}"
-    )
-    return exitcodes.OK
-
-
 def ensure_demo_assets(root: Path = DEMO_ASSETS) -> None:
     """The demo's tiny SmolVLA and synthetic dataset, built once (offline, seconds)."""
     from dvla.client.dataset import make_synthetic_libero
@@ -244,9 +192,13 @@ def _demo(out: str) -> int:
 
 
 def _payload(config: str) -> int:
+    from dvla.common.logs import prints_to_log
     from dvla.experiment.payload import format_payload, payload_report
 
-    print(format_payload(payload_report(load_config(config))))
+    exp = load_config(config)
+    with prints_to_log("lerobot"):  # "Reducing the number of VLM layers": the log file's
+        report = payload_report(exp)
+    print(format_payload(report))
     return exitcodes.OK
 
 
@@ -283,12 +235,37 @@ def _pin(config: str, data: str | None) -> int:
     return exitcodes.OK
 
 
+def _configure_tool_logging(command: str) -> None:
+    if command in _TOOL_LOG_COMMANDS:
+        try:
+            configure_logging("info", log_file=TOOL_LOG)
+        except OSError:  # a read-only working directory: the terminal, as before
+            configure_logging("warning")
+            return
+        import logging
+
+        import huggingface_hub.utils.logging  # noqa: F401  (adds a stderr handler at import)
+
+        # Its records also reach the root handler (the log file); its own plain-text
+        # handler would print "Retrying in 1s [Retry 1/5]" on the terminal besides.
+        hub = logging.getLogger("huggingface_hub")
+        for h in [h for h in hub.handlers if type(h) is logging.StreamHandler]:
+            hub.removeHandler(h)
+        return
+    configure_logging("warning")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    configure_logging("warning")
+    _configure_tool_logging(args.command)
     try:
         if args.command == "run":
             from dvla.experiment.launcher import run_command
+
+            if not args.dry_run:
+                from dvla.experiment.fetch import preflight
+
+                preflight(load_config(args.config))  # one line, before the daemons start
 
             return run_command(
                 args.config, args.out, args.resume, args.dry_run, args.listen, args.tls_dir
@@ -299,6 +276,10 @@ def main(argv: list[str] | None = None) -> int:
             return _plugins()
         if args.command == "payload":
             return _payload(args.config)
+        if args.command == "fetch":
+            from dvla.experiment.fetch import fetch_command
+
+            return fetch_command(args.config, args.dry_run)
         if args.command == "pin":
             return _pin(args.config, args.data)
         if args.command == "partition":
@@ -330,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
             print(build_tiny_policy(args.policy, Path(args.out), Path(args.dataset)))
             return exitcodes.OK
         if args.command == "eval":
-            return _eval(args)
+            return eval_command(args)
         if args.command == "setup":
             return _setup(args.policy)
     except ConfigError as err:

@@ -35,6 +35,14 @@ from dvla.common.partition import PartitionManifest
 from dvla.common.runtimes import require_runtime
 from dvla.common.state_layout import MASTER_FILE, StateLayout
 from dvla.common.supervisor import Child, Supervisor
+from dvla.experiment.outcome import (
+    Ended,
+    RunFailed,
+    SiteFailures,
+    child_code,
+    first_failed,
+    run_exit,
+)
 from dvla.experiment.pin import pin_run
 from dvla.experiment.plan import Plan, format_plan, make_plan
 from dvla.experiment.progress import Progress
@@ -46,6 +54,9 @@ class RunError(RuntimeError):
     pass
 
 
+# Seconds a site's failure waits before it is noted while others run: sites that fail
+# together (a backbone missing from every site's cache) end the run in one line.
+FAILURE_NOTE_HOLD_S = 10.0
 # The plugins a run started with (common/plugins.py Plugin.record), in its directory.
 PLUGINS_FILE = "plugins.json"
 
@@ -237,10 +248,13 @@ class Launcher:
         """Every daemon's tree: SIGTERM to all, sites first, and one grace for all."""
         self.children.stop(at_once=True)
 
-    def watch(self, progress: Progress) -> int:
-        """Until the server exits: show progress; a site that fails is reported."""
+    def watch(self, progress: Progress) -> tuple[int, str]:
+        """Until the server exits: show progress; a site that fails while others carry on
+        is noted in one line; once every site has failed the server is stopped. The run's
+        exit code and its one line (experiment/outcome.py)."""
         assert self.server is not None
-        failed: set[str] = set()
+        failed = SiteFailures(FAILURE_NOTE_HOLD_S)
+        stopping = False
         # --- eval hook (issue 6): eval.every_n_rounds > 0 scores each due round's
         # checkpoint in its own process; poll() only pins files and spawns, never waits.
         from dvla.eval.schedule import make_round_evaluator
@@ -251,16 +265,17 @@ class Launcher:
             progress.update(self.server, self.sites)
             if evaluator is not None:  # eval hook
                 evaluator.poll()
-            for s in self.sites:
-                rc = s.returncode
-                if rc not in (None, 0) and s.name not in failed:
-                    failed.add(s.name)
-                    progress.note(f"{s.name} exited with code {rc}:\n{s.tail(5)}")
-            if self.sites and len(failed) == len(self.sites):
-                progress.note("every site has failed; stopping the server")
-                self.server.popen.send_signal(signal.SIGTERM)
+            failed.poll(self.sites, time.monotonic())
+            if self.sites and len(failed.ended) == len(self.sites):
+                if not stopping:  # the run's one line says it (run_exit)
+                    stopping = True
+                    self.server.popen.send_signal(signal.SIGTERM)
+            else:
+                for e in failed.due(time.monotonic()):
+                    progress.note(e.describe())
             # A display refresh interval, not synchronisation: state comes from the daemons.
             time.sleep(0.5)
+        failed.poll(self.sites, time.monotonic())  # before the stop below ends the others
         progress.update(self.server, self.sites, final=True)
         for s in self.sites:
             try:
@@ -270,7 +285,12 @@ class Launcher:
         rc = self.server.wait()
         if evaluator is not None:  # eval hook: the queued evaluations are the run's score
             evaluator.drain(progress.note)
-        return rc
+        server = Ended.of(self.server.name, rc, self.server.log_path)
+        every = bool(self.sites) and len(failed.ended) == len(self.sites)
+        if not every:  # the failures still held: the run went on without them
+            for e in failed.due(float("inf")):
+                progress.note(e.describe())
+        return run_exit(server, failed.ended, every)
 
 
 def _summary(exp: ExperimentConfig, out: Path, rc: int, wall_s: float) -> dict[str, Any]:
@@ -376,7 +396,7 @@ def run_experiment(
         else:
             for sid in plan.site_ids:
                 launcher.start_site(sid)
-        rc = launcher.watch(progress)
+        code, why = launcher.watch(progress)
     except KeyboardInterrupt:
         progress.note(
             f"interrupted: stopping; carry on with `decent-vla run {config_path} "
@@ -385,17 +405,26 @@ def run_experiment(
         launcher.stop_all()
         return exitcodes.INTERRUPTED
     except (RuntimeError, TimeoutError) as err:
+        gone = first_failed(launcher.children.children)  # before the stop: on its own
         launcher.stop_all()
+        if gone is not None:
+            why = f"{gone.describe()} (logs in {out / 'logs'})"
+            raise RunFailed(child_code(gone.returncode), why) from None
         raise RunError(f"{err}\n{launcher.server.tail() if launcher.server else ''}") from None
+    rc = server.wait()
     summary = _summary(exp, out, rc, time.monotonic() - t0)
-    if rc == 0 and export:
+    if code == exitcodes.OK and export:
         path = export_final(exp, out)
         if path is not None:
             summary["final_policy"] = str(path)
             progress.note(f"final global policy: {path} (lerobot from_pretrained loads it)")
     write_json_atomic(out / "summary.json", summary)
+    if code != exitcodes.OK:  # one line: the child that ended the run, in its own words
+        if progress.tty:  # run_command prints it where the status line was
+            progress.stream.write("\r\x1b[2K")
+        raise RunFailed(code, f"{why} (run directory {out}; logs in {out / 'logs'})")
     progress.note(f"run directory: {out}  (decent-vla report {out}; logs in {out / 'logs'})")
-    return exitcodes.OK if rc == 0 else rc
+    return exitcodes.OK
 
 
 def run_command(
@@ -410,6 +439,9 @@ def run_command(
         return run_experiment(
             Path(config), Path(out) if out else None, resume, dry_run, listen, tls_dir=tls_dir
         )
+    except RunFailed as err:  # a child's failure: its code (experiment/outcome.py)
+        print(f"decent-vla run: {err}", file=sys.stderr)
+        return err.code
     except (ConfigError, RunError, ValueError) as err:
         print(f"decent-vla run: {err}", file=sys.stderr)
         return exitcodes.USAGE if isinstance(err, ConfigError) else exitcodes.FAILURE

@@ -7,7 +7,7 @@ from typing import Any
 
 from dvla.common import plugins
 from dvla.common.config import ExperimentConfig, LerobotBackendConfig, NumpyBackendConfig
-from dvla.common.partition import PartitionManifest, partition, site_id
+from dvla.common.partition import PartitionManifest, experiment_sites, partition
 from dvla.common.tensors import Manifest
 
 
@@ -24,7 +24,7 @@ class Plan:
 
     @property
     def site_ids(self) -> list[str]:
-        return [site_id(k) for k in range(self.exp.num_clients)]
+        return experiment_sites(self.exp)
 
     @property
     def total_bytes(self) -> int | None:
@@ -56,6 +56,15 @@ def payload(exp: ExperimentConfig) -> tuple[int, int, int, str]:
 
         n = _with_strategy_tensors(exp, scope_manifest(exp.backend))
         return n, 0, 2 * n, ""
+    from dvla.common.logs import prints_to_log
+
+    # lerobot print()s while it builds ("Reducing the number of VLM layers to 16 ..."):
+    # the tool's log file takes it, the terminal shows the plan.
+    with prints_to_log("lerobot"):
+        return _lerobot_payload(exp)
+
+
+def _lerobot_payload(exp: ExperimentConfig) -> tuple[int, int, int, str]:
     assert isinstance(exp.backend, LerobotBackendConfig)
     from pathlib import Path
 

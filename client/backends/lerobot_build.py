@@ -28,6 +28,7 @@ from dvla.client.backends.lerobot_policies import (
 )
 from dvla.client.backends.lerobot_scopes import freeze_unused, inject_lora, resolve_scope
 from dvla.client.backends.lerobot_sidecar import build_context
+from dvla.client.hub import backbone_repos, hub_access
 from dvla.common.config import LerobotBackendConfig, LoraConfig
 from dvla.common.logs import prints_to_log
 
@@ -97,7 +98,8 @@ def build_site_policy(cfg: LerobotBackendConfig, device: str, meta: Any = None, 
     """(policy, pcfg, pre, post, layout) of ``cfg`` for a dataset's ``meta`` (None: none
     readable here; the checkpoint's own features and statistics are kept)."""
     spec = spec_for(cfg.policy)
-    pcfg = site_policy_config(cfg, device)
+    with hub_access(f"the {cfg.policy} checkpoint", cfg.pretrained, _SET_PRETRAINED):
+        pcfg = site_policy_config(cfg, device)
     if meta is not None:
         check_site_features(
             pcfg, meta.features, cfg.rename_map, cfg.empty_cameras, source=f"dataset {meta.root}"
@@ -108,11 +110,25 @@ def build_site_policy(cfg: LerobotBackendConfig, device: str, meta: Any = None, 
             "come from the dataset (make_policy(cfg, ds_meta=...)); the dataset "
             "(data.repo_id / data.root) must be readable here"
         )
-    policy = _make_policy(cfg, pcfg, meta)
+    repos = _hub_repos(cfg, pcfg)
+    with hub_access(f"the {cfg.policy} policy's weights or backbone", repos, _SET_PRETRAINED):
+        policy = _make_policy(cfg, pcfg, meta)
     freeze_unused(policy, spec)
     if cfg.scope == "lora":
         inject_lora(policy, spec, cfg.lora or LoraConfig(), seed=seed)
         policy.to(device)
     layout = resolve_scope(policy, spec, cfg.scope, cfg.outside_scope)
-    pre, post = _processors(cfg, pcfg, meta)
+    with hub_access(f"the {cfg.policy} policy's processors or tokenizer", repos, _SET_PRETRAINED):
+        pre, post = _processors(cfg, pcfg, meta)
     return policy, pcfg, pre, post, layout
+
+
+_SET_PRETRAINED = "set backend.pretrained to a local pretrained directory or a hub id"
+
+
+def _hub_repos(cfg: LerobotBackendConfig, pcfg: Any) -> list[str]:
+    """The checkpoint and the backbone/tokenizer repos building ``cfg``'s policy reads."""
+    fields = dict(vars(pcfg))
+    if cfg.policy == "groot":
+        fields["model_name"] = groot_raw.backbone_name(cfg.pretrained)
+    return [cfg.pretrained, *(repo for _, repo in backbone_repos(cfg.policy, fields))]

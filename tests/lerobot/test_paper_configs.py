@@ -63,7 +63,8 @@ def test_fig3_file_plans_from_the_command_line(capsys: pytest.CaptureFixture[str
     path = next(p for p in PAPER if p.stem == "fig3_smolvla_libero_fl")
     assert main(["run", str(path), "--dry-run"]) == 0
     out = capsys.readouterr().out
-    assert "experiment   smolvla_libero_fl" in out
+    assert out.startswith("experiment   smolvla_libero_fl")
+    assert "Reducing the number of VLM layers" not in out  # lerobot's print: the tool log's
     assert "policy       lerobot/smolvla (lerobot/smolvla_base, scope lora)" in out
     assert (
         "execution    flower (simulation): 8 site(s), 100 rounds x 250 local steps, strategy fedavg"

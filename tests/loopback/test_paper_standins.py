@@ -131,11 +131,13 @@ def test_a_site_without_the_map_is_refused_before_training(libero_data, tmp_path
     out = tmp_path / "run"
     argv = [str(BIN / "decent-vla"), "run", str(tmp_path / "exp.yaml"), "--out", str(out)]
     r = subprocess.run(argv, capture_output=True, text=True, env=child_env(), timeout=300)
-    assert r.returncode != 0
+    assert r.returncode == 2, r.stderr  # every site refused: the run's code is theirs
     site = (out / "logs" / "site-0.log").read_text()
     assert "observation.images.camera3" in site and "suggested backend.rename_map" in site
     assert "Traceback" not in site  # a refusal (exit 2), not a crash at step 1
-    assert "site-0 exited with code 2" in r.stdout + r.stderr
+    last = r.stderr.splitlines()[-1]  # the run's one line: the first site to fail, its words
+    assert last.startswith("decent-vla run: every site failed; site-"), r.stderr
+    assert " exited with code 2: dvla-client: " in last and "camera3" in last, r.stderr
     assert (
         not (out / "server" / "rounds.jsonl").exists()
         or not (out / "server" / "rounds.jsonl").read_text()
