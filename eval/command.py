@@ -6,7 +6,8 @@
 A run's round is exported first (``export_pretrained``: the global scope, plus the site's
 personal part with ``--site``) into RUN/eval/round-N[/site-K]/policy, and the results
 land next to it. ``--site`` scores that site's own model on the tasks the partition
-manifest gives it (paper Sec. IV-A, personalized evaluation).
+manifest gives it (paper Sec. IV-A, personalized evaluation); ``--tasks`` may narrow
+them but not name another site's tasks (that is ``--cross-site``, eval/cross_site.py).
 """
 
 from __future__ import annotations
@@ -111,6 +112,32 @@ def _settings(req: EvalRequest, exp: ExperimentConfig | None) -> tuple[EvalConfi
     return ecfg, suites
 
 
+def _task_keys(selection: dict[str, set[int] | None]) -> set[str]:
+    from dvla.eval.tasks import suite_tasks
+
+    return {
+        f"{suite}:{t}"
+        for suite, ids in selection.items()
+        for t in (ids if ids is not None else [x[0] for x in suite_tasks(suite)])
+    }
+
+
+def refuse_other_tasks(
+    site: str, selection: dict[str, set[int] | None], own: dict[str, set[int] | None]
+) -> None:
+    """RUN/eval/round-N/site-K holds site K's model on its own tasks only: Table III pools
+    those folders as personalized success. Other tasks are a cross-site evaluation."""
+    other = sorted(_task_keys(selection) - _task_keys(own))
+    if other:
+        raise ValueError(
+            f"--tasks names {len(other)} task(s) that are not {site}'s own "
+            f"({', '.join(other[:5])}{', ...' if len(other) > 5 else ''}); {site}'s own "
+            f"tasks: {','.join(sorted(_task_keys(own)))}. A site's model on other sites' "
+            "tasks is a cross-site evaluation: `decent-vla eval RUN --cross-site` (results in "
+            "RUN/eval/cross-site/), or give --out DIR outside the run's personalized results"
+        )
+
+
 @dataclass(frozen=True)
 class ResolvedEval:
     """What a request means once the run, the round and the config have been read."""
@@ -149,12 +176,30 @@ def eval_device(requested: str | None, exp: ExperimentConfig | None) -> str:
     return device
 
 
+def _selection(
+    req: EvalRequest, exp: ExperimentConfig | None, suites: list[str]
+) -> dict[str, set[int] | None]:
+    from dvla.eval.tasks import parse_task_filter, selection_for_instructions
+
+    # --out elsewhere with --tasks: any tasks, the personalized results are not touched.
+    if req.site is None or exp is None or (req.out and req.tasks):
+        return parse_task_filter(req.tasks, suites)
+    from dvla.eval.libero_setup import prepare_libero
+
+    prepare_libero()  # the site's tasks are mapped through LIBERO's task lists
+    own = selection_for_instructions(site_instructions(req.target, req.site), suites)
+    selection = own if not req.tasks else parse_task_filter(req.tasks, suites)
+    if req.out is None:
+        refuse_other_tasks(req.site, selection, own)
+    return selection
+
+
 def resolve(req: EvalRequest) -> ResolvedEval:
     """Policy directory, output directory, episode selection and settings of a request."""
-    from dvla.eval.tasks import parse_task_filter, selection_for_instructions
 
     exp = load_config(req.target / "config.yaml") if is_run_dir(req.target) else None
     ecfg, suites = _settings(req, exp)
+    selection = _selection(req, exp, suites)  # refused before anything is exported
     if exp is not None:
         round_, _ = checkpoint_dir(req.target, req.round)
         policy = export_round(exp, req.target, round_, req.site)
@@ -169,10 +214,6 @@ def resolve(req: EvalRequest) -> ResolvedEval:
         out = req.out or Path("runs") / "eval" / req.target.name
     if req.variant != "base":
         out = out / f"robust-{req.variant}"
-    if req.site is not None and exp is not None and not req.tasks:
-        selection = selection_for_instructions(site_instructions(req.target, req.site), suites)
-    else:
-        selection = parse_task_filter(req.tasks, suites)
     return ResolvedEval(
         round=round_,
         policy=policy,

@@ -91,6 +91,19 @@ def results_document(episodes: list[EpisodeResult], meta: Mapping[str, Any]) -> 
     }
 
 
+def _protocol_line(eps: list[EpisodeResult], max_steps: int | None) -> str:
+    """Episodes per task, step cap and, for a partial evaluation, why: a smoke run's
+    0.00 must not read like a full 400-episode one."""
+    from dvla.eval.protocol import PAPER_EPISODES_PER_TASK, partial_reasons, protocol
+
+    p = protocol([(eps, max_steps)])
+    if p is None:
+        return "no episodes"
+    why = partial_reasons(p, episodes_per_task=PAPER_EPISODES_PER_TASK, suites=sorted(p.tasks))
+    line = f"episodes per task: {p.episodes_cell}; step cap: {p.step_cap_cell}"
+    return line + (f"; **partial**: {'; '.join(why)}" if why else "; full protocol")
+
+
 def markdown_table(doc: Mapping[str, Any]) -> str:
     eps = [EpisodeResult(**e) for e in doc["episodes"]]
     counts: dict[str, int] = defaultdict(int)
@@ -102,6 +115,8 @@ def markdown_table(doc: Mapping[str, Any]) -> str:
         "",
         f"variant: {doc.get('variant', 'base')}; site: {doc.get('site') or 'global'}; "
         f"replan every {doc.get('replan_steps')} steps; {doc.get('image_size')} px",
+        "",
+        _protocol_line(eps, doc.get("max_steps")),
         "",
         "| suite | episodes | success (%) |",
         "| --- | ---: | ---: |",

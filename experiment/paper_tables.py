@@ -5,6 +5,12 @@ success rates from their LIBERO evaluations (experiment/evalscores.py) at the
 best evaluated round, parameter counts from the server's checkpoint manifest, personal
 parameter counts from a site's personal state, payloads as bf16 bytes. A cell the runs
 cannot fill shows "-" (e.g. an axis of LIBERO-PRO never evaluated).
+
+Every row shows the episodes per task and the step cap of the evaluations behind its
+scores, and a score from a partial evaluation (eval/protocol.py: fewer episodes, fewer
+tasks or a shorter step cap than the paper's) carries a ``*`` and a note saying why.
+Table III pools the sites' personalized results only when every site was scored on its
+own tasks; otherwise it prints "-" and a note with the reason.
 """
 
 from __future__ import annotations
@@ -12,11 +18,19 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from dvla.common.config import LerobotBackendConfig
 from dvla.common.state_layout import META_FILE, StateLayout
+from dvla.eval.protocol import (
+    PAPER_EPISODES_PER_TASK,
+    RELEASED_CHECKPOINT_EPISODES_PER_TASK,
+    SUITE_NUM_TASKS,
+    partial_reasons,
+    protocol,
+)
+from dvla.eval.results import EpisodeResult
 from dvla.experiment.evalscores import PRO_AXES, RoundScores, best, read_scores
 from dvla.experiment.report import (
     ReportError,
@@ -30,6 +44,7 @@ from dvla.experiment.report import (
 
 SUITES = [("Spatial", "libero_spatial"), ("Object", "libero_object"),
           ("Goal", "libero_goal"), ("Long", "libero_10")]  # fmt: skip
+ALL_SUITES = [key for _, key in SUITES]
 TABLES = ("I", "II", "III", "IV", "V")
 
 
@@ -83,25 +98,106 @@ def _payload(n: int | None) -> str:
     return "-" if n is None else human_bytes(2 * n)
 
 
-def _suite_cells(rs: RoundScores | None) -> list[str]:
-    if rs is None:
+class _Row:
+    """One row's score cells, their protocol columns and the notes they call for."""
+
+    def __init__(self, run: RunData, label: str, notes: list[str]) -> None:
+        self.run, self.label, self.notes = run, label, notes
+        self.parts: list[tuple[list[EpisodeResult], int | None]] = []
+        self.reasons: list[str] = []
+
+    def score(
+        self,
+        value: float | None,
+        parts: list[tuple[list[EpisodeResult], int | None]],
+        suites: list[str] | None,
+    ) -> str:
+        """The score in percent, ``*`` when its evaluation is partial (see the notes)."""
+        if value is None:
+            return "-"
+        self.parts += parts
+        p = protocol(parts)
+        required = (
+            RELEASED_CHECKPOINT_EPISODES_PER_TASK
+            if self.run.config.eval.only
+            else PAPER_EPISODES_PER_TASK
+        )
+        why = partial_reasons(p, episodes_per_task=required, suites=suites) if p else []
+        self.reasons += [r for r in why if r not in self.reasons]
+        return f"{100 * value:.2f}*" if why else f"{100 * value:.2f}"
+
+    def dash(self, column: str, reason: str) -> str:
+        self.notes.append(f"- {self.label}, {column}: - because {reason}")
+        return "-"
+
+    def protocol_cells(self) -> list[str]:
+        """Episodes per task and step cap of every evaluation behind the row's scores."""
+        if self.reasons:
+            self.notes.append(f"- {self.label}: * partial: {'; '.join(self.reasons)}")
+        p = protocol(self.parts)
+        return ["-", "-"] if p is None else [p.episodes_cell, p.step_cap_cell]
+
+
+PROTOCOL_HEAD = ["Ep/task", "Step cap"]
+
+
+def _suite_cells(row: _Row, rs: RoundScores | None) -> list[str]:
+    if rs is None or not rs.base:
         return ["-"] * (len(SUITES) + 1)
-    by_suite = rs.by_suite
-    return [_pct(by_suite.get(key)) for _, key in SUITES] + [_pct(rs.success)]
+    cap, by_suite = rs.max_steps.get(""), rs.by_suite
+    cells = [
+        row.score(by_suite.get(key), [([e for e in rs.base if e.suite == key], cap)], [key])
+        for _, key in SUITES
+    ]
+    return [*cells, row.score(rs.success, [(rs.base, cap)], ALL_SUITES)]
+
+
+RowFn = Callable[[_Row, dict[int, RoundScores]], list[str]]
+
+
+def _rows(
+    runs: list[RunData], label: Callable[[RunData], str], fn: RowFn, notes: list[str]
+) -> Iterator[list[str]]:
+    for run in runs:
+        row = _Row(run, f"{label(run)} ({run.name})", notes)
+        cells = fn(row, read_scores(run.run_dir))
+        yield [row.label, *cells, *row.protocol_cells()]
 
 
 def _grouped(
-    runs: list[RunData],
-    head: list[str],
-    row: Callable[[RunData, dict[int, RoundScores]], list[str]],
+    runs: list[RunData], head: list[str], label: Callable[[RunData], str], fn: RowFn
 ) -> str:
     """Rows under one heading per policy, in the order the runs were given."""
     rows: list[list[str]] = []
+    notes: list[str] = []
     for policy in dict.fromkeys(_policy(r) for r in runs):
-        rows.append([f"**{policy}**"] + [""] * (len(head) - 1))
-        for run in (r for r in runs if _policy(r) == policy):
-            rows.append(row(run, read_scores(run.run_dir)))
-    return markdown_table(head, rows)
+        rows.append([f"**{policy}**"] + [""] * (len(head) + len(PROTOCOL_HEAD) - 1))
+        rows += _rows([r for r in runs if _policy(r) == policy], label, fn, notes)
+    return _with_notes(markdown_table(head + PROTOCOL_HEAD, rows), notes)
+
+
+def _with_notes(text: str, notes: list[str]) -> str:
+    if not notes:
+        return text
+    legend = (
+        "\n\nNotes (* partial: fewer episodes per task than the paper's "
+        f"{PAPER_EPISODES_PER_TASK}, or {RELEASED_CHECKPOINT_EPISODES_PER_TASK} for a "
+        f"released checkpoint; fewer than the {SUITE_NUM_TASKS} tasks of a suite; or a step "
+        "cap below the suite's standard one):\n"
+    )
+    return text + legend + "\n".join(notes)
+
+
+def _personalized(row: _Row, scores: dict[int, RoundScores]) -> str:
+    b = best(scores.values(), "merged_personalized")
+    if b is None:
+        tried = [rs for rs in scores.values() if rs.sites]
+        if not tried:
+            return "-"
+        last = max(tried, key=lambda rs: rs.round)
+        return row.dash("Personalized success", f"round {last.round}: {last.pooling_problem}")
+    parts = [(eps, b.max_steps.get(site)) for site, eps in sorted(b.sites.items())]
+    return row.score(b.merged_personalized, parts, None)
 
 
 def table(which: str, run_dirs: list[Path]) -> str:
@@ -111,47 +207,60 @@ def table(which: str, run_dirs: list[Path]) -> str:
     suites = [name for name, _ in SUITES]
     if which == "I":
         head = ["Training", *suites, "Overall"]
-        return _grouped(
-            runs, head, lambda r, s: [f"{_training(r)} ({r.name})", *_suite_cells(best(s.values()))]
-        )
+        return _grouped(runs, head, _training, lambda row, s: _suite_cells(row, best(s.values())))
     if which == "II":
         head = ["Update parameterization", "Params", "Payload", "Success (%)"]
 
-        def row2(r: RunData, s: dict[int, RoundScores]) -> list[str]:
-            n, b = scope_params(r), best(s.values())
-            return [f"{_scope(r.config)} ({r.name})", _billions(n), _payload(n),
-                    _pct(b.success if b else None)]  # fmt: skip
+        def row2(row: _Row, s: dict[int, RoundScores]) -> list[str]:
+            n, b = scope_params(row.run), best(s.values())
+            score = (
+                row.score(b.success, [(b.base or [], b.max_steps.get(""))], ALL_SUITES)
+                if b
+                else "-"
+            )
+            return [_billions(n), _payload(n), score]
 
-        return _grouped(runs, head, row2)
+        return _grouped(runs, head, lambda r: _scope(r.config), row2)
     if which == "III":
         head = ["Federated scope", "Shared", "Personal", "Payload", "Personalized success (%)"]
 
-        def row3(r: RunData, s: dict[int, RoundScores]) -> list[str]:
-            n, b = scope_params(r), best(s.values(), "merged_personalized")
-            return [f"{_scope(r.config)} ({r.name})", _billions(n), _billions(personal_params(r)),
-                    _payload(n), _pct(b.merged_personalized if b else None)]  # fmt: skip
+        def row3(row: _Row, s: dict[int, RoundScores]) -> list[str]:
+            n = scope_params(row.run)
+            return [_billions(n), _billions(personal_params(row.run)), _payload(n),
+                    _personalized(row, s)]  # fmt: skip
 
-        return _grouped(runs, head, row3)
+        return _grouped(runs, head, lambda r: _scope(r.config), row3)
     if which == "IV":
         head = ["Algorithm", *suites, "Overall"]
-        rows = [
-            [
-                f"{_strategy(r.config)} ({r.name})",
-                *_suite_cells(best(read_scores(r.run_dir).values())),
-            ]
-            for r in runs
-        ]
-        return markdown_table(head, rows)
+        notes: list[str] = []
+        rows = list(
+            _rows(
+                runs,
+                lambda r: _strategy(r.config),
+                lambda row, s: _suite_cells(row, best(s.values())),
+                notes,
+            )
+        )
+        return _with_notes(markdown_table(head + PROTOCOL_HEAD, rows), notes)
     head = ["Training", "Base", *(a.capitalize() for a in PRO_AXES), "Overall"]
 
-    def row5(r: RunData, s: dict[int, RoundScores]) -> list[str]:
+    def row5(row: _Row, s: dict[int, RoundScores]) -> list[str]:
         b = best(s.values())  # the model the paper rescores: the best round's
         if b is None:
-            return [f"{_training(r)} ({r.name})"] + ["-"] * 6
-        return [f"{_training(r)} ({r.name})", _pct(b.success),
-                *(_pct(b.variant(a)) for a in PRO_AXES), _pct(b.pro_overall)]  # fmt: skip
+            return ["-"] * 6
+        axes = [
+            row.score(
+                b.variant(a),
+                [(b.variants.get(a, []), b.max_steps.get(f"robust-{a}"))],
+                ALL_SUITES,
+            )
+            for a in PRO_AXES
+        ]
+        pro = [(b.variants.get(a, []), b.max_steps.get(f"robust-{a}")) for a in PRO_AXES]
+        base = row.score(b.success, [(b.base or [], b.max_steps.get(""))], ALL_SUITES)
+        return [base, *axes, row.score(b.pro_overall, pro, ALL_SUITES)]
 
-    return _grouped(runs, head, row5)
+    return _grouped(runs, head, _training, row5)
 
 
 def paper_table_command(which: str, run_dirs: list[str]) -> int:

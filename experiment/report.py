@@ -51,6 +51,9 @@ class RoundRecord:
     bytes_down_raw: int
     duration_s: float
     aggregation_s: float
+    # What an evaluated round's success covers ("4 ep/task, step cap 5, partial"), from
+    # RUN/eval/round-N/results.json; "" when the rate is not from an evaluation.
+    success_protocol: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -202,14 +205,19 @@ def read_run(run_dir: Path) -> RunData:
 def _with_success(rounds: tuple[RoundRecord, ...], run_dir: Path) -> tuple[RoundRecord, ...]:
     """The rounds with the success rate of each evaluated round (RUN/eval/round-N/), beside
     the losses: the server's round log knows nothing of the LIBERO evaluations."""
-    from dvla.experiment.evalscores import read_scores, successes_by_round
+    from dvla.experiment.evalscores import protocol_by_round, read_scores, successes_by_round
 
     try:
-        scores = successes_by_round(read_scores(run_dir))
+        evaluated = read_scores(run_dir)
+        scores, covers = successes_by_round(evaluated), protocol_by_round(evaluated)
     except (OSError, ValueError, TypeError) as err:
         raise ReportError(f"{run_dir / 'eval'}: unreadable evaluation results ({err})") from None
     return tuple(
-        dataclasses.replace(r, success_rate=scores[r.round]) if r.round in scores else r
+        dataclasses.replace(
+            r, success_rate=scores[r.round], success_protocol=covers.get(r.round, "")
+        )
+        if r.round in scores
+        else r
         for r in rounds
     )
 
@@ -250,7 +258,9 @@ def markdown_table(headers: list[str], rows: list[list[str]]) -> str:
 
 def _round_row(r: RoundRecord, has_val: bool, has_success: bool) -> list[str]:
     evals = ([_loss(r.val_loss)] if has_val else []) + (
-        [_pct(r.success_rate)] if has_success else []
+        [_pct(r.success_rate) + (f" ({r.success_protocol})" if r.success_protocol else "")]
+        if has_success
+        else []
     )
     return [
         str(r.round),

@@ -82,6 +82,12 @@ def test_result_files(tmp_path: Path) -> None:
     assert back["episodes"][0] == asdict(EPISODES[0])
     md = markdown_table(back)
     assert "| libero_spatial | 4 | 50.00 |" in md and "| **overall** | 8 | **37.50** |" in md
+    assert (
+        "episodes per task: 2-4; step cap: standard; **partial**: 2-4 episodes per task < 10; "
+        "libero_goal 1/10 tasks; libero_spatial 2/10 tasks"
+    ) in md
+    capped = markdown_table({**back, "max_steps": 5})
+    assert "step cap: 5;" in capped and "libero_goal step cap 5 < 300" in capped
     prom = prometheus_text(back).decode()
     assert 'dvla_eval_success_rate{suite="libero_goal",variant="base"} 0.25' in prom
     assert 'dvla_eval_success_rate{suite="all",variant="base"} 0.375' in prom
@@ -121,3 +127,39 @@ def test_task_filter() -> None:
         parse_task_filter("libero_90:1", suites)
     with pytest.raises(ValueError, match="SUITE:FIRST-LAST"):
         parse_task_filter("libero_goal:x", suites)
+
+
+def test_a_full_evaluation_says_so() -> None:
+    eps = [ep("libero_goal", t, e, e < 3) for t in range(10) for e in range(10)]
+    md = markdown_table(results_document(eps, {"round": 1, "max_steps": None}))
+    assert "episodes per task: 10; step cap: standard; full protocol" in md
+
+
+def test_cross_site_document_table_and_heatmap(tmp_path: Path) -> None:
+    from PIL import Image
+
+    from dvla.eval.cross_site import cross_site_document, heatmap_size, write_cross_site
+
+    tasks = {"site-0": {"libero_goal": {0}}, "site-1": {"libero_goal": {1}}, "site-2": {}}
+    scored = {
+        # site-0's own model: 3/4 on its task, 1/4 on site-1's; site-1 kept no personal
+        # part (its model is the global one); nobody has tasks of site-2.
+        "site-0": [
+            ep("libero_goal", t, e, e < (3 if t == 0 else 1)) for t in (0, 1) for e in range(4)
+        ],
+        "site-1": [ep("libero_goal", t, e, e < 2) for t in (0, 1) for e in range(4)],
+        "global": [ep("libero_goal", t, e, e < 2) for t in (0, 1) for e in range(4)],
+    }
+    personalized = {"site-0": True, "site-1": False, "site-2": True}
+    doc = cross_site_document(4, scored, tasks, personalized, max_steps=None)
+    assert doc["success"]["site-0"] == {"site-0": 0.75, "site-1": 0.25, "site-2": None}
+    assert doc["success"]["global"] == {"site-0": 0.5, "site-1": 0.5, "site-2": None}
+    assert doc["partial"] == ["4 episodes per task < 10"]
+    paths = write_cross_site(tmp_path, doc)
+    md = paths["markdown"].read_text()
+    assert (
+        "| site-0 | 75.00 | 25.00 | - |" in md and "| site-1 (global) | 50.00 | 50.00 | - |" in md
+    )
+    assert json.loads(paths["json"].read_text()) == doc
+    with Image.open(paths["png"]) as img:
+        assert img.format == "PNG" and img.size == heatmap_size(3)
