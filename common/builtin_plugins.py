@@ -37,7 +37,9 @@ def _server_lr_label(cfg: FedAvgConfig | FedAvgMConfig | MedianConfig | TrimmedM
 
 
 def _fedopt_label(cfg: FedAdamConfig | FedYogiConfig | FedAdagradConfig) -> str:
-    return f"{cfg.name} lr={cfg.lr:g}"
+    # Adam's bias correction (Flower's convention) is named: its steps differ from ours.
+    bc = " bias-corrected" if getattr(cfg, "bias_correction", False) else ""
+    return f"{cfg.name} lr={cfg.lr:g}{bc}"
 
 
 def _fedprox_label(cfg: FedProxConfig) -> str:

@@ -1,6 +1,9 @@
 # Paper Table IV, row 'FedAdam' (Reddi et al. 2021) on pi0.5 full fine-tuning:
 # server learning rate 1e-3, matched 100-round budget; the FedAvg row is
-# pi05_libero_fedavg.yaml.
+# pi05_libero_fedavg.yaml. Reddi et al.'s Algorithm 2 without bias correction (our
+# default, bias_correction: false); Flower's FedAdam applies Adam's correction, so at
+# lr 1e-3 its steps are 1.25-2.13x shorter over these 100 rounds (docs/explanation/
+# aggregation-and-memory.md, "Against Flower's strategies").
 # Reference benchmark (paper Sec. IV-B): LIBERO, 40 tasks, 1,693 episodes, 273,465 frames;
 # K=8 clients by deterministic task round-robin (5 disjoint tasks each); 250 local steps
 # per round with AdamW at the policy's published fine-tuning preset; every score is

@@ -51,10 +51,18 @@ def build_fedavgm(cfg: FedAvgMConfig, ctx: StrategyContext) -> Strategy:
 
 
 def build_fedopt(cfg: Any, ctx: StrategyContext) -> Strategy:
-    """FedAdam, FedYogi and FedAdagrad (their configs share the knobs)."""
+    """FedAdam, FedYogi and FedAdagrad (their configs share the knobs; FedAdam's has
+    bias_correction too)."""
     from dvla.server.strategies.fedopt import FedOpt
 
-    return FedOpt(cfg.name, lr=cfg.lr, beta1=cfg.beta1, beta2=cfg.beta2, tau=cfg.tau)
+    return FedOpt(
+        cfg.name,
+        lr=cfg.lr,
+        beta1=cfg.beta1,
+        beta2=cfg.beta2,
+        tau=cfg.tau,
+        bias_correction=getattr(cfg, "bias_correction", False),
+    )
 
 
 def build_median(cfg: MedianConfig, ctx: StrategyContext) -> Strategy:
