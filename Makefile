@@ -11,10 +11,10 @@ export MKL_NUM_THREADS ?= 1
 export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: help install lock demo test test-fast fuzz lint proto proto-check bench bench-paper bench-peer gpu-smoke clean
+.PHONY: help install lock demo test test-fast test-runtimes fuzz lint proto proto-check bench bench-paper bench-peer gpu-smoke clean
 
 help: ## list the targets
-	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-14s %s\n", $$1, $$2}'
 
 LOCK_UV := .dvla/lock-tools/bin/uv
 
@@ -47,11 +47,14 @@ lock: $(LOCK_UV) ## re-resolve requirements.lock from pyproject.toml (the only w
 demo: $(STAMP) ## run a real federation on loopback: tiny SmolVLA, server + 2 sites
 	$(VENV)/bin/decent-vla demo
 
-test: $(STAMP) ## run the whole test suite (unit, component, loopback)
-	$(PY) -m pytest -q -p no:cacheprovider
+test: $(STAMP) ## run the whole test suite (unit, component, loopback) but the runtimes' faults
+	$(PY) -m pytest -q -p no:cacheprovider -m "not runtimes_slow"
 
 test-fast: $(STAMP) ## unit and component tests only
-	$(PY) -m pytest -q -p no:cacheprovider -m "not loopback"
+	$(PY) -m pytest -q -p no:cacheprovider -m "not loopback and not runtimes_slow"
+
+test-runtimes: $(STAMP) ## faults under Flower and NVFlare: signals, a killed site, TLS (~15 min; CI runs it)
+	$(PY) -m pytest -q -p no:cacheprovider -m runtimes_slow tests/runtimes --durations=0
 
 fuzz: $(STAMP) ## the fuzz harness at length (5000 cases a target); failures join tests/fuzz/corpus
 	DVLA_FUZZ_PROFILE=fuzz $(PY) -m pytest -q -p no:cacheprovider tests/fuzz

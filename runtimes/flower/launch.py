@@ -3,10 +3,15 @@
 ``fl.runtime_mode: simulation`` runs our ServerApp and ClientApp in Flower's simulation
 runtime (``flwr.simulation.run_simulation``, Ray), one virtual SuperNode per site.
 ``deployment`` runs Flower's deployment runtime on loopback: one ``flower-superlink`` and
-one ``flower-supernode`` per site (``--insecure``, 127.0.0.1, free ports, in the run's own
-``FLWR_HOME``), then ``flwr run`` of the app; everything it started is stopped by PID.
-For sites on other machines the same app runs on a SuperLink of your own with TLS
-(docs/howto/flower-and-nvflare.md).
+one ``flower-supernode`` per site (127.0.0.1, free ports, in the run's own ``FLWR_HOME``),
+then ``flwr run`` of the app; everything it started is stopped by PID. The links are
+plaintext (``--insecure``) unless ``--tls-dir DIR`` names certificates in the layout of
+deploy/make-certs.sh (``DIR/server/{ca.crt,server.crt,server.key}``): then the SuperLink
+serves TLS and the SuperNodes and ``flwr run`` verify it against ``ca.crt``, as sites on
+other machines do (docs/howto/flower-and-nvflare.md).
+
+A SuperNode that exits does not end the run: the federation carries on by its quorum
+(``fl.min_sites``) or fails, naming the site, when too few are left (exit code 5).
 
 Either way this module runs as the run's one child process (``python -m
 dvla.runtimes.flower.launch``), so ``decent-vla run`` watches it like ``dvla-server``:
@@ -17,10 +22,15 @@ state, ``RUN/logs`` the logs.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import os
+import signal
 import socket
+import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import structlog
@@ -30,6 +40,7 @@ from dvla.common.config import load_config
 from dvla.common.logs import configure_logging
 from dvla.common.state_layout import StateLayout
 from dvla.common.supervisor import ChildExited, Supervisor
+from dvla.runtimes.flower.server_app import OUTCOME_FILE
 
 log = structlog.get_logger("dvla.run")
 CONNECTION = "dvla"
@@ -95,10 +106,23 @@ def simulate(out: Path, sites: list[str], bootstrap: str | None) -> int:
 
 
 def _outcome(out: Path) -> int:
-    """The federation's own verdict: its last checkpoint is the experiment's last round."""
+    """The federation's own verdict: its last checkpoint is the experiment's last round;
+    short of it, the ServerApp's record says whether it failed (too few sites left)."""
     exp = load_config(out / "config.yaml")
-    done = StateLayout(out / "server").checkpoint(exp.fl.rounds).is_dir()
-    return exitcodes.OK if done else exitcodes.INTERRUPTED
+    if StateLayout(out / "server").checkpoint(exp.fl.rounds).is_dir():
+        return exitcodes.OK
+    failed = _failure(out)
+    return exitcodes.INTERRUPTED if failed is None else exitcodes.UNREACHABLE
+
+
+def _failure(out: Path) -> str | None:
+    """Why the federation failed, as the ServerApp recorded it; None when it did not."""
+    try:
+        record = json.loads((out / "server" / OUTCOME_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    failed = record.get("failed")
+    return str(failed) if failed else None
 
 
 def _free_port() -> int:
@@ -108,10 +132,24 @@ def _free_port() -> int:
 
 
 class _Deployment:
-    """A SuperLink and a SuperNode per site on loopback, in ``home``; stopped on exit."""
+    """A SuperLink and a SuperNode per site on loopback, in ``home``; stopped on exit.
+    With ``tls`` (a make-certs.sh ``server`` folder) the SuperLink serves TLS."""
 
-    def __init__(self, out: Path, sites: list[str], data: str | None) -> None:
+    def __init__(
+        self, out: Path, sites: list[str], data: str | None, tls: Path | None = None
+    ) -> None:
         self.out, self.sites, self.data = out, sites, data
+        self.tls = tls.resolve() if tls is not None else None
+        if self.tls is not None:
+            missing = [
+                n for n in ("ca.crt", "server.crt", "server.key") if not (self.tls / n).is_file()
+            ]
+            if missing:
+                raise ValueError(
+                    f"--tls-dir {self.tls} lacks {', '.join(missing)}; it must hold ca.crt, "
+                    "server.crt and server.key (deploy/make-certs.sh OUT site-0 ... writes "
+                    "them to OUT/server)"
+                )
         self.home = out / "flower"
         self.home.mkdir(parents=True, exist_ok=True)
         self.bin = Path(sys.executable).parent
@@ -142,13 +180,37 @@ class _Deployment:
             msg = f"flower-superlink did not listen on {self.port} in {timeout_s} s"
             raise RuntimeError(msg) from None
 
+    def _link_security(self) -> list[str]:
+        if self.tls is None:
+            return ["--insecure"]
+        return [
+            "--ssl-ca-certfile",
+            str(self.tls / "ca.crt"),
+            "--ssl-certfile",
+            str(self.tls / "server.crt"),
+            "--ssl-keyfile",
+            str(self.tls / "server.key"),
+        ]
+
+    def _node_security(self) -> list[str]:
+        return (
+            ["--insecure"]
+            if self.tls is None
+            else ["--root-certificates", str(self.tls / "ca.crt")]
+        )
+
+    def _cli_security(self) -> str:
+        if self.tls is None:
+            return "insecure = true\n"
+        return f"root-certificates = {_toml_str(str(self.tls / 'ca.crt'))}\n"
+
     def __enter__(self) -> _Deployment:
         self.port = _free_port()
         try:
             self._spawn(
                 "superlink",
                 "flower-superlink",
-                "--insecure",
+                *self._link_security(),
                 "--host",
                 "127.0.0.1",
                 "--port",
@@ -165,7 +227,7 @@ class _Deployment:
                 self._spawn(
                     sid,
                     "flower-supernode",
-                    "--insecure",
+                    *self._node_security(),
                     "--superlink",
                     f"127.0.0.1:{self.port}",
                     "--port",
@@ -175,7 +237,7 @@ class _Deployment:
                 )
             (self.home / "config.toml").write_text(
                 f'[superlink]\ndefault = "{CONNECTION}"\n\n[superlink.{CONNECTION}]\n'
-                f'address = "127.0.0.1:{self.port}"\ninsecure = true\n'
+                f'address = "127.0.0.1:{self.port}"\n' + self._cli_security()
             )
         except BaseException:
             self.__exit__()
@@ -186,26 +248,44 @@ class _Deployment:
         self.procs.stop()
 
 
-def deploy(out: Path, sites: list[str], bootstrap: str | None, data: str | None) -> int:
+def _watch(dep: _Deployment, out: Path, alive: Callable[[], bool]) -> None:
+    """Until the run's CLI ends or the federation has its verdict. The SuperLink's exit
+    ends the run; a SuperNode's does not: the federation goes on by quorum without it
+    (the ServerApp counts the site out when Flower reports its node gone)."""
+    gone: set[str] = set()
+    while alive():
+        link = dep.procs["superlink"]
+        if not link.alive():
+            raise ChildExited(link, "Flower")
+        for child in dep.procs.children:
+            if child is not link and not child.alive() and child.name not in gone:
+                gone.add(child.name)
+                log.warning("flower.site_exited", site=child.name, code=child.returncode)
+        if _outcome(out) != exitcodes.INTERRUPTED:
+            return
+        time.sleep(0.5)  # `flwr run --stream` ends with the run: watch it
+
+
+def deploy(
+    out: Path, sites: list[str], bootstrap: str | None, data: str | None, tls: Path | None = None
+) -> int:
     app = out / "flower" / "app"
     app.mkdir(parents=True, exist_ok=True)
     (app / "pyproject.toml").write_text(APP_TOML)
     settings = {**server_settings(out, bootstrap), "num-sites": str(len(sites))}
-    with _Deployment(out, sites, data) as dep:
+    with _Deployment(out, sites, data, tls) as dep:
         argv = [str(dep.bin / "flwr"), "run", str(app), CONNECTION, "--stream"]
         for k, v in settings.items():
             argv += ["--run-config", f"{k}={v if k == 'num-sites' else _toml_str(v)}"]
         # The CLI shares our session; stopped (if still running) before the deployment.
         with Supervisor(out / "logs", prefix="flower-") as run:
             cli = run.spawn("run", argv, env=dep.env, cwd=dep.home, session=False)
-            log.info("flower.run", pid=cli.pid, app=str(app))
-            while cli.alive():
-                dep.procs.check()
-                if _outcome(out) == exitcodes.OK:
-                    break
-                time.sleep(0.5)  # `flwr run --stream` ends with the run: watch it
-            # The ServerApp's last checkpoint is on disk: the run is over for us.
-            cli.wait(timeout=120)
+            log.info("flower.run", pid=cli.pid, app=str(app), tls=tls is not None)
+            _watch(dep, out, cli.alive)
+            # The verdict is on disk: the run is over for us (the CLI is stopped if it
+            # lingers).
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                cli.wait(timeout=120)
     return _outcome(out)
 
 
@@ -216,16 +296,42 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--site", action="append", required=True, help="a site id (repeat)")
     p.add_argument("--bootstrap-site", default=None)
     p.add_argument("--data", default=None)
+    p.add_argument(
+        "--tls-dir",
+        type=Path,
+        default=None,
+        help="deployment: TLS between SuperLink and SuperNodes; the folder holds ca.crt, "
+        "server.crt and server.key (deploy/make-certs.sh writes them to OUT/server)",
+    )
     a = p.parse_args(argv)
     configure_logging("info", json_logs=True)
     out = Path(a.out)
+    if a.tls_dir is not None and a.mode != "deployment":
+        p.error("--tls-dir is for deployment mode (the simulation runtime has no links)")
+
+    def on_term(signum: int, _frame: object) -> None:
+        # `decent-vla run` stops us with SIGTERM; the SuperLink and SuperNodes sit in
+        # sessions of their own, so they go only if the blocks that stop them run.
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
     try:
+        (out / "server" / OUTCOME_FILE).unlink(missing_ok=True)  # this run's verdict only
         if a.mode == "simulation":
-            return simulate(out, a.site, a.bootstrap_site)
-        return deploy(out, a.site, a.bootstrap_site, a.data)
+            rc = simulate(out, a.site, a.bootstrap_site)
+        else:
+            rc = deploy(out, a.site, a.bootstrap_site, a.data, a.tls_dir)
+    except KeyboardInterrupt:
+        print("flower: interrupted; Flower's processes were stopped", file=sys.stderr)
+        return exitcodes.INTERRUPTED
     except (RuntimeError, OSError, ValueError) as err:
         print(f"flower: {err}", file=sys.stderr)
         return exitcodes.FAILURE
+    failed = _failure(out) if rc != exitcodes.OK else None
+    if failed is not None:
+        log.error("flower.federation_failed", reason=failed)
+        print(f"flower: the federation cannot go on: {failed}", file=sys.stderr)
+    return rc
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ engine started in process, from :func:`make_server_app`: ``experiment`` (the YAM
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -24,15 +25,21 @@ from typing import Any
 
 import structlog
 from flwr.app import Context, Message, MessageType
+from flwr.common.constant import ErrorCode
 from flwr.serverapp import Grid, ServerApp
 
 from dvla.common import exitcodes
+from dvla.common.atomic import write_json_atomic
 from dvla.common.config import load_config
 from dvla.runtimes.flower.records import RECORD, from_record, to_record
 from dvla.runtimes.push import tasks as T
+from dvla.runtimes.push.server import FederationFailed, SiteGone
 
 log = structlog.get_logger("dvla.server")
 HELLO = b"hello"
+# In the state dir: how the federation ended, for the launch (the ServerApp runs in a
+# process of Flower's, whose exit code the launch never sees).
+OUTCOME_FILE = "flower_outcome.json"
 
 
 def settings_of(context: Context, given: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -51,9 +58,11 @@ def _message(node: int, task: T.Task, kind: str) -> Message:
     return Message(to_record(task), dst_node_id=node, message_type=kind)
 
 
-def _reply(msg: Message) -> T.Task | BaseException:
+def _reply(msg: Message, site: str = "the site") -> T.Task | BaseException:
     if msg.has_error():
-        return RuntimeError(f"the site's ClientApp failed: {msg.error.reason}")
+        if msg.error.code == ErrorCode.NODE_UNAVAILABLE:  # its SuperNode stopped heartbeating
+            return SiteGone(f"the SuperNode of {site} is unavailable: {msg.error.reason}")
+        return RuntimeError(f"the ClientApp of {site} failed: {msg.error.reason}")
     task = from_record(msg.content)
     if task is None:
         return ValueError(f"the reply carries no {RECORD!r} record")
@@ -96,26 +105,49 @@ def serve(grid: Grid, context: Context, given: Mapping[str, Any] | None = None) 
     exp = load_config(s["experiment"])
     sites = site_map(grid, _nodes(grid, int(s.get("num-sites") or exp.num_clients), 300))
     log.info("flower.sites", sites=sorted(sites))
+    # A site that answers nothing in a round's window has missed the round; without a
+    # bound, a SuperNode that hangs (or dies while Flower still counts it online) would
+    # hold the federation forever.
+    timeout_s = math.ceil(exp.fl.round_timeout_s)
 
     def send(tasks: dict[str, T.Task]) -> dict[str, T.Task | BaseException]:
         msgs = {sid: _message(sites[sid], t, MessageType.TRAIN) for sid, t in tasks.items()}
         by_node = {sites[sid]: sid for sid in tasks}
         out: dict[str, T.Task | BaseException] = {
-            sid: TimeoutError("no reply from the site's SuperNode") for sid in tasks
+            sid: SiteGone(
+                f"no reply from the SuperNode of {sid} within fl.round_timeout_s = {timeout_s} s"
+            )
+            for sid in tasks
         }
-        for reply in grid.send_and_receive(list(msgs.values())):
-            out[by_node[reply.metadata.src_node_id]] = _reply(reply)
+        replies = grid.send_and_receive(list(msgs.values()), timeout=timeout_s)
+        # Sending gave each message its id. Flower's own error replies (a node gone) come
+        # from the SuperLink, not the node: they are matched by the message they answer.
+        by_id = {m.metadata.message_id: sid for sid, m in msgs.items()}
+        for reply in replies:
+            meta = reply.metadata
+            sid = by_id.get(meta.reply_to_message_id) or by_node.get(meta.src_node_id)
+            if sid is None:
+                log.warning("flower.stray_reply", node=meta.src_node_id)
+                continue
+            out[sid] = _reply(reply, sid)
         return out
 
-    outcome = run_federation(
-        exp,
-        Path(s["state-dir"]),
-        sorted(sites),
-        send,
-        runtime="flower",
-        partition=Path(s["partition"]) if s.get("partition") else None,
-        bootstrap_site=s.get("bootstrap-site") or None,
-    )
+    state_dir = Path(s["state-dir"])
+    (state_dir / OUTCOME_FILE).unlink(missing_ok=True)
+    try:
+        outcome = run_federation(
+            exp,
+            state_dir,
+            sorted(sites),
+            send,
+            runtime="flower",
+            partition=Path(s["partition"]) if s.get("partition") else None,
+            bootstrap_site=s.get("bootstrap-site") or None,
+        )
+    except FederationFailed as err:
+        write_json_atomic(state_dir / OUTCOME_FILE, {"done": False, "failed": str(err)})
+        return exitcodes.UNREACHABLE
+    write_json_atomic(state_dir / OUTCOME_FILE, {"done": outcome.done, "reason": outcome.reason})
     return exitcodes.OK if outcome.done else exitcodes.INTERRUPTED
 
 

@@ -19,6 +19,7 @@ The client side is ``runtimes/nvflare/client_script.py``; the job is built by
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from pathlib import Path
@@ -27,7 +28,7 @@ from typing import Any
 import numpy as np
 import structlog
 from nvflare.apis.client import Client
-from nvflare.apis.controller_spec import ClientTask, SendOrder, Task
+from nvflare.apis.controller_spec import ClientTask, SendOrder, Task, TaskCompletionStatus
 from nvflare.apis.fl_constant import ReturnCode
 from nvflare.apis.fl_context import FLContext
 from nvflare.apis.impl.controller import Controller
@@ -39,7 +40,7 @@ from nvflare.app_common.utils.fl_model_utils import FLModelUtils
 from dvla.common.atomic import write_json_atomic
 from dvla.common.config import load_config
 from dvla.runtimes.push import tasks as T
-from dvla.runtimes.push.server import run_federation
+from dvla.runtimes.push.server import FederationFailed, SiteGone, run_federation
 
 log = structlog.get_logger("dvla.server")
 
@@ -136,8 +137,12 @@ class DvlaController(Controller):
         self.sites = list(sites)
         self.partition = partition
         self.bootstrap_site = bootstrap_site
-        # 0: a task waits for its site forever; NVFlare's dead-client check still ends it.
+        # 0: a task waits for its site as long as a round is open (fl.round_timeout_s).
+        # NVFlare's own dead-client check misses a client killed with its parent (no
+        # report comes; the heartbeat timeout is 10 min): without a bound, one dead site
+        # would hold the federation forever.
         self.task_timeout_s = task_timeout_s
+        self._round_timeout_s = 0
 
     # ------------------------------------------------------------ Controller contract
     def start_controller(self, fl_ctx: FLContext) -> None:
@@ -163,6 +168,7 @@ class DvlaController(Controller):
         t0 = time.monotonic()
         try:
             exp = load_config(self.config_path)
+            self._round_timeout_s = math.ceil(exp.fl.round_timeout_s)
             outcome = run_federation(
                 exp,
                 state_dir,
@@ -172,14 +178,14 @@ class DvlaController(Controller):
                 partition=Path(self.partition) if self.partition else None,
                 bootstrap_site=self.bootstrap_site or None,
             )
-            done, reason = outcome.done, outcome.reason
+            done, reason, failed = outcome.done, outcome.reason, ""
+        except FederationFailed as err:  # too few sites left: the launch exits 5
+            done, reason, failed = False, str(err), str(err)
         except Exception as err:  # NVFlare would only log it; we record it
             log.exception("nvflare.federation_failed")
-            done, reason = False, f"{type(err).__name__}: {err}"
-        write_json_atomic(
-            state_dir / OUTCOME_FILE,
-            {"done": done, "reason": reason, "wall_s": round(time.monotonic() - t0, 3)},
-        )
+            done, reason, failed = False, f"{type(err).__name__}: {err}", ""
+        record = {"done": done, "reason": reason, "wall_s": round(time.monotonic() - t0, 3)}
+        write_json_atomic(state_dir / OUTCOME_FILE, record | ({"failed": failed} if failed else {}))
         if not done:
             self.system_panic(f"decent-vla federation ended early: {reason}", fl_ctx)
 
@@ -206,7 +212,7 @@ class DvlaController(Controller):
             pending[site] = Task(
                 name=TASK_NAME,
                 data=data,
-                timeout=self.task_timeout_s,
+                timeout=self.task_timeout_s or self._round_timeout_s,
                 result_received_cb=received,
             )
             self.send(pending[site], fl_ctx, targets=[site], send_order=SendOrder.ANY)
@@ -219,9 +225,17 @@ class DvlaController(Controller):
             time.sleep(self._task_check_period)
         with lock:
             for site, t in pending.items():
-                if site not in replies:
+                if site in replies:
+                    continue
+                status = t.completion_status
+                if status in (TaskCompletionStatus.TIMEOUT, TaskCompletionStatus.CLIENT_DEAD):
+                    replies[site] = SiteGone(
+                        f"NVFlare client {site} gave no reply ({status.value}; the task's "
+                        f"timeout is {t.timeout} s, fl.round_timeout_s)"
+                    )
+                else:
                     replies[site] = TimeoutError(
-                        f"NVFlare ended {site}'s task without a reply ({t.completion_status})"
+                        f"NVFlare ended {site}'s task without a reply ({status})"
                     )
             return dict(replies)
 

@@ -235,10 +235,41 @@ def prepare_poc(run_dir: Path, sites: list[str]) -> tuple[dict[str, str], Path, 
     return env, kits, port
 
 
+class _JobWatch:
+    """The FLARE API's job monitor callback: whether to keep waiting for the job.
+
+    The server's exit ends the run; a site's does not (the federation goes on by quorum
+    without it). Once our controller has recorded its verdict the job has nothing left
+    to do for us: NVFlare may still be ending it at a dead client, so after
+    ``linger_s`` the wait ends and the processes are stopped."""
+
+    def __init__(self, procs: Supervisor, state_dir: Path, linger_s: float = 30.0) -> None:
+        self.procs, self.state_dir, self.linger_s = procs, state_dir, linger_s
+        self.gone: set[str] = set()
+        self.verdict_at: float | None = None
+
+    def __call__(self, _session: object, job_id: str, _meta: object, *_: object) -> bool:
+        from dvla.runtimes.nvflare.controller import OUTCOME_FILE
+
+        for child in self.procs.children:
+            if child.alive() or child.name in self.gone:
+                continue
+            if child.name == "server":  # the POC server, as poc() starts it
+                raise NvflareRunError(f"the NVFlare server exited with code {child.returncode}")
+            self.gone.add(child.name)
+            log.warning("nvflare.site_exited", site=child.name, code=child.returncode)
+        if self.verdict_at is None and (self.state_dir / OUTCOME_FILE).exists():
+            self.verdict_at = time.monotonic()
+        if self.verdict_at is not None and time.monotonic() - self.verdict_at > self.linger_s:
+            log.warning("nvflare.job_lingering", job_id=job_id, linger_s=self.linger_s)
+            return False
+        return True
+
+
 def poc(run_dir: Path, job: Path, sites: list[str], timeout_s: float | None) -> None:
     """The job on a POC system of this machine: the server and a client per site from
     their startup kits, the job submitted as the project admin and waited for."""
-    from nvflare.fuel.flare_api.api_spec import JobTimeout
+    from nvflare.fuel.flare_api.api_spec import MonitorReturnCode
     from nvflare.fuel.flare_api.flare_api import new_secure_session
 
     env, kits, port = prepare_poc(run_dir, sites)
@@ -260,11 +291,14 @@ def poc(run_dir: Path, job: Path, sites: list[str], timeout_s: float | None) -> 
             procs.wait_for(f"every site ({', '.join(sites)}) joining", joined, 120, poll_s=0.5)
             job_id = sess.submit_job(str(job))
             log.info("nvflare.job_submitted", job_id=job_id, port=port)
-            try:
-                meta = sess.wait_for_job(job_id, timeout=timeout_s or 0.0, poll_interval=1.0)
-            except JobTimeout:
-                raise NvflareRunError(f"the NVFlare job ran past {timeout_s} s") from None
-            log.info("nvflare.job_ended", job_id=job_id, status=meta.get("status"))
+            watch = _JobWatch(procs, run_dir / "server")
+            rc, meta = sess.monitor_job_and_return_job_meta(
+                job_id, timeout=timeout_s or 0.0, poll_interval=1.0, cb=watch
+            )
+            if rc == MonitorReturnCode.TIMEOUT:
+                raise NvflareRunError(f"the NVFlare job ran past {timeout_s} s")
+            status = (meta or {}).get("status", "still running: the verdict is recorded")
+            log.info("nvflare.job_ended", job_id=job_id, status=status)
         finally:
             sess.close()
 
@@ -295,6 +329,10 @@ def verdict(run_dir: Path) -> int:
     if outcome is None:
         log.error("nvflare.no_outcome", state_dir=str(run_dir / "server"))
         return exitcodes.FAILURE
+    if outcome.get("failed"):
+        log.error("nvflare.federation_failed", reason=outcome["failed"])
+        print(f"nvflare: the federation cannot go on: {outcome['failed']}", file=sys.stderr)
+        return exitcodes.UNREACHABLE
     if not outcome["done"]:
         log.error("nvflare.federation_incomplete", reason=outcome["reason"])
         return exitcodes.INTERRUPTED

@@ -1,13 +1,14 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from tests.runtimes.equivalence import run
+from tests.runtimes.faults import Run
 
 
 @pytest.fixture(scope="session")
@@ -22,3 +23,13 @@ def local_run(tmp_path_factory: pytest.TempPathFactory) -> Callable[[dict[str, A
         return done[key]
 
     return get
+
+
+@pytest.fixture
+def runs() -> Iterator[list[Run]]:
+    """The fault tests' runs: whatever of them is still running after the test (it
+    failed midway) is stopped, Flower's and NVFlare's processes included."""
+    started: list[Run] = []
+    yield started
+    for r in started:
+        r.kill_all()
