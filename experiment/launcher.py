@@ -30,6 +30,7 @@ from dvla.common.config import (
     NumpyBackendConfig,
     load_config,
 )
+from dvla.common.diskfull import disk_full, disk_full_message, exit_after_cleanup
 from dvla.common.logs import configure_logging
 from dvla.common.partition import PartitionManifest
 from dvla.common.runtimes import require_runtime
@@ -418,7 +419,14 @@ def run_experiment(
         if path is not None:
             summary["final_policy"] = str(path)
             progress.note(f"final global policy: {path} (lerobot from_pretrained loads it)")
-    write_json_atomic(out / "summary.json", summary)
+    try:
+        write_json_atomic(out / "summary.json", summary)
+    except OSError as err:  # never masks the children's code; a full disk is still 6
+        full = disk_full(err)
+        if full is None:
+            raise
+        code = exit_after_cleanup(code, full)
+        why = why or f"summary.json: {disk_full_message(full, out)}"
     if code != exitcodes.OK:  # one line: the child that ended the run, in its own words
         if progress.tty:  # run_command prints it where the status line was
             progress.stream.write("\r\x1b[2K")

@@ -30,7 +30,9 @@ PASSED_ON = (
     exitcodes.UNREACHABLE,
     exitcodes.CHECKPOINT_FAILED,
 )
-# The daemons' own one-line errors start with their name (client/main.py, server/main.py).
+# The daemons' own one-line errors start with their name (client/main.py, server/main.py);
+# a runtime's launch process (runtimes/flower/launch.py) starts its with the runtime's
+# name, which is its child's name here: ``flower: the federation cannot go on: ...``.
 _PREFIXES = ("dvla-client: ", "dvla-server: ")
 # Where that line is: the last thing a failing daemon writes, but for a few log events.
 _SEARCHED_LINES = 40
@@ -50,11 +52,12 @@ def child_code(returncode: int) -> int:
     return returncode if returncode in PASSED_ON else exitcodes.FAILURE
 
 
-def error_line(log_text: str) -> str:
-    """A child's own error, one line: its last ``dvla-...: `` line near the end of its
-    log, else its last line (a traceback's last line names the exception)."""
+def error_line(log_text: str, name: str = "") -> str:
+    """A child's own error, one line: its last ``dvla-...: `` (or ``NAME: ``) line near
+    the end of its log, else its last line (a traceback's last line names the exception)."""
     lines = [x.strip() for x in log_text.splitlines()[-_SEARCHED_LINES:] if x.strip()]
-    own = [x for x in lines if x.startswith(_PREFIXES)]
+    prefixes = (*_PREFIXES, f"{name}: ") if name else _PREFIXES
+    own = [x for x in lines if x.startswith(prefixes)]
     line = (own or lines or ["(its log is empty)"])[-1]
     return line if len(line) <= _MAX_LINE else line[: _MAX_LINE - 3] + "..."
 
@@ -73,7 +76,7 @@ class Ended:
             text = log_path.read_text(errors="replace")
         except OSError:
             text = ""
-        return cls(name, returncode, error_line(text))
+        return cls(name, returncode, error_line(text, name))
 
     def describe(self) -> str:
         how = (

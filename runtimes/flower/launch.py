@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import signal
 import socket
@@ -32,14 +31,17 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import structlog
 
 from dvla.common import exitcodes
 from dvla.common.config import load_config
+from dvla.common.diskfull import disk_full, disk_full_message
 from dvla.common.logs import configure_logging
 from dvla.common.state_layout import StateLayout
 from dvla.common.supervisor import ChildExited, Supervisor
+from dvla.runtimes import verdict
 from dvla.runtimes.flower.server_app import OUTCOME_FILE
 
 log = structlog.get_logger("dvla.run")
@@ -107,22 +109,26 @@ def simulate(out: Path, sites: list[str], bootstrap: str | None) -> int:
 
 def _outcome(out: Path) -> int:
     """The federation's own verdict: its last checkpoint is the experiment's last round;
-    short of it, the ServerApp's record says whether it failed (too few sites left)."""
+    short of it, the ServerApp's record says whether it failed (too few sites left). A
+    full disk is exit 6 either way: met only by the final metrics file, it still is."""
     exp = load_config(out / "config.yaml")
+    code = failure(verdict.read(out / "server" / OUTCOME_FILE))[0]
+    if code == exitcodes.CHECKPOINT_FAILED:
+        return code
     if StateLayout(out / "server").checkpoint(exp.fl.rounds).is_dir():
         return exitcodes.OK
-    failed = _failure(out)
-    return exitcodes.INTERRUPTED if failed is None else exitcodes.UNREACHABLE
+    return code
 
 
-def _failure(out: Path) -> str | None:
-    """Why the federation failed, as the ServerApp recorded it; None when it did not."""
-    try:
-        record = json.loads((out / "server" / OUTCOME_FILE).read_text())
-    except (OSError, ValueError):
-        return None
-    failed = record.get("failed")
-    return str(failed) if failed else None
+def failure(record: dict[str, Any] | None) -> tuple[int, str | None]:
+    """The exit code of a federation short of its last round, by the ServerApp's record
+    (None: it recorded nothing), and the one line that says why (None: interrupted)."""
+    record = record or {}
+    if record.get("disk_full"):  # its state directory is full: not restarted (exit 6)
+        return exitcodes.CHECKPOINT_FAILED, f"the federation stopped: {record['disk_full']}"
+    if record.get("failed"):  # too few sites left
+        return exitcodes.UNREACHABLE, f"the federation cannot go on: {record['failed']}"
+    return exitcodes.INTERRUPTED, None
 
 
 def _free_port() -> int:
@@ -316,7 +322,8 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_term)
     try:
-        (out / "server" / OUTCOME_FILE).unlink(missing_ok=True)  # this run's verdict only
+        # This run's verdict only, its space kept for a full disk (runtimes/verdict.py).
+        verdict.reserve(out / "server" / OUTCOME_FILE)
         if a.mode == "simulation":
             rc = simulate(out, a.site, a.bootstrap_site)
         else:
@@ -325,12 +332,16 @@ def main(argv: list[str] | None = None) -> int:
         print("flower: interrupted; Flower's processes were stopped", file=sys.stderr)
         return exitcodes.INTERRUPTED
     except (RuntimeError, OSError, ValueError) as err:
+        full = disk_full(err)
+        if full is not None:
+            print(f"flower: {disk_full_message(full, out / 'server')}", file=sys.stderr)
+            return exitcodes.CHECKPOINT_FAILED
         print(f"flower: {err}", file=sys.stderr)
         return exitcodes.FAILURE
-    failed = _failure(out) if rc != exitcodes.OK else None
-    if failed is not None:
-        log.error("flower.federation_failed", reason=failed)
-        print(f"flower: the federation cannot go on: {failed}", file=sys.stderr)
+    line = failure(verdict.read(out / "server" / OUTCOME_FILE))[1] if rc != exitcodes.OK else None
+    if line is not None:
+        log.error("flower.federation_failed", code=rc, reason=line)
+        print(f"flower: {line}", file=sys.stderr)
     return rc
 
 

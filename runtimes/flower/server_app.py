@@ -29,8 +29,9 @@ from flwr.common.constant import ErrorCode
 from flwr.serverapp import Grid, ServerApp
 
 from dvla.common import exitcodes
-from dvla.common.atomic import write_json_atomic
 from dvla.common.config import load_config
+from dvla.common.diskfull import disk_full, disk_full_message
+from dvla.runtimes import verdict
 from dvla.runtimes.flower.records import RECORD, from_record, to_record
 from dvla.runtimes.push import tasks as T
 from dvla.runtimes.push.server import FederationFailed, SiteGone
@@ -133,8 +134,9 @@ def serve(grid: Grid, context: Context, given: Mapping[str, Any] | None = None) 
         return out
 
     state_dir = Path(s["state-dir"])
-    (state_dir / OUTCOME_FILE).unlink(missing_ok=True)
+    path = state_dir / OUTCOME_FILE
     try:
+        verdict.reserve(path)  # this run's verdict only, its space kept (runtimes/verdict.py)
         outcome = run_federation(
             exp,
             state_dir,
@@ -145,9 +147,15 @@ def serve(grid: Grid, context: Context, given: Mapping[str, Any] | None = None) 
             bootstrap_site=s.get("bootstrap-site") or None,
         )
     except FederationFailed as err:
-        write_json_atomic(state_dir / OUTCOME_FILE, {"done": False, "failed": str(err)})
+        verdict.record(path, {"done": False, "failed": str(err)})
         return exitcodes.UNREACHABLE
-    write_json_atomic(state_dir / OUTCOME_FILE, {"done": outcome.done, "reason": outcome.reason})
+    except OSError as err:
+        full = disk_full(err)  # a checkpoint, the round log, a spool, the metrics file
+        if full is None:
+            raise
+        verdict.record(path, {"done": False, "disk_full": disk_full_message(full, state_dir)})
+        return exitcodes.CHECKPOINT_FAILED
+    verdict.record(path, {"done": outcome.done, "reason": outcome.reason})
     return exitcodes.OK if outcome.done else exitcodes.INTERRUPTED
 
 

@@ -37,8 +37,9 @@ from nvflare.apis.signal import Signal
 from nvflare.app_common.abstract.fl_model import FLModel, ParamsType
 from nvflare.app_common.utils.fl_model_utils import FLModelUtils
 
-from dvla.common.atomic import write_json_atomic
 from dvla.common.config import load_config
+from dvla.common.diskfull import disk_full, disk_full_message
+from dvla.runtimes import verdict
 from dvla.runtimes.push import tasks as T
 from dvla.runtimes.push.server import FederationFailed, SiteGone, run_federation
 
@@ -166,6 +167,7 @@ class DvlaController(Controller):
     def control_flow(self, abort_signal: Signal, fl_ctx: FLContext) -> None:
         state_dir = Path(self.state_dir)
         t0 = time.monotonic()
+        failed: dict[str, str] = {}  # why the launch exits 5 ("failed") or 6 ("disk_full")
         try:
             exp = load_config(self.config_path)
             self._round_timeout_s = math.ceil(exp.fl.round_timeout_s)
@@ -178,14 +180,18 @@ class DvlaController(Controller):
                 partition=Path(self.partition) if self.partition else None,
                 bootstrap_site=self.bootstrap_site or None,
             )
-            done, reason, failed = outcome.done, outcome.reason, ""
-        except FederationFailed as err:  # too few sites left: the launch exits 5
-            done, reason, failed = False, str(err), str(err)
+            done, reason = outcome.done, outcome.reason
+        except FederationFailed as err:  # too few sites left
+            done, reason, failed = False, str(err), {"failed": str(err)}
         except Exception as err:  # NVFlare would only log it; we record it
-            log.exception("nvflare.federation_failed")
-            done, reason, failed = False, f"{type(err).__name__}: {err}", ""
+            done, reason = False, f"{type(err).__name__}: {err}"
+            full = disk_full(err)  # a checkpoint, the round log, a spool, the metrics file
+            if full is not None:
+                failed = {"disk_full": disk_full_message(full, state_dir)}
+            else:
+                log.exception("nvflare.federation_failed")
         record = {"done": done, "reason": reason, "wall_s": round(time.monotonic() - t0, 3)}
-        write_json_atomic(state_dir / OUTCOME_FILE, record | ({"failed": failed} if failed else {}))
+        verdict.record(state_dir / OUTCOME_FILE, record | failed)
         if not done:
             self.system_panic(f"decent-vla federation ended early: {reason}", fl_ctx)
 
@@ -241,11 +247,6 @@ class DvlaController(Controller):
 
 
 def read_outcome(state_dir: Path) -> dict[str, Any] | None:
-    """What the controller recorded at the end of its run; None when it recorded nothing."""
-    import json
-
-    p = state_dir / OUTCOME_FILE
-    if not p.exists():
-        return None
-    value: dict[str, Any] = json.loads(p.read_text())
-    return value
+    """What the controller recorded at the end of its run; None when it recorded nothing
+    (or only the launch's placeholder: runtimes/verdict.py)."""
+    return verdict.read(state_dir / OUTCOME_FILE)

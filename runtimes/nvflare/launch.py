@@ -35,9 +35,11 @@ import yaml
 from dvla.common import exitcodes
 from dvla.common.atomic import write_bytes_atomic
 from dvla.common.config import ExperimentConfig, load_config
+from dvla.common.diskfull import disk_full, disk_full_message
 from dvla.common.logs import configure_logging
 from dvla.common.partition import site_id
 from dvla.common.supervisor import Supervisor, listening
+from dvla.runtimes import verdict as verdict_file
 
 log = structlog.get_logger("dvla.run")
 
@@ -249,7 +251,7 @@ class _JobWatch:
         self.verdict_at: float | None = None
 
     def __call__(self, _session: object, job_id: str, _meta: object, *_: object) -> bool:
-        from dvla.runtimes.nvflare.controller import OUTCOME_FILE
+        from dvla.runtimes.nvflare.controller import read_outcome
 
         for child in self.procs.children:
             if child.alive() or child.name in self.gone:
@@ -258,7 +260,7 @@ class _JobWatch:
                 raise NvflareRunError(f"the NVFlare server exited with code {child.returncode}")
             self.gone.add(child.name)
             log.warning("nvflare.site_exited", site=child.name, code=child.returncode)
-        if self.verdict_at is None and (self.state_dir / OUTCOME_FILE).exists():
+        if self.verdict_at is None and read_outcome(self.state_dir) is not None:
             self.verdict_at = time.monotonic()
         if self.verdict_at is not None and time.monotonic() - self.verdict_at > self.linger_s:
             log.warning("nvflare.job_lingering", job_id=job_id, linger_s=self.linger_s)
@@ -329,12 +331,17 @@ def verdict(run_dir: Path) -> int:
     if outcome is None:
         log.error("nvflare.no_outcome", state_dir=str(run_dir / "server"))
         return exitcodes.FAILURE
+    if outcome.get("disk_full"):  # its state directory is full: not restarted
+        log.error("nvflare.disk_full", reason=outcome["disk_full"])
+        print(f"nvflare: the federation stopped: {outcome['disk_full']}", file=sys.stderr)
+        return exitcodes.CHECKPOINT_FAILED
     if outcome.get("failed"):
         log.error("nvflare.federation_failed", reason=outcome["failed"])
         print(f"nvflare: the federation cannot go on: {outcome['failed']}", file=sys.stderr)
         return exitcodes.UNREACHABLE
-    if not outcome["done"]:
-        log.error("nvflare.federation_incomplete", reason=outcome["reason"])
+    if not outcome.get("done"):
+        log.error("nvflare.federation_incomplete", reason=outcome.get("reason"))
+        print(f"nvflare: the federation ended early: {outcome.get('reason')}", file=sys.stderr)
         return exitcodes.INTERRUPTED
     return exitcodes.OK
 
@@ -360,7 +367,8 @@ def run_nvflare(
     (run_dir / "server").mkdir(parents=True, exist_ok=True)
     from dvla.runtimes.nvflare.controller import OUTCOME_FILE
 
-    (run_dir / "server" / OUTCOME_FILE).unlink(missing_ok=True)  # this run's verdict only
+    # This run's verdict only, its space kept for a full disk (runtimes/verdict.py).
+    verdict_file.reserve(run_dir / "server" / OUTCOME_FILE)
     job = build_job(run_dir, sites, bootstrap_site, data)
     t0 = time.monotonic()
     if MODES[mode] == "simulator":
@@ -404,6 +412,10 @@ def main(argv: list[str] | None = None) -> int:
         print("nvflare: interrupted; NVFlare's processes were stopped", file=sys.stderr)
         return exitcodes.INTERRUPTED
     except (RuntimeError, OSError, ValueError, subprocess.SubprocessError) as err:
+        full = disk_full(err)
+        if full is not None:
+            print(f"nvflare: {disk_full_message(full, out / 'server')}", file=sys.stderr)
+            return exitcodes.CHECKPOINT_FAILED
         print(f"nvflare: {err}", file=sys.stderr)
         return exitcodes.FAILURE
 

@@ -76,6 +76,22 @@ def test_the_child_s_line_is_its_own_error() -> None:
     assert len(error_line("dvla-client: " + "a" * 5000)) == 400
 
 
+def test_a_runtime_launch_s_line_is_its_own_error(tmp_path: Path) -> None:
+    """A runtime's launch process (runtimes/flower/launch.py) names its line by the
+    runtime, its child's name: found past the runtime's own output that follows it."""
+    full = (
+        "flower: the federation stopped: the disk of the state directory RUN/server is full "
+        "(No space left on device); what is on disk is intact: free space and restart"
+    )
+    log = tmp_path / "flower.log"
+    log.write_text("\n".join([EVENT, full, '{"event": "flower.stopped"}', "INFO : Ray down"]))
+    ended = Ended.of("flower", exitcodes.CHECKPOINT_FAILED, log)
+    assert ended.describe() == f"flower exited with code 6: {full}"
+    assert error_line(log.read_text()) == "INFO : Ray down"  # no name: its last line
+    # Another child's name is not a runtime's: a site's log keeps its own line.
+    assert error_line(f"{BACKBONE}\n{full}\n", "site-0") == BACKBONE
+
+
 def _spawn(sup: Supervisor, name: str, code: str) -> Child:
     return sup.spawn(name, [sys.executable, "-c", code])
 
