@@ -172,3 +172,71 @@ def kill_tree(pid: int) -> list[int]:
 def rounds(out: Path) -> list[dict[str, Any]]:
     rows = (out / "server" / "rounds.jsonl").read_text().splitlines()
     return [json.loads(x) for x in rows if x.strip()]
+
+
+# ------------------------------------------------------------ the checks both runtimes share
+def signal_then_resume(
+    tmp: Path,
+    execution: str,
+    mode: str,
+    sig: int,
+    runs: list[Run],
+    local_run: Callable[[dict[str, Any]], Path],
+) -> None:
+    """``sig`` to the run's process group after round 2: exit 3 with the resume hint and
+    nothing left running; ``--resume`` then ends on the master, rounds and figures of an
+    uninterrupted local run."""
+    from tests.runtimes.equivalence import figures, master
+
+    config = experiment(tmp, execution, mode)
+    out = tmp / "run"
+    run = Run(config, out)
+    runs.append(run)
+    run.wait_round(2)
+    run.interrupt(sig)
+    rc = run.finish()
+    assert rc == 3, run.output()
+    assert "--resume" in run.stderr.read_text()
+    assert run.left() == []
+    assert not run.checkpoint(3).exists(), "the signal came too late to test a resume"
+
+    again = Run(config, out, "--resume")
+    runs.append(again)
+    assert again.finish() == 0, again.output()
+    assert again.left() == []
+    local = local_run({"name": "fedavg"})
+    assert master(out) == master(local)
+    assert [r["round"] for r in rounds(out)] == [1, 2, 3]
+    assert figures(out) == figures(local)
+
+
+def site_killed_mid_round(
+    tmp: Path, execution: str, min_sites: int | None, want: int, runs: list[Run], timeout_s: float
+) -> str:
+    """site-1's whole tree is killed once round 1 is in, in the deployment mode: the run
+    ends with ``want`` in bounded time, nothing left running; by quorum (0) rounds 2-3 fold
+    site-0 alone, else (5) the launch's one line names site-1 and round 1's checkpoint
+    stands. Returns the launch log."""
+    fl: dict[str, Any] = {"round_timeout_s": 20, "server": {"lease_s": 5}}
+    if min_sites is not None:
+        fl["min_sites"] = min_sites
+    config = experiment(tmp, execution, "deployment", **fl)
+    out = tmp / "run"
+    run = Run(config, out)
+    runs.append(run)
+    run.wait_round(1)
+    assert kill_tree(started(out, f"{execution}.log", execution)["site-1"])
+    rc = run.finish(timeout_s=timeout_s)
+    assert rc == want, run.output()
+    assert run.left() == []
+    launch_log = (out / "logs" / f"{execution}.log").read_text()
+    if want == 0:
+        got = rounds(out)
+        assert [r["round"] for r in got] == [1, 2, 3]
+        assert got[-1]["num_sites"] == 1  # site-0 alone, by quorum
+    else:
+        prefix = f"{execution}: the federation"
+        line = next(x for x in launch_log.splitlines() if x.startswith(prefix))
+        assert "1 of 2 sites left, quorum 2" in line and "site-1: gone in round 2" in line
+        assert [r["round"] for r in rounds(out)] == [1]  # round 1's checkpoint stands
+    return launch_log

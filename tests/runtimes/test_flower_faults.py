@@ -23,8 +23,8 @@ import pytest
 import yaml
 
 from tests.procs import child_env
-from tests.runtimes.equivalence import figures, master
-from tests.runtimes.faults import Run, experiment, kill_tree, rounds, started
+from tests.runtimes.equivalence import master
+from tests.runtimes.faults import Run, experiment, signal_then_resume, site_killed_mid_round
 
 pytest.importorskip("flwr", reason="Flower is the .[flower] extra (make install has it)")
 pytestmark = [pytest.mark.loopback, pytest.mark.runtimes_slow]
@@ -44,26 +44,7 @@ def test_a_signal_stops_the_run_and_resume_ends_bit_identical(
     runs: list[Run],
     local_run: Callable[[dict[str, Any]], Path],
 ) -> None:
-    config = experiment(tmp_path, "flower", mode)
-    out = tmp_path / "run"
-    run = Run(config, out)
-    runs.append(run)
-    run.wait_round(2)
-    run.interrupt(sig)
-    rc = run.finish()
-    assert rc == 3, run.output()
-    assert "--resume" in run.stderr.read_text()
-    assert run.left() == []
-    assert not run.checkpoint(3).exists(), "the signal came too late to test a resume"
-
-    again = Run(config, out, "--resume")
-    runs.append(again)
-    assert again.finish() == 0, again.output()
-    assert again.left() == []
-    local = local_run(FEDAVG)
-    assert master(out) == master(local)
-    assert [r["round"] for r in rounds(out)] == [1, 2, 3]
-    assert figures(out) == figures(local)
+    signal_then_resume(tmp_path, "flower", mode, sig, runs, local_run)
 
 
 @pytest.mark.parametrize(
@@ -75,29 +56,8 @@ def test_a_supernode_killed_mid_round(
     """site-1's SuperNode and its ClientApp die while round 2 is out. Flower answers
     for the node only once it misses its heartbeats (about a minute); the round's window
     (fl.round_timeout_s, 20 s here) bounds the wait sooner."""
-    fl: dict[str, Any] = {"round_timeout_s": 20, "server": {"lease_s": 5}}
-    if min_sites is not None:
-        fl["min_sites"] = min_sites
-    config = experiment(tmp_path, "flower", "deployment", **fl)
-    out = tmp_path / "run"
-    run = Run(config, out)
-    runs.append(run)
-    run.wait_round(1)
-    pid = started(out, "flower.log", "flower")["site-1"]
-    assert kill_tree(pid)
-    rc = run.finish(timeout_s=240)
-    assert rc == want, run.output()
-    assert run.left() == []
-    launch_log = (out / "logs" / "flower.log").read_text()
+    launch_log = site_killed_mid_round(tmp_path, "flower", min_sites, want, runs, 240)
     assert '"flower.site_exited"' in launch_log and '"site-1"' in launch_log
-    if want == 0:
-        got = rounds(out)
-        assert [r["round"] for r in got] == [1, 2, 3]
-        assert got[-1]["num_sites"] == 1  # site-0 alone, by quorum
-    else:
-        line = next(x for x in launch_log.splitlines() if x.startswith("flower: the federation"))
-        assert "1 of 2 sites left, quorum 2" in line and "site-1: gone in round 2" in line
-        assert [r["round"] for r in rounds(out)] == [1]  # round 1's checkpoint stands
 
 
 @pytest.fixture(scope="module")
