@@ -56,6 +56,24 @@ def _show_warning(
     )
 
 
+class _Stderr:
+    """``sys.stderr`` as it is at each write, not as it was when logging was configured:
+    whoever swaps it later (a test's capture, a tool redirecting its console) gets the
+    events, and nothing writes to a stream already closed."""
+
+    def write(self, text: str) -> int:
+        return sys.stderr.write(text)
+
+    def flush(self) -> None:
+        sys.stderr.flush()
+
+    def isatty(self) -> bool:
+        return sys.stderr.isatty()
+
+
+STDERR: Any = _Stderr()
+
+
 def _console_tee(stream: IO[str], min_level: int) -> structlog.typing.Processor:
     """A processor that also prints dvla's own events at ``min_level`` and above, and
     any library's errors (a library's warnings are for the log file)."""
@@ -99,7 +117,7 @@ def configure_logging(
     console_level: str = "warning",
 ) -> None:
     """structlog for dvla's events, with stdlib logging and warnings routed into it."""
-    stream: TextIO = sys.stderr
+    stream: TextIO = STDERR
     if log_file is not None:
         log_file.parent.mkdir(parents=True, exist_ok=True)
         stream = open(log_file, "a", buffering=1)  # noqa: SIM115 (lives as long as the process)
@@ -111,7 +129,7 @@ def configure_logging(
         if json_logs
         else structlog.dev.ConsoleRenderer(colors=stream.isatty())
     )
-    tee = [_console_tee(sys.stderr, _LEVELS[console_level.upper()])] if log_file else []
+    tee = [_console_tee(STDERR, _LEVELS[console_level.upper()])] if log_file else []
     structlog.configure(
         processors=[
             structlog.contextvars.merge_contextvars,
