@@ -37,7 +37,7 @@ from dvla.common.atomic import write_bytes_atomic
 from dvla.common.config import ExperimentConfig, load_config
 from dvla.common.diskfull import disk_full, disk_full_message
 from dvla.common.logs import configure_logging
-from dvla.common.partition import site_id
+from dvla.common.partition import experiment_sites
 from dvla.common.supervisor import Supervisor, listening
 from dvla.runtimes import verdict as verdict_file
 
@@ -361,7 +361,7 @@ def run_nvflare(
         raise ValueError(f"unknown NVFlare mode {mode!r}; valid: {', '.join(MODES)}")
     run_dir = Path(run_dir).resolve()  # NVFlare's processes change their directory
     exp = _config(exp_path_or_config, run_dir)
-    sites = sites or [site_id(k) for k in range(exp.num_clients)]
+    sites = sites or experiment_sites(exp)
     data = data or exp.data.repo_id
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     (run_dir / "server").mkdir(parents=True, exist_ok=True)
