@@ -164,11 +164,15 @@ def test_the_launches_map_each_verdict_to_its_exit_code(
     verdict.reserve(path)
     verdict.record(path, {"done": False, "disk_full": full})
     nvflare.verdict(tmp_path)
-    assert capsys.readouterr().err == f"nvflare: the federation stopped: {full}\n"
+    assert _own_lines(capsys) == [f"nvflare: the federation stopped: {full}"]
 
 
 def _own_lines(capsys: pytest.CaptureFixture[str]) -> list[str]:
-    return capsys.readouterr().err.splitlines()
+    """What a launch printed in its own words: its ``flower:`` / ``nvflare:`` lines (log
+    events at warning and above reach stderr too, as whatever configuration an earlier
+    test left renders them; they are the log file's, not the operator's one line)."""
+    err = capsys.readouterr().err.splitlines()
+    return [line for line in err if line.startswith(("flower: ", "nvflare: "))]
 
 
 def test_flower_launch_exits_6_with_one_line(
