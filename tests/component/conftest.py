@@ -7,6 +7,7 @@ from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import grpc
 import numpy as np
@@ -224,3 +225,23 @@ def two_sites_in_round(make_server) -> tuple[Server, WireSite, WireSite]:  # typ
     assert a.wait().action == pb.ROUND_ACTION_TRAIN
     assert b.wait().action == pb.ROUND_ACTION_TRAIN
     return s, a, b
+
+
+def site_upload(site: str, token: str, raw: bytes, *, round: int, kind: str) -> Any:
+    """The messages of ``raw``'s upload as ``site`` streams it (``kind`` "initial": the
+    float32 weights; "delta": a round's bf16 delta), for a test that drives the API."""
+    return upload_messages(
+        site_id=site,
+        token=token,
+        round=round,
+        kind=kind,
+        raw=memoryview(raw),
+        sha256=stream_digest(raw, 4096),
+        fmt=StreamFormat("zstd", 4096, 4 if kind == "initial" else 2, len(raw)),
+        level=None,
+        start_seq=0,
+        num_samples=10,
+        num_episodes=0,
+        metrics={"train_loss": 1.0},
+        threads=1,
+    )

@@ -15,9 +15,8 @@ import numpy as np
 import pytest
 from prometheus_client import CollectorRegistry
 
-from dvla.client.transfer import upload_messages
 from dvla.common.chunkwire import decode_download_response
-from dvla.common.codec import StreamFormat, StreamVerifier, stream_digest
+from dvla.common.codec import StreamVerifier, stream_digest
 from dvla.common.config import parse_config
 from dvla.common.tensors import f32_to_bf16_bits
 from dvla.common.wire import format_from_pb
@@ -28,7 +27,14 @@ from dvla.server.federation import Federation
 from dvla.server.metrics import ServerMetrics
 from dvla.server.sites import FederationError
 from dvla.v1 import federation_pb2 as pb
-from tests.component.conftest import base_config, initial, manifest, manifest_pb, pinned_scope
+from tests.component.conftest import (
+    base_config,
+    initial,
+    manifest,
+    manifest_pb,
+    pinned_scope,
+    site_upload,
+)
 
 
 @dataclass
@@ -88,22 +94,7 @@ def _wait(svc: Service, site: str, token: str, after: int = 0) -> pb.WaitRoundRe
 
 
 def _upload(svc: Service, site: str, token: str, raw: bytes, *, round: int, kind: str) -> Any:
-    itemsize = 4 if kind == "initial" else 2
-    msgs = upload_messages(
-        site_id=site,
-        token=token,
-        round=round,
-        kind=kind,
-        raw=memoryview(raw),
-        sha256=stream_digest(raw, 4096),
-        fmt=StreamFormat("zstd", 4096, itemsize, len(raw)),
-        level=None,
-        start_seq=0,
-        num_samples=10,
-        num_episodes=0,
-        metrics={"train_loss": 1.0},
-        threads=1,
-    )
+    msgs = site_upload(site, token, raw, round=round, kind=kind)
     return svc.api.upload(msgs, _caller(site))
 
 

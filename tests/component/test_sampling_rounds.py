@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 from prometheus_client import CollectorRegistry
 
-from dvla.client.transfer import upload_messages
-from dvla.common.codec import StreamFormat, stream_digest
+from dvla.common.codec import stream_digest
 from dvla.common.config import parse_config
 from dvla.common.tensors import f32_to_bf16_bits
 from dvla.server.api import FederationAPI
@@ -26,7 +25,14 @@ from dvla.server.metrics import ServerMetrics
 from dvla.server.sampling import draw_round
 from dvla.server.sites import FederationError
 from dvla.v1 import federation_pb2 as pb
-from tests.component.conftest import base_config, initial, manifest, manifest_pb, pinned_scope
+from tests.component.conftest import (
+    base_config,
+    initial,
+    manifest,
+    manifest_pb,
+    pinned_scope,
+    site_upload,
+)
 
 ROUNDS = 3
 EARLY = ["site-0", "site-1", "site-2"]
@@ -74,22 +80,7 @@ class Sites:
         return int(self.api.wait_round(req, Caller(f"test:{site}")).action)
 
     def upload(self, site: str, raw: bytes, round: int, kind: str) -> pb.UploadResponse:
-        itemsize = 4 if kind == "initial" else 2
-        msgs = upload_messages(
-            site_id=site,
-            token=self.tokens[site],
-            round=round,
-            kind=kind,
-            raw=memoryview(raw),
-            sha256=stream_digest(raw, 4096),
-            fmt=StreamFormat("zstd", 4096, itemsize, len(raw)),
-            level=None,
-            start_seq=0,
-            num_samples=10,
-            num_episodes=0,
-            metrics={"train_loss": 1.0},
-            threads=1,
-        )
+        msgs = site_upload(site, self.tokens[site], raw, round=round, kind=kind)
         return self.api.upload(msgs, Caller(f"test:{site}"))
 
 
