@@ -20,6 +20,20 @@ from dvla.common.readyfile import wait_ready_file
 BIN = Path(sys.executable).parent
 
 
+def make_certs(out: Path, *sites: str) -> Path:
+    """deploy/make-certs.sh's CA, server and site certificates in ``out`` (skips the test
+    where openssl is missing)."""
+    import pytest
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed (deploy/make-certs.sh needs it)")
+    script = Path(__file__).resolve().parents[1] / "deploy" / "make-certs.sh"
+    subprocess.run(
+        ["bash", str(script), str(out), *sites], check=True, capture_output=True, timeout=120
+    )
+    return out
+
+
 def child_env() -> dict[str, str]:
     env = dict(os.environ)
     env.update(

@@ -4,13 +4,10 @@ as an operator would (docs/operators.md)."""
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 from pathlib import Path
 
-import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.procs import make_certs
 
 
 def _openssl(*args: str, cwd: Path) -> None:
@@ -22,15 +19,7 @@ class Authority:
     """OUT/server, OUT/SITE (make-certs.sh) and the CA's revocation database in OUT/ca."""
 
     def __init__(self, out: Path, *sites: str) -> None:
-        if shutil.which("openssl") is None:
-            pytest.skip("openssl is not installed")
-        self.out = out
-        subprocess.run(
-            ["bash", str(ROOT / "deploy/make-certs.sh"), str(out), *sites],
-            check=True,
-            capture_output=True,
-            timeout=120,
-        )
+        self.out = make_certs(out, *sites)
         self.ca = out / "ca"
         (self.ca / "index.txt").write_text("")
         (self.ca / "openssl.cnf").write_text(

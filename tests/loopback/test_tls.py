@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -11,23 +10,14 @@ import yaml
 
 from dvla.common.logs import read_json_events
 from dvla.common.tls import certificate_not_after
-from tests.procs import BIN, child_env, start_client, start_server
+from tests.procs import BIN, child_env, make_certs, start_client, start_server
 
 pytestmark = pytest.mark.loopback
-ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    if shutil.which("openssl") is None:
-        pytest.skip("openssl is not installed")
-    out = tmp_path_factory.mktemp("certs")
-    subprocess.run(
-        ["bash", str(ROOT / "deploy/make-certs.sh"), str(out), "site-0", "site-1"],
-        check=True,
-        capture_output=True,
-    )
-    return out
+    return make_certs(tmp_path_factory.mktemp("certs"), "site-0", "site-1")
 
 
 def _config(tmp: Path) -> Path:

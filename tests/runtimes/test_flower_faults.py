@@ -9,7 +9,6 @@ SuperLink and SuperNodes, 30-90 s apiece on 2 cores.
 
 from __future__ import annotations
 
-import shutil
 import signal
 import socket
 import ssl
@@ -22,13 +21,12 @@ from typing import Any
 import pytest
 import yaml
 
-from tests.procs import child_env
+from tests.procs import child_env, make_certs
 from tests.runtimes.equivalence import master
 from tests.runtimes.faults import Run, experiment, signal_then_resume, site_killed_mid_round
 
 pytest.importorskip("flwr", reason="Flower is the .[flower] extra (make install has it)")
 pytestmark = [pytest.mark.loopback, pytest.mark.runtimes_slow]
-ROOT = Path(__file__).resolve().parents[2]
 FEDAVG = {"name": "fedavg"}
 
 
@@ -62,15 +60,7 @@ def test_a_supernode_killed_mid_round(
 
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    if shutil.which("openssl") is None:
-        pytest.skip("openssl is not installed")
-    out = tmp_path_factory.mktemp("certs")
-    subprocess.run(
-        ["bash", str(ROOT / "deploy/make-certs.sh"), str(out), "site-0", "site-1"],
-        check=True,
-        capture_output=True,
-    )
-    return out
+    return make_certs(tmp_path_factory.mktemp("certs"), "site-0", "site-1")
 
 
 def _tls_peer(port: int, ca: Path) -> dict[str, Any]:
