@@ -21,6 +21,7 @@ import numpy as np
 
 from dvla.client.backend import PolicyBackend
 from dvla.common.codec import StreamDigest, ordered_map
+from dvla.common.delta_codecs import BlockCodec
 from dvla.common.tensors import Manifest, bf16_bits_to_f32, f32_to_bf16_bits
 
 
@@ -109,4 +110,36 @@ class ScopeStream:
                 cast(name, a, b, out[at : at + b - a])
             else:
                 f32_to_bf16_bits(self.backend.read_delta(name, a, b), out=out[at : at + b - a])
+        return memoryview(out).cast("B")
+
+    # ------------------------------------------------------------- lossy codecs
+    def coded_delta_chunk(
+        self,
+        seq: int,
+        codec: BlockCodec,
+        chunk_size: int,
+        residual_in: np.ndarray | None,
+        residual_out: np.ndarray | None,
+    ) -> memoryview:
+        """Raw bytes of chunk ``seq`` of the delta in ``codec``'s records (``chunk_size``:
+        the codec stream's, whole records). With error feedback (``residual_out`` given)
+        it codes delta + ``residual_in`` (None: zero) and leaves what the code lost in
+        ``residual_out``. A fresh buffer: called from encoder threads, on disjoint
+        elements."""
+        per = chunk_size // codec.record_bytes
+        first = seq * per
+        n_rec = min(per, codec.records(self.numel) - first)
+        start = first * codec.block
+        stop = min(self.numel, start + n_rec * codec.block)
+        x = np.zeros(n_rec * codec.block, dtype=np.float32)
+        for name, a, b, at in self.pieces(start, stop):
+            x[at : at + b - a] = self.backend.read_delta(name, a, b)
+        n = stop - start
+        if residual_out is not None and residual_in is not None:
+            x[:n] += residual_in[start:stop]
+        out = np.empty(n_rec * codec.record_bytes, dtype=np.uint8)
+        codec.encode(x, out)
+        if residual_out is not None:
+            dec = codec.decode(out, np.empty_like(x))
+            np.subtract(x[:n], dec[:n], out=residual_out[start:stop])
         return memoryview(out).cast("B")

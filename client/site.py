@@ -21,13 +21,14 @@ import structlog
 
 from dvla.client.backend import PolicyBackend, TrainPlan
 from dvla.client.metrics import ClientMetrics
+from dvla.client.residual import ResidualStore
 from dvla.client.scope_stream import ScopeStream
 from dvla.client.spool import DeltaSource, DeltaWriter, DownloadSpool, Spool
 from dvla.client.transfer import ENCODE_THREADS, GlobalDownload, TransferStats, upload
 from dvla.client.transport import EarlyDownload, SiteTransport, TransportError
 from dvla.common import __version__, plugins
 from dvla.common.atomic import write_json_atomic
-from dvla.common.codec import StreamError
+from dvla.common.codec import StreamError, StreamFormat
 from dvla.common.config import ExperimentConfig
 from dvla.common.streams import scope_format
 from dvla.common.tensors import fast_kernels_loaded, preload_fast_kernels
@@ -463,15 +464,41 @@ class SiteDaemon:
         # The delta is cast and spooled chunk by chunk in the background (its digest is
         # taken on the way, for the upload's trailer); the upload reads each chunk from
         # the spool as soon as it is there.
+        fmt = scope_format(self.exp.transfer, self.manifest, "delta")
+        chunk, before_meta = self._delta_chunks(plan.round, fmt)
         return self.spool.start(
             plan.round,
-            scope_format(self.exp.transfer, self.manifest, "delta"),
-            self.stream.delta_chunk,
+            fmt,
+            chunk,
             global_sha256=global_id(plan).hex(),
             num_samples=result.num_samples,
             num_episodes=result.num_episodes,
             metrics=metrics,
             threads=ENCODE_THREADS,
+            before_meta=before_meta,
+        )
+
+    def _delta_chunks(
+        self, round: int, fmt: StreamFormat
+    ) -> tuple[Callable[[int], memoryview], Callable[[], None] | None]:
+        """What casts chunk ``seq`` of round ``round``'s delta for the wire, and what
+        records the codec's residual once the last one is cast (None: nothing to)."""
+        t = self.exp.transfer
+        codec = t.codec("delta")
+        if codec is None:
+            return self.stream.delta_chunk, None
+        if not codec.error_feedback:
+            return (
+                lambda seq: self.stream.coded_delta_chunk(seq, codec, fmt.chunk_size, None, None),
+                None,
+            )
+        store = ResidualStore(self.spool.dir, codec, self.stream.numel, t.chunk_size_bytes)
+        entry, base, out, path = store.begin(round)
+        if entry is not None:
+            log.debug("residual.loaded", round=entry["round"])
+        return (
+            lambda seq: self.stream.coded_delta_chunk(seq, codec, fmt.chunk_size, base, out),
+            lambda: store.commit(round, entry, out, path),
         )
 
     def _heartbeats(self, round: int) -> None:
@@ -553,6 +580,7 @@ class SiteDaemon:
                 metrics=sp.metrics,
                 stats=stats,
                 on_sent=lambda: self._poll_ahead(sp.round),
+                codec=t.codec("delta"),
             )
         except TransportError:
             sp.raise_failure()  # the delta's cast failed under the stream: that error

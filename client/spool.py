@@ -117,8 +117,12 @@ class DeltaWriter:
         info: dict[str, Any],
         threads: int,
         on_done: Callable[[], None],
+        before_meta: Callable[[], None] | None = None,
     ) -> None:
         self.fmt = fmt
+        # Called once every chunk is out, before the meta that lets a restart re-send
+        # the delta (the codec's error-feedback residual is recorded there).
+        self._before_meta = before_meta
         self.path = data
         self.round = int(info["round"])
         self.num_samples = int(info["num_samples"])
@@ -189,6 +193,8 @@ class DeltaWriter:
         with self._cond:
             self._digest = bytes.fromhex(info["sha256"])
             self._cond.notify_all()
+        if self._before_meta is not None:
+            self._before_meta()
         write_json_atomic(self._meta, info)
         self._on_done()
         return SpooledDelta(path=self.path, **info)
@@ -262,9 +268,11 @@ class Spool:
         num_episodes: int,
         metrics: dict[str, float],
         threads: int = 2,
+        before_meta: Callable[[], None] | None = None,
     ) -> DeltaWriter:
         """Start writing the stream whose chunk ``seq`` is ``chunk(seq)`` (produced ahead
-        on ``threads`` threads, in the background), and its meta once it is whole."""
+        on ``threads`` threads, in the background), and its meta once it is whole
+        (``before_meta`` just before that)."""
         data, meta = self._paths(round)
         for m in self.dir.glob("round-*.delta.json"):  # metas naming this slot's data
             if self._paths(int(m.name[6:12]))[0] == data:
@@ -276,7 +284,7 @@ class Spool:
             "num_episodes": num_episodes,
             "metrics": metrics,
         }
-        return DeltaWriter(fmt, chunk, data, meta, info, threads, self._prune)
+        return DeltaWriter(fmt, chunk, data, meta, info, threads, self._prune, before_meta)
 
     def put(
         self,

@@ -24,6 +24,7 @@ from dvla.common.codec import (
     StreamFormat,
     StreamVerifier,
 )
+from dvla.common.delta_codecs import BlockCodec
 from dvla.common.pipeline import BufferPool, OrderedWorker
 from dvla.common.streams import WIRE_DTYPES, wire_itemsize
 from dvla.common.wire import format_from_pb, header_to_pb
@@ -246,6 +247,7 @@ def upload_messages(
     threads: int = ENCODE_THREADS,
     wire_dtype: str | None = None,
     on_sent: Callable[[], None] | None = None,
+    codec: BlockCodec | None = None,
 ) -> Iterator[pb.UploadRequest | ChunkMessage]:
     """The messages of one upload stream: open, chunks ``start_seq..`` of ``raw``, trailer.
 
@@ -258,10 +260,13 @@ def upload_messages(
 
     ``on_sent`` is called once the transport has taken the trailer, before the server's
     answer (the site sends its next long poll then).
+
+    ``codec``: the delta's lossy codec (raw holds its records); each chunk declares it,
+    its block size and its scale count.
     """
     if kind not in ("initial", "delta"):
         raise ValueError(f"upload kind {kind!r}; valid: initial, delta")
-    wire_dtype = wire_dtype or WIRE_DTYPES[kind]
+    wire_dtype = wire_dtype or ("uint8" if codec is not None else WIRE_DTYPES[kind])
     if wire_itemsize(wire_dtype) != fmt.itemsize:
         raise ValueError(f"{wire_dtype} is not {fmt.itemsize}-byte elements")
     kind_pb = pb.PAYLOAD_KIND_INITIAL if kind == "initial" else pb.PAYLOAD_KIND_DELTA
@@ -285,7 +290,12 @@ def upload_messages(
         else enc.encode_lazy(raw, start_seq, threads=threads)
     )
     for ch in chunks:
-        yield ChunkMessage(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
+        decl = (
+            ("", 0, 0)
+            if codec is None
+            else (codec.name, codec.block, ch.raw_length // codec.record_bytes)
+        )
+        yield ChunkMessage(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64, *decl)
         if stats is not None:
             stats.raw_bytes += ch.raw_length
             stats.wire_bytes += len(ch.frame)

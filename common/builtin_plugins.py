@@ -10,15 +10,20 @@ imports a strategy's server half and the server never imports a policy.
 from __future__ import annotations
 
 from dvla.common.config import (
+    Bf16CodecConfig,
     FedAdagradConfig,
     FedAdamConfig,
     FedAvgConfig,
     FedAvgMConfig,
     FedProxConfig,
     FedYogiConfig,
+    Int4CodecConfig,
+    Int8CodecConfig,
     LerobotBackendConfig,
     MedianConfig,
+    Nf4CodecConfig,
     NumpyBackendConfig,
+    TopKCodecConfig,
     TrimmedMeanConfig,
 )
 from dvla.common.plugins import (
@@ -156,7 +161,23 @@ GROOT = LerobotPolicyPlugin(
 # ------------------------------------------------------------------------- codecs
 # Today's delta codec: the float32 delta rounded to bfloat16 (round to nearest even),
 # then byte-shuffled and zstd-compressed by transfer.compression.
-BF16 = CodecPlugin("bf16", wire_dtype="bfloat16", lossless=True, title="bfloat16, lossless")
+BF16 = CodecPlugin(
+    Bf16CodecConfig, wire_dtype="bfloat16", lossless=True, title="bfloat16, lossless"
+)
+# The lossy codecs (common/delta_codecs.py): fixed-size records of bytes per block.
+_LOSSY = "dvla.common.delta_codecs:build"
+INT8 = CodecPlugin(
+    Int8CodecConfig, wire_dtype="uint8", lossless=False, build=_LOSSY, title="block-wise int8"
+)
+INT4 = CodecPlugin(
+    Int4CodecConfig, wire_dtype="uint8", lossless=False, build=_LOSSY, title="block-wise int4"
+)
+NF4 = CodecPlugin(
+    Nf4CodecConfig, wire_dtype="uint8", lossless=False, build=_LOSSY, title="block-wise NF4"
+)
+TOPK = CodecPlugin(
+    TopKCodecConfig, wire_dtype="uint8", lossless=False, build=_LOSSY, title="per-block top-k"
+)
 
 # ------------------------------------------------------------------------- runtimes
 LOCAL = RuntimePlugin("local", "decent-vla, sites on this machine")

@@ -33,7 +33,16 @@ _fixed64 = struct.Struct("<Q")
 class ChunkMessage:
     """A decoded (or to be encoded) chunk message; quacks like the protobuf one."""
 
-    __slots__ = ("frame", "raw_length_bytes", "raw_offset_bytes", "raw_xxh3_64", "seq")
+    __slots__ = (
+        "codec",
+        "codec_block_size",
+        "codec_scales",
+        "frame",
+        "raw_length_bytes",
+        "raw_offset_bytes",
+        "raw_xxh3_64",
+        "seq",
+    )
 
     def __init__(
         self,
@@ -42,12 +51,18 @@ class ChunkMessage:
         raw_length_bytes: int,
         frame: bytes | memoryview,
         raw_xxh3_64: int,
+        codec: str = "",
+        codec_block_size: int = 0,
+        codec_scales: int = 0,
     ) -> None:
         self.seq = seq
         self.raw_offset_bytes = raw_offset_bytes
         self.raw_length_bytes = raw_length_bytes
         self.frame = frame
         self.raw_xxh3_64 = raw_xxh3_64
+        self.codec = codec
+        self.codec_block_size = codec_block_size
+        self.codec_scales = codec_scales
 
     def WhichOneof(self, name: str) -> str:
         return "chunk"
@@ -58,7 +73,12 @@ class ChunkMessage:
 
     def SerializeToString(self) -> bytes:
         return encode_chunk(
-            self.seq, self.raw_offset_bytes, self.raw_length_bytes, self.frame, self.raw_xxh3_64
+            self.seq,
+            self.raw_offset_bytes,
+            self.raw_length_bytes,
+            self.frame,
+            self.raw_xxh3_64,
+            (self.codec, self.codec_block_size, self.codec_scales),
         )
 
 
@@ -71,8 +91,19 @@ def _varint(n: int) -> bytes:
     return bytes(out)
 
 
+# A lossy codec chunk's declaration: (codec name, block size, scale count).
+CodecDecl = tuple[str, int, int]
+_NO_CODEC: CodecDecl = ("", 0, 0)
+MAX_CODEC_NAME_BYTES = 64
+
+
 def chunk_message_parts(
-    seq: int, raw_offset: int, raw_length: int, frame_length: int, raw_xxh3_64: int
+    seq: int,
+    raw_offset: int,
+    raw_length: int,
+    frame_length: int,
+    raw_xxh3_64: int,
+    codec: CodecDecl = _NO_CODEC,
 ) -> tuple[bytes, bytes]:
     """The bytes protobuf would write for the message ``{chunk: {...}}`` around its frame
     (proto3: fields in number order, zero scalars left out): (before it, after it)."""
@@ -86,15 +117,28 @@ def chunk_message_parts(
     if frame_length:
         head += b"\x22" + _varint(frame_length)
     tail = b"\x29" + _fixed64.pack(raw_xxh3_64) if raw_xxh3_64 else b""
+    name, block, scales = codec
+    if name:
+        raw_name = name.encode()
+        tail += b"\x32" + _varint(len(raw_name)) + raw_name
+    if block:
+        tail += b"\x38" + _varint(block)
+    if scales:
+        tail += b"\x40" + _varint(scales)
     body = len(head) + frame_length + len(tail)
     return bytes((_OUTER_TAG,)) + _varint(body) + bytes(head), tail
 
 
 def encode_chunk(
-    seq: int, raw_offset: int, raw_length: int, frame: bytes | memoryview, raw_xxh3_64: int
+    seq: int,
+    raw_offset: int,
+    raw_length: int,
+    frame: bytes | memoryview,
+    raw_xxh3_64: int,
+    codec: CodecDecl = _NO_CODEC,
 ) -> bytes:
     """The chunk's message, with one copy of the frame."""
-    head, tail = chunk_message_parts(seq, raw_offset, raw_length, len(frame), raw_xxh3_64)
+    head, tail = chunk_message_parts(seq, raw_offset, raw_length, len(frame), raw_xxh3_64, codec)
     return b"".join((head, frame, tail))
 
 
@@ -102,7 +146,7 @@ class SerializedChunk:
     """A chunk message kept as its serialized bytes (the broadcast's, written once per
     round and sent to every site as they are); ``frame`` is a view of them."""
 
-    __slots__ = ("frame", "message", "raw_length", "raw_offset", "raw_xxh3_64", "seq")
+    __slots__ = ("codec", "frame", "message", "raw_length", "raw_offset", "raw_xxh3_64", "seq")
 
     def __init__(
         self,
@@ -113,9 +157,11 @@ class SerializedChunk:
         message: bytes,
         frame_at: int,
         frame_length: int,
+        codec: CodecDecl = _NO_CODEC,
     ) -> None:
         self.seq, self.raw_offset, self.raw_length = seq, raw_offset, raw_length
         self.raw_xxh3_64 = raw_xxh3_64
+        self.codec = codec
         self.message = message
         self.frame = memoryview(message)[frame_at : frame_at + frame_length]
 
@@ -143,14 +189,15 @@ def _parse(data: bytes) -> ChunkMessage | None:
     length, pos = _read_varint(mv, 1)
     if pos + length != len(mv):
         return None  # more than one field at the top: let protobuf sort it out
-    fields = {1: 0, 2: 0, 3: 0, 5: 0}
+    fields = {1: 0, 2: 0, 3: 0, 5: 0, 7: 0, 8: 0}
     frame: memoryview = mv[0:0]
+    codec = ""
     while pos < len(mv):
         key, pos = _read_varint(mv, pos)
         field, wire = key >> 3, key & 7
         if wire == 0:
             value, pos = _read_varint(mv, pos)
-            if field in (1, 2, 3):
+            if field in (1, 2, 3, 7, 8):
                 fields[field] = value
         elif wire == 1:
             if pos + 8 > len(mv):
@@ -164,18 +211,31 @@ def _parse(data: bytes) -> ChunkMessage | None:
                 return None
             if field == 4:
                 frame = mv[pos : pos + n]
+            elif field == 6:
+                if n > MAX_CODEC_NAME_BYTES:
+                    return None  # protobuf reads it; the server refuses the name
+                codec = bytes(mv[pos : pos + n]).decode()  # not UTF-8: protobuf's error
             pos += n
         elif wire == 5:
             pos += 4
         else:
             return None
-        if (field in (1, 2, 3) and wire != 0) or (field == 4 and wire != 2):
+        if (field in (1, 2, 3, 7, 8) and wire != 0) or (field in (4, 6) and wire != 2):
             return None
         if field == 5 and wire != 1:
             return None
     if pos != len(mv):
         return None
-    return ChunkMessage(fields[1], fields[2], fields[3] & 0xFFFFFFFF, frame, fields[5])
+    return ChunkMessage(
+        fields[1],
+        fields[2],
+        fields[3] & 0xFFFFFFFF,
+        frame,
+        fields[5],
+        codec,
+        fields[7] & 0xFFFFFFFF,
+        fields[8] & 0xFFFFFFFF,
+    )
 
 
 def chunk_decoder(fallback: Callable[[bytes], Any]) -> Callable[[bytes], Any]:

@@ -460,6 +460,73 @@ class EvalConfig(_Strict):
     max_steps: int | None = Field(None, ge=1)
 
 
+# ---------------------------------------------------------------------------- codecs
+def _is_bf16(v: Any) -> bool:
+    return getattr(v, "name", None) == "bf16"
+
+
+class Bf16CodecConfig(PluginConfig):
+    """The float32 delta rounded to bfloat16 (nearest even): lossless for the fold."""
+
+    name: Literal["bf16"] = "bf16"
+
+
+class _BlockQuantConfig(PluginConfig):
+    # Elements per block, each with its own float32 absmax scale: a power of two from
+    # 64 to 4096 (bitsandbytes uses 64 for NF4 and 256 to 4096 for 8-bit; NVFlare 64).
+    block_size: int = Field(256, ge=64, le=4096)
+    # Code delta + the residual kept from the last round, and keep what the code lost
+    # for the next (Seide et al., 2014; Karimireddy et al., 2019), in the site's state
+    # directory (client/residual.py).
+    error_feedback: bool = True
+
+    @model_validator(mode="after")
+    def _power_of_two(self) -> _BlockQuantConfig:
+        b = self.block_size
+        if b & (b - 1):
+            raise ValueError(f"block_size {b} is not a power of two; valid: 64, 128, ..., 4096")
+        return self
+
+
+class Int8CodecConfig(_BlockQuantConfig):
+    """Block-wise absmax int8: 1 byte per element plus a scale per block."""
+
+    name: Literal["int8"] = "int8"
+
+
+class Int4CodecConfig(_BlockQuantConfig):
+    """Block-wise absmax int4 (-7..7): half a byte per element plus a scale per block."""
+
+    name: Literal["int4"] = "int4"
+
+
+class Nf4CodecConfig(_BlockQuantConfig):
+    """QLoRA's NF4 code book, block-wise absmax: half a byte per element."""
+
+    name: Literal["nf4"] = "nf4"
+    block_size: int = Field(64, ge=64, le=4096)
+
+
+class TopKCodecConfig(PluginConfig):
+    """The largest ``fraction`` of each block's magnitudes, as uint16 offsets and
+    bfloat16 values (4 bytes per kept element)."""
+
+    name: Literal["topk"] = "topk"
+    # Of each block's elements, the share sent: k = ceil(fraction x block_size).
+    fraction: float = Field(0.01, gt=0, le=1)
+    # Elements per block (power of two, 64 to 65536): offsets are uint16 within a block.
+    block_size: int = Field(4096, ge=64, le=65536)
+    # As for int8: keep what was not sent for the next round.
+    error_feedback: bool = True
+
+    @model_validator(mode="after")
+    def _power_of_two(self) -> TopKCodecConfig:
+        b = self.block_size
+        if b & (b - 1):
+            raise ValueError(f"block_size {b} is not a power of two; valid: 64, 128, ..., 65536")
+        return self
+
+
 # ---------------------------------------------------------------------------- transfer
 # transfer.upload_window_bytes' default (common/wire.py says why).
 UPLOAD_WINDOW_BYTES = 4 * MiB
@@ -497,28 +564,57 @@ class TransferConfig(_Strict):
     download_window_bytes: int | None = Field(
         None, ge=64 * 1024, le=256 * MiB, exclude_if=lambda v: v is None
     )
-    # How a delta becomes wire elements, a codec plugin (common/plugins.py; bf16: today's
-    # lossless one). Left out of the dump at its default, like the windows above.
-    delta_codec: str = Field("bf16", exclude_if=lambda v: v == "bf16")
+    # How a delta becomes wire elements, a codec plugin (common/plugins.py): bf16, today's
+    # lossless one, or a lossy codec (int8, int4, nf4, topk: common/delta_codecs.py) with
+    # its own keys. A name alone (``delta_codec: int8``) takes the codec's defaults. Left
+    # out of the dump at its default, like the windows above.
+    delta_codec: SerializeAsAny[PluginConfig] = Field(
+        default_factory=lambda: Bf16CodecConfig(), exclude_if=_is_bf16
+    )
+    # The same codecs for the round's global (the master as the sites get it); the master
+    # itself stays float32. Error feedback does not apply (each round sends the model, not
+    # a step), nor does top-k (it would zero the model's other weights).
+    broadcast_codec: SerializeAsAny[PluginConfig] = Field(
+        default_factory=lambda: Bf16CodecConfig(), exclude_if=_is_bf16
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _codec_names(cls, data: Any) -> Any:
+        # ``delta_codec: int8`` is ``delta_codec: {name: int8}``.
+        if isinstance(data, dict):
+            data = dict(data)
+            for key in ("delta_codec", "broadcast_codec"):
+                if isinstance(data.get(key), str):
+                    data[key] = {"name": data[key]}
+        return data
 
     @model_validator(mode="after")
-    def _delta_codec_on_the_wire(self) -> TransferConfig:
-        # The bulk path casts, spools and folds deltas as lossless bfloat16
-        # (common/streams.py); a codec plugin of another wire type waits for that path
-        # to take one, and is refused rather than silently sent as bf16.
-        if self.delta_codec == "bf16":  # the default: no lookup (TransferConfig() at import)
-            return self
-        from dvla.common.plugins import registry
-
-        found = registry().find("codec", self.delta_codec)
-        codec = None if found is None else found.spec
-        if codec is not None and (codec.wire_dtype, codec.lossless) != ("bfloat16", True):
+    def _broadcast_codec(self) -> TransferConfig:
+        bc = self.broadcast_codec
+        if getattr(bc, "error_feedback", False):
+            if "error_feedback" in bc.model_fields_set:
+                raise ValueError(
+                    "transfer.broadcast_codec takes no error_feedback: each round broadcasts "
+                    "the model itself, so there is no residual to carry (valid: false)"
+                )
+            # A lossy codec's default is for deltas; the broadcast never feeds back.
+            object.__setattr__(
+                self, "broadcast_codec", bc.model_copy(update={"error_feedback": False})
+            )
+        if self.broadcast_codec.name == "topk":
             raise ValueError(
-                f"transfer.delta_codec {self.delta_codec!r} sends {codec.wire_dtype}"
-                f"{'' if codec.lossless else ', lossy'}; this version's delta path carries "
-                "lossless bfloat16 only (delta_codec: bf16)"
+                "transfer.broadcast_codec: topk would zero all but a fraction of the model's "
+                "weights; valid for the broadcast: bf16, int8, int4, nf4"
             )
         return self
+
+    def codec(self, kind: str) -> Any:
+        """The lossy codec of the ``delta`` or ``broadcast`` stream (common/delta_codecs.py
+        BlockCodec), or None for lossless bfloat16."""
+        from dvla.common.plugins import build_codec
+
+        return build_codec(self.delta_codec if kind == "delta" else self.broadcast_codec)
 
 
 class ServerConfig(_Strict):
@@ -669,7 +765,8 @@ def _assemble(reg: Registry) -> type[ExperimentConfig]:
     strategies = [p.spec.config for p in reg.of("strategy")]
     # The backends (backend.name); the lerobot policies narrow backend.policy instead.
     policies = [p.spec.config for p in reg.of("policy") if isinstance(p.spec, PolicyPlugin)]
-    codecs, runtimes = reg.names("codec"), reg.names("runtime")
+    codecs = [p.spec.config for p in reg.of("codec")]
+    runtimes = reg.names("runtime")
     for kind, found in (("strategy", strategies), ("policy", policies), ("codec", codecs)):
         if not found:
             raise ConfigError(f"no {kind} plugin is installed: reinstall decent-vla")
@@ -687,7 +784,11 @@ def _assemble(reg: Registry) -> type[ExperimentConfig]:
         "TransferConfig",
         __base__=TransferConfig,
         __module__=__name__,
-        delta_codec=(_names(codecs), Field("bf16", exclude_if=lambda v: v == "bf16")),
+        delta_codec=(_choice(codecs), Field(default_factory=Bf16CodecConfig, exclude_if=_is_bf16)),
+        broadcast_codec=(
+            _choice(codecs),
+            Field(default_factory=Bf16CodecConfig, exclude_if=_is_bf16),
+        ),
     )
     model: type[ExperimentConfig] = create_model(
         "ExperimentConfig",

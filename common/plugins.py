@@ -142,15 +142,25 @@ class LerobotPolicyPlugin:
 
 @dataclass(frozen=True)
 class CodecPlugin:
-    """A delta codec: how a scope's float32 values become wire elements and back."""
+    """A delta codec: how a scope's float32 values become wire elements and back
+    (``transfer.delta_codec`` and ``transfer.broadcast_codec``)."""
 
-    name: str
-    # The element type on the wire (common/tensors.py WireDType).
+    # The pydantic model of its YAML section; its ``name`` default is the YAML spelling.
+    config: type[BaseModel]
+    # The element type on the wire (common/streams.py WireDType): bfloat16 for the
+    # lossless codec, uint8 for a lossy codec's records.
     wire_dtype: str
     # Lossless: decode(encode(x)) is what the fp32 master folds, bit for bit.
     lossless: bool
+    # "module:callable" taking the config and returning a common/delta_codecs.py
+    # BlockCodec (None: the lossless bfloat16 path).
+    build: str | None = None
     title: str = ""
     kind: Kind = "codec"
+
+    @property
+    def name(self) -> str:
+        return _config_name(self.config)
 
 
 @dataclass(frozen=True)
@@ -336,7 +346,9 @@ def used_by(exp: Any, *, runtime: bool = True) -> tuple[Plugin, ...]:
     lerobot_policy = getattr(exp.backend, "policy", None)  # the lerobot backend's
     if isinstance(lerobot_policy, str):
         used.append(reg.get("policy", lerobot_policy))
-    used.append(reg.get("codec", exp.transfer.delta_codec))
+    used.append(reg.get("codec", exp.transfer.delta_codec.name))
+    if exp.transfer.broadcast_codec.name != exp.transfer.delta_codec.name:
+        used.append(reg.get("codec", exp.transfer.broadcast_codec.name))
     if runtime:
         used.append(reg.get("runtime", exp.fl.execution))
     return tuple(used)
@@ -345,3 +357,22 @@ def used_by(exp: Any, *, runtime: bool = True) -> tuple[Plugin, ...]:
 def used_records(exp: Any, *, runtime: bool = True) -> list[dict[str, str]]:
     """``used_by`` as a run directory's plugins.json and rounds.jsonl record it."""
     return [p.record() for p in used_by(exp, runtime=runtime)]
+
+
+_CODECS: dict[str, Any] = {}
+
+
+def build_codec(config: BaseModel) -> Any:
+    """The BlockCodec (common/delta_codecs.py) a codec config builds, or None for the
+    lossless bfloat16 path; one per distinct config."""
+    name = getattr(config, "name", "bf16")
+    if name == "bf16":
+        return None
+    key = config.model_dump_json()
+    codec = _CODECS.get(key)
+    if codec is None:
+        spec = registry().get("codec", name).spec
+        if spec.build is None:
+            return None
+        codec = _CODECS[key] = resolve(spec.build)(config)
+    return codec

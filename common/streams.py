@@ -7,6 +7,10 @@ chunks and compressed as ``transfer.compression`` says:
 - ``broadcast``: the round's global, the bfloat16 image of the float32 master;
 - ``delta``: a site's update, local - global taken in float32, sent as bfloat16.
 
+Under a lossy codec (``transfer.delta_codec`` / ``transfer.broadcast_codec``: int8, int4,
+nf4, topk) the delta or the broadcast is instead the codec's fixed-size records, bytes on
+the wire (``uint8``), each chunk a whole number of records (common/delta_codecs.py).
+
 The server (upload rules, the broadcast, the format it tells registrants) and the site
 (its uploads, the download it resumes from its spool) each need these formats; they take
 them from ``scope_format`` so that the two ends cannot drift apart. Nothing here knows
@@ -18,10 +22,11 @@ from __future__ import annotations
 from typing import Literal, Protocol
 
 from dvla.common.codec import Compression, StreamFormat
+from dvla.common.delta_codecs import BlockCodec
 from dvla.common.tensors import Manifest
 
 StreamKind = Literal["initial", "broadcast", "delta"]
-WireDType = Literal["float32", "bfloat16", "float16"]
+WireDType = Literal["float32", "bfloat16", "float16", "uint8"]
 
 # The wire dtype of each stream of the scope.
 WIRE_DTYPES: dict[StreamKind, WireDType] = {
@@ -29,7 +34,7 @@ WIRE_DTYPES: dict[StreamKind, WireDType] = {
     "broadcast": "bfloat16",
     "delta": "bfloat16",
 }
-_ITEMSIZE: dict[str, int] = {"float32": 4, "bfloat16": 2, "float16": 2}
+_ITEMSIZE: dict[str, int] = {"float32": 4, "bfloat16": 2, "float16": 2, "uint8": 1}
 
 
 class StreamSettings(Protocol):
@@ -50,11 +55,36 @@ def wire_itemsize(wire_dtype: str) -> int:
         raise ValueError(f"wire dtype {wire_dtype!r}; valid: {sorted(_ITEMSIZE)}") from None
 
 
+def stream_codec(transfer: StreamSettings, kind: StreamKind) -> BlockCodec | None:
+    """The lossy codec of the ``kind`` stream (None: the kind's lossless wire dtype)."""
+    codec = getattr(transfer, "codec", None)  # TransferConfig has it; a bare stand-in not
+    if kind == "initial" or codec is None:
+        return None
+    got: BlockCodec | None = codec(kind)
+    return got
+
+
+def wire_dtype_of(transfer: StreamSettings, kind: StreamKind) -> WireDType:
+    """The wire dtype the ``kind`` stream's header declares."""
+    return "uint8" if stream_codec(transfer, kind) is not None else WIRE_DTYPES[kind]
+
+
 def scope_format(transfer: StreamSettings, manifest: Manifest, kind: StreamKind) -> StreamFormat:
     """The format of the ``kind`` stream of a scope of ``manifest``'s shape."""
     if kind not in WIRE_DTYPES:
         raise ValueError(f"stream kind {kind!r}; valid: {sorted(WIRE_DTYPES)}")
+    codec = stream_codec(transfer, kind)
+    if codec is not None:
+        return codec_format(transfer, codec, manifest.numel)
     itemsize = wire_itemsize(WIRE_DTYPES[kind])
     return StreamFormat(
         transfer.compression, transfer.chunk_size_bytes, itemsize, manifest.numel * itemsize
     )
+
+
+def codec_format(transfer: StreamSettings, codec: BlockCodec, numel: int) -> StreamFormat:
+    """A codec stream: whole records per chunk (as many as ``chunk_size_bytes`` holds),
+    zstd over them (records have no byte planes to shuffle)."""
+    compression: Compression = "none" if transfer.compression == "none" else "zstd"
+    per = codec.records_per_chunk(transfer.chunk_size_bytes)
+    return StreamFormat(compression, per * codec.record_bytes, 1, codec.stream_bytes(numel))

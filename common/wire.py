@@ -19,6 +19,7 @@ DTYPE_TO_PB = {
     "float32": pb.DTYPE_FLOAT32,
     "bfloat16": pb.DTYPE_BFLOAT16,
     "float16": pb.DTYPE_FLOAT16,
+    "uint8": pb.DTYPE_UINT8,
 }
 DTYPE_FROM_PB = {v: k for k, v in DTYPE_TO_PB.items()}
 COMPRESSION_TO_PB: dict[Compression, int] = {

@@ -1,5 +1,10 @@
 """Fold a round's spooled bf16 updates into the float32 master, block by block.
 
+An update of a lossy codec (int8, int4, nf4, topk: common/delta_codecs.py) is spooled as
+its records and decoded one fold block at a time into a shared float32 buffer, so a
+quantized round costs no float32 copy of any site's update either; strategies see the
+decoded float32 blocks.
+
 Updates are read from their spool files (block by block) in site-id order, so a fixed set
 of updates gives a bit-identical master whatever order they arrived in: floating-point
 addition is not associative, and arrival order must not leak into the result. Each
@@ -21,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dvla.common.delta_codecs import BlockCodec
 from dvla.common.tensors import fast_kernels
 from dvla.server.strategy import Strategy, SurveyingStrategy
 
@@ -31,8 +37,9 @@ WINDOW_BYTES = 4 << 20  # of each spool mapped at a time (SpoolReader)
 @dataclass(frozen=True)
 class SpooledUpdate:
     site_id: str
-    path: Path  # raw bf16 stream of the delta, manifest order
+    path: Path  # raw bf16 stream of the delta, manifest order (or its codec's records)
     weight: float  # sample count (frames or episodes)
+    codec: BlockCodec | None = None  # the delta's lossy codec (None: bf16)
 
 
 @dataclass(frozen=True)
@@ -60,28 +67,54 @@ class SpoolReader:
     restarted server folds the round again from its spools.
     """
 
-    def __init__(self, path: Path, numel: int) -> None:
+    def __init__(self, path: Path, numel: int, codec: BlockCodec | None = None) -> None:
+        self.codec = codec
+        want = 2 * numel if codec is None else codec.stream_bytes(numel)
         self.fd = os.open(path, os.O_RDONLY)
         self.size = os.fstat(self.fd).st_size
-        if self.size != 2 * numel:
+        if self.size != want:
             os.close(self.fd)
             raise ValueError(
-                f"spooled update {path} holds {self.size} bytes, the scope needs {2 * numel}"
+                f"spooled update {path} holds {self.size} bytes, the scope needs {want}"
             )
         self._map: mmap.mmap | None = None
         self._lo = self._hi = 0  # the mapped window, in bytes
+        # A lossy update's last block, decoded whole (it may pass the scope's end).
+        self._scratch = np.empty(0 if codec is None else codec.block, np.float32)
 
-    def read(self, start: int, stop: int) -> np.ndarray:
-        lo, hi = 2 * start, 2 * stop
+    def _bytes(self, lo: int, hi: int, dtype: type) -> np.ndarray:
         if hi <= lo:
-            return np.empty(0, dtype=np.uint16)
+            return np.empty(0, dtype=dtype)
         if self._map is None or lo < self._lo or hi > self._hi:
             self._release()
             base = lo - lo % mmap.ALLOCATIONGRANULARITY
             end = min(self.size, max(hi, base + WINDOW_BYTES))
             self._map = mmap.mmap(self.fd, end - base, access=mmap.ACCESS_READ, offset=base)
             self._lo, self._hi = base, end
-        return np.frombuffer(self._map, np.uint16, count=stop - start, offset=lo - self._lo)
+        count = (hi - lo) // np.dtype(dtype).itemsize
+        return np.frombuffer(self._map, dtype, count=count, offset=lo - self._lo)
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        """Elements ``start:stop`` of a bf16 update, as their bits."""
+        return self._bytes(2 * start, 2 * stop, np.uint16)
+
+    def read_f32(self, start: int, stop: int, out: np.ndarray) -> np.ndarray:
+        """Elements ``start:stop`` as float32, into ``out`` (``start``: a fold block's)."""
+        c = self.codec
+        if c is None:
+            u = out.view(np.uint32)
+            u[...] = self.read(start, stop)
+            u <<= 16
+            return out
+        first, last = start // c.block, -(-stop // c.block)
+        records = self._bytes(first * c.record_bytes, last * c.record_bytes, np.uint8)
+        full = (stop - start) // c.block * c.block
+        if full:
+            c.decode(records[: full // c.block * c.record_bytes], out[:full])
+        if full < stop - start:  # the scope's last block, padded
+            c.decode(records[full // c.block * c.record_bytes :], self._scratch)
+            out[full:] = self._scratch[: stop - start - full]
+        return out
 
     def _release(self) -> None:
         m, self._map = self._map, None
@@ -114,6 +147,7 @@ class _Block:
         self._buf = buf32
         self._acc = np.empty(buf32.size, dtype=np.float32)  # mean()'s, reused across blocks
         self._stack: np.ndarray | None = None  # flat, reused across blocks
+        self._lossless = all(r.codec is None for r in readers)  # the bf16 kernel takes them
         self.start = 0
         self.stop = 0
         self.scope_numel = 0
@@ -122,9 +156,7 @@ class _Block:
         """Update ``i``'s block as float32, cast into ``into`` (uint32, the block's length)
         or into the shared buffer."""
         u = self._buf[: self.stop - self.start] if into is None else into
-        u[...] = self._readers[i].read(self.start, self.stop)  # uint16 -> uint32
-        u <<= 16
-        f = u.view(np.float32)
+        f = self._readers[i].read_f32(self.start, self.stop, u.view(np.float32))
         if self._roots is not None and self._roots[i] != 0:
             f *= self._roots[i]
             f *= self._roots[i]
@@ -134,7 +166,7 @@ class _Block:
 
     def mean(self) -> np.ndarray:
         n = self.stop - self.start
-        k = fast_kernels(n) if self._roots is None else None
+        k = fast_kernels(n) if self._roots is None and self._lossless else None
         if k is not None:  # the same float32 operations, one pass per update
             acc = self._acc[:n]  # the kernel's first pass takes it as zeros
             for i, w in enumerate(self.weights):
@@ -173,13 +205,13 @@ def update_norms(updates: Sequence[SpooledUpdate], numel: int) -> list[float]:
     """
     norms = []
     for u in updates:
-        r = SpoolReader(u.path, numel)
+        r = SpoolReader(u.path, numel, u.codec)
         total = 0.0
+        buf = np.empty(min(BLOCK_ELEMS, numel), np.float32)
         try:
             for s in range(0, numel, BLOCK_ELEMS):
-                f = (r.read(s, min(s + BLOCK_ELEMS, numel)).astype(np.uint32) << 16).view(
-                    np.float32
-                )
+                stop = min(s + BLOCK_ELEMS, numel)
+                f = r.read_f32(s, stop, buf[: stop - s])
                 with np.errstate(over="ignore"):
                     sq = float(np.dot(f, f))
                 if not math.isfinite(sq):
@@ -308,7 +340,7 @@ def _fold(
     n_block = min(BLOCK_ELEMS, numel)
     scratch = np.empty(n_block if dry else 0, np.float32)
     scratch_state = {k: np.empty(n_block if dry else 0, np.float32) for k in state}
-    readers = [SpoolReader(u.path, numel) for u in ordered]
+    readers = [SpoolReader(u.path, numel, u.codec) for u in ordered]
     # An overflow is found below, block by block, and refused: not a warning to print.
     with contextlib.ExitStack() as done, np.errstate(over="ignore", invalid="ignore"):
         for r in readers:

@@ -16,7 +16,7 @@ from collections.abc import Iterable, Iterator
 from typing import Any
 
 from dvla.common.pipeline import BufferPool
-from dvla.common.streams import WIRE_DTYPES, scope_format
+from dvla.common.streams import scope_format, wire_dtype_of
 from dvla.common.wire import header_to_pb, round_config_to_pb
 from dvla.server.admission import Admission
 from dvla.server.caller import Caller
@@ -126,7 +126,7 @@ class FederationAPI:
             upload_initial=info["upload_initial"],
             completed_rounds=info["completed_rounds"],
             total_rounds=self.fed.total_rounds,
-            upload_format=header_to_pb(fmt, WIRE_DTYPES["delta"], b""),
+            upload_format=header_to_pb(fmt, wire_dtype_of(self.fed.exp.transfer, "delta"), b""),
             heartbeat_interval_s=self.fed.exp.server.lease_s / 4,
         )
 

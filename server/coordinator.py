@@ -172,7 +172,8 @@ class Coordinator:
         model = fed.writable_model()
         updates = r.updates
         weights = _weights(updates, r.shards, fed.exp.data.weighting)
-        spooled = [SpooledUpdate(u.site_id, u.path, weights[u.site_id]) for u in updates]
+        codec = fed.exp.transfer.codec("delta")
+        spooled = [SpooledUpdate(u.site_id, u.path, weights[u.site_id], codec) for u in updates]
         fold = guarded_fold(
             model.master,
             spooled,

@@ -420,7 +420,15 @@ class Federation:
                 return None, committed
             directory = self.layout.round_uploads(round)
             sess = self._sessions.open(
-                directory, site_id, round, kind, fmt, sha256, wire_dtype, start_seq
+                directory,
+                site_id,
+                round,
+                kind,
+                fmt,
+                sha256,
+                wire_dtype,
+                start_seq,
+                codec=self.exp.transfer.codec("delta") if kind == "delta" else None,
             )
             return sess, None
 
@@ -577,7 +585,13 @@ class Federation:
         the next chunk the spool holds (the round plan says which)."""
         d = self.layout.round_uploads(number)
         carried = load_records(d, "delta", self.exp.transfer.chunk_size_bytes)
-        found = resume_sessions(d, "delta", self.stream_format("delta"), set(carried))
+        found = resume_sessions(
+            d,
+            "delta",
+            self.stream_format("delta"),
+            set(carried),
+            codec=self.exp.transfer.codec("delta"),
+        )
         draw = None
         # OSError: the round never opened; the others: a selection a machine crash tore.
         with contextlib.suppress(OSError, ValueError, KeyError, TypeError):

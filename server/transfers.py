@@ -40,6 +40,8 @@ _STREAM_CODES = {
     "bad_digest": "DATA_LOSS",
     "chunk_too_large": "RESOURCE_EXHAUSTED",
 }
+# Refusals of the update's own bytes: the session is dropped and the site starts over.
+_BAD_UPDATE = frozenset({"nonfinite", "bad_digest", "malformed", "codec_scale", "codec_index"})
 _KIND_FROM_PB = {pb.PAYLOAD_KIND_INITIAL: "initial", pb.PAYLOAD_KIND_DELTA: "delta"}
 # What a download posted ahead of its round (DownloadRequest.wait_s) may end with.
 _NO_ROUND_YET = frozenset({"round_not_open", "not_selected"})
@@ -238,7 +240,13 @@ class Transfers:
             c, buf = item
             try:
                 sess.accept(
-                    c.seq, c.raw_offset_bytes, c.raw_length_bytes, c.frame, c.raw_xxh3_64, buf
+                    c.seq,
+                    c.raw_offset_bytes,
+                    c.raw_length_bytes,
+                    c.frame,
+                    c.raw_xxh3_64,
+                    buf,
+                    (c.codec, c.codec_block_size, c.codec_scales),
                 )
             finally:
                 pool.give(buf)
@@ -271,7 +279,7 @@ class Transfers:
             raise
         except StreamError as err:
             pipe.close()
-            if err.reason in ("nonfinite", "bad_digest", "malformed"):
+            if err.reason in _BAD_UPDATE:
                 self.fed.drop_session(sess)  # the update itself is bad: start over
             code = _STREAM_CODES.get(err.reason, "INVALID_ARGUMENT")
             raise count_refusal(

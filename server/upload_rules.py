@@ -10,7 +10,7 @@ import math
 
 from dvla.common.codec import StreamFormat
 from dvla.common.peer_text import echo
-from dvla.common.streams import WIRE_DTYPES, StreamKind, StreamSettings, scope_format
+from dvla.common.streams import StreamKind, StreamSettings, scope_format, wire_dtype_of
 from dvla.server.rounds import RoundState
 from dvla.server.sites import FederationError
 from dvla.server.uploads import UploadRecord
@@ -113,7 +113,7 @@ def check_upload_open(
         stream = "delta"
     else:
         raise _bad("bad_kind", f"payload kind {kind!r}; valid: initial, delta")
-    want_dtype = WIRE_DTYPES[stream]
+    want_dtype = wire_dtype_of(transfer, stream)
     if wire_dtype != want_dtype:
         raise _bad("wire_dtype", f"a {kind} upload travels as {want_dtype}, got {wire_dtype}")
     manifest, _ = state.scope()

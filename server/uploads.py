@@ -36,6 +36,7 @@ import numpy as np
 import structlog
 
 from dvla.common.atomic import open_in_place, pwrite_all, write_json_atomic
+from dvla.common.chunkwire import CodecDecl
 from dvla.common.codec import (
     StreamDigest,
     StreamError,
@@ -45,6 +46,8 @@ from dvla.common.codec import (
     file_digest,
     spooled_prefix,
 )
+from dvla.common.delta_codecs import BlockCodec, CodecError
+from dvla.common.peer_text import clip
 from dvla.common.state_layout import slot_path
 from dvla.common.tensors import bf16_has_nonfinite, f32_has_nonfinite
 from dvla.server.sites import FederationError
@@ -123,8 +126,12 @@ class UploadSession:
         sha256: bytes,
         wire_dtype: str,
         _resume: tuple[StreamVerifier, int] | None = None,
+        codec: BlockCodec | None = None,
     ) -> None:
         self.directory = directory
+        # The experiment's lossy delta codec (None: a lossless stream): what each chunk
+        # must declare, and what checks its records.
+        self.codec = codec
         self.site_id = site_id
         self.round = round
         self.kind = kind
@@ -182,14 +189,19 @@ class UploadSession:
         frame: bytes,
         raw_xxh3_64: int,
         buf: bytearray | None = None,
+        codec_decl: CodecDecl = ("", 0, 0),
     ) -> None:
         """``buf``: a decode buffer the caller lends (a pool shared by every stream);
-        without one of a chunk's size the session keeps its own while a stream runs."""
+        without one of a chunk's size the session keeps its own while a stream runs.
+        ``codec_decl``: what the chunk declares of its codec (name, block size, scales)."""
         # What the chunk claims is checked against the session's format before anything
         # is sized from it: the decode buffer is one chunk of this experiment, at most.
+        check_codec_name(self.codec, codec_decl)
         length = check_chunk_header(
             self.fmt, self.verifier.next_seq, seq, raw_offset, raw_length, len(frame)
         )
+        if self.codec is not None:
+            check_codec_count(self.codec, seq, length, codec_decl[2])
         if buf is None or len(buf) < length:
             if self._buf is None:
                 self._buf = bytearray(self.fmt.chunk_size)
@@ -197,14 +209,24 @@ class UploadSession:
         raw = self.verifier.check(
             seq, raw_offset, raw_length, frame, raw_xxh3_64, memoryview(buf)[:length]
         )
-        values = np.frombuffer(
-            raw, dtype=np.uint16 if self.wire_dtype == "bfloat16" else np.float32
-        )
-        bad = (
-            bf16_has_nonfinite(values)
-            if self.wire_dtype == "bfloat16"
-            else f32_has_nonfinite(values)
-        )
+        if self.codec is not None:
+            try:  # scales finite, offsets in range and ascending, values finite
+                self.codec.check(
+                    np.frombuffer(raw, np.uint8),
+                    first=raw_offset // self.codec.record_bytes,
+                )
+            except CodecError as err:
+                raise StreamError(err.reason, f"chunk {seq}: {err}") from None
+            bad = False
+        else:
+            values = np.frombuffer(
+                raw, dtype=np.uint16 if self.wire_dtype == "bfloat16" else np.float32
+            )
+            bad = (
+                bf16_has_nonfinite(values)
+                if self.wire_dtype == "bfloat16"
+                else f32_has_nonfinite(values)
+            )
         if bad:
             raise StreamError(
                 "nonfinite", f"chunk {seq} holds NaN or Inf values; an update must be finite"
@@ -245,7 +267,9 @@ class UploadSession:
         self.sums_path.unlink(missing_ok=True)
 
     @classmethod
-    def resume(cls, meta_path: Path, fmt: StreamFormat) -> UploadSession | None:
+    def resume(
+        cls, meta_path: Path, fmt: StreamFormat, codec: BlockCodec | None = None
+    ) -> UploadSession | None:
         """The unfinished session ``meta_path`` describes, up to the first chunk whose
         spooled bytes do not match their recorded XXH3-64 (None if it is not for ``fmt``)."""
         meta = json.loads(meta_path.read_text())
@@ -277,6 +301,37 @@ class UploadSession:
             bytes.fromhex(meta["sha256"]),
             str(meta["wire_dtype"]),
             _resume=(StreamVerifier(fmt, seq, hasher), wire),
+            codec=codec,
+        )
+
+
+def check_codec_name(codec: BlockCodec | None, decl: CodecDecl) -> None:
+    """The codec and block size a chunk declares are the experiment's (checked before
+    anything of the chunk is read)."""
+    name, block, _ = decl
+    want = codec.name if codec is not None else ""
+    if name != want:
+        raise StreamError(
+            "codec_mismatch",
+            f"chunk declares codec {clip(name)!r}; this experiment's deltas are "
+            + (f"{want} (transfer.delta_codec)" if want else "lossless bf16, no codec"),
+        )
+    if codec is not None and block != codec.block:
+        raise StreamError(
+            "codec_block_size",
+            f"chunk declares block size {block}; this experiment's {codec.name} codec uses "
+            f"{codec.block}",
+        )
+
+
+def check_codec_count(codec: BlockCodec, seq: int, length: int, scales: int) -> None:
+    """The scale count a chunk declares is the number of records its span holds."""
+    want = length // codec.record_bytes
+    if scales != want or length % codec.record_bytes:
+        raise StreamError(
+            "codec_count",
+            f"chunk {seq} declares {scales} scales; its {length} bytes hold {want} "
+            f"{codec.name} records of {codec.record_bytes} bytes",
         )
 
 
@@ -322,7 +377,11 @@ def load_records(directory: Path, kind: str, chunk_size: int) -> dict[str, Uploa
 
 
 def resume_sessions(
-    directory: Path, kind: str, fmt: StreamFormat, skip: set[str]
+    directory: Path,
+    kind: str,
+    fmt: StreamFormat,
+    skip: set[str],
+    codec: BlockCodec | None = None,
 ) -> dict[str, UploadSession]:
     """Unfinished uploads of one round that a restarted server carries on, by site.
 
@@ -335,7 +394,7 @@ def resume_sessions(
         sess = None
         if site_id not in skip:
             try:
-                sess = UploadSession.resume(meta, fmt)
+                sess = UploadSession.resume(meta, fmt, codec)
             except (OSError, ValueError, KeyError, TypeError) as err:
                 log.warning("upload.resume_dropped", site=site_id, kind=kind, error=str(err))
         if sess is None:
@@ -374,6 +433,7 @@ class OpenUploads:
         sha256: bytes,
         wire_dtype: str,
         start_seq: int,
+        codec: BlockCodec | None = None,
     ) -> UploadSession:
         """The session a stream starting at chunk ``start_seq`` feeds: a new one at chunk
         0 (replacing an unfinished one of another update), else the unfinished one, which
@@ -390,7 +450,9 @@ class OpenUploads:
                     "resume_mismatch",
                     f"no unfinished upload to resume at chunk {start_seq}; start at chunk 0",
                 )
-            sess = UploadSession(directory, site_id, round, kind, fmt, sha256, wire_dtype)
+            sess = UploadSession(
+                directory, site_id, round, kind, fmt, sha256, wire_dtype, codec=codec
+            )
             self._by_key[key] = sess
         elif start_seq != sess.committed_chunks:
             raise FederationError(

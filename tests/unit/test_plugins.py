@@ -23,6 +23,7 @@ from dvla.common.config import (
     export_json_schema,
     parse_config,
 )
+from dvla.common.delta_codecs import AbsmaxCodec
 from dvla.common.plugins import PluginError, Registry, StrategyPlugin, discover
 from dvla.common.round_config import check_round_config, site_config_keys
 from dvla.server.sites import FederationError, check_plugins
@@ -208,15 +209,35 @@ def test_a_site_that_declares_nothing_is_refused_only_for_a_third_party_plugin()
         check_plugins(SERVER, SERVER[:1], "site-a")  # declares some: must declare all
 
 
-def test_a_codec_the_delta_path_cannot_carry_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+class SignConfig(PluginConfig):
+    """A third-party codec's section: signSGD-like, one scale per block of 64."""
+
+    name: Literal["sign"] = "sign"
+    error_feedback: bool = True
+
+
+def build_sign(cfg: SignConfig) -> AbsmaxCodec:
+    return AbsmaxCodec("sign", 64, cfg.error_feedback, bits=4)
+
+
+def test_a_codec_plugin_is_spelled_in_yaml_and_builds_its_codec(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     real = plugins.registry()
-    int8 = plugins.CodecPlugin("int8", wire_dtype="int8", lossless=False)
-    reg = Registry((*real.plugins, plugins.Plugin("codec", "int8", int8, "q", "1", "q:I")))
+    sign = plugins.CodecPlugin(
+        SignConfig, wire_dtype="uint8", lossless=False, build=f"{__name__}:build_sign"
+    )
+    reg = Registry((*real.plugins, plugins.Plugin("codec", "sign", sign, "q", "1", "q:S")))
     monkeypatch.setattr(plugins, "registry", lambda: reg)
-    exp = {"name": "t", "backend": {"name": "numpy"}, "transfer": {"delta_codec": "int8"}}
-    with pytest.raises(ConfigError, match=r"'int8' sends int8, lossy; .*lossless bfloat16 only"):
-        parse_config(exp)
-    assert parse_config(exp | {"transfer": {}}).transfer.delta_codec == "bf16"
+    exp = {"name": "t", "backend": {"name": "numpy"}, "transfer": {"delta_codec": "sign"}}
+    cfg = parse_config(exp)
+    assert cfg.transfer.delta_codec == SignConfig()
+    codec = cfg.transfer.codec("delta")
+    assert (codec.name, codec.block, codec.error_feedback) == ("sign", 64, True)
+    assert cfg.transfer.codec("broadcast") is None  # the broadcast stays bf16
+    with pytest.raises(ConfigError, match=r"valid names: bf16, int4, int8, nf4, topk, sign"):
+        parse_config(exp | {"transfer": {"delta_codec": "zip"}})
+    assert parse_config(exp | {"transfer": {}}).transfer.delta_codec.name == "bf16"
 
 
 def test_a_distribution_on_the_path_is_found_without_touching_this_repository(

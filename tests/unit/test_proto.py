@@ -49,6 +49,9 @@ def test_wire_contract_is_frozen() -> None:
         "raw_length_bytes": 3,
         "frame": 4,
         "raw_xxh3_64": 5,
+        "codec": 6,
+        "codec_block_size": 7,
+        "codec_scales": 8,
     }
     for enum in pb.DESCRIPTOR.enum_types_by_name.values():
         assert enum.values[0].name.endswith("_UNSPECIFIED") and enum.values[0].number == 0

@@ -13,6 +13,7 @@ class DType(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     DTYPE_FLOAT32: _ClassVar[DType]
     DTYPE_BFLOAT16: _ClassVar[DType]
     DTYPE_FLOAT16: _ClassVar[DType]
+    DTYPE_UINT8: _ClassVar[DType]
 
 class Compression(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -38,6 +39,7 @@ DTYPE_UNSPECIFIED: DType
 DTYPE_FLOAT32: DType
 DTYPE_BFLOAT16: DType
 DTYPE_FLOAT16: DType
+DTYPE_UINT8: DType
 COMPRESSION_UNSPECIFIED: Compression
 COMPRESSION_NONE: Compression
 COMPRESSION_ZSTD: Compression
@@ -62,18 +64,24 @@ class TensorSpec(_message.Message):
     def __init__(self, name: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., dtype: _Optional[_Union[DType, str]] = ...) -> None: ...
 
 class Chunk(_message.Message):
-    __slots__ = ("seq", "raw_offset_bytes", "raw_length_bytes", "frame", "raw_xxh3_64")
+    __slots__ = ("seq", "raw_offset_bytes", "raw_length_bytes", "frame", "raw_xxh3_64", "codec", "codec_block_size", "codec_scales")
     SEQ_FIELD_NUMBER: _ClassVar[int]
     RAW_OFFSET_BYTES_FIELD_NUMBER: _ClassVar[int]
     RAW_LENGTH_BYTES_FIELD_NUMBER: _ClassVar[int]
     FRAME_FIELD_NUMBER: _ClassVar[int]
     RAW_XXH3_64_FIELD_NUMBER: _ClassVar[int]
+    CODEC_FIELD_NUMBER: _ClassVar[int]
+    CODEC_BLOCK_SIZE_FIELD_NUMBER: _ClassVar[int]
+    CODEC_SCALES_FIELD_NUMBER: _ClassVar[int]
     seq: int
     raw_offset_bytes: int
     raw_length_bytes: int
     frame: bytes
     raw_xxh3_64: int
-    def __init__(self, seq: _Optional[int] = ..., raw_offset_bytes: _Optional[int] = ..., raw_length_bytes: _Optional[int] = ..., frame: _Optional[bytes] = ..., raw_xxh3_64: _Optional[int] = ...) -> None: ...
+    codec: str
+    codec_block_size: int
+    codec_scales: int
+    def __init__(self, seq: _Optional[int] = ..., raw_offset_bytes: _Optional[int] = ..., raw_length_bytes: _Optional[int] = ..., frame: _Optional[bytes] = ..., raw_xxh3_64: _Optional[int] = ..., codec: _Optional[str] = ..., codec_block_size: _Optional[int] = ..., codec_scales: _Optional[int] = ...) -> None: ...
 
 class StreamTrailer(_message.Message):
     __slots__ = ("num_chunks", "total_raw_bytes", "sha256")
