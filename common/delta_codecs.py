@@ -18,10 +18,10 @@ block); ``topk`` keeps the ``k = ceil(fraction x block)`` largest magnitudes of 
 Fixed-size records let a receiver size and check everything from the experiment alone:
 a chunk of the stream holds whole records, declares how many, and each record is checked
 (its scale finite and non-negative, its offsets in range and strictly ascending, its
-values finite) before it is spooled (``CodecError`` with a stable reason). A block never
-spans the server's 64 Ki-element fold block (``block`` is a power of two), so the fold
-decodes each spooled update one fold block at a time into a shared buffer: there is no
-float32 copy of any site's update.
+values finite: whatever passes decodes to finite float32) before it is spooled
+(``CodecError`` with a stable reason). A block never spans the server's 64 Ki-element
+fold block (``block`` is a power of two), so the fold decodes each spooled update one fold
+block at a time into a shared buffer: there is no float32 copy of any site's update.
 
 Error feedback (Seide et al., 2014; Karimireddy et al., 2019) is the site's
 (``client/residual.py``): it codes ``delta + residual`` and keeps what the code lost as
@@ -33,6 +33,7 @@ A codec is a plugin (``dvla.codecs``, common/plugins.py); these are decent-vla's
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -152,6 +153,31 @@ class BlockCodec:
         return out
 
 
+_F32_MAX = np.finfo(np.float32).max
+
+
+@functools.cache
+def _max_scale(bits: int) -> np.float32:
+    """The largest absmax whose most negative code (int8's -128, int4's -8: the encoder
+    never writes them, a peer may) still decodes, as ``AbsmaxCodec.decode`` computes it,
+    to a finite float32: a finite scale near float32's top otherwise decodes to -Inf."""
+    top = np.float32((1 << (bits - 1)) - 1)
+    step, worst = np.float32(1 / int(top)), -(top + np.float32(1))
+    s = np.float32(_F32_MAX / -worst * top)
+    with np.errstate(over="ignore"):
+        while not np.isfinite(worst * (s * step)):  # the ulp the division rounded up
+            s = np.nextafter(s, np.float32(0))
+    return s
+
+
+def _has_unwritten_code(body: np.ndarray, bits: int) -> np.ndarray:
+    """Per record (rows of ``body``, its codes): whether it holds int8's -128 or int4's
+    -8, the code ``AbsmaxCodec.encode`` clips away."""
+    hit = body == 0x80 if bits == 8 else ((body & 0x0F) == 0) | ((body >> 4) == 0)
+    out: np.ndarray = hit.any(axis=1)
+    return out
+
+
 def _scales(rec: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(rec[:, :4]).view(np.float32).reshape(-1)
 
@@ -219,15 +245,23 @@ class AbsmaxCodec(BlockCodec):
         return out
 
     def check(self, records: np.ndarray, first: int = 0) -> None:
-        s = _scales(records.reshape(-1, self.record_bytes))
+        rec = records.reshape(-1, self.record_bytes)
+        s = _scales(rec)
         bad = ~(np.isfinite(s) & (s >= 0))
+        if not self.nf4:  # NF4's codes lie in [-1, 1]: any finite scale decodes finite
+            over = np.flatnonzero(s > _max_scale(self.bits))  # NaN compares False
+            if over.size:
+                bad[over[_has_unwritten_code(rec[over, 4:], self.bits)]] = True
         if bad.any():
             i = int(np.argmax(bad))
-            raise CodecError(
-                "codec_scale",
-                f"record {first + i} has scale {float(s[i])!r}; a scale must be finite and "
-                "non-negative",
-            )
+            why = "a scale must be finite and non-negative"
+            if np.isfinite(s[i]) and s[i] >= 0:
+                why = (
+                    f"above {float(_max_scale(self.bits)):.7g} a record may not hold the code "
+                    f"{-(1 << (self.bits - 1))}, which no encoder writes and which decodes "
+                    "past float32's range"
+                )
+            raise CodecError("codec_scale", f"record {first + i} has scale {float(s[i])!r}; {why}")
 
 
 @dataclass(frozen=True)
@@ -293,7 +327,11 @@ class TopKCodec(BlockCodec):
                     "a record's offsets are strictly ascending",
                 )
         if bf16_has_nonfinite(rec[:, k:]):
-            raise CodecError("nonfinite", "a top-k value is NaN or Inf; an update must be finite")
+            i = int(np.argmax(((rec[:, k:] & 0x7F80) == 0x7F80).any(axis=1)))  # exponent all ones
+            raise CodecError(
+                "nonfinite",
+                f"record {first + i} holds a NaN or Inf value; an update must be finite",
+            )
 
 
 def build(config: Any) -> BlockCodec:

@@ -21,8 +21,9 @@ from __future__ import annotations
 
 from typing import Literal, Protocol
 
-from dvla.common.codec import Compression, StreamFormat
+from dvla.common.codec import Compression, StreamError, StreamFormat
 from dvla.common.delta_codecs import BlockCodec
+from dvla.common.peer_text import clip
 from dvla.common.tensors import Manifest
 
 StreamKind = Literal["initial", "broadcast", "delta"]
@@ -88,3 +89,37 @@ def codec_format(transfer: StreamSettings, codec: BlockCodec, numel: int) -> Str
     compression: Compression = "none" if transfer.compression == "none" else "zstd"
     per = codec.records_per_chunk(transfer.chunk_size_bytes)
     return StreamFormat(compression, per * codec.record_bytes, 1, codec.stream_bytes(numel))
+
+
+def check_codec_name(
+    codec: BlockCodec | None, decl: tuple[str, int, int], kind: StreamKind = "delta"
+) -> None:
+    """The codec and block size a chunk declares (``decl``: name, block size, scale
+    count, as common/chunkwire.CodecDecl) are the experiment's for the ``kind`` stream:
+    checked before anything of the chunk is read, by the server for an upload and by
+    the site for the broadcast (StreamError)."""
+    name, block, _ = decl
+    want = codec.name if codec is not None else ""
+    if name != want:
+        raise StreamError(
+            "codec_mismatch",
+            f"chunk declares codec {clip(name)!r}; this experiment's {kind} stream is "
+            + (f"{want} (transfer.{kind}_codec)" if want else f"{WIRE_DTYPES[kind]}, no codec"),
+        )
+    if codec is not None and block != codec.block:
+        raise StreamError(
+            "codec_block_size",
+            f"chunk declares block size {block}; this experiment's {codec.name} codec uses "
+            f"{codec.block}",
+        )
+
+
+def check_codec_count(codec: BlockCodec, seq: int, length: int, scales: int) -> None:
+    """The scale count a chunk declares is the number of records its span holds."""
+    want = length // codec.record_bytes
+    if scales != want or length % codec.record_bytes:
+        raise StreamError(
+            "codec_count",
+            f"chunk {seq} declares {scales} scales; its {length} bytes hold {want} "
+            f"{codec.name} records of {codec.record_bytes} bytes",
+        )

@@ -47,8 +47,8 @@ from dvla.common.codec import (
     spooled_prefix,
 )
 from dvla.common.delta_codecs import BlockCodec, CodecError
-from dvla.common.peer_text import clip
 from dvla.common.state_layout import slot_path
+from dvla.common.streams import check_codec_count, check_codec_name
 from dvla.common.tensors import bf16_has_nonfinite, f32_has_nonfinite
 from dvla.server.sites import FederationError
 
@@ -196,7 +196,7 @@ class UploadSession:
         ``codec_decl``: what the chunk declares of its codec (name, block size, scales)."""
         # What the chunk claims is checked against the session's format before anything
         # is sized from it: the decode buffer is one chunk of this experiment, at most.
-        check_codec_name(self.codec, codec_decl)
+        check_codec_name(self.codec, codec_decl, "initial" if self.kind == "initial" else "delta")
         length = check_chunk_header(
             self.fmt, self.verifier.next_seq, seq, raw_offset, raw_length, len(frame)
         )
@@ -302,36 +302,6 @@ class UploadSession:
             str(meta["wire_dtype"]),
             _resume=(StreamVerifier(fmt, seq, hasher), wire),
             codec=codec,
-        )
-
-
-def check_codec_name(codec: BlockCodec | None, decl: CodecDecl) -> None:
-    """The codec and block size a chunk declares are the experiment's (checked before
-    anything of the chunk is read)."""
-    name, block, _ = decl
-    want = codec.name if codec is not None else ""
-    if name != want:
-        raise StreamError(
-            "codec_mismatch",
-            f"chunk declares codec {clip(name)!r}; this experiment's deltas are "
-            + (f"{want} (transfer.delta_codec)" if want else "lossless bf16, no codec"),
-        )
-    if codec is not None and block != codec.block:
-        raise StreamError(
-            "codec_block_size",
-            f"chunk declares block size {block}; this experiment's {codec.name} codec uses "
-            f"{codec.block}",
-        )
-
-
-def check_codec_count(codec: BlockCodec, seq: int, length: int, scales: int) -> None:
-    """The scale count a chunk declares is the number of records its span holds."""
-    want = length // codec.record_bytes
-    if scales != want or length % codec.record_bytes:
-        raise StreamError(
-            "codec_count",
-            f"chunk {seq} declares {scales} scales; its {length} bytes hold {want} "
-            f"{codec.name} records of {codec.record_bytes} bytes",
         )
 
 

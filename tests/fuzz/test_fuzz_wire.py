@@ -117,4 +117,4 @@ def test_stream_headers_parse_or_refuse(h: pb.StreamHeader) -> None:
         fmt, dtype = format_from_pb(h)
     except ValueError:
         return
-    assert fmt.chunk_size > 0 and dtype in ("float32", "bfloat16", "float16")
+    assert fmt.chunk_size > 0 and dtype in ("float32", "bfloat16", "float16", "uint8")
