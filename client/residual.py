@@ -11,8 +11,9 @@ Round ``R`` always starts from the newest residual of a round before ``R``, and 
 other file. So a site killed anywhere in round ``R`` (before its delta is spooled, while
 it uploads, or after) and started again takes the same residual as the first attempt: a
 retrained round codes the same ``delta + residual`` and the resumed run stays bit-identical
-to one that was never stopped. The residual is written before the delta's meta, so a
-spooled delta that a restarted site re-sends always has its residual on record.
+to one that was never stopped. The residual is recorded before the delta's stream digest
+is handed to the upload (the server commits on it) and before its meta, so a delta the
+server may have counted, or that a restarted site re-sends, has its residual on record.
 
 Nothing bulky is fsynced (as for the spool): a residual file whose bytes do not match the
 digest on record (a machine crash) is dropped with ``residual.lost`` and the next round
@@ -117,8 +118,9 @@ class ResidualStore:
 
     def commit(self, round: int, base: dict[str, Any] | None, out: np.ndarray, path: Path) -> None:
         """Record round ``round``'s residual (after its last element is written)."""
-        if isinstance(out, np.memmap):
-            out.flush()
+        # No flush: the digest reads the page cache the map wrote into, and a flush is an
+        # msync of 4 B/param (0.19 s per 100 MB here), now before the upload's trailer.
+        # A machine crash that loses the bytes shows as a digest mismatch: residual.lost.
         entry = {
             "round": round,
             "file": path.name,

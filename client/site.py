@@ -7,6 +7,7 @@ and re-registering (the server may have restarted and forgotten the session). Re
 
 from __future__ import annotations
 
+import functools
 import json
 import random
 import threading
@@ -24,7 +25,7 @@ from dvla.client.metrics import ClientMetrics
 from dvla.client.residual import ResidualStore
 from dvla.client.scope_stream import ScopeStream
 from dvla.client.spool import DeltaSource, DeltaWriter, DownloadSpool, Spool
-from dvla.client.transfer import ENCODE_THREADS, GlobalDownload, TransferStats, upload
+from dvla.client.transfer import ENCODE_THREADS, GlobalDownload, Sink, TransferStats, upload
 from dvla.client.transport import EarlyDownload, SiteTransport, TransportError
 from dvla.common import __version__, plugins
 from dvla.common.atomic import write_json_atomic
@@ -96,8 +97,11 @@ class SiteDaemon:
         self.state_dir = state_dir
         self.metrics = metrics
         self.retry_budget_s = retry_budget_s
-        self.spool = Spool(state_dir, exp.transfer.chunk_size_bytes)
         self.manifest = backend.manifest()
+        # A spooled delta's digest is over the delta stream's chunks, and a lossy codec's
+        # hold whole records (15 int8 records, 3,900 B, of a 4 KiB chunk_size_bytes):
+        # checked in chunk_size_bytes, no codec spool matched and a restart retrained.
+        self.spool = Spool(state_dir, scope_format(exp.transfer, self.manifest, "delta").chunk_size)
         preload_fast_kernels(self.manifest.numel)
         # The scope moves between the backend and the wire chunk by chunk: the daemon
         # holds no copy of it (issue 15).
@@ -397,7 +401,15 @@ class SiteDaemon:
         except OSError as err:
             log.warning("download.spool_failed", error=str(err))
             spool = None
-        dl = GlobalDownload(plan.round, plan.global_sha256, self.stream.write_global, spool, fmt)
+        codec = self.exp.transfer.codec("broadcast")
+        # Under a lossy broadcast codec the chunks are its records: decoded into float32
+        # here, so the delta the site trains is local - (the global it decoded).
+        sink: Sink = (
+            self.stream.write_global
+            if codec is None
+            else functools.partial(self.stream.write_global_records, codec)
+        )
+        dl = GlobalDownload(plan.round, plan.global_sha256, sink, spool, fmt, codec)
         if dl.resumed_from:
             log.info(
                 "download.resumed",

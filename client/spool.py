@@ -120,8 +120,9 @@ class DeltaWriter:
         before_meta: Callable[[], None] | None = None,
     ) -> None:
         self.fmt = fmt
-        # Called once every chunk is out, before the meta that lets a restart re-send
-        # the delta (the codec's error-feedback residual is recorded there).
+        # Called once every chunk is out, before the digest that lets the upload commit
+        # and the meta that lets a restart re-send the delta (the codec's error-feedback
+        # residual is recorded there).
         self._before_meta = before_meta
         self.path = data
         self.round = int(info["round"])
@@ -188,13 +189,16 @@ class DeltaWriter:
             writer.close()
             os.close(fd)
         info = {**self._info, "sha256": digest.hexdigest()}
+        # Before the digest is out: the server commits the upload on its trailer, and a
+        # site killed between that commit and the residual's record would start the next
+        # round from the residual before this one (sent twice, this round's never).
+        if self._before_meta is not None:
+            self._before_meta()
         # The upload's trailer needs only the digest; it goes while the meta is written
         # (an fsync: 2-18 ms a round here at 100 M, on the upload's critical path).
         with self._cond:
             self._digest = bytes.fromhex(info["sha256"])
             self._cond.notify_all()
-        if self._before_meta is not None:
-            self._before_meta()
         write_json_atomic(self._meta, info)
         self._on_done()
         return SpooledDelta(path=self.path, **info)
@@ -272,7 +276,7 @@ class Spool:
     ) -> DeltaWriter:
         """Start writing the stream whose chunk ``seq`` is ``chunk(seq)`` (produced ahead
         on ``threads`` threads, in the background), and its meta once it is whole
-        (``before_meta`` just before that)."""
+        (``before_meta`` before that, and before the digest is handed out)."""
         data, meta = self._paths(round)
         for m in self.dir.glob("round-*.delta.json"):  # metas naming this slot's data
             if self._paths(int(m.name[6:12]))[0] == data:

@@ -584,7 +584,8 @@ class Federation:
         sites it was opened with, and its unfinished deltas, whose sites carry on from
         the next chunk the spool holds (the round plan says which)."""
         d = self.layout.round_uploads(number)
-        carried = load_records(d, "delta", self.exp.transfer.chunk_size_bytes)
+        # The digest's chunking is the delta stream's (a codec's chunks hold whole records).
+        carried = load_records(d, "delta", self.stream_format("delta").chunk_size)
         found = resume_sessions(
             d,
             "delta",
@@ -686,6 +687,7 @@ class Federation:
             self.stream_format("broadcast"),
             level=self.exp.transfer.zstd_level,
             on_error=lambda _err: self.stop(),  # the coordinator raises it (_end_broadcast)
+            codec=self.exp.transfer.codec("broadcast"),
         )
 
     def drop_round_uploads(self, number: int) -> None:
