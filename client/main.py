@@ -282,6 +282,7 @@ def _serve(
 
 def main(argv: list[str] | None = None) -> int:
     from dvla.client.site import ServerUnreachable, SiteRefused
+    from dvla.client.transfer import TransferError
     from dvla.client.transport import TransportError
 
     args = build_parser().parse_args(argv)
@@ -301,6 +302,11 @@ def main(argv: list[str] | None = None) -> int:
     except InterruptedError:
         print("dvla-client: interrupted", file=sys.stderr)
         return exitcodes.INTERRUPTED
+    except TransferError as err:
+        # What the server sent breaks the experiment's stream contract (a broadcast of
+        # another codec or dtype, a record no decoder takes): retrying gets the same bytes.
+        print(f"dvla-client: the server's broadcast is unusable: {err}", file=sys.stderr)
+        return exitcodes.REFUSED
     except TransportError as err:
         refused = err.refusal or err.code == "UNAUTHENTICATED"
         what = "refused by the server" if refused else f"server error {err.code}"

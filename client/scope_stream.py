@@ -113,6 +113,22 @@ class ScopeStream:
         return memoryview(out).cast("B")
 
     # ------------------------------------------------------------- lossy codecs
+    def write_global_records(
+        self, codec: BlockCodec, raw_offset: int, raw: memoryview | bytes
+    ) -> None:
+        """Chunk bytes of the global in ``codec``'s records (``transfer.broadcast_codec``)
+        at ``raw_offset``, decoded to float32 into the backend's tensors; the padding of
+        the last block is dropped (one thread at a time: it reuses the scratch buffer)."""
+        records = np.frombuffer(raw, dtype=np.uint8)
+        n = records.size // codec.record_bytes * codec.block
+        start = raw_offset // codec.record_bytes * codec.block
+        stop = min(self.numel, start + n)
+        if self._scratch.size < n:
+            self._scratch = np.empty(n, dtype=np.float32)
+        glob = codec.decode(records, self._scratch[:n])
+        for name, a, b, at in self.pieces(start, stop):
+            self.backend.write_scope(name, a, glob[at : at + b - a])
+
     def coded_delta_chunk(
         self,
         seq: int,

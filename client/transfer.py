@@ -13,6 +13,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import structlog
 
 from dvla.client.spool import DownloadSpool
@@ -24,9 +25,9 @@ from dvla.common.codec import (
     StreamFormat,
     StreamVerifier,
 )
-from dvla.common.delta_codecs import BlockCodec
+from dvla.common.delta_codecs import BlockCodec, CodecError
 from dvla.common.pipeline import BufferPool, OrderedWorker
-from dvla.common.streams import WIRE_DTYPES, wire_itemsize
+from dvla.common.streams import WIRE_DTYPES, check_codec_count, check_codec_name, wire_itemsize
 from dvla.common.wire import format_from_pb, header_to_pb
 from dvla.v1 import federation_pb2 as pb
 
@@ -69,6 +70,13 @@ class GlobalDownload:
     cast is as heavy as the decode (per 4 MiB chunk on a loaded machine here: cast and
     write into a bench site's mapped model 20-24 ms, decode 13 ms, spool write 8-10 ms),
     so with a stage each they can run on two cores where a site has them.
+
+    Under a lossy broadcast codec (``codec``, ``transfer.broadcast_codec``) the stream is
+    the codec's records: the header must say ``uint8``, each chunk must declare the
+    experiment's codec, block size and its record count, and its records must pass the
+    codec's check before they are spooled or reach the sink (which decodes them). A
+    chunk that breaks this raises TransferError, not a retry: the server would send the
+    same bytes again.
     """
 
     def __init__(
@@ -78,8 +86,10 @@ class GlobalDownload:
         sink: Sink,
         spool: DownloadSpool | None = None,
         fmt: StreamFormat | None = None,
+        codec: BlockCodec | None = None,
     ) -> None:
         self.round = round
+        self.codec = codec
         self.expected = expected_sha256
         self.sink = sink
         self.verifier: StreamVerifier | None = None
@@ -185,6 +195,8 @@ class GlobalDownload:
         # the sink's writes are final only once the stream digest matches, and a stream
         # that fails it is received again from chunk 0, overwriting them.
         try:
+            if self.codec is not None:
+                self._check_declaration(c)
             raw = self.verifier.accept(
                 c.seq,
                 c.raw_offset_bytes,
@@ -193,6 +205,8 @@ class GlobalDownload:
                 c.raw_xxh3_64,
                 out=memoryview(buf)[:length],
             )
+            if self.codec is not None:
+                self._check_records(c, raw)
             if self.spool is not None:
                 self._spool_append(c.raw_offset_bytes, raw, c.raw_xxh3_64)
         except BaseException:
@@ -202,6 +216,29 @@ class GlobalDownload:
         self.stats.wire_bytes += len(c.frame)
         # ``raw`` is ``buf`` or, uncompressed, a view of the frame the item holds.
         self._cast.put((c.raw_offset_bytes, raw, buf))
+
+    def _check_declaration(self, c: Any) -> None:
+        """Chunk ``c`` declares the experiment's codec and block size (before it is read)."""
+        assert self.codec is not None
+        decl = (c.codec, c.codec_block_size, c.codec_scales)
+        try:
+            check_codec_name(self.codec, decl, "broadcast")
+        except StreamError as err:
+            raise self._refused(c.seq, err, err.reason) from None
+
+    def _check_records(self, c: Any, raw: memoryview | bytes) -> None:
+        """Chunk ``c``'s records, verified against its checksum: as many as it declares,
+        each one decodable (a scale NaN, Inf or negative would poison the global)."""
+        codec = self.codec
+        assert codec is not None
+        try:
+            check_codec_count(codec, c.seq, len(raw), c.codec_scales)
+            codec.check(np.frombuffer(raw, np.uint8), c.raw_offset_bytes // codec.record_bytes)
+        except (StreamError, CodecError) as err:
+            raise self._refused(c.seq, err, err.reason) from None
+
+    def _refused(self, seq: int, err: Exception, reason: str) -> TransferError:
+        return TransferError(f"round {self.round}'s broadcast chunk {seq}: {err} ({reason})")
 
     def _to_sink(self, item: tuple[int, memoryview | bytes, bytearray]) -> None:
         """Cast stage: the chunk into the backend, in stream order; its buffer goes back."""
@@ -219,8 +256,16 @@ class GlobalDownload:
 
     def _header(self, h: pb.StreamHeader) -> None:
         fmt, dtype = format_from_pb(h)
-        if dtype != "bfloat16":
-            raise TransferError(f"server broadcast dtype {dtype}; this client expects bfloat16")
+        want = "uint8" if self.codec is not None else WIRE_DTYPES["broadcast"]
+        if dtype != want:
+            raise TransferError(
+                f"server broadcast dtype {dtype}; this experiment's broadcast is "
+                + (
+                    f"{self.codec.name} records, uint8 (transfer.broadcast_codec)"
+                    if self.codec is not None
+                    else "bfloat16 (no transfer.broadcast_codec)"
+                )
+            )
         if self.expected and h.sha256 != self.expected:
             raise TransferError("the broadcast digest differs from the round plan's")
         if self.verifier is None:

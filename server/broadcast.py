@@ -1,5 +1,10 @@
 """The round's broadcast: the bfloat16 image of the float32 master, encoded once.
 
+Under a lossy ``transfer.broadcast_codec`` (int8, int4, nf4) it is instead the codec's
+records of the float32 master, each chunk a whole number of records and declaring them
+(codec, block size, scale count), as a site's coded delta does; there is no error
+feedback: each round codes the exact master afresh.
+
 Encoding (cast + compression) happens once per round, not once per site: the chunk
 messages go to a spool file with an in-memory index, serialized as a Download stream sends
 them (``common/chunkwire``), and every Download stream (and every resumed one) reads them
@@ -31,7 +36,7 @@ import numpy as np
 import structlog
 
 from dvla.common.atomic import pwrite_all
-from dvla.common.chunkwire import SerializedChunk, chunk_message_parts
+from dvla.common.chunkwire import CodecDecl, SerializedChunk, chunk_message_parts
 from dvla.common.codec import (
     ChunkEncoder,
     EncodedChunk,
@@ -39,6 +44,7 @@ from dvla.common.codec import (
     StreamFormat,
     ordered_map,
 )
+from dvla.common.delta_codecs import BlockCodec
 from dvla.common.tensors import f32_to_bf16_bits
 
 log = structlog.get_logger("dvla.server")
@@ -57,11 +63,19 @@ class BroadcastImage:
     for those still to come. ``sha256``,
     ``wire_bytes`` and ``seconds`` are final once ``done``."""
 
-    def __init__(self, round: int, path: Path, fmt: StreamFormat, identity: bytes) -> None:
+    def __init__(
+        self,
+        round: int,
+        path: Path,
+        fmt: StreamFormat,
+        identity: bytes,
+        codec: BlockCodec | None = None,
+    ) -> None:
         self.round = round
         self.path = path
         self.fmt = fmt
         self.identity = identity
+        self.codec = codec  # the broadcast codec (None: bfloat16)
         self.sha256 = b""
         self.wire_bytes = 0
         self.seconds = 0.0
@@ -104,7 +118,14 @@ class BroadcastImage:
                     )
                 raw_off, raw_len = self.fmt.chunk_span(seq)
                 yield SerializedChunk(
-                    seq, raw_off, raw_len, checksum, message, frame_at, frame_length
+                    seq,
+                    raw_off,
+                    raw_len,
+                    checksum,
+                    message,
+                    frame_at,
+                    frame_length,
+                    _declaration(self.codec, raw_len),
                 )
 
     def wait(self) -> bytes:
@@ -143,22 +164,56 @@ class BroadcastImage:
             self._cv.notify_all()
 
 
-def master_identity(master: np.ndarray, fmt: StreamFormat) -> bytes:
+def _declaration(codec: BlockCodec | None, raw_length: int) -> CodecDecl:
+    """What a chunk of ``raw_length`` bytes declares of its codec."""
+    if codec is None:
+        return ("", 0, 0)
+    return (codec.name, codec.block, raw_length // codec.record_bytes)
+
+
+def chunk_elements(fmt: StreamFormat, codec: BlockCodec | None) -> int:
+    """Master elements each broadcast chunk covers: half its raw bytes in bfloat16,
+    its records' blocks under a codec (the last chunk: what is left, padding aside)."""
+    if codec is None:
+        return fmt.chunk_size // 2
+    return fmt.chunk_size // codec.record_bytes * codec.block
+
+
+def master_identity(
+    master: np.ndarray, fmt: StreamFormat, codec: BlockCodec | None = None
+) -> bytes:
     """The stream digest of the float32 master, cut where the broadcast's chunks cut it
-    (twice their raw size): what a round plan names its broadcast by."""
+    (the elements each chunk covers, ``chunk_elements``): what a round plan names its
+    broadcast by. Under a codec it is the digest of the exact master, not of its lossy
+    records, so it too is known before any chunk is encoded."""
     flat = np.ascontiguousarray(master, dtype=np.float32).reshape(-1)
-    per_chunk = fmt.chunk_size // 2
+    per_chunk = chunk_elements(fmt, codec)
     d = StreamDigest()
     for a in range(0, max(flat.size, 1), per_chunk):
         d.update(memoryview(flat[a : a + per_chunk]).cast("B"))
     return d.digest()
 
 
+def _coded_chunk(master: np.ndarray, codec: BlockCodec, fmt: StreamFormat, seq: int) -> memoryview:
+    """Chunk ``seq`` of the codec stream: the records of the master's elements it covers
+    (the last block padded with zeros; an empty master is one record of zeros)."""
+    per = fmt.chunk_size // codec.record_bytes
+    first = seq * per
+    n_rec = min(per, codec.records(master.size) - first)
+    start = first * codec.block
+    x = np.zeros(n_rec * codec.block, dtype=np.float32)
+    piece = master[start : start + x.size]
+    x[: piece.size] = piece
+    out = np.empty(n_rec * codec.record_bytes, dtype=np.uint8)
+    codec.encode(x, out)
+    return memoryview(out).cast("B")
+
+
 def _encode(
     image: BroadcastImage, fd: int, master: np.ndarray, level: int | None, threads: int
 ) -> None:
     """Encode into ``fd`` (closed at the end), publishing each chunk once it is written."""
-    fmt = image.fmt
+    fmt, codec = image.fmt, image.codec
     per_chunk = fmt.chunk_size // 2
     sha = StreamDigest()
     enc = ChunkEncoder(fmt, level)
@@ -167,8 +222,11 @@ def _encode(
     def one(seq: int) -> tuple[memoryview, EncodedChunk]:
         if image.cancelled:
             raise BroadcastFailed("cancelled: the round closed")
-        a = seq * per_chunk
-        r = memoryview(f32_to_bf16_bits(master[a : a + per_chunk])).cast("B")
+        if codec is not None:
+            r = _coded_chunk(master, codec, fmt, seq)
+        else:
+            a = seq * per_chunk
+            r = memoryview(f32_to_bf16_bits(master[a : a + per_chunk])).cast("B")
         return r, enc.encode(seq, r)
 
     try:
@@ -176,7 +234,12 @@ def _encode(
         for r, ch in ordered_map(one, range(fmt.num_chunks), threads):
             sha.update(r)  # the digest is of the raw stream, in order
             head, tail = chunk_message_parts(
-                ch.seq, ch.raw_offset, ch.raw_length, len(ch.frame), ch.raw_xxh3_64
+                ch.seq,
+                ch.raw_offset,
+                ch.raw_length,
+                len(ch.frame),
+                ch.raw_xxh3_64,
+                _declaration(codec, ch.raw_length),
             )
             parts = [head, ch.frame, tail]
             length = len(head) + len(ch.frame) + len(tail)
@@ -202,22 +265,37 @@ def start_broadcast(
     level: int | None,
     threads: int = 2,
     on_error: Callable[[BaseException], None] | None = None,
+    codec: BlockCodec | None = None,
 ) -> BroadcastImage:
     """Start encoding ``master`` as round ``round``'s broadcast stream of ``fmt`` (the
-    scope's ``broadcast`` format: bfloat16, so two bytes per element) into ``path``
+    scope's ``broadcast`` format: bfloat16, so two bytes per element, or ``codec``'s
+    records, ``transfer.broadcast_codec``) into ``path``
     (``StateLayout.broadcast_frames``: one file per parity of the round, rewritten in place:
     their page cache is reused, where a new file per round paid for fresh pages), on a
     thread of its own; return at once, the image's identity known.
 
     The master must not change until the image is done or cancelled. ``on_error`` hears
     of an encode that failed (not of one cancelled), on the encoder's thread."""
-    if fmt.itemsize != 2 or fmt.total_raw_bytes != master.size * 2:
+    if codec is None and (fmt.itemsize != 2 or fmt.total_raw_bytes != master.size * 2):
         raise ValueError(
             f"a broadcast of {master.size} parameters is {master.size * 2} bytes of "
             f"bfloat16; the format says {fmt.total_raw_bytes} bytes of {fmt.itemsize}-byte items"
         )
+    if codec is not None and (
+        fmt.itemsize != 1
+        or fmt.total_raw_bytes != codec.stream_bytes(master.size)
+        or fmt.chunk_size % codec.record_bytes
+    ):
+        raise ValueError(
+            f"a {codec.name} broadcast of {master.size} parameters is "
+            f"{codec.stream_bytes(master.size)} bytes in chunks of whole "
+            f"{codec.record_bytes}-byte records; the format says {fmt.total_raw_bytes} bytes "
+            f"in {fmt.chunk_size}-byte chunks of {fmt.itemsize}-byte items"
+        )
+    if codec is not None and codec.error_feedback:
+        raise ValueError("a broadcast codec has no error feedback: each round codes the master")
     path.parent.mkdir(parents=True, exist_ok=True)
-    image = BroadcastImage(round, path, fmt, master_identity(master, fmt))
+    image = BroadcastImage(round, path, fmt, master_identity(master, fmt, codec), codec)
     number = round
     # Opened here: a download may open the file as soon as this returns.
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)

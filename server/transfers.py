@@ -19,7 +19,7 @@ from dvla.common.diskfull import REASON as DISK_FULL
 from dvla.common.diskfull import disk_full
 from dvla.common.memory import release_free_heap
 from dvla.common.pipeline import BufferPool, OrderedWorker
-from dvla.common.streams import WIRE_DTYPES
+from dvla.common.streams import wire_dtype_of
 from dvla.common.wire import format_from_pb, header_to_pb
 from dvla.server.admission import Admission
 from dvla.server.broadcast import BroadcastFailed
@@ -112,7 +112,9 @@ class Transfers:
         # the stream's digest (in the header only if the encode is over) in the trailer.
         yield pb.DownloadResponse(
             header=header_to_pb(
-                image.fmt, WIRE_DTYPES["broadcast"], image.sha256 if image.done else b""
+                image.fmt,
+                wire_dtype_of(self.fed.exp.transfer, "broadcast"),
+                image.sha256 if image.done else b"",
             )
         )
         try:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from dvla.common.codec import StreamFormat, StreamVerifier, stream_digest
+from dvla.common.delta_codecs import AbsmaxCodec
 from dvla.common.tensors import bf16_bits_to_f32, f32_to_bf16_bits
 from dvla.server import broadcast as bc
 from dvla.v1 import federation_pb2 as pb
@@ -173,3 +174,40 @@ def test_a_failed_encode_fails_its_readers_and_is_reported(
 def test_a_master_of_another_size_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="bytes of bfloat16"):
         bc.start_broadcast(_master(10), 1, tmp_path / "f.bin", _fmt(11), level=None)
+
+
+def test_a_codec_broadcast_is_the_records_of_the_master_each_chunk_declared(
+    tmp_path: Path,
+) -> None:
+    codec = AbsmaxCodec("int8", 256, False, bits=8)
+    n = 7 * 256 * 3 + 100  # seven records a chunk, a short last chunk, a padded last block
+    fmt = StreamFormat("zstd", 7 * codec.record_bytes, 1, codec.stream_bytes(n))
+    master = _master(n)
+    image = bc.start_broadcast(master, 2, tmp_path / "f.bin", fmt, level=None, codec=codec)
+    v = StreamVerifier(fmt)
+    records = bytearray()
+    for ch in image.chunks():
+        c = pb.DownloadResponse.FromString(ch.SerializeToString()).chunk
+        assert (c.codec, c.codec_block_size) == ("int8", 256)
+        assert c.codec_scales == ch.codec[2] == ch.raw_length // codec.record_bytes
+        records += v.accept(ch.seq, ch.raw_offset, ch.raw_length, ch.frame, ch.raw_xxh3_64)
+    assert image.wait() == v.hasher.digest()
+    want = np.empty(codec.stream_bytes(n), np.uint8)
+    codec.encode_padded(master, want)  # the float32 master's records: no bf16 step
+    assert bytes(records) == want.tobytes()
+    decoded = codec.decode(np.frombuffer(bytes(records), np.uint8), np.empty(22 * 256, np.float32))
+    assert np.abs(decoded[:n] - master).max() <= np.abs(master).max() / 127
+    # The plan names it by the exact master, cut where its chunks cut it: 7 blocks each.
+    assert image.identity == stream_digest(master, 7 * 256 * 4)
+    # A restarted server codes the same master into the same records: the plan's name and
+    # every chunk a site spooled still hold.
+    again = bc.start_broadcast(master.copy(), 2, tmp_path / "g.bin", fmt, level=None, codec=codec)
+    assert again.identity == image.identity and again.wait() == image.sha256
+    assert [c.raw_xxh3_64 for c in again.chunks()] == [c.raw_xxh3_64 for c in image.chunks()]
+
+
+def test_a_codec_broadcast_refuses_a_format_of_other_records(tmp_path: Path) -> None:
+    codec = AbsmaxCodec("int8", 256, False, bits=8)
+    fmt = StreamFormat("zstd", 1000, 1, codec.stream_bytes(512))  # not whole records
+    with pytest.raises(ValueError, match="whole 260-byte records"):
+        bc.start_broadcast(_master(512), 1, tmp_path / "f.bin", fmt, level=None, codec=codec)

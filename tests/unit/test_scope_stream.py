@@ -16,6 +16,7 @@ from dvla.client.scope_stream import ScopeStream
 from dvla.client.spool import Spool
 from dvla.common.codec import stream_digest
 from dvla.common.config import NumpyBackendConfig
+from dvla.common.delta_codecs import AbsmaxCodec
 from dvla.common.streams import scope_format
 from dvla.common.tensors import bf16_bits_to_f32, f32_to_bf16_bits, flatten_f32, unflatten
 
@@ -68,6 +69,36 @@ def test_global_written_chunk_by_chunk_equals_set_scope() -> None:
     b.scope_received()
     got, want = b.get_scope(), ref.get_scope()
     assert all(got[k].tobytes() == want[k].tobytes() for k in want)
+
+
+def test_a_codec_global_is_decoded_into_the_backend_chunk_by_chunk() -> None:
+    """A lossy broadcast's records (transfer.broadcast_codec), two a chunk, cut across
+    tensors and padded in the last block, land as the decoded float32 global, and the
+    delta is taken against it as against a global set whole."""
+    shapes = [[100, 3], [0], [170], [41]]  # 511 elements: 8 blocks of 64, the last short
+    cfg = NumpyBackendConfig(name="numpy", shapes=shapes, lr=0.3)
+    ref, b = NumpyBackend(cfg, site_id="s"), NumpyBackend(cfg, site_id="s")
+    codec = AbsmaxCodec("int8", 64, False, bits=8)
+    n = ref.manifest().numel
+    glob = np.random.default_rng(3).standard_normal(n, dtype=np.float32)
+    records = np.empty(codec.stream_bytes(n), np.uint8)
+    codec.encode_padded(glob, records)
+    decoded = codec.decode(records, np.empty(codec.records(n) * 64, np.float32))[:n]
+    ref.set_scope(unflatten(ref.manifest(), decoded))
+    s = ScopeStream(b.manifest(), b, CHUNK)
+    step = 2 * codec.record_bytes
+    for off in range(0, records.size, step):
+        s.write_global_records(codec, off, memoryview(records)[off : off + step])
+    got, want = b.get_scope(), ref.get_scope()
+    assert all(got[k].tobytes() == want[k].tobytes() for k in want)
+    assert np.abs(decoded - glob).max() <= np.abs(glob).max() / 127
+    b.scope_received()
+    b.train(TrainPlan(1, 2, {}))
+    ref.scope_received()
+    ref.train(TrainPlan(1, 2, {}))
+    for name, arr in want.items():  # local - the decoded global, in float32
+        size = arr.size
+        assert b.read_delta(name, 0, size).tobytes() == ref.read_delta(name, 0, size).tobytes()
 
 
 @pytest.mark.parametrize("threads", [1, 2])
