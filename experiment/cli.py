@@ -194,11 +194,20 @@ def _demo(out: str) -> int:
 def _payload(config: str) -> int:
     from dvla.common.logs import prints_to_log
     from dvla.experiment.payload import format_payload, payload_report
+    from dvla.experiment.plan import direction_lines
 
     exp = load_config(config)
     with prints_to_log("lerobot"):  # "Reducing the number of VLM layers": the log file's
         report = payload_report(exp)
-    print(format_payload(report))
+    # Under the table (the paper's bf16 measure), each direction under the experiment's
+    # codecs, in the lines the plan (--dry-run) prints.
+    wire = [
+        f"each direction under the experiment's codecs ({report['scope_params']:,} parameters):",
+        *direction_lines(report["directions"]),
+        report["compression_note"],
+    ]
+    table = format_payload(report).rstrip("\n")  # "" for the numpy test backend
+    print("\n\n".join(x for x in (table, "\n".join(wire)) if x))
     return exitcodes.OK
 
 

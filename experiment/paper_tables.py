@@ -3,7 +3,9 @@
 Each table has the paper's rows and columns (Sec. V), filled from the runs' own files:
 success rates from their LIBERO evaluations (experiment/evalscores.py) at the
 best evaluated round, parameter counts from the server's checkpoint manifest, personal
-parameter counts from a site's personal state, payloads as bf16 bytes. A cell the runs
+parameter counts from a site's personal state, payloads as bf16 bytes. Table II's Wire
+column is what a round moves per site under the run's own codecs, upload (delta codec) /
+download (broadcast codec), exact before zstd (experiment/codec_bytes.py). A cell the runs
 cannot fill shows "-" (e.g. an axis of LIBERO-PRO never evaluated).
 
 Every row shows the episodes per task and the step cap of the evaluations behind its
@@ -31,6 +33,7 @@ from dvla.eval.protocol import (
     protocol,
 )
 from dvla.eval.results import EpisodeResult
+from dvla.experiment.codec_bytes import direction_bytes
 from dvla.experiment.evalscores import PRO_AXES, RoundScores, best, read_scores
 from dvla.experiment.report import (
     ReportError,
@@ -46,6 +49,12 @@ SUITES = [("Spatial", "libero_spatial"), ("Object", "libero_object"),
           ("Goal", "libero_goal"), ("Long", "libero_10")]  # fmt: skip
 ALL_SUITES = [key for _, key in SUITES]
 TABLES = ("I", "II", "III", "IV", "V")
+WIRE_NOTE = (
+    "\n\nPayload: bf16 bytes per direction per site per round (the paper's measure). Wire: "
+    "per site per round under each run's codecs, upload (transfer.delta_codec) / download "
+    "(transfer.broadcast_codec), before compression; zstd may shrink each further, and the "
+    "run measures the wire bytes per round (rounds.jsonl bytes_up_wire, bytes_down_wire)."
+)
 
 
 def _pct(x: float | None) -> str:
@@ -96,6 +105,14 @@ def _billions(n: int | None) -> str:
 
 def _payload(n: int | None) -> str:
     return "-" if n is None else human_bytes(2 * n)
+
+
+def _wire(run: RunData, n: int | None) -> str:
+    """Upload / download per site per round under the run's codecs, before zstd."""
+    if n is None:
+        return "-"
+    up, down = direction_bytes(run.config, n)
+    return f"{human_bytes(up.nbytes)} / {human_bytes(down.nbytes)}"
 
 
 class _Row:
@@ -209,7 +226,7 @@ def table(which: str, run_dirs: list[Path]) -> str:
         head = ["Training", *suites, "Overall"]
         return _grouped(runs, head, _training, lambda row, s: _suite_cells(row, best(s.values())))
     if which == "II":
-        head = ["Update parameterization", "Params", "Payload", "Success (%)"]
+        head = ["Update parameterization", "Params", "Payload", "Wire (up / down)", "Success (%)"]
 
         def row2(row: _Row, s: dict[int, RoundScores]) -> list[str]:
             n, b = scope_params(row.run), best(s.values())
@@ -218,9 +235,9 @@ def table(which: str, run_dirs: list[Path]) -> str:
                 if b
                 else "-"
             )
-            return [_billions(n), _payload(n), score]
+            return [_billions(n), _payload(n), _wire(row.run, n), score]
 
-        return _grouped(runs, head, lambda r: _scope(r.config), row2)
+        return _grouped(runs, head, lambda r: _scope(r.config), row2) + WIRE_NOTE
     if which == "III":
         head = ["Federated scope", "Shared", "Personal", "Payload", "Personalized success (%)"]
 

@@ -14,8 +14,10 @@ policies' own defaults, which are the published base models':
 - GR00T N1.7: ``GR00TN17Config()`` with lerobot's embedded Cosmos-Reason2-2B backbone
   config, wrapped under ``_groot_model`` as ``GrootPolicy`` holds it.
 
-``bytes_per_direction`` is bfloat16 on the wire: 2 bytes per scope parameter, each way,
-per round.
+``bytes_per_direction`` is bfloat16: 2 bytes per scope parameter, each way, per round (the
+paper's measure). ``payload_report`` adds what each direction moves under the experiment's
+own codecs (experiment/codec_bytes.py): the upload under ``transfer.delta_codec``, the
+download under ``transfer.broadcast_codec``, exact before zstd.
 """
 
 from __future__ import annotations
@@ -27,7 +29,13 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from dvla.common.config import ExperimentConfig, LerobotBackendConfig, LoraConfig
+from dvla.common.config import (
+    ExperimentConfig,
+    LerobotBackendConfig,
+    LoraConfig,
+    NumpyBackendConfig,
+)
+from dvla.experiment.codec_bytes import compression_note, direction_bytes
 
 # SmolVLM2-500M-Video-Instruct (HuggingFaceTB), config.json; vocab 49,280 tokens.
 SMOLVLM2_500M = {
@@ -191,11 +199,42 @@ def count_scope(
 
 
 def payload_report(exp: ExperimentConfig) -> dict[str, Any]:
-    """Per-round payload of the experiment's policy and scope, against the paper."""
+    """Per-round payload of the experiment's policy and scope, against the paper, and
+    each direction's bytes under the experiment's codecs (``directions``)."""
     cfg = exp.backend
-    if not isinstance(cfg, LerobotBackendConfig):
-        raise ValueError(f"payload_report needs a lerobot backend, got {cfg.name!r}")
-    return scope_report(cfg.policy, cfg.scope, cfg.lora, cfg.outside_scope)
+    if isinstance(cfg, NumpyBackendConfig):
+        rep = _numpy_report(cfg)
+    elif isinstance(cfg, LerobotBackendConfig):
+        rep = scope_report(cfg.policy, cfg.scope, cfg.lora, cfg.outside_scope)
+    else:
+        raise ValueError(f"payload_report needs a lerobot or numpy backend, got {cfg.name!r}")
+    return {
+        **rep,
+        "directions": direction_bytes(exp, rep["scope_params"]),
+        "compression_note": compression_note(exp),
+    }
+
+
+def _numpy_report(cfg: NumpyBackendConfig) -> dict[str, Any]:
+    """The numpy test backend's scope: its shapes, all federated; no paper row."""
+    from dvla.common.numpy_scope import scope_manifest
+
+    manifest = scope_manifest(cfg)
+    n = manifest.numel
+    return {
+        "policy": "numpy",
+        "scope": "full",
+        "scope_params": n,
+        "personal_params": 0,
+        "total_params": n,
+        "base_params": n,
+        "scope_tensors": len(manifest),
+        "bytes_per_direction": 2 * n,
+        "paper_scope_b": None,
+        "paper_personal_b": None,
+        "paper_bytes_per_direction": None,
+        "note": "",
+    }
 
 
 def scope_report(
@@ -228,12 +267,16 @@ def format_payload(report: dict[str, Any] | list[dict[str, Any]]) -> str:
     def b(x: float | None) -> str:
         return "-" if x is None else f"{x:.2f}"
 
+    # The numpy test backend has no paper row, and its scope is no fraction of a billion.
+    sized = [r for r in rows if r["policy"] != "numpy"]
+    if not sized:
+        return ""
     lines = [
         f"{'policy':8} {'scope':12} {'scope B':>8} {'paper':>6} {'personal B':>10} "
         f"{'paper':>6} {'GB/dir':>7} {'paper':>6}",
         "-" * 72,
     ]
-    for r in rows:
+    for r in sized:
         personal = r["personal_params"] / 1e9 if r["personal_params"] else None
         paper_gb = r["paper_bytes_per_direction"]
         lines.append(

@@ -9,6 +9,7 @@ from dvla.common import plugins
 from dvla.common.config import ExperimentConfig, LerobotBackendConfig, NumpyBackendConfig
 from dvla.common.partition import PartitionManifest, experiment_sites, partition
 from dvla.common.tensors import Manifest
+from dvla.experiment.codec_bytes import DirectionBytes, compression_note, direction_bytes
 
 
 @dataclass
@@ -27,11 +28,20 @@ class Plan:
         return experiment_sites(self.exp)
 
     @property
-    def total_bytes(self) -> int | None:
-        """Both directions, every site, every round (before compression)."""
-        if self.payload_bytes is None:
+    def directions(self) -> tuple[DirectionBytes, DirectionBytes] | None:
+        """(upload, download) per site per round under the experiment's codecs."""
+        if self.scope_params is None:
             return None
-        return 2 * self.payload_bytes * self.exp.num_clients * self.exp.fl.rounds
+        return direction_bytes(self.exp, self.scope_params)
+
+    @property
+    def total_bytes(self) -> int | None:
+        """Both directions under their codecs, every site, every round (before
+        compression)."""
+        if self.directions is None:
+            return None
+        up, down = self.directions
+        return (up.nbytes + down.nbytes) * self.exp.num_clients * self.exp.fl.rounds
 
 
 def make_partition(exp: ExperimentConfig) -> PartitionManifest | None:
@@ -144,6 +154,15 @@ def human_bytes(n: float) -> str:
     return f"{n:.2f} TB"
 
 
+def direction_lines(directions: tuple[DirectionBytes, ...]) -> list[str]:
+    """One line per direction: its codec and exact bytes per site per round."""
+    return [
+        f"{d.direction:<12} {d.codec}: {d.arithmetic} = {d.nbytes:,} B "
+        f"({human_bytes(d.nbytes)}) per site per round"
+        for d in directions
+    ]
+
+
 def format_plan(plan: Plan) -> str:
     exp = plan.exp
     b = exp.backend
@@ -172,8 +191,10 @@ def format_plan(plan: Plan) -> str:
             f"scope        {plan.scope_params:,} parameters federated, "
             f"{plan.personal_params:,} personal",
             f"payload      {human_bytes(plan.payload_bytes)} bf16 per direction per site per round",
+            *direction_lines(plan.directions or ()),
             f"total        {human_bytes(plan.total_bytes)} over the run (both directions, "
             "before compression)",
+            f"             {compression_note(exp)}",
         ]
     if plan.payload_note:
         lines.append(f"note         {plan.payload_note}")

@@ -2,7 +2,9 @@
 
 One run: the per-round table and the loss / success-rate curves (the convergence figure of
 the paper, Sec. V-B), written to RUN/report/. Several runs: one summary row each, side by
-side (the shape of the paper's Table I).
+side (the shape of the paper's Table I), each naming its codecs. Both also draw the train
+loss against the cumulative bytes on the wire (``loss_vs_bytes.png``), where runs under
+different codecs compare at equal traffic.
 
 The run directory layout read here:
 
@@ -29,9 +31,11 @@ from dvla.common.config import (
     load_config,
 )
 from dvla.common.state_layout import StateLayout
+from dvla.experiment.codec_bytes import codecs_label
 
 ROUNDS_FILE = StateLayout(Path("server")).rounds_jsonl
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+LOSS_BYTES_PNG = "loss_vs_bytes.png"
 
 
 class ReportError(ValueError):
@@ -86,6 +90,17 @@ class RunData:
     @property
     def total_bytes_wire(self) -> int:
         return sum(r.bytes_up_wire + r.bytes_down_wire for r in self.rounds)
+
+    def loss_by_bytes(self) -> tuple[list[int], list[float]]:
+        """(bytes on the wire up to and including each round, both directions and all
+        sites; that round's train loss), for the rounds that report a loss."""
+        total, xs, ys = 0, [], []
+        for r in self.rounds:
+            total += r.bytes_up_wire + r.bytes_down_wire
+            if r.train_loss is not None:
+                xs.append(total)
+                ys.append(r.train_loss)
+        return xs, ys
 
 
 @dataclass(frozen=True, slots=True)
@@ -285,7 +300,8 @@ def rounds_table(run: RunData) -> str:
     wall = sum(r.duration_s for r in run.rounds)
     title = f"# {run.name} ({run.config.name}): {len(run.rounds)}/{run.config.fl.rounds} rounds"
     total = f"total: up {up}, down {down} (wire), {wall:.1f} s"
-    return "\n".join([title, "", markdown_table(headers, rows), "", total])
+    codecs = f"codecs: {codecs_label(run.config)}"
+    return "\n".join([title, "", markdown_table(headers, rows), "", total, codecs])
 
 
 def _scope(cfg: ExperimentConfig) -> str:
@@ -305,7 +321,7 @@ def _strategy(cfg: ExperimentConfig) -> str:
     return s.name if label is None else label(s)
 
 
-SUMMARY_HEADERS = ["run", "policy", "scope", "strategy", "clients", "rounds",
+SUMMARY_HEADERS = ["run", "policy", "scope", "strategy", "codec", "clients", "rounds",
                    "final train loss", "best val loss", "best success (round)",
                    "total bytes"]  # fmt: skip
 
@@ -315,7 +331,8 @@ def _summary_row(run: RunData) -> list[str]:
     policy = b.policy if isinstance(b, LerobotBackendConfig) else b.name
     best_text = "-" if best is None else f"{_pct(best[0])} (r{best[1]})"
     return [run.name, policy, _scope(run.config), _strategy(run.config),
-            str(run.config.num_clients), f"{len(run.rounds)}/{run.config.fl.rounds}",
+            codecs_label(run.config), str(run.config.num_clients),
+            f"{len(run.rounds)}/{run.config.fl.rounds}",
             _loss(run.final_train_loss), _loss(run.best_val_loss), best_text,
             human_bytes(run.total_bytes_wire)]  # fmt: skip
 
@@ -388,10 +405,31 @@ def plot_runs(runs: list[RunData], path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
+def plot_loss_bytes(runs: list[RunData], path: Path) -> None:
+    """Train loss against cumulative wire bytes, one line per run, labelled with its
+    codecs: what a lossy codec saves shows as a curve shifted left."""
+    from matplotlib.ticker import EngFormatter
+
+    fig = _figure(7.0, 4.0)
+    ax = fig.add_subplot()
+    for run in runs:
+        ax.plot(*run.loss_by_bytes(), marker=".", label=f"{run.name} ({codecs_label(run.config)})")
+    ax.set(
+        xlabel="bytes on the wire, cumulative (up + down, all sites)",
+        ylabel="train loss",
+        title=runs[0].name if len(runs) == 1 else None,
+    )
+    ax.xaxis.set_major_formatter(EngFormatter(unit="B"))  # decimal prefixes, as the tables
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    fig.savefig(path, dpi=120)
+
+
 # ---------------------------------------------------------------------------- entry
 def build_report(run_dirs: list[Path], out: Path | None = None) -> Report:
-    """One run: rounds.md and curves.png in out (default RUN/report). Several runs: the
-    summary table, and summary.md plus curves.png in out when out is given."""
+    """One run: rounds.md, curves.png and loss_vs_bytes.png in out (default RUN/report).
+    Several runs: the summary table, and summary.md plus both plots in out when out is
+    given."""
     if not run_dirs:
         raise ReportError(
             "no run directories given; pass one (per-round report) or more (summary side by side)"
@@ -407,14 +445,16 @@ def build_report(run_dirs: list[Path], out: Path | None = None) -> Report:
         files.append(target / "rounds.md")
         if run.rounds:  # nothing to draw before the first round completes
             plot_run(run, target / "curves.png")
-            files.append(target / "curves.png")
+            plot_loss_bytes(runs, target / LOSS_BYTES_PNG)
+            files += [target / "curves.png", target / LOSS_BYTES_PNG]
         return Report(runs=tuple(runs), text=text, files=tuple(files))
     text = summary_table(runs)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "summary.md").write_text(text + "\n")
         plot_runs(runs, out / "curves.png")
-        files += [out / "summary.md", out / "curves.png"]
+        plot_loss_bytes(runs, out / LOSS_BYTES_PNG)
+        files += [out / "summary.md", out / "curves.png", out / LOSS_BYTES_PNG]
     return Report(runs=tuple(runs), text=text, files=tuple(files))
 
 

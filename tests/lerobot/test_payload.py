@@ -60,5 +60,7 @@ def test_report_from_an_experiment_and_table(tmp_path):
     r = payload_report(exp)
     assert (r["policy"], r["scope"]) == ("smolvla", "lora")
     assert round(r["scope_params"] / 1e9, 2) == 0.04
+    up, down = r["directions"]  # the default codecs: bf16 both ways
+    assert up.nbytes == down.nbytes == r["bytes_per_direction"] == 2 * r["scope_params"]
     text = format_payload(r)
     assert "smolvla" in text and "lora" in text and "0.04" in text

@@ -68,6 +68,7 @@ def test_dry_run_prints_the_plan(tmp_path: Path) -> None:
     assert "2 site(s), 4 rounds x 2 local steps, strategy fedavg" in r.stdout
     assert "3,030 parameters federated" in r.stdout
     assert "6.06 kB bf16 per direction" in r.stdout
+    assert "upload       bf16: 2 B x 3,030 parameters = 6,060 B (6.06 kB) per site" in r.stdout
     assert not (tmp_path / "runs").exists()
 
 

@@ -108,12 +108,23 @@ def test_table_i_and_iv_score_the_best_round(run: Path) -> None:
 
 def test_table_ii_and_iii_count_parameters_and_pool_personal_episodes(run: Path) -> None:
     assert _rows(table("II", [run]))["lora r64 (fed)"] == [
-        "1.00 M", "2.00 MB", "85.00*", "10", "standard"
+        "1.00 M", "2.00 MB", "2.00 MB / 2.00 MB", "85.00*", "10", "standard"
     ]  # fmt: skip
     row = _rows(table("III", [run]))["lora r64 (fed)"]
     assert row[:3] == ["1.00 M", "0.30 M", "2.00 MB"]
     assert row[3] == "75.00"  # 30 of 40 episodes; the mean of the two sites would be 50
     assert row[4:] == ["10-30", "standard"]
+
+
+def test_table_ii_wire_column_is_each_direction_under_the_run_codecs(run: Path) -> None:
+    """1,000,500 parameters (the checkpoint manifest): int8, block 256, is 3,909 records of
+    4 + 256 bytes up; NF4, block 64, is 15,633 records of 4 + 32 bytes down."""
+    config = run / "config.yaml"
+    config.write_text(config.read_text() + "transfer: {delta_codec: int8, broadcast_codec: nf4}\n")
+    text = table("II", [run])
+    assert 3_909 * 260 == 1_016_340 and 15_633 * 36 == 562_788
+    assert _rows(text)["lora r64 (fed)"][:3] == ["1.00 M", "2.00 MB", "1.02 MB / 562.79 kB"]
+    assert "before compression; zstd may shrink each further" in text
 
 
 def test_table_v_overall_is_the_mean_of_the_four_axes(run: Path) -> None:
@@ -143,7 +154,7 @@ def test_full_evaluation_is_unmarked_and_a_smoke_one_is_partial(tmp_path: Path) 
     note = next(x for x in text.splitlines() if x.startswith("- Federated (smoke)"))
     assert "4 episodes per task < 10" in note and "libero_spatial 1/10 tasks" in note
     assert "libero_spatial step cap 5 < 280" in note and "libero_goal 0/10 tasks" in note
-    assert _rows(table("II", [smoke]))["lora r64 (smoke)"][2:] == ["0.00*", "4", "5"]
+    assert _rows(table("II", [smoke]))["lora r64 (smoke)"][2:] == ["-", "0.00*", "4", "5"]
 
 
 def test_table_iii_pools_only_sites_scored_on_their_own_tasks(run: Path) -> None:

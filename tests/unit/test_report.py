@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from dvla.experiment.report import (
+    LOSS_BYTES_PNG,
     PNG_MAGIC,
     ReportError,
     build_report,
@@ -22,6 +23,8 @@ backend: {{name: numpy}}
 data: {{partitioning: {{num_clients: 2}}}}
 fl: {{rounds: 4, local_steps: 2, strategy: {strategy}}}
 """
+# The same experiment with an int8 delta and an NF4 broadcast.
+NUMPY_INT8_CONFIG = NUMPY_CONFIG + "transfer: {{delta_codec: int8, broadcast_codec: nf4}}\n"
 
 LEROBOT_CONFIG = """\
 name: {name}
@@ -105,10 +108,13 @@ def test_single_run_table_png_and_markdown(run_a: Path) -> None:
     assert row1 == ["1", "0.9000", "-", "-", "2", "1.50 MB", "2.00 kB", "12.2"]
     row3 = [c.strip() for c in lines[6].strip("|").split("|")]
     assert row3 == ["3", "0.4000", "0.5500", "50.00%", "2", "4.50 MB", "2.00 kB", "12.2"]
-    assert lines[-1] == "total: up 15.00 MB, down 8.00 kB (wire), 49.0 s"
+    assert lines[-2] == "total: up 15.00 MB, down 8.00 kB (wire), 49.0 s"
+    assert lines[-1] == "codecs: bf16"
     png = run_a / "report" / "curves.png"
     md = run_a / "report" / "rounds.md"
-    assert set(report.files) == {png, md}
+    by_bytes = run_a / "report" / LOSS_BYTES_PNG
+    assert set(report.files) == {png, md, by_bytes}
+    assert by_bytes.read_bytes()[:8] == PNG_MAGIC and by_bytes.stat().st_size > 1000
     assert png.read_bytes()[:8] == PNG_MAGIC and png.stat().st_size > 1000
     assert md.read_text() == report.text + "\n"
     run = report.runs[0]
@@ -162,6 +168,7 @@ def test_multi_run_summary(tmp_path: Path, run_a: Path) -> None:
         "policy",
         "scope",
         "strategy",
+        "codec",
         "clients",
         "rounds",
         "final train loss",
@@ -176,6 +183,7 @@ def test_multi_run_summary(tmp_path: Path, run_a: Path) -> None:
         "numpy",
         "-",
         "fedavg",
+        "bf16",
         "2",
         "4/4",
         "0.3000",
@@ -188,6 +196,7 @@ def test_multi_run_summary(tmp_path: Path, run_a: Path) -> None:
         "smolvla",
         "lora r64",
         "fedprox mu=0.01",
+        "bf16",
         "8",
         "2/4",
         "0.7000",
@@ -197,6 +206,30 @@ def test_multi_run_summary(tmp_path: Path, run_a: Path) -> None:
     ]
     assert (out / "summary.md").read_text() == report.text + "\n"
     assert (out / "curves.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_runs_under_different_codecs_side_by_side(tmp_path: Path, run_a: Path) -> None:
+    """Each run names its codecs, and one plot sets their losses against the bytes they
+    moved (rounds.jsonl bytes_up_wire + bytes_down_wire, summed round by round)."""
+    lines = [round_line(1, 0.8, bytes_up_wire=400_000), round_line(2, None),
+             round_line(3, 0.6, bytes_up_wire=500_000)]  # fmt: skip
+    run_q = make_run(tmp_path, "run_q", lines, config=NUMPY_INT8_CONFIG)
+    out = tmp_path / "cmp"
+    report = build_report([run_a, run_q], out)
+    codec = {r.split("|")[1].strip(): r.split("|")[5].strip() for r in report.text.splitlines()[2:]}
+    assert codec == {
+        "run_a": "bf16",
+        "run_q": "up int8, block 256, error feedback; down nf4, block 64",
+    }
+    q = report.runs[1]
+    # Round 2 reports no loss but its 3,002,000 bytes still count toward round 3's point.
+    assert q.loss_by_bytes() == ([402_000, 402_000 + 3_002_000 + 502_000], [0.8, 0.6])
+    assert report.runs[0].loss_by_bytes()[0] == [1_502_000, 4_504_000, 9_006_000, 15_008_000]
+    png = out / LOSS_BYTES_PNG
+    assert png in report.files and png.read_bytes()[:8] == PNG_MAGIC
+    assert png.stat().st_size > 1000
+    one = build_report([run_q]).text.splitlines()
+    assert one[-1] == "codecs: up int8, block 256, error feedback; down nf4, block 64"
 
 
 def test_report_command(run_a: Path, capsys: pytest.CaptureFixture[str]) -> None:
