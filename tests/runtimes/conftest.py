@@ -12,14 +12,15 @@ from tests.runtimes.faults import Run
 
 
 @pytest.fixture(scope="session")
-def local_run(tmp_path_factory: pytest.TempPathFactory) -> Callable[[dict[str, Any]], Path]:
-    """The execution-local reference of a strategy, run once per test session."""
+def local_run(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
+    """The execution-local reference of a strategy (and transfer settings: a delta codec),
+    run once per test session."""
     done: dict[str, Path] = {}
 
-    def get(strategy: dict[str, Any]) -> Path:
-        key = json.dumps(strategy, sort_keys=True)
+    def get(strategy: dict[str, Any], transfer: dict[str, Any] | None = None) -> Path:
+        key = json.dumps([strategy, transfer or {}], sort_keys=True)
         if key not in done:
-            done[key] = run(tmp_path_factory.mktemp("local"), strategy, "local")
+            done[key] = run(tmp_path_factory.mktemp("local"), strategy, "local", None, transfer)
         return done[key]
 
     return get

@@ -16,22 +16,37 @@ CONFIG = Path(__file__).resolve().parents[2] / "configs" / "tests" / "numpy_2sit
 TIMINGS = {"duration_s", "aggregation_s", "broadcast_s", "steps_per_s"}
 
 
-def experiment(tmp: Path, strategy: dict[str, Any], execution: str, mode: str | None) -> Path:
-    """configs/tests/numpy_2sites.yaml with this strategy and runtime."""
+def experiment(
+    tmp: Path,
+    strategy: dict[str, Any],
+    execution: str,
+    mode: str | None,
+    transfer: dict[str, Any] | None = None,
+) -> Path:
+    """configs/tests/numpy_2sites.yaml with this strategy and runtime, and ``transfer``'s
+    keys (a ``delta_codec``, say) over its transfer section."""
     cfg = yaml.safe_load(CONFIG.read_text())
     cfg["fl"]["strategy"] = strategy
     cfg["fl"]["execution"] = execution
     if mode is not None:
         cfg["fl"]["runtime_mode"] = mode
+    cfg["transfer"] = {**cfg["transfer"], **(transfer or {})}
     path = tmp / f"{execution}-{mode or 'own'}.yaml"
     path.write_text(yaml.safe_dump(cfg))
     return path
 
 
-def run(tmp: Path, strategy: dict[str, Any], execution: str, mode: str | None = None) -> Path:
+def run(
+    tmp: Path,
+    strategy: dict[str, Any],
+    execution: str,
+    mode: str | None = None,
+    transfer: dict[str, Any] | None = None,
+) -> Path:
     """`decent-vla run` of that experiment; its run directory."""
     out = tmp / f"run-{execution}-{mode or 'own'}"
-    r = decent_vla("run", str(experiment(tmp, strategy, execution, mode)), "--out", str(out))
+    path = experiment(tmp, strategy, execution, mode, transfer)
+    r = decent_vla("run", str(path), "--out", str(out))
     assert r.returncode == 0, r.stdout + r.stderr + tails(out)
     return out
 
@@ -46,6 +61,11 @@ def figures(out: Path) -> list[dict[str, Any]]:
 
     rows = (out / "server" / "rounds.jsonl").read_text().splitlines()
     return [strip(json.loads(x)) for x in rows]
+
+
+def bytes_up(out: Path) -> list[int]:
+    """Each round's upload bytes on the wire, all sites together (rounds.jsonl)."""
+    return [int(row["bytes_up_wire"]) for row in figures(out)]
 
 
 def tails(out: Path, n: int = 30) -> str:
