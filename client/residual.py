@@ -51,8 +51,10 @@ class ResidualStore:
 
     @property
     def _key(self) -> str:
-        # A residual is only carried over to the same codec and scope.
-        return f"{self.codec.describe()}; {self.numel} elements"
+        # A residual is only carried over to the same codec and scope (and the chunking
+        # its digest is taken in: another transfer.chunk_size_bytes resets it, rather
+        # than reading as a lost residual).
+        return f"{self.codec.describe()}; {self.numel} elements; digest chunks {self.chunk_size}"
 
     def _entries(self) -> list[dict[str, Any]]:
         try:

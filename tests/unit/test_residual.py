@@ -311,6 +311,19 @@ def test_a_residual_of_another_codec_or_scope_is_reset(
     assert _record(tmp_path) == before  # nothing is rewritten until a round commits
 
 
+def test_a_residual_digested_in_another_chunking_is_reset_not_lost(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    d = _daemon(_exp(CODECS["int8"]), tmp_path)
+    _round(d, 1)
+    store = ResidualStore(
+        tmp_path / "spool", d.exp.transfer.codec("delta"), d.stream.numel, 2 * CHUNK
+    )
+    with _events(monkeypatch) as logs:
+        assert store.base(2) == (None, None)
+    assert [e["event"] for e in logs] == ["residual.reset"]
+
+
 def test_without_error_feedback_no_residual_is_written(tmp_path: Path) -> None:
     d = _daemon(_exp(CODECS["int8"], error_feedback=False), tmp_path)
     fmt = scope_format(d.exp.transfer, d.manifest, "delta")
