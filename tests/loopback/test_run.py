@@ -75,10 +75,7 @@ def test_dry_run_prints_the_plan(tmp_path: Path) -> None:
 def test_interrupted_run_resumes_to_the_same_result(tmp_path: Path) -> None:
     clean = tmp_path / "clean"
     assert _run(str(_config(tmp_path, rounds=5)), "--out", str(clean)).returncode == 0
-    # Same maths, slower rounds: the interrupt lands in round 3 only if rounds 3-5 take
-    # longer than the test needs to see checkpoint 2 and signal (0.23 s rounds at 0.1 s
-    # a step ran out under a loaded CI machine: the run finished and exited 0 first).
-    config = _config(tmp_path, rounds=5, step_time_s=0.5)
+    config = _config(tmp_path, rounds=5, step_time_s=0.1)  # same maths, slower rounds
     out = tmp_path / "interrupted"
     p = subprocess.Popen(
         [str(BIN / "decent-vla"), "run", str(config), "--out", str(out)],
@@ -86,6 +83,10 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path: Path) -> None:
         stderr=subprocess.PIPE,
         text=True,
         env=child_env(),
+        # Ctrl-C as a terminal sends it, whatever this process inherited: a suite started
+        # in the background of a non-interactive shell ignores SIGINT, and so would the
+        # run, which then finished all its rounds and exited 0.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     ckpt = out / "server" / "checkpoints" / "round-000002"
     deadline = time.monotonic() + 90
