@@ -142,11 +142,7 @@ class ScopeStream:
         it codes delta + ``residual_in`` (None: zero) and leaves what the code lost in
         ``residual_out``. A fresh buffer: called from encoder threads, on disjoint
         elements."""
-        per = chunk_size // codec.record_bytes
-        first = seq * per
-        n_rec = min(per, codec.records(self.numel) - first)
-        start = first * codec.block
-        stop = min(self.numel, start + n_rec * codec.block)
+        n_rec, start, stop = codec.chunk_span(seq, chunk_size, self.numel)
         x = np.zeros(n_rec * codec.block, dtype=np.float32)
         for name, a, b, at in self.pieces(start, stop):
             x[at : at + b - a] = self.backend.read_delta(name, a, b)

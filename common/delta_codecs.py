@@ -141,15 +141,26 @@ class BlockCodec:
             tail[: x.size - full] = x[full:]
             self.encode(tail, out[full // self.block * self.record_bytes :])
 
+    def chunk_span(self, seq: int, chunk_size: int, numel: int) -> tuple[int, int, int]:
+        """(records, first element, end element) of chunk ``seq`` of a codec stream cut in
+        ``chunk_size`` bytes (whole records) over ``numel`` elements; the end leaves out
+        the last block's padding."""
+        per = chunk_size // self.record_bytes
+        n_rec = min(per, self.records(numel) - seq * per)
+        start = seq * per * self.block
+        return n_rec, start, min(numel, start + n_rec * self.block)
+
     def decode_into(self, records: np.ndarray, out: np.ndarray, scratch: np.ndarray) -> np.ndarray:
-        """Decode ``records`` and put the first ``out.size`` elements into ``out``;
-        ``scratch``: float32 of at least the records' blocks, used when ``out`` is not a
-        whole number of blocks."""
-        n = records.size // self.record_bytes * self.block
-        if out.size == n:
-            return self.decode(records, out)
-        full = self.decode(records, scratch[:n])
-        out[...] = full[: out.size]
+        """Decode ``records`` and keep the first ``out.size`` elements in ``out``: whole
+        blocks straight into it, a padded last block through ``scratch`` (``block``
+        float32 elements)."""
+        full = out.size // self.block
+        if full:
+            self.decode(records[: full * self.record_bytes], out[: full * self.block])
+        if full * self.block < out.size:
+            tail = records[full * self.record_bytes : (full + 1) * self.record_bytes]
+            self.decode(tail, scratch[: self.block])
+            out[full * self.block :] = scratch[: out.size - full * self.block]
         return out
 
 

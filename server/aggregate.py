@@ -108,13 +108,7 @@ class SpoolReader:
             return out
         first, last = start // c.block, -(-stop // c.block)
         records = self._bytes(first * c.record_bytes, last * c.record_bytes, np.uint8)
-        full = (stop - start) // c.block * c.block
-        if full:
-            c.decode(records[: full // c.block * c.record_bytes], out[:full])
-        if full < stop - start:  # the scope's last block, padded
-            c.decode(records[full // c.block * c.record_bytes :], self._scratch)
-            out[full:] = self._scratch[: stop - start - full]
-        return out
+        return c.decode_into(records, out, self._scratch)
 
     def _release(self) -> None:
         m, self._map = self._map, None

@@ -197,15 +197,9 @@ def master_identity(
 def _coded_chunk(master: np.ndarray, codec: BlockCodec, fmt: StreamFormat, seq: int) -> memoryview:
     """Chunk ``seq`` of the codec stream: the records of the master's elements it covers
     (the last block padded with zeros; an empty master is one record of zeros)."""
-    per = fmt.chunk_size // codec.record_bytes
-    first = seq * per
-    n_rec = min(per, codec.records(master.size) - first)
-    start = first * codec.block
-    x = np.zeros(n_rec * codec.block, dtype=np.float32)
-    piece = master[start : start + x.size]
-    x[: piece.size] = piece
+    n_rec, start, stop = codec.chunk_span(seq, fmt.chunk_size, master.size)
     out = np.empty(n_rec * codec.record_bytes, dtype=np.uint8)
-    codec.encode(x, out)
+    codec.encode_padded(master[start:stop], out)
     return memoryview(out).cast("B")
 
 
