@@ -12,11 +12,17 @@ received (needed for the delta and FedProx); the daemon reads the delta block by
 mu * (theta - theta_global) to the scope's gradients after backward, which is the
 gradient of mu/2 ||theta - theta_global||^2 added to the loss, without a second pass over
 the parameters in autograd.
+
+Each step is lerobot-train's own (``lerobot_step.py``): ``update_policy`` with the
+Accelerator lerobot-train builds, so mixed precision, clipping and, when the site runs as
+several processes (``dvla-client --processes N``), data-parallel gradients are lerobot's.
+``backend.batch_size`` is the batch of one optimizer step at the site, split evenly over
+its processes (lerobot-train's ``--batch_size`` is per process), so a site's update does
+not depend on how many devices it has.
 """
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
@@ -28,8 +34,8 @@ import numpy as np
 
 from dvla.client.backend import TrainPlan, TrainResult
 from dvla.client.backends import SiteData
-from dvla.client.backends.lerobot_policies import uses_bf16_autocast
 from dvla.client.backends.lerobot_recipe import resolve_recipe
+from dvla.client.backends.lerobot_step import LocalSteps, make_accelerator
 from dvla.client.backends.torch_scope import LazyDelta, TorchScopeBlocks
 from dvla.client.dataset import load_metadata, load_shard
 from dvla.common.config import ExperimentConfig, LerobotBackendConfig
@@ -94,6 +100,9 @@ class LerobotBackend(TorchScopeBlocks):
         self.name = f"lerobot/{cfg.policy}"
         self.state_dir = Path(state_dir)
         self.device = resolve_device(cfg.device)
+        if self.device == "cuda" and "LOCAL_RANK" in os.environ:
+            # One GPU per process of a data-parallel site: "cuda" is this rank's device.
+            torch.cuda.set_device(int(os.environ["LOCAL_RANK"]))
         source, root = site_source(exp, data)
         meta = load_metadata(source, root)
         built = build_site_policy(cfg, self.device, meta)
@@ -118,16 +127,44 @@ class LerobotBackend(TorchScopeBlocks):
         }
         self._rounds_trained = 0
         self._build_optimizer()
+        self.last_losses: list[float] = []  # each step's loss, in order, of the last round
 
     # ------------------------------------------------------------------ optimizer
     def _build_optimizer(self) -> None:
         total_steps = max(1, self.exp.fl.rounds * self.exp.fl.local_steps)
         self.recipe = resolve_recipe(self.cfg, self.pcfg, total_steps)
-        self.batch_size = self.recipe.batch_size
         self.grad_clip_norm = self.recipe.grad_clip_norm
-        self.optimizer = self.recipe.optimizer.build(self._optim_params())
+        optimizer = self.recipe.optimizer.build(self._optim_params())
         sched_cfg = self.recipe.scheduler
-        self.scheduler = sched_cfg.build(self.optimizer, total_steps) if sched_cfg else None
+        scheduler = sched_cfg.build(optimizer, total_steps) if sched_cfg else None
+        # lerobot-train's order: the Accelerator, then prepare(policy, optimizer, loader,
+        # scheduler). The prepared policy is DDP-wrapped under several processes; the
+        # scope, snapshot and personal state keep pointing at the same parameters.
+        self.accelerator = make_accelerator(self.pcfg, self.device)
+        self.processes = self.accelerator.num_processes
+        if self.recipe.batch_size % self.processes:
+            raise ValueError(
+                f"backend.batch_size is {self.recipe.batch_size}, the batch of one optimizer "
+                f"step at the site; it must split evenly over the site's {self.processes} "
+                f"processes: use a multiple of {self.processes}"
+            )
+        self.batch_size = self.recipe.batch_size // self.processes  # per process
+        prepared = self.accelerator.prepare(self.policy, optimizer, *[scheduler][: bool(scheduler)])
+        self._model, self.optimizer = prepared[0], prepared[1]
+        self.scheduler = prepared[2] if scheduler is not None else None
+        self._loader, self._sampler = self._data_loader()
+        self._steps = LocalSteps(
+            self.accelerator,
+            self._model,
+            self.optimizer,
+            self.scheduler,
+            self.grad_clip_norm,
+            self._scope,
+            self._global,
+            batch_size=self.batch_size,
+            num_frames=len(self.dataset),
+            num_episodes=len(self.train_episodes()),
+        )
 
     def _optim_params(self) -> list[Any]:
         """The policy's own parameter groups (e.g. GR00T's no-decay group), trainable only."""
@@ -183,7 +220,9 @@ class LerobotBackend(TorchScopeBlocks):
         return ShardDeclaration.of(self.train_episodes(), len(self.dataset), self._features)
 
     # ------------------------------------------------------------------ training
-    def _batches(self, round_seed: int):
+    def _data_loader(self):  # -> (prepared loader, its EpisodeAwareSampler)
+        """lerobot-train's loader over the shard, prepared by the Accelerator (sharded over
+        the site's processes); its sampler is re-seeded each round."""
         import torch
         from lerobot.datasets import EpisodeAwareSampler
         from lerobot.utils.collate import lerobot_collate_fn
@@ -195,9 +234,10 @@ class LerobotBackend(TorchScopeBlocks):
             episode_indices_to_use=self.dataset.episodes,
             drop_n_last_frames=getattr(self.pcfg, "drop_n_last_frames", 0),
             shuffle=True,
-            seed=round_seed,
             absolute_to_relative_idx=self.dataset.absolute_to_relative_idx,
         )
+        # drop_last (lerobot-train keeps the short last batch): every step of a round has
+        # the recipe's batch, so a round's steps weigh the same at every site.
         loader = torch.utils.data.DataLoader(
             self.dataset,
             batch_size=self.batch_size,
@@ -207,95 +247,82 @@ class LerobotBackend(TorchScopeBlocks):
             drop_last=True,
             pin_memory=self.device == "cuda",
         )
-        epoch = 0
+        return self.accelerator.prepare_data_loader(loader), sampler
+
+    def _batches(self, round_seed: int):
+        """Batches of one round: a pure function of (seed, site, round), as after a restart."""
+        import torch
+
+        self._sampler.seed = round_seed
+        self._loader.set_epoch(0)
         while True:
-            sampler.set_epoch(epoch)
             yielded = False
-            for batch in loader:
+            for batch in self._loader:  # the prepared loader moves to the next epoch itself
                 yielded = True
+                for key in self.dataset.meta.camera_keys:  # lerobot-train's uint8 -> [0, 1]
+                    if key in batch and batch[key].dtype == torch.uint8:
+                        batch[key] = batch[key].to(dtype=torch.float32) / 255.0
                 yield batch
             if not yielded:
                 raise ValueError(
                     f"the shard has {len(self.dataset)} frames, fewer than the batch "
-                    f"size ({self.batch_size}); set a smaller backend.batch_size"
+                    f"of {self.batch_size * self.processes}; set a smaller backend.batch_size"
                 )
-            epoch += 1
-
-    def _autocast(self):
-        import torch
-
-        if self.device == "cuda" and uses_bf16_autocast(self.pcfg):
-            return torch.autocast("cuda", dtype=torch.bfloat16)
-        return contextlib.nullcontext()
-
-    def _step(
-        self, batch: dict[str, Any], mu: float, correction: list[Any] | None
-    ) -> tuple[Any, Any, float]:
-        """One optimizer step; the loss, the gradient norm and the step's learning rate."""
-        import torch
-
-        batch = self.preprocessor(batch)
-        with self._autocast():
-            loss, _ = self.policy.forward(batch)
-        loss.backward()
-        if mu > 0:
-            grads, params, snaps = [], [], []
-            for p, g in zip(self._scope, self._global, strict=True):
-                if p.grad is not None:
-                    grads.append(p.grad)
-                    params.append(p.detach())
-                    snaps.append(g)
-            if grads:
-                torch._foreach_add_(grads, torch._foreach_sub(params, snaps), alpha=mu)
-        trainable = self.layout.trainable
-        clip = self.grad_clip_norm if self.grad_clip_norm > 0 else float("inf")
-        grad_norm = torch.nn.utils.clip_grad_norm_(trainable, clip, error_if_nonfinite=False)
-        lr = float(self.optimizer.param_groups[0]["lr"])  # this step's, before the scheduler's
-        self.optimizer.step()
-        self.optimizer.zero_grad(set_to_none=True)
-        if correction is not None:  # SCAFFOLD: y <- y - lr (c - c_i), after the step
-            with torch.no_grad():
-                torch._foreach_add_([p.data for p in self._scope], correction, alpha=-lr)
-        if self.scheduler is not None:
-            self.scheduler.step()
-        return loss.detach(), grad_norm.detach(), lr
 
     def train(self, plan: TrainPlan) -> TrainResult:
         import torch
 
         if plan.local_steps < 1:
             raise ValueError(f"plan.local_steps is {plan.local_steps}; it must be >= 1")
+        from lerobot.utils.random_utils import set_seed
+
         round_seed = _seed(self.cfg.seed, self.site_id, plan.round)
-        torch.manual_seed(round_seed)  # flow-matching noise and time draws of this round
+        # lerobot-train's seeding (python, numpy, torch, CUDA), per round and the same on
+        # every rank: the flow-matching noise and time draws of this round.
+        set_seed(round_seed, accelerator=self.accelerator)
         batches = self._batches(round_seed)
-        self.policy.train()
-        losses, norms, episodes = [], [], set[int]()
+        episodes: set[int] = set()
         correction = None
         if plan.step_correction is not None:
             correction = [
                 torch.as_tensor(plan.step_correction[n], device=p.device).to(p.dtype)
                 for n, p in zip(self._scope_names, self._scope, strict=True)
             ]
-        lr_sum = 0.0
+        if self.processes > 1 and self.accelerator.is_main_process:
+            self._lead_ranks(plan)
+        self._steps.mu = float(plan.proximal_mu)
+        self._steps.grad_clip_norm = self.grad_clip_norm
+        steps = []
         t0 = time.perf_counter()
-        for _ in range(plan.local_steps):
-            batch = next(batches)
-            episodes.update(int(e) for e in batch["episode_index"].reshape(-1).tolist())
-            loss, grad_norm, lr = self._step(batch, plan.proximal_mu, correction)
-            losses.append(loss)
-            norms.append(grad_norm)
-            lr_sum += lr
+        try:
+            for _ in range(plan.local_steps):
+                batch = next(batches)
+                episodes.update(int(e) for e in batch["episode_index"].reshape(-1).tolist())
+                steps.append(self._steps.step(self.preprocessor(batch), correction))
+        finally:
+            batches.close()
+            self._loader.end()  # an epoch left part-way: off accelerate's active loaders
+            self._steps.mu = 0.0
         if self.device == "cuda":
             torch.cuda.synchronize()
         elapsed = max(time.perf_counter() - t0, 1e-9)
         self._rounds_trained += 1
+        losses = self._across_ranks([s.loss for s in steps])
+        self.last_losses = losses
+        if self.processes > 1:
+            from accelerate.utils import gather_object
+
+            episodes = set().union(*gather_object([episodes]))
         metrics = {
-            "train_loss": float(torch.stack(losses).float().mean()),
+            "train_loss": float(np.mean(losses)),
             "steps_per_s": plan.local_steps / elapsed,
-            "grad_norm": float(torch.stack(norms).float().mean()),
+            "grad_norm": float(np.mean([s.grad_norm for s in steps])),
             "lr": float(self.optimizer.param_groups[0]["lr"]),
             **self.validate(),
         }
+        if self.processes > 1:
+            metrics["processes"] = float(self.processes)
+        lr_sum = sum(s.lr for s in steps)
         if self.device == "cuda":  # what a GPU site needs to size its batch (make gpu-smoke)
             metrics["gpu_peak_mem_bytes"] = float(torch.cuda.max_memory_allocated())
         # The FedAvg weight n_k is the size of the site's training shard (paper Sec. III),
@@ -308,9 +335,37 @@ class LerobotBackend(TorchScopeBlocks):
             lr_sum=lr_sum,
         )
 
+    @property
+    def scope_tensors(self) -> list[Any]:
+        """The scope's parameters, in manifest order (what a multi-process site broadcasts)."""
+        return self._scope
+
+    def _lead_ranks(self, plan: TrainPlan) -> None:
+        """Rank 0: the other ranks train this plan from the global received here."""
+        from dvla.client import ranks
+
+        group = ranks.current()
+        if group is None:
+            raise RuntimeError(
+                f"this site process is rank 0 of {self.processes} but started no ranks; "
+                "start a multi-process site with dvla-client --processes N"
+            )
+        group.post(ranks.TRAIN, plan)
+        ranks.broadcast_scope(self._scope)
+
+    def _across_ranks(self, values: list[float]) -> list[float]:
+        """Each step's loss averaged over the site's processes (lerobot-train's "mean")."""
+        if self.processes == 1:
+            return values
+        import torch
+
+        t = torch.tensor(values, dtype=torch.float64, device=self.accelerator.device)
+        return [float(v) for v in self.accelerator.reduce(t, reduction="mean").tolist()]
+
     def validate(self) -> dict[str, float]:
-        """val_loss (and val_action_mse) on the held-out episodes; {} without a hold-out."""
-        if self.val_dataset is None:
+        """val_loss (and val_action_mse) on the held-out episodes; {} without a hold-out
+        (and on ranks >= 1 of a multi-process site: rank 0 reports the site's)."""
+        if self.val_dataset is None or not self.accelerator.is_main_process:
             return {}
         from dvla.client.validation import validation_metrics
 
@@ -320,7 +375,7 @@ class LerobotBackend(TorchScopeBlocks):
             self.val_dataset,
             batch_size=self.batch_size,
             device=self.device,
-            autocast=self._autocast,
+            autocast=self.accelerator.autocast,
         )
 
     # ------------------------------------------------------------------ personal state

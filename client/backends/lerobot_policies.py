@@ -154,12 +154,3 @@ def load_processors(cfg, pretrained: str, dataset_stats: dict | None):
         )
     with build_context(pretrained):
         return make_pre_post_processors(cfg, dataset_stats=dataset_stats)
-
-
-def uses_bf16_autocast(cfg) -> bool:
-    """Whether the policy's training recipe runs under bf16 autocast (on CUDA only)."""
-    if cfg.type == "groot":
-        return bool(getattr(cfg, "use_bf16", False))
-    if cfg.type == "pi05":
-        return getattr(cfg, "dtype", "float32") == "bfloat16"
-    return bool(getattr(cfg, "use_amp", False))

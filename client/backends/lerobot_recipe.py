@@ -32,6 +32,44 @@ def lerobot_batch_size() -> int:
     return int(default)
 
 
+def lerobot_mixed_precision(pcfg: Any, device: str) -> str | None:
+    """accelerate's ``mixed_precision`` for ``pcfg`` on ``device``, derived as lerobot-train
+    derives it (``lerobot_train.train``, 0.6.1): from the policy's ``dtype`` where it has
+    one (pi0.5), else its ``use_amp`` at torch's autocast dtype for the device; None leaves
+    accelerate's default (full precision)."""
+    import torch
+
+    mapping = {"bfloat16": "bf16", "float16": "fp16", "float32": "no"}
+    if hasattr(pcfg, "dtype"):
+        return mapping.get(getattr(pcfg, "dtype", None))  # type: ignore[arg-type]
+    if getattr(pcfg, "use_amp", False):
+        autocast = torch.get_autocast_dtype(torch.device(device).type)
+        return {torch.bfloat16: "bf16", torch.float16: "fp16"}[autocast]
+    return None
+
+
+def precision_text(pcfg: Any, device: str) -> str:
+    """The mixed precision a site on ``device`` ("auto": each kind) trains at."""
+    devices = ("cuda", "cpu") if device == "auto" else (device,)
+    values = {d: lerobot_mixed_precision(pcfg, d) or "no" for d in devices}
+    text = (
+        next(iter(values.values()))
+        if len(set(values.values())) == 1
+        else ", ".join(f"{v} on {d}" for d, v in values.items())
+    )
+    if getattr(pcfg, "type", None) == "groot" and getattr(pcfg, "use_bf16", False):
+        text += " (GR00T's forward autocasts itself to bf16 on CUDA: use_bf16)"
+    return text
+
+
+def checkpointing_text(pcfg: Any) -> str:
+    """Whether the policy recomputes activations in backward (its own config knob)."""
+    for knob in ("gradient_checkpointing", "enable_gradient_checkpointing"):
+        if hasattr(pcfg, knob):
+            return "on" if getattr(pcfg, knob) else "off"
+    return f"off (no such knob in {type(pcfg).__name__})"
+
+
 @dataclass
 class Recipe:
     """The resolved knobs; ``source`` maps each knob to "preset" or "yaml"."""
@@ -40,6 +78,9 @@ class Recipe:
     optimizer: Any  # lerobot AdamWConfig
     scheduler: Any  # lerobot LRSchedulerConfig or None
     source: dict[str, str] = field(default_factory=dict)
+    # What lerobot-train's Accelerator and the policy's config make of the recipe.
+    mixed_precision: str = "no"
+    gradient_checkpointing: str = "off"
 
     @property
     def grad_clip_norm(self) -> float:
@@ -64,6 +105,8 @@ class Recipe:
             if hasattr(s, "num_decay_steps"):
                 out["decay_steps"] = s.num_decay_steps
                 out["decay_lr"] = s.decay_lr
+        out["mixed_precision"] = self.mixed_precision
+        out["grad_checkpoint"] = self.gradient_checkpointing
         return out
 
     def describe(self) -> str:
@@ -75,7 +118,9 @@ class Recipe:
         return "\n".join(lines)
 
 
-def resolve_recipe(cfg: LerobotBackendConfig, pcfg: Any, total_steps: int) -> Recipe:
+def resolve_recipe(
+    cfg: LerobotBackendConfig, pcfg: Any, total_steps: int, device: str | None = None
+) -> Recipe:
     """The preset of policy config ``pcfg``, overridden by what ``cfg`` sets.
 
     ``total_steps`` is the site's whole run (rounds x local steps): GR00T's warmup is a
@@ -102,7 +147,8 @@ def resolve_recipe(cfg: LerobotBackendConfig, pcfg: Any, total_steps: int) -> Re
     batch = cfg.batch_size if cfg.batch_size is not None else lerobot_batch_size()
     if cfg.batch_size is not None:
         source["batch_size"] = YAML
-    return Recipe(batch, opt, sched, source)
+    precision = precision_text(pcfg, device or cfg.device)
+    return Recipe(batch, opt, sched, source, precision, checkpointing_text(pcfg))
 
 
 def _override_scheduler(cfg: LerobotBackendConfig, sched: Any, put: Any) -> None:

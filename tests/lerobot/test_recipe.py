@@ -104,3 +104,51 @@ def test_the_dry_run_prints_the_recipe() -> None:
     )
     assert "recipe" in text
     assert "batch_size      8" in text and "weight_decay    0.01" in text
+    # What lerobot-train's Accelerator and the policy config make of it (pi0.5: dtype).
+    assert "mixed_precision no" in text and "grad_checkpoint off" in text
+
+
+@pytest.mark.parametrize(
+    ("policy", "fields", "device", "expected"),
+    [
+        ("pi05", {"dtype": "bfloat16"}, "cpu", "bf16"),
+        ("pi05", {"dtype": "float32"}, "cuda", "no"),
+        ("smolvla", {"use_amp": False}, "cuda", None),
+        ("smolvla", {"use_amp": True}, "cpu", "bf16"),  # torch's CPU autocast dtype
+        ("smolvla", {"use_amp": True}, "cuda", "fp16"),  # and CUDA's
+    ],
+)
+def test_mixed_precision_is_lerobot_trains(policy, fields, device, expected) -> None:  # type: ignore[no-untyped-def]
+    from dvla.client.backends.lerobot_recipe import lerobot_mixed_precision
+
+    pcfg = _policy_config(policy)
+    for k, v in fields.items():
+        object.__setattr__(pcfg, k, v)
+    assert lerobot_mixed_precision(pcfg, device) == expected
+
+
+def test_the_sites_step_is_lerobots_update_policy(
+    tiny_policies, synthetic_dataset, tmp_path, monkeypatch
+) -> None:  # type: ignore[no-untyped-def]
+    """Every local step goes through lerobot-train's update_policy, with the site's
+    optimizer, clip norm and prepared policy; its loss is the one the site reports."""
+    from lerobot.scripts import lerobot_train
+
+    from dvla.client.backend import TrainPlan
+
+    calls = []
+    real = lerobot_train.update_policy
+
+    def spy(tracker, policy, batch, optimizer, grad_clip_norm, **kw):  # type: ignore[no-untyped-def]
+        out = real(tracker, policy, batch, optimizer, grad_clip_norm, **kw)
+        calls.append((policy, optimizer, grad_clip_norm, kw["accelerator"], out[0].loss.val))
+        return out
+
+    monkeypatch.setattr(lerobot_train, "update_policy", spy)
+    exp = make_exp(tiny_policies("smolvla"), synthetic_dataset, "smolvla")
+    b = make_backend(exp, tmp_path / "state")
+    b.train(TrainPlan(round=0, local_steps=3))
+    assert len(calls) == 3
+    assert all(c[0] is b._model and c[1] is b.optimizer and c[3] is b.accelerator for c in calls)
+    assert {c[2] for c in calls} == {b.grad_clip_norm}
+    assert [c[4] for c in calls] == b.last_losses
