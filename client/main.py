@@ -14,6 +14,7 @@ import grpc
 import structlog
 from prometheus_client import CollectorRegistry
 
+from dvla.client.ranks import RankLost
 from dvla.common import __version__, exitcodes
 from dvla.common.config import ConfigError, ExperimentConfig, parse_config
 from dvla.common.diskfull import disk_full, disk_full_message, exit_after_cleanup
@@ -79,9 +80,65 @@ def build_parser() -> argparse.ArgumentParser:
         default=600.0,
         help="seconds to keep retrying an unreachable server (default 600)",
     )
+    p.add_argument(
+        "--processes",
+        type=_processes,
+        default=1,
+        metavar="N",
+        help="train as N data-parallel processes (lerobot backend; one GPU each on CUDA, "
+        "gloo on CPU); backend.batch_size is split over them (default 1)",
+    )
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--version", action="version", version=f"dvla-client {__version__}")
     return p
+
+
+def _processes(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= 64:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a process count from 1 to 64")
+    return n
+
+
+def start_ranks(args: argparse.Namespace, exp: ExperimentConfig, data, state_dir: Path):  # type: ignore[no-untyped-def]
+    """Ranks 1..N-1 of a multi-process site (client/ranks.py), or None for one process."""
+    if args.processes == 1:
+        return None
+    from dvla.common.config import LerobotBackendConfig
+
+    cfg = exp.backend
+    if not isinstance(cfg, LerobotBackendConfig):
+        raise ConfigError(
+            f"--processes {args.processes}: only the lerobot backend trains as several "
+            f"processes; this experiment's backend is {cfg.name!r} (use --processes 1)"
+        )
+    from dvla.client.backends.lerobot_backend import resolve_device
+    from dvla.client.ranks import RankGroup
+
+    try:
+        device = resolve_device(cfg.device)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    if device == "cuda":
+        import torch
+
+        if torch.cuda.device_count() < args.processes:
+            raise ConfigError(
+                f"--processes {args.processes} on CUDA needs a GPU per process; torch sees "
+                f"{torch.cuda.device_count()}"
+            )
+    return RankGroup(
+        args.processes,
+        exp.canonical_json(),
+        args.site_id,
+        state_dir,
+        data,
+        device,
+        cfg.torch_threads,
+    )
 
 
 def fetch_experiment(transport: SiteTransport, site_id: str, budget_s: float) -> ExperimentConfig:
@@ -225,8 +282,6 @@ def run(args: argparse.Namespace) -> int:
 def _serve(
     args: argparse.Namespace, state_dir: Path, metrics: ClientMetrics, readiness: SiteReadiness
 ) -> int:
-    from dvla.client.backends import build_backend
-    from dvla.client.site import SiteDaemon
     from dvla.client.transport import GrpcTransport
 
     host, _ = parse_hostport(args.server)
@@ -253,6 +308,34 @@ def _serve(
         partition=served.sha256 if served is not None else None,
     )
     data = site_data(args, served)
+    ranks = start_ranks(args, exp, data, state_dir)
+    try:
+        return _serve_site(args, exp, transport, data, state_dir, metrics, readiness, ranks)
+    except Exception:
+        # A collective fails on rank 0 as soon as a lost rank's sockets close; the
+        # watchdog names the rank (client/ranks.py).
+        if ranks is not None and ranks.wait_lost(timeout=10.0):
+            raise RankLost(ranks.lost) from None
+        raise
+    finally:
+        transport.close()
+        if ranks is not None:
+            ranks.close()
+
+
+def _serve_site(
+    args: argparse.Namespace,
+    exp: ExperimentConfig,
+    transport: GrpcTransport,
+    data,  # type: ignore[no-untyped-def]
+    state_dir: Path,
+    metrics: ClientMetrics,
+    readiness: SiteReadiness,
+    ranks,  # type: ignore[no-untyped-def]
+) -> int:
+    from dvla.client.backends import build_backend
+    from dvla.client.site import SiteDaemon
+
     backend = build_backend(exp, site_id=args.site_id, data=data, state_dir=state_dir)
     backend.load_personal(state_dir / "personal")
     daemon = SiteDaemon(
@@ -265,6 +348,8 @@ def _serve(
         retry_budget_s=args.retry_budget_s,
     )
     readiness.daemon = daemon
+    if ranks is not None:
+        ranks.on_lost(daemon.stop)  # the site stops, and exits 1 below (restarted)
 
     def on_signal(signum: int, _frame: object) -> None:
         log.info("site.signal", signal=signal.Signals(signum).name)
@@ -275,8 +360,10 @@ def _serve(
     signal.signal(signal.SIGINT, on_signal)
     try:
         daemon.run()
-    finally:
-        transport.close()
+    except InterruptedError:
+        if ranks is not None and ranks.lost is not None:
+            raise RankLost(ranks.lost) from None
+        raise
     return exitcodes.OK
 
 
@@ -299,6 +386,10 @@ def main(argv: list[str] | None = None) -> int:
     except ServerUnreachable as err:
         print(f"dvla-client: {err}", file=sys.stderr)
         return exitcodes.UNREACHABLE
+    except RankLost as err:
+        # Restarted (systemd's Restart=on-failure): the site resumes from its state.
+        print(f"dvla-client: {err}; the site stops and resumes when restarted", file=sys.stderr)
+        return exitcodes.FAILURE
     except InterruptedError:
         print("dvla-client: interrupted", file=sys.stderr)
         return exitcodes.INTERRUPTED

@@ -133,6 +133,7 @@ def start_client(
     work: Path,
     extra: list[str] | None = None,
     timeout_s: float = 120,
+    env: dict[str, str] | None = None,
 ) -> Proc:
     ready = work / f"{site_id}.ready.json"
     ready.unlink(missing_ok=True)
@@ -153,7 +154,7 @@ def start_client(
     ]
     if "--tls-dir" not in argv:
         argv.append("--insecure")
-    p = _spawn(site_id, argv, work / f"{site_id}.log")
+    p = _spawn(site_id, argv, work / f"{site_id}.log", env)
     proc = Proc(site_id, p, work / f"{site_id}.log")
     proc.ready = wait_ready_file(ready, timeout_s, alive=proc.alive)
     return proc
