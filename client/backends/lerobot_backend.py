@@ -290,7 +290,7 @@ class LerobotBackend(TorchScopeBlocks):
             ]
         if self.processes > 1 and self.accelerator.is_main_process:
             self._lead_ranks(plan)
-        self._steps.mu = float(plan.proximal_mu)
+        self._steps.set_proximal(plan.proximal_mu)
         self._steps.grad_clip_norm = self.grad_clip_norm
         steps = []
         t0 = time.perf_counter()
@@ -302,7 +302,7 @@ class LerobotBackend(TorchScopeBlocks):
         finally:
             batches.close()
             self._loader.end()  # an epoch left part-way: off accelerate's active loaders
-            self._steps.mu = 0.0
+            self._steps.set_proximal(0.0)
         if self.device == "cuda":
             torch.cuda.synchronize()
         elapsed = max(time.perf_counter() - t0, 1e-9)

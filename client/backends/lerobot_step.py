@@ -91,12 +91,8 @@ class LocalSteps:
         self.optimizer, self.scheduler = optimizer, scheduler
         self.grad_clip_norm = grad_clip_norm
         self.mu = 0.0  # FedProx's mu for the steps to come (0: plain local training)
-        self._scope = scope
-        self._hooks = [
-            p.register_hook(self._proximal(p, g))
-            for p, g in zip(scope, snapshot, strict=True)
-            if p.requires_grad
-        ]
+        self._scope, self._snapshot = scope, snapshot
+        self._hooks: list[Any] = []
         # The meters update_policy writes (lerobot-train's set, without its logging-only ones).
         meters = {
             "loss": AverageMeter("loss", ":.3f"),
@@ -112,10 +108,21 @@ class LocalSteps:
             batch_size, max(1, num_frames), max(1, num_episodes), meters, accelerator=accelerator
         )
 
+    def set_proximal(self, mu: float) -> None:
+        """FedProx's mu for the steps to come; the hooks exist only while mu > 0, so a
+        FedAvg step runs no Python per parameter in backward."""
+        self.mu = float(mu)
+        if self.mu > 0 and not self._hooks:
+            self._hooks = [
+                p.register_hook(self._proximal(p, g))
+                for p, g in zip(self._scope, self._snapshot, strict=True)
+                if p.requires_grad
+            ]
+        elif self.mu == 0 and self._hooks:
+            self.close()
+
     def _proximal(self, param: Any, global_value: Any):
         def hook(grad: Any) -> Any:
-            if self.mu == 0.0:
-                return None
             return grad.add(param.detach() - global_value, alpha=self.mu)
 
         return hook
