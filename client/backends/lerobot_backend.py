@@ -36,7 +36,7 @@ from dvla.client.backend import TrainPlan, TrainResult
 from dvla.client.backends import SiteData
 from dvla.client.backends.lerobot_recipe import resolve_recipe
 from dvla.client.backends.lerobot_step import LocalSteps, make_accelerator
-from dvla.client.backends.torch_scope import LazyDelta, TorchScopeBlocks
+from dvla.client.backends.torch_scope import FileSnapshot, LazyDelta, TorchScopeBlocks
 from dvla.client.dataset import load_metadata, load_shard
 from dvla.common.config import ExperimentConfig, LerobotBackendConfig
 from dvla.common.shard import ShardDeclaration
@@ -110,7 +110,11 @@ class LerobotBackend(TorchScopeBlocks):
         self.layout = layout
         self._scope_names = list(layout.scope)
         self._scope = list(layout.scope.values())
-        self._global = [p.detach().clone() for p in self._scope]
+        # The round's global, on disk: in memory it was a second copy of the scope
+        # (torch_scope.FileSnapshot). One file per rank of a multi-process site.
+        rank = int(os.environ.get("RANK", "0")) if "LOCAL_RANK" in os.environ else 0
+        name = "global.snapshot" if rank == 0 else f"global.rank{rank}.snapshot"
+        self._global = FileSnapshot(self.state_dir / "snapshot" / name, self._scope)
         from lerobot.datasets.factory import resolve_delta_timestamps
 
         delta_timestamps = resolve_delta_timestamps(self.pcfg, meta)
@@ -198,7 +202,7 @@ class LerobotBackend(TorchScopeBlocks):
                 f"{missing[0]!r}; the manifest lists {len(self._scope_names)}"
             )
         with torch.no_grad():
-            for name, param, snap in zip(self._scope_names, self._scope, self._global, strict=True):
+            for name, param in zip(self._scope_names, self._scope, strict=True):
                 value = np.asarray(values[name])
                 if tuple(value.shape) != tuple(param.shape):
                     raise ValueError(
@@ -206,7 +210,7 @@ class LerobotBackend(TorchScopeBlocks):
                         f"policy's is {list(param.shape)}"
                     )
                 param.copy_(torch.from_numpy(np.ascontiguousarray(value, np.float32)))
-                snap.copy_(param)  # the global as held here (rounded to the site dtype)
+        self.scope_received()  # the global as held here (rounded to the site dtype)
 
     def num_train_samples(self) -> int:
         return len(self.dataset)

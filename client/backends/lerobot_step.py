@@ -79,7 +79,7 @@ class LocalSteps:
         scheduler: Any,
         grad_clip_norm: float,
         scope: list[Any],
-        snapshot: list[Any],
+        snapshot: Any,  # torch_scope.FileSnapshot / MemorySnapshot of the global
         *,
         batch_size: int,
         num_frames: int,
@@ -113,9 +113,12 @@ class LocalSteps:
         FedAvg step runs no Python per parameter in backward."""
         self.mu = float(mu)
         if self.mu > 0 and not self._hooks:
+            # The whole global, in memory for these steps only (lerobot-train has no such
+            # term, so a FedProx site holds this one copy of the scope more).
+            values = self._snapshot.tensors()
             self._hooks = [
                 p.register_hook(self._proximal(p, g))
-                for p, g in zip(self._scope, self._snapshot, strict=True)
+                for p, g in zip(self._scope, values, strict=True)
                 if p.requires_grad
             ]
         elif self.mu == 0 and self._hooks:

@@ -4,12 +4,13 @@ way (client/scope_stream.py takes the torch path when a backend offers it)."""
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
 import torch
 
-from dvla.client.backends.torch_scope import TorchScopeBlocks
+from dvla.client.backends.torch_scope import MemorySnapshot, TorchScopeBlocks
 from dvla.client.scope_stream import ScopeStream
 from dvla.common.tensors import Manifest, TensorSpec, f32_to_bf16_bits
 
@@ -18,7 +19,7 @@ class Blocks(TorchScopeBlocks):
     def __init__(self, scope: dict[str, torch.Tensor], glob: dict[str, torch.Tensor]) -> None:
         self._scope_names = list(scope)
         self._scope = list(scope.values())
-        self._global = [glob[n] for n in scope]
+        self._global = MemorySnapshot([glob[n] for n in scope])
 
 
 class NumpyCastOnly:
@@ -102,3 +103,29 @@ class NumpyWriteOnly:
 
     def __getattr__(self, name: str) -> Any:
         raise AttributeError(name)
+
+
+def test_the_file_snapshot_gives_back_each_tensor_bit_for_bit(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import pytest
+
+    from dvla.client.backends.torch_scope import FileSnapshot
+
+    a = torch.from_numpy(_awkward(5000, 6)).reshape(50, 100)
+    b = torch.from_numpy(_awkward(777, 7)).to(torch.bfloat16)  # a bf16 site tensor
+    snap = FileSnapshot(tmp_path / "snapshot" / "global.snapshot", [a, b])
+    assert (tmp_path / "snapshot" / "global.snapshot").stat().st_size == 5000 * 4 + 777 * 2
+    first_a, first_b = a.clone(), b.clone()
+    with torch.no_grad():
+        a.add_(1.0)  # training moves the parameters; the snapshot keeps the global
+    assert torch.equal(snap.block(0, 0, 5000), first_a.reshape(-1))
+    assert torch.equal(snap.block(0, 123, 4567), first_a.reshape(-1)[123:4567])
+    got_b = snap.block(1, 5, 700)
+    assert got_b.dtype == torch.bfloat16 and torch.equal(got_b, first_b[5:700])
+    whole = snap.tensors()
+    assert whole[0].shape == (50, 100) and torch.equal(whole[0], first_a)
+    snap.capture([a, b])  # the next global
+    assert torch.equal(snap.block(0, 0, 10), a.reshape(-1)[:10])
+    os.truncate(snap.path, 100)  # a file cut under the site is an error, not zeros
+    with pytest.raises(OSError, match="short read"):
+        snap.block(1, 0, 777)
+    snap.close()
