@@ -89,6 +89,8 @@ bench-peer: $(STAMP) ## Flower 1.42 beside dvla at 100 M and 300 M, and behind e
 
 gpu-smoke: $(STAMP) ## on a CUDA machine: one loopback round per policy stand-in, step time and GPU memory
 	$(PY) bench/gpu_smoke.py
+	$(PY) bench/site_vs_lerobot_train.py --device cuda --policy smolvla pi05 groot --repeats 1 \
+	    --align-rng on --out bench/results/site_vs_lerobot_train_cuda
 
 clean: ## remove build outputs (keeps .venv)
 	rm -rf build *.egg-info .pytest_cache .mypy_cache .ruff_cache
