@@ -37,35 +37,6 @@ from dvla.common.config import (
 )
 from dvla.experiment.codec_bytes import compression_note, direction_bytes
 
-# SmolVLM2-500M-Video-Instruct (HuggingFaceTB), config.json; vocab 49,280 tokens.
-SMOLVLM2_500M = {
-    "image_token_id": 49190,
-    "scale_factor": 4,
-    "tie_word_embeddings": False,
-    "text_config": {
-        "model_type": "llama",
-        "hidden_size": 960,
-        "intermediate_size": 2560,
-        "num_hidden_layers": 32,
-        "num_attention_heads": 15,
-        "num_key_value_heads": 5,
-        "head_dim": 64,
-        "vocab_size": 49280,
-        "max_position_embeddings": 8192,
-        "rms_norm_eps": 1e-5,
-        "rope_theta": 100000,
-        "tie_word_embeddings": False,
-    },
-    "vision_config": {
-        "hidden_size": 768,
-        "intermediate_size": 3072,
-        "num_hidden_layers": 12,
-        "num_attention_heads": 12,
-        "image_size": 512,
-        "patch_size": 16,
-    },
-}
-
 # Paper Table II (scope = full / lora) and Table III (shared / personal), in billions.
 PAPER = {
     ("pi05", "full"): (3.62, None),
@@ -110,9 +81,10 @@ def _write_smolvlm_stub(directory: Path) -> str:
 
     from dvla.tiny.parts import train_bpe_tokenizer
     from dvla.tiny.smolvla import SMOLVLM_SPECIAL, write_smolvlm_processor
+    from dvla.tiny.smolvla_full import SMOLVLM2_500M
 
     tok = train_bpe_tokenizer(directory, ["stand-in"], vocab_size=300, special=SMOLVLM_SPECIAL)
-    config_cls(**SMOLVLM2_500M).save_pretrained(directory)
+    config_cls(**SMOLVLM2_500M, image_token_id=49190).save_pretrained(directory)
     write_smolvlm_processor(directory, tok, 512, 64)  # 512 px, 64 tokens per image
     return str(directory)
 

@@ -22,7 +22,10 @@ Recipe, per policy (the traps are measured facts of lerobot 0.6.1 / transformers
   export of it carries the files and can move: ``dvla.client.vlm_bundle``). See
   ``smolvla.py``.
   Built with ``train_expert_only=False`` and ``freeze_vision_encoder=False``: the paper
-  fine-tunes the whole model (Table II counts 0.40 B of 0.45 B).
+  fine-tunes the whole model (Table II counts 0.40 B of 0.45 B). ``smolvla_full.py``
+  builds the full-size one the same way (SmolVLM2-500M's published architecture, 450.0 M
+  parameters, random weights) for the memory bench ``bench/real_size_round.py``; no
+  plugin names it.
 - **pi05**: ``get_gemma_config`` knows only ``gemma_300m`` and ``gemma_2b`` and the vision
   tower defaults to full SigLIP, so both size functions are substituted while the model is
   built (8 attention heads kept: ``compute_layer_complete`` assumes them), and the
