@@ -116,7 +116,16 @@ def start_ranks(args: argparse.Namespace, exp: ExperimentConfig, data, state_dir
             f"processes; this experiment's backend is {cfg.name!r} (use --processes 1)"
         )
     from dvla.client.backends.lerobot_backend import resolve_device
+    from dvla.client.backends.lerobot_recipe import lerobot_batch_size
     from dvla.client.ranks import RankGroup
+
+    batch = cfg.batch_size if cfg.batch_size is not None else lerobot_batch_size()
+    if batch % args.processes:
+        raise ConfigError(
+            f"--processes {args.processes}: backend.batch_size is {batch}, the batch of one "
+            "optimizer step at the site, split evenly over its processes; use a process "
+            f"count that divides {batch}, or a batch_size that is a multiple of {args.processes}"
+        )
 
     try:
         device = resolve_device(cfg.device)

@@ -153,7 +153,8 @@ class LerobotBackend(TorchScopeBlocks):
                 f"processes: use a multiple of {self.processes}"
             )
         self.batch_size = self.recipe.batch_size // self.processes  # per process
-        prepared = self.accelerator.prepare(self.policy, optimizer, *[scheduler][: bool(scheduler)])
+        objects = [self.policy, optimizer] + ([scheduler] if scheduler is not None else [])
+        prepared = self.accelerator.prepare(*objects)
         self._model, self.optimizer = prepared[0], prepared[1]
         self.scheduler = prepared[2] if scheduler is not None else None
         self._loader, self._sampler = self._data_loader()
