@@ -179,7 +179,7 @@ def test_two_processes_give_the_delta_of_one_with_the_same_batch(
 
 
 def test_a_rank_that_dies_stops_the_site_which_resumes(assets, tmp_path: Path, procs: list) -> None:  # type: ignore[no-untyped-def]
-    _config, _partition, server, client = _federation(assets, tmp_path, procs, 30)
+    _config, _partition, server, client = _federation(assets, tmp_path, procs, 12)
     wait_for(lambda: _log_has(client, '"rank.train_start"'), 240, "rank 1 training", [client])
     os.kill(_rank1_pid(tmp_path / SITE), signal.SIGKILL)
     assert client.wait(timeout=120) == 1, client.tail()  # 1: restarted by systemd
@@ -195,7 +195,7 @@ def test_a_rank_that_dies_stops_the_site_which_resumes(assets, tmp_path: Path, p
 
 
 def test_sigterm_stops_every_rank(assets, tmp_path: Path, procs: list) -> None:  # type: ignore[no-untyped-def]
-    _config, _partition, _server, client = _federation(assets, tmp_path, procs, 30)
+    _config, _partition, _server, client = _federation(assets, tmp_path, procs, 12)
     wait_for(lambda: _log_has(client, '"rank.train_start"'), 240, "rank 1 training", [client])
     rank1 = _rank1_pid(tmp_path / SITE)
     client.popen.send_signal(signal.SIGTERM)
