@@ -163,7 +163,6 @@ class LerobotBackend(TorchScopeBlocks):
             self._model,
             self.optimizer,
             self.scheduler,
-            self.grad_clip_norm,
             self._scope,
             self._global,
             batch_size=self.batch_size,
@@ -296,14 +295,15 @@ class LerobotBackend(TorchScopeBlocks):
         if self.processes > 1 and self.accelerator.is_main_process:
             self._lead_ranks(plan)
         self._steps.set_proximal(plan.proximal_mu)
-        self._steps.grad_clip_norm = self.grad_clip_norm
         steps = []
         t0 = time.perf_counter()
         try:
             for _ in range(plan.local_steps):
                 batch = next(batches)
                 episodes.update(int(e) for e in batch["episode_index"].reshape(-1).tolist())
-                steps.append(self._steps.step(self.preprocessor(batch), correction))
+                steps.append(
+                    self._steps.step(self.preprocessor(batch), self.grad_clip_norm, correction)
+                )
         finally:
             batches.close()
             self._loader.end()  # an epoch left part-way: off accelerate's active loaders

@@ -77,7 +77,6 @@ class LocalSteps:
         model: Any,  # the prepared policy (DDP-wrapped under several processes)
         optimizer: Any,
         scheduler: Any,
-        grad_clip_norm: float,
         scope: list[Any],
         snapshot: Any,  # torch_scope.FileSnapshot / MemorySnapshot of the global
         *,
@@ -89,7 +88,6 @@ class LocalSteps:
 
         self.accelerator, self.model = accelerator, model
         self.optimizer, self.scheduler = optimizer, scheduler
-        self.grad_clip_norm = grad_clip_norm
         self.mu = 0.0  # FedProx's mu for the steps to come (0: plain local training)
         self._scope, self._snapshot = scope, snapshot
         self._hooks: list[Any] = []
@@ -130,7 +128,9 @@ class LocalSteps:
 
         return hook
 
-    def step(self, batch: dict[str, Any], correction: list[Any] | None = None) -> StepResult:
+    def step(
+        self, batch: dict[str, Any], grad_clip_norm: float, correction: list[Any] | None = None
+    ) -> StepResult:
         """One optimizer step on a pre-processed ``batch`` (lerobot's ``update_policy``)."""
         import torch
         from lerobot.scripts.lerobot_train import update_policy
@@ -141,7 +141,7 @@ class LocalSteps:
             self.model,
             batch,
             self.optimizer,
-            self.grad_clip_norm,
+            grad_clip_norm,
             accelerator=self.accelerator,
             lr_scheduler=self.scheduler,
         )
