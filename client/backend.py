@@ -76,6 +76,10 @@ class PolicyBackend(Protocol):
     supports_proximal: bool
     # Optional (absent: False): the backend applies TrainPlan.step_correction after each
     # optimizer step and reports TrainResult.lr_sum.
+    # Optional (absent: no statistics): feature_stats() -> bytes, the training shard's
+    # statistics (common/featstats.encode) sent at registration; and
+    # set_normalizer(stats, source), which swaps in the pooled normalizer a round's plan
+    # carries (lerobot's {feature: {stat: array}}, data.normalization pooled).
 
     def manifest(self) -> Manifest:
         """The federated scope: names, shapes and site dtypes, in stream order."""

@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import importlib
 import importlib.util
+import math
 import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -290,3 +291,56 @@ def load_shard(
             image_transforms=image_transforms,
             video_backend=video_backend(),
         )
+
+
+# ------------------------------------------------------------------ statistics
+# lerobot's bookkeeping columns: counters, not features a normalizer reads.
+_INDEX_KEYS = frozenset({"timestamp", "frame_index", "episode_index", "index", "task_index"})
+_VISUAL_DTYPES = frozenset({"image", "video"})
+
+
+def dataset_stats(meta: Any) -> dict[str, dict[str, np.ndarray]]:
+    """The statistics lerobot recorded with the dataset (meta/stats.json), its features
+    only: the normalizer a site builds with (lerobot_build)."""
+    return {
+        k: {n: np.asarray(v) for n, v in st.items()}
+        for k, st in (meta.stats or {}).items()
+        if k not in _INDEX_KEYS
+    }
+
+
+def shard_feature_stats(dataset: Any):  # -> featstats.SiteStats
+    """The statistics of a loaded shard's features that the site sends the server
+    (``common/featstats.py``): exact moments and per-dimension quantile sketches of each
+    numeric vector feature (state, action) over the shard's own frames, read from its
+    table (no image is decoded); each camera's moments from the dataset's
+    ``meta/stats.json``, as lerobot computed them when the data was recorded."""
+    from dvla.common import featstats
+
+    meta = dataset.meta
+    table = dataset.hf_dataset.data  # the shard's rows only (lerobot filters episodes)
+    out: dict[str, Any] = {}
+    for key, spec in meta.features.items():
+        dtype, shape = str(spec.get("dtype")), tuple(int(d) for d in spec.get("shape", ()))
+        names = spec.get("names")
+        names = list(names) if isinstance(names, list) and len(names) == math.prod(shape) else None
+        if dtype in _VISUAL_DTYPES:
+            st = (meta.stats or {}).get(key)
+            if st is None or not {"mean", "std", "min", "max", "count"} <= set(st):
+                continue  # no recorded moments: the normalizer keeps the checkpoint's
+            out[key] = featstats.from_moments(
+                int(np.asarray(st["count"]).ravel()[0]),
+                st["mean"],
+                st["std"],
+                st["min"],
+                st["max"],
+                dtype=dtype,
+                shape=shape,
+                # The axes' names (height, width, channels): how lerobot reads the shape.
+                names=list(spec["names"]) if len(spec.get("names") or ()) == len(shape) else None,
+            )
+        elif key not in _INDEX_KEYS and dtype.startswith("float") and len(shape) == 1:
+            col = table.column(key).combine_chunks()
+            values = col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), -1)
+            out[key] = featstats.summarize(values, dtype=dtype, shape=shape, names=names)
+    return out

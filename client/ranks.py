@@ -43,6 +43,8 @@ log = structlog.get_logger("dvla.client")
 
 STOP = "stop"
 TRAIN = "train"
+# The pooled normalizer a round's plan carried to rank 0: every rank swaps it in.
+NORMALIZER = "normalizer"
 # A rank that has not joined the group this long after it was started is a failed start.
 JOIN_TIMEOUT = timedelta(minutes=10)
 # Rounds may wait hours for other sites between commands; the store waits as long.
@@ -303,6 +305,9 @@ def worker_main(spec_path: Path) -> int:
             log.info("rank.stopped")
             dist.destroy_process_group()
             return 0
+        if command == NORMALIZER:
+            backend.set_normalizer(*payload)
+            continue
         if command != TRAIN:
             raise RuntimeError(f"rank {rank}: unknown command {command!r} from rank 0")
         broadcast_scope(backend.scope_tensors)

@@ -27,7 +27,7 @@ from dvla.client.scope_stream import ScopeStream
 from dvla.client.spool import DeltaSource, DeltaWriter, DownloadSpool, Spool
 from dvla.client.transfer import ENCODE_THREADS, GlobalDownload, Sink, TransferStats, upload
 from dvla.client.transport import EarlyDownload, SiteTransport, TransportError
-from dvla.common import __version__, plugins
+from dvla.common import __version__, normalizer, plugins
 from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamError, StreamFormat
 from dvla.common.config import ExperimentConfig
@@ -116,6 +116,7 @@ class SiteDaemon:
         self._wakers: set[threading.Event] = set()
         self._ahead: _PollAhead | None = None
         self._early: EarlyDownload | None = None  # the next round's download, posted ahead
+        self._normalizer_digest = ""  # of the pooled normalizer swapped in
 
     def rebind(self, transport: SiteTransport, exp: ExperimentConfig) -> None:
         """Carry on over a new transport (a push runtime's next task) with what a new
@@ -203,6 +204,8 @@ class SiteDaemon:
             num_train_samples=self.backend.num_train_samples(),
             shard=shard_to_pb(self.backend.shard()),
             plugins=[pb.PluginVersion(**p) for p in plugins.used_records(self.exp, runtime=False)],
+            # Optional in the backend contract: a backend without a dataset sends none.
+            feature_stats=getattr(self.backend, "feature_stats", lambda: b"")(),
         )
 
     def _register(self) -> None:
@@ -444,9 +447,34 @@ class SiteDaemon:
         )
         self.backend.scope_received()
 
+    def _use_normalizer(self, data: bytes) -> None:
+        """The pooled normalizer a plan carries, swapped in once (it does not change)."""
+        if not data or normalizer.digest(data) == self._normalizer_digest:
+            return
+        set_normalizer = getattr(self.backend, "set_normalizer", None)
+        if set_normalizer is None:
+            raise SiteRefused(
+                f"the server sends a pooled normalizer and backend {self.backend.name!r} "
+                "has no normalizer to set (set_normalizer)",
+                "bad_normalizer",
+            )
+        try:
+            stats = normalizer.decode(data)
+        except normalizer.NormalizerError as err:
+            raise SiteRefused(f"the round's normalizer: {err}", "bad_normalizer") from None
+        set_normalizer(stats, source="pooled")
+        self._normalizer_digest = normalizer.digest(data)
+        log.info(
+            "site.normalizer",
+            source="pooled",
+            sha256=self._normalizer_digest[:16],
+            features=sorted(stats),
+        )
+
     def _train(self, plan: pb.RoundPlan) -> DeltaSource:
         # A key the experiment's strategy (as installed here) does not declare: refused.
         config = round_config_from_pb(plan, self.exp.fl.strategy.name)
+        self._use_normalizer(plan.normalizer)
         self._download(plan)
         hb = threading.Thread(target=self._heartbeats, args=(plan.round,), daemon=True)
         stop_hb = threading.Event()

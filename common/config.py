@@ -191,6 +191,10 @@ class NumpyBackendConfig(PluginConfig):
 
 
 # ---------------------------------------------------------------------------- data
+# A site id, as the server checks it (server/sites.py): 1-64 characters.
+SiteId = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
+
+
 class PartitionConfig(_Strict):
     # site_owned: no split; every site brings its own dataset (the real multi-lab case)
     # and declares its shard, checked against data.features.
@@ -237,6 +241,22 @@ class DataConfig(_Strict):
     # Required by scheme site_owned, where each site brings its own data: the experiment
     # states the features, never the first site to register.
     features: dict[str, list[int]] | None = None
+    # scheme site_owned: the dataset each site trains on, by site id (a hub id or a path
+    # on that site's machine), for the sites `decent-vla run` starts; a remote site names
+    # its own with dvla-client --data. A site left out trains on data.repo_id.
+    site_sources: dict[SiteId, str] | None = Field(None, exclude_if=lambda v: v is None)
+    # The normalizer (lerobot's mean/std, min/max or quantile statistics of state and
+    # action) the sites train with and the export carries (docs/explanation/
+    # feature-statistics.md). pooled: one for the global policy. With a split dataset it
+    # is the dataset's own statistics, which every site reads; with site_owned the server
+    # pools the statistics each site computes of its own data (exact moments, quantiles
+    # from mergeable sketches) once round 1 opens, and sends them in every round's plan.
+    # per_site: each site normalizes with the statistics of its own training shard, which
+    # stay with it like the personal remainder (each site's personalized export carries
+    # its own). Left out of the dump at pooled: existing experiments keep their hashes.
+    normalization: Literal["pooled", "per_site"] = Field(
+        "pooled", exclude_if=lambda v: v == "pooled"
+    )
 
     @model_validator(mode="after")
     def _site_owned_features(self) -> DataConfig:
@@ -246,7 +266,25 @@ class DataConfig(_Strict):
                 "action: [7]}) is required for partitioning scheme 'site_owned': every "
                 "site brings its own dataset and is checked against these"
             )
+        if self.site_sources is not None and self.partitioning.scheme != "site_owned":
+            raise ValueError(
+                "data.site_sources names a dataset per site, which only scheme site_owned "
+                f"uses (the scheme is {self.partitioning.scheme!r}, which splits "
+                "data.repo_id): use scheme site_owned or leave data.site_sources out"
+            )
         return self
+
+    def source_of(self, site_id: str) -> str | None:
+        """The dataset ``site_id`` trains on when the launcher starts it."""
+        return (self.site_sources or {}).get(site_id, self.repo_id)
+
+    @property
+    def any_source(self) -> str | None:
+        """A dataset whose features a dry run or a pin may read: data.repo_id, else the
+        first site's own (site_owned)."""
+        if self.repo_id is not None or not self.site_sources:
+            return self.repo_id
+        return next(iter(self.site_sources.values()))
 
 
 # ---------------------------------------------------------------------------- strategies
@@ -353,10 +391,6 @@ def _runtime_mode_rule() -> str:
 # fl.max_update_norm_ratio's default (left out of the canonical dump at this value, so
 # the hashes of experiments written before it existed stay).
 MAX_UPDATE_NORM_RATIO = 100.0
-
-
-# A site id, as the server checks it (server/sites.py): 1-64 characters.
-SiteId = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
 
 
 class FLConfig(_Strict):
@@ -695,12 +729,33 @@ class ExperimentConfig(_Strict):
                 f"data.partitioning.num_clients ({self.num_clients})"
             )
         self._check_sites()
-        if isinstance(self.backend, LerobotBackendConfig) and self.data.repo_id is None:
+        self._check_site_sources()
+        if isinstance(self.backend, LerobotBackendConfig) and self.data.any_source is None:
             raise ValueError(
                 "data.repo_id is required for the lerobot backend "
-                "(a hub repo id or a local LeRobotDataset path)"
+                "(a hub repo id or a local LeRobotDataset path; with scheme site_owned, "
+                "data.site_sources may name each site's instead)"
             )
         return self
+
+    def _check_site_sources(self) -> None:
+        sources = self.data.site_sources
+        if not sources:
+            return
+        if self.fl.sites is None:
+            ids = [f"site-{k}" for k in range(self.num_clients)]
+            unknown = sorted(set(sources) - set(ids))
+            if unknown:
+                raise ValueError(
+                    f"data.site_sources names {', '.join(unknown)}; the sites are "
+                    f"{', '.join(ids)} (or list them in fl.sites)"
+                )
+        if self.fl.execution not in ("local", "grpc"):
+            raise ValueError(
+                f"data.site_sources is read by the sites decent-vla starts (execution local) "
+                f"or named by each remote site's --data (grpc); under {self.fl.execution!r} "
+                "every site trains on data.repo_id: leave data.site_sources out"
+            )
 
     def _check_sites(self) -> None:
         sites = self.fl.sites
@@ -715,6 +770,12 @@ class ExperimentConfig(_Strict):
             raise ValueError(
                 "fl.sites is set, but the partition of data.repo_id names the sites "
                 "(site-0 .. site-K-1): leave fl.sites out, or use scheme site_owned"
+            )
+        unknown = sorted(set(self.data.site_sources or {}) - set(sites))
+        if unknown:
+            raise ValueError(
+                f"data.site_sources names {', '.join(unknown)}, which fl.sites does not list "
+                f"(fl.sites: {', '.join(sites)})"
             )
 
     def canonical_json(self) -> str:

@@ -67,6 +67,12 @@ class StateLayout:
         return self.root / ".server.lock"
 
     @property
+    def stats(self) -> Path:
+        """The sites' feature statistics (sites/<id>.stats, as each sent them at
+        registration) and the pooled normalizer (pooled.json): server/feature_stats.py."""
+        return self.root / "stats"
+
+    @property
     def metrics(self) -> Path:
         return self.root / "metrics.prom"
 

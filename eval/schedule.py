@@ -71,7 +71,8 @@ class RoundEvaluator:
         for site in self.sites:
             live = self.run / "sites" / site / "personal"
             pinned = self.run / "eval" / f"round-{round_}" / site / "personal"
-            for name in (PERSONAL_FILE, "personal.json"):
+            # normalizer.json: the statistics the site trains with (its export's, per_site).
+            for name in (PERSONAL_FILE, "personal.json", "normalizer.json"):
                 if (live / name).is_file():
                     _pin(live / name, pinned / name)
 

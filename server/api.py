@@ -20,6 +20,7 @@ from dvla.common.streams import scope_format, wire_dtype_of
 from dvla.common.wire import header_to_pb, round_config_to_pb
 from dvla.server.admission import Admission
 from dvla.server.caller import Caller
+from dvla.server.feature_stats import registrant_stats
 from dvla.server.federation import Federation
 from dvla.server.refusals import refusing
 from dvla.server.register_rules import (
@@ -116,6 +117,7 @@ class FederationAPI:
                 request.num_train_samples,
                 registrant_shard(request),
                 registrant_plugins(request),
+                registrant_stats(request.feature_stats),
             )
         # The registrant's manifest is the federation's (checked above), also when no site
         # has seeded the scope yet and this one may not (another is its bootstrap site).
@@ -151,6 +153,7 @@ class FederationAPI:
                     global_id=plan.global_id,
                     upload_committed_chunks=plan.upload_committed_chunks,
                     config=round_config_to_pb(plan.config),
+                    normalizer=plan.normalizer,
                 )
             )
         return resp

@@ -37,6 +37,12 @@ from dvla.common.streams import StreamKind, scope_format
 from dvla.common.tensors import Manifest, preload_fast_kernels
 from dvla.server.broadcast import BroadcastImage, start_broadcast
 from dvla.server.checkpoint import CheckpointStore
+from dvla.server.feature_stats import (
+    FeatureStatsStore,
+    SiteFeatureStats,
+    needs_statistics,
+    pools_statistics,
+)
 from dvla.server.metrics import ServerMetrics
 from dvla.server.roundlog import RoundLog
 from dvla.server.rounds import (
@@ -101,6 +107,9 @@ class Federation:
         # plugins.json names it.
         self.plugins = plugins.used_records(exp, runtime=False)
         self.roundlog = RoundLog(self.layout)
+        # The sites' feature statistics, and the pooled normalizer of site-owned data.
+        self.feature_stats = FeatureStatsStore(self.layout.stats)
+        self._pools = pools_statistics(exp)
         # Everything below is guarded by _cond.
         self._cond = threading.Condition()
         self._state = RoundState()
@@ -209,6 +218,7 @@ class Federation:
         num_train_samples: int,
         shard: ShardDeclaration | None = None,
         plugins: list[dict[str, str]] | None = None,
+        stats: SiteFeatureStats | None = None,
     ) -> dict[str, Any]:
         now = self.clock()
         check_plugins(self.plugins, plugins or [], site_id)
@@ -216,6 +226,7 @@ class Federation:
             check_shard(self.exp, self.partition, site_id, shard)
         except ShardMismatch as err:
             raise FederationError("FAILED_PRECONDITION", err.reason, str(err)) from None
+        self._check_stats(site_id, stats)
         with self._cond:
             st = self._state
             # FedProx's mu is the same every round: the next round's tells.
@@ -246,6 +257,8 @@ class Federation:
             )
             if shard is not None:
                 self._shards[site_id] = shard
+            if stats is not None:
+                self.feature_stats.put(site_id, stats.raw)
             upload_initial = False
             if st.model is None and st.bootstrap is None and self.scope.may_bootstrap(site_id):
                 st.bootstrap = Bootstrap(manifest, initial_sha256, site_id)
@@ -265,6 +278,29 @@ class Federation:
                 "upload_initial": upload_initial,
                 "completed_rounds": st.completed,
             }
+
+    def _check_stats(self, site_id: str, stats: SiteFeatureStats | None) -> None:
+        """A site of a pooled normalizer must send its statistics, of the features the
+        experiment states, in their shapes."""
+        if stats is None:
+            if needs_statistics(self.exp):
+                raise FederationError(
+                    "FAILED_PRECONDITION",
+                    "stats_missing",
+                    f"site {site_id!r} is refused: data.normalization is pooled and the "
+                    "sites own their data, so each site must send its feature statistics "
+                    "at registration, and it sent none; upgrade the site's dvla",
+                )
+            return
+        for name, shape in (self.exp.data.features or {}).items():
+            got = stats.summaries.get(name)
+            if got is not None and tuple(got.shape) != tuple(shape):
+                raise FederationError(
+                    "FAILED_PRECONDITION",
+                    "stats_mismatch",
+                    f"site {site_id!r} is refused: its statistics of {name} have shape "
+                    f"{list(got.shape)}, data.features says {list(shape)}",
+                )
 
     def _update_active(self, now: float) -> None:
         self.metrics.active_sites.set(len(self.sites.live(now)))
@@ -322,6 +358,7 @@ class Federation:
             b"",
             sess.committed_chunks if sess else 0,
             r.broadcast.identity,
+            (self.feature_stats.pooled or b"") if self._pools else b"",
         )
 
     @property
@@ -626,6 +663,10 @@ class Federation:
             # server then selects the round's sites again (recover_round reads an
             # unreadable selection as none).
             write_json_atomic(self.layout.selection(number), draw.record(), durable=False)
+            sent = self.feature_stats.site_ids()
+            if self._pools and self.feature_stats.pooled is None and sent:
+                # Once, from every site that has sent statistics: fixed for the whole run.
+                self.feature_stats.pool(sent)
             self._state.open_round(
                 number,
                 draw,

@@ -92,6 +92,8 @@ class Plan:
     global_sha256: bytes
     upload_committed_chunks: int
     global_id: bytes
+    # The pooled normalizer (common/normalizer.py bytes); empty: the site keeps its own.
+    normalizer: bytes = b""
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,8 @@ from dvla.client.backends import SiteData
 from dvla.client.backends.lerobot_recipe import resolve_recipe
 from dvla.client.backends.lerobot_step import LocalSteps, make_accelerator
 from dvla.client.backends.torch_scope import FileSnapshot, LazyDelta, TorchScopeBlocks
-from dvla.client.dataset import load_metadata, load_shard
+from dvla.client.dataset import dataset_stats, load_metadata, load_shard, shard_feature_stats
+from dvla.common import featstats, normalizer
 from dvla.common.config import ExperimentConfig, LerobotBackendConfig
 from dvla.common.shard import ShardDeclaration
 from dvla.common.tensors import Manifest
@@ -45,6 +46,7 @@ from dvla.common.tensors import Manifest
 PERSONAL_FILE = "personal.safetensors"
 OPTIMIZER_FILE = "optimizer.pt"
 PERSONAL_META = "personal.json"
+NORMALIZER_FILE = "normalizer.json"
 
 
 def _seed(*parts: object) -> int:
@@ -130,6 +132,15 @@ class LerobotBackend(TorchScopeBlocks):
             k: tuple(int(d) for d in v["shape"]) for k, v in meta.features.items() if "shape" in v
         }
         self._rounds_trained = 0
+        # The shard's statistics, sent at registration (server/feature_stats.py); the
+        # normalizer in use is the dataset's until the server sends the pooled one, or
+        # under data.normalization per_site this shard's own from the start.
+        self._feature_stats = featstats.encode(shard_feature_stats(self.dataset))
+        self._normalizer = normalizer.encode(dataset_stats(meta))
+        self.normalizer_source = f"dataset {source}"
+        if exp.data.normalization == "per_site":
+            own = featstats.to_lerobot(featstats.decode(self._feature_stats))
+            self.set_normalizer(own, source="own shard")
         self._build_optimizer()
         self.last_losses: list[float] = []  # each step's loss, in order, of the last round
 
@@ -214,6 +225,28 @@ class LerobotBackend(TorchScopeBlocks):
 
     def num_train_samples(self) -> int:
         return len(self.dataset)
+
+    # ------------------------------------------------------------------ statistics
+    def feature_stats(self) -> bytes:
+        """featstats.encode of the training shard's features (RegisterRequest)."""
+        return self._feature_stats
+
+    def set_normalizer(self, stats: dict[str, dict[str, np.ndarray]], source: str) -> None:
+        """Normalize with ``stats`` (the dataset's feature names) from now on: lerobot's
+        ``hotswap_stats`` into the pre- and post-processor, under backend.rename_map."""
+        from lerobot.processor.normalize_processor import hotswap_stats
+        from lerobot.processor.rename_processor import rename_stats
+
+        renamed = rename_stats(stats, dict(self.cfg.rename_map))
+        self.preprocessor = hotswap_stats(self.preprocessor, renamed)
+        self.postprocessor = hotswap_stats(self.postprocessor, renamed)
+        self._normalizer = normalizer.encode(stats)
+        self.normalizer_source = source
+        from dvla.client import ranks
+
+        group = ranks.current()  # rank 0 of a multi-process site: every rank swaps it
+        if group is not None:
+            group.post(ranks.NORMALIZER, (stats, source))
 
     def train_episodes(self) -> list[int]:
         eps = self.dataset.episodes
@@ -407,7 +440,9 @@ class LerobotBackend(TorchScopeBlocks):
             "rounds_trained": self._rounds_trained,
         }
         (directory / f"{PERSONAL_META}.tmp").write_text(json.dumps(meta, indent=1))
-        for name in (PERSONAL_FILE, OPTIMIZER_FILE, PERSONAL_META):
+        # The normalizer this site trains with, for its personalized export (per_site).
+        (directory / f"{NORMALIZER_FILE}.tmp").write_bytes(self._normalizer)
+        for name in (PERSONAL_FILE, OPTIMIZER_FILE, NORMALIZER_FILE, PERSONAL_META):
             os.replace(directory / f"{name}.tmp", directory / name)
 
     def load_personal(self, directory: Path) -> bool:

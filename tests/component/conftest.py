@@ -134,6 +134,7 @@ class WireSite:
         proximal: bool = True,
         shard: ShardDeclaration | None = None,
         plugins: list[pb.PluginVersion] | None = None,
+        feature_stats: bytes = b"",
     ) -> pb.RegisterResponse:
         init = initial() if init is None else init
         req = pb.RegisterRequest(
@@ -145,6 +146,7 @@ class WireSite:
             supports_proximal=proximal,
             num_train_samples=10,
             plugins=plugins or [],
+            feature_stats=feature_stats,
         )
         if shard is not None:
             req.shard.CopyFrom(shard_to_pb(shard))

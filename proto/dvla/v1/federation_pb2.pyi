@@ -150,7 +150,7 @@ class ShardSpec(_message.Message):
     def __init__(self, episodes_sha256: _Optional[str] = ..., num_episodes: _Optional[int] = ..., num_frames: _Optional[int] = ..., features: _Optional[_Iterable[_Union[FeatureSpec, _Mapping]]] = ...) -> None: ...
 
 class RegisterRequest(_message.Message):
-    __slots__ = ("site_id", "software_version", "manifest", "initial_sha256", "backend", "supports_proximal", "num_train_samples", "shard", "plugins")
+    __slots__ = ("site_id", "software_version", "manifest", "initial_sha256", "backend", "supports_proximal", "num_train_samples", "shard", "plugins", "feature_stats")
     SITE_ID_FIELD_NUMBER: _ClassVar[int]
     SOFTWARE_VERSION_FIELD_NUMBER: _ClassVar[int]
     MANIFEST_FIELD_NUMBER: _ClassVar[int]
@@ -160,6 +160,7 @@ class RegisterRequest(_message.Message):
     NUM_TRAIN_SAMPLES_FIELD_NUMBER: _ClassVar[int]
     SHARD_FIELD_NUMBER: _ClassVar[int]
     PLUGINS_FIELD_NUMBER: _ClassVar[int]
+    FEATURE_STATS_FIELD_NUMBER: _ClassVar[int]
     site_id: str
     software_version: str
     manifest: _containers.RepeatedCompositeFieldContainer[TensorSpec]
@@ -169,7 +170,8 @@ class RegisterRequest(_message.Message):
     num_train_samples: int
     shard: ShardSpec
     plugins: _containers.RepeatedCompositeFieldContainer[PluginVersion]
-    def __init__(self, site_id: _Optional[str] = ..., software_version: _Optional[str] = ..., manifest: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., initial_sha256: _Optional[bytes] = ..., backend: _Optional[str] = ..., supports_proximal: _Optional[bool] = ..., num_train_samples: _Optional[int] = ..., shard: _Optional[_Union[ShardSpec, _Mapping]] = ..., plugins: _Optional[_Iterable[_Union[PluginVersion, _Mapping]]] = ...) -> None: ...
+    feature_stats: bytes
+    def __init__(self, site_id: _Optional[str] = ..., software_version: _Optional[str] = ..., manifest: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., initial_sha256: _Optional[bytes] = ..., backend: _Optional[str] = ..., supports_proximal: _Optional[bool] = ..., num_train_samples: _Optional[int] = ..., shard: _Optional[_Union[ShardSpec, _Mapping]] = ..., plugins: _Optional[_Iterable[_Union[PluginVersion, _Mapping]]] = ..., feature_stats: _Optional[bytes] = ...) -> None: ...
 
 class PluginVersion(_message.Message):
     __slots__ = ("kind", "name", "distribution", "version")
@@ -224,7 +226,7 @@ class ConfigValue(_message.Message):
     def __init__(self, double_value: _Optional[float] = ..., int_value: _Optional[int] = ..., string_value: _Optional[str] = ...) -> None: ...
 
 class RoundPlan(_message.Message):
-    __slots__ = ("round", "local_steps", "proximal_mu", "deadline_s", "global_sha256", "upload_committed_chunks", "config", "global_id")
+    __slots__ = ("round", "local_steps", "proximal_mu", "deadline_s", "global_sha256", "upload_committed_chunks", "config", "global_id", "normalizer")
     class ConfigEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -240,6 +242,7 @@ class RoundPlan(_message.Message):
     UPLOAD_COMMITTED_CHUNKS_FIELD_NUMBER: _ClassVar[int]
     CONFIG_FIELD_NUMBER: _ClassVar[int]
     GLOBAL_ID_FIELD_NUMBER: _ClassVar[int]
+    NORMALIZER_FIELD_NUMBER: _ClassVar[int]
     round: int
     local_steps: int
     proximal_mu: float
@@ -248,7 +251,8 @@ class RoundPlan(_message.Message):
     upload_committed_chunks: int
     config: _containers.MessageMap[str, ConfigValue]
     global_id: bytes
-    def __init__(self, round: _Optional[int] = ..., local_steps: _Optional[int] = ..., proximal_mu: _Optional[float] = ..., deadline_s: _Optional[float] = ..., global_sha256: _Optional[bytes] = ..., upload_committed_chunks: _Optional[int] = ..., config: _Optional[_Mapping[str, ConfigValue]] = ..., global_id: _Optional[bytes] = ...) -> None: ...
+    normalizer: bytes
+    def __init__(self, round: _Optional[int] = ..., local_steps: _Optional[int] = ..., proximal_mu: _Optional[float] = ..., deadline_s: _Optional[float] = ..., global_sha256: _Optional[bytes] = ..., upload_committed_chunks: _Optional[int] = ..., config: _Optional[_Mapping[str, ConfigValue]] = ..., global_id: _Optional[bytes] = ..., normalizer: _Optional[bytes] = ...) -> None: ...
 
 class WaitRoundResponse(_message.Message):
     __slots__ = ("action", "plan", "completed_rounds")
