@@ -89,7 +89,13 @@ def export_round(exp: ExperimentConfig, run: Path, round_: int, site: str | None
         )
     tmp = base / "policy.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
-    export_pretrained(exp, read_arrays(ckpt / "master.safetensors"), tmp, personal_dir=personal)
+    export_pretrained(
+        exp,
+        read_arrays(ckpt / "master.safetensors"),
+        tmp,
+        personal_dir=personal,
+        run_stats=StateLayout(run / "server").stats,
+    )
     tmp.rename(out)  # a half-written export is never mistaken for a finished one
     return out
 

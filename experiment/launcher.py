@@ -238,8 +238,9 @@ class Launcher:
             str(ready),
             "--insecure",
         ]
-        if self.exp.data.repo_id:
-            argv += ["--data", self.exp.data.repo_id]
+        source = self.exp.data.source_of(sid)
+        if source:
+            argv += ["--data", source]
         d = self.children.spawn(sid, argv, env=child_env(), ready_file=ready)
         d.wait_ready(300)
         self.sites.append(d)
@@ -326,7 +327,9 @@ def export_final(exp: ExperimentConfig, out: Path) -> Path | None:
     if not ckpts:
         return None
     values = read_arrays(ckpts[-1][1] / MASTER_FILE)
-    return export_pretrained(exp, values, out / "final_policy")
+    return export_pretrained(
+        exp, values, out / "final_policy", run_stats=StateLayout(out / "server").stats
+    )
 
 
 def run_experiment(
@@ -415,7 +418,14 @@ def run_experiment(
     rc = server.wait()
     summary = _summary(exp, out, rc, time.monotonic() - t0)
     if code == exitcodes.OK and export:
-        path = export_final(exp, out)
+        from dvla.client.export import ExportError
+
+        try:
+            path = export_final(exp, out)
+        except ExportError as err:  # the rounds are done and checkpointed: said, not fatal
+            path = None
+            summary["final_policy_refused"] = str(err)
+            progress.note(f"final global policy not exported: {err}")
         if path is not None:
             summary["final_policy"] = str(path)
             progress.note(f"final global policy: {path} (lerobot from_pretrained loads it)")

@@ -32,7 +32,7 @@ def compute_pin(exp: ExperimentConfig, data: str | None = None) -> ScopePinConfi
         backend = build_backend(
             exp,
             site_id="pin",
-            data=SiteData(source=data or exp.data.repo_id, episodes=None, val_episodes=None),
+            data=SiteData(source=data or exp.data.any_source, episodes=None, val_episodes=None),
             state_dir=Path(tmp),
         )
         manifest = backend.manifest()

@@ -82,7 +82,7 @@ def _lerobot_payload(exp: ExperimentConfig) -> tuple[int, int, int, str]:
         from dvla.client.backends.lerobot_backend import build_site_policy
         from dvla.client.dataset import readable_metadata
 
-        meta = readable_metadata(exp.data.repo_id, exp.data.root)  # features, as a site has
+        meta = readable_metadata(exp.data.any_source, exp.data.root)  # features, as a site has
         *_, layout = build_site_policy(exp.backend, "cpu", meta)
         scope = _with_strategy_tensors(exp, layout.manifest)
         personal = sum(int(p.numel()) for p in layout.personal.values())
@@ -206,6 +206,11 @@ def format_plan(plan: Plan) -> str:
         lines.append(
             f"partition    site_owned: every site brings its own dataset; features checked: {feats}"
         )
+    if isinstance(b, LerobotBackendConfig):
+        lines.append(f"normalizer   {normalizer_text(exp)}")
+    if exp.data.site_sources:
+        for sid, src in exp.data.site_sources.items():
+            lines.append(f"  {sid:<10} trains on {src}")
     if plan.partition is not None:
         p = plan.partition
         lines.append(
@@ -220,3 +225,28 @@ def format_plan(plan: Plan) -> str:
                 f"{len(c.val_episodes):>5} {c.num_frames:>9}"
             )
     return "\n".join(lines)
+
+
+def normalizer_text(exp: ExperimentConfig) -> str:
+    """What the sites normalize with, and what the export will carry (never, silently,
+    the checkpoint's statistics: client/export.py normalizer_source)."""
+    from dvla.common.featstats import quantile_rank_error
+
+    site_owned = exp.data.partitioning.scheme == "site_owned"
+    rank = f"quantiles within {quantile_rank_error():.2%} in rank"
+    if exp.data.normalization == "per_site":
+        return (
+            "per_site: each site its own shard's statistics, kept with it; each site's "
+            f"export carries its own, the global's the sites' merged ({rank})"
+        )
+    if site_owned:
+        return (
+            "pooled: the server merges the statistics each site sends (exact mean, std, "
+            f"min, max; {rank}) when round 1 opens; every site trains with it and the "
+            "export carries it (RUN/server/stats/pooled.json)"
+        )
+    return (
+        f"pooled: the dataset's own statistics ({exp.data.repo_id}), which every site reads; "
+        "an export where the dataset is unreadable carries the sites' merged statistics"
+    )
+
