@@ -7,7 +7,9 @@ decent-vla pin EXPERIMENT.yaml  write the federated scope into the file (scope_p
 decent-vla partition EXPERIMENT.yaml OUT.json   the split, for dvla-server --partition
 decent-vla fetch EXPERIMENT.yaml [--dry-run]   checkpoints, tokenizers, datasets into the cache
 decent-vla report RUN [RUN ...] [--out DIR] [--paper-table I|II|III|IV|V]
-decent-vla make-dataset OUT     a synthetic LIBERO-like LeRobotDataset
+decent-vla heterogeneity RUN [--out DIR] [--top N]   cross-site W1 from the sites' sketches
+decent-vla make-dataset OUT [--shape libero|so101]   synthetic LIBERO-like / SO-101 sites
+decent-vla trial RUN --site S --task T --result pass|fail [--stage S] | --import FILE.jsonl
 decent-vla make-tiny POLICY OUT --dataset DIR   a tiny real lerobot policy
 decent-vla eval PRETRAINED|RUN [--round N] [--site site-K] [--tasks ...]   LIBERO
 decent-vla setup [--policy DIR ...]   LIBERO offline for any process (make install runs it)
@@ -25,6 +27,8 @@ from dvla.common import __version__, exitcodes
 from dvla.common.config import ConfigError, load_config
 from dvla.common.logs import configure_logging
 from dvla.experiment.evalcommand import add_eval_parser, eval_command
+from dvla.experiment.make_dataset import add_make_dataset_parser, make_dataset_command
+from dvla.experiment.trialcommand import add_trial_parser, trial_command
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPO_ROOT / "configs" / "demo.yaml"
@@ -95,13 +99,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["I", "II", "III", "IV", "V"],
         help="print that table of the paper (Sec. V) from the runs instead",
     )
-    md = sub.add_parser("make-dataset", help="write a synthetic LIBERO-like LeRobotDataset")
-    md.add_argument("out", help="output directory (must not exist)")
-    md.add_argument("--tasks", type=int, default=4)
-    md.add_argument("--episodes-per-task", type=int, default=3)
-    md.add_argument("--frames", type=int, default=20, help="frames per episode")
-    md.add_argument("--image-size", type=int, default=64)
-    md.add_argument("--seed", type=int, default=0)
+    he = sub.add_parser(
+        "heterogeneity", help="per-joint W1 between sites, from their feature statistics only"
+    )
+    he.add_argument("run", help="run directory (or a server state directory)")
+    he.add_argument("--out", help="where to write the report (default RUN/report)")
+    he.add_argument("--top", type=int, default=10, help="rows of the most divergent table")
+    add_make_dataset_parser(sub)
+    add_trial_parser(sub)
     mt = sub.add_parser("make-tiny", help="build a tiny real lerobot policy, offline")
     mt.add_argument("policy", choices=_tiny_choices())
     mt.add_argument("out", help="output pretrained directory")
@@ -301,19 +306,14 @@ def main(argv: list[str] | None = None) -> int:
             from dvla.experiment.report import report_command
 
             return report_command(args.runs, args.out)
-        if args.command == "make-dataset":
-            from dvla.client.dataset import make_synthetic_libero
+        if args.command == "heterogeneity":
+            from dvla.experiment.heterogeneity import heterogeneity_command
 
-            path = make_synthetic_libero(
-                Path(args.out),
-                num_tasks=args.tasks,
-                episodes_per_task=args.episodes_per_task,
-                frames_per_episode=args.frames,
-                image_size=args.image_size,
-                seed=args.seed,
-            )
-            print(path)
-            return exitcodes.OK
+            return heterogeneity_command(args.run, args.out, args.top)
+        if args.command == "make-dataset":
+            return make_dataset_command(args)
+        if args.command == "trial":
+            return trial_command(args)
         if args.command == "make-tiny":
             from dvla.tiny import build_tiny_policy
 

@@ -24,6 +24,11 @@ EXPECTED = {
     "pi05_libero_lora": (0.12, 0.0),
     "pi05_libero_personal_action_head": (0.43, 2.92),
     "pi05_libero_personal_backbone": (2.92, 0.43),
+    # The real-robot study (Sec. Q5): pi0.5 fully fine-tuned on SO-101 sites' data.
+    "pi05_so101_2site_fedavg": (3.35, 0.0),
+    "pi05_so101_2site_centralized": (3.35, 0.0),
+    "pi05_so101_3site_fedavg": (3.35, 0.0),
+    "pi05_so101_3site_centralized": (3.35, 0.0),
     "groot_libero_fedavg": (1.62, 0.0),
     "groot_libero_centralized": (1.62, 0.0),
     "groot_libero_lora": (0.39, 0.0),

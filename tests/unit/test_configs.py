@@ -47,10 +47,24 @@ EXPECTED["pi05_libero_fedprox"] = ("Table IV", "full", "frozen", "fedprox", 8, 1
 # The paper's printed files, kept verbatim (tests/unit/test_config_aliases.py): file stem
 # -> the experiment name the paper gives it.
 FIGURES = {"fig3_smolvla_libero_fl": "smolvla_libero_fl"}
+# The real-robot study (Fig. real, Sec. Q5): file stem -> (number of sites, the site ids of
+# a federated file, the paper's score of that bar in %).
+SO101 = {
+    "pi05_so101_2site_fedavg": (2, ["site-a", "site-b"], 55.0),
+    "pi05_so101_2site_centralized": (1, None, 70.8),
+    "pi05_so101_3site_fedavg": (3, ["site-a", "site-b", "site-c"], 43.3),
+    "pi05_so101_3site_centralized": (1, None, 67.8),
+}
+SO101_FEATURES = {
+    "observation.state": [6],
+    "action": [6],
+    "observation.images.overhead": [480, 640, 3],
+    "observation.images.wrist": [480, 640, 3],
+}
 
 
 def test_configs_exist() -> None:
-    assert sorted(p.stem for p in PAPER.glob("*.yaml")) == sorted([*EXPECTED, *FIGURES])
+    assert sorted(p.stem for p in PAPER.glob("*.yaml")) == sorted([*EXPECTED, *FIGURES, *SO101])
     assert (CONFIGS / "tests" / "numpy_2sites.yaml").is_file()
 
 
@@ -88,6 +102,35 @@ def test_paper_config_matches_the_paper(stem: str) -> None:
     assert (ev.n_episodes_per_task, ev.every_n_rounds) == (10, 20)
     assert ev.replan_steps == (16 if b.policy == "groot" else 10)
     assert ev.personalized == (table == "Table III")
+
+
+@pytest.mark.parametrize("stem", sorted(SO101))
+def test_so101_config_matches_the_paper(stem: str) -> None:
+    """pi0.5 on SO-101 sites: FedAvg, 250 local steps, the sites' own datasets (federated)
+    or their merge (centralized), the two cameras renamed to pi0.5's, no LIBERO eval."""
+    clients, sites, score = SO101[stem]
+    text = (PAPER / f"{stem}.yaml").read_text()
+    assert text.startswith("# Paper Fig. real (Sec. Q5),") and f"{score} %" in text
+    cfg = load_config(PAPER / f"{stem}.yaml")
+    b = cfg.backend
+    assert isinstance(b, LerobotBackendConfig)
+    assert (b.policy, b.pretrained, b.scope, b.lr) == ("pi05", HUB["pi05"], "full", None)
+    assert b.rename_map == {
+        "observation.images.overhead": "observation.images.base_0_rgb",
+        "observation.images.wrist": "observation.images.left_wrist_0_rgb",
+    }
+    assert (cfg.fl.strategy.name, cfg.fl.local_steps, cfg.num_clients) == ("fedavg", 250, clients)
+    assert cfg.eval.benchmark is None  # real-world trials, not LIBERO
+    # Centralized and federated take the same optimizer steps (the paper states none).
+    fed = load_config(PAPER / f"{stem.rsplit('_', 1)[0]}_fedavg.yaml")
+    assert cfg.fl.rounds == fed.fl.rounds
+    if sites is None:
+        assert cfg.data.partitioning.scheme == "task_round_robin" and cfg.data.repo_id
+        return
+    assert cfg.data.partitioning.scheme == "site_owned" and cfg.fl.sites == sites
+    assert cfg.data.features == SO101_FEATURES
+    assert sorted(cfg.data.site_sources or {}) == sites
+    assert cfg.data.normalization == "pooled"
 
 
 def test_numpy_test_config() -> None:
