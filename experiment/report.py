@@ -32,6 +32,7 @@ from dvla.common.config import (
 )
 from dvla.common.state_layout import StateLayout
 from dvla.experiment.codec_bytes import codecs_label
+from dvla.experiment.render import _figure, markdown_table
 
 ROUNDS_FILE = StateLayout(Path("server")).rounds_jsonl
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -258,19 +259,6 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.2f}%"
 
 
-def markdown_table(headers: list[str], rows: list[list[str]]) -> str:
-    """A padded pipe table: readable on a terminal and rendered by markdown viewers."""
-    widths = [
-        max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headers)
-    ]
-
-    def line(cells: list[str]) -> str:
-        return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"
-
-    rule = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
-    return "\n".join([line(headers), rule, *(line(r) for r in rows)])
-
-
 def _round_row(r: RoundRecord, has_val: bool, has_success: bool) -> list[str]:
     evals = ([_loss(r.val_loss)] if has_val else []) + (
         [_pct(r.success_rate) + (f" ({r.success_protocol})" if r.success_protocol else "")]
@@ -343,17 +331,6 @@ def summary_table(runs: list[RunData]) -> str:
 
 
 # ---------------------------------------------------------------------------- plots
-def _figure(width: float, height: float) -> Any:
-    # The object API with an explicit Agg canvas: no pyplot, no global backend switch,
-    # so reporting works headless and inside a process that already uses matplotlib.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width, height), layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
 def _round_axis(ax: Any) -> None:
     from matplotlib.ticker import MaxNLocator
 
@@ -461,12 +438,23 @@ def build_report(run_dirs: list[Path], out: Path | None = None) -> Report:
 def report_command(run_dirs: list[str], out: str | None) -> int:
     """``decent-vla report RUN [RUN ...] [--out DIR]``: print the table; 0 on success.
     (``--paper-table`` is ``paper_tables.paper_table_command``, which imports this.)"""
+    from dvla.eval.trials import TrialError
+    from dvla.experiment.trial_report import runs_trial_report
+
     try:
         report = build_report([Path(d) for d in run_dirs], Path(out) if out else None)
-    except (ReportError, OSError) as err:
+        # Runs with recorded trials (decent-vla trial) also get the real-robot bars and
+        # stage-wise rates: in --out, else beside the first run's report.
+        target = Path(out) if out else report.runs[0].run_dir / "report"
+        trials = runs_trial_report(report.runs, target)
+    except (ReportError, TrialError, OSError) as err:
         print(f"decent-vla report: {err}", file=sys.stderr)
         return 2
     print(report.text)
-    for f in report.files:
+    files = list(report.files)
+    if trials is not None:
+        print("\n" + trials.text)
+        files += trials.files
+    for f in files:
         print(f"wrote {f}", file=sys.stderr)
     return 0
