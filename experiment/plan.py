@@ -249,4 +249,3 @@ def normalizer_text(exp: ExperimentConfig) -> str:
         f"pooled: the dataset's own statistics ({exp.data.repo_id}), which every site reads; "
         "an export where the dataset is unreadable carries the sites' merged statistics"
     )
-
