@@ -137,13 +137,19 @@ def video_backend() -> str:
     return "torchcodec"
 
 
-def _add_episode(ds: Any, arrays: tuple[np.ndarray, ...], instruction: str) -> None:
+def add_episode(
+    ds: Any,
+    arrays: tuple[np.ndarray, ...],
+    instruction: str,
+    camera_keys: tuple[str, str] = CAMERA_KEYS,
+) -> None:
+    """One episode of (actions, states, camera 0, camera 1) frames into ``ds``, saved."""
     actions, state, cam0, cam1 = arrays
     for f in range(len(actions)):
         ds.add_frame(
             {
-                CAMERA_KEYS[0]: cam0[f],
-                CAMERA_KEYS[1]: cam1[f],
+                camera_keys[0]: cam0[f],
+                camera_keys[1]: cam1[f],
                 "observation.state": state[f],
                 "action": actions[f],
                 "task": instruction,
@@ -200,7 +206,7 @@ def make_synthetic_libero(
             arrays = _episode_arrays(
                 task, seed * 100_003 + task * 1_009 + ep, frames_per_episode, image_size
             )
-            _add_episode(ds, arrays, instruction)
+            add_episode(ds, arrays, instruction)
             if on_episode is not None:
                 on_episode(task * episodes_per_task + ep + 1, num_tasks * episodes_per_task)
     ds.finalize()

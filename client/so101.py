@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from dvla.client.dataset import video_backend
+from dvla.client.dataset import add_episode, video_backend
 from dvla.client.so101_calibration import (
     DEFAULT_CALIBRATION,
     DEFAULT_CAMERA_SHIFT,
@@ -230,18 +230,7 @@ def _write(
         action = calib[ep.site].apply(true[1:])
         state = calib[ep.site].apply(true[:-1])
         overhead, wrist = _images(true[:-1], ep.task, size, shift[ep.site])
-        text = task_text(*ep.task)
-        for f in range(frames):
-            ds.add_frame(
-                {
-                    CAMERA_KEYS[0]: overhead[f],
-                    CAMERA_KEYS[1]: wrist[f],
-                    "observation.state": state[f],
-                    "action": action[f],
-                    "task": text,
-                }
-            )
-        ds.save_episode()
+        add_episode(ds, (action, state, overhead, wrist), task_text(*ep.task), CAMERA_KEYS)
         tick()
     ds.finalize()
     return out_dir

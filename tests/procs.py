@@ -200,7 +200,6 @@ def run_tiny_federation(
 ) -> Path:
     """`decent-vla run` of a tiny lerobot policy at 2 sites (2 rounds of 2 steps unless
     told otherwise; ``fl`` adds to the fl section); the run directory."""
-    import yaml
 
     backend = {
         "name": "lerobot",
@@ -219,6 +218,14 @@ def run_tiny_federation(
         "transfer": {"chunk_size_bytes": 65536},
         "server": {"done_grace_s": 10},
     }
+    return run_config(cfg, tmp, out_name)
+
+
+def run_config(cfg: dict[str, Any], tmp: Path, out_name: str = "run") -> Path:
+    """`decent-vla run` of the experiment ``cfg`` in ``tmp``, asserted to exit 0 (the
+    daemons' log tails in the message otherwise); the run directory."""
+    import yaml
+
     config = tmp / f"{out_name}.yaml"
     config.write_text(yaml.safe_dump(cfg))
     out = tmp / out_name

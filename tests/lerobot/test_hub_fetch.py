@@ -24,6 +24,14 @@ def _ckpt(repo: str) -> tuple[str, str, str]:
     return ("policy checkpoint", repo, "model")
 
 
+# The SO-101 studies: a centralized reference trains on the merged recordings (a
+# placeholder id); a federated one names no dataset to fetch, each site holds its own.
+SO101_DATASETS = {
+    "pi05_so101_2site_centralized": "your-lab/so101_stack_2site_pooled",
+    "pi05_so101_3site_centralized": "your-lab/so101_stack_3site_pooled",
+    "pi05_so101_2site_fedavg": None,
+    "pi05_so101_3site_fedavg": None,
+}
 EXPECTED = {
     "smolvla": [_ckpt("lerobot/smolvla_base"), SMOLVLM, LIBERO],
     "pi05": [_ckpt("lerobot/pi05_base"), PALIGEMMA, LIBERO],
@@ -75,7 +83,11 @@ def test_what_each_paper_config_needs() -> None:
     for path in paths:
         exp = load_config(path)
         got = [(n.role, n.repo_id, n.repo_type) for n in needs(exp)]
-        assert got == EXPECTED[exp.backend.policy], path.name  # type: ignore[union-attr]
+        want = EXPECTED[exp.backend.policy]  # type: ignore[union-attr]
+        if path.stem in SO101_DATASETS:  # the sites' own data: never fetched for them
+            pooled = SO101_DATASETS[path.stem]
+            want = want[:-1] + ([("dataset", pooled, "dataset")] if pooled else [])
+        assert got == want, path.name
     released = load_config(REPO / "configs" / "paper" / "reference" / "pi05_libero_released.yaml")
     got = [(n.role, n.repo_id) for n in needs(released)]
     assert got == [("policy checkpoint", "lerobot/pi05_libero"), PALIGEMMA[:2]]  # no training

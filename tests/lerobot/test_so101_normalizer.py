@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from dvla.client.backends import SiteData, build_backend
+from dvla.client.so101 import JOINT_NAMES
 from dvla.common import featstats, normalizer
 from dvla.common.config import parse_config
 
@@ -71,17 +72,7 @@ def test_per_site_trains_with_its_own_shard_and_exports_it(
     sent = featstats.decode(backend.feature_stats())
     action = _column(so101["site-b"], "action")
     np.testing.assert_allclose(sent["action"].mean, action.mean(0), rtol=1e-6, atol=1e-6)
-    assert sent["action"].names == [
-        f"{j}.pos"
-        for j in (
-            "shoulder_pan",
-            "shoulder_lift",
-            "elbow_flex",
-            "wrist_flex",
-            "wrist_roll",
-            "gripper",
-        )
-    ]
+    assert sent["action"].names == list(JOINT_NAMES)
     assert {"observation.images.overhead", "observation.images.wrist"} <= set(sent)
     # The preprocessor normalizes with this shard's statistics, not the dataset file's.
     (norm,) = [s for s in backend.preprocessor.steps if type(s).__name__.startswith("Normalizer")]

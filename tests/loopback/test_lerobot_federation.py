@@ -1,4 +1,5 @@
-"""Real lerobot policies federated by real daemons: `decent-vla run` on tiny models."""
+"""Partial scopes of a real lerobot policy federated by real daemons: `decent-vla run` on a
+tiny SmolVLA (the full scope of each policy: tests/loopback/test_paper_standins.py)."""
 
 from __future__ import annotations
 
@@ -23,10 +24,9 @@ def assets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     data = make_synthetic_libero(
         root / "data", num_tasks=4, episodes_per_task=2, frames_per_episode=12
     )
-    out = {"data": data}
-    for policy in ("smolvla", "pi05", "groot"):
-        out[policy] = build_tiny_policy(policy, root / policy, data)
-    return out
+    # The full scope of every policy federates in tests/loopback/test_paper_standins.py,
+    # on the stand-ins of the real checkpoints; the partial scopes here are SmolVLA's.
+    return {"data": data, "smolvla": build_tiny_policy("smolvla", root / "smolvla", data)}
 
 
 def _run(
@@ -42,36 +42,6 @@ def _site_manifest(out: Path) -> dict[str, list[int]]:
         .read_text()
     )
     return {t["name"]: t["shape"] for t in meta["manifest"]}
-
-
-@pytest.mark.parametrize("policy", ["smolvla", "pi05", "groot"])
-def test_two_sites_federate_the_full_scope(assets, tmp_path: Path, policy: str) -> None:  # type: ignore[no-untyped-def]
-    from lerobot.policies.factory import get_policy_class
-
-    from dvla.client.backends.lerobot_sidecar import build_context
-
-    out = _run(assets, tmp_path, policy, "full")
-    rows = [json.loads(x) for x in (out / "server" / "rounds.jsonl").read_text().splitlines()]
-    assert [r["round"] for r in rows] == [1, 2]
-    assert all(r["num_sites"] == 2 and np.isfinite(r["train_loss"]) for r in rows)
-    # The sites got their share from the server (decent-vla run gives them no --partition),
-    # and each one's FedAvg weight is its shard: its partition entry's train frames.
-    part = json.loads((out / "partition.json").read_text())
-    frames = {c["site_id"]: c["num_train_frames"] for c in part["clients"]}
-    assert all({s: v["weight"] for s, v in r["sites"].items()} == frames for r in rows)
-    master = read_arrays(out / "server" / "checkpoints" / "round-000002" / "master.safetensors")
-    init = read_arrays(out / "server" / "checkpoints" / "round-000000" / "master.safetensors")
-    assert master.keys() == init.keys() == _site_manifest(out).keys()
-    moved = sum(not np.array_equal(master[k], init[k]) for k in master)
-    assert moved > len(master) // 2  # the federation trained most of the scope
-    # The exported final policy is a standard lerobot directory, loaded by lerobot alone.
-    final = out / "final_policy"
-    assert (final / "config.json").exists() and (final / "model.safetensors").exists()
-    with build_context(final):
-        loaded = get_policy_class(policy).from_pretrained(str(final))
-    state = {k: v.float().numpy() for k, v in loaded.state_dict().items()}
-    k = next(n for n in master if n in state)
-    np.testing.assert_allclose(state[k], master[k], rtol=0, atol=1e-2)
 
 
 def test_partial_federation_keeps_the_rest_personal(assets, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

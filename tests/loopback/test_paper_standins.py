@@ -4,8 +4,10 @@ Each stand-in (``tests/standins.py``) names its inputs as the public checkpoint 
 (SmolVLA base, pi0.5 base, GR00T N1.7 in NVIDIA's raw layout). It is fine-tuned on
 LIBERO-named data through ``decent-vla run`` (one dvla-server, two dvla-clients) with the
 scope, rename map and empty cameras of its ``configs/paper/*_libero_fedavg.yaml``; the
-exported policy carries the map in its pre-processor and is scored in LIBERO, whose env
-gives the dataset's own keys (1 episode, 4 steps: LIBERO on CPU is slow).
+exported policy loads with lerobot alone, holds the final master, carries the map in its
+pre-processor and is scored in LIBERO, whose env gives the dataset's own keys (1 episode,
+4 steps: LIBERO on CPU is slow). This is also each policy's full-scope federation test:
+rounds, the FedAvg weights of the partition's shards, a master that moved.
 """
 
 from __future__ import annotations
@@ -16,9 +18,11 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from dvla.common.config import load_config
+from dvla.common.safetensors_flat import read_arrays
 from tests.procs import BIN, child_env, run_tiny_federation
 
 pytestmark = [pytest.mark.loopback, pytest.mark.lerobot]
@@ -85,6 +89,9 @@ def _rename_step(policy_dir: Path) -> dict[str, Any]:
 def test_standin_federates_exports_and_scores_in_libero(
     libero_ready, libero_data, tmp_path: Path, policy: str
 ) -> None:  # type: ignore[no-untyped-def]
+    from lerobot.policies.factory import get_policy_class
+
+    from dvla.client.backends.lerobot_sidecar import build_context
     from tests.standins import STANDINS
 
     data, tasks = libero_data
@@ -93,9 +100,28 @@ def test_standin_federates_exports_and_scores_in_libero(
     scope = knobs.pop("scope")
     out = run_tiny_federation(standin, data, tmp_path, policy, scope, knobs)
     rows = [json.loads(x) for x in (out / "server" / "rounds.jsonl").read_text().splitlines()]
-    assert [r["num_sites"] for r in rows] == [2, 2]
+    assert [r["round"] for r in rows] == [1, 2]
+    assert all(r["num_sites"] == 2 and np.isfinite(r["train_loss"]) for r in rows)
+    # The sites got their share from the server (decent-vla run gives them no --partition),
+    # and each one's FedAvg weight is its shard: its partition entry's train frames.
+    part = json.loads((out / "partition.json").read_text())
+    frames = {c["site_id"]: c["num_train_frames"] for c in part["clients"]}
+    assert all({s: v["weight"] for s, v in r["sites"].items()} == frames for r in rows)
+    ckpts = out / "server" / "checkpoints"
+    master = read_arrays(ckpts / "round-000002" / "master.safetensors")
+    init = read_arrays(ckpts / "round-000000" / "master.safetensors")
+    meta = json.loads((ckpts / "round-000002" / "meta.json").read_text())
+    assert master.keys() == init.keys() == {t["name"] for t in meta["manifest"]}
+    moved = sum(not np.array_equal(master[k], init[k]) for k in master)
+    assert moved > len(master) // 2  # the federation trained most of the scope
 
     final = out / "final_policy"
+    # A standard lerobot directory, loaded by lerobot alone, holding the final master.
+    with build_context(final):
+        loaded = get_policy_class(policy).from_pretrained(str(final))
+    state = {k: v.float().numpy() for k, v in loaded.state_dict().items()}
+    k = next(n for n in master if n in state)
+    np.testing.assert_allclose(state[k], master[k], rtol=0, atol=1e-2)
     config = json.loads((final / "config.json").read_text())
     assert config["type"] == policy
     assert config["output_features"]["action"]["shape"] == [7]  # the dataset's, not the base's

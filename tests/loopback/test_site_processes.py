@@ -178,27 +178,46 @@ def test_two_processes_give_the_delta_of_one_with_the_same_batch(
     print(f"largest |delta_2proc - delta_1proc| {worst:.3g} of deltas up to {scale:.3g}")
 
 
-def test_a_rank_that_dies_stops_the_site_which_resumes(assets, tmp_path: Path, procs: list) -> None:  # type: ignore[no-untyped-def]
+def test_a_dead_rank_and_sigterm_stop_the_site_which_resumes(
+    assets, tmp_path: Path, procs: list
+) -> None:  # type: ignore[no-untyped-def]
+    """One federation, the site stopped twice mid-round: by one rank's death (exit 1),
+    then by SIGTERM (exit 3, every rank told to stop); restarted each time as systemd
+    would, it takes the round up again and the experiment ends."""
     _config, _partition, server, client = _federation(assets, tmp_path, procs, 12)
-    wait_for(lambda: _log_has(client, '"rank.train_start"'), 240, "rank 1 training", [client])
+
+    def training(site, starts: int) -> None:  # type: ignore[no-untyped-def]
+        # A restarted site's log goes on in the same file: count the starts.
+        def seen() -> bool:
+            return site.log.read_text(errors="replace").count('"rank.train_start"') >= starts
+
+        wait_for(seen, 240, f"rank 1 training (start {starts})", [site])
+
+    def restart():  # type: ignore[no-untyped-def]
+        site = start_client(
+            server.ready["grpc_address"],
+            SITE,
+            tmp_path / SITE,
+            tmp_path,
+            extra=["--processes", "2"],
+        )
+        procs.append(site)
+        return site
+
+    training(client, 1)
     os.kill(_rank1_pid(tmp_path / SITE), signal.SIGKILL)
     assert client.wait(timeout=120) == 1, client.tail()  # 1: restarted by systemd
     assert "training process rank 1 of 2 exited (signal SIGKILL)" in client.log.read_text()
-    # Restarted as systemd would: the round is trained again and the experiment ends.
-    again = start_client(
-        server.ready["grpc_address"], SITE, tmp_path / SITE, tmp_path, extra=["--processes", "2"]
-    )
-    procs.append(again)
-    assert again.wait(timeout=300) == 0, again.tail()
+
+    second = restart()  # the round is trained again
+    training(second, 2)
+    rank1 = _rank1_pid(tmp_path / SITE)
+    second.popen.send_signal(signal.SIGTERM)
+    assert second.wait(timeout=120) == 3, second.tail()  # 3: interrupted
+    wait_for(lambda: _gone(rank1), 30, "rank 1 to exit")
+    assert '"rank.stopped"' in second.log.read_text()  # told to stop, not killed
+
+    third = restart()
+    assert third.wait(timeout=300) == 0, third.tail()
     assert server.wait(timeout=60) == 0, server.tail()
     assert (tmp_path / "server" / "checkpoints" / "round-000001").is_dir()
-
-
-def test_sigterm_stops_every_rank(assets, tmp_path: Path, procs: list) -> None:  # type: ignore[no-untyped-def]
-    _config, _partition, _server, client = _federation(assets, tmp_path, procs, 12)
-    wait_for(lambda: _log_has(client, '"rank.train_start"'), 240, "rank 1 training", [client])
-    rank1 = _rank1_pid(tmp_path / SITE)
-    client.popen.send_signal(signal.SIGTERM)
-    assert client.wait(timeout=120) == 3, client.tail()  # 3: interrupted
-    wait_for(lambda: _gone(rank1), 30, "rank 1 to exit")
-    assert '"rank.stopped"' in client.log.read_text()  # told to stop, not killed

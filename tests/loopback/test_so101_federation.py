@@ -6,15 +6,13 @@ calibration offset from the statistics alone (issue 27)."""
 from __future__ import annotations
 
 import json
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from dvla.common import featstats, normalizer
-from tests.procs import BIN, child_env
+from tests.procs import run_config
 
 pytestmark = [pytest.mark.loopback, pytest.mark.lerobot]
 SITES = ("site-a", "site-b")
@@ -52,17 +50,7 @@ def test_two_site_owned_arms_pool_their_statistics_and_show_their_offset(
         "fl": {"sites": list(SITES), "rounds": 1, "local_steps": 2},
         "server": {"done_grace_s": 10},
     }
-    config = tmp_path / "so101.yaml"
-    config.write_text(yaml.safe_dump(cfg))
-    out = tmp_path / "run"
-    r = subprocess.run(
-        [str(BIN / "decent-vla"), "run", str(config), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        env=child_env(),
-        timeout=600,
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
+    out = run_config(cfg, tmp_path)
     (row,) = [json.loads(x) for x in (out / "server" / "rounds.jsonl").read_text().splitlines()]
     assert row["num_sites"] == 2 and np.isfinite(row["train_loss"])
 
