@@ -1,8 +1,8 @@
-"""The offline validation metric: held-out loss per site, reported through the server."""
+"""The offline validation metric: held-out loss per site (its rows in rounds.jsonl, through
+real daemons: tests/loopback/test_paper_standins.py)."""
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -11,7 +11,6 @@ import pytest
 from dvla.client.backend import TrainPlan
 from dvla.client.backends import SiteData, build_backend
 from tests.lerobot.helpers import make_exp
-from tests.procs import run_tiny_federation
 
 pytestmark = [pytest.mark.lerobot]
 
@@ -58,21 +57,3 @@ def test_validation_leaves_the_training_stream_alone(
         b = without.train(TrainPlan(round=r, local_steps=2))
         assert a.metrics["train_loss"] == b.metrics["train_loss"]
         assert "val_loss" in a.metrics and "val_loss" not in b.metrics
-
-
-@pytest.mark.loopback
-def test_val_loss_reaches_rounds_jsonl(
-    tiny_policies,
-    synthetic_dataset,  # type: ignore[no-untyped-def]
-    tmp_path: Path,
-) -> None:
-    out = run_tiny_federation(tiny_policies("smolvla"), synthetic_dataset, tmp_path, "smolvla")
-    part = json.loads((out / "partition.json").read_text())
-    assert all(c["val_episodes"] for c in part["clients"])  # each site holds some out
-    rows = [json.loads(x) for x in (out / "server" / "rounds.jsonl").read_text().splitlines()]
-    assert [row["round"] for row in rows] == [1, 2]
-    for row in rows:
-        assert math.isfinite(row["val_loss"])
-        assert set(row["sites"]) == {"site-0", "site-1"}
-        for site in row["sites"].values():
-            assert math.isfinite(site["val_loss"]) and math.isfinite(site["val_action_mse"])

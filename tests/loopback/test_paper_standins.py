@@ -102,6 +102,12 @@ def test_standin_federates_exports_and_scores_in_libero(
     rows = [json.loads(x) for x in (out / "server" / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [1, 2]
     assert all(r["num_sites"] == 2 and np.isfinite(r["train_loss"]) for r in rows)
+    # Each site holds episodes out (partitioning.val_fraction): their loss reaches the rows.
+    for row in rows:
+        assert np.isfinite(row["val_loss"]) and set(row["sites"]) == {"site-0", "site-1"}
+        for site in row["sites"].values():
+            assert np.isfinite(site["val_loss"])
+            assert policy != "smolvla" or np.isfinite(site["val_action_mse"])
     # The sites got their share from the server (decent-vla run gives them no --partition),
     # and each one's FedAvg weight is its shard: its partition entry's train frames.
     part = json.loads((out / "partition.json").read_text())

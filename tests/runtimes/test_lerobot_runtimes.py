@@ -1,10 +1,10 @@
-"""A tiny SmolVLA federated under Flower's deployment runtime and NVFlare's simulator
-ends with the lerobot policy our own runtime ends with (the simulation runtime is
-tests/runtimes/test_flower_lerobot.py): the carriers move a real policy's bf16 deltas and
-its scope's bootstrap site, not only the numpy backend's.
+"""A tiny SmolVLA federated under Flower's simulation and deployment runtimes and NVFlare's
+simulator ends with the lerobot policy our own runtime ends with: the carriers move a real
+policy's bf16 deltas and its scope's bootstrap site, not only the numpy backend's.
 
 In `make test-runtimes` (marker runtimes_slow): a lerobot site builds torch and the
-policy in every process.
+policy in every process. The numpy backend's runs under each runtime are in `make test`
+(tests/runtimes/test_flower.py, test_nvflare.py).
 """
 
 from __future__ import annotations
@@ -37,8 +37,12 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
 
 @pytest.mark.parametrize(
     ("execution", "mode", "module"),
-    [("flower", "deployment", "flwr"), ("nvflare", "simulation", "nvflare")],
-    ids=["flower-deployment", "nvflare-simulator"],
+    [
+        ("flower", "simulation", "flwr"),
+        ("flower", "deployment", "flwr"),
+        ("nvflare", "simulation", "nvflare"),
+    ],
+    ids=["flower-simulation", "flower-deployment", "nvflare-simulator"],
 )
 def test_tiny_smolvla_exports_the_local_policy(
     tmp_path: Path, tiny: tuple[Path, Path, Path], execution: str, mode: str, module: str
@@ -51,7 +55,7 @@ def test_tiny_smolvla_exports_the_local_policy(
         tmp_path,
         "smolvla",
         fl={"execution": execution, "runtime_mode": mode},
-        out_name=execution,
+        out_name=f"{execution}-{mode}",
     )
     for name in ("model.safetensors", "config.json"):
         # Digests, not bytes: pytest's diff of two differing 1 MB files outruns the timeout.
