@@ -663,10 +663,11 @@ class Federation:
             # server then selects the round's sites again (recover_round reads an
             # unreadable selection as none).
             write_json_atomic(self.layout.selection(number), draw.record(), durable=False)
-            sent = self.feature_stats.site_ids()
-            if self._pools and self.feature_stats.pooled is None and sent:
+            if self._pools and self.feature_stats.pooled is None:
                 # Once, from every site that has sent statistics: fixed for the whole run.
-                self.feature_stats.pool(sent)
+                sent = self.feature_stats.site_ids()
+                if sent:
+                    self.feature_stats.pool(sent)
             self._state.open_round(
                 number,
                 draw,

@@ -135,12 +135,12 @@ class LerobotBackend(TorchScopeBlocks):
         # The shard's statistics, sent at registration (server/feature_stats.py); the
         # normalizer in use is the dataset's until the server sends the pooled one, or
         # under data.normalization per_site this shard's own from the start.
-        self._feature_stats = featstats.encode(shard_feature_stats(self.dataset))
+        summaries = shard_feature_stats(self.dataset)
+        self._feature_stats = featstats.encode(summaries)
         self._normalizer = normalizer.encode(dataset_stats(meta))
         self.normalizer_source = f"dataset {source}"
         if exp.data.normalization == "per_site":
-            own = featstats.to_lerobot(featstats.decode(self._feature_stats))
-            self.set_normalizer(own, source="own shard")
+            self.set_normalizer(featstats.to_lerobot(summaries), source="own shard")
         self._build_optimizer()
         self.last_losses: list[float] = []  # each step's loss, in order, of the last round
 
