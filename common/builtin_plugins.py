@@ -65,9 +65,14 @@ FEDPROX = StrategyPlugin(
 FEDADAM = StrategyPlugin(FedAdamConfig, server=f"{_BUILD}:build_fedopt", label=_fedopt_label)
 FEDYOGI = StrategyPlugin(FedYogiConfig, server=f"{_BUILD}:build_fedopt", label=_fedopt_label)
 FEDADAGRAD = StrategyPlugin(FedAdagradConfig, server=f"{_BUILD}:build_fedopt", label=_fedopt_label)
-MEDIAN = StrategyPlugin(MedianConfig, server=f"{_BUILD}:build_median", label=_server_lr_label)
+MEDIAN = StrategyPlugin(
+    MedianConfig, server=f"{_BUILD}:build_median", label=_server_lr_label, single_updates=True
+)
 TRIMMED_MEAN = StrategyPlugin(
-    TrimmedMeanConfig, server=f"{_BUILD}:build_trimmed_mean", label=_server_lr_label
+    TrimmedMeanConfig,
+    server=f"{_BUILD}:build_trimmed_mean",
+    label=_server_lr_label,
+    single_updates=True,
 )
 
 # ------------------------------------------------------------------------- policies

@@ -24,6 +24,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    PrivateAttr,
     SerializeAsAny,
     ValidationError,
     create_model,
@@ -456,6 +457,147 @@ class FLConfig(_Strict):
         return self
 
 
+# ---------------------------------------------------------------------------- privacy
+class AdaptiveClippingConfig(_Strict):
+    """Quantile clipping (Andrew et al., 2021): the clip norm follows the target quantile
+    of the sites' update norms, C <- C * exp(-learning_rate * (b - target_quantile)),
+    where b, the fraction of the round's updates within C, is itself noised (a Gaussian
+    of count_noise_multiplier / the round's sites) and charged to the accountant."""
+
+    target_quantile: float = Field(0.5, gt=0, lt=1)
+    learning_rate: float = Field(0.2, gt=0, le=10)
+    # The noise of the clipped count, in counts (Andrew et al. suggest sites / 20). The
+    # update's noise is raised to keep privacy.noise_multiplier the whole round's:
+    # (sigma^-2 - (2 * count_noise_multiplier)^-2)^(-1/2), so it must exceed sigma / 2.
+    count_noise_multiplier: float = Field(gt=0)
+
+
+class SecureAggregationConfig(_Strict):
+    """Pairwise-masked uploads (Bonawitz et al., 2017): the server learns only the round's
+    weighted sum (docs/privacy.md)."""
+
+    # Shares of a site's self-mask seed needed to unmask around it; None:
+    # ceil(2/3 of the round's sites), so a third may drop out after uploading.
+    threshold: int | None = Field(None, ge=2)
+    # The largest |weight x delta| element a site encodes (elements past it are clipped
+    # and counted); with mechanism gaussian the clip norm bounds it instead. It and the
+    # round's sites fix the fixed-point scale of Z_2^32 (common/secagg.py).
+    max_abs: float = Field(1.0, gt=0, le=1e6)
+    # mechanism gaussian, mode central: who adds the Gaussian noise. central: the server,
+    # to the unmasked sum. distributed: each site a 1/K share of its variance before
+    # masking, so the server never sees the sum without noise either.
+    noise: Literal["central", "distributed"] = "central"
+    # Seconds the server waits for the sites' unmasking answers once the uploads are in.
+    unmask_timeout_s: float = Field(120.0, gt=0)
+
+
+class PrivacyConfig(_Strict):
+    """Differential privacy and secure aggregation (docs/privacy.md). Left out of the
+    dump when off: existing experiments keep their hashes."""
+
+    # gaussian: DP-FedAvg (McMahan et al., 2018). none: no noise (secure aggregation may
+    # still be on).
+    mechanism: Literal["none", "gaussian"] = "none"
+    # central: sites' updates are clipped and the server noises their sum (each site's
+    # privacy against whoever sees the released model). local: each site clips and
+    # noises its own update before upload, for a server it does not trust, and runs its
+    # own accountant.
+    mode: Literal["central", "local"] = "central"
+    # L2 bound of a site's update (the starting bound under adaptive clipping).
+    clip_norm: float | None = Field(None, gt=0)
+    adaptive_clipping: AdaptiveClippingConfig | None = None
+    # The noise's standard deviation over the clip norm (sigma).
+    noise_multiplier: float | None = Field(None, ge=0)
+    # The delta of the (epsilon, delta) reported; epsilon the budget (None: no budget):
+    # the run stops before a round that would pass it.
+    target_delta: float | None = Field(None, gt=0, lt=1)
+    target_epsilon: float | None = Field(None, gt=0)
+    # Google dp-accounting's Renyi-DP accountant, or its privacy-loss-distribution one.
+    accountant: Literal["rdp", "pld"] = "rdp"
+    secure_aggregation: SecureAggregationConfig | None = None
+
+    @property
+    def gaussian(self) -> bool:
+        return self.mechanism == "gaussian"
+
+    @property
+    def central(self) -> bool:
+        """Central DP: the server (or, distributed, the sites' shares) noises the sum."""
+        return self.gaussian and self.mode == "central"
+
+    @property
+    def local(self) -> bool:
+        return self.gaussian and self.mode == "local"
+
+    @property
+    def secagg(self) -> bool:
+        return self.secure_aggregation is not None
+
+    @property
+    def sites_clip(self) -> bool:
+        """Whether the sites clip their own update (the server cannot see it: local DP,
+        or secure aggregation); else the server clips."""
+        return self.local or (self.gaussian and self.secagg)
+
+    @model_validator(mode="after")
+    def _check(self) -> PrivacyConfig:
+        knobs = {
+            "clip_norm": self.clip_norm,
+            "noise_multiplier": self.noise_multiplier,
+            "target_delta": self.target_delta,
+        }
+        if self.mechanism == "none":
+            extra = [k for k, v in knobs.items() if v is not None]
+            extra += [k for k in ("adaptive_clipping", "target_epsilon") if getattr(self, k)]
+            if extra or self.mode != "central":
+                extra += ["mode"] if self.mode != "central" else []
+                raise ValueError(
+                    f"privacy.{', privacy.'.join(extra)}: only with mechanism gaussian, and "
+                    "the mechanism is none: set privacy.mechanism: gaussian or leave them out"
+                )
+            return self
+        missing = [k for k, v in knobs.items() if v is None]
+        if missing:
+            raise ValueError(
+                f"privacy.mechanism gaussian needs privacy.{', privacy.'.join(missing)}: "
+                "clip_norm (the L2 bound of an update), noise_multiplier (sigma, the "
+                "noise over the bound; `decent-vla run --dry-run` prints the epsilon it "
+                "costs) and target_delta (below 1 / the number of sites)"
+            )
+        a = self.adaptive_clipping
+        if a is not None:
+            if self.mode == "local":
+                raise ValueError(
+                    "privacy.adaptive_clipping is central: the server privatizes the sites' "
+                    "clipped count; with mode local each site keeps its own clip_norm"
+                )
+            sigma = self.noise_multiplier or 0.0
+            if not sigma > 0 or not a.count_noise_multiplier > sigma / 2:
+                raise ValueError(
+                    f"privacy.adaptive_clipping.count_noise_multiplier "
+                    f"({a.count_noise_multiplier:g}) must exceed noise_multiplier / 2 "
+                    f"({sigma / 2:g}) and noise_multiplier must be above 0: the update's "
+                    "noise is raised so the round as a whole keeps noise_multiplier"
+                )
+        sa = self.secure_aggregation
+        if sa is not None and a is not None:
+            raise ValueError(
+                "privacy.adaptive_clipping needs each update's norm against the clip, which "
+                "the server does not see under privacy.secure_aggregation: give a fixed "
+                "privacy.clip_norm (the sites clip to it before masking)"
+            )
+        if sa is not None and sa.noise == "distributed" and self.mode != "central":
+            raise ValueError(
+                "privacy.secure_aggregation.noise distributed shares central DP's noise "
+                "among the sites; with mode local each site adds all of its own already"
+            )
+        return self
+
+
+def _privacy_off(v: PrivacyConfig) -> bool:
+    return v == PrivacyConfig()
+
+
 # ---------------------------------------------------------------------------- eval
 LiberoSuite = Literal["libero_spatial", "libero_object", "libero_goal", "libero_10"]
 LIBERO_SUITES: tuple[LiberoSuite, ...] = (
@@ -567,6 +709,9 @@ UPLOAD_WINDOW_BYTES = 4 * MiB
 
 
 class TransferConfig(_Strict):
+    # Set by ExperimentConfig under privacy.secure_aggregation (not a YAML key: the
+    # privacy section says it): the delta stream is then masked words.
+    _masked: bool = PrivateAttr(False)
     # Raw bytes per chunk of every stream; each chunk is compressed, checksummed and
     # committed on its own, and a broken transfer resumes at the chunk it lacks.
     chunk_size_bytes: int = Field(4 * MiB, ge=4096, le=MAX_CHUNK_SIZE_BYTES)
@@ -645,8 +790,14 @@ class TransferConfig(_Strict):
 
     def codec(self, kind: str) -> Any:
         """The lossy codec of the ``delta`` or ``broadcast`` stream (common/delta_codecs.py
-        BlockCodec), or None for lossless bfloat16."""
+        BlockCodec), or None for lossless bfloat16. Under secure aggregation the delta
+        stream is masked 32-bit words (common/masked_codec.py)."""
         from dvla.common.plugins import build_codec
+
+        if kind == "delta" and self._masked:
+            from dvla.common.masked_codec import MASKED
+
+            return MASKED
 
         return build_codec(self.delta_codec if kind == "delta" else self.broadcast_codec)
 
@@ -702,6 +853,8 @@ class ExperimentConfig(_Strict):
     transfer: TransferConfig = TransferConfig()
     # The aggregation server's checkpoints, leases and stream bounds.
     server: ServerConfig = ServerConfig()
+    # Differential privacy and secure aggregation (off: left out of the dump).
+    privacy: PrivacyConfig = Field(default_factory=PrivacyConfig, exclude_if=_privacy_off)
     scope_pin: ScopePinConfig | None = None
 
     @model_validator(mode="before")
@@ -730,6 +883,11 @@ class ExperimentConfig(_Strict):
             )
         self._check_sites()
         self._check_site_sources()
+        self._check_privacy()
+        if self.privacy.secagg and not self.transfer._masked:
+            masked = self.transfer.model_copy()
+            masked._masked = True
+            object.__setattr__(self, "transfer", masked)  # frozen: set once, here
         if isinstance(self.backend, LerobotBackendConfig) and self.data.any_source is None:
             raise ValueError(
                 "data.repo_id is required for the lerobot backend "
@@ -737,6 +895,65 @@ class ExperimentConfig(_Strict):
                 "data.site_sources may name each site's instead)"
             )
         return self
+
+    def _check_privacy(self) -> None:
+        from dvla.common.plugins import registry
+
+        p = self.privacy
+        if p == PrivacyConfig():
+            return
+        found = registry().find("strategy", self.fl.strategy.name)
+        if found is not None and found.spec.single_updates:
+            what = "secure aggregation" if p.secagg else "differential privacy"
+            why = (
+                "the server learns only the round's sum"
+                if p.secagg
+                else "the noise is added to the sum of clipped updates, whose sensitivity "
+                "a single-update rule does not bound"
+            )
+            raise ValueError(
+                f"fl.strategy {self.fl.strategy.name} reads every site's update, which "
+                f"{what} refuses: {why}; use a mean-based strategy (fedavg, fedprox, "
+                "fedavgm, fedadam, fedyogi, fedadagrad)"
+            )
+        if p.gaussian and self.fl.clip_update_norm is not None:
+            raise ValueError(
+                "fl.clip_update_norm and privacy.clip_norm both clip the updates: with "
+                "privacy.mechanism gaussian leave fl.clip_update_norm out"
+            )
+        if not p.secagg:
+            return
+        bounds = [
+            k
+            for k in ("clip_update_norm", "max_update_norm", "max_update_norm_ratio")
+            if k in self.fl.model_fields_set and getattr(self.fl, k) is not None
+        ]
+        if bounds:
+            raise ValueError(
+                f"fl.{', fl.'.join(bounds)} need each site's update, which the server never "
+                "sees under privacy.secure_aggregation: leave them out (each site's field "
+                "element bound, secure_aggregation.max_abs, bounds its influence instead)"
+            )
+        if self.transfer.delta_codec.name != "bf16":
+            raise ValueError(
+                f"transfer.delta_codec {self.transfer.delta_codec.name} cannot carry "
+                "secure aggregation's masked field elements (uniform 32-bit words, which "
+                "nothing compresses): leave transfer.delta_codec at bf16"
+            )
+        draw = max(fraction_of(self.fl.fraction_fit, self.num_clients), self.min_sites)
+        if draw < 2:
+            raise ValueError(
+                f"privacy.secure_aggregation with {draw} site per round hides nothing (the "
+                "sum is the update): draw at least 2 (fl.fraction_fit, fl.min_sites, "
+                "data.partitioning.num_clients)"
+            )
+        t = p.secure_aggregation.threshold if p.secure_aggregation else None
+        if t is not None and t > draw:
+            raise ValueError(
+                f"privacy.secure_aggregation.threshold {t} exceeds the {draw} sites a round "
+                f"draws: no round could unmask; valid: 2 .. {draw}, or leave it out "
+                "(ceil(2/3 of the round's sites))"
+            )
 
     def _check_site_sources(self) -> None:
         sources = self.data.site_sources

@@ -73,6 +73,10 @@ class StrategyPlugin:
     scope: Callable[[Any], Any] | None = None
     # How `decent-vla report` labels a run (None: the name).
     label: Callable[[Any], str] | None = None
+    # It reads every site's update (BlockUpdates.stack), not only their weighted mean:
+    # refused with secure aggregation (the server learns only the sum) and with
+    # differential privacy (the noise bounds the sum's sensitivity, not such a rule's).
+    single_updates: bool = False
     kind: Kind = "strategy"
 
     @property

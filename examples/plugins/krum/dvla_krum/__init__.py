@@ -35,4 +35,6 @@ def _label(cfg: KrumConfig) -> str:
     return f"{kind} f={cfg.num_malicious}"
 
 
-KRUM = StrategyPlugin(KrumConfig, server="dvla_krum.strategy:build", label=_label)
+KRUM = StrategyPlugin(
+    KrumConfig, server="dvla_krum.strategy:build", label=_label, single_updates=True
+)
