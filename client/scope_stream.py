@@ -15,7 +15,7 @@ the whole-array cast it replaces (tests/unit/test_scope_stream.py).
 from __future__ import annotations
 
 import bisect
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
@@ -39,6 +39,9 @@ class ScopeStream:
         # The download worker's float32 scratch (one chunk), reused: a fresh 8 MiB buffer
         # per chunk page-faults about 2,000 pages, a millisecond per 4 MiB chunk here.
         self._scratch = np.empty(0, dtype=np.float32)
+        # Applied in place to each float32 chunk of the delta before it is cast or coded
+        # (x, first element): the privacy stage (client/privacy.py SiteStage.apply).
+        self.delta_stage: Callable[[np.ndarray, int], None] | None = None
 
     def pieces(self, start: int, stop: int) -> Iterator[tuple[str, int, int, int]]:
         """(tensor, first, last + 1, position in the range) of each tensor piece that
@@ -102,6 +105,13 @@ class ScopeStream:
         per = self.chunk_size // 2
         start, stop = seq * per, min(self.numel, (seq + 1) * per)
         out = np.empty(max(0, stop - start), dtype=np.uint16)
+        if self.delta_stage is not None:  # float32 first: the stage works before the cast
+            x = np.empty(out.size, dtype=np.float32)
+            for name, a, b, at in self.pieces(start, stop):
+                x[at : at + b - a] = self.backend.read_delta(name, a, b)
+            self.delta_stage(x, start)
+            f32_to_bf16_bits(x, out=out)
+            return memoryview(out).cast("B")
         # A backend that casts its own delta (a torch one: TorchScopeBlocks) saves the
         # float32 block and numpy's cast.
         cast = getattr(self.backend, "read_delta_bf16", None)
@@ -147,6 +157,8 @@ class ScopeStream:
         for name, a, b, at in self.pieces(start, stop):
             x[at : at + b - a] = self.backend.read_delta(name, a, b)
         n = stop - start
+        if self.delta_stage is not None:
+            self.delta_stage(x[:n], start)
         if residual_out is not None and residual_in is not None:
             x[:n] += residual_in[start:stop]
         out = np.empty(n_rec * codec.record_bytes, dtype=np.uint8)

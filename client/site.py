@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import random
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -22,8 +24,11 @@ import structlog
 
 from dvla.client.backend import PolicyBackend, TrainPlan
 from dvla.client.metrics import ClientMetrics
+from dvla.client.privacy import SiteStage, delta_pieces, install_stage, site_seed
 from dvla.client.residual import ResidualStore
 from dvla.client.scope_stream import ScopeStream
+from dvla.client.secagg import MaskedRound, SecAggRefused, SiteSecAgg
+from dvla.client.secagg import fault as secagg_fault
 from dvla.client.spool import DeltaSource, DeltaWriter, DownloadSpool, Spool
 from dvla.client.transfer import ENCODE_THREADS, GlobalDownload, Sink, TransferStats, upload
 from dvla.client.transport import EarlyDownload, SiteTransport, TransportError
@@ -117,6 +122,11 @@ class SiteDaemon:
         self._ahead: _PollAhead | None = None
         self._early: EarlyDownload | None = None  # the next round's download, posted ahead
         self._normalizer_digest = ""  # of the pooled normalizer swapped in
+        # Secure aggregation (client/secagg.py): the key, and the round being masked.
+        self.secagg = (
+            SiteSecAgg(site_id, state_dir, exp.config_hash()) if exp.privacy.secagg else None
+        )
+        self._masked: MaskedRound | None = None
 
     def rebind(self, transport: SiteTransport, exp: ExperimentConfig) -> None:
         """Carry on over a new transport (a push runtime's next task) with what a new
@@ -206,6 +216,7 @@ class SiteDaemon:
             plugins=[pb.PluginVersion(**p) for p in plugins.used_records(self.exp, runtime=False)],
             # Optional in the backend contract: a backend without a dataset sends none.
             feature_stats=getattr(self.backend, "feature_stats", lambda: b"")(),
+            secagg_public_key=self.secagg.public_key() if self.secagg is not None else b"",
         )
 
     def _register(self) -> None:
@@ -329,6 +340,8 @@ class SiteDaemon:
                 self._upload_initial()
             elif resp.action == pb.ROUND_ACTION_TRAIN:
                 self._round(resp.plan)
+            elif resp.action == pb.ROUND_ACTION_UNMASK:
+                self._unmask(resp.unmask)
 
     def _upload_initial(self) -> None:
         t = self.exp.transfer
@@ -363,9 +376,51 @@ class SiteDaemon:
             stats.wire_bytes
         )
 
+    def _unmask(self, req: pb.UnmaskRequest) -> None:
+        """Reveal what the server needs to take the masks off the round's sum."""
+        if self.secagg is None:
+            raise SiteRefused(
+                "the server asks to unmask a round, and this experiment has no secure aggregation",
+                "bad_unmask",
+            )
+        if secagg_fault() == "stop":
+            os.kill(os.getpid(), signal.SIGSTOP)
+        try:
+            reply = self.secagg.answer(req)
+        except SecAggRefused as err:
+            raise SiteRefused(str(err), "bad_unmask") from None
+        if secagg_fault() == "lie" and reply.shares:
+            y = bytearray(reply.shares[0].y)
+            y[-1] ^= 1
+            reply.shares[0].y = bytes(y)
+        reply.session_token = self.token
+        self._call("unmask", lambda: self.transport.unmask(reply))
+        log.info(
+            "secagg.revealed",
+            round=req.round,
+            shares=len(reply.shares),
+            seeds=len(reply.seeds),
+        )
+
+    def _masking(self, plan: pb.RoundPlan) -> MaskedRound | None:
+        """The round's masking under secure aggregation (None: off)."""
+        if self.secagg is None:
+            return None
+        if not plan.HasField("secagg"):
+            raise SiteRefused(
+                f"round {plan.round}'s plan carries no secure-aggregation roster and the "
+                "experiment masks every upload: refusing to upload in the clear",
+                "bad_roster",
+            )
+        try:
+            return self.secagg.round(plan)
+        except SecAggRefused as err:
+            raise SiteRefused(str(err), "bad_roster") from None
+
     def _round(self, plan: pb.RoundPlan) -> None:
         structlog.contextvars.bind_contextvars(round=plan.round)
         self.metrics.round.set(plan.round)
+        self._masked = self._masking(plan)
         spooled = self.spool.get(plan.round)
         delta: DeltaSource
         if spooled is None or spooled.global_sha256 != global_id(plan).hex():
@@ -505,6 +560,22 @@ class SiteDaemon:
         # taken on the way, for the upload's trailer); the upload reads each chunk from
         # the spool as soon as it is there.
         fmt = scope_format(self.exp.transfer, self.manifest, "delta")
+        # Local DP (client/privacy.py): the delta is clipped and noised as it is cast.
+        personal = self.state_dir / "personal"
+        stage = install_stage(self.exp, self.stream, self.backend.read_delta, personal, plan.round)
+        metrics.update(stage)
+        if self._masked is not None:  # the sites clip (and noise) under secure aggregation
+            masking = SiteStage.for_experiment(
+                self.exp,
+                plan.round,
+                len(self._masked.roster.site_ids),
+                site_seed(personal, plan.round),
+            )
+            if masking is not None:
+                masking.prepare(
+                    delta_pieces(self.stream.pieces, self.backend.read_delta, self.stream.numel)
+                )
+                self.stream.delta_stage = masking.apply
         chunk, before_meta = self._delta_chunks(plan.round, fmt)
         return self.spool.start(
             plan.round,
@@ -524,6 +595,9 @@ class SiteDaemon:
         """What casts chunk ``seq`` of round ``round``'s delta for the wire, and what
         records the codec's residual once the last one is cast (None: nothing to)."""
         t = self.exp.transfer
+        masked = self._masked
+        if masked is not None and masked.roster.round == round:
+            return lambda seq: masked.chunk(self.stream, seq, fmt.chunk_size), None
         codec = t.codec("delta")
         if codec is None:
             return self.stream.delta_chunk, None
@@ -621,6 +695,11 @@ class SiteDaemon:
                 stats=stats,
                 on_sent=lambda: self._poll_ahead(sp.round),
                 codec=t.codec("delta"),
+                secagg=(
+                    self._masked.dealt()
+                    if self._masked is not None and self._masked.roster.round == sp.round
+                    else None
+                ),
             )
         except TransportError:
             sp.raise_failure()  # the delta's cast failed under the stream: that error

@@ -293,6 +293,7 @@ def upload_messages(
     wire_dtype: str | None = None,
     on_sent: Callable[[], None] | None = None,
     codec: BlockCodec | None = None,
+    secagg: pb.SecAggDealt | None = None,
 ) -> Iterator[pb.UploadRequest | ChunkMessage]:
     """The messages of one upload stream: open, chunks ``start_seq..`` of ``raw``, trailer.
 
@@ -308,6 +309,8 @@ def upload_messages(
 
     ``codec``: the delta's lossy codec (raw holds its records); each chunk declares it,
     its block size and its scale count.
+
+    ``secagg``: what the site deals with a masked delta (secure aggregation), in the open.
     """
     if kind not in ("initial", "delta"):
         raise ValueError(f"upload kind {kind!r}; valid: initial, delta")
@@ -326,6 +329,7 @@ def upload_messages(
             num_samples=num_samples,
             num_episodes=num_episodes,
             metrics=metrics,
+            secagg=secagg,
         )
     )
     enc = ChunkEncoder(fmt, level)

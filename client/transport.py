@@ -75,6 +75,8 @@ class SiteTransport(Protocol):
 
     def heartbeat(self, req: pb.HeartbeatRequest) -> Any: ...
 
+    def unmask(self, req: pb.UnmaskReply) -> Any: ...
+
     def download(self, req: pb.DownloadRequest) -> Iterator[Any]: ...
 
     def upload(self, messages: Iterator[Any], timeout_s: float | None = None) -> Any: ...
@@ -190,6 +192,13 @@ class GrpcTransport:
             return None
         try:
             resp: pb.WaitRoundResponse = fut.result()
+        except grpc.RpcError as err:
+            raise from_rpc_error(err) from None
+        return resp
+
+    def unmask(self, req: pb.UnmaskReply) -> pb.UnmaskAck:
+        try:
+            resp: pb.UnmaskAck = self.stub.Unmask(req, timeout=30)
         except grpc.RpcError as err:
             raise from_rpc_error(err) from None
         return resp

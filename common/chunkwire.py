@@ -286,6 +286,7 @@ def add_federation_servicer(servicer: Any, server: grpc.Server) -> None:
         ("Register", pb.RegisterRequest, pb.RegisterResponse),
         ("WaitRound", pb.WaitRoundRequest, pb.WaitRoundResponse),
         ("Heartbeat", pb.HeartbeatRequest, pb.HeartbeatResponse),
+        ("Unmask", pb.UnmaskReply, pb.UnmaskAck),
     ]
     handlers: dict[str, grpc.RpcMethodHandler] = {
         name: h.unary_unary_rpc_method_handler(

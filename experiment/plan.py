@@ -196,6 +196,8 @@ def format_plan(plan: Plan) -> str:
             "before compression)",
             f"             {compression_note(exp)}",
         ]
+    if exp.privacy.gaussian:
+        lines.append(f"privacy      {privacy_text(exp)}")
     if plan.payload_note:
         lines.append(f"note         {plan.payload_note}")
     if plan.recipe:
@@ -225,6 +227,31 @@ def format_plan(plan: Plan) -> str:
                 f"{len(c.val_episodes):>5} {c.num_frames:>9}"
             )
     return "\n".join(lines)
+
+
+def privacy_text(exp: ExperimentConfig) -> str:
+    """The epsilon the planned rounds cost (common/accounting.py) and the round that
+    would pass privacy.target_epsilon (the run stops before it)."""
+    from dvla.common.accounting import planned_epsilon
+    from dvla.common.config import fraction_of
+
+    p, n = exp.privacy, exp.num_clients
+    # server/sampling.draw_size, over the whole partition's pool.
+    drawn = min(n, max(exp.min_sites, fraction_of(exp.fl.fraction_fit, n)))
+    rate = 1.0 if p.local else drawn / n
+    eps = planned_epsilon(p, [rate] * exp.fl.rounds)
+    who = "each site's own, sigma/2 a round" if p.local else f"sampling rate {rate:.4g}"
+    text = (
+        f"gaussian {p.mode}, clip {p.clip_norm:g}, sigma {p.noise_multiplier:g}, "
+        f"{p.accountant}: epsilon {eps[-1]:.4g} at delta {p.target_delta:g} after "
+        f"{exp.fl.rounds} rounds ({who})"
+    )
+    if p.target_epsilon is not None:
+        past = next((i + 1 for i, e in enumerate(eps) if e > p.target_epsilon), None)
+        stop = "never passed" if past is None else f"round {past} would pass it"
+        stop += "" if past is None else f", the run stops after round {past - 1}"
+        text += f"; target_epsilon {p.target_epsilon:g}: {stop}"
+    return text
 
 
 def normalizer_text(exp: ExperimentConfig) -> str:

@@ -59,6 +59,9 @@ class RoundRecord:
     # What an evaluated round's success covers ("4 ep/task, step cap 5, partial"), from
     # RUN/eval/round-N/results.json; "" when the rate is not from an evaluation.
     success_protocol: str = ""
+    # The privacy accountant's epsilon after the round (rounds.jsonl's privacy.epsilon):
+    # None without differential privacy.
+    epsilon: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -150,13 +153,26 @@ def _field(obj: dict[str, Any], key: str, where: str) -> Any:
 def _parse_round(obj: Any, where: str) -> RoundRecord:
     if not isinstance(obj, dict):
         raise ReportError(f"{where}: expected a JSON object per line, got {type(obj).__name__}")
-    rec = RoundRecord(**{key: _field(obj, key, where) for key in _ROUND_FIELDS})
+    rec = RoundRecord(
+        **{key: _field(obj, key, where) for key in _ROUND_FIELDS}, epsilon=_epsilon(obj, where)
+    )
     if rec.success_rate is not None and not 0.0 <= rec.success_rate <= 1.0:
         raise ReportError(
             f"{where}: success_rate is {rec.success_rate}; expected a fraction "
             "in [0, 1], not a percentage"
         )
     return rec
+
+
+def _epsilon(obj: dict[str, Any], where: str) -> float | None:
+    """The round's privacy.epsilon (inf: a noise multiplier of 0), if it has one."""
+    privacy = obj.get("privacy")
+    if privacy is None:
+        return None
+    eps = privacy.get("epsilon") if isinstance(privacy, dict) else None
+    if not isinstance(eps, int | float) or isinstance(eps, bool) or math.isnan(eps):
+        raise ReportError(f"{where}: privacy.epsilon is {eps!r}; expected a number")
+    return float(eps)
 
 
 def read_rounds(path: Path) -> tuple[RoundRecord, ...]:
@@ -259,12 +275,15 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.2f}%"
 
 
-def _round_row(r: RoundRecord, has_val: bool, has_success: bool) -> list[str]:
+def _round_row(
+    r: RoundRecord, has_val: bool, has_success: bool, has_eps: bool = False
+) -> list[str]:
     evals = ([_loss(r.val_loss)] if has_val else []) + (
         [_pct(r.success_rate) + (f" ({r.success_protocol})" if r.success_protocol else "")]
         if has_success
         else []
     )
+    evals += ["-" if r.epsilon is None else f"{r.epsilon:.4g}"] if has_eps else []
     return [
         str(r.round),
         _loss(r.train_loss),
@@ -281,8 +300,10 @@ def rounds_table(run: RunData) -> str:
     has_val = any(r.val_loss is not None for r in run.rounds)
     has_success = any(r.success_rate is not None for r in run.rounds)
     evals = (["val_loss"] if has_val else []) + (["success"] if has_success else [])
+    has_eps = any(r.epsilon is not None for r in run.rounds)  # differential privacy
+    evals += ["epsilon"] if has_eps else []
     headers = ["round", "train_loss", *evals, "sites", "up", "down", "duration_s"]
-    rows = [_round_row(r, has_val, has_success) for r in run.rounds]
+    rows = [_round_row(r, has_val, has_success, has_eps) for r in run.rounds]
     up = human_bytes(sum(r.bytes_up_wire for r in run.rounds))
     down = human_bytes(sum(r.bytes_down_wire for r in run.rounds))
     wall = sum(r.duration_s for r in run.rounds)

@@ -39,6 +39,7 @@ _ACTION_TO_PB = {
     "TRAIN": pb.ROUND_ACTION_TRAIN,
     "DONE": pb.ROUND_ACTION_DONE,
     "UPLOAD_INITIAL": pb.ROUND_ACTION_UPLOAD_INITIAL,
+    "UNMASK": pb.ROUND_ACTION_UNMASK,
 }
 # Upload chunks the server checks or queues at once, all streams together, each with
 # its decode buffer (a stream still holds the one message it read while it waits). A
@@ -118,6 +119,7 @@ class FederationAPI:
                 registrant_shard(request),
                 registrant_plugins(request),
                 registrant_stats(request.feature_stats),
+                bytes(request.secagg_public_key),
             )
         # The registrant's manifest is the federation's (checked above), also when no site
         # has seeded the scope yet and this one may not (another is its bootstrap site).
@@ -141,6 +143,12 @@ class FederationAPI:
         resp = pb.WaitRoundResponse(
             action=_ACTION_TO_PB[action], completed_rounds=self.fed.completed
         )
+        if action == "UNMASK":
+            ask = self.fed.unmask_request(request.site_id)
+            if ask is None:  # answered meanwhile (a retry), or the unmasking ended
+                resp.action = pb.ROUND_ACTION_WAIT
+            else:
+                resp.unmask.CopyFrom(ask)
         if plan is not None:
             resp.plan.CopyFrom(
                 pb.RoundPlan(
@@ -156,6 +164,8 @@ class FederationAPI:
                     normalizer=plan.normalizer,
                 )
             )
+            if plan.secagg is not None:
+                resp.plan.secagg.CopyFrom(plan.secagg.to_pb())
         return resp
 
     def heartbeat(self, request: pb.HeartbeatRequest, caller: Caller) -> pb.HeartbeatResponse:
@@ -163,6 +173,13 @@ class FederationAPI:
             self.admission.check(caller, request.site_id)
             is_open = self.fed.heartbeat(request.site_id, request.session_token, request.round)
         return pb.HeartbeatResponse(round_open=is_open)
+
+    def unmask(self, request: pb.UnmaskReply, caller: Caller) -> pb.UnmaskAck:
+        """A site's reveals for the round being unmasked (server/secagg.py)."""
+        with refusing(self.fed.metrics, site=request.site_id, round=request.round):
+            self.admission.check(caller, request.site_id)
+            self.fed.unmask(request.site_id, request.session_token, request)
+        return pb.UnmaskAck(accepted=True)
 
     # ---------------------------------------------------------------- streams
     def download(self, request: pb.DownloadRequest, caller: Caller) -> Iterator[Any]:

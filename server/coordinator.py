@@ -30,12 +30,15 @@ import numpy as np
 import structlog
 
 from dvla.common.shard import ShardDeclaration
-from dvla.server.aggregate import SpooledUpdate
+from dvla.server.aggregate import NonFiniteFold, SpooledUpdate
 from dvla.server.broadcast import BroadcastImage
 from dvla.server.checkpoint import Checkpoint, CheckpointError
 from dvla.server.federation import Federation
-from dvla.server.fold_guard import guarded_fold
+from dvla.server.fold_guard import GuardedFold, guarded_fold
+from dvla.server.privacy import charge_round, next_round_refusal
 from dvla.server.rounds import ClosedRound
+from dvla.server.secagg import UnmaskFailed, fold_masked
+from dvla.server.secagg import summary as secagg_summary
 from dvla.server.uploads import UploadRecord
 
 log = structlog.get_logger("dvla.server")
@@ -121,15 +124,19 @@ class Coordinator:
             for image in (self._broadcast, self._prebuilt):
                 if image is not None:
                     image.cancel()
-        log.info("experiment.done", rounds=fed.completed)
+        log.info("experiment.done", rounds=fed.completed, stopped_early=fed.stopped_early)
         fed.wait_told_done(fed.exp.server.done_grace_s)
-        return Outcome(True, "experiment complete")
+        return Outcome(True, fed.stopped_early or "experiment complete")
 
     def _run_round(self, number: int) -> bool:
         fed = self.fed
         recovered = fed.recover_round(number)  # deltas cut short by a restart carry on
+        if self._over_budget(number, bool(recovered.carried), None):
+            return True
         if not fed.wait_sites(carried=bool(recovered.carried)):
             return False
+        if self._over_budget(number, bool(recovered.carried), fed.live_sites()):
+            return True
         t_bc = time.perf_counter()
         broadcast, self._prebuilt = self._prebuilt, None
         if broadcast is None or broadcast.round != number:
@@ -152,6 +159,21 @@ class Coordinator:
         self._close(fed.close_round(), t_open)
         return True
 
+    def _over_budget(self, number: int, carried: bool, live: int | None) -> bool:
+        """Privacy: round ``number`` would pass privacy.target_epsilon, so the run ends
+        complete before it, its rounds kept (server/privacy.py; ``live`` None: before
+        the sites are in, refused only if even the most amplified draw would pass it).
+        A round with carried uploads passed this before a restart."""
+        fed = self.fed
+        if fed.privacy is None or carried:
+            return False
+        refusal = next_round_refusal(fed.privacy, number, live, fed.exp)
+        if refusal is None:
+            return False
+        self._settle()  # done once the rounds folded are on disk
+        fed.stop_early(refusal)
+        return True
+
     def _end_broadcast(self) -> None:
         """The open round's broadcast encode is over (cancelled if the round closed
         before it ended): from here on the master may be written. An encode that failed
@@ -172,18 +194,27 @@ class Coordinator:
         model = fed.writable_model()
         updates = r.updates
         weights = _weights(updates, r.shards, fed.exp.data.weighting)
+        dp = fed.privacy  # central DP weights uniformly: a mean's sensitivity is C / n
+        if dp is not None and dp.uniform:
+            weights = dict.fromkeys(weights, 1.0)
         codec = fed.exp.transfer.codec("delta")
         spooled = [SpooledUpdate(u.site_id, u.path, weights[u.site_id], codec) for u in updates]
-        fold = guarded_fold(
-            model.master,
-            spooled,
-            fed.strategy,
-            model.strategy_state,
-            r.number,
-            fed.exp.fl,
-            lambda: self._restore(model),
-            fed.metrics,
-        )
+        secagg_row = None
+        if fed.secagg is not None:
+            fold, secagg_row = self._fold_masked(r, model)
+            weights = {u.site_id: u.weight for u in self._masked_weights(r)}
+        else:
+            fold = guarded_fold(
+                model.master,
+                spooled,
+                fed.strategy,
+                model.strategy_state,
+                r.number,
+                fed.exp.fl,
+                lambda: self._restore(model),
+                fed.metrics,
+                clip_norm=dp.server_clip if dp is not None else None,
+            )
         aggregation_s = fold.stats.seconds if fold.stats is not None else 0.0
         if fold.stats is not None:
             fed.metrics.aggregation_seconds.observe(aggregation_s)
@@ -202,7 +233,7 @@ class Coordinator:
             "aggregation_s": round(aggregation_s, 6),
             "broadcast_s": round(r.broadcast_s, 6),
             "num_samples": sum(u.num_samples for u in updates),
-            "weighting": fed.exp.data.weighting,
+            "weighting": "uniform" if dp is not None and dp.uniform else fed.exp.data.weighting,
             "plugins": fed.plugins,
             **r.draw.record(),  # drawn, pool_size, quorum
             "sites": {
@@ -217,6 +248,19 @@ class Coordinator:
         }
         if fold.excluded:
             row["excluded"] = {e.site_id: e.row() for e in fold.excluded}
+        if secagg_row is not None:
+            row["secure_aggregation"] = secagg_row
+        if dp is not None and fold.stats is not None:
+            row["privacy"] = charge_round(
+                dp,
+                r.number,
+                len(r.draw.sites),
+                r.draw.pool_size,
+                fold.folded,
+                fold.norms,
+                {u.site_id: u.metrics for u in updates},
+                fed.metrics,
+            )
         row["duration_s"] = round(time.perf_counter() - t_open, 6)
         if train_loss is not None:
             fed.metrics.train_loss.set(train_loss)
@@ -229,6 +273,69 @@ class Coordinator:
         if r.number < fed.total_rounds:
             self._prebuilt = fed.make_broadcast(r.number + 1)
         self._writing = self._writer.submit(self._write_in_background, ckpt)
+
+    def _masked_weights(self, r: ClosedRound) -> list[SpooledUpdate]:
+        """The round's uploads with the weights their sites encoded (the roster's)."""
+        fed = self.fed
+        assert fed.secagg is not None
+        roster = fed.secagg.load_roster(r.number, fed.layout.round_uploads(r.number))
+        return [
+            SpooledUpdate(u.site_id, u.path, roster.weight(u.site_id) if roster else 0.0)
+            for u in r.updates
+        ]
+
+    def _fold_masked(self, r: ClosedRound, model: Any) -> tuple[GuardedFold, dict[str, Any]]:
+        """Unmask the round's sum with its sites and fold its mean (server/secagg.py):
+        no update is ever folded, or held, alone."""
+        fed = self.fed
+        cfg = fed.exp.privacy.secure_aggregation
+        assert fed.secagg is not None and cfg is not None
+        t0 = time.perf_counter()
+        unmasking = failure = None
+        stats = None
+        spooled = self._masked_weights(r)
+        try:
+            if not spooled:
+                raise UnmaskFailed("no_uploads", "the round has no upload to unmask")
+            unmasking = fed.begin_unmask(r.number, [u.site_id for u in spooled])
+            fed.wait_unmasked(unmasking, cfg.unmask_timeout_s)
+            seeds, corrections = unmasking.result()
+            inputs = {u.site_id: u for u in spooled}
+            ordered = [inputs[s] for s in unmasking.inputs]
+            unmask_s = time.perf_counter() - t0
+            try:
+                stats = fold_masked(
+                    model.master,
+                    [u.path for u in ordered],
+                    [u.weight for u in ordered],
+                    unmasking.roster.fp,
+                    seeds,
+                    corrections,
+                    fed.strategy,
+                    model.strategy_state,
+                    r.number,
+                )
+            except NonFiniteFold as err:
+                self._restore(model)
+                raise UnmaskFailed("nonfinite_fold", str(err)) from None
+        except UnmaskFailed as err:
+            failure = err
+            unmask_s = time.perf_counter() - t0
+            log.error("secagg.unmask_failed", round=r.number, reason=err.reason, error=str(err))
+            fed.metrics.updates_rejected.labels(reason=err.reason).inc()
+        finally:
+            fed.end_unmask(r.number)
+        row = secagg_summary(unmasking, failure, unmask_s)
+        if failure is None and unmasking is not None:
+            log.info(
+                "secagg.unmasked",
+                round=r.number,
+                inputs=len(unmasking.inputs),
+                unresponsive=row["unresponsive"],
+                unmask_s=round(unmask_s, 3),
+            )
+        folded = list(unmasking.inputs) if failure is None and unmasking is not None else []
+        return GuardedFold(stats, folded, []), row
 
     def _restore(self, model: Any) -> None:
         """Put the master, the strategy's buffers and scalars back as the last checkpoint

@@ -44,6 +44,7 @@ from dvla.server.feature_stats import (
     pools_statistics,
 )
 from dvla.server.metrics import ServerMetrics
+from dvla.server.privacy import build_privacy
 from dvla.server.roundlog import RoundLog
 from dvla.server.rounds import (
     Bootstrap,
@@ -55,6 +56,7 @@ from dvla.server.rounds import (
 )
 from dvla.server.sampling import Draw, draw_round, reopened_draw
 from dvla.server.scope import ExpectedScope, expected_scope
+from dvla.server.secagg import LIE, SecAggLie, SecAggRounds, Unmasking, check_secagg_key
 from dvla.server.sites import (
     FederationError,
     SiteRegistry,
@@ -73,6 +75,7 @@ from dvla.server.uploads import (
     resume_sessions,
     write_record,
 )
+from dvla.v1 import federation_pb2 as pb
 
 log = structlog.get_logger("dvla.server")
 
@@ -101,6 +104,12 @@ class Federation:
         self.store = CheckpointStore(self.layout.checkpoints, exp.server.keep_checkpoints)
         self.store.drop_partial()
         self.strategy = build_strategy(exp.fl.strategy, StrategyContext(exp.num_clients))
+        # Differential privacy wraps the strategy (server/privacy.py); None without it.
+        self.privacy = build_privacy(exp, self.strategy, state_dir)
+        if self.privacy is not None:
+            self.strategy = self.privacy
+        # Why the run ended before fl.rounds (the privacy budget), once it has.
+        self.stopped_early: str | None = None
         # What computed each round, in every rounds.jsonl row: the strategy, policy and
         # codec plugins' distributions and versions. The runtime only carries messages
         # (the local/Flower/NVFlare rows are identical); the run directory's
@@ -110,6 +119,13 @@ class Federation:
         # The sites' feature statistics, and the pooled normalizer of site-owned data.
         self.feature_stats = FeatureStatsStore(self.layout.stats)
         self._pools = pools_statistics(exp)
+        # Secure aggregation's keys, rosters and unmasking (server/secagg.py); None: off.
+        sa_cfg = exp.privacy.secure_aggregation
+        self.secagg = (
+            SecAggRounds(exp.config_hash(), sa_cfg.threshold, sa_cfg.max_abs)
+            if sa_cfg is not None
+            else None
+        )
         # Everything below is guarded by _cond.
         self._cond = threading.Condition()
         self._state = RoundState()
@@ -146,7 +162,7 @@ class Federation:
 
     @property
     def done(self) -> bool:
-        return self._state.completed >= self.total_rounds
+        return self._state.completed >= self.total_rounds or self.stopped_early is not None
 
     @property
     def master(self) -> np.ndarray | None:
@@ -219,9 +235,12 @@ class Federation:
         shard: ShardDeclaration | None = None,
         plugins: list[dict[str, str]] | None = None,
         stats: SiteFeatureStats | None = None,
+        secagg_public_key: bytes = b"",
     ) -> dict[str, Any]:
         now = self.clock()
         check_plugins(self.plugins, plugins or [], site_id)
+        if self.secagg is not None:
+            check_secagg_key(site_id, secagg_public_key)
         try:
             check_shard(self.exp, self.partition, site_id, shard)
         except ShardMismatch as err:
@@ -259,6 +278,8 @@ class Federation:
                 self._shards[site_id] = shard
             if stats is not None:
                 self.feature_stats.put(site_id, stats.raw)
+            if self.secagg is not None:
+                self.secagg.keys[site_id] = secagg_public_key
             upload_initial = False
             if st.model is None and st.bootstrap is None and self.scope.may_bootstrap(site_id):
                 st.bootstrap = Bootstrap(manifest, initial_sha256, site_id)
@@ -340,6 +361,9 @@ class Federation:
             if b is not None and b.site_id == site_id:
                 return "UPLOAD_INITIAL", None
             return "WAIT", None
+        u = self.secagg.unmasking if self.secagg is not None else None
+        if u is not None and u.request_for(site_id) is not None:
+            return "UNMASK", None
         r = st.open
         if (
             r is None
@@ -359,6 +383,7 @@ class Federation:
             sess.committed_chunks if sess else 0,
             r.broadcast.identity,
             (self.feature_stats.pooled or b"") if self._pools else b"",
+            self.secagg.rosters.get(r.number) if self.secagg is not None else None,
         )
 
     @property
@@ -446,10 +471,18 @@ class Federation:
         wire_dtype: str,
         sha256: bytes,
         start_seq: int,
+        dealt: pb.SecAggDealt | None = None,
     ) -> tuple[UploadSession | None, UploadRecord | None]:
         """The session to feed chunks to, or (None, record) for a replay of a committed one."""
         with self._cond:
             self.sites.auth(site_id, token, self.clock())
+            if self.secagg is not None and kind == "delta":
+                try:
+                    self.secagg.check_open(round, site_id, dealt or pb.SecAggDealt())
+                except ValueError as err:
+                    raise FederationError(
+                        "INVALID_ARGUMENT", "secagg_dealt", f"round {round}'s upload: {err}"
+                    ) from None
             committed = check_upload_open(
                 self._state, self.exp.transfer, site_id, round, kind, fmt, wire_dtype, sha256
             )
@@ -469,7 +502,9 @@ class Federation:
             )
             return sess, None
 
-    def commit_upload(self, sess: UploadSession, record: UploadRecord) -> None:
+    def commit_upload(
+        self, sess: UploadSession, record: UploadRecord, dealt: pb.SecAggDealt | None = None
+    ) -> None:
         with self._cond:
             self._sessions.discard(sess)
             sess.forget()
@@ -484,6 +519,8 @@ class Federation:
                     "round_closed",
                     f"round {record.round} is closed; late uploads are dropped",
                 )
+            if self.secagg is not None and record.kind == "delta" and dealt is not None:
+                self.secagg.keep_dealt(record.round, record.site_id, dealt, sess.directory)
             write_record(sess.directory, record)
             self.metrics.updates_committed.labels(kind=record.kind).inc()
             self.metrics.transfer_bytes.labels(direction="up", encoding="raw").inc(record.raw_bytes)
@@ -509,6 +546,83 @@ class Federation:
         with open(record.path, "rb", buffering=0) as f:
             f.readinto(memoryview(master).cast("B"))
         self._state.adopt_initial(master, self._fresh_state(master, {}), record.sha256)
+
+    # ------------------------------------------------------------------ secure aggregation
+    def _secagg_weights(self, sites: frozenset[str] | set[str]) -> dict[str, float]:
+        """The drawn sites' aggregation weights, summing to 1: uniform under DP (the
+        sensitivity of the mean is the clip norm / K), else each one's registered shard
+        in frames or episodes (data.weighting), as FedAvg weights them."""
+        if self.exp.privacy.gaussian:
+            return {s: 1.0 / len(sites) for s in sites}
+        episodes = self.exp.data.weighting == "episodes"
+        raw = {}
+        for s in sites:
+            shard = self._shards.get(s)
+            site = self.sites.sites.get(s)
+            if shard is not None:
+                n = shard.num_episodes if episodes else shard.num_frames
+            else:
+                n = site.num_train_samples if site is not None else 1
+            raw[s] = float(max(1, n))
+        total = sum(raw.values())
+        return {s: v / total for s, v in raw.items()}
+
+    def unmask_request(self, site_id: str) -> pb.UnmaskRequest | None:
+        with self._cond:
+            u = self.secagg.unmasking if self.secagg is not None else None
+            return u.request_for(site_id) if u is not None else None
+
+    def begin_unmask(self, number: int, inputs: list[str]) -> Unmasking:
+        """Ask round ``number``'s input sites for their reveals (UnmaskFailed: it has no
+        record of what one dealt)."""
+        assert self.secagg is not None
+        with self._cond:
+            self.secagg.load_roster(number, self.layout.round_uploads(number))
+            u = self.secagg.begin(number, inputs, self.layout.round_uploads(number), self.clock())
+            self._cond.notify_all()
+        log.info("secagg.unmask_started", round=number, inputs=u.inputs, dropped=u.dropped)
+        return u
+
+    def wait_unmasked(self, u: Unmasking, timeout_s: float) -> bool:
+        """Until every input site answered, or is lost, or ``timeout_s`` passed."""
+        return self._wait(lambda: all(self._site_lost(s) for s in u.pending()), timeout_s)
+
+    def end_unmask(self, number: int) -> None:
+        assert self.secagg is not None
+        with self._cond:
+            self.secagg.end(number)
+
+    def unmask(self, site_id: str, token: str, reply: pb.UnmaskReply) -> None:
+        """Keep a site's reveals; a reveal that breaks its commitment puts the site out."""
+        with self._cond:
+            self.sites.auth(site_id, token, self.clock())
+            u = self.secagg.unmasking if self.secagg is not None else None
+            if u is None or u.roster.round != reply.round:
+                raise FederationError(
+                    "FAILED_PRECONDITION",
+                    "not_unmasking",
+                    f"round {reply.round} is not being unmasked"
+                    + (f" (round {u.roster.round} is)" if u is not None else ""),
+                )
+            try:
+                u.accept(site_id, reply)
+            except SecAggLie as err:
+                u.liars[site_id] = str(err)
+                refusal = FederationError(
+                    "PERMISSION_DENIED",
+                    LIE,
+                    f"site {site_id!r} is refused: at round {reply.round}'s unmasking {err}",
+                )
+                log.error("secagg.lie", site=site_id, round=reply.round, detail=str(err))
+                self._cond.notify_all()
+            except ValueError as err:
+                raise FederationError("INVALID_ARGUMENT", "secagg_reply", str(err)) from None
+            else:
+                log.info("secagg.revealed", site=site_id, round=reply.round)
+                self._cond.notify_all()
+                return
+        self.revoke(site_id, refusal)
+        raise refusal
 
     def drop_session(self, sess: UploadSession) -> None:
         with self._cond:
@@ -663,6 +777,10 @@ class Federation:
             # server then selects the round's sites again (recover_round reads an
             # unreadable selection as none).
             write_json_atomic(self.layout.selection(number), draw.record(), durable=False)
+            if self.secagg is not None:
+                self.secagg.roster(
+                    number, self._secagg_weights(draw.sites), self.layout.round_uploads(number)
+                )
             if self._pools and self.feature_stats.pooled is None:
                 # Once, from every site that has sent statistics: fixed for the whole run.
                 sent = self.feature_stats.site_ids()
@@ -704,6 +822,13 @@ class Federation:
         checkpoint is written (``complete_round`` says when it is on disk)."""
         with self._cond:
             self._state.fold(number)
+            self._cond.notify_all()
+
+    def stop_early(self, reason: str) -> None:
+        """End the run before fl.rounds, its rounds so far kept (the privacy budget
+        would not pay for the next): ``done`` from here on, and the sites are told so."""
+        with self._cond:
+            self.stopped_early = reason
             self._cond.notify_all()
 
     def complete_round(self, number: int, round_metrics: dict[str, Any] | None) -> None:

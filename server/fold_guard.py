@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import statistics
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import structlog
@@ -70,6 +70,8 @@ class GuardedFold:
     stats: AggregationStats | None  # None: nothing was folded
     folded: list[str]  # the sites folded, in site-id order
     excluded: list[Exclusion]
+    # Each update's L2 norm where the guard took them (bounds, clipping), else empty.
+    norms: dict[str, float] = field(default_factory=dict)
 
 
 def norm_violations(
@@ -115,17 +117,19 @@ def guarded_fold(
     fl: FLConfig,
     restore: Callable[[], None],
     metrics: ServerMetrics,
+    clip_norm: float | None = None,
 ) -> GuardedFold:
     """Fold round ``round``'s ``updates`` (see the module's docstring); ``restore`` puts
     the master, the state and the strategy's scalars back as the last checkpoint holds
-    them."""
+    them. ``clip_norm``: the bound to clip to instead of fl.clip_update_norm (central
+    differential privacy's, server/privacy.py)."""
     norms = {}
-    if _needs_norms(fl, len(updates)):
+    if clip_norm is not None or _needs_norms(fl, len(updates)):
         norms = _norms(updates, master.size)
     over = norm_violations(norms, fl.max_update_norm, fl.max_update_norm_ratio)
     excluded = [Exclusion(s, UPDATE_NORM, norms[s], d) for s, d in over.items()]
     kept = sorted((u for u in updates if u.site_id not in over), key=lambda u: u.site_id)
-    clip = fl.clip_update_norm
+    clip = fl.clip_update_norm if clip_norm is None else clip_norm
     stats = None
     if kept:
         try:
@@ -158,7 +162,7 @@ def guarded_fold(
             folded=[u.site_id for u in kept],
             excluded=sorted(e.site_id for e in excluded),
         )
-    return GuardedFold(stats, [u.site_id for u in kept], excluded)
+    return GuardedFold(stats, [u.site_id for u in kept], excluded, norms)
 
 
 def _responsible(

@@ -77,6 +77,17 @@ class ServerMetrics:
             "Sample-weighted mean train loss of the last round",
             registry=registry,
         )
+        # Differential privacy (server/privacy.py); they stay 0 in a run without it.
+        self.privacy_epsilon = Gauge(
+            "dvla_server_privacy_epsilon",
+            "Epsilon the rounds so far have cost, at privacy.target_delta",
+            registry=registry,
+        )
+        self.privacy_clip_norm = Gauge(
+            "dvla_server_privacy_clip_norm",
+            "L2 clip norm of the updates in the last round folded",
+            registry=registry,
+        )
         # Registered only under TLS: a plaintext daemon has no certificate, and a 0 here
         # would read as "expired" to the expiry alert.
         self.tls_certificate_expiry: Gauge | None = None

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import structlog
@@ -94,6 +95,8 @@ class Plan:
     global_id: bytes
     # The pooled normalizer (common/normalizer.py bytes); empty: the site keeps its own.
     normalizer: bytes = b""
+    # Secure aggregation's roster of the round (common/secagg_round.py Roster); None: off.
+    secagg: Any = None
 
 
 @dataclass(frozen=True)

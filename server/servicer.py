@@ -91,3 +91,9 @@ class FederationServicer(pb_grpc.FederationServicer):
             return self.api.upload(request_iterator, _caller(context))
         except FederationError as err:
             _abort(context, err)
+
+    def Unmask(self, request, context):  # type: ignore[no-untyped-def]
+        try:
+            return self.api.unmask(request, _caller(context))
+        except FederationError as err:
+            _abort(context, err)

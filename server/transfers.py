@@ -205,6 +205,7 @@ class Transfers:
                 wire_dtype,
                 o.stream.sha256,
                 o.start_seq,
+                o.secagg if o.HasField("secagg") else None,
             )
         if replay is not None:
             log.info("upload.replayed", site=o.site_id, round=o.round)
@@ -319,7 +320,7 @@ class Transfers:
             sess.wire_bytes,
             path,
         )
-        self.fed.commit_upload(sess, record)
+        self.fed.commit_upload(sess, record, o.secagg if o.HasField("secagg") else None)
         return pb.UploadResponse(committed=True, committed_chunks=sess.fmt.num_chunks)
 
 

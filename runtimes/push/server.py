@@ -124,6 +124,19 @@ class PushDriver:
         resp: pb.UploadResponse = self._call(site, self.api.upload, stream())
         return resp
 
+    def _unmask(self, site: str, reply: T.Task) -> None:
+        """A site's secure-aggregation reveals, into the API as a gRPC Unmask would."""
+        try:
+            req = pb.UnmaskReply.FromString(T.one(reply, "unmask"))
+            req.session_token = self.sessions[site].session_token
+            self._call(site, self.api.unmask, req)
+        except FederationError as err:
+            log.warning("push.unmask_refused", site=site, reason=err.reason)
+            if err.reason == "secagg_lie":
+                self._drop(site, _why(err))
+        except ValueError as err:
+            self._drop(site, f"malformed unmask reply: {err}")
+
     # --------------------------------------------------------------------- phases
     def _join(self) -> None:
         tasks = {s: {"kind": T.JOIN, "experiment": self._experiment(s)} for s in self.sites}
@@ -240,7 +253,9 @@ class PushDriver:
         work = {
             s: a
             for s, a in answers.items()
-            if a is not None and a.action in (pb.ROUND_ACTION_TRAIN, pb.ROUND_ACTION_UPLOAD_INITIAL)
+            if a is not None
+            and a.action
+            in (pb.ROUND_ACTION_TRAIN, pb.ROUND_ACTION_UPLOAD_INITIAL, pb.ROUND_ACTION_UNMASK)
         }
         if not work:
             return True
@@ -262,6 +277,9 @@ class PushDriver:
                 continue
             if isinstance(reply, BaseException):
                 log.warning("push.task_failed", site=site, round=rnd, error=str(reply))
+                continue
+            if a.action == pb.ROUND_ACTION_UNMASK:
+                self._unmask(site, reply)
                 continue
             try:
                 resp = self._upload(site, T.many(reply, "upload"))

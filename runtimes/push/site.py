@@ -53,6 +53,7 @@ class TaskTransport:
         self.waits = 0
         self.sent: list[bytes] = []
         self.registration: pb.RegisterRequest | None = None
+        self.unmasked: pb.UnmaskReply | None = None  # a secure-aggregation reveal
 
     def get_experiment(self, req: pb.GetExperimentRequest, wait_s: float) -> Any:
         return pb.GetExperimentResponse.FromString(T.one(self.task, "experiment"))
@@ -74,6 +75,11 @@ class TaskTransport:
 
     def heartbeat(self, req: pb.HeartbeatRequest) -> pb.HeartbeatResponse:
         return pb.HeartbeatResponse(round_open=True)  # the server's driver keeps the lease
+
+    def unmask(self, req: pb.UnmaskReply) -> pb.UnmaskAck:
+        # Checked when the driver hands it to the API, as an upload is.
+        self.unmasked = req
+        return pb.UnmaskAck(accepted=True)
 
     def download(self, req: pb.DownloadRequest) -> Iterator[Any]:
         messages = T.many(self.task, "download")
@@ -196,6 +202,8 @@ class TaskSite:
                 daemon.run()
             finally:  # what this process's backend now holds, saved by its training
                 self._personal_seen = self._personal_files()
+            if transport.unmasked is not None:
+                return {"unmask": transport.unmasked.SerializeToString()}
             return {"upload": transport.sent}
 
 

@@ -41,6 +41,7 @@ def test_wire_contract_is_frozen() -> None:
         "Download",
         "Upload",
         "Heartbeat",
+        "Unmask",
     ]
     chunk = {f.name: f.number for f in pb.Chunk.DESCRIPTOR.fields}
     assert chunk == {

@@ -35,6 +35,7 @@ class RoundAction(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     ROUND_ACTION_TRAIN: _ClassVar[RoundAction]
     ROUND_ACTION_DONE: _ClassVar[RoundAction]
     ROUND_ACTION_UPLOAD_INITIAL: _ClassVar[RoundAction]
+    ROUND_ACTION_UNMASK: _ClassVar[RoundAction]
 DTYPE_UNSPECIFIED: DType
 DTYPE_FLOAT32: DType
 DTYPE_BFLOAT16: DType
@@ -52,6 +53,7 @@ ROUND_ACTION_WAIT: RoundAction
 ROUND_ACTION_TRAIN: RoundAction
 ROUND_ACTION_DONE: RoundAction
 ROUND_ACTION_UPLOAD_INITIAL: RoundAction
+ROUND_ACTION_UNMASK: RoundAction
 
 class TensorSpec(_message.Message):
     __slots__ = ("name", "shape", "dtype")
@@ -150,7 +152,7 @@ class ShardSpec(_message.Message):
     def __init__(self, episodes_sha256: _Optional[str] = ..., num_episodes: _Optional[int] = ..., num_frames: _Optional[int] = ..., features: _Optional[_Iterable[_Union[FeatureSpec, _Mapping]]] = ...) -> None: ...
 
 class RegisterRequest(_message.Message):
-    __slots__ = ("site_id", "software_version", "manifest", "initial_sha256", "backend", "supports_proximal", "num_train_samples", "shard", "plugins", "feature_stats")
+    __slots__ = ("site_id", "software_version", "manifest", "initial_sha256", "backend", "supports_proximal", "num_train_samples", "shard", "plugins", "feature_stats", "secagg_public_key")
     SITE_ID_FIELD_NUMBER: _ClassVar[int]
     SOFTWARE_VERSION_FIELD_NUMBER: _ClassVar[int]
     MANIFEST_FIELD_NUMBER: _ClassVar[int]
@@ -161,6 +163,7 @@ class RegisterRequest(_message.Message):
     SHARD_FIELD_NUMBER: _ClassVar[int]
     PLUGINS_FIELD_NUMBER: _ClassVar[int]
     FEATURE_STATS_FIELD_NUMBER: _ClassVar[int]
+    SECAGG_PUBLIC_KEY_FIELD_NUMBER: _ClassVar[int]
     site_id: str
     software_version: str
     manifest: _containers.RepeatedCompositeFieldContainer[TensorSpec]
@@ -171,7 +174,8 @@ class RegisterRequest(_message.Message):
     shard: ShardSpec
     plugins: _containers.RepeatedCompositeFieldContainer[PluginVersion]
     feature_stats: bytes
-    def __init__(self, site_id: _Optional[str] = ..., software_version: _Optional[str] = ..., manifest: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., initial_sha256: _Optional[bytes] = ..., backend: _Optional[str] = ..., supports_proximal: _Optional[bool] = ..., num_train_samples: _Optional[int] = ..., shard: _Optional[_Union[ShardSpec, _Mapping]] = ..., plugins: _Optional[_Iterable[_Union[PluginVersion, _Mapping]]] = ..., feature_stats: _Optional[bytes] = ...) -> None: ...
+    secagg_public_key: bytes
+    def __init__(self, site_id: _Optional[str] = ..., software_version: _Optional[str] = ..., manifest: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., initial_sha256: _Optional[bytes] = ..., backend: _Optional[str] = ..., supports_proximal: _Optional[bool] = ..., num_train_samples: _Optional[int] = ..., shard: _Optional[_Union[ShardSpec, _Mapping]] = ..., plugins: _Optional[_Iterable[_Union[PluginVersion, _Mapping]]] = ..., feature_stats: _Optional[bytes] = ..., secagg_public_key: _Optional[bytes] = ...) -> None: ...
 
 class PluginVersion(_message.Message):
     __slots__ = ("kind", "name", "distribution", "version")
@@ -226,7 +230,7 @@ class ConfigValue(_message.Message):
     def __init__(self, double_value: _Optional[float] = ..., int_value: _Optional[int] = ..., string_value: _Optional[str] = ...) -> None: ...
 
 class RoundPlan(_message.Message):
-    __slots__ = ("round", "local_steps", "proximal_mu", "deadline_s", "global_sha256", "upload_committed_chunks", "config", "global_id", "normalizer")
+    __slots__ = ("round", "local_steps", "proximal_mu", "deadline_s", "global_sha256", "upload_committed_chunks", "config", "global_id", "normalizer", "secagg")
     class ConfigEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -243,6 +247,7 @@ class RoundPlan(_message.Message):
     CONFIG_FIELD_NUMBER: _ClassVar[int]
     GLOBAL_ID_FIELD_NUMBER: _ClassVar[int]
     NORMALIZER_FIELD_NUMBER: _ClassVar[int]
+    SECAGG_FIELD_NUMBER: _ClassVar[int]
     round: int
     local_steps: int
     proximal_mu: float
@@ -252,17 +257,106 @@ class RoundPlan(_message.Message):
     config: _containers.MessageMap[str, ConfigValue]
     global_id: bytes
     normalizer: bytes
-    def __init__(self, round: _Optional[int] = ..., local_steps: _Optional[int] = ..., proximal_mu: _Optional[float] = ..., deadline_s: _Optional[float] = ..., global_sha256: _Optional[bytes] = ..., upload_committed_chunks: _Optional[int] = ..., config: _Optional[_Mapping[str, ConfigValue]] = ..., global_id: _Optional[bytes] = ..., normalizer: _Optional[bytes] = ...) -> None: ...
+    secagg: SecAggRound
+    def __init__(self, round: _Optional[int] = ..., local_steps: _Optional[int] = ..., proximal_mu: _Optional[float] = ..., deadline_s: _Optional[float] = ..., global_sha256: _Optional[bytes] = ..., upload_committed_chunks: _Optional[int] = ..., config: _Optional[_Mapping[str, ConfigValue]] = ..., global_id: _Optional[bytes] = ..., normalizer: _Optional[bytes] = ..., secagg: _Optional[_Union[SecAggRound, _Mapping]] = ...) -> None: ...
+
+class SecAggPeer(_message.Message):
+    __slots__ = ("site_id", "public_key", "weight")
+    SITE_ID_FIELD_NUMBER: _ClassVar[int]
+    PUBLIC_KEY_FIELD_NUMBER: _ClassVar[int]
+    WEIGHT_FIELD_NUMBER: _ClassVar[int]
+    site_id: str
+    public_key: bytes
+    weight: float
+    def __init__(self, site_id: _Optional[str] = ..., public_key: _Optional[bytes] = ..., weight: _Optional[float] = ...) -> None: ...
+
+class SecAggRound(_message.Message):
+    __slots__ = ("peers", "threshold", "scale", "max_abs", "context")
+    PEERS_FIELD_NUMBER: _ClassVar[int]
+    THRESHOLD_FIELD_NUMBER: _ClassVar[int]
+    SCALE_FIELD_NUMBER: _ClassVar[int]
+    MAX_ABS_FIELD_NUMBER: _ClassVar[int]
+    CONTEXT_FIELD_NUMBER: _ClassVar[int]
+    peers: _containers.RepeatedCompositeFieldContainer[SecAggPeer]
+    threshold: int
+    scale: float
+    max_abs: float
+    context: bytes
+    def __init__(self, peers: _Optional[_Iterable[_Union[SecAggPeer, _Mapping]]] = ..., threshold: _Optional[int] = ..., scale: _Optional[float] = ..., max_abs: _Optional[float] = ..., context: _Optional[bytes] = ...) -> None: ...
+
+class SecAggDealt(_message.Message):
+    __slots__ = ("encrypted_shares", "share_commitments", "seed_commitment", "pair_commitments")
+    ENCRYPTED_SHARES_FIELD_NUMBER: _ClassVar[int]
+    SHARE_COMMITMENTS_FIELD_NUMBER: _ClassVar[int]
+    SEED_COMMITMENT_FIELD_NUMBER: _ClassVar[int]
+    PAIR_COMMITMENTS_FIELD_NUMBER: _ClassVar[int]
+    encrypted_shares: _containers.RepeatedScalarFieldContainer[bytes]
+    share_commitments: _containers.RepeatedScalarFieldContainer[bytes]
+    seed_commitment: bytes
+    pair_commitments: _containers.RepeatedScalarFieldContainer[bytes]
+    def __init__(self, encrypted_shares: _Optional[_Iterable[bytes]] = ..., share_commitments: _Optional[_Iterable[bytes]] = ..., seed_commitment: _Optional[bytes] = ..., pair_commitments: _Optional[_Iterable[bytes]] = ...) -> None: ...
+
+class UnmaskRequest(_message.Message):
+    __slots__ = ("round", "inputs", "dealt", "dropped")
+    ROUND_FIELD_NUMBER: _ClassVar[int]
+    INPUTS_FIELD_NUMBER: _ClassVar[int]
+    DEALT_FIELD_NUMBER: _ClassVar[int]
+    DROPPED_FIELD_NUMBER: _ClassVar[int]
+    round: int
+    inputs: _containers.RepeatedScalarFieldContainer[str]
+    dealt: _containers.RepeatedScalarFieldContainer[bytes]
+    dropped: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, round: _Optional[int] = ..., inputs: _Optional[_Iterable[str]] = ..., dealt: _Optional[_Iterable[bytes]] = ..., dropped: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class WaitRoundResponse(_message.Message):
-    __slots__ = ("action", "plan", "completed_rounds")
+    __slots__ = ("action", "plan", "completed_rounds", "unmask")
     ACTION_FIELD_NUMBER: _ClassVar[int]
     PLAN_FIELD_NUMBER: _ClassVar[int]
     COMPLETED_ROUNDS_FIELD_NUMBER: _ClassVar[int]
+    UNMASK_FIELD_NUMBER: _ClassVar[int]
     action: RoundAction
     plan: RoundPlan
     completed_rounds: int
-    def __init__(self, action: _Optional[_Union[RoundAction, str]] = ..., plan: _Optional[_Union[RoundPlan, _Mapping]] = ..., completed_rounds: _Optional[int] = ...) -> None: ...
+    unmask: UnmaskRequest
+    def __init__(self, action: _Optional[_Union[RoundAction, str]] = ..., plan: _Optional[_Union[RoundPlan, _Mapping]] = ..., completed_rounds: _Optional[int] = ..., unmask: _Optional[_Union[UnmaskRequest, _Mapping]] = ...) -> None: ...
+
+class RevealedShare(_message.Message):
+    __slots__ = ("dealer", "x", "y")
+    DEALER_FIELD_NUMBER: _ClassVar[int]
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    dealer: str
+    x: int
+    y: bytes
+    def __init__(self, dealer: _Optional[str] = ..., x: _Optional[int] = ..., y: _Optional[bytes] = ...) -> None: ...
+
+class RevealedSeed(_message.Message):
+    __slots__ = ("peer", "seed")
+    PEER_FIELD_NUMBER: _ClassVar[int]
+    SEED_FIELD_NUMBER: _ClassVar[int]
+    peer: str
+    seed: bytes
+    def __init__(self, peer: _Optional[str] = ..., seed: _Optional[bytes] = ...) -> None: ...
+
+class UnmaskReply(_message.Message):
+    __slots__ = ("site_id", "session_token", "round", "shares", "seeds")
+    SITE_ID_FIELD_NUMBER: _ClassVar[int]
+    SESSION_TOKEN_FIELD_NUMBER: _ClassVar[int]
+    ROUND_FIELD_NUMBER: _ClassVar[int]
+    SHARES_FIELD_NUMBER: _ClassVar[int]
+    SEEDS_FIELD_NUMBER: _ClassVar[int]
+    site_id: str
+    session_token: str
+    round: int
+    shares: _containers.RepeatedCompositeFieldContainer[RevealedShare]
+    seeds: _containers.RepeatedCompositeFieldContainer[RevealedSeed]
+    def __init__(self, site_id: _Optional[str] = ..., session_token: _Optional[str] = ..., round: _Optional[int] = ..., shares: _Optional[_Iterable[_Union[RevealedShare, _Mapping]]] = ..., seeds: _Optional[_Iterable[_Union[RevealedSeed, _Mapping]]] = ...) -> None: ...
+
+class UnmaskAck(_message.Message):
+    __slots__ = ("accepted",)
+    ACCEPTED_FIELD_NUMBER: _ClassVar[int]
+    accepted: bool
+    def __init__(self, accepted: _Optional[bool] = ...) -> None: ...
 
 class DownloadRequest(_message.Message):
     __slots__ = ("site_id", "session_token", "round", "start_seq", "wait_s")
@@ -289,7 +383,7 @@ class DownloadResponse(_message.Message):
     def __init__(self, header: _Optional[_Union[StreamHeader, _Mapping]] = ..., chunk: _Optional[_Union[Chunk, _Mapping]] = ..., trailer: _Optional[_Union[StreamTrailer, _Mapping]] = ...) -> None: ...
 
 class UploadOpen(_message.Message):
-    __slots__ = ("site_id", "session_token", "round", "kind", "stream", "start_seq", "num_samples", "metrics", "num_episodes")
+    __slots__ = ("site_id", "session_token", "round", "kind", "stream", "start_seq", "num_samples", "metrics", "num_episodes", "secagg")
     class MetricsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -306,6 +400,7 @@ class UploadOpen(_message.Message):
     NUM_SAMPLES_FIELD_NUMBER: _ClassVar[int]
     METRICS_FIELD_NUMBER: _ClassVar[int]
     NUM_EPISODES_FIELD_NUMBER: _ClassVar[int]
+    SECAGG_FIELD_NUMBER: _ClassVar[int]
     site_id: str
     session_token: str
     round: int
@@ -315,7 +410,8 @@ class UploadOpen(_message.Message):
     num_samples: int
     metrics: _containers.ScalarMap[str, float]
     num_episodes: int
-    def __init__(self, site_id: _Optional[str] = ..., session_token: _Optional[str] = ..., round: _Optional[int] = ..., kind: _Optional[_Union[PayloadKind, str]] = ..., stream: _Optional[_Union[StreamHeader, _Mapping]] = ..., start_seq: _Optional[int] = ..., num_samples: _Optional[int] = ..., metrics: _Optional[_Mapping[str, float]] = ..., num_episodes: _Optional[int] = ...) -> None: ...
+    secagg: SecAggDealt
+    def __init__(self, site_id: _Optional[str] = ..., session_token: _Optional[str] = ..., round: _Optional[int] = ..., kind: _Optional[_Union[PayloadKind, str]] = ..., stream: _Optional[_Union[StreamHeader, _Mapping]] = ..., start_seq: _Optional[int] = ..., num_samples: _Optional[int] = ..., metrics: _Optional[_Mapping[str, float]] = ..., num_episodes: _Optional[int] = ..., secagg: _Optional[_Union[SecAggDealt, _Mapping]] = ...) -> None: ...
 
 class UploadRequest(_message.Message):
     __slots__ = ("open", "chunk", "trailer")

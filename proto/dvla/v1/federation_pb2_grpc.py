@@ -64,6 +64,11 @@ class FederationStub:
                 request_serializer=dvla_dot_v1_dot_federation__pb2.HeartbeatRequest.SerializeToString,
                 response_deserializer=dvla_dot_v1_dot_federation__pb2.HeartbeatResponse.FromString,
                 _registered_method=True)
+        self.Unmask = channel.unary_unary(
+                '/dvla.v1.Federation/Unmask',
+                request_serializer=dvla_dot_v1_dot_federation__pb2.UnmaskReply.SerializeToString,
+                response_deserializer=dvla_dot_v1_dot_federation__pb2.UnmaskAck.FromString,
+                _registered_method=True)
 
 
 class FederationServicer:
@@ -111,6 +116,13 @@ class FederationServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Unmask(self, request, context):
+        """Secure aggregation: what a site reveals so the round's sum can be unmasked.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_FederationServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -143,6 +155,11 @@ def add_FederationServicer_to_server(servicer, server):
                     servicer.Heartbeat,
                     request_deserializer=dvla_dot_v1_dot_federation__pb2.HeartbeatRequest.FromString,
                     response_serializer=dvla_dot_v1_dot_federation__pb2.HeartbeatResponse.SerializeToString,
+            ),
+            'Unmask': grpc.unary_unary_rpc_method_handler(
+                    servicer.Unmask,
+                    request_deserializer=dvla_dot_v1_dot_federation__pb2.UnmaskReply.FromString,
+                    response_serializer=dvla_dot_v1_dot_federation__pb2.UnmaskAck.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -307,6 +324,33 @@ class Federation:
             '/dvla.v1.Federation/Heartbeat',
             dvla_dot_v1_dot_federation__pb2.HeartbeatRequest.SerializeToString,
             dvla_dot_v1_dot_federation__pb2.HeartbeatResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Unmask(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/dvla.v1.Federation/Unmask',
+            dvla_dot_v1_dot_federation__pb2.UnmaskReply.SerializeToString,
+            dvla_dot_v1_dot_federation__pb2.UnmaskAck.FromString,
             options,
             channel_credentials,
             insecure,
