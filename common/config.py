@@ -921,6 +921,17 @@ class ExperimentConfig(_Strict):
                 "fl.clip_update_norm and privacy.clip_norm both clip the updates: with "
                 "privacy.mechanism gaussian leave fl.clip_update_norm out"
             )
+        explicit = [
+            k
+            for k in ("clip_update_norm", "max_update_norm", "max_update_norm_ratio")
+            if k in self.fl.model_fields_set and getattr(self.fl, k) is not None
+        ]
+        if p.central and not p.secagg and explicit:
+            raise ValueError(
+                f"fl.{', fl.'.join(explicit)} would leave updates out of a DP round by their "
+                "norm, which depends on the data past the clip's bound: with privacy.mode "
+                "central privacy.clip_norm bounds every update; leave them out"
+            )
         if not p.secagg:
             return
         bounds = [

@@ -77,6 +77,16 @@ class StateLayout:
         return self.root / "metrics.prom"
 
     @property
+    def privacy(self) -> Path:
+        """Central DP's noise key (privacy/noise.key: server/privacy.py)."""
+        return self.root / "privacy"
+
+    @property
+    def stopped_early(self) -> Path:
+        """Why the run ended before fl.rounds (the privacy budget), once it has."""
+        return self.root / "stopped_early.json"
+
+    @property
     def rounds_jsonl(self) -> Path:
         return self.root / "rounds.jsonl"
 

@@ -313,7 +313,17 @@ def _summary(exp: ExperimentConfig, out: Path, rc: int, wall_s: float) -> dict[s
         "bytes_up_raw": sum(r["bytes_up_raw"] for r in rows),
         "bytes_down_raw": sum(r["bytes_down_raw"] for r in rows),
         "wall_s": round(wall_s, 3),
+        **_stopped_early(out),
     }
+
+
+def _stopped_early(out: Path) -> dict[str, Any]:
+    """Why the server ended the run before fl.rounds (its privacy budget), if it did."""
+    try:
+        why = json.loads(StateLayout(out / "server").stopped_early.read_text())["reason"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    return {"stopped_early": str(why)}
 
 
 def export_final(exp: ExperimentConfig, out: Path) -> Path | None:
@@ -417,6 +427,11 @@ def run_experiment(
         raise RunError(f"{err}\n{launcher.server.tail() if launcher.server else ''}") from None
     rc = server.wait()
     summary = _summary(exp, out, rc, time.monotonic() - t0)
+    if "stopped_early" in summary:
+        progress.note(
+            f"stopped after round {summary['rounds_completed']} of {exp.fl.rounds}: "
+            f"{summary['stopped_early']}"
+        )
     if code == exitcodes.OK and export:
         from dvla.client.export import ExportError
 

@@ -204,13 +204,18 @@ class Coordinator:
             fold, secagg_row = self._fold_masked(r, model)
             weights = {u.site_id: u.weight for u in self._masked_weights(r)}
         else:
+            # Under central DP no update is left out by its norm against the others':
+            # which ones would be depends on the data, past the clip that bounds them.
+            fl = fed.exp.fl
+            if dp is not None and dp.uniform:
+                fl = fl.model_copy(update={"max_update_norm_ratio": None})
             fold = guarded_fold(
                 model.master,
                 spooled,
                 fed.strategy,
                 model.strategy_state,
                 r.number,
-                fed.exp.fl,
+                fl,
                 lambda: self._restore(model),
                 fed.metrics,
                 clip_norm=dp.server_clip if dp is not None else None,

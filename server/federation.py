@@ -829,6 +829,9 @@ class Federation:
         would not pay for the next): ``done`` from here on, and the sites are told so."""
         with self._cond:
             self.stopped_early = reason
+            write_json_atomic(
+                self.layout.stopped_early, {"completed_rounds": self.completed, "reason": reason}
+            )
             self._cond.notify_all()
 
     def complete_round(self, number: int, round_metrics: dict[str, Any] | None) -> None:

@@ -41,6 +41,7 @@ import structlog
 from dvla.common.accounting import Accountant, central_accountant, site_accountant
 from dvla.common.config import ExperimentConfig, PrivacyConfig
 from dvla.common.round_config import ConfigValue
+from dvla.common.state_layout import StateLayout
 from dvla.server.metrics import ServerMetrics
 from dvla.server.sampling import draw_size
 from dvla.server.strategy import BlockUpdates, Strategy
@@ -52,7 +53,7 @@ _MODEL_NOISE, _COUNT_NOISE = 0, 1  # spawn-key streams of a round's noise
 
 
 def noise_key_path(state_dir: Path) -> Path:
-    return state_dir / "privacy" / "noise.key"
+    return StateLayout(state_dir).privacy / "noise.key"
 
 
 def noise_key(state_dir: Path) -> bytes:

@@ -22,10 +22,14 @@ def experiment(
     execution: str,
     mode: str | None,
     transfer: dict[str, Any] | None = None,
+    privacy: dict[str, Any] | None = None,
 ) -> Path:
     """configs/tests/numpy_2sites.yaml with this strategy and runtime, and ``transfer``'s
-    keys (a ``delta_codec``, say) over its transfer section."""
+    keys (a ``delta_codec``, say) over its transfer section (``privacy``: its privacy
+    section)."""
     cfg = yaml.safe_load(CONFIG.read_text())
+    if privacy is not None:
+        cfg["privacy"] = privacy
     cfg["fl"]["strategy"] = strategy
     cfg["fl"]["execution"] = execution
     if mode is not None:
@@ -42,10 +46,11 @@ def run(
     execution: str,
     mode: str | None = None,
     transfer: dict[str, Any] | None = None,
+    privacy: dict[str, Any] | None = None,
 ) -> Path:
     """`decent-vla run` of that experiment; its run directory."""
     out = tmp / f"run-{execution}-{mode or 'own'}"
-    path = experiment(tmp, strategy, execution, mode, transfer)
+    path = experiment(tmp, strategy, execution, mode, transfer, privacy)
     r = decent_vla("run", str(path), "--out", str(out))
     assert r.returncode == 0, r.stdout + r.stderr + tails(out)
     return out
