@@ -62,9 +62,10 @@ class SiteStage:
     def for_experiment(
         cls, exp: ExperimentConfig, round: int, num_sampled: int, seed: int | None = None
     ) -> SiteStage | None:
-        """The stage ``exp`` asks of a site in round ``round`` of ``num_sampled`` sites
-        (None: the site uploads its delta as it is). ``seed``: the noise's (default:
-        fresh randomness, which the server cannot know)."""
+        """The stage ``exp`` asks of a site in round ``round`` whose noise is shared
+        among ``num_sampled`` sites (secure aggregation passes its threshold, the fewest
+        inputs a round unmasks with); None: the site uploads its delta as it is.
+        ``seed``: the noise's (default: fresh randomness, which the server cannot know)."""
         p = exp.privacy
         if not p.gaussian or p.clip_norm is None:
             return None

@@ -79,6 +79,10 @@ class SiteSecAgg:
         except (ValueError, sa.SecAggError) as err:
             raise SecAggRefused(f"round {plan.round}'s secure-aggregation roster: {err}") from None
         write_json_atomic(self.dir / f"roster-{plan.round}.json", roster.to_json())
+        for old in (*self.dir.glob("roster-*.json"), *self.dir.glob("reveals-*.json")):
+            number = old.stem.rpartition("-")[2]
+            if number.isdigit() and int(number) < plan.round - 1:
+                old.unlink(missing_ok=True)  # a round before last: nothing asks of it now
         self._rounds = {plan.round: MaskedRound(self, roster)}
         return self._rounds[plan.round]
 
@@ -92,8 +96,7 @@ class SiteSecAgg:
             )
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise SecAggRefused(
-                f"asked to unmask round {round}, whose roster this site never masked under "
-                f"({err})"
+                f"asked to unmask round {round}, whose roster this site never masked under ({err})"
             ) from None
 
     def answer(self, req: pb.UnmaskRequest) -> pb.UnmaskReply:
@@ -189,11 +192,12 @@ class MaskedRound:
         for name, a, b, at in stream.pieces(start, stop):
             x[at : at + b - a] = stream.backend.read_delta(name, a, b)
         stage = getattr(stream, "delta_stage", None)
-        if stage is not None:
+        if stage is not None:  # DP's clip (and noise share): encoded as it is, exactly
             stage(x[: stop - start], start)
-        # The update is the bf16 delta a site sends in the clear, whatever carries it:
-        # masked, it sums to what plain FedAvg folds, within the fixed point's step.
-        x = bf16_bits_to_f32(f32_to_bf16_bits(x))
+        else:
+            # The update is the bf16 delta a site sends in the clear, whatever carries
+            # it: masked, it sums to what plain FedAvg folds, within the fixed point's step.
+            x = bf16_bits_to_f32(f32_to_bf16_bits(x))
         out = np.empty(n, dtype=np.uint32)
         self.clipped += sa.mask_block(
             x, start, self.roster.fp, self.weight, self.self_seed, self.peers, out

@@ -393,8 +393,12 @@ class SiteDaemon:
             y = bytearray(reply.shares[0].y)
             y[-1] ^= 1
             reply.shares[0].y = bytes(y)
-        reply.session_token = self.token
-        self._call("unmask", lambda: self.transport.unmask(reply))
+
+        def send() -> object:
+            reply.session_token = self.token  # a retry after a re-registration: the new one
+            return self.transport.unmask(reply)
+
+        self._call("unmask", send)
         log.info(
             "secagg.revealed",
             round=req.round,
@@ -444,6 +448,13 @@ class SiteDaemon:
             delta.join()
             if delta.seconds is not None:  # cast and spooled beside the upload
                 log.info("delta.spooled", seconds=round(delta.seconds, 3))
+        if self._masked is not None and self._masked.clipped:
+            log.warning(
+                "secagg.clipped",
+                elements=self._masked.clipped,
+                max_abs=self._masked.roster.fp.max_abs,
+                detail="delta elements past privacy.secure_aggregation.max_abs were clipped",
+            )
         self.last_round = plan.round
         self._save_progress()
         if accepted:
@@ -565,10 +576,13 @@ class SiteDaemon:
         stage = install_stage(self.exp, self.stream, self.backend.read_delta, personal, plan.round)
         metrics.update(stage)
         if self._masked is not None:  # the sites clip (and noise) under secure aggregation
+            # Distributed noise is shared among the threshold's sites, the fewest a
+            # round unmasks with: the sum carries at least the whole noise however
+            # many more inputs it has.
             masking = SiteStage.for_experiment(
                 self.exp,
                 plan.round,
-                len(self._masked.roster.site_ids),
+                self._masked.roster.threshold,
                 site_seed(personal, plan.round),
             )
             if masking is not None:

@@ -479,9 +479,10 @@ class SecureAggregationConfig(_Strict):
     # Shares of a site's self-mask seed needed to unmask around it; None:
     # ceil(2/3 of the round's sites), so a third may drop out after uploading.
     threshold: int | None = Field(None, ge=2)
-    # The largest |weight x delta| element a site encodes (elements past it are clipped
-    # and counted); with mechanism gaussian the clip norm bounds it instead. It and the
-    # round's sites fix the fixed-point scale of Z_2^32 (common/secagg.py).
+    # The largest |delta| element a site encodes, before its weight (elements past it
+    # are clipped, and the site logs how many: secagg.clipped). It and the round's sites
+    # fix the fixed-point scale of Z_2^32 (common/secagg.py): the weighted sum stays
+    # within it. Under DP pick it above the clipped, noised elements (a few sigma x C).
     max_abs: float = Field(1.0, gt=0, le=1e6)
     # mechanism gaussian, mode central: who adds the Gaussian noise. central: the server,
     # to the unmasked sum. distributed: each site a 1/K share of its variance before

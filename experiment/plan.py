@@ -198,6 +198,8 @@ def format_plan(plan: Plan) -> str:
         ]
     if exp.privacy.gaussian:
         lines.append(f"privacy      {privacy_text(exp)}")
+    if exp.privacy.secagg:
+        lines.append(f"secure agg   {secagg_text(exp)}")
     if plan.payload_note:
         lines.append(f"note         {plan.payload_note}")
     if plan.recipe:
@@ -252,6 +254,26 @@ def privacy_text(exp: ExperimentConfig) -> str:
         stop += "" if past is None else f", the run stops after round {past - 1}"
         text += f"; target_epsilon {p.target_epsilon:g}: {stop}"
     return text
+
+
+def secagg_text(exp: ExperimentConfig) -> str:
+    """Secure aggregation's threshold and the fixed point's step for a full draw."""
+    from dvla.common.config import fraction_of
+    from dvla.common.secagg import FixedPoint
+    from dvla.common.secagg_round import default_threshold
+
+    s = exp.privacy.secure_aggregation
+    assert s is not None
+    n = exp.num_clients
+    drawn = min(n, max(exp.min_sites, fraction_of(exp.fl.fraction_fit, n)))
+    t = s.threshold if s.threshold is not None else default_threshold(drawn)
+    fp = FixedPoint.choose(s.max_abs, drawn)
+    noise = f"; DP noise {s.noise}" if exp.privacy.central else ""
+    return (
+        f"{drawn} sites a round, unmasked from {t} of their answers ({drawn - t} may drop "
+        f"out after uploading); Z_2^32, |delta| <= {s.max_abs:g} a site, step "
+        f"{fp.step:.3g} (the sum within {drawn * fp.step / 2:.3g}){noise}"
+    )
 
 
 def normalizer_text(exp: ExperimentConfig) -> str:

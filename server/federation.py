@@ -549,10 +549,10 @@ class Federation:
 
     # ------------------------------------------------------------------ secure aggregation
     def _secagg_weights(self, sites: frozenset[str] | set[str]) -> dict[str, float]:
-        """The drawn sites' aggregation weights, summing to 1: uniform under DP (the
+        """The drawn sites' aggregation weights, summing to 1: uniform under central DP (the
         sensitivity of the mean is the clip norm / K), else each one's registered shard
         in frames or episodes (data.weighting), as FedAvg weights them."""
-        if self.exp.privacy.gaussian:
+        if self.exp.privacy.central:
             return {s: 1.0 / len(sites) for s in sites}
         episodes = self.exp.data.weighting == "episodes"
         raw = {}

@@ -22,6 +22,7 @@ from dvla.client.backend import TrainPlan
 from dvla.client.backends.numpy_backend import NumpyBackend, initial_scope
 from dvla.common import exitcodes
 from dvla.common.config import load_config
+from dvla.common.masked_codec import MASKED
 from dvla.common.secagg import FixedPoint
 from dvla.common.tensors import bf16_bits_to_f32, f32_to_bf16_bits, flatten_f32, unflatten
 from tests.faults import harness as h
@@ -34,7 +35,7 @@ MAX_ABS = 4.0
 SITES = ["site-0", "site-1", "site-2"]
 
 
-def _config(tmp: Path, rounds: int, min_sites: int) -> Path:
+def _config(tmp: Path, rounds: int, min_sites: int, lease_s: float = LEASE_S) -> Path:
     path = h.config(
         tmp,
         rounds,
@@ -42,7 +43,7 @@ def _config(tmp: Path, rounds: int, min_sites: int) -> Path:
         shapes=SHAPES,
         chunk=16384,
         fl={"min_sites": min_sites},
-        server={"lease_s": LEASE_S},
+        server={"lease_s": lease_s, "done_grace_s": 3},
     )
     cfg = yaml.safe_load(path.read_text())
     cfg["privacy"] = {"secure_aggregation": {"max_abs": MAX_ABS, "unmask_timeout_s": 60}}
@@ -172,4 +173,67 @@ def test_a_site_that_lies_at_unmasking_is_refused(tmp_path: Path) -> None:
     assert sa["answered"] == ["site-0", "site-2"]
     metrics = h.prom(lab.state / "metrics.prom")
     assert metrics['dvla_server_updates_rejected_total{reason="secagg_lie"}'] == 1
+    _within_step(lab, cfg, FixedPoint.choose(MAX_ABS, 3))
+
+
+def test_a_masked_upload_cut_by_a_sigkill_resumes_from_the_spool(tmp_path: Path) -> None:
+    cfg = _config(tmp_path, rounds=1, min_sites=3)
+    masked_bytes = MASKED.stream_bytes(sum(int(np.prod(s)) for s in SHAPES))
+    lab = h.Lab(tmp_path, [], cfg)
+    try:
+        lab.start_server()
+        a = lab.start_site("site-0")
+        c = lab.start_site("site-2")
+        px = lab.proxy("site-1")
+        px.stall_after("up", 6_000 + masked_bytes // 3)  # inside round 1's masked upload
+        b = lab.start_site("site-1", via=px.address)
+        px.wait_fired(60)
+        meta = tmp_path / "site-1" / "spool" / "round-000001.delta.json"
+        h.wait_for(meta.exists, 30, "site-1's spooled masked delta", lab.procs)
+        h.sigkill(b)
+        px.reset()
+        cut = h.wait_for(
+            lambda: h.events(lab.server, "upload.interrupted"),
+            30,
+            "the server to see site-1's upload break",
+            [lab.server],
+        )
+        b2 = lab.start_site("site-1")  # on its --state-dir: the masked spool is there
+        h.finish([a, c, b2, lab.server])
+        # Re-sent from the spool from the server's chunk on, not retrained: the same
+        # masked words under the same round's masks.
+        resumed = h.events(b2, "upload.resume")
+        assert resumed and "spool" in resumed[0]["reason"], resumed
+        assert resumed[0]["from_chunk"] == cut[0]["committed_chunks"] > 0, (resumed, cut)
+    finally:
+        lab.close()
+        for p in lab.procs:
+            if p.alive():
+                os.kill(p.popen.pid, signal.SIGKILL)
+    (row,) = _rows(lab)
+    assert row["secure_aggregation"]["unmasked"]
+    assert row["secure_aggregation"]["answered"] == SITES
+    _within_step(lab, cfg, FixedPoint.choose(MAX_ABS, 3))
+
+
+def test_a_server_killed_while_unmasking_unmasks_after_its_restart(tmp_path: Path) -> None:
+    # A lease long enough for the sites' reconnect backoff: a restarted server waits that
+    # long for a site to come back before it counts it lost.
+    cfg = _config(tmp_path, rounds=1, min_sites=3, lease_s=3.0)
+    lab = h.Lab(tmp_path, [], cfg)
+    try:
+        sites = _start(lab, {"site-2": "stop"})
+        h.wait_for(lambda: _stopped(sites["site-2"]), 120, "site-2 asked to unmask", lab.procs)
+        h.sigkill(lab.server)  # mid-unmasking: the round's inputs and shares are spooled
+        h.sigkill(sites["site-2"])
+        lab.start_server()
+        h.finish([sites["site-0"], sites["site-1"], lab.server])
+    finally:
+        lab.close()
+        for p in lab.procs:
+            if p.alive():
+                os.kill(p.popen.pid, signal.SIGKILL)
+    (row,) = _rows(lab)
+    sa = row["secure_aggregation"]
+    assert sa["unmasked"] and sa["inputs"] == SITES and sa["unresponsive"] == ["site-2"]
     _within_step(lab, cfg, FixedPoint.choose(MAX_ABS, 3))

@@ -14,7 +14,7 @@ from dvla.common.config import ConfigError, experiment_model
 from dvla.common.masked_codec import MASKED
 from dvla.common.secagg_round import Roster, check_dealt
 from dvla.common.tensors import bf16_bits_to_f32, f32_to_bf16_bits
-from dvla.server.secagg import SecAggLie, Unmasking, UnmaskFailed, fold_masked
+from dvla.server.secagg import SecAggLie, UnmaskFailed, Unmasking, fold_masked
 from dvla.server.strategies.fedavg import FedAvg
 from dvla.v1 import federation_pb2 as pb
 
