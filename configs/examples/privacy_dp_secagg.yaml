@@ -40,9 +40,11 @@ privacy:
   # themselves (the server never sees an update). This backend's deltas have a norm of
   # about 16, so 10 clips every update a little; the mean's sensitivity is C / K.
   clip_norm: 10.0
-  # sigma: the noise's standard deviation over C. The mean of K sites carries
-  # N(0, (sigma C / K)^2) per element: 6.7 here, far above this toy model's update,
-  # which is why DP wants many sites per round. 2.0 costs epsilon 8.09 over 10 rounds.
+  # sigma: the noise's standard deviation over C. Central noise gives the mean of K
+  # sites N(0, (sigma C / K)^2) per element (6.7 here); distributed noise, sized for the
+  # threshold t so that any t inputs carry all of it, (sigma C)^2 / (t K) (8.2 here):
+  # far above this toy model's update, which is why DP wants many sites per round.
+  # 2.0 costs epsilon 8.09 over 10 rounds.
   noise_multiplier: 2.0
   target_delta: 1.0e-5  # the delta of the (epsilon, delta) reported; keep it << 1/sites
   # The budget: before each round the server asks the accountant what the round would
@@ -55,11 +57,12 @@ privacy:
     # colludes with 2 sites can unmask the third: the threshold is also that bound.
     threshold: 2
     # The largest |element| of a site's (clipped, noised) delta the field encodes;
-    # elements past it are clipped. With distributed noise each site adds
-    # sigma C / sqrt(K) = 11.5 per element before masking, so keep max_abs above
-    # C + 6 x that (79): 100 gives the fixed-point scale 2^24, a step of 6e-8.
+    # elements past it are clipped (the site logs secagg.clipped). With distributed
+    # noise each site adds sigma C / sqrt(t) = 14.1 per element before masking, so keep
+    # max_abs above C + 6 x that (95): 100 gives the fixed-point scale 2^24, a step of
+    # 6e-8.
     max_abs: 100.0
-    # distributed: each site adds a 1/K share of the noise's variance before masking,
+    # distributed: each site adds a 1/t share of the noise's variance before masking,
     # so even the server never sees the sum without noise; central: the server noises
     # the unmasked sum (it sees that sum exactly).
     noise: distributed

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from dvla.common.accounting import Accountant
+from tests.dp_reference import epsilon
 from tests.procs import decent_vla, run_config
 
 pytestmark = pytest.mark.loopback
@@ -23,7 +23,7 @@ def test_a_dp_run_stops_before_its_budget(tmp_path: Path) -> None:
     cfg = yaml.safe_load((CONFIGS / "tests" / "numpy_2sites.yaml").read_text())
     cfg["fl"]["rounds"] = 5
     # Between the epsilon of 2 rounds and of 3: the third is refused.
-    two, three = (Accountant.from_rates(SIGMA, DELTA, "rdp", [1.0] * n).epsilon() for n in (2, 3))
+    two, three = (epsilon([1.0] * n, SIGMA, DELTA) for n in (2, 3))
     cfg["privacy"] = {
         "mechanism": "gaussian",
         "clip_norm": 5.0,
@@ -34,7 +34,9 @@ def test_a_dp_run_stops_before_its_budget(tmp_path: Path) -> None:
     out = run_config(cfg, tmp_path)
     rows = [json.loads(x) for x in (out / "server" / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [1, 2]
-    assert rows[-1]["privacy"]["epsilon"] == two
+    assert [r["privacy"]["epsilon"] for r in rows] == pytest.approx(
+        [epsilon([1.0], SIGMA, DELTA), two], rel=1e-6
+    )
     assert all(r["weighting"] == "uniform" for r in rows)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["completed"] and summary["rounds_completed"] == 2

@@ -2,7 +2,7 @@
 our own daemons, Flower and NVFlare: every round is unmasked from both sites' masked
 inputs (4-byte words on the wire, never the bf16 delta), the sites add the noise in
 shares (distributed), and the epsilon each round records is the accountant's for the
-rounds run, the same under every runtime."""
+rounds run (computed independently in tests/dp_reference.py), under every runtime."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from dvla.common.accounting import Accountant
+from tests.dp_reference import epsilon
 from tests.runtimes.equivalence import bytes_up, figures, master, run
 
 pytestmark = pytest.mark.loopback
@@ -47,8 +47,9 @@ def test_dp_with_secure_aggregation_under_every_runtime(
     out = run(tmp_path, FEDAVG, execution, mode, privacy=PRIVACY)
     rows = figures(out)
     assert len(rows) == 3
-    want = [Accountant.from_rates(SIGMA, DELTA, "rdp", [1.0] * n).epsilon() for n in (1, 2, 3)]
-    assert [r["privacy"]["epsilon"] for r in rows] == pytest.approx(want, rel=1e-9)
+    # The accountant's epsilon, computed here without it (tests/dp_reference.py).
+    want = [epsilon([1.0] * n, SIGMA, DELTA) for n in (1, 2, 3)]
+    assert [r["privacy"]["epsilon"] for r in rows] == pytest.approx(want, rel=1e-6)
     for r in rows:
         sa = r["secure_aggregation"]
         assert sa["unmasked"] and sa["inputs"] == ["site-0", "site-1"] and sa["dropped"] == []

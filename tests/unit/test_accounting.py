@@ -17,42 +17,8 @@ from dvla.common.accounting import (
     site_accountant,
 )
 from dvla.common.config import PrivacyConfig
-
-
-def _logsumexp(xs: list[float]) -> float:
-    m = max(xs)
-    return m + math.log(sum(math.exp(x - m) for x in xs))
-
-
-def _rdp(q: float, sigma: float, alpha: int) -> float:
-    """RDP of order ``alpha`` of one round: log(A_alpha) / (alpha - 1), A_alpha =
-    sum_k C(alpha, k) (1 - q)^(alpha - k) q^k exp((k^2 - k) / (2 sigma^2))."""
-    if q == 1:
-        return alpha / (2 * sigma**2)
-    terms = []
-    for k in range(alpha + 1):
-        log_binom = math.lgamma(alpha + 1) - math.lgamma(k + 1) - math.lgamma(alpha - k + 1)
-        terms.append(
-            log_binom
-            + (alpha - k) * math.log1p(-q)
-            + k * math.log(q)
-            + (k * k - k) / (2 * sigma**2)
-        )
-    return _logsumexp(terms) / (alpha - 1)
-
-
-def _epsilon(rates: list[float], sigma: float, delta: float) -> float:
-    """min over the orders of rdp + log(1 - 1/a) - log(delta a) / (a - 1), 0 where the KL
-    bound already gives delta (delta^2 + expm1(-rdp) > 0)."""
-    best = math.inf
-    for a in RDP_ORDERS:
-        r = sum(_rdp(q, sigma, a) for q in rates)
-        if delta**2 + math.expm1(-r) > 0:
-            eps = 0.0
-        else:
-            eps = r + math.log1p(-1 / a) - math.log(delta * a) / (a - 1)
-        best = min(best, eps)
-    return max(0.0, best)
+from tests.dp_reference import ORDERS
+from tests.dp_reference import epsilon as _epsilon
 
 
 @pytest.mark.parametrize(
@@ -169,3 +135,7 @@ def test_the_dry_run_prints_the_planned_epsilon_and_the_round_past_the_budget() 
     text = privacy_text(parse_config(cfg))
     assert f"epsilon {eps[-1]:.4g} at delta 0.001 after 12 rounds (sampling rate 0.5)" in text
     assert f"round {past} would pass it, the run stops after round {past - 1}" in text
+
+
+def test_the_reference_uses_the_accountants_orders() -> None:
+    assert tuple(RDP_ORDERS) == ORDERS
