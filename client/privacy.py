@@ -33,7 +33,7 @@ import numpy as np
 import structlog
 
 from dvla.common.accounting import site_accountant
-from dvla.common.atomic import write_json_atomic
+from dvla.common.atomic import create_secret_once, write_json_atomic
 from dvla.common.config import ExperimentConfig
 
 log = structlog.get_logger("dvla.client")
@@ -140,19 +140,7 @@ def site_seed(personal: Path, round: int) -> int:
     noise would let the two uploads be averaged."""
     path = personal / KEY_FILE
     if not path.exists():
-        personal.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{KEY_FILE}.tmp.{os.getpid()}")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        try:
-            os.write(fd, os.urandom(32))
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        try:
-            with contextlib.suppress(FileExistsError):
-                os.link(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        create_secret_once(path, os.urandom(32))
     key = path.read_bytes()
     return int.from_bytes(key, "big") ^ (round << 256)
 

@@ -66,3 +66,28 @@ def write_json_atomic(path: Path, obj: Any, *, durable: bool = True) -> None:
     write_bytes_atomic(
         path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode(), durable=durable
     )
+
+
+def create_secret_once(path: Path, secret: bytes) -> bool:
+    """Write ``secret`` at ``path`` (mode 0600) unless a file is there; True when this
+    call wrote it. The bytes go to a 0600 temporary first and are linked into place: a
+    reader never sees half a key or a world-readable one, and of two processes creating
+    it at once both end up reading the one that won the link."""
+    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        try:
+            os.fchmod(fd, 0o600)  # an existing temporary of a dead process kept its mode
+            os.write(fd, secret)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return False
+        fsync_dir(path.parent)
+        return True
+    finally:
+        tmp.unlink(missing_ok=True)

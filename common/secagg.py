@@ -48,7 +48,7 @@ from cryptography.hazmat.primitives.ciphers import Cipher, CipherContext, algori
 from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 
-from dvla.common.atomic import fsync_dir
+from dvla.common.atomic import create_secret_once
 
 SEED_BYTES = 32
 KEY_BYTES = 32
@@ -125,24 +125,9 @@ class SiteKeys:
             return cls._load(path)
         except FileNotFoundError:
             pass
-        path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
         key = X25519PrivateKey.generate()
-        tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        try:
-            try:
-                os.fchmod(fd, 0o600)
-                os.write(fd, key.private_bytes_raw())
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-            try:
-                os.link(tmp, path)
-            except FileExistsError:
-                return cls._load(path)
-            fsync_dir(path.parent)
-        finally:
-            tmp.unlink(missing_ok=True)
+        if not create_secret_once(path, key.private_bytes_raw()):
+            return cls._load(path)  # another daemon created it first: its key
         return cls(key)
 
     @classmethod

@@ -39,6 +39,7 @@ import numpy as np
 import structlog
 
 from dvla.common.accounting import Accountant, central_accountant, site_accountant
+from dvla.common.atomic import create_secret_once
 from dvla.common.config import ExperimentConfig, PrivacyConfig
 from dvla.common.round_config import ConfigValue
 from dvla.common.state_layout import StateLayout
@@ -62,19 +63,7 @@ def noise_key(state_dir: Path) -> bytes:
     path = noise_key_path(state_dir)
     with contextlib.suppress(FileNotFoundError):
         return _read_key(path)
-    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    try:
-        os.write(fd, os.urandom(KEY_BYTES))
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    try:
-        with contextlib.suppress(FileExistsError):
-            os.link(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    create_secret_once(path, os.urandom(KEY_BYTES))
     return _read_key(path)
 
 

@@ -62,6 +62,14 @@ def _start(lab: h.Lab, faults: dict[str, str]) -> dict[str, Proc]:
     return sites
 
 
+def _stop(lab: h.Lab) -> None:
+    """Whatever of the test's processes still runs (a stopped site included) is killed."""
+    lab.close()
+    for p in lab.procs:
+        if p.alive():
+            os.kill(p.popen.pid, signal.SIGKILL)
+
+
 def _stopped(p: Proc) -> bool:
     stat = Path(f"/proc/{p.popen.pid}/stat").read_text()
     return stat.rsplit(")", 1)[1].split()[0] == "T"
@@ -142,10 +150,7 @@ def test_a_site_killed_after_its_masked_upload_is_unmasked_around(tmp_path: Path
         h.sigkill(sites["site-2"])  # a real SIGKILL, after its masked input
         h.finish([sites["site-0"], sites["site-1"], lab.server])
     finally:
-        lab.close()
-        for p in lab.procs:
-            if p.alive():
-                os.kill(p.popen.pid, signal.SIGKILL)
+        _stop(lab)
     (r1,) = _rows(lab)
     sa1 = r1["secure_aggregation"]
     assert sa1["unmasked"] and sa1["inputs"] == SITES and sa1["dropped"] == []
@@ -163,10 +168,7 @@ def test_a_site_that_lies_at_unmasking_is_refused(tmp_path: Path) -> None:
         assert sites["site-1"].wait(timeout=60) == exitcodes.REFUSED
         assert "the commitment does not match" in sites["site-1"].tail(40)
     finally:
-        lab.close()
-        for p in lab.procs:
-            if p.alive():
-                os.kill(p.popen.pid, signal.SIGKILL)
+        _stop(lab)
     (row,) = _rows(lab)
     sa = row["secure_aggregation"]
     assert sa["unmasked"] and list(sa["liars"]) == ["site-1"]
@@ -206,10 +208,7 @@ def test_a_masked_upload_cut_by_a_sigkill_resumes_from_the_spool(tmp_path: Path)
         assert resumed and "spool" in resumed[0]["reason"], resumed
         assert resumed[0]["from_chunk"] == cut[0]["committed_chunks"] > 0, (resumed, cut)
     finally:
-        lab.close()
-        for p in lab.procs:
-            if p.alive():
-                os.kill(p.popen.pid, signal.SIGKILL)
+        _stop(lab)
     (row,) = _rows(lab)
     assert row["secure_aggregation"]["unmasked"]
     assert row["secure_aggregation"]["answered"] == SITES
@@ -229,10 +228,7 @@ def test_a_server_killed_while_unmasking_unmasks_after_its_restart(tmp_path: Pat
         lab.start_server()
         h.finish([sites["site-0"], sites["site-1"], lab.server])
     finally:
-        lab.close()
-        for p in lab.procs:
-            if p.alive():
-                os.kill(p.popen.pid, signal.SIGKILL)
+        _stop(lab)
     (row,) = _rows(lab)
     sa = row["secure_aggregation"]
     assert sa["unmasked"] and sa["inputs"] == SITES and sa["unresponsive"] == ["site-2"]
