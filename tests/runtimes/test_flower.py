@@ -39,6 +39,9 @@ def test_flower_simulation_matches_local(
     assert summary["completed"] and summary["rounds_completed"] == 3
 
 
+# A SuperLink and two SuperNodes (about 60 s): in make test-runtimes, beside the
+# deployment's faults; make test keeps the simulation's equivalence.
+@pytest.mark.runtimes_slow
 def test_flower_deployment_matches_local(
     tmp_path: Path, local_run: Callable[[dict[str, Any]], Path]
 ) -> None:

@@ -100,7 +100,10 @@ def test_nvflare_simulator_matches_local(
     assert sorted(p.name for p in (out / "sites").iterdir()) == ["site-0", "site-1"]
 
 
+# A POC server and two clients (about 30 s): in make test-runtimes, beside the POC's
+# faults; make test keeps the simulator's equivalence.
 @pytest.mark.loopback
+@pytest.mark.runtimes_slow
 def test_nvflare_poc_matches_local(
     tmp_path: Path, local_run: Callable[[dict[str, Any]], Path]
 ) -> None:
