@@ -38,9 +38,9 @@ log = structlog.get_logger("dvla.client")
 
 
 # Test-only fault injection (as server/checkpoint.py's): DVLA_FAULT_SECAGG=stop makes a
-# site stop itself (SIGSTOP) when it is asked to unmask, after its masked input is in, so
-# a test can look at the server's spools and then kill it for real; =lie makes it reveal
-# a wrong share. Never set it outside tests.
+# site stop itself (SIGSTOP) the first time it is asked to unmask, after its masked input
+# is in, so a test can look at the server's spools and then kill it for real (or let it
+# go on); =lie makes it reveal a wrong share. Never set it outside tests.
 FAULT_ENV = "DVLA_FAULT_SECAGG"
 
 

@@ -27,6 +27,7 @@ from dvla.client.metrics import ClientMetrics
 from dvla.client.privacy import SiteStage, delta_pieces, install_stage, site_seed
 from dvla.client.residual import ResidualStore
 from dvla.client.scope_stream import ScopeStream
+from dvla.client.secagg import FAULT_ENV as SECAGG_FAULT_ENV
 from dvla.client.secagg import MaskedRound, SecAggRefused, SiteSecAgg
 from dvla.client.secagg import fault as secagg_fault
 from dvla.client.spool import DeltaSource, DeltaWriter, DownloadSpool, Spool
@@ -384,6 +385,7 @@ class SiteDaemon:
                 "bad_unmask",
             )
         if secagg_fault() == "stop":
+            os.environ.pop(SECAGG_FAULT_ENV)  # once: continued (SIGCONT), it answers
             os.kill(os.getpid(), signal.SIGSTOP)
         try:
             reply = self.secagg.answer(req)
@@ -398,7 +400,15 @@ class SiteDaemon:
             reply.session_token = self.token  # a retry after a re-registration: the new one
             return self.transport.unmask(reply)
 
-        self._call("unmask", send)
+        try:
+            self._call("unmask", send)
+        except SiteRefused as err:
+            if err.reason != "not_unmasking":
+                raise
+            # The round's unmasking ended without this reply (a restarted server that
+            # counted the site lost before it was back): the round went on without it.
+            log.warning("secagg.reveal_late", round=req.round, error=str(err))
+            return
         log.info(
             "secagg.revealed",
             round=req.round,

@@ -216,20 +216,20 @@ def test_a_masked_upload_cut_by_a_sigkill_resumes_from_the_spool(tmp_path: Path)
 
 
 def test_a_server_killed_while_unmasking_unmasks_after_its_restart(tmp_path: Path) -> None:
-    # A lease long enough for the sites' reconnect backoff: a restarted server waits that
-    # long for a site to come back before it counts it lost.
-    cfg = _config(tmp_path, rounds=1, min_sites=3, lease_s=3.0)
+    # A lease far past the sites' reconnect backoff: a restarted server counts a site that
+    # is not back within it as lost. Every site comes back here, so nobody waits it out.
+    cfg = _config(tmp_path, rounds=1, min_sites=3, lease_s=30.0)
     lab = h.Lab(tmp_path, [], cfg)
     try:
         sites = _start(lab, {"site-2": "stop"})
         h.wait_for(lambda: _stopped(sites["site-2"]), 120, "site-2 asked to unmask", lab.procs)
         h.sigkill(lab.server)  # mid-unmasking: the round's inputs and shares are spooled
-        h.sigkill(sites["site-2"])
+        os.kill(sites["site-2"].popen.pid, signal.SIGCONT)  # its reveal finds no server
         lab.start_server()
-        h.finish([sites["site-0"], sites["site-1"], lab.server])
+        h.finish([*sites.values(), lab.server])
     finally:
         _stop(lab)
     (row,) = _rows(lab)
     sa = row["secure_aggregation"]
-    assert sa["unmasked"] and sa["inputs"] == SITES and sa["unresponsive"] == ["site-2"]
+    assert sa["unmasked"] and sa["inputs"] == SITES and sa["answered"] == SITES
     _within_step(lab, cfg, FixedPoint.choose(MAX_ABS, 3))
