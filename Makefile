@@ -53,7 +53,7 @@ test: $(STAMP) ## run the whole test suite (unit, component, loopback) but the r
 test-fast: $(STAMP) ## unit and component tests only
 	$(PY) -m pytest -q -p no:cacheprovider -m "not loopback and not runtimes_slow"
 
-test-runtimes: $(STAMP) ## Flower and NVFlare deployments: equivalence, signals, a killed site, TLS (~17 min; CI runs it)
+test-runtimes: $(STAMP) ## Flower and NVFlare deployments: equivalence, signals, a killed site, TLS (~20 min; CI runs it)
 	$(PY) -m pytest -q -p no:cacheprovider -m runtimes_slow tests/runtimes --durations=0
 
 fuzz: $(STAMP) ## the fuzz harness at length (5000 cases a target); failures join tests/fuzz/corpus

@@ -25,12 +25,12 @@ INT8 = {"delta_codec": {"name": "int8", "block_size": 256, "error_feedback": Tru
 EXTRA = {"flower": ("flwr", ".[flower]"), "nvflare": ("nvflare", ".[nvflare]")}
 
 
-# Flower's simulation keeps the codec under every runtime in `make test` (about 30 s with
-# its local reference); the other three take 30 to 100 s each and run in make test-runtimes.
+# 30 to 100 s each: in make test-runtimes (CI runs it); make test keeps the codec's own
+# loopback runs (tests/loopback, tests/faults/test_codec_restarts.py).
 @pytest.mark.parametrize(
     ("execution", "mode"),
     [
-        ("flower", "simulation"),
+        pytest.param("flower", "simulation", marks=pytest.mark.runtimes_slow),
         pytest.param("flower", "deployment", marks=pytest.mark.runtimes_slow),
         pytest.param("nvflare", "simulation", marks=pytest.mark.runtimes_slow),
         pytest.param("nvflare", "deployment", marks=pytest.mark.runtimes_slow),

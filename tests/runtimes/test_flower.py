@@ -22,9 +22,14 @@ pytest.importorskip("flwr", reason="Flower is the .[flower] extra (make install 
 pytestmark = pytest.mark.loopback
 
 
+# FedAvg's equivalence in make test; FedAdam's (server state across rounds) in make
+# test-runtimes, which CI runs too.
 @pytest.mark.parametrize(
     "strategy",
-    [{"name": "fedavg"}, {"name": "fedadam", "lr": 0.05}],
+    [
+        {"name": "fedavg"},
+        pytest.param({"name": "fedadam", "lr": 0.05}, marks=pytest.mark.runtimes_slow),
+    ],
     ids=["fedavg", "fedadam"],
 )
 def test_flower_simulation_matches_local(

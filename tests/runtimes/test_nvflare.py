@@ -70,9 +70,16 @@ def test_both_ends_read_the_same_message() -> None:
 
 
 @pytest.mark.loopback
+# FedAvg's equivalence in make test; FedAdam's through the launcher in make
+# test-runtimes, which CI runs too.
 @pytest.mark.parametrize(
     ("strategy", "via"),
-    [({"name": "fedavg"}, "api"), ({"name": "fedadam", "lr": 0.05}, "decent-vla run")],
+    [
+        ({"name": "fedavg"}, "api"),
+        pytest.param(
+            {"name": "fedadam", "lr": 0.05}, "decent-vla run", marks=pytest.mark.runtimes_slow
+        ),
+    ],
     ids=["fedavg", "fedadam"],
 )
 def test_nvflare_simulator_matches_local(
