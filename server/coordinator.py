@@ -201,8 +201,7 @@ class Coordinator:
         spooled = [SpooledUpdate(u.site_id, u.path, weights[u.site_id], codec) for u in updates]
         secagg_row = None
         if fed.secagg is not None:
-            fold, secagg_row = self._fold_masked(r, model)
-            weights = {u.site_id: u.weight for u in self._masked_weights(r)}
+            fold, secagg_row, weights = self._fold_masked(r, model)
         else:
             # Under central DP no update is left out by its norm against the others':
             # which ones would be depends on the data, past the clip that bounds them.
@@ -289,9 +288,11 @@ class Coordinator:
             for u in r.updates
         ]
 
-    def _fold_masked(self, r: ClosedRound, model: Any) -> tuple[GuardedFold, dict[str, Any]]:
+    def _fold_masked(
+        self, r: ClosedRound, model: Any
+    ) -> tuple[GuardedFold, dict[str, Any], dict[str, float]]:
         """Unmask the round's sum with its sites and fold its mean (server/secagg.py):
-        no update is ever folded, or held, alone."""
+        no update is ever folded, or held, alone. Also the weights the sites encoded."""
         fed = self.fed
         cfg = fed.exp.privacy.secure_aggregation
         assert fed.secagg is not None and cfg is not None
@@ -340,7 +341,7 @@ class Coordinator:
                 unmask_s=round(unmask_s, 3),
             )
         folded = list(unmasking.inputs) if failure is None and unmasking is not None else []
-        return GuardedFold(stats, folded, []), row
+        return GuardedFold(stats, folded, []), row, {u.site_id: u.weight for u in spooled}
 
     def _restore(self, model: Any) -> None:
         """Put the master, the strategy's buffers and scalars back as the last checkpoint
