@@ -162,11 +162,13 @@ def redial_for(
 ) -> GrpcTransport:
     """The transport a site carries on with once it knows the experiment: where the
     experiment fixes the download window (transfer.download_window_bytes), a new channel
-    dialled with it (a channel's options are set when it is made), else ``transport``."""
+    dialled with it (a channel's options are set when it is made), else ``transport``,
+    which sizes the window from the path it measures (common/link_sizing.py)."""
     from dvla.client.transport import GrpcTransport
 
     window = exp.transfer.download_window_bytes
     if window is None:
+        transport.adapt_download_window(dial)
         return transport
     transport.close()
     log.info("site.redialed", download_window_bytes=window)

@@ -17,13 +17,14 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any, Protocol
 
 import grpc
 import structlog
 
-from dvla.common.wire import REASON_KEY
+from dvla.common.link_sizing import MIN_WINDOW_BYTES, PathMeter
+from dvla.common.wire import REASON_KEY, client_channel_options
 from dvla.v1 import federation_pb2 as pb
 
 # Codes a site rides out by reconnecting and retrying (server restart, network blip, the
@@ -99,15 +100,40 @@ def from_rpc_error(err: grpc.RpcError) -> TransportError:
     return TransportError(name, details or "", reason)
 
 
+class _Timed:
+    """A download's messages as they arrive, timed for the path meter: the bytes of its
+    chunks after the first, over the time from the first chunk to the last (the header
+    and the first chunk may have waited on the round to open or on the encode)."""
+
+    def __init__(self, done: Callable[[int, float], None]) -> None:
+        self._done = done
+
+    def __call__(self, messages: Iterable[Any]) -> Iterator[Any]:
+        first = last = 0.0
+        nbytes = chunks = 0
+        for msg in messages:
+            item = msg.WhichOneof("item")
+            if item == "chunk":
+                last = time.perf_counter()
+                if chunks:
+                    nbytes += len(msg.chunk.frame)
+                else:
+                    first = last
+                chunks += 1
+            elif item == "trailer" and chunks > 1:
+                self._done(nbytes, last - first)
+            yield msg
+
+
 class EarlyDownload:
     """A download stream started ahead of its round (``GrpcTransport.download_ahead``)."""
 
-    def __init__(self, call: Any, round: int) -> None:
-        self.call, self.round = call, round
+    def __init__(self, call: Any, round: int, timed: _Timed | None = None) -> None:
+        self.call, self.round, self._timed = call, round, timed
 
     def messages(self) -> Iterator[Any]:
         try:
-            yield from self.call
+            yield from (self.call if self._timed is None else self._timed(self.call))
         except grpc.RpcError as err:
             raise from_rpc_error(err) from None
 
@@ -162,6 +188,57 @@ class GrpcTransport:
 
         self.channel = channel
         self.stub = federation_stub(channel)
+        self.meter = PathMeter()
+        # Set by adapt_download_window: how to dial a channel of given options, and the
+        # download window the channel has (None: gRPC's probe).
+        self._dial: Callable[[list[tuple[str, int]]], grpc.Channel] | None = None
+        self.download_window_bytes: int | None = None
+        self._retired: list[grpc.Channel] = []
+
+    def adapt_download_window(self, dial: Callable[[list[tuple[str, int]]], grpc.Channel]) -> None:
+        """Size the download window from the path from now on (the experiment leaves
+        transfer.download_window_bytes unset): after each download, where the measured
+        path calls for a larger window than the channel has, later calls go over a new
+        channel ``dial`` makes with it (common/link_sizing.py)."""
+        self._dial = dial
+
+    def _timed_unary(self, call: Callable[[], Any]) -> Any:
+        t0 = time.perf_counter()
+        resp = call()
+        self.meter.round_trip(time.perf_counter() - t0)
+        return resp
+
+    def note_download(self, nbytes: int, seconds: float) -> None:
+        """A download moved ``nbytes`` in ``seconds``: measured, and the channel re-dialled
+        where the path now calls for a larger window."""
+        self.meter.download(nbytes, seconds)
+        want = self.meter.window()
+        if self._dial is None or want is None or want <= MIN_WINDOW_BYTES:
+            return  # gRPC's probe does as well as a fixed window this small
+        if self.download_window_bytes is not None and want <= self.download_window_bytes:
+            return  # only ever upwards: a site re-dials at most twice
+        self._redial(want)
+
+    def _redial(self, window: int) -> None:
+        """Later calls over a new channel with ``window``; calls in flight keep the old
+        one, closed with the transport (a channel's options are fixed when it is made)."""
+        from dvla.common.chunkwire import federation_stub
+
+        assert self._dial is not None
+        channel = self._dial(client_channel_options(window))
+        # Connect now, while the site trains, not when the next call needs it.
+        channel.subscribe(lambda _state: None, try_to_connect=True)
+        self._retired.append(self.channel)
+        self.channel, self.stub = channel, federation_stub(channel)
+        self.download_window_bytes = window
+        rtt, rate = self.meter.rtt_s, self.meter.rate_bytes_per_s
+        log.info(
+            "site.redialed",
+            download_window_bytes=window,
+            reason="path",
+            rtt_s=round(rtt or 0.0, 4),
+            rate_bytes_per_s=round(rate or 0.0),
+        )
 
     def get_experiment(
         self, req: pb.GetExperimentRequest, wait_s: float
@@ -176,7 +253,9 @@ class GrpcTransport:
 
     def register(self, req: pb.RegisterRequest) -> pb.RegisterResponse:
         try:
-            resp: pb.RegisterResponse = self.stub.Register(req, timeout=30)
+            resp: pb.RegisterResponse = self._timed_unary(
+                lambda: self.stub.Register(req, timeout=30)
+            )
         except grpc.RpcError as err:
             raise from_rpc_error(err) from None
         return resp
@@ -198,28 +277,30 @@ class GrpcTransport:
 
     def unmask(self, req: pb.UnmaskReply) -> pb.UnmaskAck:
         try:
-            resp: pb.UnmaskAck = self.stub.Unmask(req, timeout=30)
+            resp: pb.UnmaskAck = self._timed_unary(lambda: self.stub.Unmask(req, timeout=30))
         except grpc.RpcError as err:
             raise from_rpc_error(err) from None
         return resp
 
     def heartbeat(self, req: pb.HeartbeatRequest) -> pb.HeartbeatResponse:
         try:
-            resp: pb.HeartbeatResponse = self.stub.Heartbeat(req, timeout=10)
+            resp: pb.HeartbeatResponse = self._timed_unary(
+                lambda: self.stub.Heartbeat(req, timeout=10)
+            )
         except grpc.RpcError as err:
             raise from_rpc_error(err) from None
         return resp
 
     def download(self, req: pb.DownloadRequest) -> Iterator[Any]:
         try:
-            yield from self.stub.Download(req)
+            yield from _Timed(self.note_download)(self.stub.Download(req))
         except grpc.RpcError as err:
             raise from_rpc_error(err) from None
 
     def download_ahead(self, req: pb.DownloadRequest) -> EarlyDownload:
         """Start a download now (``req.wait_s``: the server holds it until its round
         opens); its messages are read later, or it is cancelled."""
-        return EarlyDownload(self.stub.Download(req), req.round)
+        return EarlyDownload(self.stub.Download(req), req.round, _Timed(self.note_download))
 
     def upload(self, messages: Iterator[Any], timeout_s: float | None = None) -> pb.UploadResponse:
         """One upload stream. gRPC takes the messages on a thread of its own; a link or
@@ -259,4 +340,5 @@ class GrpcTransport:
                 raise TransportError("CANCELLED", "the upload was cancelled") from None
 
     def close(self) -> None:
-        self.channel.close()
+        for channel in (*self._retired, self.channel):
+            channel.close()

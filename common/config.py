@@ -705,7 +705,8 @@ class TopKCodecConfig(PluginConfig):
 
 
 # ---------------------------------------------------------------------------- transfer
-# transfer.upload_window_bytes' default (common/wire.py says why).
+# The smallest upload window transfer.upload_window_bytes' sizing picks, and its old
+# fixed default (common/wire.py says why; common/link_sizing.py sizes it).
 UPLOAD_WINDOW_BYTES = 4 * MiB
 
 
@@ -724,23 +725,24 @@ class TransferConfig(_Strict):
     zstd_level: int | None = Field(None, ge=-7, le=19)
     # How far each site's upload may run ahead of what the server has read (its HTTP/2
     # stream window, common/wire.py). A link moves at most this much per round trip, so
-    # size it over the sites' bandwidth-delay product (1 Gbit/s at 40 ms RTT: 5 MB; the
-    # default covers 0.8 Gbit/s there). Each open upload may hold this much in the
-    # server's memory. Both windows are left out of the dump at their defaults: the hash
-    # of an experiment that does not set them stays what it was, and a site of the
-    # previous version (which refuses keys it does not know) still takes its config.
-    upload_window_bytes: int = Field(
-        UPLOAD_WINDOW_BYTES,
-        ge=64 * 1024,
-        le=256 * MiB,
-        exclude_if=lambda v: v == UPLOAD_WINDOW_BYTES,
+    # it should cover the sites' bandwidth-delay product (1 Gbit/s at 40 ms RTT: 5 MB).
+    # Each open upload may hold this much in the server's memory. None: sized from the
+    # server's memory, 64 MiB shared by the experiment's sites within 4-16 MiB (2 sites:
+    # 16 MiB; 16 or more: 4 MiB; common/link_sizing.py). Both windows are left out of the
+    # dump when unset: the hash of an experiment that does not set them stays what it was,
+    # and a site of the previous version (which refuses keys it does not know) still
+    # takes its config.
+    upload_window_bytes: int | None = Field(
+        None, ge=64 * 1024, le=256 * MiB, exclude_if=lambda v: v is None
     )
     # How far the server's download may run ahead of what a site has read (the site's
-    # HTTP/2 window). None: grown by gRPC's bandwidth-delay probe, which takes its time:
-    # at 1 Gbit/s and 40 ms RTT a second site's 13.4 MB download took 0.21 s against
-    # 0.16 s with 16 MiB fixed. A number: fixed there; behind a slow link the server holds
-    # up to this much per download it sends (2 sites at 100 Mbit/s: +13 MB peak RSS for
-    # 16 MiB against the probe).
+    # HTTP/2 window). None: sized by the site from its path (two bandwidth-delay products
+    # of its unary calls' RTT and its downloads' rate, 4-16 MiB; below 8 MiB gRPC's
+    # bandwidth-delay probe, which is slow to grow over a round's burst: at 1 Gbit/s and
+    # 40 ms RTT a 13.4 MB download took 0.21 s against 0.16 s with 16 MiB fixed). A
+    # number: fixed there; behind a slow link the server holds up to this much per
+    # download it sends (2 sites at 100 Mbit/s: +13 MB peak RSS for 16 MiB against the
+    # probe).
     download_window_bytes: int | None = Field(
         None, ge=64 * 1024, le=256 * MiB, exclude_if=lambda v: v is None
     )

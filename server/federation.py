@@ -246,6 +246,8 @@ class Federation:
         except ShardMismatch as err:
             raise FederationError("FAILED_PRECONDITION", err.reason, str(err)) from None
         self._check_stats(site_id, stats)
+        if self._state.model is None:  # held to the experiment's scope: wait for its digest
+            self.scope.wait_initial()  # outside the lock (bounded; server/pending_digest.py)
         with self._cond:
             st = self._state
             # FedProx's mu is the same every round: the next round's tells.

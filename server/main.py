@@ -19,6 +19,7 @@ from dvla.common.chunkwire import add_federation_servicer
 from dvla.common.config import ConfigError, ExperimentConfig, load_config
 from dvla.common.diskfull import disk_full, disk_full_message, exit_after_cleanup
 from dvla.common.httpd import start_ops_server, write_final_metrics
+from dvla.common.link_sizing import upload_window_for
 from dvla.common.logs import configure_logging
 from dvla.common.memory import tune_malloc
 from dvla.common.partition import PartitionManifest
@@ -41,6 +42,7 @@ from dvla.server.coordinator import Coordinator
 from dvla.server.federation import Federation
 from dvla.server.health import ServingState, add_health, begin_drain
 from dvla.server.metrics import ServerMetrics
+from dvla.server.pending_digest import DigestFailed
 from dvla.server.scope import ScopeUnknown, expected_scope
 from dvla.server.servicer import FederationServicer
 
@@ -161,9 +163,17 @@ def _grpc_server(
     # (server/streams.py). Past maximum_concurrent_rpcs gRPC answers RESOURCE_EXHAUSTED
     # at once instead of queueing the call behind busy workers.
     workers = max(256, 8 * exp.num_clients + 64)
+    # Unset, the upload window is the server's memory shared by the sites
+    # (common/link_sizing.py): one HTTP/2 setting for every connection, fixed here.
+    window = exp.transfer.upload_window_bytes or upload_window_for(exp.num_clients)
+    log.info(
+        "server.upload_window",
+        upload_window_bytes=window,
+        sized=exp.transfer.upload_window_bytes is None,
+    )
     server = grpc.server(
         ThreadPoolExecutor(workers, thread_name_prefix="dvla-grpc"),
-        options=server_options(exp.transfer.upload_window_bytes),
+        options=server_options(window),
         maximum_concurrent_rpcs=workers - 8,
     )
     host, port = parse_hostport(args.listen)
@@ -198,7 +208,9 @@ def serve(exp: ExperimentConfig, args: argparse.Namespace) -> int:
     mhost, mport = parse_hostport(args.metrics_listen)
     httpd = start_ops_server(mhost, mport, registry, state.readiness)
     try:
-        scope = expected_scope(exp, args.bootstrap_site)
+        # A seeded scope's initial digest (27 s at 1.62 B) runs beside the binding and the
+        # resume; registrations wait for it (server/pending_digest.py).
+        scope = expected_scope(exp, args.bootstrap_site, defer_digest=True)
         log.info(
             "scope.expected",
             source=scope.source,
@@ -225,6 +237,14 @@ def _run(
     metrics_port: int,
 ) -> int:
     tls = args.tls_dir is not None
+    failed: list[DigestFailed] = []
+    if fed.scope.pending is not None:
+
+        def on_digest_failure(err: DigestFailed) -> None:
+            failed.append(err)
+            begin_drain(state, fed.stop, "the experiment's initial digest failed")
+
+        fed.scope.pending.on_failure(on_digest_failure)
     admission = Admission.of(exp, fed.partition, tls, _revocations(args))
     server, grpc_address = _grpc_server(exp, args, fed, state, admission)
     server.start()
@@ -269,6 +289,8 @@ def _run(
         server.stop(grace=2.0).wait()
     if fed.halted is not None:  # a request met a full disk: exit 6 (main)
         raise fed.halted
+    if failed:  # the server cannot check any registrant: exit 1 with why (main)
+        raise failed[0]
     if outcome.done:
         log.info("server.stopped", reason=outcome.reason)
         return exitcodes.OK

@@ -350,8 +350,10 @@ def test_the_windows_stay_out_of_the_dump_at_their_defaults() -> None:
     }
     plain = json.loads(parse_config(base).canonical_json())["transfer"]
     assert "upload_window_bytes" not in plain and "download_window_bytes" not in plain
-    same = parse_config({**base, "transfer": {"upload_window_bytes": 4 << 20}})
-    assert same.config_hash() == parse_config(base).config_hash()
+    # Unset, the windows are sized (common/link_sizing.py): a set one, even the old
+    # fixed 4 MiB, is the experiment's and in its dump.
+    fixed = parse_config({**base, "transfer": {"upload_window_bytes": 4 << 20}})
+    assert json.loads(fixed.canonical_json())["transfer"]["upload_window_bytes"] == 4 << 20
     sized = parse_config(
         {**base, "transfer": {"upload_window_bytes": 16 << 20, "download_window_bytes": 16 << 20}}
     )

@@ -1,0 +1,130 @@
+"""How big the transfer windows are when the experiment does not say (issue 30, item 1).
+
+A stream moves at most one window per round trip, so a window under the path's
+bandwidth-delay product (BDP) leaves the link idle part of each trip: at 1 Gbit/s and
+40 ms RTT the BDP is 5 MB, and today's fixed 4 MiB upload window and gRPC's probe (slow to
+grow over a round's burst) gave 1.36x "bytes + 1 RTT" in bench/link_round.py where 16 MiB
+windows gave 1.13x. A window over the BDP costs memory at the receiver, though: the
+server holds up to its window per open upload when it reads slower than the sites send
+(at 32 sites on loopback, gRPC's probed windows took it to 625 MB beside a 38 MB master;
+common/wire.py). So each window is sized within bounds:
+
+- a site's download window (its own HTTP/2 receive window) from the path it measured:
+  the smallest RTT of its unary calls and the rate of its last downloads, two BDPs
+  rounded up to a power of two, between ``MIN_WINDOW_BYTES`` and ``MAX_WINDOW_BYTES``
+  (``window_for_path``). The site re-dials with it (a channel's options are fixed when it
+  is made; client/transport.py), only ever upwards, so a site re-dials at most twice.
+- the server's upload window (one HTTP/2 setting for every connection, fixed when the
+  server starts, before any site has measured anything) from its memory: a budget of
+  ``UPLOAD_BUDGET_BYTES`` shared by the experiment's sites, within the same bounds
+  (``upload_window_for``). Two sites get 16 MiB each; from 16 sites on, 4 MiB (today's).
+
+Pure functions, no gRPC: tests/unit/test_transfer_sizing.py pins them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+MiB = 1 << 20
+# The smallest window either side sizes: today's fixed upload window, which nearly covers
+# 1 Gbit/s at 40 ms RTT and kept the 32-site server's RSS within bounds (common/wire.py).
+MIN_WINDOW_BYTES = 4 * MiB
+# The largest: two BDPs of 1 Gbit/s at 40 ms (10 MB), rounded up. Past it the link is
+# rarely the bottleneck on a 2-core site (the decode is), and the server holds up to
+# this much per download it sends behind a slow reader.
+MAX_WINDOW_BYTES = 16 * MiB
+# What the server lets all open uploads buffer together beyond what it has read.
+UPLOAD_BUDGET_BYTES = 64 * MiB
+# Windows cover this many BDPs: one for the bytes in flight, one for the receiver's
+# reads (gRPC hands over whole messages) and the probe's slack.
+BDP_FACTOR = 2
+# Downloads whose rates a site keeps (the largest wins: a download slowed by the
+# server's encode or a busy core understates the link).
+RATE_SAMPLES = 4
+
+
+def _pow2_at_least(n: float) -> int:
+    return 1 << max(0, math.ceil(math.log2(n))) if n > 1 else 1
+
+
+def _check(value: float, name: str) -> None:
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name} is {value!r}; valid: a finite number >= 0")
+
+
+def _check_bounds(lo: int, hi: int) -> None:
+    if not 0 < lo <= hi:
+        raise ValueError(f"window bounds {lo}..{hi}; valid: 0 < min <= max")
+
+
+def window_for_path(
+    rtt_s: float,
+    rate_bytes_per_s: float,
+    lo: int = MIN_WINDOW_BYTES,
+    hi: int = MAX_WINDOW_BYTES,
+) -> int:
+    """The window for a path of ``rtt_s`` round trip moving ``rate_bytes_per_s``:
+    ``BDP_FACTOR`` bandwidth-delay products rounded up to a power of two, in
+    ``[lo, hi]`` (1 Gbit/s at 40 ms: 16 MiB; 10 Gbit/s at 2 ms: 8 MiB; 100 Mbit/s at
+    80 ms and loopback: ``lo``)."""
+    _check(rtt_s, "rtt_s")
+    _check(rate_bytes_per_s, "rate_bytes_per_s")
+    _check_bounds(lo, hi)
+    want = _pow2_at_least(BDP_FACTOR * rtt_s * rate_bytes_per_s)
+    return min(hi, max(lo, want))
+
+
+def upload_window_for(
+    sites: int,
+    budget: int = UPLOAD_BUDGET_BYTES,
+    lo: int = MIN_WINDOW_BYTES,
+    hi: int = MAX_WINDOW_BYTES,
+) -> int:
+    """The server's upload window with ``sites`` uploading at once: the largest power of
+    two whose ``sites`` windows fit in ``budget``, in ``[lo, hi]`` (2 sites: 16 MiB, 8:
+    8 MiB, 16 or more: 4 MiB). Past ``budget / lo`` sites the total grows as ``lo`` per
+    site, as it did with today's fixed window."""
+    if sites < 1:
+        raise ValueError(f"sites is {sites}; valid: >= 1")
+    _check_bounds(lo, hi)
+    share = budget // sites
+    fit = 1 << (share.bit_length() - 1) if share >= 1 else 1
+    return min(hi, max(lo, fit))
+
+
+class PathMeter:
+    """What a site learns of its path from calls it makes anyway: round trips of unary
+    calls (the smallest of the recent ones: the others waited on the server) and the
+    rate of its downloads' chunks after the first (the first waited on the encode)."""
+
+    def __init__(self, samples: int = 16) -> None:
+        self._rtts: deque[float] = deque(maxlen=samples)
+        self._rates: deque[float] = deque(maxlen=RATE_SAMPLES)
+
+    def round_trip(self, seconds: float) -> None:
+        _check(seconds, "seconds")
+        self._rtts.append(seconds)
+
+    def download(self, nbytes: int, seconds: float) -> None:
+        """A download moved ``nbytes`` in ``seconds`` (from its first chunk to its last)."""
+        _check(nbytes, "nbytes")
+        _check(seconds, "seconds")
+        if seconds > 0 and nbytes > 0:
+            self._rates.append(nbytes / seconds)
+
+    @property
+    def rtt_s(self) -> float | None:
+        return min(self._rtts) if self._rtts else None
+
+    @property
+    def rate_bytes_per_s(self) -> float | None:
+        return max(self._rates) if self._rates else None
+
+    def window(self, lo: int = MIN_WINDOW_BYTES, hi: int = MAX_WINDOW_BYTES) -> int | None:
+        """The download window this path calls for (None: nothing measured yet)."""
+        rtt, rate = self.rtt_s, self.rate_bytes_per_s
+        if rtt is None or rate is None:
+            return None
+        return window_for_path(rtt, rate, lo, hi)
