@@ -40,6 +40,9 @@ class SpooledUpdate:
     path: Path  # raw bf16 stream of the delta, manifest order (or its codec's records)
     weight: float  # sample count (frames or episodes)
     codec: BlockCodec | None = None  # the delta's lossy codec (None: bf16)
+    # Its L2 norm, where the server summed it as the upload landed (StreamingNorm; the
+    # same bits update_norms computes): None for update_norms to read the spool for it.
+    norm: float | None = None
 
 
 @dataclass(frozen=True)
@@ -199,23 +202,96 @@ def update_norms(updates: Sequence[SpooledUpdate], numel: int) -> list[float]:
     """
     norms = []
     for u in updates:
+        if u.norm is not None:  # summed as it landed: this pass, off the fold's path
+            norms.append(u.norm)
+            continue
         r = SpoolReader(u.path, numel, u.codec)
         total = 0.0
         buf = np.empty(min(BLOCK_ELEMS, numel), np.float32)
         try:
             for s in range(0, numel, BLOCK_ELEMS):
                 stop = min(s + BLOCK_ELEMS, numel)
-                f = r.read_f32(s, stop, buf[: stop - s])
-                with np.errstate(over="ignore"):
-                    sq = float(np.dot(f, f))
-                if not math.isfinite(sq):
-                    d = f.astype(np.float64)
-                    sq = float(np.dot(d, d))
-                total += sq
+                total += _block_sq(r.read_f32(s, stop, buf[: stop - s]))
         finally:
             r.close()
         norms.append(total**0.5)
     return norms
+
+
+def _block_sq(f: np.ndarray) -> float:
+    """A fold block's sum of squares, as update_norms sums it (its docstring says why)."""
+    with np.errstate(over="ignore"):
+        sq = float(np.dot(f, f))
+    if not math.isfinite(sq):
+        d = f.astype(np.float64)
+        sq = float(np.dot(d, d))
+    return sq
+
+
+class StreamingNorm:
+    """update_norms' norm of one bf16 update, summed from its raw stream as it lands.
+
+    The server already holds each chunk's bf16 bits while it verifies them; summing their
+    squares there takes update_norms' pass (0.14-0.22 CPU-s per 100 M round of 2 sites on
+    this machine, 2 x 200 MB read back from the spools) off the fold's critical path,
+    where one core idles, into the upload, beside the gRPC receive. The blocks are
+    update_norms' own (BLOCK_ELEMS from element 0, the scope's last one short), each
+    cast into a buffer of the same length and dotted by the same ``_block_sq``, in the
+    same order, so the norm has the same bits; a block that straddles two chunks waits
+    in ``_carry`` for the rest. A stream fed out of order (a resumed upload, whose
+    prefix was spooled by an earlier process) gives no norm: ``norm()`` is None and the
+    fold reads the spool as before."""
+
+    def __init__(self, numel: int) -> None:
+        self.numel = numel
+        self._next = 0  # the element the next chunk must start at
+        self._total = 0.0
+        self._buf = np.empty(min(BLOCK_ELEMS, max(numel, 1)), np.float32)
+        self._carry = np.empty(self._buf.size, np.uint16)
+        self._held = 0  # elements waiting in _carry
+        self._valid = True
+        self._done: float | None = None
+
+    def feed(self, start: int, bits: np.ndarray) -> None:
+        """The update's elements ``start:start + bits.size``, as bf16 bits (uint16)."""
+        if not self._valid or start != self._next or self._done is not None:
+            self._valid = False
+            return
+        self._next += bits.size
+        pos = 0
+        if self._held:
+            take = min(self._carry.size - self._held, bits.size)
+            self._carry[self._held : self._held + take] = bits[:take]
+            self._held += take
+            pos = take
+            if self._held < self._carry.size:
+                return
+            self._add(self._carry)
+            self._held = 0
+        whole = pos + (bits.size - pos) // BLOCK_ELEMS * BLOCK_ELEMS
+        for a in range(pos, whole, BLOCK_ELEMS):
+            self._add(bits[a : a + BLOCK_ELEMS])
+        rest = bits.size - whole
+        self._carry[:rest] = bits[whole:]
+        self._held = rest
+
+    def _add(self, bits: np.ndarray) -> None:
+        f = self._buf[: bits.size]
+        u = f.view(np.uint32)
+        u[...] = bits
+        u <<= 16
+        self._total += _block_sq(f)
+
+    def norm(self) -> float | None:
+        """The L2 norm, once every element was fed in order (else None)."""
+        if not self._valid or self._next != self.numel:
+            return None
+        if self._done is None:
+            if self._held:
+                self._add(self._carry[: self._held])
+                self._held = 0
+            self._done = self._total**0.5
+        return self._done
 
 
 def clip_factors(norms: Sequence[float], clip_norm: float) -> tuple[np.ndarray, np.ndarray]:

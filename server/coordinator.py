@@ -198,7 +198,9 @@ class Coordinator:
         if dp is not None and dp.uniform:
             weights = dict.fromkeys(weights, 1.0)
         codec = fed.exp.transfer.codec("delta")
-        spooled = [SpooledUpdate(u.site_id, u.path, weights[u.site_id], codec) for u in updates]
+        spooled = [  # each norm as the upload summed it where it could (else None)
+            SpooledUpdate(u.site_id, u.path, weights[u.site_id], codec, u.norm) for u in updates
+        ]
         secagg_row = None
         if fed.secagg is not None:
             fold, secagg_row, weights = self._fold_masked(r, model)

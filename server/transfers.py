@@ -319,6 +319,7 @@ class Transfers:
             sess.fmt.total_raw_bytes,
             sess.wire_bytes,
             path,
+            norm=sess.norm,  # summed as it landed: the fold need not read it back for it
         )
         self.fed.commit_upload(sess, record, o.secagg if o.HasField("secagg") else None)
         return pb.UploadResponse(committed=True, committed_chunks=sess.fmt.num_chunks)

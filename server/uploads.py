@@ -50,6 +50,7 @@ from dvla.common.delta_codecs import BlockCodec, CodecError
 from dvla.common.state_layout import slot_path
 from dvla.common.streams import check_codec_count, check_codec_name
 from dvla.common.tensors import bf16_has_nonfinite, f32_has_nonfinite
+from dvla.server.aggregate import StreamingNorm
 from dvla.server.sites import FederationError
 
 _SUM = struct.Struct("<QI")  # per accepted chunk: its raw XXH3-64 and frame length
@@ -85,10 +86,14 @@ class UploadRecord:
     raw_bytes: int
     wire_bytes: int
     path: Path = field(default=Path())
+    # The update's L2 norm summed as it landed (UploadSession.norm), for the fold: not
+    # recorded on disk (a record read back has None, and the fold reads its spool).
+    norm: float | None = field(default=None, compare=False)
 
     def to_json(self, directory: Path) -> dict[str, Any]:
         d = dict(self.__dict__)
         d["path"] = os.path.relpath(self.path, directory)
+        del d["norm"]
         return d
 
     @classmethod
@@ -158,6 +163,12 @@ class UploadSession:
         # broken one until the server notices it is gone).
         self.stream_lock = threading.Lock()
         self._buf: bytearray | None = None  # one chunk's decode buffer while a stream runs
+        # A fresh bf16 delta's norm, summed as its chunks land (a resumed one: the fold's).
+        self._norm = (
+            StreamingNorm(fmt.total_raw_bytes // 2)
+            if _resume is None and kind == "delta" and codec is None and wire_dtype == "bfloat16"
+            else None
+        )
 
     def release_buffer(self) -> None:
         """Drop the decode buffer between streams: an idle session holds no memory."""
@@ -231,11 +242,18 @@ class UploadSession:
             raise StreamError(
                 "nonfinite", f"chunk {seq} holds NaN or Inf values; an update must be finite"
             )
+        if self._norm is not None:
+            self._norm.feed(raw_offset // 2, values)
         # A short write (the disk filling up under it) must not leave a hole in the spool.
         pwrite_all(self._fd, memoryview(raw), raw_offset)
         os.write(self._sums_fd, _SUM.pack(raw_xxh3_64, len(frame)))  # after its data
         self.verifier.commit(raw)
         self.wire_bytes += len(frame)
+
+    @property
+    def norm(self) -> float | None:
+        """The committed update's L2 norm, where it was summed as it landed (else None)."""
+        return self._norm.norm() if self._norm is not None else None
 
     def finish(self, num_chunks: int, total_raw_bytes: int, sha256: bytes) -> Path:
         self.verifier.finish(num_chunks, total_raw_bytes, sha256)
