@@ -95,7 +95,11 @@ class SiteDaemon:
         state_dir: Path,
         metrics: ClientMetrics,
         retry_budget_s: float = 600.0,
+        initial_sha256: str | None = None,
     ) -> None:
+        """``initial_sha256``: the scope's float32 digest where the caller knows it for
+        this backend as built (runtimes/push/initial_digest.py); else it is taken here,
+        a full pass over the scope."""
         self.transport = transport
         self.exp = exp
         self.site_id = site_id
@@ -112,7 +116,7 @@ class SiteDaemon:
         # The scope moves between the backend and the wire chunk by chunk: the daemon
         # holds no copy of it (issue 15).
         self.stream = ScopeStream(self.manifest, backend, exp.transfer.chunk_size_bytes)
-        self.initial_sha256 = self.stream.f32_digest(threads=ENCODE_THREADS).hex()
+        self.initial_sha256 = initial_sha256 or self.stream.f32_digest(threads=ENCODE_THREADS).hex()
         # Loaded beside the digest, and before the site joins: a site still loading them
         # in round 1 slowed that round for every site (32 sites on 2 cores: 10 s a round).
         fast_kernels_loaded()

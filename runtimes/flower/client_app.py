@@ -5,6 +5,13 @@ federation protocol (``runtimes/push/tasks.py``) and its reply is the site's ans
 bytes in one ``ConfigRecord``. The site is the unchanged site daemon over a task
 transport: same backend, same scope, same bf16 delta bytes as over gRPC.
 
+Under the deployment runtime every message gets a ``flwr-clientapp`` process of its own,
+which exits after its reply: there a train task goes to the site's keeper
+(``runtimes/flower/keeper.py``), one process per run and node that keeps the built
+backend across rounds. ``site-keeper="off"`` in the node config (or ``DVLA_SITE_KEEPER=off``
+in the SuperNode's environment) answers in the ClientApp itself, the backend rebuilt per
+message; ``keeper-idle-s`` bounds an idle keeper's life.
+
 The node's settings: ``--node-config 'site-id="site-0" state-dir="DIR" data="REPO"'`` on
 a SuperNode; under the simulation engine the site is ``site-<partition-id>`` and its state
 directory ``<sites-dir>/site-<partition-id>`` (``sites-dir`` from
@@ -13,6 +20,8 @@ directory ``<sites-dir>/site-<partition-id>`` (``sites-dir`` from
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -54,6 +63,15 @@ def _site(s: Mapping[str, Any]) -> TaskSite:
     return _SITES[key]
 
 
+def _keeps_nothing(s: Mapping[str, Any]) -> bool:
+    """This process answers one message and exits (Flower's ``flwr-clientapp``): what it
+    built would go with it, so a keeper holds the site instead."""
+    off = ("off", "false", "0")
+    if str(s.get("site-keeper", os.environ.get("DVLA_SITE_KEEPER", ""))).lower() in off:
+        return False
+    return Path(sys.argv[0]).name == "flwr-clientapp"
+
+
 def _task(msg: Message) -> T.Task:
     task = from_record(msg.content)
     if task is None:
@@ -76,6 +94,10 @@ def make_client_app(settings: Mapping[str, Any] | None = None) -> ClientApp:
     @client_app.train()
     def train(msg: Message, context: Context) -> Message:
         s = node_settings(context, settings)
+        if _keeps_nothing(s):
+            from dvla.runtimes.flower.keeper import forward
+
+            return _answer(msg, forward(_task(msg), s, context.run_id, context.node_id))
         return _answer(msg, _site(s).handle(_task(msg)))
 
     return client_app

@@ -16,7 +16,9 @@ their replies.
 from __future__ import annotations
 
 import contextlib
+import secrets
 import threading
+from collections import Counter
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -26,6 +28,7 @@ import structlog
 
 from dvla.common import __version__
 from dvla.common.chunkwire import decode_upload_request
+from dvla.runtimes.push import parts
 from dvla.runtimes.push import tasks as T
 from dvla.server.api import FederationAPI
 from dvla.server.caller import Caller, LocalCall
@@ -46,6 +49,11 @@ class SiteGone(RuntimeError):
     stopped (Flower's SuperNode missed its heartbeats, NVFlare's client is dead) or it
     gave no reply within ``fl.round_timeout_s``. The driver stops sending it tasks, so
     its lease lapses and open rounds close by quorum without it."""
+
+
+class UploadCut(RuntimeError):
+    """A split upload's next window did not come (the site failed or left mid-stream):
+    the API keeps what it committed, as for a gRPC stream cut short."""
 
 
 class FederationFailed(RuntimeError):
@@ -69,6 +77,7 @@ class PushDriver:
         *,
         runtime: str,
         poll_s: float = 2.0,
+        message_bytes: int | None = None,
     ) -> None:
         if not sites:
             raise ValueError("a federation needs at least one site")
@@ -84,6 +93,13 @@ class PushDriver:
         self.refused: dict[str, str] = {}  # sites out of the federation, and why
         self.failure: str | None = None  # why the federation cannot go on, once it cannot
         self._idle = threading.Event()  # never set: the pause between retries
+        # The bytes a task or a reply may carry (runtimes/push/parts.py): a bigger scope
+        # goes in parts each way.
+        self.budget = parts.message_budget(message_bytes)
+        # Tasks sent, by kind: what a split scope costs in round trips (push.messages).
+        self.messages: Counter[str] = Counter()
+        # Sites whose broadcast is out in parts: (download id, parts sent, next seq).
+        self._parts: dict[str, tuple[str, int, int]] = {}
 
     # --------------------------------------------------------------------- API calls
     @contextlib.contextmanager
@@ -92,7 +108,7 @@ class PushDriver:
         runtime authenticated the site: its id is the one it was given."""
         call = LocalCall()
         try:
-            yield Caller(f"{self.runtime}:{site}", identity=site, call=call)
+            yield Caller(f"{self.runtime}:{site}", identity=site, call=call, gone=(UploadCut,))
         finally:
             call.end()
 
@@ -109,20 +125,69 @@ class PushDriver:
         out: bytes = resp.SerializeToString()
         return out
 
-    def _download(self, site: str, plan: pb.RoundPlan) -> list[bytes]:
-        req = pb.DownloadRequest(
-            site_id=site, session_token=self.sessions[site].session_token, round=plan.round
-        )
-        with self._caller(site) as caller:
-            return [m.SerializeToString() for m in self.api.download(req, caller)]
+    def _send(self, tasks: dict[str, T.Task]) -> dict[str, T.Task | BaseException]:
+        self.messages.update(T.one(t, "kind").decode() for t in tasks.values())
+        return self.send(tasks)
 
-    def _upload(self, site: str, messages: list[bytes]) -> pb.UploadResponse:
+    def _download(self, site: str, plan: pb.RoundPlan, start_seq: int) -> tuple[list[bytes], int]:
+        """One window of the broadcast from chunk ``start_seq`` (the header only with the
+        first): a fresh read of the broadcast file the server keeps, so the driver holds
+        one window of a site at a time. The seq the next window starts at, -1 at the end."""
+        req = pb.DownloadRequest(
+            site_id=site,
+            session_token=self.sessions[site].session_token,
+            round=plan.round,
+            start_seq=start_seq,
+        )
+        out: list[bytes] = []
+        size, chunks = 0, 0
+        with self._caller(site) as caller:
+            stream = self.api.download(req, caller)
+            try:
+                for m in stream:
+                    if isinstance(m, pb.DownloadResponse):
+                        item = m.WhichOneof("item")
+                        if item == "header" and start_seq:
+                            continue  # the site has it from the first window
+                        out.append(m.SerializeToString())
+                        if item == "trailer":
+                            return out, -1
+                        continue
+                    data = m.SerializeToString()
+                    if chunks and size + len(data) > self.budget:
+                        return out, m.seq  # not counted: the generator stops at its yield
+                    out.append(data)
+                    size, chunks = size + len(data), chunks + 1
+            finally:
+                stream.close()  # type: ignore[attr-defined]
+        raise RuntimeError(f"the broadcast for {site} ended without a trailer")
+
+    def _upload(self, site: str, reply: T.Task) -> pb.UploadResponse:
+        """A site's upload stream into the API, its windows pulled one at a time."""
+
         def stream() -> Iterator[Any]:
-            for data in messages:
-                yield decode_upload_request(data)
+            part = reply
+            while True:
+                for data in T.many(part, "upload"):
+                    yield decode_upload_request(data)
+                if "offset" not in part:
+                    return
+                part = self._pull(site, T.one(reply, "upload-id"), T.one(part, "offset"))
 
         resp: pb.UploadResponse = self._call(site, self.api.upload, stream())
         return resp
+
+    def _pull(self, site: str, ident: bytes, offset: bytes) -> T.Task:
+        task: T.Task = {
+            "kind": T.PULL,
+            "upload-id": ident,
+            "offset": offset,
+            "budget": T.num(self.budget),
+        }
+        got = self._send({site: task}).get(site, TimeoutError("no reply"))
+        if isinstance(got, BaseException):
+            raise UploadCut(f"the next window of {site}'s upload did not come: {got}")
+        return got
 
     def _unmask(self, site: str, reply: T.Task) -> None:
         """A site's secure-aggregation reveals, into the API as a gRPC Unmask would."""
@@ -140,7 +205,7 @@ class PushDriver:
     # --------------------------------------------------------------------- phases
     def _join(self) -> None:
         tasks = {s: {"kind": T.JOIN, "experiment": self._experiment(s)} for s in self.sites}
-        replies = self.send(tasks)
+        replies = self._send(tasks)
         for site in self.sites:  # in the federation's order: a bootstrap site goes first
             reply = replies.get(site, TimeoutError("no reply"))
             if isinstance(reply, BaseException):
@@ -202,15 +267,58 @@ class PushDriver:
         return resp
 
     def _task(self, site: str, resp: pb.WaitRoundResponse, experiment: bytes) -> T.Task:
+        """The site's next task of this step: a PART of a broadcast bigger than the
+        budget, or the WORK task (with the broadcast's last, or only, window)."""
         task: T.Task = {
             "kind": T.WORK,
             "experiment": experiment,
             "session": self.sessions[site].SerializeToString(),
             "wait": resp.SerializeToString(),
+            "budget": T.num(self.budget),
         }
-        if resp.action == pb.ROUND_ACTION_TRAIN:
-            task["download"] = self._download(site, resp.plan)
+        if resp.action != pb.ROUND_ACTION_TRAIN:
+            return task
+        ident, sent, seq = self._parts.pop(
+            site, (f"r{resp.plan.round}-{secrets.token_hex(4)}", 0, 0)
+        )
+        window, nxt = self._download(site, resp.plan, seq)
+        if nxt >= 0:
+            self._parts[site] = (ident, sent + 1, nxt)
+            return {
+                "kind": T.PART,
+                "download-id": ident.encode(),
+                "part": T.num(sent),
+                "download": window,
+            }
+        task["download"] = window
+        if sent:
+            task.update({"download-id": ident.encode(), "parts": T.num(sent)})
         return task
+
+    def _deliver(
+        self, work: dict[str, pb.WaitRoundResponse], experiment: bytes
+    ) -> dict[str, T.Task | BaseException]:
+        """Each site's work task, after the PART tasks of a broadcast too big for one;
+        every site's next part goes out in one send, so sites receive at once."""
+        out: dict[str, T.Task | BaseException] = {}
+        tasks = {s: self._task(s, a, experiment) for s, a in work.items()}
+        while tasks:
+            replies = self._send(tasks)
+            nxt: dict[str, T.Task] = {}
+            for site, reply in replies.items():
+                if tasks[site]["kind"] != T.PART:
+                    out[site] = reply
+                elif isinstance(reply, BaseException):
+                    self._parts.pop(site, None)
+                    out[site] = reply
+                elif reply.get("part") != tasks[site]["part"]:
+                    self._parts.pop(site, None)
+                    want = T.number(tasks[site], "part")
+                    out[site] = ValueError(f"{site} acked {reply.get('part')!r}, not part {want}")
+                else:
+                    nxt[site] = self._task(site, work[site], experiment)
+            tasks = nxt
+        return out
 
     def _heartbeats(self, rounds: dict[str, int], stop: threading.Event) -> None:
         """Keep the leases of sites whose tasks are out: the runtime says they work."""
@@ -259,16 +367,20 @@ class PushDriver:
         }
         if not work:
             return True
-        tasks = {s: self._task(s, a, experiment) for s, a in work.items()}
         rounds = {s: a.plan.round for s, a in work.items()}
         stop = threading.Event()
         hb = threading.Thread(target=self._heartbeats, args=(rounds, stop), daemon=True)
         hb.start()
-        try:
-            replies = self.send(tasks)
+        try:  # the leases are kept while a split upload's windows are pulled too
+            self._replies(self._deliver(work, experiment), work)
         finally:
             stop.set()
             hb.join()
+        return True
+
+    def _replies(
+        self, replies: dict[str, T.Task | BaseException], work: dict[str, pb.WaitRoundResponse]
+    ) -> None:
         for site, reply in replies.items():
             a = work[site]
             rnd = a.plan.round if a.action == pb.ROUND_ACTION_TRAIN else 0
@@ -282,7 +394,10 @@ class PushDriver:
                 self._unmask(site, reply)
                 continue
             try:
-                resp = self._upload(site, T.many(reply, "upload"))
+                resp = self._upload(site, reply)
+            except UploadCut as err:
+                log.warning("push.upload_cut", site=site, round=rnd, error=str(err))
+                continue
             except FederationError as err:
                 log.warning("push.upload_refused", site=site, round=rnd, reason=err.reason)
                 if err.reason != "round_closed":
@@ -293,7 +408,6 @@ class PushDriver:
                 continue
             if resp.committed:
                 self.after[site] = rnd
-        return True
 
     def run(self) -> Outcome:
         outcome: dict[str, Outcome] = {}
@@ -313,6 +427,9 @@ class PushDriver:
             if not self.fed.done:
                 self.fed.stop()
             coord.join()
+            log.info(
+                "push.messages", runtime=self.runtime, budget_bytes=self.budget, **self.messages
+            )
         # A full disk (fed.halted, raised by run_federation) is why sites were refused.
         if self.failure is not None and not self.fed.done and self.fed.halted is None:
             log.error("push.failed", runtime=self.runtime, reason=self.failure)

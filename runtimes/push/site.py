@@ -23,7 +23,9 @@ reloads them when they moved.
 
 from __future__ import annotations
 
+import itertools
 import os
+import secrets
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -36,6 +38,7 @@ from dvla.client.metrics import ClientMetrics
 from dvla.client.transport import TransportError
 from dvla.common.chunkwire import decode_download_response
 from dvla.common.partition import PartitionManifest
+from dvla.runtimes.push import parts
 from dvla.runtimes.push import tasks as T
 from dvla.v1 import federation_pb2 as pb
 
@@ -52,6 +55,12 @@ class TaskTransport:
         self.task = task
         self.waits = 0
         self.sent: list[bytes] = []
+        # A split scope (runtimes/push/parts.py): the broadcast's earlier windows, spooled
+        # by PART tasks, come before the task's own; an upload past the reply's budget is
+        # spooled to ``upload_spool`` (both set by TaskSite.handle).
+        self.earlier: list[Path] = []
+        self.upload_spool: Path | None = None
+        self.spooled = False
         self.registration: pb.RegisterRequest | None = None
         self.unmasked: pb.UnmaskReply | None = None  # a secure-aggregation reveal
 
@@ -85,17 +94,47 @@ class TaskTransport:
         messages = T.many(self.task, "download")
         if not messages:
             raise TransportError("FAILED_PRECONDITION", "this task carries no broadcast")
-        for data in messages:
+        for data in itertools.chain(parts.iterate(self.earlier), messages):
             msg = decode_download_response(data)
             if msg.WhichOneof("item") == "chunk" and msg.chunk.seq < req.start_seq:
                 continue  # the daemon resumed part of it from its download spool
             yield msg
 
     def upload(self, messages: Iterator[Any], timeout_s: float | None = None) -> Any:
-        self.sent = [m.SerializeToString() for m in messages]
+        budget = T.number(self.task, "budget") if "budget" in self.task else None
+        self.sent, size, self.spooled = [], 0, False
+        count = 0
+
+        def stream() -> Iterator[bytes]:
+            nonlocal count
+            for m in messages:
+                count += 1
+                yield m.SerializeToString()
+
+        rest = stream()
+        for data in rest:
+            self.sent.append(data)
+            size += len(data)
+            if budget is not None and size > budget and self.upload_spool is not None:
+                # Past one reply: the whole stream goes to disk, the reply carries windows.
+                parts.write(self.upload_spool, itertools.chain(self.sent, rest))
+                self.sent, self.spooled = [], True
+                break
         # The server's verdict comes when the driver feeds these to its API; for the
         # daemon the stream is out, which is all a gRPC site knows before the answer too.
-        return pb.UploadResponse(committed=True, committed_chunks=max(0, len(self.sent) - 2))
+        return pb.UploadResponse(committed=True, committed_chunks=max(0, count - 2))
+
+    def reply(self) -> T.Task:
+        """The reply to a work task: the upload stream, or its first window and where the
+        next starts (the driver pulls the rest)."""
+        if not self.spooled:
+            return {"upload": self.sent}
+        assert self.upload_spool is not None
+        window, nxt = parts.read(self.upload_spool, 0, T.number(self.task, "budget"))
+        reply: T.Task = {"upload": window, "upload-id": self.upload_spool.name[3:].encode()}
+        if nxt is not None:
+            reply["offset"] = T.num(nxt)
+        return reply
 
     def close(self) -> None:
         return None
@@ -115,6 +154,9 @@ class TaskSite:
         # A task has run that may have written the scope (a round's global, its training)
         # since the kept daemon took its digest.
         self._scope_moved = False
+        # The kept backend's scope is as it was built (no round has written it): its
+        # digest is the one kept in the state directory (runtimes/push/initial_digest.py).
+        self._as_built = False
         # The personal files as the kept backend last loaded or wrote them.
         self._personal_seen: tuple[tuple[str, int, int, int], ...] = ()
 
@@ -160,6 +202,8 @@ class TaskSite:
         self._personal_seen = self._personal_files()
         backend.load_personal(self.personal_dir)
         self._backend, self._built_for = backend, exp.config_hash()
+        self._as_built = True
+        log.info("site.backend_built", backend=backend.name, pid=os.getpid())
         return backend
 
     def _site_daemon(
@@ -167,8 +211,6 @@ class TaskSite:
     ) -> tuple[SiteDaemon, TaskTransport]:
         """The site daemon for ``task`` over its own transport: the kept one where its
         digest still holds for what the task reads, else a new one (which takes it)."""
-        from dvla.client.site import SiteDaemon
-
         backend = self._build(exp, served)
         transport = TaskTransport(task)
         # Only a join (the registration) and an initial upload send the digest; a round's
@@ -176,21 +218,44 @@ class TaskSite:
         reads_digest = kind == T.JOIN or _action(task) == pb.ROUND_ACTION_UPLOAD_INITIAL
         daemon = self._daemon
         if daemon is None or daemon.backend is not backend or (reads_digest and self._scope_moved):
-            daemon = SiteDaemon(transport, exp, self.site_id, backend, self.state_dir, self.metrics)
+            daemon = self._new_daemon(transport, exp, backend)
             self._daemon, self._scope_moved = daemon, False
         else:
             daemon.rebind(transport, exp)  # each task brings its own session
         if kind == T.WORK and not reads_digest:
-            self._scope_moved = True
+            self._scope_moved, self._as_built = True, False
         return daemon, transport
+
+    def _new_daemon(self, transport: TaskTransport, exp: Any, backend: Any) -> SiteDaemon:
+        """A daemon over ``backend``; its initial digest the one kept for this backend as
+        built where that holds, so a daemon built again over an unchanged scope takes no
+        full pass (one per task where a process lives for one message)."""
+        from dvla.client.site import SiteDaemon
+        from dvla.runtimes.push import initial_digest
+
+        key = None
+        if self._as_built:
+            personal = self._personal_seen
+            key = initial_digest.cache_key(exp, self.site_id, self.data, backend, personal)
+        kept = initial_digest.load(self.state_dir, key) if key else None
+        site, state, metrics = self.site_id, self.state_dir, self.metrics
+        daemon = SiteDaemon(transport, exp, site, backend, state, metrics, initial_sha256=kept)
+        log.info("site.initial_digest", kept=kept is not None, as_built=key is not None)
+        if key and kept is None:
+            initial_digest.store(self.state_dir, key, daemon.initial_sha256)
+        return daemon
 
     def handle(self, task: T.Task) -> T.Task:
         """The reply to one task (see runtimes/push/tasks.py)."""
         from dvla.client.main import served_experiment
 
         kind = T.one(task, "kind")
+        if kind == T.PART:
+            return self._part(task)
+        if kind == T.PULL:
+            return self._pull(task)
         if kind not in (T.JOIN, T.WORK):
-            raise ValueError(f"unknown task kind {kind[:16]!r}; valid: join, work")
+            raise ValueError(f"unknown task kind {kind[:16]!r}; valid: join, work, part, pull")
         exp, served = served_experiment(
             pb.GetExperimentResponse.FromString(T.one(task, "experiment"))
         )
@@ -198,13 +263,56 @@ class TaskSite:
             daemon, transport = self._site_daemon(task, kind, exp, served)
             if kind == T.JOIN:
                 return {"register": daemon.register_request().SerializeToString()}
+            transport.earlier = self._earlier(task)
+            parts.clear(self.state_dir, "up-")  # an upload the driver stopped pulling
+            transport.upload_spool = parts.upload_spool(self.state_dir, secrets.token_hex(8))
             try:
                 daemon.run()
             finally:  # what this process's backend now holds, saved by its training
                 self._personal_seen = self._personal_files()
+                if transport.earlier:
+                    parts.clear(self.state_dir, "down-")
             if transport.unmasked is not None:
                 return {"unmask": transport.unmasked.SerializeToString()}
-            return {"upload": transport.sent}
+            return transport.reply()
+
+    # ------------------------------------------------ a scope in parts (parts.py)
+    def _part(self, task: T.Task) -> T.Task:
+        """Spool one window of the broadcast; its round's work task comes after the last."""
+        ident = parts.check_id(T.one(task, "download-id"), "download-id")
+        part = T.number(task, "part")
+        if part == 0:  # a new broadcast: the windows of an earlier one are stale
+            parts.clear(self.state_dir, "down-")
+        elif not parts.download_part(self.state_dir, ident, part - 1).exists():
+            raise ValueError(f"download part {part} of {ident!r} came before part {part - 1}")
+        parts.write(parts.download_part(self.state_dir, ident, part), T.many(task, "download"))
+        return {"part": T.num(part)}
+
+    def _earlier(self, task: T.Task) -> list[Path]:
+        """The spooled windows a work task's broadcast continues; ValueError if one is
+        missing (this state directory did not get them all)."""
+        if "parts" not in task:
+            return []
+        ident = parts.check_id(T.one(task, "download-id"), "download-id")
+        paths = [
+            parts.download_part(self.state_dir, ident, i) for i in range(T.number(task, "parts"))
+        ]
+        missing = [p.name for p in paths if not p.exists()]
+        if missing:
+            raise ValueError(f"the broadcast's spooled parts {missing} are missing")
+        return paths
+
+    def _pull(self, task: T.Task) -> T.Task:
+        """The next window of an upload spooled by the last work task."""
+        ident = parts.check_id(T.one(task, "upload-id"), "upload-id")
+        path = parts.upload_spool(self.state_dir, ident)
+        if not path.exists():
+            raise ValueError(f"no spooled upload {ident!r}: its work task ran elsewhere or ended")
+        window, nxt = parts.read(path, T.number(task, "offset"), T.number(task, "budget"))
+        if nxt is None:
+            path.unlink(missing_ok=True)
+            return {"upload": window}
+        return {"upload": window, "offset": T.num(nxt)}
 
 
 def _action(task: T.Task) -> int | None:

@@ -3,8 +3,9 @@
 Flower and NVFlare do not let a site call the server: the server sends a site a task and
 waits for its reply. Under them the server's driver (``runtimes/push/server.py``) makes the calls a
 gRPC site would make on its behalf and ships the messages the site needs (its session, the
-round plan, the broadcast's chunks) in one task; the site (``runtimes/push/site.py``) answers
-with the messages it would have sent (its registration, or its upload stream). Every
+round plan, the broadcast's chunks) in a task; the site (``runtimes/push/site.py``) answers
+with the messages it would have sent (its registration, or its upload stream). A scope
+bigger than the message budget goes in parts each way (``runtimes/push/parts.py``). Every
 message is the protocol's own serialized bytes, so the bf16 delta a site sends under Flower
 is byte for byte the one it sends over gRPC.
 
@@ -22,6 +23,12 @@ Task = dict[str, bytes | list[bytes]]
 # Task kinds (the "kind" entry).
 JOIN = b"join"  # -> reply "register": RegisterRequest
 WORK = b"work"  # "session", "wait" (+ "download") -> reply "upload": UploadRequest stream
+# Entries of a split scope (runtimes/push/parts.py):
+# - a WORK task's "budget" (U64): the bytes a reply may carry; "download-id" and "parts"
+#   (U64): the broadcast's earlier windows came in that many PART tasks of that id.
+# - a reply's "upload-id" and "offset" (U64): the upload goes on; PULL for the next window.
+PART = b"part"  # "download-id", "part" (U64), "download" -> reply "part": the same number
+PULL = b"pull"  # "upload-id", "offset", "budget" -> reply "upload" (+ "offset" if more)
 
 _MAGIC = b"DVT1"
 _U8 = struct.Struct("<B")
@@ -107,4 +114,18 @@ def many(task: Task, key: str) -> list[bytes]:
     value = task.get(key, [])
     if not isinstance(value, list):
         raise ValueError(f"task entry {key!r} must be a list of messages")
+    return value
+
+
+def num(value: int) -> bytes:
+    """An integer entry (U64)."""
+    return _U64.pack(value)
+
+
+def number(task: Task, key: str) -> int:
+    """Integer entry ``key``; ValueError naming what the task lacks or holds instead."""
+    data = one(task, key)
+    if len(data) != _U64.size:
+        raise ValueError(f"task entry {key!r} must be a U64 ({_U64.size} bytes); got {len(data)}")
+    value: int = _U64.unpack(data)[0]
     return value

@@ -4,6 +4,7 @@ that must agree (the final fp32 master's bytes, rounds.jsonl less its timings)."
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,7 @@ from tests.procs import decent_vla
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "tests" / "numpy_2sites.yaml"
 # Per-round figures that depend on the clock, not on the federation.
 TIMINGS = {"duration_s", "aggregation_s", "broadcast_s", "steps_per_s"}
+KV = re.compile(r"(\w+)=(\d+)")
 
 
 def experiment(
@@ -71,6 +73,19 @@ def figures(out: Path) -> list[dict[str, Any]]:
 def bytes_up(out: Path) -> list[int]:
     """Each round's upload bytes on the wire, all sites together (rounds.jsonl)."""
     return [int(row["bytes_up_wire"]) for row in figures(out)]
+
+
+def split_messages(out: Path) -> dict[str, int]:
+    """The tasks a push runtime's driver sent, by kind (its ``push.messages`` log line):
+    ``part`` and ``pull`` count a scope carried in parts (runtimes/push/parts.py)."""
+    for p in sorted((out / "logs").glob("*.log")):
+        for line in p.read_text(errors="replace").splitlines():
+            if "push.messages" not in line:
+                continue
+            # JSON where we configured the logs; structlog's console form under NVFlare's.
+            event = json.loads(line) if line.startswith("{") else dict(KV.findall(line))
+            return {k: int(event.get(k, 0)) for k in ("join", "work", "part", "pull")}
+    raise AssertionError(f"no push.messages log line under {out / 'logs'}")
 
 
 def tails(out: Path, n: int = 30) -> str:

@@ -16,7 +16,8 @@ from typing import Any
 
 import pytest
 
-from tests.runtimes.equivalence import figures, master, run
+from dvla.runtimes.push import parts
+from tests.runtimes.equivalence import figures, master, run, split_messages, tails
 
 pytest.importorskip("flwr", reason="Flower is the .[flower] extra (make install has it)")
 pytestmark = pytest.mark.loopback
@@ -33,13 +34,21 @@ pytestmark = pytest.mark.loopback
     ids=["fedavg", "fedadam"],
 )
 def test_flower_simulation_matches_local(
-    tmp_path: Path, strategy: dict[str, Any], local_run: Callable[[dict[str, Any]], Path]
+    tmp_path: Path,
+    strategy: dict[str, Any],
+    local_run: Callable[[dict[str, Any]], Path],
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    """With a message budget of 4 KiB: the broadcast and every upload of the numpy scope
+    go in several Flower messages (runtimes/push/parts.py), and nothing else changes."""
     local = local_run(strategy)
+    monkeypatch.setenv(parts.ENV, "4096")
     flower = run(tmp_path, strategy, "flower", "simulation")
     assert master(flower) == master(local)
     assert figures(flower) == figures(local)
     assert len(figures(local)) == 3
+    sent = split_messages(flower)
+    assert sent["part"] == 6 and sent["pull"] > 0, sent
     summary = json.loads((flower / "summary.json").read_text())
     assert summary["completed"] and summary["rounds_completed"] == 3
 
@@ -58,6 +67,11 @@ def test_flower_deployment_matches_local(
     logs = flower / "logs"
     for name in ("flower-superlink.log", "flower-site-0.log", "flower-site-1.log"):
         assert (logs / name).stat().st_size > 0
+    # A ClientApp process per message, one keeper per site: the backend is built once
+    # for the join and the three rounds (runtimes/flower/keeper.py).
+    for site in ("site-0", "site-1"):
+        built = (logs / f"flower-{site}.log").read_text().count('"site.backend_built"')
+        assert built == 1, tails(flower)
     # Everything the run started is gone: the SuperLink and SuperNodes were stopped by PID.
     stopped = [
         json.loads(x)

@@ -21,8 +21,9 @@ import numpy as np
 import pytest
 import yaml
 
+from dvla.runtimes.push import parts
 from tests.procs import child_env, decent_vla
-from tests.runtimes.equivalence import experiment, figures, master, tails
+from tests.runtimes.equivalence import experiment, figures, master, split_messages, tails
 
 pytest.importorskip("nvflare", reason="NVIDIA FLARE is the .[nvflare] extra (make install has it)")
 
@@ -83,13 +84,20 @@ def test_both_ends_read_the_same_message() -> None:
     ids=["fedavg", "fedadam"],
 )
 def test_nvflare_simulator_matches_local(
-    tmp_path: Path, strategy: dict[str, Any], via: str, local_run: Callable[[dict[str, Any]], Path]
+    tmp_path: Path,
+    strategy: dict[str, Any],
+    via: str,
+    local_run: Callable[[dict[str, Any]], Path],
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """FedAvg through run_nvflare itself, FedAdam through `decent-vla run` (the launcher
-    starts dvla.runtimes.nvflare.launch as the run's one child process)."""
+    starts dvla.runtimes.nvflare.launch as the run's one child process). With a message
+    budget of 4 KiB: the scope goes in several NVFlare tasks each way
+    (runtimes/push/parts.py), and nothing else changes."""
     from dvla.runtimes.nvflare.launch import run_nvflare
 
     local = local_run(strategy)
+    monkeypatch.setenv(parts.ENV, "4096")
     out = tmp_path / "run-nvflare"
     path = experiment(tmp_path, strategy, "nvflare", "simulation")
     if via == "api":
@@ -105,6 +113,8 @@ def test_nvflare_simulator_matches_local(
     assert len(figures(local)) == 3
     assert json.loads((out / "server" / "nvflare_outcome.json").read_text())["done"]
     assert sorted(p.name for p in (out / "sites").iterdir()) == ["site-0", "site-1"]
+    sent = split_messages(out)
+    assert sent["part"] == 6 and sent["pull"] > 0, sent
 
 
 # A POC server and two clients (about 30 s): in make test-runtimes, beside the POC's
