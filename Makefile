@@ -68,7 +68,7 @@ proto: $(STAMP) ## regenerate the Python code of proto/dvla/v1
 	$(PY) -m grpc_tools.protoc -Iproto --python_out=proto --pyi_out=proto \
 	    --grpc_python_out=proto proto/dvla/v1/federation.proto
 
-bench: $(STAMP) ## benchmarks: bf16 kernels, transport, strategies, launcher, runtimes, backend, hostile peers, links, privacy (figures only)
+bench: $(STAMP) ## benchmarks: bf16 kernels, transport, strategies, launcher, runtimes, backend, hostile peers, links, privacy, lossless codecs (figures only)
 	$(PY) bench/bf16_kernels.py
 	$(PY) bench/transport.py
 	$(PY) bench/strategies.py
@@ -78,6 +78,7 @@ bench: $(STAMP) ## benchmarks: bf16 kernels, transport, strategies, launcher, ru
 	$(PY) bench/hostile.py
 	$(PY) bench/link_round.py
 	$(PY) bench/privacy.py --out bench/results/privacy.md
+	$(PY) bench/codec_lossless.py --out bench/results/codec_lossless.md
 
 bench-paper: $(STAMP) ## the paper's payloads (0.39 B, 1.62 B; the site path at 3.35 B) and the cost curves (an hour)
 	$(PY) bench/transport.py --params 0.39e9 1.62e9 --rounds 3

@@ -3,7 +3,7 @@ system's own deployment runtime on loopback, 2 clients that train instantly. Pri
 table and writes it to bench/results/peer_flower.md; asserts nothing.
 
     python bench/peer_flower.py [--params 100e6 300e6] [--rounds 3]
-                                [--skip-flower] [--skip-dvla] [--no-relay]
+                                [--skip-flower] [--skip-dvla] [--skip-ceiling] [--no-relay]
 
 Flower 1.42.0 (bench/flower_runtime.py) runs from its own venv, .dvla/flower-peer, made
 on first use with pyenv's Python 3.12.1: one flower-superlink and two flower-supernodes,
@@ -19,6 +19,12 @@ ServerApp or ClientApp processes it spawns), summed at each 0.2 s sample, the la
 sum kept (each process's own VmHWM is printed too). s/round comes from the servers' own
 stamps (Flower's ServerApp, dvla's round.opened events); steady state from round 3, as
 in transport.py. A dvla round's phases come from its server's and sites' logs.
+
+The ceiling (issue 30 item 3): after each dvla case, bench/grpc_ceiling.py moves that
+case's wire bytes per round (each site's download, then its upload, the sites at once) in
+messages of its mean chunk size, over raw gRPC streams between a server process and 2
+client processes, with dvla's channel options: what this machine's gRPC can do at best
+with those bytes. dvla's round and its transfer phase are reported against it.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from flower_runtime import SITES, TreeWatch, flower_case, flower_venv, say, tail
+from grpc_ceiling import ceiling_round
 from transport import STEADY_ROUND, _mean, federation_round
 
 from dvla.common.logs import read_json_events
@@ -115,10 +122,26 @@ def dvla_case(params: int, rounds: int) -> dict[str, Any]:
         "server_mb": got["peak_rss_mb"],
         "site_mb": got["site_rss_mb"],
         "all_mb": watch.all / 1024,
+        # Process CPU seconds of a steady round, server and sites together (robust to load).
+        "cpu_s_round": got["server_cpu_s"] + SITES * got["site_cpu_s"],
+        "server_cpu_s": got["server_cpu_s"],
+        "site_cpu_s": got["site_cpu_s"],
+        "wire_down_round": got["wire_down_round"],
+        "wire_up_round": got["wire_up_round"],
+        "chunks_per_stream": -(-2 * params // got["chunk_size_bytes"]),  # bf16 raw bytes
         "server_largest": f"dvla-server {got['peak_rss_mb']:.0f}",
         "site_largest": f"site {got['site_rss_mb']:.0f} (anon {got['site_anon_mb']:.0f})",
         "phases": phases,
     }
+
+
+def ceiling_case(dvla: dict[str, Any], repeats: int = 3) -> dict[str, Any]:
+    """Raw gRPC moving the dvla case's wire bytes per round (bench/grpc_ceiling.py): per
+    site its share of each direction, in messages of the mean wire chunk."""
+    down = int(dvla["wire_down_round"] / SITES)
+    up = int(dvla["wire_up_round"] / SITES)
+    chunk = max(1, int((down + up) / (2 * dvla["chunks_per_stream"])))
+    return ceiling_round(down, up, chunk, SITES, repeats)
 
 
 def _follow_rounds(path: Path, params: int, rounds: int, fed: threading.Thread) -> None:
@@ -216,12 +239,41 @@ def report(results: dict[int, dict[str, Any]], rounds: int) -> list[str]:
             "of their resident sets at one sample, MiB):", ""]  # fmt: skip
     for params, got in results.items():
         for system, r in got.items():
+            if system == "ceiling":
+                continue
             out.append(
                 f"- {params / 1e6:.0f} M {system}: run {r['wall_s']:.0f} s; server side: "
                 f"largest {r['server_largest']}; site side: largest {r['site_largest']}; "
                 f"all processes {r['all_mb']:.0f}"
             )
-    return out + _phase_table(results)
+    return out + _ceiling_table(results) + _phase_table(results)
+
+
+def _ceiling_table(results: dict[int, dict[str, Any]]) -> list[str]:
+    runs = [(p, got["dvla"], got["ceiling"]) for p, got in results.items() if "ceiling" in got]
+    if not runs:
+        return []
+    out = ["", "dvla against this machine's ceiling: raw gRPC streams moving the round's wire "
+           "bytes (each site's download, then its upload, both sites at once; messages of "
+           "dvla's mean wire chunk; server and 2 clients in processes of their own; median "
+           "of 3 rounds, after a warm-up). CPU-s: process CPU time of all the processes per "
+           "(steady) round.", "",
+           "| params | wire MB/round | chunk MB | raw gRPC s/round | raw gRPC GB/s "
+           "| raw gRPC CPU-s/round | dvla s/round (steady) | dvla/ceiling (steady) "
+           "| dvla opened -> last commit (steady) | that/ceiling | dvla CPU-s/round "
+           "(server + 2 sites) |",
+           "|" + "---|" * 11]  # fmt: skip
+    for params, v, c in runs:
+        sites = v["phases"]["sites"]
+        sites_s = _mean(sites[STEADY_ROUND - 1 :] or sites[-1:])
+        out.append(
+            f"| {params / 1e6:.0f} M | {c['wire_bytes'] / 1e6:.0f} | {c['chunk_bytes'] / 1e6:.2f} "
+            f"| {c['seconds']:.2f} | {c['gbps']:.2f} | {c['cpu_s']:.2f} | {v['round_s']:.2f} "
+            f"| {v['round_s'] / c['seconds']:.1f}x | {sites_s:.2f} "
+            f"| {sites_s / c['seconds']:.1f}x | {v['cpu_s_round']:.2f} "
+            f"({v['server_cpu_s']:.2f} + 2 x {v['site_cpu_s']:.2f}) |"
+        )
+    return out
 
 
 def _phase_table(results: dict[int, dict[str, Any]]) -> list[str]:
@@ -249,6 +301,11 @@ def main() -> int:
     ap.add_argument("--skip-flower", action="store_true")
     ap.add_argument("--skip-dvla", action="store_true")
     ap.add_argument(
+        "--skip-ceiling",
+        action="store_true",
+        help="no raw gRPC ceiling after each dvla case (bench/grpc_ceiling.py)",
+    )
+    ap.add_argument(
         "--no-relay",
         action="store_true",
         help="SuperNodes dial the SuperLink directly (no wire bytes)",
@@ -270,6 +327,10 @@ def main() -> int:
             say(f"dvla {params / 1e6:.0f}M: dvla-server + {SITES} bench sites, {a.rounds} rounds")
             got["dvla"] = dvla_case(params, a.rounds)
             loads.append(os.getloadavg()[0])
+            if not a.skip_ceiling:  # right after its dvla case: about the same load
+                say(f"raw gRPC ceiling {params / 1e6:.0f}M: the dvla round's wire bytes")
+                got["ceiling"] = ceiling_case(got["dvla"])
+                loads.append(os.getloadavg()[0])
     lines = report(results, a.rounds)
     say("\n".join(lines))
     load = (

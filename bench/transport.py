@@ -286,7 +286,7 @@ def federation_round(
     pin: bool = False,
     link: tuple[float, float] | None = None,
     upload_window_bytes: int | None = None,
-    chunk_size_bytes: int = TransferConfig().chunk_size_bytes,
+    chunk_size_bytes: int | None = TransferConfig().chunk_size_bytes,
     download_window_bytes: int | None = None,
 ) -> dict[str, float]:
     """One federation of bench sites. ``site_model``: "auto" (fitting_site_model),
@@ -304,7 +304,8 @@ def federation_round(
         "data": {"partitioning": {"num_clients": num_sites}},
         "fl": {"rounds": rounds, "local_steps": 1},
         "transfer": {
-            "chunk_size_bytes": chunk_size_bytes,
+            # None: left unset (the experiment's default), as a user who sets nothing.
+            **({"chunk_size_bytes": chunk_size_bytes} if chunk_size_bytes else {}),
             "compression": compression,
             **({"upload_window_bytes": upload_window_bytes} if upload_window_bytes else {}),
             **({"download_window_bytes": download_window_bytes} if download_window_bytes else {}),
@@ -359,6 +360,7 @@ def federation_round(
         "server_start_s": server_start_s,
         "site_start_s": min(registered) if registered else float("nan"),
         "delta_spool_s": _mean(e["seconds"] for e in evs if e.get("event") == "delta.spooled"),
+        "chunk_size_bytes": chunk_size_bytes or TransferConfig().chunk_size_bytes,
         **_steady_cpu(work, watch, names, rounds),
     }
 
@@ -388,6 +390,9 @@ def _transfer_figures(
         "agg_gparam_s": _mean(num_sites * params / r["aggregation_s"] / 1e9 for r in last),
         "broadcast_s": _mean(r["broadcast_s"] for r in last),
         "wire_bytes_round": _mean(r["bytes_up_wire"] + r["bytes_down_wire"] for r in rows),
+        # Each direction apart (all sites together): what bench/grpc_ceiling.py moves.
+        "wire_down_round": _mean(r["bytes_down_wire"] for r in rows),
+        "wire_up_round": _mean(r["bytes_up_wire"] for r in rows),
     }
 
 
