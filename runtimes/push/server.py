@@ -168,8 +168,12 @@ class PushDriver:
         def stream() -> Iterator[Any]:
             part = reply
             while True:
-                for data in T.many(part, "upload"):
-                    yield decode_upload_request(data)
+                # Taken out of the task as it is fed: the reply (still referenced by the
+                # step's replies) must not keep its first window while the rest is pulled.
+                window = T.many(part, "upload")[::-1]
+                part.pop("upload", None)
+                while window:  # each message dropped once fed
+                    yield decode_upload_request(window.pop())
                 if "offset" not in part:
                     return
                 part = self._pull(site, T.one(reply, "upload-id"), T.one(part, "offset"))
