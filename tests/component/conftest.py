@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from prometheus_client import CollectorRegistry
 
+from dvla.client.scope_stream import ScopeStream
 from dvla.client.transfer import upload_messages
 from dvla.common.chunkwire import add_federation_servicer, federation_stub
 from dvla.common.codec import StreamFormat, stream_digest
@@ -247,3 +248,17 @@ def site_upload(site: str, token: str, raw: bytes, *, round: int, kind: str) -> 
         metrics={"train_loss": 1.0},
         threads=1,
     )
+
+
+@pytest.fixture
+def digests(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """One entry per full pass over a scope (ScopeStream.f32_digest)."""
+    calls: list[int] = []
+    digest = ScopeStream.f32_digest
+
+    def counted(self: ScopeStream, threads: int = 1) -> bytes:
+        calls.append(1)
+        return digest(self, threads)
+
+    monkeypatch.setattr(ScopeStream, "f32_digest", counted)
+    return calls

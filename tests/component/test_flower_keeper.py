@@ -16,7 +16,6 @@ from typing import Any
 
 import pytest
 
-from dvla.client.scope_stream import ScopeStream
 from dvla.common.config import load_config
 from dvla.runtimes.flower import keeper as K
 from dvla.runtimes.push import tasks as T
@@ -27,20 +26,6 @@ from tests.component.test_push import CONFIG, _masters, sites_send
 from tests.procs import child_env
 
 RUN, NODE = 7, 1234567890123
-
-
-@pytest.fixture
-def digests(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """One entry per full pass over a scope (ScopeStream.f32_digest)."""
-    calls: list[int] = []
-    digest = ScopeStream.f32_digest
-
-    def counted(self: ScopeStream, threads: int = 1) -> bytes:
-        calls.append(1)
-        return digest(self, threads)
-
-    monkeypatch.setattr(ScopeStream, "f32_digest", counted)
-    return calls
 
 
 THREADS: dict[K.Keeper, threading.Thread] = {}  # each keeper's serving thread

@@ -14,7 +14,6 @@ from prometheus_client import CollectorRegistry
 
 from dvla.client.backend import TrainPlan, TrainResult
 from dvla.client.backends.numpy_backend import NumpyBackend
-from dvla.client.scope_stream import ScopeStream
 from dvla.common.config import load_config
 from dvla.runtimes.push import tasks as T
 from dvla.runtimes.push.server import PushDriver, Send, run_federation
@@ -114,19 +113,12 @@ def _masters(server: Path) -> list[bytes]:
 
 
 def test_a_site_takes_its_scope_digest_once_and_answers_as_before(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, digests: list[int]
 ) -> None:
     """Every task of a site reuses its daemon: the scope's fp32 digest (a full pass over
     the scope) is taken once per site for the whole run, not once per task, and every
     round's master is byte for byte the one of sites that build a daemon per task."""
-    calls: list[int] = []
-    digest = ScopeStream.f32_digest
-
-    def counted(self: ScopeStream, threads: int = 1) -> bytes:
-        calls.append(1)
-        return digest(self, threads)
-
-    monkeypatch.setattr(ScopeStream, "f32_digest", counted)
+    calls = digests  # one entry per full pass (the conftest's fixture)
     exp = load_config(CONFIG)
     sites = {s: TaskSite(s, tmp_path / "kept" / s) for s in ("site-0", "site-1")}
     joins: dict[str, T.Task] = {}
