@@ -72,11 +72,15 @@ class ScopeStream:
         out = np.empty(max(0, stop - start), dtype=np.float32)
         return memoryview(self.read_f32(start, stop, out)).cast("B")
 
+    @property
+    def f32_chunks(self) -> int:
+        """Chunks of the float32 scope (an empty scope is one empty chunk)."""
+        return max(1, -(-self.numel // (self.chunk_size // 4)))
+
     def f32_digest(self, threads: int = 1) -> bytes:
         """stream_digest of the float32 scope, one chunk in memory at a time."""
-        chunks = max(1, -(-self.numel // (self.chunk_size // 4)))
         d = StreamDigest()
-        for raw in ordered_map(self.f32_chunk, range(chunks), threads):
+        for raw in ordered_map(self.f32_chunk, range(self.f32_chunks), threads):
             d.update(raw)  # an empty scope is one empty chunk, as stream_digest has it
         return d.digest()
 

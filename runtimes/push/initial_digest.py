@@ -36,13 +36,12 @@ def cache_key(
         "site": site_id,
         "data": data,
         "backend": backend.name,
-        "manifest": [[t.name, list(t.shape), str(t.dtype)] for t in manifest.tensors],
+        "manifest": manifest.digest(),
         "personal": [list(p) for p in personal],
         "chunk_size_bytes": stream.chunk_size,
     }
     h = hashlib.sha256(json.dumps(parts, sort_keys=True).encode())
-    chunks = max(1, -(-stream.numel // (stream.chunk_size // 4)))
-    for seq in sorted({0, chunks - 1}):
+    for seq in sorted({0, stream.f32_chunks - 1}):
         h.update(stream.f32_chunk(seq))
     return h.hexdigest()
 

@@ -27,6 +27,7 @@ import re
 import struct
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 # Well below Flower's 2 GiB cap: the server side's bound is master + 1 GB, and a step has a
 # window of every site out at once (and the framework copies a message once or twice).
@@ -80,26 +81,36 @@ def write(path: Path, messages: Iterable[bytes]) -> int:
     return n
 
 
+def _length(f: BinaryIO, path: Path, pos: int) -> int | None:
+    """The length of the message whose prefix starts at byte ``pos``; None at the end."""
+    head = f.read(_LEN.size)
+    if not head:
+        return None
+    if len(head) != _LEN.size:
+        raise ValueError(f"{path.name} is cut short at byte {pos}")
+    n: int = _LEN.unpack(head)[0]
+    return n
+
+
+def _body(f: BinaryIO, path: Path, pos: int, n: int) -> bytes:
+    data = f.read(n)
+    if len(data) != n:
+        raise ValueError(f"{path.name} is cut short in a message at byte {pos}")
+    return data
+
+
 def read(path: Path, offset: int = 0, budget: int | None = None) -> tuple[list[bytes], int | None]:
     """The messages of ``path`` from byte ``offset``: all of them, or a window of at most
     ``budget`` bytes (at least one message); and the offset of the next, None at the end."""
     out: list[bytes] = []
     size = 0
-    total = path.stat().st_size
     with open(path, "rb") as f:
         f.seek(offset)
         pos = offset
-        while pos < total:
-            head = f.read(_LEN.size)
-            if len(head) != _LEN.size:
-                raise ValueError(f"{path.name} is cut short at byte {pos}")
-            (n,) = _LEN.unpack(head)
+        while (n := _length(f, path, pos)) is not None:
             if out and budget is not None and size + n > budget:
                 return out, pos
-            data = f.read(n)
-            if len(data) != n:
-                raise ValueError(f"{path.name} is cut short in a message at byte {pos}")
-            out.append(data)
+            out.append(_body(f, path, pos, n))
             size += n
             pos += _LEN.size + n
     return out, None
@@ -109,14 +120,10 @@ def iterate(paths: Iterable[Path]) -> Iterator[bytes]:
     """Every message of ``paths`` in order, one message in memory at a time."""
     for path in paths:
         with open(path, "rb") as f:
-            while head := f.read(_LEN.size):
-                if len(head) != _LEN.size:
-                    raise ValueError(f"{path.name} is cut short")
-                (n,) = _LEN.unpack(head)
-                data = f.read(n)
-                if len(data) != n:
-                    raise ValueError(f"{path.name} is cut short in a message")
-                yield data
+            pos = 0
+            while (n := _length(f, path, pos)) is not None:
+                yield _body(f, path, pos, n)
+                pos += _LEN.size + n
 
 
 def download_part(state_dir: Path, ident: str, part: int) -> Path:

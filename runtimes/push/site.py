@@ -130,10 +130,8 @@ class TaskTransport:
         if not self.spooled:
             return {"upload": self.sent}
         assert self.upload_spool is not None
-        window, nxt = parts.read(self.upload_spool, 0, T.number(self.task, "budget"))
-        reply: T.Task = {"upload": window, "upload-id": self.upload_spool.name[3:].encode()}
-        if nxt is not None:
-            reply["offset"] = T.num(nxt)
+        reply = _window(self.upload_spool, 0, T.number(self.task, "budget"))
+        reply["upload-id"] = self.upload_spool.name[3:].encode()
         return reply
 
     def close(self) -> None:
@@ -308,11 +306,17 @@ class TaskSite:
         path = parts.upload_spool(self.state_dir, ident)
         if not path.exists():
             raise ValueError(f"no spooled upload {ident!r}: its work task ran elsewhere or ended")
-        window, nxt = parts.read(path, T.number(task, "offset"), T.number(task, "budget"))
-        if nxt is None:
-            path.unlink(missing_ok=True)
-            return {"upload": window}
-        return {"upload": window, "offset": T.num(nxt)}
+        return _window(path, T.number(task, "offset"), T.number(task, "budget"))
+
+
+def _window(path: Path, offset: int, budget: int) -> T.Task:
+    """A window of the upload spooled at ``path`` from byte ``offset``, with the offset
+    of the next; the spool is removed once its last window is out."""
+    window, nxt = parts.read(path, offset, budget)
+    if nxt is None:
+        path.unlink(missing_ok=True)
+        return {"upload": window}
+    return {"upload": window, "offset": T.num(nxt)}
 
 
 def _action(task: T.Task) -> int | None:
