@@ -705,8 +705,8 @@ class TopKCodecConfig(PluginConfig):
 
 
 # ---------------------------------------------------------------------------- transfer
-# The smallest upload window transfer.upload_window_bytes' sizing picks, and its old
-# fixed default (common/wire.py says why; common/link_sizing.py sizes it).
+# transfer.upload_window_bytes' old fixed default (common/wire.py says why;
+# common/link_sizing.py sizes it now, 1-16 MiB).
 UPLOAD_WINDOW_BYTES = 4 * MiB
 
 
@@ -727,11 +727,11 @@ class TransferConfig(_Strict):
     # stream window, common/wire.py). A link moves at most this much per round trip, so
     # it should cover the sites' bandwidth-delay product (1 Gbit/s at 40 ms RTT: 5 MB).
     # Each open upload may hold this much in the server's memory. None: sized from the
-    # server's memory, 64 MiB shared by the experiment's sites within 4-16 MiB (2 sites:
-    # 16 MiB; 16 or more: 4 MiB; common/link_sizing.py). Both windows are left out of the
-    # dump when unset: the hash of an experiment that does not set them stays what it was,
-    # and a site of the previous version (which refuses keys it does not know) still
-    # takes its config.
+    # server's memory, 32 MiB shared by the experiment's sites within 1-16 MiB (2 sites:
+    # 16 MiB; 8: 4 MiB; 32 or more: 1 MiB; common/link_sizing.py). Both windows are left
+    # out of the dump when unset: the hash of an experiment that does not set them stays
+    # what it was, and a site of the previous version (which refuses keys it does not
+    # know) still takes its config.
     upload_window_bytes: int | None = Field(
         None, ge=64 * 1024, le=256 * MiB, exclude_if=lambda v: v is None
     )

@@ -16,8 +16,11 @@ common/wire.py). So each window is sized within bounds:
   is made; client/transport.py), only ever upwards, so a site re-dials at most twice.
 - the server's upload window (one HTTP/2 setting for every connection, fixed when the
   server starts, before any site has measured anything) from its memory: a budget of
-  ``UPLOAD_BUDGET_BYTES`` shared by the experiment's sites, within the same bounds
-  (``upload_window_for``). Two sites get 16 MiB each; from 16 sites on, 4 MiB (today's).
+  ``UPLOAD_BUDGET_BYTES`` shared by the experiment's sites, between
+  ``MIN_UPLOAD_WINDOW_BYTES`` and ``MAX_WINDOW_BYTES`` (``upload_window_for``). Two sites
+  get 16 MiB each, 8 sites 4 MiB, from 32 sites on 1 MiB. At 32 sites on loopback (10 M,
+  5 runs each) 1 MiB windows took the server's peak RSS to 540-642 MB over its master
+  where 4 MiB gave 631-700 MB, with rounds no slower (3.8-4.3 s against 3.9-4.8 s).
 
 Pure functions, no gRPC: tests/unit/test_transfer_sizing.py pins them.
 """
@@ -28,15 +31,19 @@ import math
 from collections import deque
 
 MiB = 1 << 20
-# The smallest window either side sizes: today's fixed upload window, which nearly covers
-# 1 Gbit/s at 40 ms RTT and kept the 32-site server's RSS within bounds (common/wire.py).
+# The smallest download window a site sizes: the former fixed upload window, which nearly
+# covers 1 Gbit/s at 40 ms RTT (common/wire.py).
 MIN_WINDOW_BYTES = 4 * MiB
 # The largest: two BDPs of 1 Gbit/s at 40 ms (10 MB), rounded up. Past it the link is
 # rarely the bottleneck on a 2-core site (the decode is), and the server holds up to
 # this much per download it sends behind a slow reader.
 MAX_WINDOW_BYTES = 16 * MiB
-# What the server lets all open uploads buffer together beyond what it has read.
-UPLOAD_BUDGET_BYTES = 64 * MiB
+# What the server lets all open uploads buffer together beyond what it has read, and the
+# least it gives one upload: a stream still moves one whole message per read (gRPC
+# widens the window to the message being read), so a small window costs overlap, not
+# correctness; 1 MiB covers 200 Mbit/s at 40 ms RTT per site.
+UPLOAD_BUDGET_BYTES = 32 * MiB
+MIN_UPLOAD_WINDOW_BYTES = 1 * MiB
 # Windows cover this many BDPs: one for the bytes in flight, one for the receiver's
 # reads (gRPC hands over whole messages) and the probe's slack.
 BDP_FACTOR = 2
@@ -79,13 +86,13 @@ def window_for_path(
 def upload_window_for(
     sites: int,
     budget: int = UPLOAD_BUDGET_BYTES,
-    lo: int = MIN_WINDOW_BYTES,
+    lo: int = MIN_UPLOAD_WINDOW_BYTES,
     hi: int = MAX_WINDOW_BYTES,
 ) -> int:
     """The server's upload window with ``sites`` uploading at once: the largest power of
-    two whose ``sites`` windows fit in ``budget``, in ``[lo, hi]`` (2 sites: 16 MiB, 8:
-    8 MiB, 16 or more: 4 MiB). Past ``budget / lo`` sites the total grows as ``lo`` per
-    site, as it did with today's fixed window."""
+    two whose ``sites`` windows fit in ``budget``, in ``[lo, hi]`` (2 sites: 16 MiB, 4:
+    8 MiB, 8: 4 MiB, 32 or more: 1 MiB). Past ``budget / lo`` sites the total grows as
+    ``lo`` per site."""
     if sites < 1:
         raise ValueError(f"sites is {sites}; valid: >= 1")
     _check_bounds(lo, hi)

@@ -56,10 +56,9 @@ GRPC_OPTIONS = [
 # The window is the experiment's transfer.upload_window_bytes: a link at a larger
 # bandwidth-delay product needs more (bench/link_round.py: at 1 Gbit/s and 40 ms RTT,
 # 4 MiB windows gave uploads of 0.24 s for 13.4 MB, 8 MiB 0.20 s, 16 MiB 0.19 s).
-# Unset, the server sizes it from its memory: 64 MiB shared by the experiment's sites,
-# 4-16 MiB each (common/link_sizing.upload_window_for), so 32 sites keep 4 MiB windows
-# and the RSS above, and 2 sites get 16 MiB. UPLOAD_WINDOW_BYTES (common/config.py) is
-# the smallest it picks.
+# Unset, the server sizes it from its memory: 32 MiB shared by the experiment's sites,
+# 1-16 MiB each (common/link_sizing.upload_window_for), so 2 sites get 16 MiB and 32
+# sites 1 MiB (peak RSS 540-642 MB over the master in 5 runs, 4 MiB: 631-700 MB).
 
 
 def server_options(upload_window_bytes: int = UPLOAD_WINDOW_BYTES) -> list[tuple[str, int]]:

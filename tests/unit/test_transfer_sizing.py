@@ -11,6 +11,7 @@ import pytest
 from dvla.client.transport import GrpcTransport, _Timed
 from dvla.common.link_sizing import (
     MAX_WINDOW_BYTES,
+    MIN_UPLOAD_WINDOW_BYTES,
     MIN_WINDOW_BYTES,
     PathMeter,
     upload_window_for,
@@ -63,18 +64,19 @@ def test_bounds_out_of_order_are_refused() -> None:
     [
         (1, 16 * MiB),
         (2, 16 * MiB),
-        (4, 16 * MiB),
-        (5, 8 * MiB),
-        (8, 8 * MiB),
-        (16, 4 * MiB),
-        (32, 4 * MiB),
-        (1024, 4 * MiB),
+        (3, 8 * MiB),
+        (4, 8 * MiB),
+        (5, 4 * MiB),
+        (8, 4 * MiB),
+        (16, 2 * MiB),
+        (32, 1 * MiB),
+        (1024, 1 * MiB),
     ],
 )
 def test_the_servers_upload_window_shares_its_budget(sites: int, window: int) -> None:
     assert upload_window_for(sites) == window
     # What all open uploads may buffer stays within the budget until the floor takes over.
-    assert sites * window <= max(64 * MiB, sites * MIN_WINDOW_BYTES)
+    assert sites * window <= max(32 * MiB, sites * MIN_UPLOAD_WINDOW_BYTES)
 
 
 def test_no_sites_is_refused() -> None:
