@@ -46,6 +46,12 @@ RUNTIMES = {
     "local": ("local", None),  # the gRPC runtime, for comparison
 }
 MARK = "DVLA_BENCH_BIG"
+# What the command line of the process holding each runtime's server side contains.
+SERVER_SIDE = {
+    "flower": "dvla.runtimes.flower.launch",
+    "nvflare": "nvflare.private.fed.app.simulator.simulator ",
+    "local": "dvla.server",
+}
 # The bench site in place of the numpy backend, in every Python process of the run.
 SITECUSTOMIZE = """
 import os
@@ -62,6 +68,30 @@ if os.environ.get("DVLA_BENCH_INSTANT"):
     _nb.build = build
 """
 KV = re.compile(r"(\w+)=(\d+)")
+
+
+# With --tracemalloc: the server side's peak of Python-traced memory (numpy arrays, bytes,
+# framework objects; not native buffers such as gRPC's, Ray's or the C allocator's free
+# lists), written every 0.5 s, so the table splits RSS into what Python holds and the rest.
+TRACE_SNIPPET = """
+import os as _os
+_trace_to = _os.environ.get("DVLA_BENCH_TRACE_FILE")
+if _trace_to:
+    _cmd = open("/proc/self/cmdline", "rb").read().replace(b"\\0", b" ").decode()
+    if any(m in _cmd for m in %r):
+        import threading as _th
+        import tracemalloc as _tm
+
+        _tm.start(1)
+
+        def _write_peak():
+            while True:
+                _th.Event().wait(0.5)
+                with open(_trace_to, "w") as _f:
+                    _f.write(str(_tm.get_traced_memory()[1]))
+
+        _th.Thread(target=_write_peak, daemon=True).start()
+"""
 
 
 class Peaks:
@@ -96,11 +126,7 @@ class Peaks:
 
     def server(self, execution: str) -> int:
         """The peak of the process that holds the federation's server side."""
-        want = {
-            "flower": "dvla.runtimes.flower.launch",
-            "nvflare": "nvflare.private.fed.app.simulator.simulator ",
-            "local": "dvla.server",
-        }[execution]
+        want = SERVER_SIDE[execution]
         found = [rss for cmd, rss in self.hwm.values() if want in cmd]
         if not found and execution == "local":
             found = [rss for cmd, rss in self.hwm.values() if "dvla-server" in cmd]
@@ -132,12 +158,16 @@ def _messages(out: Path) -> dict[str, int]:
     return {}
 
 
-def one(name: str, work: Path, params: int, rounds: int, budget: int | None) -> dict[str, Any]:
+def one(
+    name: str, work: Path, params: int, rounds: int, budget: int | None, trace: bool = False
+) -> dict[str, Any]:
     inject = work / "inject"
     inject.mkdir(exist_ok=True)
     (inject / "sitecustomize.py").write_text(
         SITECUSTOMIZE.format(site=str(ROOT / "bench" / "site.py"))
+        + TRACE_SNIPPET % ([*SERVER_SIDE.values(), "dvla-server"],)
     )
+    traced = work / "traced-peak"
     out = work / name
     tag = uuid.uuid4().hex
     env = dict(
@@ -147,6 +177,8 @@ def one(name: str, work: Path, params: int, rounds: int, budget: int | None) -> 
     )
     if budget is not None:
         env["DVLA_PUSH_MESSAGE_BYTES"] = str(budget)
+    if trace:
+        env["DVLA_BENCH_TRACE_FILE"] = str(traced)
     peaks = Peaks(tag)
     t0 = time.monotonic()
     r = subprocess.run(
@@ -168,6 +200,9 @@ def one(name: str, work: Path, params: int, rounds: int, budget: int | None) -> 
         "messages": _messages(out),
         "load": os.getloadavg()[0],
     }
+    if trace:
+        got = traced.read_text() if traced.exists() else ""
+        result["traced_peak_mb"] = int(got) / 2**20 if got.isdigit() else float("nan")
     rows_path = out / "server" / "rounds.jsonl"
     rows = [json.loads(x) for x in rows_path.read_text().splitlines()] if rows_path.exists() else []
     result["rounds_done"] = len(rows)
@@ -178,11 +213,18 @@ def one(name: str, work: Path, params: int, rounds: int, budget: int | None) -> 
     return result
 
 
+def _mb(value: float | None) -> str:
+    """A figure in MB, or "-" where it was not recorded (a process tracemalloc missed)."""
+    return "-" if value is None or value != value else f"{value:.0f}"
+
+
 def _table(results: list[dict[str, Any]], master_mb: float) -> str:
+    traced = any("traced_peak_mb" in x for x in results)
     lines = [
         "| runtime | completed | round s | wall s | server peak RSS MB | over master MB "
-        "| within master + 1 GB | tasks sent (join/work/part/pull) | load at end |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| within master + 1 GB | tasks sent (join/work/part/pull) | load at end |"
+        + (" Python-traced peak MB |" if traced else ""),
+        "|---|---|---|---|---|---|---|---|---|" + ("---|" if traced else ""),
     ]
     for x in results:
         m = x["messages"]
@@ -193,6 +235,7 @@ def _table(results: list[dict[str, Any]], master_mb: float) -> str:
         lines.append(
             f"| {x['name']} | {done} | {x['round_s']:.1f} | {x['wall_s']:.0f} "
             f"| {x['server_peak_mb']:.0f} | {over:.0f} | {ok} | {sent} | {x['load']:.1f} |"
+            + (f" {_mb(x.get('traced_peak_mb'))} |" if traced else "")
         )
     return "\n".join(lines)
 
@@ -214,6 +257,11 @@ def main() -> int:
     )
     ap.add_argument("--out", type=Path, help="write the table to this Markdown file")
     ap.add_argument("--keep", type=Path, help="keep the runs under this directory")
+    ap.add_argument(
+        "--tracemalloc",
+        action="store_true",
+        help="also record the server side's peak of Python-traced memory (slower)",
+    )
     a = ap.parse_args()
     params = int(a.params)
     budget = int(a.message_mib * 2**20) if a.message_mib else None
@@ -229,10 +277,10 @@ def main() -> int:
         if a.keep is not None:
             d = a.keep / name
             d.mkdir(parents=True, exist_ok=False)
-            results.append(one(name, d, params, a.rounds, budget))
+            results.append(one(name, d, params, a.rounds, budget, a.tracemalloc))
         else:
             with tempfile.TemporaryDirectory(prefix="dvla-big-") as t:
-                results.append(one(name, Path(t), params, a.rounds, budget))
+                results.append(one(name, Path(t), params, a.rounds, budget, a.tracemalloc))
         print(json.dumps(results[-1]), flush=True)
     table = _table(results, master_mb)
     print("\n" + table)
@@ -248,7 +296,15 @@ def main() -> int:
             f"master {master_mb:.0f} MB), 2 bench sites (mapped-file models, instant "
             f"training), {a.rounds} round(s), message budget {used / 2**20:.0f} MiB.\n"
             f"Server peak RSS: VmHWM of the process holding the federation (Flower: the "
-            f"launch process with the simulation engine; NVFlare: the simulator process).\n\n"
+            f"launch process with the simulation engine; NVFlare: the simulator process)."
+            + (
+                " Python-traced peak: tracemalloc's peak in that process (arrays, bytes and"
+                " framework objects; the rest of the RSS is native: the frameworks' C++"
+                " buffers and the C allocator's free lists)."
+                if a.tracemalloc
+                else ""
+            )
+            + "\n\n"
             f"{table}\n"
         )
     return 0
