@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import subprocess
@@ -46,11 +47,12 @@ RUNTIMES = {
     "local": ("local", None),  # the gRPC runtime, for comparison
 }
 MARK = "DVLA_BENCH_BIG"
-# What the command line of the process holding each runtime's server side contains.
+# What the command line of the process holding each runtime's server side contains (any
+# one of them).
 SERVER_SIDE = {
-    "flower": "dvla.runtimes.flower.launch",
-    "nvflare": "nvflare.private.fed.app.simulator.simulator ",
-    "local": "dvla.server",
+    "flower": ("dvla.runtimes.flower.launch",),
+    "nvflare": ("nvflare.private.fed.app.simulator.simulator ",),
+    "local": ("dvla.server", "dvla-server"),
 }
 # The bench site in place of the numpy backend, in every Python process of the run.
 SITECUSTOMIZE = """
@@ -127,9 +129,7 @@ class Peaks:
     def server(self, execution: str) -> int:
         """The peak of the process that holds the federation's server side."""
         want = SERVER_SIDE[execution]
-        found = [rss for cmd, rss in self.hwm.values() if want in cmd]
-        if not found and execution == "local":
-            found = [rss for cmd, rss in self.hwm.values() if "dvla-server" in cmd]
+        found = [rss for cmd, rss in self.hwm.values() if any(m in cmd for m in want)]
         return max(found, default=0)
 
 
@@ -165,7 +165,7 @@ def one(
     inject.mkdir(exist_ok=True)
     (inject / "sitecustomize.py").write_text(
         SITECUSTOMIZE.format(site=str(ROOT / "bench" / "site.py"))
-        + TRACE_SNIPPET % ([*SERVER_SIDE.values(), "dvla-server"],)
+        + TRACE_SNIPPET % ([m for markers in SERVER_SIDE.values() for m in markers],)
     )
     traced = work / "traced-peak"
     out = work / name
@@ -215,7 +215,7 @@ def one(
 
 def _mb(value: float | None) -> str:
     """A figure in MB, or "-" where it was not recorded (a process tracemalloc missed)."""
-    return "-" if value is None or value != value else f"{value:.0f}"
+    return "-" if value is None or math.isnan(value) else f"{value:.0f}"
 
 
 def _table(results: list[dict[str, Any]], master_mb: float) -> str:
