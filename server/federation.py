@@ -134,6 +134,7 @@ class Federation:
         self._stopping = False
         # The full disk a request met (``halt``): the server stops on it with exit 6.
         self.halted: OSError | None = None
+        self.halted_at: float | None = None  # on self.clock
         # A restarted server knows no leases: every site gets lease_s from the start to
         # come back before a round counts it as lost.
         self.started_at = clock()
@@ -653,9 +654,27 @@ class Federation:
         with self._cond:
             if self.halted is None:
                 self.halted = err
+                self.halted_at = self.clock()
                 log.error("server.disk_full", error=str(err), path=err.filename)
             self._stopping = True
             self._cond.notify_all()
+
+    def linger_after_halt(
+        self, linger_s: float, sleep: Callable[[float], None] = time.sleep
+    ) -> None:
+        """Wait until ``linger_s`` have passed since the halt (none: return now), for the
+        refusal that halted to reach its site before the server closes its connection.
+
+        An upload is refused while the site still streams its chunks. A socket closed
+        with those chunks unread answers them with a TCP reset, and the reset discards
+        the refusal the site had not read yet: the site would hear "Stream removed"
+        instead of why. Keeping the connection open a moment lets gRPC read and drop the
+        rest (what HTTP servers call a lingering close)."""
+        if self.halted_at is None:
+            return
+        left = self.halted_at + linger_s - self.clock()
+        if left > 0:
+            sleep(left)
 
     # ------------------------------------------------------------------ coordinator API
     # The coordinator drives the rounds through these; it never takes the condition.

@@ -48,6 +48,10 @@ from dvla.server.servicer import FederationServicer
 
 log = structlog.get_logger("dvla.server")
 
+# How long a server that met a full disk keeps its connections open after the refusal,
+# for the refused site to read why (Federation.linger_after_halt).
+HALT_LINGER_S = 1.0
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dvla-server", description=__doc__)
@@ -286,6 +290,7 @@ def _run(
     finally:
         state.draining("shutting down")
         fed.stop()  # long polls answer now, not at their deadline (a failed checkpoint)
+        fed.linger_after_halt(HALT_LINGER_S)
         server.stop(grace=2.0).wait()
     if fed.halted is not None:  # a request met a full disk: exit 6 (main)
         raise fed.halted
