@@ -27,6 +27,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 COLUMNS = [
     ("params", "params"),
     ("sites", "sites"),
+    ("chunk_mib", "chunk MiB"),
     ("round_s", "round s (steady)"),
     ("round_all_s", "round s (all rounds)"),
     ("peak_rss_mb", "server peak RSS MB"),
@@ -43,6 +44,7 @@ def measure(params: int, sites: int, rounds: int) -> dict[str, float]:
         r = federation_round(params, rounds, Path(d), sites)
     row = {"params": float(params), "sites": float(sites), **r}
     row["wire_mb_round"] = r["wire_bytes_round"] / 1e6
+    row["chunk_mib"] = r["chunk_size_bytes"] / 2**20  # sized from the sites (link_sizing)
     return row
 
 
@@ -63,7 +65,8 @@ def write_table(rows: list[dict[str, float]], stem: str, title: str) -> None:
         "A bench site holds its model in anonymous memory where every site's float32 model "
         "and the master fit in half the RAM; a size marked (file) holds it in a mapped file, "
         "whose dirty pages are written back every round (slower: at 100 M, 2.8 s a round "
-        "against 2.2 s in memory).",
+        "against 2.2 s in memory). Chunk: transfer.chunk_size_bytes as sized from the "
+        "sites when unset (common/link_sizing.py).",
         "",
         "| " + " | ".join(h for _, h in COLUMNS) + " |",
     ]
@@ -71,8 +74,8 @@ def write_table(rows: list[dict[str, float]], stem: str, title: str) -> None:
     for r in rows:
         params, sites = int(r["params"]), int(r["sites"])
         model = " (file)" if fitting_site_model(params, sites) == "file" else ""
-        cells = [f"{r['params'] / 1e6:.0f} M{model}", f"{r['sites']:.0f}"]
-        cells += [f"{r[k]:.2f}" if k.endswith("_s") else f"{r[k]:.0f}" for k in keys[2:]]
+        cells = [f"{r['params'] / 1e6:.0f} M{model}", f"{r['sites']:.0f}", f"{r['chunk_mib']:g}"]
+        cells += [f"{r[k]:.2f}" if k.endswith("_s") else f"{r[k]:.0f}" for k in keys[3:]]
         lines.append("| " + " | ".join(cells) + " |")
     (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
 

@@ -55,7 +55,7 @@ LINKS = [("loopback", None), ("1 Gbit/s, 40 ms RTT", (1e9, 0.020)),
          ("10 Gbit/s, 2 ms RTT", (10e9, 0.001))]  # fmt: skip
 ROUND_TRIPS = 3
 MIN_WINDOW = UPLOAD_WINDOW_BYTES  # transfer.upload_window_bytes' default
-DEFAULT_CHUNK = TransferConfig().chunk_size_bytes  # transfer.chunk_size_bytes' default
+DEFAULT_CHUNK = TransferConfig().chunk_size_bytes  # transfer.chunk_size_bytes at 2 sites
 LINK_CHUNK = 1 << 20
 
 
@@ -132,7 +132,7 @@ def dvla_case(
         "upload_s": fig["upload_s"],
         "window": window,
         "down_window": down,
-        "chunk": chunk or DEFAULT_CHUNK,
+        "chunk": fig["chunk_size_bytes"],  # as sized when unset
     }
 
 

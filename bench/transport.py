@@ -31,7 +31,7 @@ import grpc
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from dvla.common.config import TransferConfig
+from dvla.common.config import parse_config
 from dvla.common.logs import read_json_events
 from dvla.common.supervisor import Child, Supervisor
 from dvla.common.wire import CLIENT_CHANNEL_OPTIONS, SERVER_OPTIONS
@@ -286,7 +286,7 @@ def federation_round(
     pin: bool = False,
     link: tuple[float, float] | None = None,
     upload_window_bytes: int | None = None,
-    chunk_size_bytes: int | None = TransferConfig().chunk_size_bytes,
+    chunk_size_bytes: int | None = None,
     download_window_bytes: int | None = None,
 ) -> dict[str, float]:
     """One federation of bench sites. ``site_model``: "auto" (fitting_site_model),
@@ -295,7 +295,8 @@ def federation_round(
     every core. ``link``: each site reaches the server through a link emulator of its
     own (bench/link.py: rate in bit/s, one-way delay in s). ``upload_window_bytes``: the
     experiment's transfer.upload_window_bytes (default: the schema's); likewise
-    ``download_window_bytes`` (None: the sites' windows are grown by gRPC's probe)."""
+    ``download_window_bytes`` (None: the sites' windows are grown by gRPC's probe), and
+    ``chunk_size_bytes`` (None: sized from the sites, common/link_sizing.py)."""
     if site_model == "auto":
         site_model = fitting_site_model(params, num_sites)
     cfg = {
@@ -360,7 +361,7 @@ def federation_round(
         "server_start_s": server_start_s,
         "site_start_s": min(registered) if registered else float("nan"),
         "delta_spool_s": _mean(e["seconds"] for e in evs if e.get("event") == "delta.spooled"),
-        "chunk_size_bytes": chunk_size_bytes or TransferConfig().chunk_size_bytes,
+        "chunk_size_bytes": parse_config(cfg).transfer.chunk_size_bytes,  # as sized
         **_steady_cpu(work, watch, names, rounds),
     }
 

@@ -715,7 +715,11 @@ class TransferConfig(_Strict):
     # privacy section says it): the delta stream is then masked words.
     _masked: bool = PrivateAttr(False)
     # Raw bytes per chunk of every stream; each chunk is compressed, checksummed and
-    # committed on its own, and a broken transfer resumes at the chunk it lacks.
+    # committed on its own, and a broken transfer resumes at the chunk it lacks. Unset:
+    # sized from the experiment's sites (common/link_sizing.py): 4 MiB up to 8 sites,
+    # 2 MiB at 16, 1 MiB from 32 on, since the server holds one chunk per open upload.
+    # The sized value is part of the dump, so an experiment of up to 8 sites hashes as
+    # it did when the default was a fixed 4 MiB.
     chunk_size_bytes: int = Field(4 * MiB, ge=4096, le=MAX_CHUNK_SIZE_BYTES)
     # Each chunk's compression: zstd over its byte planes (the smallest on bf16 deltas),
     # plain zstd, or none.
@@ -887,6 +891,7 @@ class ExperimentConfig(_Strict):
         self._check_sites()
         self._check_site_sources()
         self._check_privacy()
+        self._size_chunks()
         if self.privacy.secagg and not self.transfer._masked:
             masked = self.transfer.model_copy()
             masked._masked = True
@@ -898,6 +903,18 @@ class ExperimentConfig(_Strict):
                 "data.site_sources may name each site's instead)"
             )
         return self
+
+    def _size_chunks(self) -> None:
+        """transfer.chunk_size_bytes, left unset: sized from the sites (frozen: set once,
+        here, before anything reads it)."""
+        if "chunk_size_bytes" in self.transfer.model_fields_set:
+            return
+        from dvla.common.link_sizing import chunk_size_for
+
+        sized = chunk_size_for(self.num_clients)
+        if sized != self.transfer.chunk_size_bytes:
+            transfer = self.transfer.model_copy(update={"chunk_size_bytes": sized})
+            object.__setattr__(self, "transfer", transfer)
 
     def _check_privacy(self) -> None:
         from dvla.common.plugins import registry

@@ -22,6 +22,16 @@ common/wire.py). So each window is sized within bounds:
   5 runs each) 1 MiB windows took the server's peak RSS to 540-642 MB over its master
   where 4 MiB gave 631-700 MB, with rounds no slower (3.8-4.3 s against 3.9-4.8 s).
 
+- the chunk size (``transfer.chunk_size_bytes``) from the experiment's site count, when
+  the experiment does not set it (``chunk_size_for``): every party cuts every stream the
+  same way and the digests follow the cut, so the size is fixed by the config itself, not
+  measured. A window bounds what waits in the transport, but gRPC reads each upload one
+  whole message (one chunk) at a time, and the server holds the message each open upload
+  is at: at 32 sites on loopback (10 M, 5 runs each, 1 MiB windows) 4 MiB chunks took the
+  server's peak RSS to 540-642 MB over its master, 1 MiB chunks to 374-381 MB. Up to 8
+  sites the chunk stays 4 MiB (the loopback round's per-chunk costs), 16 sites get 2 MiB,
+  32 or more 1 MiB.
+
 Pure functions, no gRPC: tests/unit/test_transfer_sizing.py pins them.
 """
 
@@ -44,6 +54,12 @@ MAX_WINDOW_BYTES = 16 * MiB
 # correctness; 1 MiB covers 200 Mbit/s at 40 ms RTT per site.
 UPLOAD_BUDGET_BYTES = 32 * MiB
 MIN_UPLOAD_WINDOW_BYTES = 1 * MiB
+# The chunks all open uploads hold at once, and the bounds of the sized chunk size: 4 MiB,
+# the chunk every experiment up to 8 sites keeps (a smaller one costs the loopback round
+# per-chunk work), down to 1 MiB from 32 sites on.
+CHUNK_BUDGET_BYTES = 32 * MiB
+MIN_SIZED_CHUNK_BYTES = 1 * MiB
+MAX_SIZED_CHUNK_BYTES = 4 * MiB
 # Windows cover this many BDPs: one for the bytes in flight, one for the receiver's
 # reads (gRPC hands over whole messages) and the probe's slack.
 BDP_FACTOR = 2
@@ -99,6 +115,16 @@ def upload_window_for(
     share = budget // sites
     fit = 1 << (share.bit_length() - 1) if share >= 1 else 1
     return min(hi, max(lo, fit))
+
+
+def chunk_size_for(sites: int) -> int:
+    """The chunk size of an experiment of ``sites`` sites that does not set one: the
+    largest power of two whose ``sites`` chunks fit in ``CHUNK_BUDGET_BYTES``, in
+    ``[MIN_SIZED_CHUNK_BYTES, MAX_SIZED_CHUNK_BYTES]`` (up to 8 sites: 4 MiB; 16: 2 MiB;
+    32 or more: 1 MiB)."""
+    return upload_window_for(
+        sites, CHUNK_BUDGET_BYTES, MIN_SIZED_CHUNK_BYTES, MAX_SIZED_CHUNK_BYTES
+    )
 
 
 class PathMeter:

@@ -3,17 +3,20 @@ server's sites, to a window within bounds."""
 
 from __future__ import annotations
 
+import json
 import types
 
 import grpc
 import pytest
 
 from dvla.client.transport import GrpcTransport, _Timed
+from dvla.common.config import ExperimentConfig, parse_config
 from dvla.common.link_sizing import (
     MAX_WINDOW_BYTES,
     MIN_UPLOAD_WINDOW_BYTES,
     MIN_WINDOW_BYTES,
     PathMeter,
+    chunk_size_for,
     upload_window_for,
     window_for_path,
 )
@@ -149,3 +152,37 @@ def test_a_site_redials_only_upwards_when_its_path_calls_for_a_larger_window() -
         assert transport.download_window_bytes == 16 * MiB
     finally:
         transport.close()
+
+
+@pytest.mark.parametrize(
+    ("sites", "chunk"),
+    [(1, 4 * MiB), (2, 4 * MiB), (8, 4 * MiB), (9, 2 * MiB), (16, 2 * MiB), (17, MiB),
+     (32, MiB), (1024, MiB)],
+)  # fmt: skip
+def test_the_chunk_size_shrinks_with_the_sites(sites: int, chunk: int) -> None:
+    assert chunk_size_for(sites) == chunk
+
+
+def _experiment(sites: int, **transfer: int) -> ExperimentConfig:
+    return parse_config(
+        {
+            "name": "sized",
+            "backend": {"name": "numpy", "shapes": [[1000]]},
+            "data": {"partitioning": {"num_clients": sites}},
+            "transfer": transfer,
+        }
+    )
+
+
+def test_an_experiment_that_sets_no_chunk_size_gets_the_sized_one() -> None:
+    assert _experiment(32).transfer.chunk_size_bytes == MiB
+    assert _experiment(16).transfer.chunk_size_bytes == 2 * MiB
+    # Set by hand, it is kept, whatever the sites.
+    assert _experiment(32, chunk_size_bytes=4 * MiB).transfer.chunk_size_bytes == 4 * MiB
+    # Up to 8 sites the experiment is the one it was with a fixed 4 MiB default: same hash.
+    assert _experiment(8).config_hash() == _experiment(8, chunk_size_bytes=4 * MiB).config_hash()
+    # The sized value travels in the dump: a site that parses the server's config cuts
+    # its streams the same way, and the hash survives the round trip.
+    exp = _experiment(32)
+    again = parse_config(json.loads(exp.canonical_json()))
+    assert again.transfer.chunk_size_bytes == MiB and again.config_hash() == exp.config_hash()
