@@ -27,10 +27,13 @@ common/wire.py). So each window is sized within bounds:
   same way and the digests follow the cut, so the size is fixed by the config itself, not
   measured. A window bounds what waits in the transport, but gRPC reads each upload one
   whole message (one chunk) at a time, and the server holds the message each open upload
-  is at: at 32 sites on loopback (10 M, 5 runs each, 1 MiB windows) 4 MiB chunks took the
-  server's peak RSS to 540-642 MB over its master, 1 MiB chunks to 374-381 MB. Up to 8
-  sites the chunk stays 4 MiB (the loopback round's per-chunk costs), 16 sites get 2 MiB,
-  32 or more 1 MiB.
+  is at: at 32 sites on loopback (10 M, 1 MiB windows) 4 MiB chunks took the server's peak
+  RSS to 540-643 MB over its master (7 runs), 2 MiB chunks to 457-486 MB (5 runs), 1 MiB
+  chunks to 373-388 MB (7 runs). Smaller chunks are more messages per byte: the 32-site
+  round took 4.4-4.9 s with 1 MiB against 3.6-4.0 s with 4 MiB (3 runs each, in turn),
+  a price paid for a bound that does not sit at the target's edge. At 16 sites 2 MiB chunks
+  cost no time (1.40-1.59 s against 1.42-1.52 s) and 375-410 MB against 491-531 MB. Up to
+  8 sites the chunk stays 4 MiB, 16 sites get 2 MiB, 32 or more 1 MiB.
 
 Pure functions, no gRPC: tests/unit/test_transfer_sizing.py pins them.
 """
