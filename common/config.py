@@ -714,6 +714,9 @@ class TransferConfig(_Strict):
     # Set by ExperimentConfig under privacy.secure_aggregation (not a YAML key: the
     # privacy section says it): the delta stream is then masked words.
     _masked: bool = PrivateAttr(False)
+    # Set by ExperimentConfig when chunk_size_bytes was left unset and sized from the
+    # sites to other than the field's default (common/link_sizing.py).
+    _chunk_sized: bool = PrivateAttr(False)
     # Raw bytes per chunk of every stream; each chunk is compressed, checksummed and
     # committed on its own, and a broken transfer resumes at the chunk it lacks. Unset:
     # sized from the experiment's sites (common/link_sizing.py): 4 MiB up to 8 sites,
@@ -914,6 +917,7 @@ class ExperimentConfig(_Strict):
         sized = chunk_size_for(self.num_clients)
         if sized != self.transfer.chunk_size_bytes:
             transfer = self.transfer.model_copy(update={"chunk_size_bytes": sized})
+            transfer._chunk_sized = True
             object.__setattr__(self, "transfer", transfer)
 
     def _check_privacy(self) -> None:

@@ -395,6 +395,9 @@ class Coordinator:
             "experiment": fed.exp.name,
             "config_sha256": fed.exp.config_hash(),
             "initial_sha256": model.initial_sha256,
+            # The digests follow the chunking (common/codec.py StreamDigest): a restart
+            # under another chunk size is told so, not that the weights differ.
+            "chunk_size_bytes": fed.exp.transfer.chunk_size_bytes,
             "completed_rounds": number,
             "strategy": fed.strategy.name,
             "strategy_scalars": fed.strategy.scalar_state(),

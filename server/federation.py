@@ -80,6 +80,36 @@ from dvla.v1 import federation_pb2 as pb
 log = structlog.get_logger("dvla.server")
 
 
+# The chunk size of every experiment that set none, before it was sized from the sites.
+LEGACY_CHUNK_SIZE_BYTES = 4 << 20
+
+
+def _chunking_hint(exp: ExperimentConfig, meta: dict[str, Any]) -> str:
+    """What to add to a checkpoint's initial-digest mismatch when the chunking may be why:
+    the initial digest is taken chunk by chunk, so a checkpoint cut otherwise than the
+    experiment would be refused as if its weights differed. A checkpoint records its
+    chunk size; one from before it did was cut in 4 MiB unless its experiment said."""
+    t = exp.transfer
+    was, when = meta.get("chunk_size_bytes"), ""
+    if was is None:
+        if not t._chunk_sized:  # cut as the experiment file says, as before
+            return ""
+        was, when = LEGACY_CHUNK_SIZE_BYTES, "by an earlier version, "
+    if was == t.chunk_size_bytes:
+        return ""
+    uses = (
+        f"this experiment, which sets none, gets {t.chunk_size_bytes} from its "
+        f"{exp.num_clients} sites"
+        if t._chunk_sized
+        else f"this experiment sets {t.chunk_size_bytes}"
+    )
+    return (
+        f" (or its streams were cut otherwise: it was written {when}with "
+        f"transfer.chunk_size_bytes {was}; {uses}: set transfer.chunk_size_bytes: {was} to "
+        "resume it)"
+    )
+
+
 class Federation:
     def __init__(
         self,
@@ -186,7 +216,7 @@ class Federation:
         if ckpt.meta.get("config_sha256") not in (None, self.exp.config_hash()):
             log.warning("resume.config_changed", checkpoint_round=ckpt.round)
         initial = str(ckpt.meta["initial_sha256"])
-        self.scope.check_restored(ckpt.manifest, initial)
+        self.scope.check_restored(ckpt.manifest, initial, _chunking_hint(self.exp, ckpt.meta))
         state = self._fresh_state(ckpt.master, ckpt.strategy_state)
         self._state.model = GlobalModel(ckpt.manifest, ckpt.master, state, initial)
         preload_fast_kernels(ckpt.manifest.numel)

@@ -103,8 +103,9 @@ class ExpectedScope:
                 f"digest {str(self.manifest_sha256)[:16]}..., {self.source})",
             )
 
-    def check_restored(self, manifest: Manifest, initial_sha256: str) -> None:
-        """A checkpoint resumed under this experiment must hold the experiment's scope."""
+    def check_restored(self, manifest: Manifest, initial_sha256: str, hint: str = "") -> None:
+        """A checkpoint resumed under this experiment must hold the experiment's scope;
+        ``hint`` is added to the refusal of its initial digest."""
         if self.known and manifest.digest() != self.manifest_sha256:
             raise ValueError(
                 f"the checkpoint's scope (digest {manifest.digest()[:16]}...) is not the "
@@ -112,7 +113,7 @@ class ExpectedScope:
                 "resume it with the experiment file it was started with"
             )
         differs = (
-            "the checkpoint started from other initial weights than the experiment pins; "
+            f"the checkpoint started from other initial weights than the experiment pins{hint}; "
             "resume it with the experiment file it was started with"
         )
         if self.pending is not None:  # compared once computed; a mismatch stops the server
