@@ -846,6 +846,12 @@ class ScopePinConfig(_Strict):
     num_params: int = Field(ge=1)
     # The stream digest of the initial float32 scope (transfer.chunk_size_bytes chunks).
     initial_sha256: str | None = Field(None, pattern=r"^[0-9a-f]{64}$")
+    # The chunk size initial_sha256 was taken with (the digest follows the chunks). A pin
+    # without it is from before `decent-vla pin` wrote it: 4 MiB, or the experiment's own
+    # transfer.chunk_size_bytes. Left out of the dump when unset.
+    chunk_size_bytes: int | None = Field(
+        None, ge=4096, le=MAX_CHUNK_SIZE_BYTES, exclude_if=lambda v: v is None
+    )
 
 
 class ExperimentConfig(_Strict):
@@ -895,6 +901,7 @@ class ExperimentConfig(_Strict):
         self._check_site_sources()
         self._check_privacy()
         self._size_chunks()
+        self._check_pin_chunks()
         if self.privacy.secagg and not self.transfer._masked:
             masked = self.transfer.model_copy()
             masked._masked = True
@@ -919,6 +926,30 @@ class ExperimentConfig(_Strict):
             transfer = self.transfer.model_copy(update={"chunk_size_bytes": sized})
             transfer._chunk_sized = True
             object.__setattr__(self, "transfer", transfer)
+
+    def _check_pin_chunks(self) -> None:
+        """A pinned initial digest can only match streams cut as it was taken."""
+        pin, t = self.scope_pin, self.transfer
+        if pin is None or pin.initial_sha256 is None:
+            return
+        if pin.chunk_size_bytes is None:
+            if not t._chunk_sized:  # cut as the experiment file says, as when it was pinned
+                return
+            raise ValueError(
+                "scope_pin.initial_sha256 was taken in 4 MiB chunks (a pin without "
+                "scope_pin.chunk_size_bytes is from an earlier version); this experiment, "
+                f"which sets no transfer.chunk_size_bytes, gets {t.chunk_size_bytes} from its "
+                f"{self.num_clients} sites, so no site would match it: set "
+                "transfer.chunk_size_bytes: 4194304, or run `decent-vla pin` again"
+            )
+        if pin.chunk_size_bytes != t.chunk_size_bytes:
+            raise ValueError(
+                f"scope_pin.initial_sha256 was taken in {pin.chunk_size_bytes}-byte chunks "
+                f"(scope_pin.chunk_size_bytes) and this experiment cuts its streams in "
+                f"{t.chunk_size_bytes} (transfer.chunk_size_bytes), so no site would match "
+                f"it: set transfer.chunk_size_bytes: {pin.chunk_size_bytes}, or run "
+                "`decent-vla pin` again"
+            )
 
     def _check_privacy(self) -> None:
         from dvla.common.plugins import registry

@@ -42,6 +42,7 @@ def compute_pin(exp: ExperimentConfig, data: str | None = None) -> ScopePinConfi
         num_tensors=len(manifest),
         num_params=manifest.numel,
         initial_sha256=stream_digest(initial, exp.transfer.chunk_size_bytes).hex(),
+        chunk_size_bytes=exp.transfer.chunk_size_bytes,
     )
     log.info("scope.pinned", num_tensors=pin.num_tensors, num_params=pin.num_params)
     return pin
