@@ -84,6 +84,24 @@ def child_env() -> dict[str, str]:
     return env
 
 
+def _chunking_hint(exp: ExperimentConfig, out: Path) -> str:
+    """Why the same file may resolve otherwise than when the run started: an unset
+    transfer.chunk_size_bytes is sized from the sites (common/link_sizing.py), where an
+    earlier version cut every stream in 4 MiB."""
+    try:
+        started = yaml.safe_load((out / "config.yaml").read_text())["transfer"]
+        was = int(started["chunk_size_bytes"])
+    except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError):
+        return ""
+    if not exp.transfer._chunk_sized or was == exp.transfer.chunk_size_bytes:
+        return ""
+    return (
+        f" (its streams were cut in {was}-byte chunks; this file sets no "
+        f"transfer.chunk_size_bytes, which is now {exp.transfer.chunk_size_bytes} for its "
+        f"{exp.num_clients} sites: set transfer.chunk_size_bytes: {was} to resume the run)"
+    )
+
+
 def prepare_run_dir(exp: ExperimentConfig, config_path: Path, out: Path, resume: bool) -> None:
     stored = out / "config.sha256"
     if resume:
@@ -94,7 +112,8 @@ def prepare_run_dir(exp: ExperimentConfig, config_path: Path, out: Path, resume:
         if stored.read_text().strip() != exp.config_hash():
             raise RunError(
                 f"--resume: {config_path} differs from the config {out} was "
-                "started with; resume with the same file, or use a new --out"
+                f"started with{_chunking_hint(exp, out)}; resume with the same file, or use "
+                "a new --out"
             )
         _check_plugins(out / PLUGINS_FILE, plugins.used_records(exp))
         return

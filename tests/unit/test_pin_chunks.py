@@ -4,6 +4,7 @@ loaded, with the setting that fixes it, instead of every site being refused late
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -56,3 +57,17 @@ def test_decent_vla_pin_records_the_chunks_it_digested() -> None:
     assert pinned.scope_pin == pin
     # Without a digest-bearing field set, the dump stays what it was.
     assert "chunk_size_bytes" not in _exp(2, PIN).model_dump(mode="json")["scope_pin"]
+
+
+def test_a_run_resumed_across_the_sizing_names_its_chunks(tmp_path: Path) -> None:
+    from dvla.experiment.launcher import RunError, prepare_run_dir
+
+    # Started when every unset chunk size was 4 MiB (the same file, resolved then).
+    prepare_run_dir(_exp(32, chunk_size_bytes=4 * MiB), tmp_path / "exp.yaml", tmp_path, False)
+    with pytest.raises(RunError, match=r"set transfer\.chunk_size_bytes: 4194304 to resume"):
+        prepare_run_dir(_exp(32), tmp_path / "exp.yaml", tmp_path, True)
+    prepare_run_dir(_exp(32, chunk_size_bytes=4 * MiB), tmp_path / "exp.yaml", tmp_path, True)
+    # Another change is told as before, without the chunks.
+    with pytest.raises(RunError) as e:
+        prepare_run_dir(_exp(31, chunk_size_bytes=4 * MiB), tmp_path / "exp.yaml", tmp_path, True)
+    assert "chunks" not in str(e.value)
