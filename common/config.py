@@ -708,6 +708,9 @@ class TopKCodecConfig(PluginConfig):
 # transfer.upload_window_bytes' old fixed default (common/wire.py says why;
 # common/link_sizing.py sizes it now, 1-16 MiB).
 UPLOAD_WINDOW_BYTES = 4 * MiB
+# transfer.chunk_size_bytes' field default: every experiment's chunk before the sizing
+# (common/link_sizing.py), and what a checkpoint or pin that records none was cut in.
+LEGACY_CHUNK_SIZE_BYTES = 4 * MiB
 
 
 class TransferConfig(_Strict):
@@ -723,7 +726,7 @@ class TransferConfig(_Strict):
     # 2 MiB at 16, 1 MiB from 32 on, since the server holds one chunk per open upload.
     # The sized value is part of the dump, so an experiment of up to 8 sites hashes as
     # it did when the default was a fixed 4 MiB.
-    chunk_size_bytes: int = Field(4 * MiB, ge=4096, le=MAX_CHUNK_SIZE_BYTES)
+    chunk_size_bytes: int = Field(LEGACY_CHUNK_SIZE_BYTES, ge=4096, le=MAX_CHUNK_SIZE_BYTES)
     # Each chunk's compression: zstd over its byte planes (the smallest on bf16 deltas),
     # plain zstd, or none.
     compression: Literal["none", "zstd", "zstd_byte_shuffle"] = "zstd_byte_shuffle"
@@ -940,7 +943,8 @@ class ExperimentConfig(_Strict):
                 "scope_pin.chunk_size_bytes is from an earlier version); this experiment, "
                 f"which sets no transfer.chunk_size_bytes, gets {t.chunk_size_bytes} from its "
                 f"{self.num_clients} sites, so no site would match it: set "
-                "transfer.chunk_size_bytes: 4194304, or run `decent-vla pin` again"
+                f"transfer.chunk_size_bytes: {LEGACY_CHUNK_SIZE_BYTES}, or run `decent-vla "
+                "pin` again"
             )
         if pin.chunk_size_bytes != t.chunk_size_bytes:
             raise ValueError(

@@ -27,7 +27,7 @@ import structlog
 from dvla.common import plugins
 from dvla.common.atomic import write_json_atomic
 from dvla.common.codec import StreamFormat
-from dvla.common.config import ExperimentConfig
+from dvla.common.config import LEGACY_CHUNK_SIZE_BYTES, ExperimentConfig
 from dvla.common.direct_io import aligned_empty, aligned_zeros
 from dvla.common.partition import PartitionManifest
 from dvla.common.round_config import check_round_config
@@ -78,10 +78,6 @@ from dvla.server.uploads import (
 from dvla.v1 import federation_pb2 as pb
 
 log = structlog.get_logger("dvla.server")
-
-
-# The chunk size of every experiment that set none, before it was sized from the sites.
-LEGACY_CHUNK_SIZE_BYTES = 4 << 20
 
 
 def _chunking_hint(exp: ExperimentConfig, meta: dict[str, Any]) -> str:
