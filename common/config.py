@@ -32,6 +32,7 @@ from pydantic import (
 )
 
 from dvla.common.config_aliases import base_checkpoint, normalize_backend, normalize_experiment
+from dvla.common.link_sizing import chunk_size_for
 
 if TYPE_CHECKING:
     from dvla.common.plugins import Registry
@@ -922,8 +923,6 @@ class ExperimentConfig(_Strict):
         here, before anything reads it)."""
         if "chunk_size_bytes" in self.transfer.model_fields_set:
             return
-        from dvla.common.link_sizing import chunk_size_for
-
         sized = chunk_size_for(self.num_clients)
         if sized != self.transfer.chunk_size_bytes:
             transfer = self.transfer.model_copy(update={"chunk_size_bytes": sized})
