@@ -149,13 +149,27 @@ def _experiment(work: Path, name: str, params: int, rounds: int) -> Path:
     return path
 
 
-def _messages(out: Path) -> dict[str, int]:
+def _event(out: Path, name: str) -> dict[str, Any]:
+    """The first ``name`` event in the run's logs (JSON or key=value lines), or {}."""
     for p in sorted((out / "logs").glob("*.log")):
         for line in p.read_text(errors="replace").splitlines():
-            if "push.messages" in line:
-                event = json.loads(line) if line.startswith("{") else dict(KV.findall(line))
-                return {k: int(event.get(k, 0)) for k in ("join", "work", "part", "pull")}
+            if name in line:
+                event: dict[str, Any] = (
+                    json.loads(line) if line.startswith("{") else dict(KV.findall(line))
+                )
+                return event
     return {}
+
+
+def _messages(out: Path) -> dict[str, int]:
+    event = _event(out, "push.messages")
+    return {k: int(event.get(k, 0)) for k in ("join", "work", "part", "pull")} if event else {}
+
+
+def _message_mib(out: Path) -> float:
+    """The message budget the driver chose (push.started), in MiB; NaN where not logged."""
+    got = _event(out, "push.started").get("message_bytes")
+    return int(got) / 2**20 if got is not None else float("nan")
 
 
 def one(
@@ -198,6 +212,7 @@ def one(
         "wall_s": wall,
         "server_peak_mb": peaks.server(execution) / 2**20,
         "messages": _messages(out),
+        "message_mib": _message_mib(out),
         "load": os.getloadavg()[0],
     }
     if trace:
@@ -222,9 +237,9 @@ def _table(results: list[dict[str, Any]], master_mb: float) -> str:
     traced = any("traced_peak_mb" in x for x in results)
     lines = [
         "| runtime | completed | round s | wall s | server peak RSS MB | over master MB "
-        "| within master + 1 GB | tasks sent (join/work/part/pull) | load at end |"
+        "| within master + 1 GB | message MiB | tasks sent (join/work/part/pull) | load at end |"
         + (" Python-traced peak MB |" if traced else ""),
-        "|---|---|---|---|---|---|---|---|---|" + ("---|" if traced else ""),
+        "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if traced else ""),
     ]
     for x in results:
         m = x["messages"]
@@ -234,7 +249,8 @@ def _table(results: list[dict[str, Any]], master_mb: float) -> str:
         done = "yes" if x["completed"] else f"no: {x.get('error', 'rounds missing')}"
         lines.append(
             f"| {x['name']} | {done} | {x['round_s']:.1f} | {x['wall_s']:.0f} "
-            f"| {x['server_peak_mb']:.0f} | {over:.0f} | {ok} | {sent} | {x['load']:.1f} |"
+            f"| {x['server_peak_mb']:.0f} | {over:.0f} | {ok} | {_mb(x.get('message_mib'))} "
+            f"| {sent} | {x['load']:.1f} |"
             + (f" {_mb(x.get('traced_peak_mb'))} |" if traced else "")
         )
     return "\n".join(lines)
@@ -285,16 +301,18 @@ def main() -> int:
     table = _table(results, master_mb)
     print("\n" + table)
     if a.out:
-        from dvla.runtimes.push.parts import message_budget
-
-        used = budget or message_budget()
+        used = (
+            f"message budget {budget / 2**20:.0f} MiB (DVLA_PUSH_MESSAGE_BYTES)"
+            if budget
+            else "message budget as the driver sized it (runtimes/push/parts.py)"
+        )
         a.out.write_text(
             f"# bench/big_scope.py: a scope over Flower's 2 GiB message cap\n\n"
             f"{time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores, "
             f"{psutil.virtual_memory().total / 2**30:.0f} GiB RAM. numpy backend, one tensor "
             f"of {params:,} parameters ({params * 2 / 1e9:.2f} GB bf16 each way per site, fp32 "
             f"master {master_mb:.0f} MB), 2 bench sites (mapped-file models, instant "
-            f"training), {a.rounds} round(s), message budget {used / 2**20:.0f} MiB.\n"
+            f"training), {a.rounds} round(s), {used}.\n"
             f"Server peak RSS: VmHWM of the process holding the federation (Flower: the "
             f"launch process with the simulation engine; NVFlare: the simulator process)."
             + (

@@ -3,8 +3,9 @@
 Flower caps a message at 2 GiB, and a message of NVFlare or Flower is held whole in memory
 at least once on each side: a round's broadcast in one task, or a site's upload in one
 reply, would cap the scope and make the driver hold a whole scope per site. So both travel
-in windows of at most a message budget (:data:`DEFAULT_MESSAGE_BYTES`, or
-``DVLA_PUSH_MESSAGE_BYTES``): a window holds whole protocol messages (a chunk is never cut)
+in windows of at most a message budget (``DVLA_PUSH_MESSAGE_BYTES``, else sized from the
+sites under a simulation, :func:`sized_budget`, and :data:`DEFAULT_MESSAGE_BYTES` under a
+deployment): a window holds whole protocol messages (a chunk is never cut)
 and at least one of them, so a window can pass the budget by one chunk at most.
 
 Down: the driver cuts the broadcast into windows with the download's own ``start_seq``
@@ -29,24 +30,37 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-# Well below Flower's 2 GiB cap: the server side's bound is master + 1 GB, and a step has a
-# window of every site out at once (and the framework copies a message once or twice).
-# A scope up to ~130 M parameters in bf16 still takes one task each way.
+# Well below Flower's 2 GiB cap. A scope up to ~130 M parameters in bf16 still takes one
+# task each way. Under a deployment runtime each message costs the framework a round of
+# its own protocol (under Flower's, a ClientApp process), so the windows stay this large.
 DEFAULT_MESSAGE_BYTES = 256 << 20
 ENV = "DVLA_PUSH_MESSAGE_BYTES"
 MAX_MESSAGE_BYTES = (2 << 30) - (64 << 20)  # Flower's cap, less a margin for framing
+# Under a simulation the framework's engine runs in the server's process and holds several
+# copies of every site's window at once (Flower 1.42 at 1.1 B parameters, 2 sites: master
+# + 3.3 GB with 256 MiB windows, + 0.79 GB with 64 MiB: about six windows a site;
+# bench/results/big_scope.md), while the round takes as long either way (76.1 s against
+# 75.5 s). So there the windows are sized so that the copies of every site's fit
+# ``SIMULATION_WINDOWS_BYTES``, leaving the rest of the bound (master + 1 GB) to the
+# server's own buffers: 2 sites get 64 MiB, 8 sites 16 MiB, from 32 sites on 4 MiB.
+SIMULATION_WINDOWS_BYTES = 768 << 20
+WINDOW_COPIES = 6
+MIN_SIZED_MESSAGE_BYTES = 4 << 20  # a window holds one whole chunk at least, whatever this
 
 _LEN = struct.Struct("<Q")
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 DIR = "push-parts"  # in the site's state directory
 
 
-def message_budget(value: str | int | None = None) -> int:
-    """The bytes a message may carry: ``value``, else ``DVLA_PUSH_MESSAGE_BYTES``, else
-    the default; ValueError saying the valid range."""
+def message_budget(
+    value: str | int | None = None, *, sites: int = 1, simulation: bool = False
+) -> int:
+    """The bytes a message may carry: ``value``, else ``DVLA_PUSH_MESSAGE_BYTES``, else the
+    default: ``sized_budget(sites)`` under a simulation, :data:`DEFAULT_MESSAGE_BYTES`
+    under a deployment. ValueError saying the valid range."""
     raw = os.environ.get(ENV) if value is None else value
     if raw is None or raw == "":
-        return DEFAULT_MESSAGE_BYTES
+        return sized_budget(sites) if simulation else DEFAULT_MESSAGE_BYTES
     try:
         n = int(raw)
     except ValueError:
@@ -57,6 +71,18 @@ def message_budget(value: str | int | None = None) -> int:
             "(Flower caps a message at 2 GiB)"
         )
     return n
+
+
+def sized_budget(sites: int) -> int:
+    """A simulation's message budget for ``sites`` sites: the largest power of two whose
+    ``WINDOW_COPIES`` copies for every site fit ``SIMULATION_WINDOWS_BYTES``, within
+    ``MIN_SIZED_MESSAGE_BYTES``..``DEFAULT_MESSAGE_BYTES`` (1 site: 128 MiB; 2: 64 MiB;
+    8: 16 MiB; 32 or more: 4 MiB)."""
+    if sites < 1:
+        raise ValueError(f"sites is {sites}; valid: >= 1")
+    share = SIMULATION_WINDOWS_BYTES // (WINDOW_COPIES * sites)
+    fit = 1 << (share.bit_length() - 1) if share >= 1 else 1
+    return min(DEFAULT_MESSAGE_BYTES, max(MIN_SIZED_MESSAGE_BYTES, fit))
 
 
 def check_id(value: bytes, what: str) -> str:

@@ -94,8 +94,13 @@ class PushDriver:
         self.failure: str | None = None  # why the federation cannot go on, once it cannot
         self._idle = threading.Event()  # never set: the pause between retries
         # The bytes a task or a reply may carry (runtimes/push/parts.py): a bigger scope
-        # goes in parts each way.
-        self.budget = parts.message_budget(message_bytes)
+        # goes in parts each way, in smaller windows under a simulation (the framework's
+        # engine holds its copies in this process).
+        self.budget = parts.message_budget(
+            message_bytes,
+            sites=len(self.sites),
+            simulation=fed.exp.fl.runtime_mode == "simulation",
+        )
         # Tasks sent, by kind: what a split scope costs in round trips (push.messages).
         self.messages: Counter[str] = Counter()
         # Sites whose broadcast is out in parts: (download id, parts sent, next seq).
@@ -471,9 +476,16 @@ def run_federation(
     scope = expected_scope(exp, bootstrap_site)
     manifest = _partition(exp, Namespace(partition=str(partition) if partition else None))
     fed = Federation(exp, state_dir, metrics, scope=scope, partition=manifest)
-    log.info("push.started", runtime=runtime, sites=len(sites), total_rounds=fed.total_rounds)
     try:
-        outcome = PushDriver(fed, sites, send, runtime=runtime).run()
+        driver = PushDriver(fed, sites, send, runtime=runtime)
+        log.info(
+            "push.started",
+            runtime=runtime,
+            sites=len(sites),
+            total_rounds=fed.total_rounds,
+            message_bytes=driver.budget,  # the windows a bigger scope travels in
+        )
+        outcome = driver.run()
     finally:
         # Its failure never replaces the error the federation stops on (common/diskfull.py).
         failed = write_final_metrics(str(state_dir / "metrics.prom"), registry)

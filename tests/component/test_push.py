@@ -14,7 +14,8 @@ from prometheus_client import CollectorRegistry
 
 from dvla.client.backend import TrainPlan, TrainResult
 from dvla.client.backends.numpy_backend import NumpyBackend
-from dvla.common.config import load_config
+from dvla.common.config import load_config, parse_config
+from dvla.runtimes.push import parts
 from dvla.runtimes.push import tasks as T
 from dvla.runtimes.push.server import PushDriver, Send, run_federation
 from dvla.runtimes.push.site import TaskSite
@@ -98,6 +99,34 @@ def test_a_site_that_registers_as_another_is_counted_out(
     driver = PushDriver(bootstrap_federation("site-0"), ids, send, runtime="test")
     driver._join()
     assert "site-1" in driver.refused and "registered as 'site-0'" in driver.refused["site-1"]
+
+
+@pytest.mark.parametrize(
+    ("mode", "sites", "mib"), [("simulation", 2, 64), ("simulation", 8, 16), ("deployment", 2, 256)]
+)
+def test_the_driver_sizes_its_windows_from_the_sites_under_a_simulation(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, mode: str, sites: int, mib: int
+) -> None:
+    """Under a simulation the framework's engine holds copies of every site's window in the
+    server's process, so the windows shrink with the sites; a deployment keeps 256 MiB, and
+    DVLA_PUSH_MESSAGE_BYTES wins under either (runtimes/push/parts.py)."""
+    monkeypatch.delenv(parts.ENV, raising=False)
+    raw = load_config(CONFIG).model_dump(mode="json")
+    raw["data"]["partitioning"]["num_clients"] = sites
+    raw["fl"].update(execution="flower", runtime_mode=mode)
+    fed = Federation(
+        parse_config(raw),
+        tmp_path / "server",
+        ServerMetrics(CollectorRegistry()),
+        scope=ExpectedScope("bootstrap-site", bootstrap_site="site-0"),
+    )
+    try:
+        ids = [f"site-{i}" for i in range(sites)]
+        assert PushDriver(fed, ids, lambda t: {}, runtime="flower").budget == mib << 20
+        monkeypatch.setenv(parts.ENV, str(3 << 20))
+        assert PushDriver(fed, ids, lambda t: {}, runtime="flower").budget == 3 << 20
+    finally:
+        fed.stop()
 
 
 class DaemonPerTask(TaskSite):

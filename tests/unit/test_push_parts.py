@@ -83,6 +83,27 @@ def test_the_budget_comes_from_the_environment_within_flowers_cap(
             parts.message_budget()
 
 
+def test_a_simulation_sizes_its_windows_from_the_sites_a_deployment_keeps_the_default(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.delenv(parts.ENV, raising=False)
+    MiB = 1 << 20
+    # Six copies of every site's window within 768 MiB, a power of two, 4..256 MiB.
+    want = {1: 128 * MiB, 2: 64 * MiB, 3: 32 * MiB, 8: 16 * MiB, 16: 8 * MiB, 32: 4 * MiB}
+    for sites, size in {**want, 1000: 4 * MiB}.items():
+        assert parts.sized_budget(sites) == size
+        assert parts.message_budget(sites=sites, simulation=True) == size
+        assert parts.message_budget(sites=sites) == parts.DEFAULT_MESSAGE_BYTES
+    for sites in (1, 2, 3, 8, 16):  # within the share wherever the floor does not bind
+        assert parts.WINDOW_COPIES * sites * parts.sized_budget(sites) <= (768 * MiB)
+    # What the user sets wins under either runtime.
+    assert parts.message_budget(4096, sites=2, simulation=True) == 4096
+    monkeypatch.setenv(parts.ENV, str(300 * MiB))
+    assert parts.message_budget(sites=2, simulation=True) == 300 * MiB
+    with pytest.raises(ValueError, match="valid: >= 1"):
+        parts.sized_budget(0)
+
+
 def test_part_ids_are_file_name_safe() -> None:
     assert parts.check_id(b"r3-0a1b", "download-id") == "r3-0a1b"
     for bad in (b"", b"../x", b"a/b", b"x" * 65):
