@@ -31,6 +31,15 @@ from dvla.runtimes.push.site import TaskSite
 
 log = structlog.get_logger("dvla.client")
 
+# How often the in-process Client API looks for the next task (the script's receive) and for
+# the script's reply (the executor): NVFlare 2.9 polls both every 0.5 s, so every message
+# of the federation protocol waited about half a second on them, the more so for a scope
+# in many windows (a 1.1 B round under the simulator in 64 MiB windows: 127 s against 81 s
+# in 256 MiB ones). Its executor's interval is a module constant with no setting ("the
+# frozen surface deliberately drops the knob"), so it is set where the script runs: in the
+# client's job process, beside the executor. A poll is a check of a local flag.
+POLL_S = 0.02
+
 # The same keys as runtimes/nvflare/controller.py (client and server never import each other).
 TASK_KEY = "dvla_task"
 DOWNLOAD_KEY = "dvla_download"
@@ -87,6 +96,24 @@ def answer(site: TaskSite, params: dict[str, object] | None) -> tuple[bytes | No
         return None, f"{type(err).__name__}: {err}"[:2000]
 
 
+def poll_faster(ctx: object, poll_s: float = POLL_S) -> list[str]:
+    """Shorten the in-process Client API's two polls (``POLL_S``); return what was set (an
+    NVFlare without one of them keeps its own, and the federation still runs)."""
+    done = []
+    api = getattr(ctx, "api", None)
+    if isinstance(getattr(api, "result_check_interval", None), int | float):
+        api.result_check_interval = poll_s  # type: ignore[union-attr]
+        done.append("receive")
+    try:
+        from nvflare.app_common.executors.client_api import in_process_backend
+    except ImportError:
+        return done
+    if isinstance(getattr(in_process_backend, "_RESULT_POLL_INTERVAL", None), int | float):
+        in_process_backend._RESULT_POLL_INTERVAL = poll_s
+        done.append("result")
+    return done
+
+
 def main(argv: list[str] | None = None) -> int:
     import nvflare.client as flare
     from nvflare.app_common.abstract.fl_model import (
@@ -95,10 +122,16 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     args = parse_args(argv)
-    flare.init()
+    polls = poll_faster(flare.init())
     site_id = flare.get_site_name()
     site = TaskSite(site_id, state_dir_for(args, site_id), data=args.data)
-    log.info("nvflare.site_ready", site=site_id, state_dir=str(site.state_dir))
+    log.info(
+        "nvflare.site_ready",
+        site=site_id,
+        state_dir=str(site.state_dir),
+        poll_s=POLL_S,
+        polls=polls,
+    )
     while flare.is_running():
         model = flare.receive()
         if model is None:  # the job ended while we waited

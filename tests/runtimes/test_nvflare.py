@@ -70,6 +70,25 @@ def test_both_ends_read_the_same_message() -> None:
         site.task_of({"other": np.zeros(3, np.uint8)})
 
 
+def test_the_site_script_shortens_the_client_apis_polls(monkeypatch: pytest.MonkeyPatch) -> None:
+    """NVFlare's in-process Client API polls every 0.5 s for the next task and for the
+    reply: the script sets both to POLL_S, on the API object NVFlare 2.9 builds and on its
+    executor's module constant (restored after the test)."""
+    from types import SimpleNamespace
+
+    from nvflare.app_common.executors.client_api import in_process_backend
+    from nvflare.client.in_process.api import InProcessClientAPI
+
+    from dvla.runtimes.nvflare import client_script as site
+
+    monkeypatch.setattr(in_process_backend, "_RESULT_POLL_INTERVAL", 0.5)
+    api = InProcessClientAPI(task_metadata={}, result_check_interval=0.5)
+    assert site.poll_faster(SimpleNamespace(api=api)) == ["receive", "result"]
+    assert api.result_check_interval == in_process_backend._RESULT_POLL_INTERVAL == site.POLL_S
+    # An API without the setting (another client API type) keeps its own.
+    assert site.poll_faster(SimpleNamespace(api=object())) == ["result"]
+
+
 @pytest.mark.loopback
 # FedAvg's equivalence in make test; FedAdam's through the launcher in make
 # test-runtimes, which CI runs too.
