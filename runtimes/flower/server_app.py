@@ -41,6 +41,11 @@ HELLO = b"hello"
 # In the state dir: how the federation ended, for the launch (the ServerApp runs in a
 # process of Flower's, whose exit code the launch never sees).
 OUTCOME_FILE = "flower_outcome.json"
+# How often the ServerApp asks the SuperLink for the replies it waits on. Flower 1.42's
+# Grid.send_and_receive asks every 3 s under a deployment (0.1 s in the simulation's
+# in-memory grid), which a reply then waited up to on top of the site's work, in every
+# exchange of a round; a pull of nothing is one small call to the SuperLink.
+PULL_S = 0.05
 
 
 def settings_of(context: Context, given: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -70,6 +75,23 @@ def _reply(msg: Message, site: str = "the site") -> T.Task | BaseException:
     return task
 
 
+def exchange(grid: Grid, messages: list[Message], timeout_s: float) -> list[Message]:
+    """Send ``messages`` and return the replies that came within ``timeout_s``: what
+    ``Grid.send_and_receive`` does, pulling every ``PULL_S`` instead of every 3 s. Sending
+    gives each message its id (``metadata.message_id``)."""
+    waiting = set(grid.push_messages(messages))
+    deadline = time.monotonic() + timeout_s
+    got: list[Message] = []
+    while waiting:
+        replies = list(grid.pull_messages(waiting))
+        got += replies
+        waiting -= {m.metadata.reply_to_message_id for m in replies}
+        if not waiting or time.monotonic() >= deadline:
+            break
+        time.sleep(PULL_S)  # the Grid offers no wait for a reply: poll it
+    return got
+
+
 def _nodes(grid: Grid, want: int, timeout_s: float) -> list[int]:
     """The SuperNodes of this run, once ``want`` of them are connected."""
     deadline = time.monotonic() + timeout_s
@@ -88,7 +110,7 @@ def site_map(grid: Grid, nodes: list[int]) -> dict[str, int]:
     """Ask each node which site it is; one node per site."""
     hello = [_message(n, {"kind": HELLO}, MessageType.QUERY) for n in nodes]
     sites: dict[str, int] = {}
-    for reply in grid.send_and_receive(hello, timeout=120):
+    for reply in exchange(grid, hello, 120):
         got = _reply(reply)
         if isinstance(got, BaseException):
             raise RuntimeError(f"node {reply.metadata.src_node_id}: {got}")
@@ -120,7 +142,7 @@ def serve(grid: Grid, context: Context, given: Mapping[str, Any] | None = None) 
             )
             for sid in tasks
         }
-        replies = grid.send_and_receive(list(msgs.values()), timeout=timeout_s)
+        replies = exchange(grid, list(msgs.values()), timeout_s)
         # Sending gave each message its id. Flower's own error replies (a node gone) come
         # from the SuperLink, not the node: they are matched by the message they answer.
         by_id = {m.metadata.message_id: sid for sid, m in msgs.items()}

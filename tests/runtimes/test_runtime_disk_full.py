@@ -68,27 +68,34 @@ class _TaskGrid:
 
     def __init__(self, root: Path) -> None:
         self.sites = {1 + k: TaskSite(f"site-{k}", root / f"site-{k}") for k in range(2)}
+        self.replies: dict[str, Any] = {}
 
     def get_node_ids(self) -> Iterable[int]:
         return list(self.sites)
 
-    def send_and_receive(self, messages: Iterable[Any], timeout: float | None = None) -> list[Any]:
+    def push_messages(self, messages: Iterable[Any]) -> list[str]:
+        """Each message answered at once; its reply waits for the pull."""
         from flwr.app import Message
 
         from dvla.runtimes.flower.records import from_record, to_record
         from dvla.runtimes.flower.server_app import HELLO
 
-        out = []
+        ids = []
         for msg in messages:
-            msg.metadata.__dict__["_message_id"] = str(uuid4())  # what a Grid's push does
+            ident = str(uuid4())
+            msg.metadata.__dict__["_message_id"] = ident  # what a Grid's push does
             site = self.sites[msg.metadata.dst_node_id]
             task = from_record(msg.content)
             assert task is not None
             reply = (
                 {"site-id": site.site_id.encode()} if task["kind"] == HELLO else site.handle(task)
             )
-            out.append(Message(to_record(T.unpack(T.pack(reply))), reply_to=msg))
-        return out
+            self.replies[ident] = Message(to_record(T.unpack(T.pack(reply))), reply_to=msg)
+            ids.append(ident)
+        return ids
+
+    def pull_messages(self, message_ids: Iterable[str]) -> list[Any]:
+        return [self.replies.pop(i) for i in list(message_ids) if i in self.replies]
 
 
 def test_flower_serve_stops_on_a_full_disk_with_exit_6(
