@@ -210,7 +210,7 @@ class WireSite:
     def delta_bits(self, value: float = 0.01) -> bytes:
         return f32_to_bf16_bits(np.full(manifest().numel, value, np.float32)).tobytes()
 
-    def upload_delta(self, round: int, value: float = 0.01, **kw: object) -> pb.UploadResponse:
+    def upload_delta(self, round: int, value: float = 0.01, **kw: Any) -> pb.UploadResponse:
         return self.upload(
             self.messages(
                 self.delta_bits(value), round=round, kind=pb.PAYLOAD_KIND_DELTA, itemsize=2, **kw
