@@ -30,6 +30,8 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
+from dvla.common.link_sizing import upload_window_for
+
 # Well below Flower's 2 GiB cap. A scope up to ~130 M parameters in bf16 still takes one
 # task each way. Under a deployment runtime each message costs the framework a round of
 # its own protocol (under Flower's, a ClientApp process), so the windows stay this large.
@@ -38,7 +40,7 @@ ENV = "DVLA_PUSH_MESSAGE_BYTES"
 MAX_MESSAGE_BYTES = (2 << 30) - (64 << 20)  # Flower's cap, less a margin for framing
 # Under a simulation the framework's engine runs in the server's process and holds several
 # copies of every site's window at once (Flower 1.42 at 1.1 B parameters, 2 sites: master
-# + 3.3 GB with 256 MiB windows, + 0.79 GB with 64 MiB: about six windows a site;
+# + 3.3 GB with 256 MiB windows, + 0.79-0.95 GB with 64 MiB: about six windows a site;
 # bench/results/big_scope.md), while the round takes as long either way (76.1 s against
 # 75.5 s). So there the windows are sized so that the copies of every site's fit
 # ``SIMULATION_WINDOWS_BYTES``, leaving the rest of the bound (master + 1 GB) to the
@@ -75,14 +77,16 @@ def message_budget(
 
 def sized_budget(sites: int) -> int:
     """A simulation's message budget for ``sites`` sites: the largest power of two whose
-    ``WINDOW_COPIES`` copies for every site fit ``SIMULATION_WINDOWS_BYTES``, within
+    ``WINDOW_COPIES`` copies for every site fit ``SIMULATION_WINDOWS_BYTES`` (sized as the
+    server's upload windows are, common/link_sizing.py), within
     ``MIN_SIZED_MESSAGE_BYTES``..``DEFAULT_MESSAGE_BYTES`` (1 site: 128 MiB; 2: 64 MiB;
     8: 16 MiB; 32 or more: 4 MiB)."""
-    if sites < 1:
-        raise ValueError(f"sites is {sites}; valid: >= 1")
-    share = SIMULATION_WINDOWS_BYTES // (WINDOW_COPIES * sites)
-    fit = 1 << (share.bit_length() - 1) if share >= 1 else 1
-    return min(DEFAULT_MESSAGE_BYTES, max(MIN_SIZED_MESSAGE_BYTES, fit))
+    return upload_window_for(
+        sites,
+        SIMULATION_WINDOWS_BYTES // WINDOW_COPIES,
+        MIN_SIZED_MESSAGE_BYTES,
+        DEFAULT_MESSAGE_BYTES,
+    )
 
 
 def check_id(value: bytes, what: str) -> str:
